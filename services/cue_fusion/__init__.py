@@ -1,0 +1,1 @@
+"""services/cue_fusion package."""

@@ -1,0 +1,100 @@
+"""Typed configuration of a LUNAA learner and the named variants of the paper."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field, replace
+
+INDICATORS = ("c", "r", "b")
+
+#: Per-variant self-confidence (e_start, slope) found by ``lunaa gridworld tune`` (see
+#: docs/REPRODUCTION.md for the grid and the command); used when the caller does not set them.
+TUNED_SELF_CONFIDENCE: dict[str, tuple[float, float]] = {
+    "t-sc": (20.0, 0.05),
+    "lunaa-c": (20.0, 0.05),
+    "lunaa-r": (20.0, 0.05),
+    "lunaa-b": (20.0, 0.05),
+    "lunaa-cr": (20.0, 0.05),
+    "lunaa-bc": (20.0, 0.05),
+    "lunaa-br": (20.0, 0.05),
+    "lunaa-bcr": (20.0, 0.05),
+}
+
+
+@dataclass(frozen=True)
+class LunaaConfig:
+    """Everything that defines one learner; defaults are the paper's (Sec. III, IV-A)."""
+
+    variant: str = "lunaa-bcr"
+    """Name of the method: policy, advice-module, t-sc or lunaa-<subset of b, c, r>."""
+    gamma: float = 0.98
+    """Discount factor gamma of Q-learning, Eq. (1)."""
+    alpha: float = 0.1
+    """Learning rate alpha of Q-learning, Eq. (1)."""
+    n_phi: int = 10
+    """Length N_Phi of the per-state advice history Phi(s), Eq. (2)."""
+    h_increment_cap: float = 0.1
+    """Cap of the advice-module increment, Eq. (9): H += min(cap, b_i)."""
+    e_start: float = 20.0
+    """Episode e_tq,start from which self-confidence grows, Eq. (11)."""
+    slope: float = 0.05
+    """Slope m_tq of the self-confidence per episode, Eq. (11)."""
+    uses_advice: bool = True
+    """False for the policy-only baseline: advice is ignored entirely."""
+    indicators: frozenset[str] = field(default_factory=frozenset)
+    """Enabled trust indicators among 'c' (Eq. 2), 'r' (Eq. 3), 'b' (Eq. 8)."""
+    self_confidence: bool = True
+    """False for the advice module with full trust (Fig. 3b): t_q stays 0."""
+    reject_advice: bool = False
+    """Whether given advice may be rejected with p_reject, Eq. (14) (Ex.2); Ex.1 follows all."""
+
+    @property
+    def uses_b(self) -> bool:
+        return "b" in self.indicators
+
+
+_LUNAA = re.compile(r"^lunaa-([bcr]{1,3})$")
+
+
+def variant_config(
+    name: str,
+    *,
+    e_start: float | None = None,
+    slope: float | None = None,
+    reject_advice: bool = False,
+    **overrides: object,
+) -> LunaaConfig:
+    """Build the configuration of a named variant.
+
+    Without ``e_start``/``slope`` the variant's tuned self-confidence is used
+    (:data:`TUNED_SELF_CONFIDENCE`). Raises ``ValueError`` naming the accepted variants.
+    """
+    tuned = TUNED_SELF_CONFIDENCE.get(name, (20.0, 0.05))
+    es = tuned[0] if e_start is None else e_start
+    sl = tuned[1] if slope is None else slope
+    if name == "policy":
+        cfg = LunaaConfig(variant=name, uses_advice=False, e_start=es, slope=sl)
+    elif name == "advice-module":
+        cfg = LunaaConfig(variant=name, self_confidence=False, e_start=es, slope=sl)
+    elif name == "t-sc":
+        cfg = LunaaConfig(variant=name, e_start=es, slope=sl)
+    else:
+        m = _LUNAA.match(name)
+        letters = m.group(1) if m else ""
+        if not m or len(set(letters)) != len(letters):
+            raise ValueError(f"unknown variant {name!r}; known: {', '.join(all_variants())}")
+        canonical = "lunaa-" + "".join(sorted(letters))
+        cfg = LunaaConfig(
+            variant=canonical,
+            indicators=frozenset(letters),
+            e_start=es,
+            slope=sl,
+        )
+    cfg = replace(cfg, reject_advice=reject_advice)
+    return replace(cfg, **overrides) if overrides else cfg  # type: ignore[arg-type]
+
+
+def all_variants() -> list[str]:
+    """Every variant name, in the order the paper introduces them."""
+    return ["policy", "advice-module", "t-sc", "lunaa-c", "lunaa-r", "lunaa-b", "lunaa-cr",
+            "lunaa-bc", "lunaa-br", "lunaa-bcr"]
