@@ -1,0 +1,47 @@
+"""The ``lunaa`` command: one argparse tree, each subcommand group registered by its own module.
+
+A group module exposes ``register(subparsers) -> None``; it adds its parser(s) and sets
+``func`` (called with the parsed args, returns an exit code). Bad arguments and
+:class:`UsageError` end in a one-line error, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+#: Modules that register subcommand groups; add one line per group.
+GROUPS: tuple[str, ...] = (
+    "services.experiments.gridworld_cli",
+)
+
+
+class UsageError(Exception):
+    """A problem with the user's input, reported as one line on stderr with exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="lunaa", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in GROUPS:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (UsageError, ValueError, OSError) as exc:
+        print(f"lunaa: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("lunaa: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

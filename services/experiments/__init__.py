@@ -1,0 +1,1 @@
+"""Batch experiment jobs (gridworld reproduction) behind the CLI."""
