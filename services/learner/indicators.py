@@ -6,14 +6,16 @@ Other labs' scripts import them by these names, so the names and signatures are 
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
-from typing import Hashable
+from collections.abc import Hashable, Mapping, Sequence
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 #: AUs excluded from facial dynamics after the paper's pilot analysis (blinking related).
 EXCLUDED_AUS: frozenset[str] = frozenset({"AU05", "AU07", "AU45"})
+
+K = TypeVar("K", bound=Hashable)
 
 
 def _clip01(x: float) -> float:
@@ -39,7 +41,7 @@ def consistency(history: Sequence[Hashable], advised: Hashable) -> float:
     return max(0.0, (n_ah / n_phi - 0.5) / 0.5)
 
 
-def retro_optimality(r_max: Mapping[Hashable, float], key: Hashable) -> float:
+def retro_optimality(r_max: Mapping[K, float], key: K) -> float:
     """Retro-optimality o(s, a_h), Eq. (3): ``(R_max[key] - min R_max) / (max R_max - min R_max)``.
 
     ``r_max`` maps every (state, advised action) pair seen so far to the highest cumulative episode
@@ -97,7 +99,7 @@ def facial_dynamics(au_frames: Sequence[Mapping[str, float]] | ArrayLike) -> flo
     """
     if isinstance(au_frames, Sequence) and au_frames and isinstance(au_frames[0], Mapping):
         frames: Sequence[Mapping[str, float]] = au_frames  # type: ignore[assignment]
-        names = sorted(k for k in frames[0] if _au_code(k) not in EXCLUDED_AUS)
+        names = sorted({k for f in frames for k in f if _au_code(k) not in EXCLUDED_AUS})
         rows = []
         for i, frame in enumerate(frames):
             missing = [n for n in names if n not in frame]

@@ -140,8 +140,9 @@ class GridWorldEnv(gym.Env[int, int]):
         self.layout = layout or Layout.load()
         self.max_steps = max_steps
         self.render_mode = render_mode
-        self.observation_space = spaces.Discrete(self.layout.n_cells)
-        self.action_space = spaces.Discrete(len(Action))
+        # Discrete is typed Space[np.int64]; the env returns plain ints, which Discrete accepts.
+        self.observation_space = spaces.Discrete(self.layout.n_cells)  # type: ignore[assignment]
+        self.action_space = spaces.Discrete(len(Action))  # type: ignore[assignment]
         self.tables = self._build_tables()
         self._state = self.layout.start_states[0]
         self._steps = 0
