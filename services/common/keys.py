@@ -1,0 +1,173 @@
+"""Zenoh key-expression layout of LUNAA: format constants and pure build_*/parse_* functions."""
+
+from __future__ import annotations
+
+import re
+import uuid
+from enum import StrEnum
+from typing import NamedTuple
+from urllib.parse import quote, unquote
+
+PREFIX = "lunaa"
+VERSION = "v1"
+ROOT = f"{PREFIX}/{VERSION}"
+#: Per-session data: ``lunaa/v1/<session_id>/<topic>``.
+SESSION_KEY_FORMAT = ROOT + "/{session_id}/{topic}"
+#: Liveliness tokens: ``lunaa/v1/services/<service>/<instance>``.
+SERVICES_CHUNK = "services"
+LIVELINESS_KEY_FORMAT = ROOT + "/" + SERVICES_CHUNK + "/{service}/{instance}"
+
+#: One key chunk we produce: unreserved URL characters and %XX escapes (never / * $ # ? @ ~).
+_CHUNK = re.compile(r"^(?:[A-Za-z0-9_.\-]|%[0-9A-F]{2})+$")
+MAX_ID_LENGTH = 128
+#: Chunks that may not be session ids because they would collide with other key families.
+RESERVED_SESSION_IDS = frozenset({SERVICES_CHUNK})
+
+
+class Topic(StrEnum):
+    """Every topic under ``lunaa/v1/<session_id>/``; ``tables`` is queried, not published."""
+
+    CONTROL = "control"
+    STATE = "state"
+    ADVICE_REQUEST = "advice_request"
+    ADVICE = "advice"
+    FACE_AUS = "face_aus"
+    CERTAINTY = "certainty"
+    ACTION = "action"
+    TRANSITION = "transition"
+    EPISODE = "episode"
+    TRUST = "trust"
+    CAMERA = "camera"
+    TABLES = "tables"
+
+
+TOPICS: tuple[str, ...] = tuple(t.value for t in Topic)
+
+
+class InvalidKey(ValueError):
+    """A key or id that does not follow the layout; the message says which part and why."""
+
+
+class SessionKey(NamedTuple):
+    session_id: str
+    topic: Topic
+
+
+class ServiceToken(NamedTuple):
+    service: str
+    instance: str
+
+
+def _check_chunk(value: str, what: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise InvalidKey(f"{what} must be a non-empty string, got {value!r}")
+    if len(value) > MAX_ID_LENGTH:
+        raise InvalidKey(f"{what} longer than {MAX_ID_LENGTH} characters: {value[:20]!r}...")
+    if not _CHUNK.match(value):
+        raise InvalidKey(
+            f"{what} {value!r} may only hold letters, digits, '_', '.', '-' and %XX escapes "
+            "(use encode_session_id() for arbitrary text)"
+        )
+    return value
+
+
+def validate_session_id(session_id: str) -> str:
+    """Return ``session_id`` if it is one safe key chunk, else raise :class:`InvalidKey`."""
+    _check_chunk(session_id, "session id")
+    if session_id in RESERVED_SESSION_IDS:
+        raise InvalidKey(f"session id {session_id!r} is reserved")
+    return session_id
+
+
+def is_valid_session_id(session_id: object) -> bool:
+    try:
+        validate_session_id(session_id)  # type: ignore[arg-type]
+    except InvalidKey:
+        return False
+    return True
+
+
+def encode_session_id(raw: str) -> str:
+    """Percent-encode arbitrary text (e.g. ``lab/2024 P07``) into a valid session id."""
+    if not raw:
+        raise InvalidKey("session id must be a non-empty string")
+    encoded = quote(raw, safe="").replace("~", "%7E")
+    if encoded in RESERVED_SESSION_IDS:
+        encoded = encoded.replace("s", "%73", 1)
+    return validate_session_id(encoded)
+
+
+def decode_session_id(session_id: str) -> str:
+    """Inverse of :func:`encode_session_id`."""
+    return unquote(validate_session_id(session_id))
+
+
+def new_session_id(prefix: str = "s") -> str:
+    """A fresh random session id, e.g. ``s-3f9c0a1b2d4e``."""
+    return validate_session_id(f"{prefix}-{uuid.uuid4().hex[:12]}")
+
+
+def validate_name(name: str, what: str = "name") -> str:
+    """Service and instance names follow the same chunk rule as session ids."""
+    return _check_chunk(name, what)
+
+
+def _topic(topic: str) -> Topic:
+    try:
+        return Topic(topic)
+    except ValueError:
+        raise InvalidKey(f"unknown topic {topic!r}; known: {', '.join(TOPICS)}") from None
+
+
+def build_key(session_id: str, topic: str) -> str:
+    """``lunaa/v1/<session_id>/<topic>``."""
+    return SESSION_KEY_FORMAT.format(session_id=validate_session_id(session_id),
+                                     topic=_topic(topic).value)
+
+
+def parse_key(key: str) -> SessionKey:
+    """Split ``lunaa/v1/<session_id>/<topic>``; raise :class:`InvalidKey` naming the bad part."""
+    parts = str(key).split("/")
+    if len(parts) != 4 or parts[0] != PREFIX:
+        raise InvalidKey(f"key {key!r} is not of the form {SESSION_KEY_FORMAT}")
+    if parts[1] != VERSION:
+        raise InvalidKey(f"key {key!r} has version {parts[1]!r}, expected {VERSION!r}")
+    return SessionKey(validate_session_id(parts[2]), _topic(parts[3]))
+
+
+def build_tables_key(session_id: str) -> str:
+    """Query key of a session's learner tables (Q, H, trust): ``lunaa/v1/<session_id>/tables``."""
+    return build_key(session_id, Topic.TABLES)
+
+
+def build_liveliness_key(service: str, instance: str) -> str:
+    """``lunaa/v1/services/<service>/<instance>``."""
+    return LIVELINESS_KEY_FORMAT.format(service=validate_name(service, "service"),
+                                        instance=validate_name(instance, "instance"))
+
+
+def parse_liveliness_key(key: str) -> ServiceToken:
+    parts = str(key).split("/")
+    if len(parts) != 5 or parts[:3] != [PREFIX, VERSION, SERVICES_CHUNK]:
+        raise InvalidKey(f"key {key!r} is not of the form {LIVELINESS_KEY_FORMAT}")
+    return ServiceToken(validate_name(parts[3], "service"), validate_name(parts[4], "instance"))
+
+
+def liveliness_wildcard(service: str | None = None) -> str:
+    """All service tokens, or all instances of one service."""
+    svc = "*" if service is None else validate_name(service, "service")
+    return f"{ROOT}/{SERVICES_CHUNK}/{svc}/*"
+
+
+def topic_wildcard(topic: str) -> str:
+    """One topic of every session, e.g. ``lunaa/v1/*/advice``."""
+    return f"{ROOT}/*/{_topic(topic).value}"
+
+
+def session_wildcard(session_id: str) -> str:
+    """Everything of one session: ``lunaa/v1/<session_id>/**``."""
+    return f"{ROOT}/{validate_session_id(session_id)}/**"
+
+
+#: Every per-session topic of every session (does not match liveliness tokens: 5 chunks).
+ALL_SESSIONS_WILDCARD = f"{ROOT}/*/*"

@@ -1,0 +1,412 @@
+"""Pydantic payload models of every LUNAA topic, the topic -> model table, encode and decode."""
+
+from __future__ import annotations
+
+import time
+import uuid
+from enum import StrEnum
+from typing import Annotated, Any, ClassVar, Literal
+
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
+
+from services.common.keys import InvalidKey, SessionKey, Topic, parse_key, validate_session_id
+
+SCHEMA_VERSION = 1
+_WIRE: dict[str, bool] = {"wire": True}
+
+SessionId = Annotated[str, AfterValidator(validate_session_id)]
+ActionId = Annotated[int, Field(ge=0, description="Index of an action in the env's Discrete space")]
+StateId = Annotated[int, Field(ge=0, description="Index of a state in the env's Discrete space")]
+RequestId = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
+Unit = Annotated[float, Field(ge=0.0, le=1.0)]
+Source = Literal["advice", "advice_module", "policy"]
+
+
+def now_ms() -> float:
+    """Wall-clock milliseconds since the Unix epoch."""
+    return time.time() * 1000.0
+
+
+def new_request_id() -> str:
+    return uuid.uuid4().hex[:16]
+
+
+class Message(BaseModel):
+    """Fields every payload carries. Unknown fields are ignored (see docs/PROTOCOL.md)."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True, populate_by_name=True)
+    topic: ClassVar[Topic]
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+    """Version of this contract; a breaking change bumps it (and the ``v1`` key chunk)."""
+    session_id: SessionId
+    """The study session the message belongs to; equals the key's session chunk."""
+    timestamp_ms: float = Field(default_factory=now_ms)
+    """Sender's wall clock when the message was made, ms since the Unix epoch."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _wire_needs_version(cls, data: Any, info: ValidationInfo) -> Any:
+        # On the wire the version is mandatory; in code the default (1) may be relied on.
+        if not isinstance(data, dict):
+            return data
+        if info.context is _WIRE and "schema_version" not in data:
+            raise PydanticCustomError("bad_schema_version", "schema_version is missing")
+        if isinstance(data.get("schema_version"), bool):
+            raise PydanticCustomError("bad_schema_version", "schema_version must be an integer")
+        return data
+
+
+class Control(Message):
+    """Experimenter -> all services: start / pause / resume / stop one session."""
+
+    topic: ClassVar[Topic] = Topic.CONTROL
+    command: Literal["start", "pause", "resume", "stop"]
+    protocol: str | None = None
+    """Protocol name (``ex1a``, ``ex1b``, ``ex2`` or a lab's own); required for ``start``."""
+    variant: str | None = None
+    """Learner variant (``lunaa-bcr``, ``t-sc``, ...); None means the protocol's default."""
+    seed: int | None = None
+    """Seed of the learner's and simulator's random draws; None means 0."""
+    run: int | None = Field(default=None, ge=0)
+    """Run of the protocol to play (Ex.2 has runs 0..2 after familiarisation); None: all."""
+    participant_id: str | None = None
+
+    @model_validator(mode="after")
+    def _start_needs_protocol(self) -> Control:
+        if self.command == "start" and not self.protocol:
+            raise ValueError("command 'start' needs a protocol")
+        return self
+
+
+class State(Message):
+    """robot_sim -> learner, tablet: the state the robot is in and which actions are possible."""
+
+    topic: ClassVar[Topic] = Topic.STATE
+    episode: int = Field(ge=0)
+    step: int = Field(ge=0)
+    state_id: StateId
+    actions: list[ActionId] = Field(min_length=1)
+    """Actions possible in this state (indices)."""
+    action_names: list[str] = Field(default_factory=list)
+    """Names of ``actions`` in the same order (e.g. ``GO-TO-BOX-1``), or empty."""
+    state_name: str | None = None
+    """Readable state, e.g. ``EMPTY/AT-HOME``."""
+    object_id: str | None = None
+    """Protocol id of the object being sorted in this episode (sorting task)."""
+    run: int | None = None
+    phase: str | None = None
+    """Protocol phase, e.g. ``familiarisation`` or ``run``."""
+
+    @model_validator(mode="after")
+    def _names_match(self) -> State:
+        _check_options(self.actions, self.action_names, "actions", "action_names")
+        return self
+
+
+class AdviceRequest(Message):
+    """learner -> tablet, cue_fusion: ask the human which action to take; ``options`` shown now."""
+
+    topic: ClassVar[Topic] = Topic.ADVICE_REQUEST
+    request_id: RequestId
+    state_id: StateId
+    options: list[ActionId] = Field(min_length=1)
+    option_names: list[str] = Field(default_factory=list)
+    episode: int = Field(default=0, ge=0)
+    step: int = Field(default=0, ge=0)
+    timeout_ms: float | None = Field(default=None, gt=0)
+    """After this long without advice the learner acts on its own (protocol's advice timeout)."""
+
+    @model_validator(mode="after")
+    def _names_match(self) -> AdviceRequest:
+        _check_options(self.options, self.option_names, "options", "option_names")
+        return self
+
+
+class Advice(Message):
+    """tablet (human) -> learner, cue_fusion: the advised action for one request."""
+
+    topic: ClassVar[Topic] = Topic.ADVICE
+    request_id: RequestId
+    action: ActionId
+    response_time_ms: float = Field(ge=0)
+    """Time from the options being shown to the advice being given (RT of Eq. 4), ms."""
+    options_shown_at_ms: float | None = None
+    """Wall clock (epoch ms) when the options appeared: start of the face window of Eq. (5)."""
+    advisor: str | None = None
+
+
+class FaceAUs(Message):
+    """OpenFace adapter -> cue_fusion: one frame of facial action-unit intensities."""
+
+    topic: ClassVar[Topic] = Topic.FACE_AUS
+    frame: int = Field(ge=0)
+    """OpenFace frame number."""
+    capture_ms: float
+    """Wall clock (epoch ms) when the frame was captured (OpenFace timestamp mapped to epoch)."""
+    confidence: Unit
+    success: bool
+    intensities: dict[Annotated[str, Field(pattern=r"^AU\d\d$")], float]
+    """AU intensity (OpenFace ``AUxx_r``, 0..5) keyed ``AU01``, ``AU02``, ..."""
+
+
+class Certainty(Message):
+    """cue_fusion -> learner: behavioural certainty b_i of one advice (Eq. 4-7)."""
+
+    topic: ClassVar[Topic] = Topic.CERTAINTY
+    request_id: RequestId
+    b_i: Unit
+    """Fused certainty b_i, Eq. (6)/(7) (or rt alone without face data)."""
+    rt: Unit | None = None
+    """Response-time indicator rt, Eq. (4)."""
+    f: Unit | None = None
+    """Facial-dynamics indicator f, Eq. (5); None without face data."""
+    pool: Literal["lop", "iop", "rt_only", "f_only"]
+    """How b_i was made: linear / independent opinion pool, or one cue alone."""
+    response_time_ms: float | None = Field(default=None, ge=0)
+    n_face_frames: int = Field(default=0, ge=0)
+
+
+class Action(Message):
+    """learner -> robot_sim, tablet: the decision for one step with its explanation."""
+
+    topic: ClassVar[Topic] = Topic.ACTION
+    request_id: RequestId | None = None
+    """The advice request this decision answers, if advice was asked for."""
+    episode: int = Field(default=0, ge=0)
+    step: int = Field(default=0, ge=0)
+    state_id: StateId
+    action: ActionId
+    source: Source
+    advised_action: ActionId | None = None
+    rejected: bool = False
+    t_h: float | None = None
+    """Trust in the human advice t_h(s, a_h), Eq. (10)."""
+    t_q: float = 0.0
+    """Self-confidence t_q, Eq. (11)."""
+    beta: float | None = None
+    """Shared-control weight beta, Eq. (12)."""
+    p_reject: float | None = None
+    """Probability of rejecting the advice, Eq. (14)."""
+    b_i: Unit | None = None
+    """Certainty used for the advice; 1.0 with ``b_i_source='default'``."""
+    b_i_source: Literal["cue_fusion", "default"] | None = None
+    """``default`` means no certainty arrived and b_i = 1 was used."""
+    advice_timed_out: bool = False
+
+    @model_validator(mode="after")
+    def _explanation_consistent(self) -> Action:
+        if self.rejected and self.advised_action is None:
+            raise ValueError("rejected advice needs advised_action")
+        if self.source == "advice" and self.advised_action != self.action:
+            raise ValueError("source 'advice' means action == advised_action")
+        return self
+
+
+class Transition(Message):
+    """robot_sim -> learner: outcome of executing an action."""
+
+    topic: ClassVar[Topic] = Topic.TRANSITION
+    episode: int = Field(ge=0)
+    step: int = Field(ge=0)
+    state_id: StateId
+    action: ActionId
+    reward: float
+    next_state_id: StateId
+    done: bool
+    """The episode terminated (object dropped)."""
+    truncated: bool = False
+    """The episode hit the step limit."""
+    request_id: RequestId | None = None
+    sensed_weight: str | None = None
+    """Weight class sensed after GRASP (``HIGH``/``LOW``/...), None otherwise."""
+
+
+class Episode(Message):
+    """learner -> tablet, recorder: end of an episode."""
+
+    topic: ClassVar[Topic] = Topic.EPISODE
+    episode: int = Field(ge=0)
+    return_: float = Field(alias="return")
+    """Cumulative reward R_xi of the episode (JSON field ``return``)."""
+    steps: int = Field(default=0, ge=0)
+    feedback_shown: bool
+    """Whether the participant is shown the outcome (protocol's ``feedback_after_episode``)."""
+    success: bool | None = None
+    object_id: str | None = None
+    run: int | None = None
+
+
+class Trust(Message):
+    """learner -> dashboard: the per-state trust table after an episode."""
+
+    topic: ClassVar[Topic] = Topic.TRUST
+    episode: int = Field(ge=0)
+    trust: list[float | None]
+    """t_h(s, argmax_a H(s, a)) per state; null where no advice was ever given."""
+    advised_actions: list[ActionId | None] = Field(default_factory=list)
+    """argmax_a H(s, a) per state, null where none."""
+    t_q: float = 0.0
+
+
+class CameraFrame(Message):
+    """robot_sim -> pages: a camera image of the scene after an action."""
+
+    topic: ClassVar[Topic] = Topic.CAMERA
+    episode: int = Field(ge=0)
+    step: int = Field(ge=0)
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    encoding: Literal["png", "jpeg"] = "png"
+    data_b64: str
+    """The encoded image, base64."""
+
+
+class TablesReply(Message):
+    """learner's reply to a query on ``lunaa/v1/<session_id>/tables``: Q, H and trust."""
+
+    topic: ClassVar[Topic] = Topic.TABLES
+    episode: int = Field(ge=0)
+    q: list[list[float]]
+    """Q(s, a), Eq. (1)."""
+    h: list[list[float]]
+    """Advice module H(s, a), Eq. (9)."""
+    trust: list[float | None]
+    t_q: float = 0.0
+    variant: str | None = None
+
+    @model_validator(mode="after")
+    def _shapes(self) -> TablesReply:
+        n_actions = {len(row) for row in self.q} | {len(row) for row in self.h}
+        if len(n_actions) > 1:
+            raise ValueError(f"q and h rows differ in length: {sorted(n_actions)}")
+        if not len(self.q) == len(self.h) == len(self.trust):
+            raise ValueError(f"q, h, trust have {len(self.q)}, {len(self.h)}, "
+                             f"{len(self.trust)} states")
+        return self
+
+
+def _check_options(ids: list[int], names: list[str], ids_name: str, names_name: str) -> None:
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"{ids_name} has duplicates")
+    if names and len(names) != len(ids):
+        raise ValueError(f"{names_name} has {len(names)} entries for {len(ids)} {ids_name}")
+
+
+#: One topic -> one payload model.
+TOPIC_MODELS: dict[Topic, type[Message]] = {
+    m.topic: m
+    for m in (Control, State, AdviceRequest, Advice, FaceAUs, Certainty, Action, Transition,
+              Episode, Trust, CameraFrame, TablesReply)
+}
+assert set(TOPIC_MODELS) == set(Topic)
+
+
+class DecodeReason(StrEnum):
+    BAD_KEY = "bad_key"
+    UNKNOWN_TOPIC = "unknown_topic"
+    NOT_JSON = "not_json"
+    NOT_OBJECT = "not_object"
+    SCHEMA_VERSION = "schema_version"
+    INVALID = "invalid"
+    SESSION_MISMATCH = "session_mismatch"
+
+
+class DecodeError(ValueError):
+    """A payload that cannot be accepted; ``reason`` is a :class:`DecodeReason`."""
+
+    def __init__(self, reason: DecodeReason, detail: str, topic: str | None = None) -> None:
+        self.reason = reason
+        self.detail = detail
+        self.topic = topic
+        super().__init__(f"{reason.value}: {detail}" if topic is None
+                         else f"{topic}: {reason.value}: {detail}")
+
+
+def encode(message: Message) -> bytes:
+    """JSON bytes of a message (``return_`` serialised as ``return``)."""
+    return message.model_dump_json(by_alias=True).encode()
+
+
+def _raw_bytes(payload: Any) -> bytes:
+    if isinstance(payload, bytes):
+        return payload
+    if isinstance(payload, (bytearray, memoryview)):
+        return bytes(payload)
+    if isinstance(payload, str):
+        return payload.encode()
+    to_bytes = getattr(payload, "to_bytes", None)  # zenoh.ZBytes
+    if to_bytes is not None:
+        return bytes(to_bytes())
+    raise DecodeError(DecodeReason.NOT_JSON, f"payload of type {type(payload).__name__}")
+
+
+def summarise(err: ValidationError, limit: int = 5) -> str:
+    """``field.path: message; ...`` for the first ``limit`` errors."""
+    parts = []
+    for e in err.errors()[:limit]:
+        loc = ".".join(str(p) for p in e["loc"]) or "<root>"
+        parts.append(f"{loc}: {e['msg']}")
+    more = err.error_count() - limit
+    return "; ".join(parts) + (f"; and {more} more" if more > 0 else "")
+
+
+def model_for(topic: str) -> type[Message]:
+    try:
+        return TOPIC_MODELS[Topic(topic)]
+    except ValueError:
+        raise DecodeError(DecodeReason.UNKNOWN_TOPIC, f"unknown topic {topic!r}") from None
+
+
+def decode(topic: str, payload: Any, *, session_id: str | None = None) -> Message:
+    """Validate a payload of ``topic``; raise :class:`DecodeError` with a reason.
+
+    With ``session_id`` (the key's session chunk) a payload naming another session is rejected.
+    """
+    model = model_for(topic)
+    raw = _raw_bytes(payload)
+    try:
+        msg = model.model_validate_json(raw, context=_WIRE)
+    except ValidationError as err:
+        raise _classify(err, str(topic)) from None
+    if session_id is not None and msg.session_id != session_id:
+        raise DecodeError(DecodeReason.SESSION_MISMATCH,
+                          f"payload session {msg.session_id!r} on key session {session_id!r}",
+                          str(topic))
+    return msg
+
+
+def _classify(err: ValidationError, topic: str) -> DecodeError:
+    errors = err.errors()
+    types = {e["type"] for e in errors}
+    if "json_invalid" in types:
+        return DecodeError(DecodeReason.NOT_JSON, errors[0]["msg"], topic)
+    if any(e["loc"] == () for e in errors) and "model_type" in types:
+        return DecodeError(DecodeReason.NOT_OBJECT, "payload is not a JSON object", topic)
+    for e in errors:
+        if e["type"] == "bad_schema_version":
+            return DecodeError(DecodeReason.SCHEMA_VERSION, e["msg"], topic)
+        if e["loc"] == ("schema_version",):
+            got = e.get("input", "missing")
+            return DecodeError(DecodeReason.SCHEMA_VERSION,
+                               f"schema_version {got!r}, this service speaks {SCHEMA_VERSION}",
+                               topic)
+    return DecodeError(DecodeReason.INVALID, summarise(err), topic)
+
+
+def decode_sample(key: str, payload: Any) -> tuple[SessionKey, Message]:
+    """Parse a received key and decode its payload, checking the payload's session."""
+    try:
+        parsed = parse_key(str(key))
+    except InvalidKey as err:
+        raise DecodeError(DecodeReason.BAD_KEY, str(err)) from None
+    return parsed, decode(parsed.topic, payload, session_id=parsed.session_id)

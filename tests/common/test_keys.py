@@ -1,0 +1,69 @@
+"""Key layout: round trips, wildcards and rejection of unsafe ids."""
+
+import pytest
+
+from services.common import keys
+from services.common.keys import InvalidKey, Topic
+
+
+@pytest.mark.parametrize("topic", list(Topic))
+def test_build_parse_round_trip_every_topic(topic):
+    key = keys.build_key("s-1.a_B", topic)
+    assert key == f"lunaa/v1/s-1.a_B/{topic.value}"
+    assert keys.parse_key(key) == ("s-1.a_B", topic)
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "a*", "**", "$x", "a#b", "q?", "@admin", "a b", "x~y",
+                                 "services", "é", "a" * 129])
+def test_bad_session_ids_rejected(bad):
+    assert not keys.is_valid_session_id(bad)
+    with pytest.raises(InvalidKey):
+        keys.build_key(bad, "advice")
+
+
+@pytest.mark.parametrize("raw", ["lab/2024 P07", "a*b$c#d?e", "services", "~x", "ümlaut", "%41"])
+def test_encode_session_id_round_trip(raw):
+    sid = keys.encode_session_id(raw)
+    assert keys.is_valid_session_id(sid)
+    for ch in "/*$#?@~":
+        assert ch not in sid
+    assert keys.decode_session_id(sid) == raw
+    assert keys.parse_key(keys.build_key(sid, "state")).session_id == sid
+
+
+def test_new_session_ids_are_valid_and_distinct():
+    a, b = keys.new_session_id(), keys.new_session_id()
+    assert a != b and keys.is_valid_session_id(a)
+
+
+@pytest.mark.parametrize("bad", ["lunaa/v1/s1", "lunaa/v1/s1/advice/x", "other/v1/s1/advice",
+                                 "lunaa/v2/s1/advice", "lunaa/v1/s1/nope", "lunaa/v1/a*/advice",
+                                 "lunaa/v1/services/advice"])
+def test_parse_key_rejects(bad):
+    with pytest.raises(InvalidKey):
+        keys.parse_key(bad)
+
+
+def test_unknown_topic_named_in_error():
+    with pytest.raises(InvalidKey, match="unknown topic 'bogus'"):
+        keys.build_key("s1", "bogus")
+
+
+def test_liveliness_round_trip_and_rejection():
+    key = keys.build_liveliness_key("learner", "host-1.42")
+    assert key == "lunaa/v1/services/learner/host-1.42"
+    assert keys.parse_liveliness_key(key) == ("learner", "host-1.42")
+    with pytest.raises(InvalidKey):
+        keys.build_liveliness_key("learner", "a/b")
+    with pytest.raises(InvalidKey):
+        keys.parse_liveliness_key("lunaa/v1/s1/advice")
+
+
+def test_wildcards():
+    assert keys.topic_wildcard("advice") == "lunaa/v1/*/advice"
+    assert keys.session_wildcard("s1") == "lunaa/v1/s1/**"
+    assert keys.liveliness_wildcard() == "lunaa/v1/services/*/*"
+    assert keys.liveliness_wildcard("robot_sim") == "lunaa/v1/services/robot_sim/*"
+    assert keys.build_tables_key("s1") == "lunaa/v1/s1/tables"
+    with pytest.raises(InvalidKey):
+        keys.session_wildcard("*")

@@ -1,0 +1,138 @@
+"""Every payload model encodes and decodes; bad payloads raise DecodeError with a reason."""
+
+import json
+
+import pytest
+from pydantic import ValidationError
+
+from services.common import messages as m
+from services.common.keys import Topic
+from services.common.messages import DecodeError, DecodeReason
+
+S = "sess-1"
+
+EXAMPLES: dict[Topic, m.Message] = {
+    Topic.CONTROL: m.Control(session_id=S, command="start", protocol="ex1a", variant="lunaa-cr",
+                             seed=3),
+    Topic.STATE: m.State(session_id=S, episode=2, step=1, state_id=4, actions=[0, 1, 2],
+                         action_names=["GO-TO-OBJECT", "GRASP", "DROP"], object_id="o1"),
+    Topic.ADVICE_REQUEST: m.AdviceRequest(session_id=S, request_id="r1", state_id=4,
+                                          options=[0, 3], timeout_ms=10000),
+    Topic.ADVICE: m.Advice(session_id=S, request_id="r1", action=3, response_time_ms=1810.5),
+    Topic.FACE_AUS: m.FaceAUs(session_id=S, frame=12, capture_ms=1.7e12, confidence=0.97,
+                              success=True, intensities={"AU01": 0.3, "AU45": 1.2}),
+    Topic.CERTAINTY: m.Certainty(session_id=S, request_id="r1", b_i=0.8, rt=0.83, f=0.7,
+                                 pool="lop", response_time_ms=2560.0, n_face_frames=70),
+    Topic.ACTION: m.Action(session_id=S, request_id="r1", state_id=4, action=2, source="policy",
+                           advised_action=3, rejected=True, t_h=0.2, t_q=0.4, p_reject=0.6),
+    Topic.TRANSITION: m.Transition(session_id=S, episode=2, step=3, state_id=4, action=2,
+                                   reward=-10, next_state_id=0, done=True),
+    Topic.EPISODE: m.Episode(session_id=S, episode=2, return_=10.0, feedback_shown=True),
+    Topic.TRUST: m.Trust(session_id=S, episode=2, trust=[0.5, None, 0.1], t_q=0.1),
+    Topic.CAMERA: m.CameraFrame(session_id=S, episode=0, step=1, width=4, height=3,
+                                data_b64="iVBORw0KGgo="),
+    Topic.TABLES: m.TablesReply(session_id=S, episode=1, q=[[0.0, 1.0], [2.0, 3.0]],
+                                h=[[0.0, 0.1], [0.0, 0.0]], trust=[None, 0.4]),
+}
+
+
+def test_every_topic_has_a_model_and_an_example():
+    assert set(m.TOPIC_MODELS) == set(Topic) == set(EXAMPLES)
+
+
+@pytest.mark.parametrize("topic", list(Topic))
+def test_round_trip(topic):
+    msg = EXAMPLES[topic]
+    assert type(msg) is m.TOPIC_MODELS[topic] and msg.topic == topic
+    raw = m.encode(msg)
+    data = json.loads(raw)
+    assert data["schema_version"] == 1 and data["session_id"] == S
+    assert m.decode(topic, raw) == msg
+    assert m.decode_sample(f"lunaa/v1/{S}/{topic.value}", raw) == ((S, topic), msg)
+
+
+def test_episode_return_is_spelt_return_on_the_wire():
+    data = json.loads(m.encode(EXAMPLES[Topic.EPISODE]))
+    assert data["return"] == 10.0 and "return_" not in data
+
+
+def test_extra_fields_are_ignored():
+    data = json.loads(m.encode(EXAMPLES[Topic.ADVICE]))
+    data["future_field"] = [1, 2]
+    assert m.decode("advice", json.dumps(data).encode()) == EXAMPLES[Topic.ADVICE]
+
+
+def _payload(topic: Topic, **changes) -> bytes:
+    data = json.loads(m.encode(EXAMPLES[topic]))
+    for k, v in changes.items():
+        if v is ...:
+            data.pop(k)
+        else:
+            data[k] = v
+    return json.dumps(data).encode()
+
+
+@pytest.mark.parametrize(
+    ("topic", "payload", "reason", "text"),
+    [
+        ("advice", b"\xff\xfe not json", DecodeReason.NOT_JSON, "Invalid JSON"),
+        ("advice", b"[1, 2]", DecodeReason.NOT_OBJECT, "not a JSON object"),
+        ("advice", b"42", DecodeReason.NOT_OBJECT, "not a JSON object"),
+        ("advice", _payload(Topic.ADVICE, schema_version=2), DecodeReason.SCHEMA_VERSION,
+         "schema_version 2"),
+        ("advice", _payload(Topic.ADVICE, schema_version=...), DecodeReason.SCHEMA_VERSION,
+         "missing"),
+        ("advice", _payload(Topic.ADVICE, schema_version=True), DecodeReason.SCHEMA_VERSION,
+         "integer"),
+        ("weather", m.encode(EXAMPLES[Topic.ADVICE]), DecodeReason.UNKNOWN_TOPIC, "weather"),
+        ("advice", _payload(Topic.ADVICE, action=-1, response_time_ms="slow"),
+         DecodeReason.INVALID, "action: Input should be greater than or equal to 0"),
+        ("advice", _payload(Topic.ADVICE, request_id=...), DecodeReason.INVALID,
+         "request_id: Field required"),
+        ("advice", _payload(Topic.ADVICE, session_id="a/b"), DecodeReason.INVALID, "session_id"),
+        ("control", _payload(Topic.CONTROL, protocol=None), DecodeReason.INVALID,
+         "needs a protocol"),
+        ("action", _payload(Topic.ACTION, source="advice"), DecodeReason.INVALID,
+         "action == advised_action"),
+        ("state", _payload(Topic.STATE, action_names=["A"]), DecodeReason.INVALID,
+         "action_names has 1 entries"),
+        ("face_aus", _payload(Topic.FACE_AUS, intensities={"AU1_r": 1.0}), DecodeReason.INVALID,
+         "intensities"),
+        ("tables", _payload(Topic.TABLES, trust=[0.1]), DecodeReason.INVALID, "states"),
+    ],
+)
+def test_decode_errors_have_reasons(topic, payload, reason, text):
+    with pytest.raises(DecodeError) as info:
+        m.decode(topic, payload)
+    assert info.value.reason == reason
+    assert text in str(info.value)
+
+
+def test_session_mismatch_and_bad_key():
+    raw = m.encode(EXAMPLES[Topic.ADVICE])
+    with pytest.raises(DecodeError) as info:
+        m.decode_sample("lunaa/v1/other/advice", raw)
+    assert info.value.reason == DecodeReason.SESSION_MISMATCH
+    with pytest.raises(DecodeError) as info:
+        m.decode_sample("lunaa/v1/a/b/advice", raw)
+    assert info.value.reason == DecodeReason.BAD_KEY
+
+
+def test_decode_accepts_bytearray_memoryview_and_str():
+    raw = m.encode(EXAMPLES[Topic.STATE])
+    for p in (bytearray(raw), memoryview(raw), raw.decode()):
+        assert m.decode("state", p) == EXAMPLES[Topic.STATE]
+
+
+def test_many_errors_are_summarised():
+    with pytest.raises(DecodeError, match="and [0-9]+ more") as info:
+        m.decode("transition", b'{"schema_version": 1, "session_id": "s"}')
+    assert info.value.reason == DecodeReason.INVALID
+
+
+def test_models_are_frozen_and_validate_in_code():
+    msg = EXAMPLES[Topic.ADVICE]
+    with pytest.raises(ValidationError):
+        msg.action = 1  # type: ignore[misc]
+    with pytest.raises(ValidationError):
+        m.Advice(session_id="x*", request_id="r", action=0, response_time_ms=1)
