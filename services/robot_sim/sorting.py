@@ -1,0 +1,422 @@
+"""The robotic sorting task of Sec. IV-B as a Gymnasium environment (pure logic, no physics)."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from services.robot_sim.gridworld import Tables
+
+REWARD_CORRECT = 10.0
+REWARD_WRONG = -10.0
+REWARD_STEP = 0.0
+MAX_STEPS = 10
+GO_TO_OBJECT, GRASP, DROP = 0, 1, 2
+AT_HOME, AT_OBJECT = 0, 1
+MASS_KG = {"HIGH": 1.0, "LOW": 0.2}
+"""Default hidden masses of the physics scene per sensed weight class."""
+THRESHOLD_KG = 0.6
+"""Default threshold of the arm's weight sensing: heavier is HIGH."""
+
+
+class Weight(IntEnum):
+    """Weight on the arm, the first state factor; HIGH / LOW become known only once lifted."""
+
+    EMPTY = 0
+    HIGH = 1
+    LOW = 2
+
+
+def sensed_weight(weight_class: str, high_classes: Sequence[str] = ("high", "heavy")) -> Weight:
+    """The arm's HIGH / LOW for a protocol's weight class (case-insensitive).
+
+    ``high_classes`` lists the classes above the sensing threshold; every other class is LOW.
+    Ex.2's light / medium / heavy: medium is LOW by default, pass ``("heavy", "medium")`` to
+    put the threshold below it.
+    """
+    name = weight_class.strip().lower()
+    if not name or name == "empty":
+        raise ValueError(f"weight class {weight_class!r} is not an object's weight")
+    return Weight.HIGH if name in {c.lower() for c in high_classes} else Weight.LOW
+
+
+def weight_from_mass(mass_kg: float, threshold_kg: float = THRESHOLD_KG) -> Weight:
+    """HIGH if ``mass_kg`` is above the sensing threshold, else LOW."""
+    if not mass_kg > 0:
+        raise ValueError(f"mass {mass_kg!r} kg must be positive")
+    return Weight.HIGH if mass_kg > threshold_kg else Weight.LOW
+
+
+@dataclass(frozen=True)
+class SortObject:
+    """One object to sort: what the participant sees (colour, filling) and the hidden weight.
+
+    ``weight`` is what the arm senses once it lifts the object (HIGH or LOW) and decides the
+    correct box; ``mass_kg`` is the physics scene's hidden mass (default by ``weight``);
+    ``weight_class`` is the protocol's own class name (e.g. "medium"), for records only.
+    """
+
+    weight: Weight
+    colour: str = "blue"
+    filling: str = "none"
+    name: str = ""
+    mass_kg: float | None = None
+    weight_class: str = ""
+    known: bool = True
+
+    def __post_init__(self) -> None:
+        w = self.weight
+        if isinstance(w, str):
+            w = Weight[w.upper()]
+        object.__setattr__(self, "weight", Weight(w))
+        if self.weight == Weight.EMPTY:
+            raise ValueError("an object's weight is HIGH or LOW, not EMPTY")
+        if self.mass_kg is not None and not self.mass_kg > 0:
+            raise ValueError(f"mass {self.mass_kg!r} kg must be positive")
+
+    @property
+    def mass(self) -> float:
+        return self.mass_kg if self.mass_kg is not None else MASS_KG[self.weight.name]
+
+
+@dataclass(frozen=True)
+class SortingTables:
+    """Per-state data for learners and advisors: ``valid[s, a]`` (Algorithm 1 line 1), names."""
+
+    valid: np.ndarray
+    state_names: tuple[str, ...]
+    action_names: tuple[str, ...]
+    box_labels: tuple[str, ...]
+    start_states: np.ndarray
+    max_steps: int
+
+
+class SortingEnv(gym.Env[int, int]):
+    """Sorting one object into one of k boxes (Sec. IV-B; k = 2 in Ex.1A/B, 3 in Ex.2).
+
+    - Positions: ``AT-HOME`` = 0, ``AT-OBJECT`` = 1, ``AT-BOX-j`` = 1 + j for j = 1..k.
+    - Observation: ``Discrete(3 * (k + 2))``, state ``s = weight * (k + 2) + position`` with
+      weight EMPTY = 0, HIGH = 1, LOW = 2; named ``"<WEIGHT>/<POSITION>"``, e.g.
+      ``"EMPTY/AT-HOME"`` = 0, ``"HIGH/AT-BOX-2"``. 12 states with 2 boxes, 15 with 3.
+    - Actions: ``Discrete(k + 3)``: GO-TO-OBJECT = 0, GRASP = 1, DROP = 2, GO-TO-BOX-j = 2 + j.
+      Boxes keep generic names; ``box_labels`` (e.g. "light", "medium", "heavy") are what the
+      participant reads on them.
+    - Possible actions (``tables.valid``; impossible ones get Q = -inf in the learner):
+      GO-TO-OBJECT with an empty gripper anywhere but at the object; GRASP with an empty
+      gripper at the object (lifts it: the weight HIGH / LOW is sensed and becomes part of the
+      state); GO-TO-BOX-j anywhere but at box j, empty or holding; DROP holding an object at a
+      box. An impossible action passed to ``step`` leaves the state unchanged, gives the step
+      reward and sets ``info["invalid_action"]`` (the way a gridworld wall does).
+    - Rewards: +10 for dropping the object into its correct box, -10 for any other box (both
+      terminate: one episode sorts one object); every other step 0 (the paper names only
+      +-10). The step that reaches ``max_steps`` (default 10) without a drop truncates.
+    - Start: always ``EMPTY/AT-HOME``; the object comes from ``reset(options={"object":
+      SortObject(...)})``, else the next of the constructor's ``objects`` (cycled), else a
+      random HIGH or LOW object from ``np_random``.
+    - Correct box: ``correct_box`` maps the sensed weight (HIGH / LOW) to a box number 1..k
+      (default HIGH -> 1, LOW -> 2). Ex.2's three boxes with three protocol weight classes keep
+      the paper's 15 states: the arm senses only HIGH / LOW by its threshold (see
+      :func:`sensed_weight`), so two classes share a sensed weight and a box; a box that no
+      weight maps to is always wrong.
+    """
+
+    metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
+
+    def __init__(self, n_boxes: int = 2, correct_box: Mapping[Weight | str, int] | None = None,
+                 box_labels: Sequence[str] | None = None,
+                 objects: Sequence[SortObject] | None = None, max_steps: int = MAX_STEPS,
+                 step_reward: float = REWARD_STEP, render_mode: str | None = None) -> None:
+        if n_boxes < 2:
+            raise ValueError(f"n_boxes must be at least 2, got {n_boxes}")
+        if max_steps < 1:
+            raise ValueError(f"max_steps must be at least 1, got {max_steps}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode {render_mode!r} is not one of ansi, rgb_array")
+        self.n_boxes = n_boxes
+        self.n_positions = n_boxes + 2
+        self.correct_box = self._check_mapping(correct_box or {Weight.HIGH: 1, Weight.LOW: 2})
+        labels = tuple(box_labels) if box_labels else tuple(f"box {j}" for j in self.boxes)
+        if len(labels) != n_boxes:
+            raise ValueError(f"{len(labels)} box labels for {n_boxes} boxes")
+        self.box_labels = labels
+        self.objects = tuple(objects or ())
+        self.max_steps = max_steps
+        self.step_reward = step_reward
+        self.render_mode = render_mode
+        self.position_names = ("AT-HOME", "AT-OBJECT", *(f"AT-BOX-{j}" for j in self.boxes))
+        self.action_names = ("GO-TO-OBJECT", "GRASP", "DROP",
+                             *(f"GO-TO-BOX-{j}" for j in self.boxes))
+        self.Action = IntEnum(  # type: ignore[misc]
+            "SortingAction", [(n.replace("-", "_"), i) for i, n in enumerate(self.action_names)])
+        self.state_names = tuple(f"{w.name}/{p}" for w in Weight for p in self.position_names)
+        self.observation_space = spaces.Discrete(len(self.state_names))
+        self.action_space = spaces.Discrete(len(self.action_names))
+        self.tables = SortingTables(self._build_valid(), self.state_names, self.action_names,
+                                    self.box_labels, np.array([0]), max_steps)
+        self._next_object = 0
+        self.object = self.objects[0] if self.objects else SortObject(Weight.HIGH)
+        self._state = 0
+        self._steps = 0
+        self.last_box: int | None = None
+
+    # --- indexing ---------------------------------------------------------------------------
+    @property
+    def boxes(self) -> range:
+        return range(1, self.n_boxes + 1)
+
+    def state_id(self, weight: Weight | str | int, position: int | str) -> int:
+        """``s = weight * (k + 2) + position``; position as index or name like "AT-BOX-1"."""
+        w = Weight[weight.upper()] if isinstance(weight, str) else Weight(weight)
+        pos = self.position_names.index(position) if isinstance(position, str) else position
+        if not 0 <= pos < self.n_positions:
+            raise ValueError(f"position {position!r} is not one of {self.position_names}")
+        return int(w) * self.n_positions + pos
+
+    def decode(self, s: int) -> tuple[Weight, int]:
+        """The (weight, position) of state ``s``."""
+        if not 0 <= s < len(self.state_names):
+            raise ValueError(f"state {s!r} is not in 0..{len(self.state_names) - 1}")
+        w, pos = divmod(int(s), self.n_positions)
+        return Weight(w), pos
+
+    def state_by_name(self, name: str) -> int:
+        try:
+            return self.state_names.index(name)
+        except ValueError:
+            raise ValueError(f"unknown state {name!r}") from None
+
+    def action_by_name(self, name: str) -> int:
+        try:
+            return self.action_names.index(name)
+        except ValueError:
+            raise ValueError(f"unknown action {name!r}; one of {self.action_names}") from None
+
+    def go_to_box(self, j: int) -> int:
+        if j not in self.boxes:
+            raise ValueError(f"box {j} is not one of 1..{self.n_boxes}")
+        return 2 + j
+
+    def box_of(self, a: int) -> int | None:
+        """The box number of a GO-TO-BOX action, else None."""
+        return a - 2 if a > DROP else None
+
+    @property
+    def state(self) -> int:
+        return self._state
+
+    # --- the MDP ----------------------------------------------------------------------------
+    def _check_mapping(self, mapping: Mapping[Weight | str, int]) -> dict[Weight, int]:
+        out: dict[Weight, int] = {}
+        for key, box in mapping.items():
+            w = Weight[key.upper()] if isinstance(key, str) else Weight(key)
+            if w == Weight.EMPTY:
+                raise ValueError("correct_box maps HIGH / LOW, not EMPTY")
+            if int(box) not in self.boxes:
+                raise ValueError(f"correct box {box!r} for {w.name} is not one of "
+                                 f"1..{self.n_boxes}")
+            out[w] = int(box)
+        missing = {Weight.HIGH, Weight.LOW} - set(out)
+        if missing:
+            raise ValueError(f"correct_box has no box for {sorted(m.name for m in missing)}")
+        return out
+
+    def possible(self, s: int, a: int) -> bool:
+        """Whether action a can be carried out in state s (the spec sheet's rules)."""
+        w, pos = self.decode(s)
+        empty = w == Weight.EMPTY
+        if a == GO_TO_OBJECT:
+            return empty and pos != AT_OBJECT
+        if a == GRASP:
+            return empty and pos == AT_OBJECT
+        if a == DROP:
+            return not empty and pos > AT_OBJECT
+        return 0 <= a < len(self.action_names) and pos != 1 + (a - 2)
+
+    def _build_valid(self) -> np.ndarray:
+        n_s, n_a = len(self.state_names), len(self.action_names)
+        return np.array([[self.possible(s, a) for a in range(n_a)] for s in range(n_s)])
+
+    def transition(self, s: int, a: int, lifted: Weight) -> tuple[int, float, bool]:
+        """Next state, reward, terminated, when GRASP would sense ``lifted``."""
+        if not self.possible(s, a):
+            return s, self.step_reward, False
+        w, pos = self.decode(s)
+        if a == GO_TO_OBJECT:
+            return self.state_id(w, AT_OBJECT), self.step_reward, False
+        if a == GRASP:
+            return self.state_id(lifted, AT_OBJECT), self.step_reward, False
+        if a == DROP:
+            box = pos - 1
+            good = self.correct_box[w] == box
+            return (self.state_id(Weight.EMPTY, pos),
+                    REWARD_CORRECT if good else REWARD_WRONG, True)
+        return self.state_id(w, 1 + (a - 2)), self.step_reward, False
+
+    def mdp_tables(self, weight: Weight) -> Tables:
+        """The deterministic MDP for an object of this weight, as gridworld ``Tables``."""
+        n_s, n_a = len(self.state_names), len(self.action_names)
+        nxt = np.zeros((n_s, n_a), dtype=np.int64)
+        rew = np.zeros((n_s, n_a))
+        term = np.zeros((n_s, n_a), dtype=bool)
+        for s in range(n_s):
+            for a in range(n_a):
+                nxt[s, a], rew[s, a], term[s, a] = self.transition(s, a, weight)
+        return Tables(nxt, rew, term, self.tables.valid, self.tables.start_states,
+                      self.max_steps)
+
+    def optimal_action(self, s: int) -> int:
+        """The one optimal action in s (the state holds the sensed weight): a scripted advisor."""
+        w, pos = self.decode(s)
+        if w == Weight.EMPTY:
+            return GRASP if pos == AT_OBJECT else GO_TO_OBJECT
+        box = self.correct_box[w]
+        return DROP if pos == 1 + box else self.go_to_box(box)
+
+    def correct_box_for(self, obj: SortObject) -> int:
+        return self.correct_box[obj.weight]
+
+    # --- Gymnasium API ----------------------------------------------------------------------
+    def _info(self, **extra: Any) -> dict[str, Any]:
+        return {"state_name": self.state_names[self._state],
+                "action_mask": self.tables.valid[self._state].astype(np.int8),
+                "object": self.object.name, "step": self._steps, **extra}
+
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[int, dict[str, Any]]:
+        super().reset(seed=seed)
+        options = options or {}
+        if "object" in options:
+            obj = options["object"]
+            if not isinstance(obj, SortObject):
+                raise TypeError(f"options['object'] must be a SortObject, got {type(obj)!r}")
+            self.object = obj
+        elif self.objects:
+            self.object = self.objects[self._next_object % len(self.objects)]
+            self._next_object += 1
+        else:
+            w = Weight.HIGH if self.np_random.random() < 0.5 else Weight.LOW
+            self.object = SortObject(w, colour="grey", name=f"random {w.name.lower()}")
+        if "state" in options and int(options["state"]) not in self.tables.start_states:
+            raise ValueError(f"state {options['state']} is not a start state")
+        self._state, self._steps, self.last_box = 0, 0, None
+        return self._state, self._info()
+
+    def _lifted(self) -> Weight:
+        """The weight GRASP senses; the physics env overrides this with the simulation."""
+        return self.object.weight
+
+    def step(self, action: int) -> tuple[int, float, bool, bool, dict[str, Any]]:
+        a = int(action)
+        if not self.action_space.contains(a):
+            raise ValueError(f"action {action!r} is not in 0..{len(self.action_names) - 1}")
+        s = self._state
+        extra: dict[str, Any] = {"action_name": self.action_names[a]}
+        if not self.possible(s, a):
+            extra["invalid_action"] = True
+            s2, reward, terminated = s, self.step_reward, False
+        else:
+            lifted = self._lifted() if a == GRASP else Weight.EMPTY
+            s2, reward, terminated = self.transition(s, a, lifted)
+            if terminated:
+                box = self.decode(s)[1] - 1
+                self.last_box = box
+                extra.update(box=box, correct_box=self.correct_box_for(self.object),
+                             correct=reward > 0)
+        self._steps += 1
+        truncated = not terminated and self._steps >= self.max_steps
+        self._state = s2
+        return s2, reward, terminated, truncated, self._info(**extra)
+
+    def render(self) -> str | np.ndarray | None:  # type: ignore[override]
+        if self.render_mode == "ansi":
+            return f"{self.state_names[self._state]} ({self.object.name or 'object'})"
+        if self.render_mode == "rgb_array":
+            return self.schematic()
+        return None
+
+    def schematic(self, width: int = 320, height: int = 240) -> np.ndarray:
+        """A flat top-view picture (boxes, object, gripper) for pages in logic mode."""
+        img = np.full((height, width, 3), 235, dtype=np.uint8)
+        w, pos = self.decode(self._state)
+        slot = width // (self.n_boxes + 1)
+
+        def rect(cx: int, cy: int, half: int, rgb: tuple[float, float, float]) -> None:
+            img[max(cy - half, 0):cy + half, max(cx - half, 0):cx + half] = \
+                np.array(rgb) * 255
+        centres = {AT_HOME: (width // 2, height - 30), AT_OBJECT: (width // 2, height // 2)}
+        for j in self.boxes:
+            centres[1 + j] = (slot * j, 40)
+            rect(slot * j, 40, 28, (0.45, 0.3, 0.15))
+            rect(slot * j, 40, 22, rgb_for(self.box_labels[j - 1]))
+        held = w != Weight.EMPTY
+        dropped = self.last_box is not None
+        ox, oy = centres[1 + self.last_box] if dropped else centres[pos if held else AT_OBJECT]
+        rect(ox, oy, 14, rgb_for(self.object.colour))
+        rect(ox, oy, 6, rgb_for(self.object.filling, self.object.colour))
+        gx, gy = centres[pos]
+        img[max(gy - 20, 0):gy + 20, gx - 1:gx + 2] = 20
+        img[gy - 1:gy + 2, max(gx - 20, 0):gx + 20] = 20
+        return img
+
+    def render_png(self) -> bytes:
+        """The current picture as PNG bytes (schematic here; the camera in the physics env)."""
+        return encode_png(self.schematic())
+
+
+PALETTE = {
+    "blue": (0.1, 0.35, 0.85), "orange": (0.95, 0.55, 0.1), "red": (0.85, 0.15, 0.15),
+    "green": (0.15, 0.65, 0.25), "yellow": (0.95, 0.85, 0.15), "purple": (0.55, 0.25, 0.7),
+    "grey": (0.55, 0.55, 0.55), "gray": (0.55, 0.55, 0.55), "white": (0.95, 0.95, 0.95),
+    "black": (0.08, 0.08, 0.08), "brown": (0.5, 0.3, 0.12), "pink": (0.95, 0.55, 0.7),
+    "cyan": (0.1, 0.75, 0.85),
+    # fillings (Ex.2) and box labels
+    "feathers": (0.98, 0.97, 0.9), "stones": (0.4, 0.38, 0.36), "screws": (0.72, 0.74, 0.78),
+    "mixed": (0.7, 0.65, 0.55), "light": (0.7, 0.9, 1.0), "medium": (0.4, 0.6, 0.9),
+    "heavy": (0.1, 0.2, 0.55),
+}
+
+
+def rgb_for(name: str, default: str | None = None) -> tuple[float, float, float]:
+    """RGB in 0..1 for a colour / filling / label name, ``#rrggbb``, or a stable hash colour.
+
+    ``"none"`` / ``""`` give ``default``'s colour (an object without a visible filling).
+    """
+    key = name.strip().lower()
+    if key in ("", "none") and default is not None:
+        return rgb_for(default)
+    if key in PALETTE:
+        return PALETTE[key]
+    if len(key) == 7 and key[0] == "#":
+        try:
+            return tuple(int(key[i:i + 2], 16) / 255 for i in (1, 3, 5))  # type: ignore[return-value]
+        except ValueError:
+            pass
+    h = zlib.crc32(key.encode())
+    return ((h & 255) / 255, (h >> 8 & 255) / 255, (h >> 16 & 255) / 255)
+
+
+def encode_png(rgb: np.ndarray) -> bytes:
+    """PNG bytes for an ``(H, W, 3)`` or ``(H, W, 4)`` uint8 image (stdlib zlib, no Pillow)."""
+    img = np.ascontiguousarray(rgb, dtype=np.uint8)
+    if img.ndim != 3 or img.shape[2] not in (3, 4):
+        raise ValueError(f"image of shape {img.shape} is not (H, W, 3|4)")
+    h, w, c = img.shape
+    raw = np.concatenate([np.zeros((h, 1), np.uint8), img.reshape(h, w * c)], axis=1)
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(
+            ">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+    header = struct.pack(">IIBBBBB", w, h, 8, 6 if c == 4 else 2, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header)
+            + chunk(b"IDAT", zlib.compress(raw.tobytes(), 6)) + chunk(b"IEND", b""))
+
+
+gym.register(id="lunaa/Sorting-v0", entry_point="services.robot_sim.sorting:SortingEnv")
