@@ -69,7 +69,10 @@ def variant_config(
     Without ``e_start``/``slope`` the variant's tuned self-confidence is used
     (:data:`TUNED_SELF_CONFIDENCE`). Raises ``ValueError`` naming the accepted variants.
     """
-    tuned = TUNED_SELF_CONFIDENCE.get(name, (20.0, 0.05))
+    m = _LUNAA.match(name)
+    # Look the tuned values up under the canonical name, so "lunaa-rc" gets lunaa-cr's.
+    key = "lunaa-" + "".join(sorted(m.group(1))) if m else name
+    tuned = TUNED_SELF_CONFIDENCE.get(key, (20.0, 0.05))
     es = tuned[0] if e_start is None else e_start
     sl = tuned[1] if slope is None else slope
     if name == "policy":
@@ -79,7 +82,6 @@ def variant_config(
     elif name == "t-sc":
         cfg = LunaaConfig(variant=name, e_start=es, slope=sl)
     else:
-        m = _LUNAA.match(name)
         letters = m.group(1) if m else ""
         if not m or len(set(letters)) != len(letters):
             raise ValueError(f"unknown variant {name!r}; known: {', '.join(all_variants())}")
