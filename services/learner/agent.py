@@ -95,6 +95,32 @@ class LunaaAgent:
         self.r_max = {}
         self.xi = []
 
+    def grow(self, n_states: int, n_actions: int) -> None:
+        """Enlarge every table to (n_states, n_actions); new entries as Algorithm 1, line 1.
+
+        For services that learn the state and action sets from the robot's messages; new
+        actions start impossible until :meth:`set_valid` says otherwise.
+        """
+        old_s, old_a = self.valid.shape
+        if n_states < old_s or n_actions < old_a:
+            raise ValueError("tables can only grow")
+        pad = ((0, n_states - old_s), (0, n_actions - old_a))
+        self.valid = np.pad(self.valid, pad, constant_values=False)
+        self.Q = np.pad(self.Q, pad, constant_values=-np.inf)
+        self.H = np.pad(self.H, pad)
+        self.b = np.pad(self.b, pad)
+        self.n_advised = np.pad(self.n_advised, pad)
+        self.o = np.pad(self.o, pad, constant_values=1.0)
+        self.v = np.pad(self.v, (0, n_states - old_s))
+        self.history += [deque(maxlen=self.config.n_phi) for _ in range(n_states - old_s)]
+
+    def set_valid(self, s: int, valid_row: np.ndarray) -> None:
+        """Declare which actions are possible in s; newly possible ones get Q = 0 (line 1)."""
+        newly = valid_row & ~self.valid[s]
+        self.Q[s, newly] = 0.0
+        self.Q[s, ~valid_row] = -np.inf
+        self.valid[s] = valid_row
+
     # --- indicators and trust -------------------------------------------------------------
     def t_h(self, s: int, a: int) -> float:
         """Trust t_h(s, a), Eq. (10), over the enabled indicators (1.0 for those switched off)."""

@@ -1,0 +1,250 @@
+"""Learner sessions as pure state machines: messages in, messages out, time passed in.
+
+The Zenoh adapter (node.py) feeds every received message and the clock to
+:meth:`LearnerSession.handle` / :meth:`LearnerSession.tick` and publishes what they return.
+Nothing here does I/O, so the whole decision logic is tested without a bus.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from services.common.messages import (
+    Action,
+    Advice,
+    AdviceRequest,
+    Certainty,
+    Message,
+    State,
+    TablesReply,
+    Transition,
+    Trust,
+    new_request_id,
+)
+from services.learner.agent import Decision, LunaaAgent, Uniforms
+from services.learner.config import LunaaConfig
+
+
+class Rejected(ValueError):
+    """A message that is well formed but does not fit the session; ``reason`` is a counter key."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        self.reason = reason
+        super().__init__(f"{reason}: {detail}")
+
+
+@dataclass(frozen=True)
+class SessionRules:
+    """What the protocol decides for the learner."""
+
+    advice_episodes: int | None = 8
+    """Advice is asked for in episodes 0 .. advice_episodes-1; None: in every episode."""
+    advice_timeout_ms: float = 30_000.0
+    """Without advice after this long the learner acts on its own (Algorithm 1, no advice)."""
+    certainty_wait_ms: float = 500.0
+    """How long to wait for cue_fusion's b_i after the advice before using b_i = 1."""
+
+
+@dataclass
+class _Pending:
+    request: AdviceRequest
+    deadline_ms: float
+    advice: Advice | None = None
+    certainty_deadline_ms: float = 0.0
+
+
+@dataclass
+class LearnerSession:
+    """One study session's learner: a :class:`LunaaAgent` plus the advice handshake."""
+
+    session_id: str
+    config: LunaaConfig
+    rules: SessionRules
+    seed: int = 0
+    expect_certainty: bool = True
+    """Whether a cue_fusion service is alive; without it b_i = 1 and decisions say so."""
+    paused: bool = False
+    agent: LunaaAgent = field(init=False)
+    rng: np.random.Generator = field(init=False)
+    pending: _Pending | None = None
+    certainties: dict[str, Certainty] = field(default_factory=dict)
+    last_state: State | None = None
+    last_action: Action | None = None
+    episode_return: float = 0.0
+    decisions: int = 0
+
+    def __post_init__(self) -> None:
+        self.agent = LunaaAgent(self.config, np.zeros((0, 0), dtype=bool))
+        self.rng = np.random.default_rng(self.seed)
+
+    # --- table capacity: states and actions are learnt from the robot's messages ------------
+    def _ensure(self, state: int, actions: list[int]) -> None:
+        a = self.agent
+        n_s = max(a.valid.shape[0], state + 1)
+        n_a = max(a.valid.shape[1], max(actions) + 1)
+        if (n_s, n_a) != a.valid.shape:
+            a.grow(n_s, n_a)
+        row = np.zeros(n_a, dtype=bool)
+        row[actions] = True
+        a.set_valid(state, row)
+
+    def _uniforms(self) -> Uniforms:
+        u = self.rng.random(4)
+        return Uniforms(float(u[0]), float(u[1]), float(u[2]), float(u[3]))
+
+    def _in_advice_phase(self, episode: int) -> bool:
+        if not self.config.uses_advice:
+            return False
+        n = self.rules.advice_episodes
+        return n is None or episode < n
+
+    # --- message handling ----------------------------------------------------------------
+    def handle(self, msg: Message, now_ms: float) -> list[Message]:
+        """React to one decoded message; raise :class:`Rejected` for one that does not fit."""
+        if isinstance(msg, State):
+            return self._on_state(msg, now_ms)
+        if isinstance(msg, Advice):
+            return self._on_advice(msg, now_ms)
+        if isinstance(msg, Certainty):
+            return self._on_certainty(msg, now_ms)
+        if isinstance(msg, Transition):
+            return self._on_transition(msg)
+        return []
+
+    def _on_state(self, msg: State, now_ms: float) -> list[Message]:
+        self._ensure(msg.state_id, msg.actions)
+        self.last_state = msg
+        self.pending = None
+        if self.paused:
+            return []
+        return self._decide_or_ask(msg, now_ms)
+
+    def _decide_or_ask(self, msg: State, now_ms: float) -> list[Message]:
+        if not self._in_advice_phase(msg.episode):
+            return [self._decide(msg, None)]
+        request = AdviceRequest(
+            session_id=self.session_id, request_id=new_request_id(), state_id=msg.state_id,
+            options=msg.actions, option_names=msg.action_names, episode=msg.episode,
+            step=msg.step, timeout_ms=self.rules.advice_timeout_ms)
+        self.pending = _Pending(request, now_ms + self.rules.advice_timeout_ms)
+        return [request]
+
+    def _on_advice(self, msg: Advice, now_ms: float) -> list[Message]:
+        p = self.pending
+        if p is None or p.request.request_id != msg.request_id:
+            raise Rejected("stale_request", f"no pending advice request {msg.request_id!r}")
+        if p.advice is not None:
+            raise Rejected("duplicate_advice", f"request {msg.request_id!r} already answered")
+        if msg.action not in p.request.options:
+            raise Rejected("action_not_offered",
+                           f"action {msg.action} not among options {p.request.options}")
+        p.advice = msg
+        if self.expect_certainty and self.config.uses_b and msg.request_id not in self.certainties:
+            p.certainty_deadline_ms = now_ms + self.rules.certainty_wait_ms
+            return []
+        return self._answer_pending()
+
+    def _on_certainty(self, msg: Certainty, now_ms: float) -> list[Message]:
+        self.certainties[msg.request_id] = msg
+        if len(self.certainties) > 64:  # certainties of long-gone requests
+            self.certainties.pop(next(iter(self.certainties)))
+        p = self.pending
+        if p is not None and p.advice is not None and p.request.request_id == msg.request_id:
+            return self._answer_pending()
+        return []
+
+    def _answer_pending(self) -> list[Message]:
+        p = self.pending
+        assert p is not None and p.advice is not None and self.last_state is not None
+        certainty = self.certainties.pop(p.request.request_id, None)
+        self.pending = None
+        return [self._decide(self.last_state, p.advice, certainty, p.request.request_id)]
+
+    def tick(self, now_ms: float) -> list[Message]:
+        """Act on expired deadlines: no advice in time, or no certainty in time."""
+        p = self.pending
+        if p is None or self.paused or self.last_state is None:
+            return []
+        if p.advice is None and now_ms >= p.deadline_ms:
+            self.pending = None
+            return [self._decide(self.last_state, None, request_id=p.request.request_id,
+                                 timed_out=True)]
+        if p.advice is not None and now_ms >= p.certainty_deadline_ms:
+            return self._answer_pending()
+        return []
+
+    def next_deadline_ms(self) -> float | None:
+        p = self.pending
+        if p is None or self.paused:
+            return None
+        return p.deadline_ms if p.advice is None else p.certainty_deadline_ms
+
+    def _decide(self, state: State, advice: Advice | None, certainty: Certainty | None = None,
+                request_id: str | None = None, timed_out: bool = False) -> Action:
+        given = None
+        b_i: float | None = None
+        b_source: Literal["cue_fusion", "default"] | None = None
+        if advice is not None:
+            b_i, b_source = (certainty.b_i, "cue_fusion") if certainty else (1.0, "default")
+            given = (advice.action, b_i)
+        d: Decision = self.agent.act(state.state_id, self._uniforms(), given)
+        self.decisions += 1
+        action = Action(
+            session_id=self.session_id, request_id=request_id, episode=state.episode,
+            step=state.step, state_id=state.state_id, action=d.action, source=d.source,
+            advised_action=d.advised_action, rejected=d.rejected, t_h=d.t_h, t_q=d.t_q,
+            beta=d.beta, p_reject=d.p_reject, b_i=b_i, b_i_source=b_source,
+            advice_timed_out=timed_out)
+        self.last_action = action
+        return action
+
+    def _on_transition(self, msg: Transition) -> list[Message]:
+        last = self.last_action
+        if last is None or (last.state_id, last.action) != (msg.state_id, msg.action):
+            raise Rejected("unexpected_transition",
+                           f"transition for state {msg.state_id} action {msg.action} does not "
+                           "follow the learner's last action")
+        s2 = msg.next_state_id
+        if s2 >= self.agent.valid.shape[0]:
+            self.agent.grow(s2 + 1, self.agent.valid.shape[1])
+        # A next state never seen has Q = 0 for all its actions (Algorithm 1, line 1): value 0.
+        unseen = not self.agent.valid[s2].any()
+        self.agent.update_q(msg.state_id, msg.action, msg.reward, s2, msg.done or unseen)
+        self.episode_return += msg.reward
+        self.last_action = None
+        if not (msg.done or msg.truncated):
+            return []
+        self.agent.end_episode(self.episode_return)
+        self.episode_return = 0.0
+        return [self.trust_message(msg.episode)]
+
+    # --- explanation --------------------------------------------------------------------
+    def trust_message(self, episode: int) -> Trust:
+        table = self.agent.trust_table()
+        advised = [self.agent.advice_module_action(s) for s in range(len(table))]
+        return Trust(session_id=self.session_id, episode=episode,
+                     trust=[None if np.isnan(t) else float(t) for t in table],
+                     advised_actions=advised, t_q=self.agent.t_q)
+
+    def tables(self) -> TablesReply:
+        q = np.where(np.isfinite(self.agent.Q), self.agent.Q, -1e308)
+        return TablesReply(session_id=self.session_id, episode=self.agent.episode,
+                           q=q.tolist(), h=self.agent.H.tolist(),
+                           trust=self.trust_message(self.agent.episode).trust,
+                           t_q=self.agent.t_q, variant=self.config.variant)
+
+    def pause(self) -> None:
+        self.paused = True
+
+    def resume(self, now_ms: float) -> list[Message]:
+        """Continue; a state that arrived while paused is answered now."""
+        self.paused = False
+        if self.last_state is not None and self.last_action is None:
+            if self.pending is not None:
+                self.pending.deadline_ms = now_ms + self.rules.advice_timeout_ms
+                return [self.pending.request]
+            return self._decide_or_ask(self.last_state, now_ms)
+        return []

@@ -1,0 +1,131 @@
+"""The learner's session state machine, without a bus: advice handshake, timeouts, rejects."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.common.messages import (
+    Action,
+    Advice,
+    AdviceRequest,
+    Certainty,
+    State,
+    Transition,
+    Trust,
+)
+from services.learner.config import variant_config
+from services.learner.sessions import LearnerSession, Rejected, SessionRules
+
+SID = "s-test"
+
+
+def state(episode: int = 0, step: int = 0, s: int = 0, actions: list[int] | None = None) -> State:
+    return State(session_id=SID, episode=episode, step=step, state_id=s,
+                 actions=actions or [0, 1, 2])
+
+
+def session(variant: str = "lunaa-bcr", advice_episodes: int | None = 1,
+            expect_certainty: bool = True, **kw: object) -> LearnerSession:
+    return LearnerSession(SID, variant_config(variant, **kw),  # type: ignore[arg-type]
+                          SessionRules(advice_episodes=advice_episodes, advice_timeout_ms=1000,
+                                       certainty_wait_ms=100), seed=3,
+                          expect_certainty=expect_certainty)
+
+
+def test_advice_followed_with_certainty_from_cue_fusion() -> None:
+    ls = session()
+    (req,) = ls.handle(state(), 0.0)
+    assert isinstance(req, AdviceRequest) and req.options == [0, 1, 2]
+    assert ls.handle(Advice(session_id=SID, request_id=req.request_id, action=2,
+                            response_time_ms=900), 10.0) == []  # waits for b_i
+    assert ls.next_deadline_ms() == 110.0
+    (act,) = ls.handle(Certainty(session_id=SID, request_id=req.request_id, b_i=0.05,
+                                 pool="rt_only"), 20.0)
+    assert isinstance(act, Action)
+    assert (act.action, act.source, act.advised_action, act.b_i) == (2, "advice", 2, 0.05)
+    assert act.b_i_source == "cue_fusion"
+    assert ls.agent.H[0, 2] == pytest.approx(0.05)  # Eq. (9): min(0.1, b_i)
+
+
+def test_without_cue_fusion_b_i_is_one_and_said_so() -> None:
+    ls = session(expect_certainty=False)
+    (req,) = ls.handle(state(), 0.0)
+    (act,) = ls.handle(Advice(session_id=SID, request_id=req.request_id, action=1,
+                              response_time_ms=500), 5.0)
+    assert (act.b_i, act.b_i_source) == (1.0, "default")
+
+
+def test_certainty_timeout_falls_back_to_default() -> None:
+    ls = session()
+    (req,) = ls.handle(state(), 0.0)
+    ls.handle(Advice(session_id=SID, request_id=req.request_id, action=1,
+                     response_time_ms=500), 5.0)
+    assert ls.tick(50.0) == []
+    (act,) = ls.tick(105.0)
+    assert act.b_i_source == "default" and act.action == 1
+
+
+def test_advice_timeout_acts_on_its_own() -> None:
+    ls = session()
+    (req,) = ls.handle(state(), 0.0)
+    (act,) = ls.tick(1000.0)
+    assert act.advice_timed_out and act.source == "policy" and act.request_id == req.request_id
+    with pytest.raises(Rejected, match="stale_request"):
+        ls.handle(Advice(session_id=SID, request_id=req.request_id, action=1,
+                         response_time_ms=5), 1001.0)
+
+
+def test_bad_advice_is_rejected_and_session_goes_on() -> None:
+    ls = session(expect_certainty=False)
+    (req,) = ls.handle(state(actions=[0, 1]), 0.0)
+    with pytest.raises(Rejected, match="action_not_offered"):
+        ls.handle(Advice(session_id=SID, request_id=req.request_id, action=3,
+                         response_time_ms=5), 1.0)
+    with pytest.raises(Rejected, match="stale_request"):
+        ls.handle(Advice(session_id=SID, request_id="other", action=0, response_time_ms=5), 1.0)
+    (act,) = ls.handle(Advice(session_id=SID, request_id=req.request_id, action=0,
+                              response_time_ms=5), 2.0)
+    assert act.action == 0
+
+
+def test_transition_learns_and_episode_end_publishes_trust() -> None:
+    ls = session(advice_episodes=None, expect_certainty=False)
+    (req,) = ls.handle(state(s=0, actions=[0, 1]), 0.0)
+    (act,) = ls.handle(Advice(session_id=SID, request_id=req.request_id, action=1,
+                              response_time_ms=5), 1.0)
+    with pytest.raises(Rejected, match="unexpected_transition"):
+        ls.handle(Transition(session_id=SID, episode=0, step=0, state_id=0, action=0,
+                             reward=1, next_state_id=4, done=False), 2.0)
+    (trust,) = ls.handle(Transition(session_id=SID, episode=0, step=0, state_id=0, action=1,
+                                    reward=10, next_state_id=4, done=True), 2.0)
+    assert isinstance(trust, Trust) and trust.trust[0] == pytest.approx(1.0)
+    assert ls.agent.Q[0, 1] == pytest.approx(1.0)  # alpha * r, terminal
+    assert ls.agent.episode == 1
+    tables = ls.tables()
+    assert len(tables.q) == len(tables.trust) == 5
+
+
+def test_after_the_advice_phase_the_learner_decides_alone() -> None:
+    ls = session(advice_episodes=1)
+    (act,) = ls.handle(state(episode=1), 0.0)
+    assert isinstance(act, Action) and act.request_id is None
+
+
+def test_pause_holds_decisions_until_resume() -> None:
+    ls = session(advice_episodes=0)
+    ls.pause()
+    assert ls.handle(state(), 0.0) == []
+    (act,) = ls.resume(5.0)
+    assert isinstance(act, Action)
+
+
+def test_rejection_where_the_protocol_allows_it() -> None:
+    ls = session("lunaa-c", advice_episodes=None, expect_certainty=False, reject_advice=True)
+    # Two different advices in one state: c = 0 for both, so p_reject = 1 (Eq. 14).
+    for a in (0, 1):
+        (req,) = ls.handle(state(actions=[0, 1, 2]), 0.0)
+        (act,) = ls.handle(Advice(session_id=SID, request_id=req.request_id, action=a,
+                                  response_time_ms=5), 1.0)
+        ls.handle(Transition(session_id=SID, episode=0, step=0, state_id=0, action=act.action,
+                             reward=-1, next_state_id=0, done=False), 2.0)
+    assert act.rejected and act.p_reject == 1.0 and act.source == "policy"
