@@ -8,7 +8,7 @@ x-lunaa-service: &lunaa-service
   depends_on: [zenoh]
   environment:
     LUNAA__ZENOH__MODE: client
-    LUNAA__ZENOH__SCOUTING: "false"
+    LUNAA__ZENOH__MULTICAST_SCOUTING: "false"
 
 services:
   zenoh:
