@@ -52,21 +52,24 @@ class Synth:
     def __post_init__(self) -> None:
         self.cols = header(self.face_id)
         self.rng = random.Random(self.seed)
+        self.level = 0.0  # AU01_r of the last tracked frame of a ramp
 
     def add(self, n: int, success: int = 1, confidence: float = 0.98, ramp: float | None = None):
-        """Append n frames; ``ramp`` makes AU01_r rise by that much per frame, the rest random.
+        """Append n frames; ``ramp`` makes AU01_r rise by that much per tracked frame.
+
+        Without ``ramp`` every AU is random; with it the others are constant except the
+        excluded blinking AUs, which are random.
 
         Failed frames (success 0) carry zero AUs, as OpenFace writes them.
         """
         for _ in range(n):
             k = len(self.rows) + 1
-            prev = self.rows[-1].aus if self.rows and self.rows[-1].success else None
             if success == 0:
                 aus = {f"{a}_r": 0.0 for a in AU_R}
             elif ramp is not None:
-                base = prev["AU01_r"] + ramp if prev else 0.0
+                self.level = round(self.level + ramp, 2) if self.rows else 0.0
                 aus = {f"{a}_r": 1.0 for a in AU_R}
-                aus["AU01_r"] = round(base, 2)
+                aus["AU01_r"] = self.level
                 for a in ("AU05", "AU07", "AU45"):  # blinking: excluded, so noise is harmless
                     aus[f"{a}_r"] = round(self.rng.uniform(0, 3), 2)
             else:

@@ -148,6 +148,7 @@ def test_tail_follows_a_thread_appending_chunks(tmp_path, synth):
         t.start()
         while t.is_alive():
             got += tail.poll()
+            time.sleep(0.001)
         got += tail.poll(final=True)
         t.join()
         assert tail.stats.malformed_total == 0
