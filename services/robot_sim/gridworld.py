@@ -133,7 +133,7 @@ class GridWorldEnv(gym.Env[int, int]):
     - ``P`` is an ordinary cell for the agent; the simulated teacher advises wrongly there.
     """
 
-    metadata = {"render_modes": ["ansi"]}
+    metadata = {"render_modes": ["ansi"], "render_fps": 4}
 
     def __init__(self, layout: Layout | None = None, max_steps: int = MAX_STEPS,
                  render_mode: str | None = None) -> None:
