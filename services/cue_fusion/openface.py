@@ -169,8 +169,10 @@ class OpenFaceTail:
 
     Copes with the file not existing yet, the header arriving later, a half-written last line
     (kept until its newline arrives), truncation (read again from the start) and rotation (the
-    rest of the old file is read, then the new one from its start). Not thread-safe: one
-    reader per instance. Counters are in :attr:`stats` (``truncations``, ``rotations`` too).
+    rest of the old file is read, then the new one from its start). Truncation is seen by the
+    size dropping below what was read, so a file truncated and regrown past that size between
+    two polls is not noticed. Not thread-safe: one reader per instance. Parse counters are in
+    :attr:`stats`; :attr:`truncations` and :attr:`rotations` count file events.
     """
 
     def __init__(
@@ -275,6 +277,7 @@ class OpenFaceTail:
             st = None
         if st is not None and (st.st_dev, st.st_ino) != self._ino:
             out += self._read_available()  # the rest of the rotated-away file
+            out += self._flush_partial()
             self.close()
             self.rotations += 1
             log.info("%s replaced (rotation); reading the new file", self.path)
@@ -287,13 +290,18 @@ class OpenFaceTail:
             self._offset, self._buf, self._lineno = 0, b"", 0
             self.parser.reset()
         out += self._read_available()
-        if final and self._buf:
-            self._lineno += 1
-            fr = self.parser.feed(self._buf.decode("utf-8", "replace"), self._lineno)
-            self._buf = b""
-            if fr is not None:
-                out.append(fr)
+        if final:
+            out += self._flush_partial()
         return out
+
+    def _flush_partial(self) -> list[AUFrame]:
+        """Parse a last line that has no newline (its writer is done with the file)."""
+        if not self._buf:
+            return []
+        self._lineno += 1
+        fr = self.parser.feed(self._buf.decode("utf-8", "replace"), self._lineno)
+        self._buf = b""
+        return [] if fr is None else [fr]
 
     def follow(
         self, stop: threading.Event | None = None, idle_timeout: float | None = None

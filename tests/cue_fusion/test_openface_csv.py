@@ -219,7 +219,7 @@ def test_tail_reads_rest_of_rotated_file_then_new_one(tmp_path, synth):
         writer.flush()
         os.rename(path, tmp_path / "live.csv.1")
         assert _got(tail.poll()) == _expected(old.rows[5:6])  # path gone, old file still read
-        writer.write("".join(old_lines[7:]))  # the writer still holds the renamed file
+        writer.write("".join(old_lines[7:]).rstrip("\n"))  # still writing the renamed file
         writer.flush()
         path.write_text(new.text())
         assert _got(tail.poll()) == _expected(old.rows[6:] + new.rows)
