@@ -232,8 +232,13 @@ class _Learners:
 
 
 def _train_episode(lrn: _Learners, tables: Tables, teacher: SimulatedTeacher, block: Floats,
-                   advising: bool, t_q: float) -> tuple[Floats, int]:
-    """One training episode of every experiment in lockstep (lines 5-25); returns R_xi, steps."""
+                   advising: bool, t_q: float,
+                   module: tuple[Ints, Floats] | None) -> tuple[Floats, int]:
+    """One training episode of every experiment in lockstep (lines 5-25); returns R_xi, steps.
+
+    ``module`` is ``advice_module`` of every row with this episode's t_q: without advice, H and
+    the indicators do not change during the episode, so it is tabulated once.
+    """
     n, m = block.shape[0], block.shape[1]
     n_a, n_s = lrn.n_a, lrn.n_s
     starts = tables.start_states
@@ -259,9 +264,9 @@ def _train_episode(lrn: _Learners, tables: Tables, teacher: SimulatedTeacher, bl
                     a = np.where(rejected, lrn.epsilon_greedy(rows, s, u), a_h)
         else:  # lines 13-20
             a = lrn.epsilon_greedy(rows, s, u)
-            if cfg.uses_advice:
-                a_mod, threshold = lrn.advice_module(rows, t_q)
-                a = np.where(u[:, U_SHARE] < threshold, a_mod, a)
+            if module is not None:
+                a_mod, threshold = module
+                a = np.where(u[:, U_SHARE] < threshold[rows], a_mod[rows], a)
         sa = s * n_a + a  # line 22
         s2 = tables.next_state.ravel()[sa]
         r = tables.reward.ravel()[sa]
@@ -285,48 +290,57 @@ def _train_episode(lrn: _Learners, tables: Tables, teacher: SimulatedTeacher, bl
 
 
 def _evaluate(lrn: _Learners, tables: Tables, block: Floats, explore: bool,
-              t_q: float) -> tuple[Floats, int]:
+              module: tuple[Ints, Floats] | None, integral: bool) -> tuple[Floats, int]:
     """Mean return of every experiment's evaluation runs, all runs in lockstep; and steps.
 
     ``block`` is (n, eval_runs, M, N_UNIFORMS). Tables are frozen, so the shared-control policy
-    (Eq. 13) is first tabulated per (experiment, state) and the runs only look it up.
+    (Eq. 13) is tabulated per (experiment, state) (``module`` from advice_module with the
+    next episode's t_q, greedy Q, epsilon) and the runs only look it up. ``integral`` says
+    that every return is a sum of small integers, so any order of summation gives the same mean.
     """
     n, runs, m = block.shape[0], block.shape[1], block.shape[2]
     n_s, n_a = lrn.n_s, lrn.n_a
     every = np.arange(n * n_s, dtype=np.int64)
     greedy = np.argmax(lrn.Q, axis=1)
     eps = lrn.epsilon(every) if explore else None
-    if lrn.config.uses_advice:
-        a_mod, threshold = lrn.advice_module(every, t_q)
-    u = block.reshape(n * runs, m, N_UNIFORMS)
+    g = n * runs
+    u = block.reshape(g, m, N_UNIFORMS)
     base = np.repeat(np.arange(n, dtype=np.int64) * n_s, runs)
     starts = tables.start_states
     s: Ints = starts[(u[:, 0, U_START] * len(starts)).astype(np.int64)]
     next_state, reward = tables.next_state.ravel(), tables.reward.ravel()
     terminal = tables.terminal.ravel()
-    rewards = np.zeros((n * runs, m))
-    running = np.ones(n * runs, dtype=bool)
+    returns = np.zeros(g)
+    rewards = None if integral else np.zeros((g, m))
+    agents: Ints = np.arange(g, dtype=np.int64)  # runs still going
     steps = 0
     for i in range(m):
-        rows = base + s
+        rows = base[agents] + s
         a = greedy[rows]
         if eps is not None:
-            a = np.where(u[:, i, U_EPS] < eps[rows], lrn.random_action(s, u[:, i, U_ACTION]), a)
-        if lrn.config.uses_advice:
-            a = np.where(u[:, i, U_SHARE] < threshold[rows], a_mod[rows], a)
+            a = np.where(u[agents, i, U_EPS] < eps[rows],
+                         lrn.random_action(s, u[agents, i, U_ACTION]), a)
+        if module is not None:
+            a = np.where(u[agents, i, U_SHARE] < module[1][rows], module[0][rows], a)
         sa = s * n_a + a
         r = reward[sa]
         term = terminal[sa]
         if i == m - 1:
             r = np.where(term, r, REWARD_TRUNCATED)
-        rewards[:, i] = np.where(running, r, 0.0)
-        steps += int(np.count_nonzero(running))
-        running &= ~term
-        if not running.any():
+        returns[agents] += r
+        if rewards is not None:
+            rewards[agents, i] = r
+        steps += len(agents)
+        if i == m - 1:
             break
-        s = next_state[sa]
-    # Sequential sum in the reference's order (run by run, step by step).
-    total = np.cumsum(rewards.reshape(n, runs * m), axis=1)[:, -1]
+        keep = ~term
+        agents, s = agents[keep], next_state[sa[keep]]
+        if len(agents) == 0:
+            break
+    if rewards is None:  # integer rewards: every order of summation is exact
+        total = returns.reshape(n, runs).sum(axis=1)
+    else:  # the reference's order: run by run, step by step
+        total = np.cumsum(rewards.reshape(n, runs * m), axis=1)[:, -1]
     return total / runs, steps
 
 
@@ -350,19 +364,26 @@ def run_engine(config: LunaaConfig, env: GridWorldEnv, teacher: SimulatedTeacher
     curves: Floats = np.empty((n, spec.episodes))
     train_block: Floats = np.empty((n, m, N_UNIFORMS))
     eval_block: Floats = np.empty((n, runs, m, N_UNIFORMS))
+    every = np.arange(n * lrn.n_s, dtype=np.int64)
+    r_all = np.append(tables.reward.ravel(), REWARD_TRUNCATED)
+    integral = bool(np.all(r_all == np.round(r_all))
+                    and np.abs(r_all).max() * m * runs < 2.0**52)
+    module = lrn.advice_module(every, _t_q(config, 0)) if config.uses_advice else None
     training_steps = eval_steps = 0
     for episode in range(spec.episodes):  # line 4
         for k, rng in enumerate(rngs):
             rng.random(out=train_block[k])
         advising = config.uses_advice and episode < spec.advice_episodes
-        t_q = _t_q(config, episode)
-        r_xi, steps = _train_episode(lrn, tables, teacher, train_block, advising, t_q)
+        r_xi, steps = _train_episode(lrn, tables, teacher, train_block, advising,
+                                     _t_q(config, episode), module)
         training_steps += steps
         lrn.end_episode(r_xi)  # lines 26-30
+        if config.uses_advice:  # the tables the evaluation and the next episode act on
+            module = lrn.advice_module(every, _t_q(config, episode + 1))
         for k, rng in enumerate(rngs):
             rng.random(out=eval_block[k])
-        curves[:, episode], steps = _evaluate(lrn, tables, eval_block, spec.eval_explore,
-                                              _t_q(config, episode + 1))
+        curves[:, episode], steps = _evaluate(lrn, tables, eval_block, spec.eval_explore, module,
+                                              integral)
         eval_steps += steps
         if on_episode is not None:
             on_episode(episode)

@@ -67,6 +67,16 @@ def test_engine_equals_reference_with_exploring_evaluation_and_short_history() -
     np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-9)
 
 
+def test_engine_equals_reference_with_fractional_rewards() -> None:
+    """Non-integer rewards: the engine must then sum the returns in the reference's order."""
+    env, teacher = _world("inconsistent")
+    env.tables = replace(env.tables, reward=env.tables.reward * 0.37 + 0.011)
+    config = variant_config("lunaa-bcr", reject_advice=True, **SC)
+    ref, fast = _both(config, env, teacher, seed=5)
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-9)
+    assert not np.allclose(ref, np.round(ref))
+
+
 def test_curves_differ_between_variants_and_seeds() -> None:
     """Guards against an engine that ignores its inputs (the equality tests would still pass
     if both paths were broken the same way only by accident, not for constant curves)."""
