@@ -60,6 +60,8 @@ class SimulatedTeacher:
         correct = np.array([acts[0] if acts else 0 for acts in optimal], dtype=np.int64)
         at_p = optimal[unreliable_state]
         if kind is AdviceKind.CONSISTENT:
+            if not 0 <= wrong_action < n_a:
+                raise ValueError(f"wrong action {wrong_action} is not an action (0..{n_a - 1})")
             if wrong_action in at_p:
                 names = ", ".join(Action(a).name.lower() for a in at_p)
                 raise ValueError(
