@@ -1,0 +1,172 @@
+"""Zenoh adapter of the learner: many LearnerSessions in one process, one worker thread.
+
+Zenoh callbacks only decode and enqueue; a single worker thread owns every session, so the
+algorithm needs no locks, and it wakes for the earliest advice / certainty deadline.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from typing import Any
+
+import zenoh
+
+from services.common import bus
+from services.common.keys import ALL_SESSIONS_WILDCARD, SessionKey, Topic, liveliness_wildcard
+from services.common.messages import Control, Message
+from services.common.settings import Settings
+from services.learner.config import variant_config
+from services.learner.sessions import LearnerSession, Rejected, SessionRules
+
+log = logging.getLogger("services.learner")
+SERVICE = "learner"
+_INPUT_TOPICS = {Topic.CONTROL, Topic.STATE, Topic.ADVICE, Topic.CERTAINTY, Topic.TRANSITION}
+
+
+def session_rules(protocol: Any, settings: Settings) -> tuple[SessionRules, bool, str | None]:
+    """The learner's share of a protocol: advice phase, timeouts, rejection, default variant."""
+    timeout = settings.learner.advice_timeout_ms or float(protocol.advice.timeout_ms)
+    rules = SessionRules(advice_episodes=protocol.advice.episodes, advice_timeout_ms=timeout,
+                         certainty_wait_ms=settings.learner.certainty_wait_ms)
+    return rules, bool(protocol.may_reject_advice), protocol.default_variant
+
+
+class LearnerNode:
+    """All learner sessions of this process, fed by Zenoh and answering on Zenoh."""
+
+    def __init__(self, z: zenoh.Session, settings: Settings) -> None:
+        self.z = z
+        self.settings = settings
+        self.rejects = bus.RejectCounter(SERVICE)
+        self.pubs = bus.Publishers(z)
+        self.sessions: dict[str, LearnerSession] = {}
+        self.inbox: queue.Queue[tuple[SessionKey, Message] | None] = queue.Queue()
+        self.cue_fusion_alive = False
+        self.cue_fusion_tokens: set[str] = set()
+        self._lock = threading.Lock()  # guards self.sessions for the tables queryable
+
+    # --- Zenoh side ----------------------------------------------------------------------
+    def _on_message(self, key: SessionKey, msg: Message) -> None:
+        if key.topic in _INPUT_TOPICS:
+            self.inbox.put((key, msg))
+
+    def _on_query(self, q: zenoh.Query) -> None:
+        key = bus.decode_query_key(q)
+        with self._lock:
+            ls = self.sessions.get(key.session_id)
+            reply = ls.tables() if ls is not None else None
+        if reply is None:
+            q.reply_err(f"no learner session {key.session_id!r}".encode())
+            return
+        bus.answer(q, reply)
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.cue_fusion_tokens.add(key)
+        else:
+            self.cue_fusion_tokens.discard(key)
+        self.cue_fusion_alive = bool(self.cue_fusion_tokens)
+        with self._lock:
+            for ls in self.sessions.values():
+                ls.expect_certainty = self.cue_fusion_alive
+        log.info("cue_fusion %s", "available" if self.cue_fusion_alive
+                 else "gone: advice gets b_i = 1 (decisions say b_i_source=default)")
+
+    # --- worker side --------------------------------------------------------------------
+    def _start(self, sid: str, c: Control) -> None:
+        from services.protocols import load_protocol  # the protocol files, validated
+
+        protocol = load_protocol(c.protocol or "", self.settings.protocol_dir)
+        rules, may_reject, default = session_rules(protocol, self.settings)
+        variant = c.variant or default or self.settings.learner.default_variant or "lunaa-bcr"
+        config = variant_config(variant, reject_advice=may_reject)
+        with self._lock:
+            full = len(self.sessions) >= self.settings.learner.max_sessions
+            if full and sid not in self.sessions:
+                raise Rejected("too_many_sessions", f"{len(self.sessions)} sessions running")
+            self.sessions[sid] = LearnerSession(sid, config, rules, seed=c.seed or 0,
+                                                expect_certainty=self.cue_fusion_alive)
+        log.info("session %s started: %s, variant %s", sid, c.protocol, config.variant)
+
+    def _control(self, sid: str, c: Control, now: float) -> list[Message]:
+        if c.command == "start":
+            self._start(sid, c)
+            return []
+        ls = self.sessions.get(sid)
+        if ls is None:
+            raise Rejected("unknown_session", f"{c.command} for unknown session {sid!r}")
+        if c.command == "pause":
+            ls.pause()
+        elif c.command == "resume":
+            return ls.resume(now)
+        else:
+            with self._lock:
+                del self.sessions[sid]
+            self.pubs.forget(sid)
+        return []
+
+    def handle(self, key: SessionKey, msg: Message, now: float) -> list[Message]:
+        if isinstance(msg, Control):
+            return self._control(key.session_id, msg, now)
+        ls = self.sessions.get(key.session_id)
+        if ls is None:
+            raise Rejected("unknown_session", f"{key.topic} for unknown session "
+                           f"{key.session_id!r}")
+        with self._lock:
+            return ls.handle(msg, now)
+
+    def _tick(self, now: float) -> float | None:
+        """Fire due deadlines; return seconds until the next one."""
+        nxt: float | None = None
+        for ls in list(self.sessions.values()):
+            for out in ls.tick(now):
+                self.pubs.send(out)
+            d = ls.next_deadline_ms()
+            if d is not None:
+                nxt = d if nxt is None else min(nxt, d)
+        return None if nxt is None else max(0.0, (nxt - now) / 1000.0)
+
+    def run(self, stop: threading.Event) -> None:
+        wait: float | None = 0.1
+        while not stop.is_set():
+            try:
+                item = self.inbox.get(timeout=min(wait or 0.1, 0.1))
+            except queue.Empty:
+                item = None
+            now = time.time() * 1000.0
+            if item is not None:
+                key, msg = item
+                try:
+                    for out in self.handle(key, msg, now):
+                        self.pubs.send(out)
+                except Rejected as err:
+                    self.rejects.reject(err.reason, str(err), f"{key.session_id}/{key.topic}")
+                except Exception as exc:  # noqa: BLE001 - one session must not stop the others
+                    log.exception("failed on %s/%s", key.session_id, key.topic)
+                    self.rejects.reject("handler_error", repr(exc), key.session_id)
+            wait = self._tick(now)
+
+
+def main(settings: Settings, stop: threading.Event | None = None) -> None:
+    """Run the learner service until ``stop`` is set."""
+    stop = stop or threading.Event()
+    with bus.open_session(settings.zenoh) as z:
+        node = LearnerNode(z, settings)
+        _subs = [
+            bus.subscribe(z, ALL_SESSIONS_WILDCARD, node._on_message, node.rejects),
+            bus.declare_queryable(z, f"{ALL_SESSIONS_WILDCARD.rsplit('/', 1)[0]}/"
+                                  f"{Topic.TABLES.value}", node._on_query, node.rejects),
+            z.liveliness().declare_subscriber(liveliness_wildcard("cue_fusion"),
+                                              node._on_liveliness),
+        ]
+        node.cue_fusion_tokens.update(bus.alive(z, liveliness_wildcard("cue_fusion"), 1.0))
+        node.cue_fusion_alive = bool(node.cue_fusion_tokens)
+        _token = bus.declare_token(z, SERVICE, settings.instance)
+        log.info("learner %s up (cue_fusion %s)", settings.instance,
+                 "available" if node.cue_fusion_alive else "absent")
+        node.run(stop)
+        del _subs, _token

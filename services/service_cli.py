@@ -1,0 +1,118 @@
+"""``lunaa service <name>`` (one service in this process) and ``lunaa up`` (the whole stack)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import signal
+import sys
+import threading
+import time
+from typing import Any
+
+from services.cli import UsageError
+
+#: Service name -> module with ``main(settings, stop) -> None``.
+SERVICES: dict[str, str] = {
+    "learner": "services.learner.node",
+    "robot_sim": "services.robot_sim.node",
+    "cue_fusion": "services.cue_fusion.node",
+}
+
+
+def _zenoh_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to (repeatable), e.g. tcp/10.0.0.5:7447")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on (repeatable)")
+    p.add_argument("--mode", choices=["peer", "client", "router"], help="Zenoh mode")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="Zenoh JSON5 config loaded first (TLS, auth, access control)")
+
+
+def register(sub: Any) -> None:
+    svc = sub.add_parser("service", help="run one service in this process")
+    _zenoh_flags(svc)
+    svc.add_argument("name", choices=sorted(SERVICES))
+    svc.add_argument("--sim", choices=["logic", "pybullet"],
+                     help="robot_sim: pybullet physics or pure logic")
+    svc.add_argument("--openface-csv", metavar="FILE",
+                     help="cue_fusion: tail this OpenFace 2.0 CSV for AU frames")
+    svc.add_argument("--pool", choices=["lop", "iop"], help="cue_fusion: opinion pool")
+    svc.set_defaults(func=run_service)
+
+    up = sub.add_parser("up", help="embedded Zenoh router + every service, supervised")
+    up.add_argument("--listen", default=None, metavar="ENDPOINT",
+                    help="router endpoint (default tcp/127.0.0.1:7447)")
+    up.add_argument("--sim", choices=["logic", "pybullet"], default="pybullet")
+    up.add_argument("--services", default=",".join(SERVICES),
+                    help="comma-separated services to start")
+    up.set_defaults(func=run_up)
+
+
+def _settings(args: argparse.Namespace) -> Any:
+    from services.common.settings import load_settings
+
+    groups: dict[str, Any] = {}
+    if getattr(args, "sim", None):
+        groups["robot_sim"] = {"sim": args.sim}
+    cue: dict[str, Any] = {}
+    if getattr(args, "openface_csv", None):
+        cue["openface_csv"] = args.openface_csv
+    if getattr(args, "pool", None):
+        cue["pool"] = args.pool
+    if cue:
+        groups["cue_fusion"] = cue
+    if getattr(args, "zenoh_config", None):
+        groups["zenoh"] = {"config_file": args.zenoh_config}
+    return load_settings(connect=args.connect, listen=args.listen, mode=args.mode, **groups)
+
+
+def _stop_on_signals() -> threading.Event:
+    stop = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: stop.set())
+    return stop
+
+
+def run_service(args: argparse.Namespace) -> int:
+    settings = _settings(args)
+    logging.basicConfig(level=settings.log_level,
+                        format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
+    module = importlib.import_module(SERVICES[args.name])
+    module.main(settings, _stop_on_signals())
+    return 0
+
+
+def run_up(args: argparse.Namespace) -> int:
+    from services.common import bus
+    from services.common.settings import DEFAULT_ROUTER_ENDPOINT
+    from services.supervisor import Child, Supervisor
+
+    names = [n.strip() for n in args.services.split(",") if n.strip()]
+    unknown = sorted(set(names) - set(SERVICES))
+    if unknown:
+        raise UsageError(f"unknown service(s) {', '.join(unknown)}; known: "
+                         f"{', '.join(SERVICES)}")
+    listen = args.listen or DEFAULT_ROUTER_ENDPOINT
+    connect = listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
+    try:
+        router = bus.open_router(listen)
+    except Exception as exc:  # zenoh raises a plain ZError when the port is taken
+        raise UsageError(f"cannot start the Zenoh router on {listen}: {exc}") from None
+    print(f"[up] Zenoh router listening on {listen}", file=sys.stderr, flush=True)
+    children = []
+    for name in names:
+        argv = [sys.executable, "-m", "services.cli", "service", name, "--mode", "client",
+                "--connect", connect]
+        if name == "robot_sim":
+            argv += ["--sim", args.sim]
+        children.append(Child(name, argv))
+    try:
+        Supervisor(children).run()
+    finally:
+        time.sleep(0.1)
+        router.close()
+        print("[up] stopped", file=sys.stderr, flush=True)
+    return 0
