@@ -350,7 +350,7 @@ class SortingEnv(gym.Env[int, int]):
 
         def rect(cx: int, cy: int, half: int, rgb: tuple[float, float, float]) -> None:
             img[max(cy - half, 0):cy + half, max(cx - half, 0):cx + half] = \
-                np.array(rgb) * 255
+                np.round(np.array(rgb) * 255)
         centres = {AT_HOME: (width // 2, height - 30), AT_OBJECT: (width // 2, height // 2)}
         for j in self.boxes:
             centres[1 + j] = (slot * j, 40)
@@ -417,6 +417,23 @@ def encode_png(rgb: np.ndarray) -> bytes:
     header = struct.pack(">IIBBBBB", w, h, 8, 6 if c == 4 else 2, 0, 0, 0)
     return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header)
             + chunk(b"IDAT", zlib.compress(raw.tobytes(), 6)) + chunk(b"IEND", b""))
+
+
+def make_sorting_env(sim: str = "logic", **kwargs: Any) -> SortingEnv:
+    """The sorting env on ``sim="logic"`` (:class:`SortingEnv`) or ``sim="pybullet"``.
+
+    Keyword arguments are the constructor's; the physics-only ``threshold_kg`` and
+    ``image_size`` are ignored by the logic env, so one call site serves both.
+    """
+    if sim == "logic":
+        kwargs.pop("threshold_kg", None)
+        kwargs.pop("image_size", None)
+        return SortingEnv(**kwargs)
+    if sim == "pybullet":
+        from services.robot_sim.scene import PhysicsSortingEnv
+
+        return PhysicsSortingEnv(**kwargs)
+    raise ValueError(f"sim {sim!r} is not one of logic, pybullet")
 
 
 gym.register(id="lunaa/Sorting-v0", entry_point="services.robot_sim.sorting:SortingEnv")

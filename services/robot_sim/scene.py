@@ -1,0 +1,423 @@
+"""A headless pybullet scene for the sorting task: a KUKA iiwa, a table, labelled boxes, objects."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pybullet
+import pybullet_data
+from pybullet_utils import bullet_client
+
+from services.robot_sim.sorting import (
+    DROP,
+    GO_TO_OBJECT,
+    GRASP,
+    MAX_STEPS,
+    REWARD_STEP,
+    THRESHOLD_KG,
+    SortingEnv,
+    SortObject,
+    Weight,
+    encode_png,
+    rgb_for,
+    weight_from_mass,
+)
+
+GRAVITY = 9.81
+TABLE_TOP = 0.625
+ROBOT_BASE = (-0.6, 0.0, TABLE_TOP)
+OBJECT_PLACE = (-0.15, 0.0)
+BOX_ROW_X = 0.1
+BOX_HALF, WALL_HEIGHT, WALL_HALF_THICK = 0.09, 0.08, 0.005
+OBJECT_HALF = 0.03
+CARRY_Z = TABLE_TOP + 0.35
+HOME = (-0.2, 0.0, TABLE_TOP + 0.5)
+GRASP_GAP = 0.05
+"""Height of the end-effector frame above the object's top when it grasps."""
+GRASP_TOLERANCE = 0.04
+EE_LINK = 6
+DOWN = pybullet.getQuaternionFromEuler([0.0, -math.pi, 0.0])
+_REST = [0.0, 0.5, 0.0, -1.5, 0.0, 1.1, 0.0]
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What one executed action did in the simulation."""
+
+    action: int
+    ok: bool
+    ee_position: tuple[float, float, float]
+    sensed_mass_kg: float | None = None
+    sensed_weight: Weight | None = None
+    landed_box: int | None = None
+    wall_s: float = 0.0
+    sim_steps: int = 0
+
+
+class SortingScene:
+    """The sorting set-up in pybullet DIRECT mode (no window), one physics client per scene.
+
+    A KUKA iiwa (``kuka_iiwa/model.urdf``) stands on ``table/table.urdf``; k open boxes stand
+    in a row in front of it, each with a coloured label plate facing the camera (text is not
+    rendered in DIRECT mode, so a label is its colour, :func:`sorting.rgb_for`); the object
+    waits at its place between arm and boxes, a cube in its ``colour`` with a band in its
+    ``filling`` colour, its mass hidden in the dynamics. Motions are inverse kinematics to
+    Cartesian waypoints under position control; a grasp is a fixed constraint between the
+    end effector and the object, made only when the effector is within ``GRASP_TOLERANCE`` of
+    the grasp point; the weight is sensed from that constraint's force while the lifted
+    object is held still (``|F| / g``), HIGH above ``threshold_kg``.
+    """
+
+    def __init__(self, n_boxes: int = 2, box_labels: Sequence[str] | None = None,
+                 threshold_kg: float = THRESHOLD_KG, image_size: tuple[int, int] = (320, 240),
+                 time_step: float = 1 / 240) -> None:
+        if n_boxes < 2 or n_boxes > 5:
+            raise ValueError(f"the scene has room for 2..5 boxes, not {n_boxes}")
+        self.n_boxes = n_boxes
+        self.box_labels = tuple(box_labels) if box_labels else tuple(
+            f"box {j}" for j in range(1, n_boxes + 1))
+        if len(self.box_labels) != n_boxes:
+            raise ValueError(f"{len(self.box_labels)} box labels for {n_boxes} boxes")
+        self.threshold_kg = threshold_kg
+        self.image_size = image_size
+        self.time_step = time_step
+        self.p: Any = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+        self.steps = 0
+        self.object: SortObject | None = None
+        self.object_id: int | None = None
+        self._grasp: int | None = None
+        try:
+            self._build()
+        except Exception:
+            self.close()
+            raise
+
+    # --- building ---------------------------------------------------------------------------
+    def _build(self) -> None:
+        p = self.p
+        p.setAdditionalSearchPath(pybullet_data.getDataPath())
+        p.setGravity(0, 0, -GRAVITY)
+        p.setTimeStep(self.time_step)
+        p.loadURDF("plane.urdf")
+        p.loadURDF("table/table.urdf", [0, 0, 0])
+        self.robot = p.loadURDF("kuka_iiwa/model.urdf", list(ROBOT_BASE), useFixedBase=True)
+        self.n_joints = p.getNumJoints(self.robot)
+        limits = [(p.getJointInfo(self.robot, i)[8], p.getJointInfo(self.robot, i)[9])
+                  for i in range(self.n_joints)]
+        self._lower = [lo for lo, _ in limits]
+        self._upper = [hi for _, hi in limits]
+        self._ranges = [hi - lo for lo, hi in limits]
+        spacing = min(0.3, 0.8 / (self.n_boxes - 1))
+        self.box_centres = {
+            j: (BOX_ROW_X, (j - (self.n_boxes + 1) / 2) * spacing) for j in
+            range(1, self.n_boxes + 1)}
+        for j, (x, y) in self.box_centres.items():
+            self._box(x, y, rgb_for(self.box_labels[j - 1]))
+        self._home_joints = self._home()
+        v = self.p.computeViewMatrix([0.95, 0.0, 1.35], [-0.15, 0.0, 0.72], [0, 0, 1])
+        w, h = self.image_size
+        self._view = v
+        self._proj = self.p.computeProjectionMatrixFOV(55, w / h, 0.05, 5.0)
+
+    def _static_box(self, half: Sequence[float], pos: Sequence[float],
+                    rgb: Sequence[float]) -> int:
+        p = self.p
+        col = p.createCollisionShape(pybullet.GEOM_BOX, halfExtents=list(half))
+        vis = p.createVisualShape(pybullet.GEOM_BOX, halfExtents=list(half),
+                                  rgbaColor=[*rgb, 1.0])
+        return int(p.createMultiBody(0, col, vis, list(pos)))
+
+    def _box(self, x: float, y: float, label_rgb: Sequence[float]) -> None:
+        wood = (0.55, 0.38, 0.2)
+        h, t, z = WALL_HEIGHT / 2, WALL_HALF_THICK, TABLE_TOP
+        self._static_box([BOX_HALF, BOX_HALF, t], [x, y, z + t], wood)
+        for dx, dy, hx, hy in ((BOX_HALF, 0, t, BOX_HALF), (-BOX_HALF, 0, t, BOX_HALF),
+                               (0, BOX_HALF, BOX_HALF, t), (0, -BOX_HALF, BOX_HALF, t)):
+            self._static_box([hx, hy, h], [x + dx, y + dy, z + h], wood)
+        # the label plate, on the camera side of the box
+        self._static_box([0.004, BOX_HALF * 0.8, 0.03], [x + BOX_HALF + 0.012, y, z + 0.04],
+                         label_rgb)
+
+    def _spawn(self, obj: SortObject) -> int:
+        p = self.p
+        half = [OBJECT_HALF] * 3
+        col = p.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half)
+        vis = p.createVisualShape(pybullet.GEOM_BOX, halfExtents=half,
+                                  rgbaColor=[*rgb_for(obj.colour), 1.0])
+        band = p.createVisualShape(
+            pybullet.GEOM_BOX, halfExtents=[OBJECT_HALF * 1.04, OBJECT_HALF * 1.04,
+                                            OBJECT_HALF * 0.4],
+            rgbaColor=[*rgb_for(obj.filling, obj.colour), 1.0])
+        body = int(p.createMultiBody(
+            1.0, col, vis, [*OBJECT_PLACE, TABLE_TOP + OBJECT_HALF + 0.001],
+            linkMasses=[1e-6], linkCollisionShapeIndices=[-1], linkVisualShapeIndices=[band],
+            linkPositions=[[0, 0, 0]], linkOrientations=[[0, 0, 0, 1]],
+            linkInertialFramePositions=[[0, 0, 0]], linkInertialFrameOrientations=[[0, 0, 0, 1]],
+            linkParentIndices=[0], linkJointTypes=[pybullet.JOINT_FIXED],
+            linkJointAxis=[[0, 0, 1]]))
+        p.changeDynamics(body, -1, mass=obj.mass, lateralFriction=0.8)
+        return body
+
+    # --- motion -----------------------------------------------------------------------------
+    def _solve_joints(self, target: Sequence[float]) -> list[float]:
+        # null-space IK within the URDF's joint limits, elbow up around _REST; plain IK
+        # wanders out of the limits
+        return list(self.p.calculateInverseKinematics(
+            self.robot, EE_LINK, list(target), DOWN, self._lower, self._upper, self._ranges,
+            _REST, maxNumIterations=100, residualThreshold=1e-5))[: self.n_joints]
+
+    def _home(self) -> list[float]:
+        for i, q in enumerate(_REST):
+            self.p.resetJointState(self.robot, i, q)
+        for _ in range(5):
+            for i, q in enumerate(self._solve_joints(HOME)):
+                self.p.resetJointState(self.robot, i, q)
+        return [float(self.p.getJointState(self.robot, i)[0]) for i in range(self.n_joints)]
+
+    def ee_position(self) -> tuple[float, float, float]:
+        pos = self.p.getLinkState(self.robot, EE_LINK, computeForwardKinematics=True)[4]
+        return (float(pos[0]), float(pos[1]), float(pos[2]))
+
+    def _step(self, n: int) -> None:
+        for _ in range(n):
+            self.p.stepSimulation()
+        self.steps += n
+
+    def move_to(self, target: Sequence[float], waypoints: int = 8, steps_each: int = 10,
+                settle_max: int = 120, tol: float = 0.006) -> bool:
+        """Straight-line Cartesian motion of the effector; True if it ends within ``tol``."""
+        start = np.array(self.ee_position())
+        goal = np.array(target, dtype=float)
+        for k in range(1, waypoints + 1):
+            q = self._solve_joints(start + (goal - start) * k / waypoints)
+            self.p.setJointMotorControlArray(
+                self.robot, list(range(self.n_joints)), pybullet.POSITION_CONTROL,
+                targetPositions=q, forces=[400.0] * self.n_joints,
+                positionGains=[0.15] * self.n_joints)
+            self._step(steps_each)
+        for _ in range(settle_max // 10):
+            if np.linalg.norm(np.array(self.ee_position()) - goal) < tol:
+                return True
+            self.p.setJointMotorControlArray(
+                self.robot, list(range(self.n_joints)), pybullet.POSITION_CONTROL,
+                targetPositions=self._solve_joints(goal), forces=[400.0] * self.n_joints,
+                positionGains=[0.15] * self.n_joints)
+            self._step(10)
+        return bool(np.linalg.norm(np.array(self.ee_position()) - goal) < tol * 2)
+
+    def _hover(self, xy: Sequence[float]) -> tuple[float, float, float]:
+        return (float(xy[0]), float(xy[1]), CARRY_Z)
+
+    # --- the task ---------------------------------------------------------------------------
+    def reset(self, obj: SortObject) -> None:
+        """Arm home, gripper empty, ``obj`` (a fresh body) at the object place."""
+        if self._grasp is not None:
+            self.p.removeConstraint(self._grasp)
+            self._grasp = None
+        if self.object_id is not None:
+            self.p.removeBody(self.object_id)
+        for i, q in enumerate(self._home_joints):
+            self.p.resetJointState(self.robot, i, q)
+        self.p.setJointMotorControlArray(
+            self.robot, list(range(self.n_joints)), pybullet.POSITION_CONTROL,
+            targetPositions=self._home_joints, forces=[400.0] * self.n_joints)
+        self.object = obj
+        self.object_id = self._spawn(obj)
+        self._step(20)
+
+    def object_position(self) -> tuple[float, float, float]:
+        if self.object_id is None:
+            raise RuntimeError("no object: call reset(obj) first")
+        pos = self.p.getBasePositionAndOrientation(self.object_id)[0]
+        return (float(pos[0]), float(pos[1]), float(pos[2]))
+
+    def holding(self) -> bool:
+        return self._grasp is not None
+
+    def go_to_object(self) -> bool:
+        return self.move_to(self._hover(OBJECT_PLACE))
+
+    def go_to_box(self, j: int) -> bool:
+        if j not in self.box_centres:
+            raise ValueError(f"box {j} is not one of 1..{self.n_boxes}")
+        return self.move_to(self._hover(self.box_centres[j]))
+
+    def grasp(self) -> tuple[bool, float | None]:
+        """Descend, attach by a fixed constraint if close enough, lift, sense; (ok, mass)."""
+        if self.object_id is None or self._grasp is not None:
+            return False, None
+        ox, oy, oz = self.object_position()
+        self.move_to((ox, oy, oz + OBJECT_HALF + GRASP_GAP), tol=0.004)
+        ee = np.array(self.ee_position())
+        if np.linalg.norm(ee - (ox, oy, oz + OBJECT_HALF + GRASP_GAP)) > GRASP_TOLERANCE:
+            self.move_to(self._hover(OBJECT_PLACE))
+            return False, None
+        state = self.p.getLinkState(self.robot, EE_LINK, computeForwardKinematics=True)
+        opos, oorn = self.p.getBasePositionAndOrientation(self.object_id)
+        # constraint frames are relative to the link's centre of mass frame (state[0:2])
+        inv_c, inv_co = self.p.invertTransform(state[0], state[1])
+        pf_pos, pf_orn = self.p.multiplyTransforms(inv_c, inv_co, opos, oorn)
+        self._grasp = int(self.p.createConstraint(
+            self.robot, EE_LINK, self.object_id, -1, pybullet.JOINT_FIXED, [0, 0, 0],
+            pf_pos, [0, 0, 0], pf_orn))
+        self.p.changeConstraint(self._grasp, maxForce=2000)
+        self.move_to(self._hover(OBJECT_PLACE))
+        return True, self.sense_mass()
+
+    def sense_mass(self, settle: int = 30, window: int = 30) -> float | None:
+        """The held mass from the grasp constraint's force, averaged while holding still."""
+        if self._grasp is None:
+            return None
+        self._step(settle)
+        forces = []
+        for _ in range(window):
+            self._step(1)
+            forces.append(self.p.getConstraintState(self._grasp)[:3])
+        return float(np.linalg.norm(np.mean(forces, axis=0)) / GRAVITY)
+
+    def classify(self, mass_kg: float) -> Weight:
+        return weight_from_mass(mass_kg, self.threshold_kg)
+
+    def drop(self, settle: int = 150) -> int | None:
+        """Release the object and let it fall; the box it landed in (1..k) or None."""
+        if self._grasp is None:
+            return None
+        self.p.removeConstraint(self._grasp)
+        self._grasp = None
+        self._step(settle)
+        return self.landed_box()
+
+    def landed_box(self) -> int | None:
+        x, y, z = self.object_position()
+        for j, (bx, by) in self.box_centres.items():
+            if abs(x - bx) < BOX_HALF and abs(y - by) < BOX_HALF and z < TABLE_TOP + 0.1:
+                return j
+        return None
+
+    def execute(self, action: int) -> Outcome:
+        """Carry out one SortingEnv action id as a motion (see SortingEnv for the ids)."""
+        t0, s0 = time.perf_counter(), self.steps
+        mass = weight = box = None
+        if action == GO_TO_OBJECT:
+            ok = self.go_to_object()
+        elif action == GRASP:
+            ok, mass = self.grasp()
+            weight = self.classify(mass) if mass else None
+        elif action == DROP:
+            box = self.drop()
+            ok = box is not None
+        elif 3 <= action < 3 + self.n_boxes:
+            ok = self.go_to_box(action - 2)
+        else:
+            raise ValueError(f"action {action!r} is not in 0..{2 + self.n_boxes}")
+        return Outcome(action, ok, self.ee_position(), mass, weight, box,
+                       time.perf_counter() - t0, self.steps - s0)
+
+    # --- camera and lifetime ----------------------------------------------------------------
+    def camera_rgb(self) -> np.ndarray:
+        """The camera picture, ``(H, W, 3)`` uint8, software renderer (works headless)."""
+        w, h = self.image_size
+        _, _, rgba, _, _ = self.p.getCameraImage(w, h, self._view, self._proj,
+                                                 renderer=pybullet.ER_TINY_RENDERER)
+        return np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
+
+    def render_png(self) -> bytes:
+        return encode_png(self.camera_rgb())
+
+    @property
+    def connected(self) -> bool:
+        client = getattr(self.p, "_client", -1)
+        return client >= 0 and bool(pybullet.isConnected(physicsClientId=client))
+
+    def close(self) -> None:
+        if getattr(self.p, "_client", -1) >= 0:
+            self.p.disconnect()
+
+    def __enter__(self) -> SortingScene:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class PhysicsSortingEnv(SortingEnv):
+    """:class:`SortingEnv` whose actions run in a :class:`SortingScene`.
+
+    Same spaces, states, rewards and possible actions; every possible action is executed as a
+    motion, GRASP's HIGH / LOW is the weight sensed in the simulation (``info["sensed_mass_kg"]``
+    / ``info["sensed_weight"]``; ``info["weight_mismatch"]`` if it differs from the object's
+    class), DROP reports ``info["landed_box"]``. A grasp that fails physically leaves the state
+    unchanged with ``info["grasp_failed"]``. The object's hidden mass must fall on the side of
+    ``threshold_kg`` that its weight says, else ``reset`` raises ValueError. ``render()``
+    (render_mode "rgb_array") and ``render_png()`` give the camera picture. Call ``close()``.
+    """
+
+    def __init__(self, n_boxes: int = 2, correct_box: Mapping[Weight | str, int] | None = None,
+                 box_labels: Sequence[str] | None = None,
+                 objects: Sequence[SortObject] | None = None, max_steps: int = MAX_STEPS,
+                 step_reward: float = REWARD_STEP, render_mode: str | None = None,
+                 threshold_kg: float = THRESHOLD_KG,
+                 image_size: tuple[int, int] = (320, 240)) -> None:
+        super().__init__(n_boxes, correct_box, box_labels, objects, max_steps, step_reward,
+                         render_mode)
+        self.scene = SortingScene(n_boxes, self.box_labels, threshold_kg, image_size)
+        self.last_outcome: Outcome | None = None
+
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[int, dict[str, Any]]:
+        s, info = super().reset(seed=seed, options=options)
+        obj = self.object
+        if weight_from_mass(obj.mass, self.scene.threshold_kg) != obj.weight:
+            raise ValueError(f"object {obj.name!r}: mass {obj.mass} kg is not "
+                             f"{obj.weight.name} for the threshold {self.scene.threshold_kg} kg")
+        self.scene.reset(obj)
+        self.last_outcome = None
+        return s, info
+
+    def _lifted(self) -> Weight:
+        out = self.last_outcome
+        return out.sensed_weight if out and out.sensed_weight else self.object.weight
+
+    def step(self, action: int) -> tuple[int, float, bool, bool, dict[str, Any]]:
+        a = int(action)
+        if not self.action_space.contains(a) or not self.possible(self.state, a):
+            self.last_outcome = None
+            return super().step(a)
+        out = self.last_outcome = self.scene.execute(a)
+        extra: dict[str, Any] = {"motion_ok": out.ok, "motion_s": out.wall_s}
+        if a == GRASP and not out.ok:
+            self._steps += 1
+            truncated = self._steps >= self.max_steps
+            return self.state, self.step_reward, False, truncated, self._info(
+                action_name="GRASP", grasp_failed=True, **extra)
+        s2, reward, terminated, truncated, info = super().step(a)
+        if a == GRASP:
+            extra.update(sensed_mass_kg=out.sensed_mass_kg, sensed_weight=out.sensed_weight.name
+                         if out.sensed_weight else None,
+                         weight_mismatch=out.sensed_weight != self.object.weight)
+        if a == DROP:
+            extra["landed_box"] = out.landed_box
+        info.update(extra)
+        return s2, reward, terminated, truncated, info
+
+    def render(self) -> str | np.ndarray | None:  # type: ignore[override]
+        if self.render_mode == "rgb_array":
+            return self.scene.camera_rgb()
+        return super().render()
+
+    def render_png(self) -> bytes:
+        return self.scene.render_png()
+
+    def close(self) -> None:
+        self.scene.close()
+        super().close()
+
+
+gym.register(id="lunaa/PhysicsSorting-v0",
+             entry_point="services.robot_sim.scene:PhysicsSortingEnv")
