@@ -390,7 +390,8 @@ class PhysicsSortingEnv(SortingEnv):
             self.last_outcome = None
             return super().step(a)
         out = self.last_outcome = self.scene.execute(a)
-        extra: dict[str, Any] = {"motion_ok": out.ok, "motion_s": out.wall_s}
+        # wall time stays in last_outcome: info must be deterministic (check_env)
+        extra: dict[str, Any] = {"motion_ok": out.ok, "sim_steps": out.sim_steps}
         if a == GRASP and not out.ok:
             self._steps += 1
             truncated = self._steps >= self.max_steps
