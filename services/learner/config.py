@@ -10,14 +10,14 @@ INDICATORS = ("c", "r", "b")
 #: Per-variant self-confidence (e_start, slope) found by ``lunaa gridworld tune`` (see
 #: docs/REPRODUCTION.md for the grid and the command); used when the caller does not set them.
 TUNED_SELF_CONFIDENCE: dict[str, tuple[float, float]] = {
-    "t-sc": (20.0, 0.05),
-    "lunaa-c": (20.0, 0.05),
-    "lunaa-r": (20.0, 0.05),
-    "lunaa-b": (20.0, 0.05),
-    "lunaa-cr": (20.0, 0.05),
-    "lunaa-bc": (20.0, 0.05),
-    "lunaa-br": (20.0, 0.05),
-    "lunaa-bcr": (20.0, 0.05),
+    "t-sc": (10.0, 0.02),
+    "lunaa-c": (40.0, 0.2),
+    "lunaa-r": (20.0, 0.01),
+    "lunaa-b": (80.0, 0.01),
+    "lunaa-cr": (80.0, 0.01),
+    "lunaa-bc": (80.0, 0.01),
+    "lunaa-br": (80.0, 0.01),
+    "lunaa-bcr": (80.0, 0.01),
 }
 
 
