@@ -165,7 +165,7 @@ class SortingScene:
         return body
 
     # --- motion -----------------------------------------------------------------------------
-    def _solve_joints(self, target: Sequence[float]) -> list[float]:
+    def _solve_joints(self, target: Sequence[float] | np.ndarray) -> list[float]:
         # null-space IK within the URDF's joint limits, elbow up around _REST; plain IK
         # wanders out of the limits
         return list(self.p.calculateInverseKinematics(
@@ -407,7 +407,7 @@ class PhysicsSortingEnv(SortingEnv):
         info.update(extra)
         return s2, reward, terminated, truncated, info
 
-    def render(self) -> str | np.ndarray | None:  # type: ignore[override]
+    def render(self) -> str | np.ndarray | None:
         if self.render_mode == "rgb_array":
             return self.scene.camera_rgb()
         return super().render()

@@ -157,8 +157,9 @@ class SortingEnv(gym.Env[int, int]):
         self.Action = IntEnum(  # type: ignore[misc]
             "SortingAction", [(n.replace("-", "_"), i) for i, n in enumerate(self.action_names)])
         self.state_names = tuple(f"{w.name}/{p}" for w in Weight for p in self.position_names)
-        self.observation_space = spaces.Discrete(len(self.state_names))
-        self.action_space = spaces.Discrete(len(self.action_names))
+        # Discrete is typed Space[np.int64]; the env returns plain ints, which Discrete accepts.
+        self.observation_space = spaces.Discrete(len(self.state_names))  # type: ignore[assignment]
+        self.action_space = spaces.Discrete(len(self.action_names))  # type: ignore[assignment]
         self.tables = SortingTables(self._build_valid(), self.state_names, self.action_names,
                                     self.box_labels, np.array([0]), max_steps)
         self._next_object = 0
@@ -335,7 +336,7 @@ class SortingEnv(gym.Env[int, int]):
         self._state = s2
         return s2, reward, terminated, truncated, self._info(**extra)
 
-    def render(self) -> str | np.ndarray | None:  # type: ignore[override]
+    def render(self) -> str | np.ndarray | None:
         if self.render_mode == "ansi":
             return f"{self.state_names[self._state]} ({self.object.name or 'object'})"
         if self.render_mode == "rgb_array":
@@ -357,8 +358,9 @@ class SortingEnv(gym.Env[int, int]):
             rect(slot * j, 40, 28, (0.45, 0.3, 0.15))
             rect(slot * j, 40, 22, rgb_for(self.box_labels[j - 1]))
         held = w != Weight.EMPTY
-        dropped = self.last_box is not None
-        ox, oy = centres[1 + self.last_box] if dropped else centres[pos if held else AT_OBJECT]
+        at = (1 + self.last_box if self.last_box is not None
+              else pos if held else AT_OBJECT)
+        ox, oy = centres[at]
         rect(ox, oy, 14, rgb_for(self.object.colour))
         rect(ox, oy, 6, rgb_for(self.object.filling, self.object.colour))
         gx, gy = centres[pos]
