@@ -355,7 +355,8 @@ class PhysicsSortingEnv(SortingEnv):
     class), DROP reports ``info["landed_box"]``. A grasp that fails physically leaves the state
     unchanged with ``info["grasp_failed"]``. The object's hidden mass must fall on the side of
     ``threshold_kg`` that its weight says, else ``reset`` raises ValueError. ``render()``
-    (render_mode "rgb_array") and ``render_png()`` give the camera picture. Call ``close()``.
+    (render_mode "rgb_array") and ``render_png()`` give the camera picture. Call ``close()``:
+    each env owns a pybullet client (about 50 MB and 0.2 s to build).
     """
 
     def __init__(self, n_boxes: int = 2, correct_box: Mapping[Weight | str, int] | None = None,

@@ -205,6 +205,13 @@ class SortingEnv(gym.Env[int, int]):
             raise ValueError(f"box {j} is not one of 1..{self.n_boxes}")
         return 2 + j
 
+    def box_by_label(self, label: str) -> int:
+        """The number 1..k of the box with this label (case-insensitive), e.g. for colour priors."""
+        labels = [lb.lower() for lb in self.box_labels]
+        if label.lower() not in labels:
+            raise ValueError(f"no box labelled {label!r}; labels are {self.box_labels}")
+        return labels.index(label.lower()) + 1
+
     def box_of(self, a: int) -> int | None:
         """The box number of a GO-TO-BOX action, else None."""
         return a - 2 if a > DROP else None

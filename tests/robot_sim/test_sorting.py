@@ -105,6 +105,9 @@ def test_action_names() -> None:
     assert env.Action.GO_TO_BOX_3 == 5 == env.go_to_box(3) == env.action_by_name("GO-TO-BOX-3")
     assert env.box_of(5) == 3 and env.box_of(GRASP) is None
     assert env.box_labels == ("light", "medium", "heavy")
+    assert env.box_by_label("Heavy") == 3
+    with pytest.raises(ValueError, match="no box labelled 'blue'"):
+        env.box_by_label("blue")
     with pytest.raises(ValueError, match="unknown action"):
         env.action_by_name("GO-TO-BOX-4")
     with pytest.raises(ValueError, match="3 box labels for 2 boxes"):
