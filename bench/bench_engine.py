@@ -64,7 +64,8 @@ def main(argv: list[str] | None = None) -> None:
     spec = RunSpec(episodes=args.episodes, advice_episodes=args.advice_episodes,
                    eval_runs=args.eval_runs)
     print(f"work: {args.experiments} experiments x {args.episodes} episodes x {args.eval_runs} "
-          f"evaluation runs, {config.variant}, {args.advice} advice, seed {args.seed}")
+          f"evaluation runs, {config.variant} (e_start {config.e_start:g}, "
+          f"slope {config.slope:g}), {args.advice} advice, seed {args.seed}")
 
     t0 = time.perf_counter()
     result = engine.run_engine(config, env, teacher, spec, args.seed, args.experiments)

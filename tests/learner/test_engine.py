@@ -89,25 +89,22 @@ def test_curves_differ_between_variants_and_seeds() -> None:
     assert np.all(a <= 100.0) and np.all(a >= -100.0)
 
 
-def test_final_tables_match_a_reference_agent() -> None:
-    """The engine's tables for experiment 0 equal a LunaaAgent driven by the reference loop."""
+def test_final_tables_match_a_reference_agent(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The engine's tables for experiment 0 equal the real LunaaAgent the reference loop drove
+    (a subclass only records the agent the loop creates)."""
     env, teacher = _world("inconsistent")
     config = variant_config("lunaa-bcr", reject_advice=True, **SC)
     result = engine.run_engine(config, env, teacher, SPEC, 3, 2)
     rng = np.random.default_rng(np.random.SeedSequence(3).spawn(2)[0])
     agents: list[LunaaAgent] = []
-    original = reference.LunaaAgent
 
-    class Spy(LunaaAgent):
+    class Recorded(LunaaAgent):
         def __post_init__(self) -> None:
             super().__post_init__()
             agents.append(self)
 
-    reference.LunaaAgent = Spy  # type: ignore[misc]
-    try:
-        reference.run_experiment(config, env, teacher, SPEC, rng)
-    finally:
-        reference.LunaaAgent = original  # type: ignore[misc]
+    monkeypatch.setattr(reference, "LunaaAgent", Recorded)
+    reference.run_experiment(config, env, teacher, SPEC, rng)
     agent, t = agents[0], result.tables
     np.testing.assert_array_equal(t.Q[0], agent.Q)
     np.testing.assert_array_equal(t.H[0], agent.H)
