@@ -1,0 +1,361 @@
+"""Zenoh adapter of cue_fusion: certainty b_i per advice from response time and face AU frames.
+
+Zenoh callbacks only decode and enqueue; one worker thread owns every session's
+:class:`CueSession` (pure: messages and the clock in, ``Certainty`` messages out). An optional
+second thread tails an OpenFace 2.0 CSV (``settings.cue_fusion.openface_csv``) and publishes its
+rows as ``face_aus`` of the sessions that are advising, which this node then receives like any
+other frames.
+
+Face window of one advice (epoch ms; Eq. 5 uses the frames inside it):
+
+- start: the advice's ``options_shown_at_ms`` if the tablet sent it, else the ``timestamp_ms``
+  of the matching ``advice_request``, else ``advice.timestamp_ms - response_time_ms``;
+- end: ``start + response_time_ms`` when the tablet sent ``options_shown_at_ms`` (one clock),
+  else ``advice.timestamp_ms`` (never before the start).
+
+When the session's face stream is live (a frame arrived in the last ``FACE_LIVE_MS``) but no frame
+at or after the window's end has arrived yet, the certainty waits up to ``FACE_GRACE_MS`` for
+late frames, so it still reaches the learner well inside its ``certainty_wait_ms``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from services.common import bus
+from services.common.keys import SessionKey, Topic, topic_wildcard
+from services.common.messages import (
+    Advice,
+    AdviceRequest,
+    Certainty,
+    Control,
+    FaceAUs,
+    Message,
+    now_ms,
+)
+from services.common.settings import CueFusionSettings, Settings
+from services.cue_fusion.fusion import AdviceWindow, AUFrame, CueThresholds, fuse
+from services.cue_fusion.openface import OpenFaceTail
+
+log = logging.getLogger("services.cue_fusion")
+SERVICE = "cue_fusion"
+_INPUT_TOPICS = (Topic.CONTROL, Topic.ADVICE_REQUEST, Topic.ADVICE, Topic.FACE_AUS)
+
+FACE_LIVE_MS = 2000.0
+"""A session's face stream counts as live while its last frame arrived this recently."""
+FACE_GRACE_MS = 100.0
+"""Longest wait for face frames up to the end of an advice window."""
+ADVISING_TAIL_MS = 2000.0
+"""The OpenFace tail keeps feeding a session this long after its last advice."""
+FACE_RETENTION_S = 120.0
+"""Face frames are kept this long behind a session's newest frame ..."""
+MAX_FACE_FRAMES = 10_000
+"""... and at most this many per session (about 5 min at 30 fps)."""
+MAX_REQUESTS = 256
+"""Open / answered request ids remembered per session."""
+MAX_SESSIONS = 10_000
+SESSION_IDLE_MS = 3_600_000.0
+"""A session not heard of for an hour is forgotten."""
+
+
+class Rejected(ValueError):
+    """A well-formed message that does not fit; ``reason`` is the reject counter's key."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        self.reason = reason
+        super().__init__(f"{reason}: {detail}")
+
+
+def thresholds_from(settings: CueFusionSettings) -> CueThresholds:
+    """The Eq. (4)-(7) thresholds and pool of one study from the service settings."""
+    return CueThresholds(rt_min_ms=settings.rt_min_ms, rt_max_ms=settings.rt_max_ms,
+                         fb_min=settings.fb_min, fb_max=settings.fb_max, pool=settings.pool,
+                         min_confidence=settings.min_confidence)
+
+
+def au_frame(msg: FaceAUs) -> AUFrame:
+    """A ``face_aus`` message as a fusion frame: time in epoch seconds, ``AUxx_r`` names."""
+    return AUFrame(timestamp=msg.capture_ms / 1000.0, frame=msg.frame,
+                   confidence=msg.confidence, success=msg.success,
+                   aus={f"{name}_r": v for name, v in msg.intensities.items()})
+
+
+@dataclass
+class _Waiting:
+    advice: Advice
+    start_ms: float
+    end_ms: float
+    deadline_ms: float
+
+
+class CueSession:
+    """One session's face buffer, open advice requests and certainties still waiting for frames."""
+
+    def __init__(self, session_id: str, thresholds: CueThresholds) -> None:
+        self.session_id = session_id
+        self.thresholds = thresholds
+        self.window = AdviceWindow(thresholds.min_confidence, FACE_RETENTION_S,
+                                   max_frames=MAX_FACE_FRAMES)
+        self.requests: OrderedDict[str, float] = OrderedDict()
+        self.answered: OrderedDict[str, None] = OrderedDict()
+        self.waiting: dict[str, _Waiting] = {}
+        self.frames_seen = 0
+        self.last_frame_rx_ms: float | None = None
+        self.newest_capture_ms = -math.inf
+        self.last_seen_ms = 0.0
+        self.advising_until_ms = 0.0
+
+    # --- messages -------------------------------------------------------------------------
+    def handle(self, msg: Message, now: float) -> list[Certainty]:
+        self.last_seen_ms = now
+        if isinstance(msg, FaceAUs):
+            return self._on_frame(msg, now)
+        if isinstance(msg, AdviceRequest):
+            _remember(self.requests, msg.request_id, msg.timestamp_ms)
+            self.advising_until_ms = math.inf
+            return []
+        if isinstance(msg, Advice):
+            return self._on_advice(msg, now)
+        return []
+
+    def _on_frame(self, msg: FaceAUs, now: float) -> list[Certainty]:
+        self.frames_seen += 1
+        self.last_frame_rx_ms = now
+        if self.window.add_frame(au_frame(msg)):
+            self.newest_capture_ms = max(self.newest_capture_ms, msg.capture_ms)
+        ready = [w for w in self.waiting.values() if w.end_ms <= self.newest_capture_ms]
+        return [self._finish(w) for w in ready]
+
+    def _on_advice(self, msg: Advice, now: float) -> list[Certainty]:
+        rid = msg.request_id
+        if rid in self.answered or rid in self.waiting:
+            raise Rejected("duplicate_advice", f"request {rid!r} already has a certainty")
+        shown = self.requests.pop(rid, None)
+        rt = msg.response_time_ms
+        if msg.options_shown_at_ms is not None:
+            start, end = msg.options_shown_at_ms, msg.options_shown_at_ms + rt
+        elif shown is not None:
+            start, end = shown, max(shown, msg.timestamp_ms)
+        else:
+            start, end = msg.timestamp_ms - rt, msg.timestamp_ms
+        if not self.requests:
+            self.advising_until_ms = now + ADVISING_TAIL_MS
+        w = _Waiting(msg, start, end, now + FACE_GRACE_MS)
+        live = (self.last_frame_rx_ms is not None
+                and now - self.last_frame_rx_ms <= FACE_LIVE_MS)
+        if live and self.newest_capture_ms < end:
+            self.waiting[rid] = w
+            return []
+        return [self._finish(w)]
+
+    def _finish(self, w: _Waiting) -> Certainty:
+        """b_i of one advice by Eq. (4)-(7) (:func:`fusion.fuse`) over its window's frames."""
+        rid = w.advice.request_id
+        self.waiting.pop(rid, None)
+        _remember(self.answered, rid, None)
+        frames = (self.window.frames_between(w.start_ms / 1000.0, w.end_ms / 1000.0)
+                  if self.frames_seen else None)
+        res = fuse(w.advice.response_time_ms, frames, self.thresholds)
+        return Certainty(session_id=self.session_id, request_id=rid, b_i=res.b_i, rt=res.rt,
+                         f=res.f, pool=res.pool, response_time_ms=w.advice.response_time_ms,
+                         n_face_frames=res.n_frames)
+
+    # --- time -----------------------------------------------------------------------------
+    def tick(self, now: float) -> list[Certainty]:
+        due = [w for w in self.waiting.values() if w.deadline_ms <= now]
+        return [self._finish(w) for w in due]
+
+    def next_deadline_ms(self) -> float | None:
+        return min((w.deadline_ms for w in self.waiting.values()), default=None)
+
+
+def _remember(d: OrderedDict[str, float] | OrderedDict[str, None], key: str,
+              value: float | None) -> None:
+    d[key] = value  # type: ignore[assignment]
+    d.move_to_end(key)
+    while len(d) > MAX_REQUESTS:
+        d.popitem(last=False)
+
+
+class CueFusionNode:
+    """Every session's :class:`CueSession`, fed by Zenoh, answering ``certainty`` on Zenoh."""
+
+    def __init__(self, z: zenoh.Session, settings: Settings) -> None:
+        self.z = z
+        self.settings = settings
+        self.thresholds = thresholds_from(settings.cue_fusion)
+        self.rejects = bus.RejectCounter(SERVICE)
+        self.pubs = bus.Publishers(z)
+        self.sessions: OrderedDict[str, CueSession] = OrderedDict()
+        self.inbox: queue.Queue[tuple[SessionKey, Message]] = queue.Queue()
+        self._advising: dict[str, float] = {}
+        self._lock = threading.Lock()  # guards _advising for the OpenFace thread
+        self.certainties = 0
+
+    def _on_message(self, key: SessionKey, msg: Message) -> None:
+        self.inbox.put((key, msg))
+
+    def advising_sessions(self, now: float) -> list[str]:
+        """Sessions that are asking for advice now (or just were): OpenFace frames go there."""
+        with self._lock:
+            return [sid for sid, until in self._advising.items() if until > now]
+
+    def _session(self, sid: str, now: float) -> CueSession:
+        cs = self.sessions.get(sid)
+        if cs is None:
+            cs = self.sessions[sid] = CueSession(sid, self.thresholds)
+            while len(self.sessions) > MAX_SESSIONS:
+                old, _ = self.sessions.popitem(last=False)
+                self.rejects.reject("session_evicted", f"session {old!r} dropped: too many")
+        self.sessions.move_to_end(sid)
+        return cs
+
+    def handle(self, key: SessionKey, msg: Message, now: float) -> list[Certainty]:
+        sid = key.session_id
+        if isinstance(msg, Control):
+            if msg.command in ("start", "stop"):
+                self.sessions.pop(sid, None)
+                self.pubs.forget(sid)
+                with self._lock:
+                    self._advising.pop(sid, None)
+            return []
+        cs = self._session(sid, now)
+        out = cs.handle(msg, now)
+        with self._lock:
+            self._advising[sid] = cs.advising_until_ms
+        return out
+
+    def _tick(self, now: float) -> float | None:
+        nxt: float | None = None
+        idle = [sid for sid, cs in self.sessions.items()
+                if now - cs.last_seen_ms > SESSION_IDLE_MS and not cs.waiting]
+        for sid in idle:
+            del self.sessions[sid]
+            with self._lock:
+                self._advising.pop(sid, None)
+        for cs in self.sessions.values():
+            if not cs.waiting:
+                continue
+            for out in cs.tick(now):
+                self._send(out)
+            d = cs.next_deadline_ms()
+            if d is not None:
+                nxt = d if nxt is None else min(nxt, d)
+        return None if nxt is None else max(0.0, (nxt - now) / 1000.0)
+
+    def _send(self, c: Certainty) -> None:
+        self.pubs.send(c)
+        self.certainties += 1
+        log.debug("certainty %s/%s b_i=%.3f (%s, %d frames)", c.session_id, c.request_id,
+                  c.b_i, c.pool, c.n_face_frames)
+
+    def run(self, stop: threading.Event) -> None:
+        wait: float | None = None
+        while not stop.is_set():
+            try:
+                item = self.inbox.get(timeout=min(wait if wait is not None else 0.1, 0.1))
+            except queue.Empty:
+                item = None
+            now = now_ms()
+            if item is not None:
+                key, msg = item
+                try:
+                    for out in self.handle(key, msg, now):
+                        self._send(out)
+                except Rejected as err:
+                    self.rejects.reject(err.reason, str(err), f"{key.session_id}/{key.topic}")
+                except Exception as exc:  # noqa: BLE001 - one session must not stop the others
+                    log.exception("failed on %s/%s", key.session_id, key.topic)
+                    self.rejects.reject("handler_error", repr(exc), key.session_id)
+            wait = self._tick(now)
+
+
+class OpenFaceFeeder:
+    """Tails an OpenFace CSV and turns its rows into ``face_aus`` messages.
+
+    OpenFace's ``timestamp`` is seconds since its video started; it becomes epoch ms by
+    anchoring: ``capture_ms = anchor_ms + 1000 * (timestamp - t0)`` where ``t0`` is the first
+    row's timestamp and ``anchor_ms`` the wall clock when that row was read (or the
+    ``anchor_ms`` given, e.g. a recording's known start). The anchor is set again when the
+    timestamps jump back (OpenFace restarted, the file was truncated or replaced).
+    """
+
+    def __init__(self, path: str | Path, anchor_ms: float | None = None,
+                 poll_interval: float = 0.02) -> None:
+        self.tail = OpenFaceTail(path, poll_interval=poll_interval, from_start=True)
+        self.fixed_anchor_ms = anchor_ms
+        self._anchor: tuple[float, float] | None = None  # (epoch ms, OpenFace seconds)
+        self._last_ts = -math.inf
+        self.published = 0
+
+    def capture_ms(self, frame: AUFrame, read_at_ms: float) -> float:
+        if self._anchor is None or frame.timestamp < self._last_ts:
+            base = self.fixed_anchor_ms if self._anchor is None and self.fixed_anchor_ms \
+                is not None else read_at_ms
+            self._anchor = (base, frame.timestamp)
+        self._last_ts = frame.timestamp
+        return self._anchor[0] + 1000.0 * (frame.timestamp - self._anchor[1])
+
+    @staticmethod
+    def message(session_id: str, frame: AUFrame, capture_ms: float) -> FaceAUs:
+        return FaceAUs(session_id=session_id, frame=max(frame.frame, 0), capture_ms=capture_ms,
+                       confidence=min(max(frame.confidence, 0.0), 1.0), success=frame.success,
+                       intensities={n.split("_", 1)[0]: v for n, v in frame.aus.items()})
+
+    def run(self, stop: threading.Event, targets: Callable[[float], list[str]],
+            publish: Callable[[FaceAUs], None]) -> None:
+        """Poll the file until ``stop``; every row goes to each of ``targets(now_ms)``."""
+        try:
+            while not stop.is_set():
+                frames = self.tail.poll()
+                now = now_ms()
+                for fr in frames:
+                    cap = self.capture_ms(fr, now)
+                    for sid in targets(now):
+                        publish(self.message(sid, fr, cap))
+                        self.published += 1
+                if not frames:
+                    stop.wait(self.tail.poll_interval)
+        finally:
+            self.tail.close()
+
+
+def main(settings: Settings, stop: threading.Event | None = None,
+         on_ready: Callable[[CueFusionNode], None] | None = None) -> None:
+    """Run the cue_fusion service until ``stop`` is set; ``on_ready(node)`` once it is up."""
+    stop = stop or threading.Event()
+    with bus.open_session(settings.zenoh) as z:
+        node = CueFusionNode(z, settings)
+        _subs = [bus.subscribe(z, topic_wildcard(t), node._on_message, node.rejects)
+                 for t in _INPUT_TOPICS]
+        _token = bus.declare_token(z, SERVICE, settings.instance)
+        feeder_thread = None
+        csv = settings.cue_fusion.openface_csv
+        if csv is not None:
+            feeder = OpenFaceFeeder(csv)
+            feeder_thread = threading.Thread(
+                target=feeder.run, args=(stop, node.advising_sessions, node.pubs.send),
+                name="openface-tail", daemon=True)
+            feeder_thread.start()
+            log.info("tailing OpenFace CSV %s for advising sessions", csv)
+        log.info("cue_fusion %s up (pool %s, RT %.0f..%.0f ms, FB %.2f..%.2f)",
+                 settings.instance, node.thresholds.pool, node.thresholds.rt_min_ms,
+                 node.thresholds.rt_max_ms, node.thresholds.fb_min, node.thresholds.fb_max)
+        if on_ready is not None:
+            on_ready(node)
+        try:
+            node.run(stop)
+        finally:
+            stop.set()
+            if feeder_thread is not None:
+                feeder_thread.join(timeout=2.0)
+            del _subs, _token
