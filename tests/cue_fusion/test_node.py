@@ -267,7 +267,7 @@ def test_openface_tail_feeds_advising_sessions(router: str, z: zenoh.Session, sy
             got.append(m)
         got.sort(key=lambda m: m.frame)
         assert [m.frame for m in got] == [r.frame for r in rec.rows]
-        for m, r in zip(got, rec.rows):  # OpenFace seconds -> epoch ms, one anchor
+        for m, r in zip(got, rec.rows, strict=True):  # OpenFace seconds -> epoch ms
             assert m.capture_ms - got[0].capture_ms == pytest.approx(1000 * r.timestamp)
             assert m.success == bool(r.success)
         assert "AU01" in got[0].intensities and "AU01_r" not in got[0].intensities
