@@ -1,1 +1,1 @@
-"""storage package."""
+"""Study storage: SQLAlchemy models, migrations, repository functions and the Zenoh recorder."""

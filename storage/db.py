@@ -1,0 +1,130 @@
+"""Engines, sessions and migrations: SQLite in WAL mode by default, any SQLAlchemy URL works.
+
+Durability (SQLite). An event is acknowledged (``Recorder.on_committed``, the tablet's ``ack``,
+the dashboard) only after its transaction has committed. The journal is WAL; the
+``synchronous`` level decides what a commit survives:
+
+- ``NORMAL``: a commit is written to the WAL file (in the OS page cache) but not fsync'ed. It
+  survives any crash of *the process* (SIGKILL, segfault, OOM kill), because the data is already
+  in the kernel; only an OS crash or power loss can lose the last transactions (never corrupts).
+- ``FULL`` (our default): the WAL is fsync'ed at every commit, so an acknowledged event also
+  survives a power cut or kernel panic. A lab laptop running out of battery in the middle of a
+  session is a real risk, and a participant's session cannot be redone, so we pay for it. The
+  price is one fsync per *batch*: the recorder commits many events per transaction (group
+  commit), so the ingest rate stays far above what a study produces (see docs/PERFORMANCE.md).
+
+Set ``LUNAA_SQLITE_SYNCHRONOUS=NORMAL`` (or ``make_engine(url, synchronous="NORMAL")``) on a
+machine with a slow disk where losing the last second on power loss is acceptable; ``OFF`` is
+refused, it could lose acknowledged events. Other backends (PostgreSQL) keep their own settings.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import Engine, create_engine, event, make_url
+from sqlalchemy.orm import Session, sessionmaker
+
+DEFAULT_URL = "sqlite:///lunaa.db"
+SYNCHRONOUS_ENV = "LUNAA_SQLITE_SYNCHRONOUS"
+SYNCHRONOUS_LEVELS = ("NORMAL", "FULL", "EXTRA")
+DEFAULT_SYNCHRONOUS = "FULL"
+BUSY_TIMEOUT_MS = 10_000
+MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
+
+
+def normalise_url(url: str | os.PathLike[str]) -> str:
+    """A SQLAlchemy URL; a bare path (``study.db``) becomes ``sqlite:///study.db``."""
+    text = os.fspath(url)
+    if "://" not in text:
+        text = f"sqlite:///{text}"
+    return text
+
+
+def is_sqlite(url: str) -> bool:
+    return make_url(normalise_url(url)).get_backend_name() == "sqlite"
+
+
+def _synchronous(level: str | None) -> str:
+    value = (level or os.environ.get(SYNCHRONOUS_ENV) or DEFAULT_SYNCHRONOUS).strip().upper()
+    if value not in SYNCHRONOUS_LEVELS:
+        raise ValueError(f"SQLite synchronous level {value!r}: use one of "
+                         f"{', '.join(SYNCHRONOUS_LEVELS)} (OFF could lose acknowledged events)")
+    return value
+
+
+def make_engine(url: str | os.PathLike[str] = DEFAULT_URL, *, synchronous: str | None = None,
+                echo: bool = False, **kwargs: Any) -> Engine:
+    """An engine for ``url``; on SQLite every connection gets WAL, ``synchronous`` (see module
+    docstring; default ``$LUNAA_SQLITE_SYNCHRONOUS`` or FULL), foreign keys and a busy timeout."""
+    text = normalise_url(url)
+    if not is_sqlite(text):
+        return create_engine(text, echo=echo, pool_pre_ping=True, **kwargs)
+    level = _synchronous(synchronous)
+    database = make_url(text).database
+    if database and database != ":memory:" and not database.startswith("file:"):
+        Path(database).parent.mkdir(parents=True, exist_ok=True)
+    connect_args = dict(kwargs.pop("connect_args", {}))
+    connect_args.setdefault("check_same_thread", False)
+    connect_args.setdefault("timeout", BUSY_TIMEOUT_MS / 1000)
+    engine = create_engine(text, echo=echo, connect_args=connect_args, **kwargs)
+
+    @event.listens_for(engine, "connect")
+    def _pragmas(dbapi_conn: Any, _record: Any) -> None:
+        cur = dbapi_conn.cursor()
+        try:
+            cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute(f"PRAGMA synchronous={level}")
+            cur.execute("PRAGMA foreign_keys=ON")
+            cur.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
+        finally:
+            cur.close()
+
+    return engine
+
+
+def session_factory(engine: Engine) -> sessionmaker[Session]:
+    """``with factory() as db: ...``; objects stay usable after commit (no expiry)."""
+    return sessionmaker(engine, expire_on_commit=False)
+
+
+def alembic_config(url: str | os.PathLike[str]) -> Any:
+    """An alembic ``Config`` for the packaged migrations (no alembic.ini needed)."""
+    from alembic.config import Config
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+    cfg.set_main_option("sqlalchemy.url", normalise_url(url).replace("%", "%%"))
+    return cfg
+
+
+def upgrade(engine: Engine, revision: str = "head") -> None:
+    """Run the migrations up to ``revision`` on ``engine``'s database."""
+    from alembic import command
+
+    cfg = alembic_config(engine.url.render_as_string(hide_password=False))
+    with engine.begin() as conn:
+        cfg.attributes["connection"] = conn
+        command.upgrade(cfg, revision)
+
+
+def init_db(url: str | os.PathLike[str] = DEFAULT_URL, *, synchronous: str | None = None,
+            **kwargs: Any) -> Engine:
+    """Create or upgrade the database at ``url`` (alembic ``upgrade head``); return its engine."""
+    engine = make_engine(url, synchronous=synchronous, **kwargs)
+    upgrade(engine)
+    return engine
+
+
+def current_revision(engine: Engine) -> str | None:
+    from alembic.runtime.migration import MigrationContext
+
+    with engine.connect() as conn:
+        return MigrationContext.configure(conn).get_current_revision()
+
+
+__all__ = ["DEFAULT_URL", "MIGRATIONS_DIR", "SYNCHRONOUS_ENV", "alembic_config",
+           "current_revision", "init_db", "is_sqlite", "make_engine", "normalise_url",
+           "session_factory", "upgrade"]

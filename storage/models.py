@@ -1,0 +1,139 @@
+"""SQLAlchemy 2 typed models of a study: studies, participants, sessions and the event log."""
+
+from __future__ import annotations
+
+import re
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    CheckConstraint,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    MetaData,
+    String,
+    TypeDecorator,
+    UniqueConstraint,
+)
+from sqlalchemy.engine import Dialect
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+#: Session status values; ``stopped`` and ``finished`` are final.
+STATUSES = ("created", "running", "paused", "stopped", "finished")
+FINAL_STATUSES = frozenset({"stopped", "finished"})
+#: A participant's pseudonymous code (no names needed, none wanted).
+CODE_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+JOIN_CODE_LENGTH = 8
+
+#: Constraint names fixed so migrations can refer to them on every backend.
+NAMING = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class UTCDateTime(TypeDecorator[datetime]):
+    """A timezone-aware UTC datetime on every backend (SQLite keeps no zone; we add it back)."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError(f"naive datetime {value!r}: pass an aware (UTC) datetime")
+        return value.astimezone(UTC)
+
+    def process_result_value(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        if value is None:
+            return None
+        return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING)
+
+
+class Study(Base):
+    __tablename__ = "studies"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(128), unique=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+
+class Participant(Base):
+    __tablename__ = "participants"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study_id: Mapped[int | None] = mapped_column(ForeignKey("studies.id"), default=None)
+    code: Mapped[str] = mapped_column(String(32), unique=True)
+    """Pseudonymous code, 1-32 characters of ``[A-Za-z0-9_-]``."""
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+    sessions: Mapped[list[StudySession]] = relationship(back_populates="participant",
+                                                        order_by="StudySession.created_at")
+
+
+class StudySession(Base):
+    """One run of a protocol with one participant; its id is the Zenoh key's session chunk."""
+
+    __tablename__ = "sessions"
+    __table_args__ = (
+        CheckConstraint("status IN (" + ", ".join(f"'{s}'" for s in STATUSES) + ")",
+                        name="status"),
+    )
+
+    id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"), index=True)
+    protocol: Mapped[str] = mapped_column(String(64))
+    variant: Mapped[str] = mapped_column(String(64))
+    seed: Mapped[int] = mapped_column(BigInteger, default=0)
+    status: Mapped[str] = mapped_column(String(16), default="created")
+    """One of :data:`STATUSES`."""
+    join_code: Mapped[str] = mapped_column(String(JOIN_CODE_LENGTH), unique=True)
+    """What the tablet URL carries (``/tablet/<join_code>``); unguessable, 8 characters."""
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), default=None)
+    ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), default=None)
+    last_seq: Mapped[int] = mapped_column(BigInteger, default=0)
+    """Sequence number of the session's last committed event (0: none yet)."""
+
+    participant: Mapped[Participant] = relationship(back_populates="sessions")
+
+
+class Event(Base):
+    """One message of a session, append-only; ``seq`` counts 1, 2, 3, ... per session."""
+
+    __tablename__ = "events"
+    __table_args__ = (
+        UniqueConstraint("session_id", "seq", name="uq_events_session_seq"),
+        CheckConstraint("seq >= 1", name="seq_positive"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    session_id: Mapped[str] = mapped_column(ForeignKey("sessions.id"))
+    seq: Mapped[int] = mapped_column(BigInteger)
+    mono_ns: Mapped[int] = mapped_column(BigInteger)
+    """``time.monotonic_ns()`` of the recording process when the message arrived."""
+    wall_ms: Mapped[float] = mapped_column(Float)
+    """Wall clock (epoch ms) when the message arrived."""
+    topic: Mapped[str] = mapped_column(String(32))
+    payload: Mapped[dict[str, Any]] = mapped_column(JSON)
+    """The message as received (a JSON object; stored as JSON text on SQLite)."""
+
+
+__all__ = ["Base", "CODE_PATTERN", "Event", "FINAL_STATUSES", "JOIN_CODE_LENGTH", "Participant",
+           "STATUSES", "Study", "StudySession", "UTCDateTime", "utcnow"]

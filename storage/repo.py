@@ -1,0 +1,257 @@
+"""Repository functions over a SQLAlchemy ``Session``: participants, sessions and the event log."""
+
+from __future__ import annotations
+
+import secrets
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from datetime import datetime
+from typing import Any, NamedTuple
+
+from sqlalchemy import insert, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from services.common.keys import new_session_id
+from storage.models import (
+    CODE_PATTERN,
+    FINAL_STATUSES,
+    JOIN_CODE_LENGTH,
+    STATUSES,
+    Event,
+    Participant,
+    Study,
+    StudySession,
+    utcnow,
+)
+
+#: No 0/O, 1/I/L: a join code may be read aloud or typed on a tablet.
+JOIN_CODE_ALPHABET = "ABCDEFGHJKMNPQRSTUVWXYZ23456789"
+EXPORT_COLUMNS = ("seq", "mono_ns", "wall_ms", "topic", "payload")
+
+
+class NewEvent(NamedTuple):
+    """An event to append: ``(topic, payload, mono_ns, wall_ms)``; a plain tuple works too."""
+
+    topic: str
+    payload: dict[str, Any]
+    mono_ns: int
+    wall_ms: float
+
+
+EventLike = NewEvent | tuple[str, Mapping[str, Any], int, float]
+
+
+class UnknownSession(LookupError):
+    """No session with this id in the database."""
+
+
+# --- studies and participants ------------------------------------------------------------------
+def create_study(db: Session, *, name: str) -> Study:
+    if not name or len(name) > 128:
+        raise ValueError("study name must be 1-128 characters")
+    if db.scalar(select(Study).where(Study.name == name)) is not None:
+        raise ValueError(f"study {name!r} exists already")
+    study = Study(name=name)
+    db.add(study)
+    _commit(db, f"study {name!r} exists already")
+    return study
+
+
+def create_participant(db: Session, *, code: str, study_id: int | None = None) -> Participant:
+    """A participant with a pseudonymous ``code``; ValueError if it is malformed or taken."""
+    if not isinstance(code, str) or not CODE_PATTERN.match(code):
+        raise ValueError(f"participant code {code!r}: 1-32 characters of letters, digits, "
+                         "'_' and '-'")
+    if study_id is not None and db.get(Study, study_id) is None:
+        raise ValueError(f"no study with id {study_id}")
+    if db.scalar(select(Participant.id).where(Participant.code == code)) is not None:
+        raise ValueError(f"participant code {code!r} exists already")
+    participant = Participant(code=code, study_id=study_id)
+    db.add(participant)
+    _commit(db, f"participant code {code!r} exists already")
+    return participant
+
+
+def get_participant(db: Session, *, participant_id: int) -> Participant | None:
+    return db.get(Participant, participant_id)
+
+
+def list_participants(db: Session, *, study_id: int | None = None) -> list[Participant]:
+    query = select(Participant).order_by(Participant.id)
+    if study_id is not None:
+        query = query.where(Participant.study_id == study_id)
+    return list(db.scalars(query))
+
+
+# --- sessions ----------------------------------------------------------------------------------
+def create_session(db: Session, *, participant_id: int, protocol: str, variant: str,
+                   seed: int = 0, session_id: str | None = None) -> StudySession:
+    """A new session (status ``created``) with a fresh id and an unguessable join code."""
+    if db.get(Participant, participant_id) is None:
+        raise ValueError(f"no participant with id {participant_id}")
+    for what, value in (("protocol", protocol), ("variant", variant)):
+        if not isinstance(value, str) or not 1 <= len(value) <= 64:
+            raise ValueError(f"{what} must be 1-64 characters, got {value!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or abs(seed) >= 2**63:
+        raise ValueError(f"seed must be a 64-bit integer, got {seed!r}")
+    for _ in range(10):  # a join-code collision is astronomically rare; retry a few times
+        session = StudySession(id=session_id or new_session_id(), participant_id=participant_id,
+                               protocol=protocol, variant=variant, seed=seed, status="created",
+                               join_code=new_join_code(), last_seq=0)
+        db.add(session)
+        try:
+            db.commit()
+        except IntegrityError:
+            db.rollback()
+            if session_id is not None and db.get(StudySession, session_id) is not None:
+                raise ValueError(f"session {session_id!r} exists already") from None
+            continue
+        return session
+    raise RuntimeError("could not draw a unique session id / join code")
+
+
+def new_join_code() -> str:
+    return "".join(secrets.choice(JOIN_CODE_ALPHABET) for _ in range(JOIN_CODE_LENGTH))
+
+
+def get_session(db: Session, *, session_id: str) -> StudySession | None:
+    return db.get(StudySession, session_id)
+
+
+def get_session_by_join_code(db: Session, *, join_code: str) -> StudySession | None:
+    if not isinstance(join_code, str) or len(join_code) != JOIN_CODE_LENGTH:
+        return None
+    return db.scalar(select(StudySession).where(StudySession.join_code == join_code))
+
+
+def list_sessions(db: Session, *, participant_id: int | None = None,
+                  status: str | None = None) -> list[StudySession]:
+    query = select(StudySession).order_by(StudySession.created_at, StudySession.id)
+    if participant_id is not None:
+        query = query.where(StudySession.participant_id == participant_id)
+    if status is not None:
+        query = query.where(StudySession.status == status)
+    return list(db.scalars(query))
+
+
+def set_status(db: Session, *, session_id: str, status: str,
+               at: datetime | None = None) -> StudySession:
+    """Change a session's status and commit; ``running`` stamps ``started_at`` the first time,
+    ``stopped`` / ``finished`` stamp ``ended_at``. A stopped or finished session stays so."""
+    if status not in STATUSES:
+        raise ValueError(f"status {status!r}: use one of {', '.join(STATUSES)}")
+    session = db.get(StudySession, session_id)
+    if session is None:
+        raise UnknownSession(f"no session {session_id!r}")
+    if session.status == status:
+        return session
+    if session.status in FINAL_STATUSES:
+        raise ValueError(f"session {session_id!r} is {session.status}; it cannot become {status}")
+    when = at or utcnow()
+    session.status = status
+    if status == "running" and session.started_at is None:
+        session.started_at = when
+    if status in FINAL_STATUSES:
+        session.ended_at = when
+    db.commit()
+    return session
+
+
+# --- events ------------------------------------------------------------------------------------
+def reserve_seqs(db: Session, *, session_id: str, n: int) -> int:
+    """Advance the session's ``last_seq`` by ``n`` inside the current transaction; return the
+    first reserved seq. The UPDATE takes the write lock first, so concurrent writers never get
+    the same numbers (on SQLite and PostgreSQL alike)."""
+    last = db.execute(update(StudySession).where(StudySession.id == session_id)
+                      .values(last_seq=StudySession.last_seq + n)
+                      .returning(StudySession.last_seq)).scalar_one_or_none()
+    if last is None:
+        raise UnknownSession(f"no session {session_id!r}")
+    return int(last) - n + 1
+
+
+def add_events(db: Session, *, session_id: str,
+               events: Sequence[EventLike]) -> list[int]:
+    """Insert ``events`` with consecutive seqs after ``last_seq``, without committing."""
+    if not events:
+        return []
+    first = reserve_seqs(db, session_id=session_id, n=len(events))
+    rows = [{"session_id": session_id, "seq": first + i, "topic": str(topic),
+             "payload": payload, "mono_ns": int(mono_ns), "wall_ms": float(wall_ms)}
+            for i, (topic, payload, mono_ns, wall_ms) in enumerate(events)]
+    db.execute(insert(Event), rows)
+    return list(range(first, first + len(events)))
+
+
+def append_events(db: Session, *, session_id: str,
+                  events: Sequence[EventLike]) -> list[int]:
+    """Append ``events`` (``(topic, payload_dict, mono_ns, wall_ms)`` each) to a session's log
+    and commit; return their seqs (consecutive after the session's ``last_seq``). Nothing is
+    kept if anything fails (UnknownSession for a session not in the database)."""
+    try:
+        seqs = add_events(db, session_id=session_id, events=events)
+        db.commit()
+    except BaseException:
+        db.rollback()
+        raise
+    return seqs
+
+
+def append_many(db: Session, batches: Mapping[str, Sequence[EventLike]]) -> dict[str, list[int]]:
+    """Append events of several sessions in one transaction (one commit, one fsync)."""
+    try:
+        out = {sid: add_events(db, session_id=sid, events=evs) for sid, evs in batches.items()}
+        db.commit()
+    except BaseException:
+        db.rollback()
+        raise
+    return out
+
+
+def list_events(db: Session, *, session_id: str, after_seq: int = 0, limit: int = 10_000,
+                topics: Iterable[str] | None = None) -> list[Event]:
+    """Events of a session with ``seq > after_seq``, in seq order, at most ``limit``."""
+    query = (select(Event).where(Event.session_id == session_id, Event.seq > after_seq)
+             .order_by(Event.seq).limit(max(0, int(limit))))
+    if topics is not None:
+        query = query.where(Event.topic.in_(list(topics)))
+    return list(db.scalars(query))
+
+
+def latest_events(db: Session, *, session_id: str, n: int = 200) -> list[Event]:
+    """The last ``n`` events of a session, in seq order (a dashboard's replay on connect)."""
+    query = (select(Event).where(Event.session_id == session_id)
+             .order_by(Event.seq.desc()).limit(max(0, int(n))))
+    return list(reversed(list(db.scalars(query))))
+
+
+def iter_export_rows(db: Session, *, session_id: str,
+                     chunk: int = 1000) -> Iterator[dict[str, Any]]:
+    """Every event of a session as ``{seq, mono_ns, wall_ms, topic, payload}`` (payload a dict),
+    in seq order, read ``chunk`` rows at a time (for CSV / JSON-lines exports)."""
+    after = 0
+    while True:
+        rows = db.execute(
+            select(Event.seq, Event.mono_ns, Event.wall_ms, Event.topic, Event.payload)
+            .where(Event.session_id == session_id, Event.seq > after)
+            .order_by(Event.seq).limit(chunk)).all()
+        for row in rows:
+            yield dict(zip(EXPORT_COLUMNS, row, strict=True))
+        if len(rows) < chunk:
+            return
+        after = rows[-1].seq
+
+
+def _commit(db: Session, duplicate: str) -> None:
+    try:
+        db.commit()
+    except IntegrityError:
+        db.rollback()
+        raise ValueError(duplicate) from None
+
+
+__all__ = ["EXPORT_COLUMNS", "JOIN_CODE_ALPHABET", "NewEvent", "UnknownSession", "add_events",
+           "append_events", "append_many", "create_participant", "create_session",
+           "create_study", "get_participant", "get_session", "get_session_by_join_code",
+           "iter_export_rows", "latest_events", "list_events", "list_participants",
+           "list_sessions", "new_join_code", "reserve_seqs", "set_status"]
