@@ -12,12 +12,14 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 
 from services.experiments.gridworld import (  # noqa: E402
     ENGINE,
     Job,
     Setting,
     compare,
+    group_statistics,
     optimum_of,
     run_jobs,
     validate,
@@ -118,6 +120,11 @@ def run_figures(base: Setting, out: Path, workers: int | None = None,
     curves = run_jobs(all_jobs, workers, progress)
     optimum = optimum_of(base)
     results = [compare({k: (j, curves[j]) for k, j in p.jobs.items()}, optimum) for p in panels]
+    for p, res in zip(panels, results, strict=True):
+        if p.figure.startswith("fig4"):  # sensitivity: do the variations differ among themselves?
+            res["without_policy"] = group_statistics(
+                {k: np.array(v["episodes_to_convergence"])
+                 for k, v in res["variants"].items() if k != "policy"})
     out.mkdir(parents=True, exist_ok=True)
     by_figure: dict[str, list[int]] = {}
     for i, p in enumerate(panels):
@@ -148,7 +155,8 @@ def report(doc: dict[str, Any]) -> str:
     lines = [
         "# Gridworld reproduction (Sec. IV-A)", "",
         f"{cfg['experiments']} experiments x {cfg['episodes']} episodes, {cfg['eval_runs']} "
-        f"evaluation runs after each episode, seed {cfg['seed']}, engine {cfg['engine']}, "
+        f"evaluation runs after each episode, seed {cfg['seed']}, run by services.learner."
+        f"{cfg['engine']}, "
         f"evaluation Q part {'epsilon-greedy' if cfg['eval_explore'] else 'greedy'}.", "",
         f"Primary criterion: {first['primary']['definition']} "
         f"(threshold {first['primary']['threshold']:.2f} of optimum "
@@ -169,6 +177,10 @@ def report(doc: dict[str, Any]) -> str:
                 f"| {label} | {es} | {sl} | {v['median']:g} | {v['mean']:.1f} | "
                 f"{v['censored']} | {v['strict']['median']:g} | {v['strict']['censored']} | "
                 f"{v['auc_mean']:.1f} | {v['final_return_mean']:.1f} |")
+        if "without_policy" in panel and panel["without_policy"]["kruskal"]:
+            kw = panel["without_policy"]["kruskal"]
+            lines += ["", f"sensitivity (primary, variations only, policy left out): "
+                          f"Kruskal-Wallis chi2 = {kw['statistic']:.1f}, p = {_fmt_p(kw['p'])}"]
         for key, name in (("", "primary"), ("strict_statistics", "strict")):
             st = panel if not key else panel[key]
             kw = st["kruskal"]

@@ -69,8 +69,11 @@ def test_figures_write_every_panel(tmp_path: Path) -> None:
     doc = json.loads((tmp_path / "gridworld.json").read_text())
     assert [p["figure"] for p in doc["panels"]].count("fig4c") == 2
     assert "advice-module inconsistent" in doc["panels"][0]["variants"]
+    fig4 = [p for p in doc["panels"] if p["figure"].startswith("fig4")]
+    assert len(fig4) == 4
+    assert all("policy" not in p["without_policy"]["posthoc_conover"] for p in fig4)
     report = (tmp_path / "report.md").read_text()
-    assert report.count("Kruskal-Wallis") == 2 * len(doc["panels"])
+    assert report.count("Kruskal-Wallis") == 2 * len(doc["panels"]) + len(fig4)
 
 
 def test_tune_ranks_the_grid(tmp_path: Path) -> None:
