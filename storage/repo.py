@@ -94,6 +94,8 @@ def create_session(db: Session, *, participant_id: int, protocol: str, variant: 
             raise ValueError(f"{what} must be 1-64 characters, got {value!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or abs(seed) >= 2**63:
         raise ValueError(f"seed must be a 64-bit integer, got {seed!r}")
+    if session_id is not None and db.get(StudySession, session_id) is not None:
+        raise ValueError(f"session {session_id!r} exists already")
     for _ in range(10):  # a join-code collision is astronomically rare; retry a few times
         session = StudySession(id=session_id or new_session_id(), participant_id=participant_id,
                                protocol=protocol, variant=variant, seed=seed, status="created",

@@ -1,0 +1,117 @@
+"""Engines and migrations on real SQLite files: schema from alembic, WAL, synchronous, FKs."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import pytest
+from alembic import command
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
+from sqlalchemy import Engine, inspect, text
+from sqlalchemy.exc import IntegrityError
+
+from storage import db as storage_db
+from storage.models import Base
+
+TABLES = {"studies", "participants", "sessions", "events", "alembic_version"}
+
+
+def test_upgrade_head_on_an_empty_file_creates_the_schema(tmp_path: Path) -> None:
+    path = tmp_path / "empty.db"
+    path.touch()
+    engine = storage_db.init_db(f"sqlite:///{path}")
+    insp = inspect(engine)
+    assert set(insp.get_table_names()) == TABLES
+    assert {c["name"] for c in insp.get_columns("events")} == {
+        "id", "session_id", "seq", "mono_ns", "wall_ms", "topic", "payload"}
+    assert {c["name"] for c in insp.get_columns("sessions")} == {
+        "id", "participant_id", "protocol", "variant", "seed", "status", "join_code",
+        "created_at", "started_at", "ended_at", "last_seq"}
+    uniques = {tuple(u["column_names"]) for u in insp.get_unique_constraints("events")}
+    assert ("session_id", "seq") in uniques
+    head = ScriptDirectory.from_config(storage_db.alembic_config(path)).get_current_head()
+    assert head is not None
+    assert storage_db.current_revision(engine) == head
+    # The migrations and the models describe the same schema.
+    with engine.connect() as conn:
+        assert compare_metadata(MigrationContext.configure(conn), Base.metadata) == []
+    engine.dispose()
+    # The same file, checked by plain sqlite3 (no SQLAlchemy involved).
+    with sqlite3.connect(path) as raw:
+        names = {r[0] for r in raw.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        assert names >= TABLES
+        assert raw.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_init_db_twice_and_downgrade_upgrade(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'x.db'}"
+    storage_db.init_db(url).dispose()
+    engine = storage_db.init_db(url)  # already at head: a no-op, not an error
+    command.downgrade(storage_db.alembic_config(url), "base")
+    assert set(inspect(engine).get_table_names()) == {"alembic_version"}
+    storage_db.upgrade(engine)
+    assert set(inspect(engine).get_table_names()) == TABLES
+    engine.dispose()
+
+
+def _pragma(engine: Engine, name: str) -> object:
+    with engine.connect() as conn:
+        return conn.exec_driver_sql(f"PRAGMA {name}").scalar()
+
+
+@pytest.mark.parametrize(("level", "code"), [("NORMAL", 1), ("FULL", 2), ("extra", 3)])
+def test_pragmas_per_connection(tmp_path: Path, level: str, code: int) -> None:
+    engine = storage_db.init_db(tmp_path / "p.db", synchronous=level)
+    assert _pragma(engine, "journal_mode") == "wal"
+    assert _pragma(engine, "synchronous") == code
+    assert _pragma(engine, "foreign_keys") == 1
+    assert _pragma(engine, "busy_timeout") == storage_db.BUSY_TIMEOUT_MS
+    engine.dispose()
+
+
+def test_default_synchronous_is_full_and_env_overrides(tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv(storage_db.SYNCHRONOUS_ENV, raising=False)
+    assert _pragma(storage_db.make_engine(tmp_path / "a.db"), "synchronous") == 2
+    monkeypatch.setenv(storage_db.SYNCHRONOUS_ENV, "normal")
+    assert _pragma(storage_db.make_engine(tmp_path / "b.db"), "synchronous") == 1
+    # An explicit argument wins over the environment.
+    assert _pragma(storage_db.make_engine(tmp_path / "c.db", synchronous="FULL"),
+                   "synchronous") == 2
+
+
+@pytest.mark.parametrize("level", ["OFF", "fast", ""])
+def test_unsafe_or_unknown_synchronous_refused(tmp_path: Path, level: str,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    if level == "":
+        monkeypatch.setenv(storage_db.SYNCHRONOUS_ENV, "OFF")
+    with pytest.raises(ValueError, match="synchronous"):
+        storage_db.make_engine(tmp_path / "x.db", synchronous=level or None)
+
+
+def test_default_url_is_a_file_in_the_working_directory(tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert storage_db.DEFAULT_URL == "sqlite:///lunaa.db"
+    storage_db.init_db().dispose()
+    assert (tmp_path / "lunaa.db").is_file()
+
+
+def test_bare_paths_and_nested_directories(tmp_path: Path) -> None:
+    target = tmp_path / "lab" / "2026" / "study.db"
+    assert storage_db.normalise_url(target) == f"sqlite:///{target}"
+    assert storage_db.normalise_url("postgresql+psycopg://u@h/db") == "postgresql+psycopg://u@h/db"
+    assert storage_db.is_sqlite(target) and not storage_db.is_sqlite("postgresql://u@h/db")
+    storage_db.init_db(target).dispose()
+    assert target.is_file()
+
+
+def test_foreign_keys_are_enforced(tmp_path: Path) -> None:
+    engine = storage_db.init_db(tmp_path / "fk.db")
+    with pytest.raises(IntegrityError), engine.begin() as conn:
+        conn.execute(text("INSERT INTO events (session_id, seq, mono_ns, wall_ms, topic, "
+                          "payload) VALUES ('s-nope', 1, 0, 0, 'state', '{}')"))
+    engine.dispose()
