@@ -1,0 +1,127 @@
+// Helpers shared by the tablet and the dashboard pages (no dependencies, no build step).
+
+/** WebSocket URL on this page's own origin (ws: or wss: to match http: or https:). */
+export function wsUrl(path) {
+  const scheme = location.protocol === "https:" ? "wss:" : "ws:";
+  return `${scheme}//${location.host}${path}`;
+}
+
+/** Readable label of an action name: "GO-TO-BOX-1" -> "Go to box 1". */
+export function actionLabel(name) {
+  if (!name) return "?";
+  const words = String(name).toLowerCase().split(/[-_\s]+/).filter(Boolean);
+  const text = words.join(" ");
+  return text.charAt(0).toUpperCase() + text.slice(1);
+}
+
+/** Create an element with attributes and children (strings become text nodes, never HTML). */
+export function el(tag, attrs = {}, ...children) {
+  const node = document.createElement(tag);
+  for (const [key, value] of Object.entries(attrs)) {
+    if (value === undefined || value === null || value === false) continue;
+    if (key === "class") node.className = value;
+    else if (key === "dataset") Object.assign(node.dataset, value);
+    else if (key.startsWith("on") && typeof value === "function") {
+      node.addEventListener(key.slice(2), value);
+    } else node.setAttribute(key, value === true ? "" : String(value));
+  }
+  for (const child of children.flat()) {
+    if (child === undefined || child === null || child === false) continue;
+    node.append(child instanceof Node ? child : document.createTextNode(String(child)));
+  }
+  return node;
+}
+
+/** data: URL of a camera frame ({data_b64, encoding}). */
+export function imageSrc(frame) {
+  const kind = frame.encoding === "jpeg" ? "jpeg" : "png";
+  return `data:image/${kind};base64,${frame.data_b64}`;
+}
+
+/**
+ * A WebSocket that reconnects by itself with exponential backoff (0.5 s doubling to 10 s,
+ * +-20 % jitter so many tablets do not reconnect in lockstep after a server restart).
+ * handlers: onopen(), onmessage(obj), onclose(event, retryInMs | null), giveUp(event) -> bool.
+ */
+export class ReconnectingSocket {
+  constructor(urlFn, handlers, { baseMs = 500, maxMs = 10000 } = {}) {
+    this.urlFn = urlFn;
+    this.handlers = handlers;
+    this.baseMs = baseMs;
+    this.maxMs = maxMs;
+    this.attempt = 0;
+    this.ws = null;
+    this.closed = false;
+    this.timer = null;
+    this.connect();
+  }
+
+  connect() {
+    this.timer = null;
+    if (this.closed) return;
+    let ws;
+    try {
+      ws = new WebSocket(this.urlFn());
+    } catch (err) {
+      this.scheduleRetry(null);
+      return;
+    }
+    this.ws = ws;
+    ws.addEventListener("open", () => {
+      this.attempt = 0;
+      this.handlers.onopen?.();
+    });
+    ws.addEventListener("message", (ev) => {
+      let obj;
+      try {
+        obj = JSON.parse(ev.data);
+      } catch {
+        console.warn("ignoring a frame that is not JSON", ev.data);
+        return;
+      }
+      this.handlers.onmessage?.(obj);
+    });
+    ws.addEventListener("close", (ev) => {
+      if (this.ws !== ws) return;
+      this.ws = null;
+      if (this.closed || this.handlers.giveUp?.(ev)) {
+        this.handlers.onclose?.(ev, null);
+        return;
+      }
+      this.scheduleRetry(ev);
+    });
+  }
+
+  scheduleRetry(ev) {
+    const delay = Math.min(this.maxMs, this.baseMs * 2 ** this.attempt);
+    const jittered = Math.round(delay * (0.8 + 0.4 * Math.random()));
+    this.attempt += 1;
+    this.handlers.onclose?.(ev, jittered);
+    this.timer = setTimeout(() => this.connect(), jittered);
+  }
+
+  /** Send an object as JSON; false when not connected (the caller keeps it for later). */
+  send(obj) {
+    if (!this.ws || this.ws.readyState !== WebSocket.OPEN) return false;
+    this.ws.send(JSON.stringify(obj));
+    return true;
+  }
+
+  /** Reconnect now instead of waiting out the backoff (e.g. the browser came back online). */
+  kick() {
+    if (this.closed || this.ws) return;
+    if (this.timer) clearTimeout(this.timer);
+    this.attempt = 0;
+    this.connect();
+  }
+
+  get open() {
+    return !!this.ws && this.ws.readyState === WebSocket.OPEN;
+  }
+
+  close() {
+    this.closed = true;
+    if (this.timer) clearTimeout(this.timer);
+    this.ws?.close();
+  }
+}

@@ -1,0 +1,279 @@
+// Experimenter dashboard: token, participants, sessions, controls, exports; live view in live.js.
+import { actionLabel, el } from "/static/common.js";
+import { LiveView } from "/static/live.js";
+
+const $ = (id) => document.getElementById(id);
+const TOKEN_KEY = "lunaa.experimenter_token";
+const REFRESH_MS = 3000;
+
+let token = sessionStorage.getItem(TOKEN_KEY);
+let participants = [];
+let sessions = [];
+let protocols = [];
+let live = null;
+let refreshTimer = null;
+
+class ApiError extends Error {
+  constructor(status, detail) {
+    super(detail);
+    this.status = status;
+  }
+}
+
+/** Text of a FastAPI error body: {"detail": "..."} or {"detail": [{loc, msg}, ...]}. */
+function detailOf(body, fallback) {
+  const d = body?.detail;
+  if (typeof d === "string") return d;
+  if (Array.isArray(d)) return d.map((e) => `${(e.loc || []).join(".")}: ${e.msg}`).join("; ");
+  return fallback;
+}
+
+async function api(method, path, body) {
+  const res = await fetch(path, {
+    method,
+    headers: {
+      Authorization: `Bearer ${token}`,
+      ...(body !== undefined ? { "Content-Type": "application/json" } : {}),
+    },
+    body: body !== undefined ? JSON.stringify(body) : undefined,
+  });
+  const text = await res.text();
+  let data = null;
+  try {
+    data = text ? JSON.parse(text) : null;
+  } catch {
+    data = text;
+  }
+  if (!res.ok) {
+    if (res.status === 401 || res.status === 403) showLogin("The token was not accepted.");
+    throw new ApiError(res.status, detailOf(data, `${res.status} ${res.statusText}`));
+  }
+  return data;
+}
+
+/** A list from a response that is either a list or an object holding one. */
+function listOf(data, key) {
+  if (Array.isArray(data)) return data;
+  if (data && Array.isArray(data[key])) return data[key];
+  if (data && Array.isArray(data.items)) return data.items;
+  return [];
+}
+
+// --- login -----------------------------------------------------------------------------------
+
+function showLogin(message) {
+  token = null;
+  sessionStorage.removeItem(TOKEN_KEY);
+  if (refreshTimer) clearInterval(refreshTimer);
+  refreshTimer = null;
+  live?.close();
+  live = null;
+  $("app").hidden = true;
+  $("live").hidden = true;
+  $("logout").hidden = true;
+  $("login").hidden = false;
+  $("login-error").textContent = message || "";
+  $("token").focus();
+}
+
+async function enter(candidate) {
+  token = candidate;
+  try {
+    await api("GET", "/api/participants");
+  } catch (err) {
+    showLogin(err.status === 401 || err.status === 403 ? "The token was not accepted."
+      : `Cannot reach the server: ${err.message}`);
+    return;
+  }
+  sessionStorage.setItem(TOKEN_KEY, token);
+  $("login").hidden = true;
+  $("app").hidden = false;
+  $("logout").hidden = false;
+  await Promise.all([loadProtocols(), refresh()]);
+  refreshTimer = setInterval(refresh, REFRESH_MS);
+}
+
+// --- lists -----------------------------------------------------------------------------------
+
+async function loadProtocols() {
+  try {
+    protocols = listOf(await api("GET", "/api/protocols"), "protocols");
+  } catch (err) {
+    $("session-error").textContent = `Protocols: ${err.message}`;
+    protocols = [];
+  }
+  const select = $("session-protocol");
+  select.replaceChildren(...protocols.map((p) => {
+    const name = typeof p === "string" ? p : p.name;
+    const title = typeof p === "string" ? p : (p.title || p.name);
+    return el("option", { value: name }, title === name ? name : `${name} \u2013 ${title}`);
+  }));
+  showProtocolInstructions();
+}
+
+function showProtocolInstructions() {
+  const p = protocols.find((x) => (typeof x === "string" ? x : x.name) === $("session-protocol").value);
+  const text = p && typeof p === "object" ? (p.instructions || p.description || "") : "";
+  $("protocol-instructions").textContent = text ? `Tablet instructions: ${text}` : "";
+}
+
+async function refresh() {
+  try {
+    const [ps, ss] = await Promise.all([api("GET", "/api/participants"), api("GET", "/api/sessions")]);
+    participants = listOf(ps, "participants");
+    sessions = listOf(ss, "sessions");
+    $("sessions-error").textContent = "";
+  } catch (err) {
+    if (token) $("sessions-error").textContent = `Refresh failed: ${err.message}`;
+    return;
+  }
+  renderParticipants();
+  renderSessions();
+}
+
+function renderParticipants() {
+  $("participants").replaceChildren(...participants.map((p) =>
+    el("tr", { dataset: { participantId: String(p.id) } },
+      el("td", {}, p.id), el("td", { class: "mono" }, p.code),
+      el("td", { class: "muted" }, shortTime(p.created_at)))));
+  const select = $("session-participant");
+  const keep = select.value;
+  select.replaceChildren(...participants.map((p) => el("option", { value: p.id }, p.code)));
+  if (keep && participants.some((p) => String(p.id) === keep)) select.value = keep;
+}
+
+function shortTime(value) {
+  if (!value) return "";
+  const d = new Date(value);
+  return Number.isNaN(d.getTime()) ? String(value) : d.toLocaleString();
+}
+
+const COMMANDS = {
+  created: ["start"],
+  running: ["pause", "stop"],
+  paused: ["resume", "stop"],
+  stopped: [],
+  finished: [],
+};
+
+function renderSessions() {
+  const codes = new Map(participants.map((p) => [p.id, p.code]));
+  $("sessions").replaceChildren(...sessions.map((s) => {
+    const commands = COMMANDS[s.status] ?? ["start", "pause", "resume", "stop"];
+    const tablet = s.tablet_url || (s.join_code ? `/tablet/${s.join_code}` : "");
+    return el("tr", { class: live?.sessionId === s.id ? "selected" : "", dataset: { sessionId: s.id } },
+      el("td", { class: "mono" }, el("button", {
+        type: "button", class: "watch", title: "Watch live", onclick: () => watch(s.id),
+      }, s.id)),
+      el("td", {}, codes.get(s.participant_id) ?? s.participant_id),
+      el("td", {}, s.protocol),
+      el("td", {}, `${s.variant ?? ""} / ${s.seed ?? ""}`),
+      el("td", {}, el("span", { class: "status", dataset: { status: s.status } }, s.status)),
+      el("td", {}, tablet ? el("a", { href: tablet, target: "_blank", rel: "noopener", class: "mono" },
+        s.join_code ?? "tablet") : ""),
+      el("td", {}, el("div", { class: "actions-cell" }, commands.map((c) => el("button", {
+        type: "button", class: c === "stop" ? "danger" : "", dataset: { command: c },
+        onclick: () => control(s.id, c),
+      }, actionLabel(c))))),
+      el("td", {}, el("div", { class: "actions-cell" }, ["csv", "jsonl"].map((f) => el("button", {
+        type: "button", dataset: { export: f }, onclick: () => exportSession(s.id, f),
+      }, f.toUpperCase())))));
+  }));
+  if (live) {
+    const s = sessions.find((x) => x.id === live.sessionId);
+    if (s) live.setStatus(s.status);
+  }
+}
+
+// --- actions ---------------------------------------------------------------------------------
+
+async function control(sessionId, command) {
+  try {
+    await api("POST", `/api/sessions/${encodeURIComponent(sessionId)}/${command}`);
+    $("sessions-error").textContent = "";
+    if (command === "start" || command === "resume") watch(sessionId);
+  } catch (err) {
+    $("sessions-error").textContent = `${actionLabel(command)} failed: ${err.message}`;
+  }
+  await refresh();
+}
+
+async function exportSession(sessionId, format) {
+  try {
+    const res = await fetch(`/api/sessions/${encodeURIComponent(sessionId)}/export?format=${format}`,
+      { headers: { Authorization: `Bearer ${token}` } });
+    if (!res.ok) throw new Error(`${res.status} ${res.statusText}`);
+    const url = URL.createObjectURL(await res.blob());
+    const a = el("a", { href: url, download: `lunaa-${sessionId}.${format}` });
+    document.body.append(a);
+    a.click();
+    a.remove();
+    setTimeout(() => URL.revokeObjectURL(url), 10000);
+  } catch (err) {
+    $("sessions-error").textContent = `Export failed: ${err.message}`;
+  }
+}
+
+function watch(sessionId) {
+  if (live?.sessionId === sessionId) return;
+  live?.close();
+  live = new LiveView(sessionId, token, {
+    conn: (kind, text) => {
+      $("conn").dataset.state = kind;
+      $("conn").textContent = text;
+    },
+  });
+  const s = sessions.find((x) => x.id === sessionId);
+  if (s) live.setStatus(s.status);
+  renderSessions();
+}
+
+$("login-form").addEventListener("submit", (ev) => {
+  ev.preventDefault();
+  enter($("token").value.trim());
+});
+
+$("logout").addEventListener("click", () => showLogin(""));
+
+$("participant-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  const code = $("participant-code").value.trim();
+  try {
+    const p = await api("POST", "/api/participants", { code });
+    $("participant-error").textContent = "";
+    $("participant-code").value = "";
+    await refresh();
+    if (p?.id !== undefined) $("session-participant").value = String(p.id);
+  } catch (err) {
+    $("participant-error").textContent = err.message;
+  }
+});
+
+$("session-protocol").addEventListener("change", showProtocolInstructions);
+
+$("session-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  const body = {
+    participant_id: Number($("session-participant").value),
+    protocol: $("session-protocol").value,
+    variant: $("session-variant").value.trim() || null,
+    seed: Number($("session-seed").value || 0),
+  };
+  try {
+    const s = await api("POST", "/api/sessions", body);
+    $("session-error").textContent = "";
+    await refresh();
+    if (s?.id) watch(s.id);
+  } catch (err) {
+    $("session-error").textContent = err.message;
+  }
+});
+
+// A token handed over in the address fragment (#token=...) is taken once and then removed.
+const fragment = new URLSearchParams(location.hash.slice(1));
+if (fragment.get("token")) {
+  token = fragment.get("token");
+  history.replaceState(null, "", location.pathname + location.search);
+}
+if (token) enter(token);
+else showLogin("");

@@ -1,0 +1,285 @@
+// Participant tablet: shows the robot's options as large buttons and sends the tapped advice.
+//
+// Response time (Eq. 4) runs from the moment every option is on screen (first animation frame
+// after the buttons are inserted) to the tap, both read from performance.now(); the wall clock
+// of the first moment goes along as options_shown_at_ms (start of the face window, Eq. 5).
+// A tap made while the connection is down is kept and sent again after reconnecting, until
+// the server acknowledges it. The page never learns the experimenter token and has no control
+// of the session: its only frame to the server is "advice".
+import { ReconnectingSocket, actionLabel, el, imageSrc, wsUrl } from "/static/common.js";
+
+const $ = (id) => document.getElementById(id);
+const joinCode = decodeURIComponent(location.pathname.replace(/\/+$/, "").split("/").pop() || "");
+
+const state = {
+  hello: null,
+  status: null,
+  /** The advice request on screen: {request_id, options:[{id,name}], shownPerf, shownWall, tapped} */
+  request: null,
+  /** The advice frame not yet acknowledged by the server (survives reconnects). */
+  unacked: null,
+  names: new Map(),
+  over: false,
+};
+
+function setPhase(phase) {
+  document.body.dataset.phase = phase;
+}
+
+function setPrompt(text) {
+  $("prompt").textContent = text;
+}
+
+function showNotice(text, kind) {
+  const box = $("notice");
+  box.textContent = text;
+  box.dataset.kind = kind;
+  box.hidden = false;
+}
+
+function clearNotice(kind) {
+  const box = $("notice");
+  if (!kind || box.dataset.kind === kind) {
+    box.hidden = true;
+    box.textContent = "";
+    delete box.dataset.kind;
+  }
+}
+
+function nameOf(action) {
+  return state.names.get(action) ?? `action ${action}`;
+}
+
+// --- rendering -------------------------------------------------------------------------------
+
+function renderInstructions(text) {
+  const box = $("instructions");
+  box.replaceChildren();
+  for (const para of String(text || "").split(/\n\s*\n/)) {
+    if (para.trim()) box.append(el("p", {}, para.trim()));
+  }
+}
+
+function renderOptions(request) {
+  const box = $("options");
+  box.dataset.requestId = request.request_id;
+  const paused = state.status === "paused";
+  const buttons = request.options.map((opt) =>
+    el("button", {
+      type: "button",
+      class: "option",
+      dataset: { action: opt.name, actionId: String(opt.id) },
+      disabled: true,
+      onclick: () => tap(request, opt.id),
+    }, actionLabel(opt.name)));
+  box.replaceChildren(...buttons);
+  setPrompt(paused ? "Paused. Please wait." : "What should the robot do?");
+  setPhase("rendering");
+  // The options count as shown once the browser is about to paint the frame holding them.
+  requestAnimationFrame(() => {
+    if (state.request !== request) return;
+    request.shownPerf = performance.now();
+    request.shownWall = Date.now();
+    for (const b of buttons) b.disabled = state.status === "paused";
+    setPhase("choosing");
+  });
+}
+
+function clearOptions(message) {
+  const box = $("options");
+  box.replaceChildren();
+  delete box.dataset.requestId;
+  if (message) setPrompt(message);
+}
+
+function markTapped(action) {
+  for (const b of $("options").querySelectorAll("button.option")) {
+    b.disabled = true;
+    if (Number(b.dataset.actionId) === action) b.classList.add("chosen");
+  }
+}
+
+// --- advice ----------------------------------------------------------------------------------
+
+function tap(request, action) {
+  if (state.request !== request || request.tapped !== undefined) return;
+  if (request.shownPerf === undefined || state.status === "paused" || state.over) return;
+  const responseTime = performance.now() - request.shownPerf;
+  request.tapped = action;
+  markTapped(action);
+  clearNotice("rejected");
+  clearFeedback();
+  state.unacked = {
+    type: "advice",
+    request_id: request.request_id,
+    action,
+    response_time_ms: Math.max(0, responseTime),
+    options_shown_at_ms: request.shownWall,
+  };
+  sendUnacked();
+}
+
+function sendUnacked() {
+  const frame = state.unacked;
+  if (!frame) return;
+  frame.client_sent_at_ms = Date.now();
+  if (socket.send(frame)) {
+    setPrompt(`You said: ${actionLabel(nameOf(frame.action))}. Sending\u2026`);
+    setPhase("sent");
+  } else {
+    setPrompt(`You said: ${actionLabel(nameOf(frame.action))}. ` +
+      "It will be sent as soon as the connection is back.");
+    setPhase("queued");
+  }
+}
+
+// --- frames from the server ------------------------------------------------------------------
+
+const handlers = {
+  hello(f) {
+    state.hello = f;
+    renderInstructions(f.instructions);
+    setStatus(f.status);
+    // A tap made while we were away: send it again (the server ignores a duplicate).
+    if (state.unacked) sendUnacked();
+  },
+
+  advice_request(f) {
+    const options = (f.options || []).map((o) =>
+      typeof o === "object" ? { id: Number(o.id), name: String(o.name) } : { id: Number(o), name: "" });
+    for (const o of options) if (o.name) state.names.set(o.id, o.name);
+    for (const o of options) if (!o.name) o.name = nameOf(o.id);
+    const current = state.request;
+    if (current && current.request_id === f.request_id) {
+      // The server repeats the pending request after a reconnect: keep the original timing.
+      if (current.tapped !== undefined) sendUnacked();
+      return;
+    }
+    if (state.unacked && state.unacked.request_id !== f.request_id) state.unacked = null;
+    state.request = { request_id: f.request_id, options, episode: f.episode, step: f.step };
+    $("where").textContent = f.episode !== undefined ? `Object ${Number(f.episode) + 1}` : "";
+    renderOptions(state.request);
+  },
+
+  ack(f) {
+    if (state.unacked && state.unacked.request_id === f.request_id) {
+      const action = state.unacked.action;
+      state.unacked = null;
+      setPrompt(`You said: ${actionLabel(nameOf(action))}. The robot is deciding\u2026`);
+      setPhase("acked");
+    }
+  },
+
+  action(f) {
+    const forPending = state.request && f.request_id && state.request.request_id === f.request_id;
+    if (f.rejected) {
+      const advised = f.advised_action ?? state.request?.tapped;
+      showNotice(`The robot did not follow your advice. You said \u201c${actionLabel(nameOf(advised))}\u201d, ` +
+        `but it decided to \u201c${actionLabel(nameOf(f.action))}\u201d instead.`, "rejected");
+    } else if (forPending && f.advice_timed_out && state.request.tapped === undefined) {
+      showNotice("The robot went ahead on its own this time.", "timeout");
+    }
+    if (forPending) {
+      if (state.unacked && state.unacked.request_id === f.request_id) state.unacked = null;
+      state.request = null;
+      clearOptions("The robot is moving\u2026");
+      setPhase("waiting");
+    }
+  },
+
+  episode(f) {
+    const shows = f.feedback_shown !== false && state.hello?.feedback !== false;
+    if (!shows) return;
+    const n = Number(f.episode) + 1;
+    const ret = f.return ?? f.return_;
+    let text;
+    if (f.success === true) text = `Object ${n}: sorted into the right box.`;
+    else if (f.success === false) text = `Object ${n}: sorted into the wrong box.`;
+    else text = `Object ${n} finished.`;
+    if (typeof ret === "number") text += ` Points: ${ret > 0 ? "+" : ""}${ret}`;
+    const box = $("feedback");
+    box.textContent = text;
+    box.dataset.success = String(f.success);
+    box.hidden = false;
+  },
+
+  camera(f) {
+    const img = $("camera");
+    img.src = imageSrc(f);
+    img.hidden = false;
+    $("camera-placeholder").hidden = true;
+  },
+
+  status(f) {
+    setStatus(f.status);
+  },
+
+  error(f) {
+    if (state.unacked && f.request_id && f.request_id === state.unacked.request_id) {
+      state.unacked = null;
+    }
+    showNotice(`Problem: ${f.detail ?? "unknown error"}`, "error");
+  },
+};
+
+function clearFeedback() {
+  $("feedback").hidden = true;
+}
+
+function setStatus(status) {
+  state.status = status;
+  document.body.dataset.status = status || "";
+  if (status === "paused") {
+    for (const b of $("options").querySelectorAll("button.option")) b.disabled = true;
+    setPrompt("Paused. Please wait.");
+  } else if (status === "stopped" || status === "finished") {
+    state.over = true;
+    state.request = null;
+    state.unacked = null;
+    clearOptions("The session is over. Thank you for your help!");
+    setPhase("over");
+  } else if (status === "running" && state.request) {
+    const req = state.request;
+    if (req.tapped === undefined && req.shownPerf !== undefined) {
+      for (const b of $("options").querySelectorAll("button.option")) b.disabled = false;
+      setPrompt("What should the robot do?");
+    }
+  } else if (status === "created") {
+    setPrompt("Waiting for the experimenter to start\u2026");
+  }
+}
+
+// --- connection ------------------------------------------------------------------------------
+
+function setConn(kind, text) {
+  const c = $("conn");
+  c.dataset.state = kind;
+  c.textContent = text;
+}
+
+const socket = new ReconnectingSocket(() => wsUrl(`/ws/tablet/${encodeURIComponent(joinCode)}`), {
+  onopen() {
+    setConn("online", "Connected");
+  },
+  onmessage(frame) {
+    const handler = handlers[frame?.type];
+    if (handler) handler(frame);
+    else console.warn("unknown frame", frame);
+  },
+  onclose(ev, retryMs) {
+    if (retryMs === null) {
+      if (!state.over) {
+        setConn("dead", "Disconnected");
+        showNotice("This tablet link is not valid (any more). Please ask the experimenter.",
+          "error");
+      } else setConn("dead", "Finished");
+      return;
+    }
+    setConn("offline", `Connection lost, retrying in ${Math.ceil(retryMs / 1000)} s\u2026`);
+  },
+  // Application close codes (4000-4999) and policy violations mean: do not try again.
+  giveUp: (ev) => state.over || ev.code === 1008 || (ev.code >= 4000 && ev.code < 5000),
+});
+
+window.addEventListener("online", () => socket.kick());
+if (!joinCode) showNotice("This page needs a join code in its address.", "error");
