@@ -1,0 +1,1 @@
+"""Study server: FastAPI app for experimenters and tablets, bridged to Zenoh and storage."""

@@ -1,0 +1,1 @@
+"""HTTP and WebSocket API of the study server, one router module per domain."""

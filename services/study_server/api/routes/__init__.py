@@ -1,0 +1,1 @@
+"""Routers: participants, sessions, protocols, tablet, dashboard."""

@@ -1,0 +1,62 @@
+"""Shared WebSocket plumbing: refusing a socket, reading bounded frames, pumping a listener."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from fastapi import WebSocket, WebSocketDisconnect
+
+from services.study_server.bridge import Listener
+from services.study_server.frames import FrameError, error
+
+#: Close codes (RFC 6455 / IANA).
+POLICY = 1008
+TOO_BIG = 1009
+TRY_AGAIN = 1013
+
+
+async def refuse(ws: WebSocket, reason: str) -> None:
+    """Close before accepting: the client sees HTTP 403 (reason logged, not leaked)."""
+    await ws.close(code=POLICY, reason=reason[:120])
+
+
+async def receive_text(ws: WebSocket) -> str | bytes | None:
+    """The next frame's text (bytes for a binary frame); raise WebSocketDisconnect at the end."""
+    msg = await ws.receive()
+    if msg["type"] == "websocket.disconnect":
+        raise WebSocketDisconnect(msg.get("code", 1000))
+    text = msg.get("text")
+    return text if text is not None else msg.get("bytes")
+
+
+def too_big(err: FrameError) -> bool:
+    return "larger than the limit" in str(err)
+
+
+async def pump(ws: WebSocket, lst: Listener, last_seq: int,
+               on_event: Callable[[int, str, dict[str, Any]], list[dict[str, Any]]]) -> None:
+    """Send what reaches ``lst``: committed events (after ``last_seq``) mapped by ``on_event``,
+    camera frames and frames the receiver queued; close when the client fell behind."""
+    while True:
+        item = await lst.queue.get()
+        kind = item[0]
+        if kind == "overflow":
+            await ws.close(code=TRY_AGAIN, reason="client too slow; reconnect")
+            return
+        if kind == "events":
+            for seq, topic, payload in item[1]:
+                if seq <= last_seq:
+                    continue
+                last_seq = seq
+                for frame in on_event(seq, topic, payload):
+                    await ws.send_json(frame)
+        elif kind in ("camera", "frame"):
+            await ws.send_json(item[1])
+        elif kind == "close":
+            await ws.close(code=item[1], reason=item[2])
+            return
+
+
+def queue_error(lst: Listener, detail: str) -> None:
+    lst.queue.put_nowait(("frame", error(detail)))

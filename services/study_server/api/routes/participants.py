@@ -1,0 +1,25 @@
+"""Experimenter REST: pseudonymous participants."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, HTTPException, status
+
+from services.study_server.deps import DbDep, Experimenter
+from services.study_server.schemas import ParticipantCreate, ParticipantPublic
+from storage import repo
+
+router = APIRouter(prefix="/api/participants", tags=["participants"], dependencies=[Experimenter])
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=ParticipantPublic)
+def create_participant(body: ParticipantCreate, db: DbDep) -> ParticipantPublic:
+    try:
+        p = repo.create_participant(db, code=body.code, study_id=body.study_id)
+    except ValueError as err:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(err)) from None
+    return ParticipantPublic.model_validate(p)
+
+
+@router.get("", response_model=list[ParticipantPublic])
+def list_participants(db: DbDep) -> list[ParticipantPublic]:
+    return [ParticipantPublic.model_validate(p) for p in repo.list_participants(db)]

@@ -1,0 +1,152 @@
+"""Experimenter REST: study sessions, their control (published on Zenoh), events and exports."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from collections.abc import Iterator
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, HTTPException, Path, Query, Request, status
+from fastapi.responses import StreamingResponse
+
+from services.common.messages import Control
+from services.study_server import protocols
+from services.study_server.deps import BridgeDep, DbDep, Experimenter, SettingsDep
+from services.study_server.frames import STATUS_AFTER
+from services.study_server.schemas import (
+    SESSION_ID_PATTERN,
+    ControlRequest,
+    EventPublic,
+    SessionCreate,
+    SessionPublic,
+)
+from storage import repo
+from storage.models import StudySession
+
+router = APIRouter(prefix="/api/sessions", tags=["sessions"], dependencies=[Experimenter])
+SessionIdPath = Annotated[str, Path(pattern=SESSION_ID_PATTERN, description="Session id")]
+Command = Literal["start", "pause", "resume", "stop"]
+#: Command -> statuses it may be given in.
+ALLOWED_FROM: dict[str, tuple[str, ...]] = {
+    "start": ("created",), "pause": ("running",), "resume": ("paused",),
+    "stop": ("created", "running", "paused"),
+}
+
+
+def _unprocessable(field: str, msg: str) -> HTTPException:
+    return HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
+                         [{"loc": ["body", field], "msg": msg, "type": "value_error"}])
+
+
+def public(s: StudySession, request: Request, base: str | None) -> SessionPublic:
+    root = (base or str(request.base_url)).rstrip("/")
+    return SessionPublic.model_validate(s).model_copy(
+        update={"tablet_url": f"{root}/tablet/{s.join_code}"})
+
+
+def _get(db: DbDep, session_id: str) -> StudySession:
+    s = repo.get_session(db, session_id=session_id)
+    if s is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no session {session_id!r}")
+    return s
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=SessionPublic)
+def create_session(body: SessionCreate, db: DbDep, request: Request,
+                   settings: SettingsDep) -> SessionPublic:
+    from services.learner.config import variant_config
+
+    if repo.get_participant(db, participant_id=body.participant_id) is None:
+        raise _unprocessable("participant_id", f"no participant with id {body.participant_id}")
+    try:
+        proto = protocols.load(body.protocol, settings.protocol_dir)
+    except (LookupError, ValueError, OSError) as err:
+        raise _unprocessable("protocol", str(err)) from None
+    variant = body.variant or proto.default_variant or "lunaa-bcr"
+    try:
+        variant_config(variant)
+    except ValueError as err:
+        raise _unprocessable("variant", str(err)) from None
+    s = repo.create_session(db, participant_id=body.participant_id, protocol=body.protocol,
+                            variant=variant, seed=body.seed)
+    return public(s, request, settings.public_url)
+
+
+@router.get("", response_model=list[SessionPublic])
+def list_sessions(db: DbDep, request: Request, settings: SettingsDep,
+                  participant_id: Annotated[int | None, Query(ge=1)] = None
+                  ) -> list[SessionPublic]:
+    return [public(s, request, settings.public_url)
+            for s in repo.list_sessions(db, participant_id=participant_id)]
+
+
+@router.get("/{session_id}", response_model=SessionPublic)
+def get_session(session_id: SessionIdPath, db: DbDep, request: Request,
+                settings: SettingsDep) -> SessionPublic:
+    return public(_get(db, session_id), request, settings.public_url)
+
+
+@router.post("/{session_id}/{command}", response_model=SessionPublic)
+def control(session_id: SessionIdPath, command: Command, db: DbDep, bridge: BridgeDep,
+            request: Request, settings: SettingsDep,
+            body: ControlRequest | None = None) -> SessionPublic:
+    """Change the session's status and publish the Control message on Zenoh."""
+    s = _get(db, session_id)
+    if s.status not in ALLOWED_FROM[command]:
+        raise HTTPException(status.HTTP_409_CONFLICT,
+                            f"session {session_id!r} is {s.status}; {command} needs "
+                            f"{' or '.join(ALLOWED_FROM[command])}")
+    msg = Control(session_id=s.id, command=command, protocol=s.protocol, variant=s.variant,
+                  seed=s.seed, run=body.run if body else None,
+                  participant_id=s.participant.code)
+    s = repo.set_status(db, session_id=s.id, status=STATUS_AFTER[command])
+    try:
+        bridge.publish(msg)
+    except Exception as err:  # noqa: BLE001 - the bus is down: say so, the status is kept
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE,
+                            f"status set to {s.status} but Control not published: {err}") from None
+    return public(s, request, settings.public_url)
+
+
+@router.get("/{session_id}/events", response_model=list[EventPublic])
+def list_events(session_id: SessionIdPath, db: DbDep,
+                after_seq: Annotated[int, Query(ge=0)] = 0,
+                limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
+                topic: Annotated[list[str] | None, Query(max_length=16)] = None
+                ) -> list[EventPublic]:
+    _get(db, session_id)
+    return [EventPublic.model_validate(e) for e in
+            repo.list_events(db, session_id=session_id, after_seq=after_seq, limit=limit,
+                             topics=topic)]
+
+
+def _rows(factory: object, session_id: str, fmt: str) -> Iterator[str]:
+    with factory() as db:  # type: ignore[operator]
+        if fmt == "jsonl":
+            for row in repo.iter_export_rows(db, session_id=session_id):
+                yield json.dumps(row, separators=(",", ":")) + "\n"
+            return
+        buf = io.StringIO()
+        writer = csv.writer(buf)
+        writer.writerow(repo.EXPORT_COLUMNS)
+        for row in repo.iter_export_rows(db, session_id=session_id):
+            writer.writerow([json.dumps(row[c], separators=(",", ":")) if c == "payload"
+                             else row[c] for c in repo.EXPORT_COLUMNS])
+            if buf.tell() > 64 * 1024:
+                yield buf.getvalue()
+                buf.seek(0)
+                buf.truncate()
+        yield buf.getvalue()
+
+
+@router.get("/{session_id}/export")
+def export(session_id: SessionIdPath, db: DbDep, request: Request,
+           format: Annotated[Literal["csv", "jsonl"], Query()] = "jsonl") -> StreamingResponse:
+    """Every event of the session; the file name is made from the validated session id only."""
+    s = _get(db, session_id)
+    media = "text/csv" if format == "csv" else "application/x-ndjson"
+    return StreamingResponse(
+        _rows(request.app.state.session_factory, s.id, format), media_type=media,
+        headers={"Content-Disposition": f'attachment; filename="lunaa-{s.id}.{format}"'})

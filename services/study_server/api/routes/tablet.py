@@ -1,0 +1,170 @@
+"""Participant tablet: the page at /tablet/{join_code} and its WebSocket (own session only)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import re
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect, status
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse
+
+from services.common.messages import Advice, now_ms
+from services.study_server import protocols
+from services.study_server.api.routes._ws import (
+    TOO_BIG,
+    pump,
+    queue_error,
+    receive_text,
+    refuse,
+    too_big,
+)
+from services.study_server.deps import DbDep, SettingsDep, origin_ok, ws_state
+from services.study_server.frames import AdviceFrame, FrameError, TabletView, parse_frame
+from services.study_server.schemas import JOIN_CODE_PATTERN
+from storage import repo
+
+log = logging.getLogger("services.study_server")
+router = APIRouter(tags=["tablet"])
+#: Topics that decide the tablet's view (status, pending request, state name).
+VIEW_TOPICS = ("control", "state", "advice_request", "advice", "action")
+
+
+class TabletAdvice(Advice):
+    """Advice as the server publishes it: the page's timestamps beside the server's own."""
+
+    client_sent_at_ms: float | None = None
+    """Page's wall clock when it sent the advice."""
+    server_received_at_ms: float
+    """Server's wall clock when the advice frame arrived (``timestamp_ms`` is when published)."""
+
+
+@router.get("/tablet/{join_code}", include_in_schema=False)
+def tablet_page(join_code: str, db: DbDep, settings: SettingsDep) -> FileResponse:
+    if not re.match(JOIN_CODE_PATTERN, join_code) or \
+            repo.get_session_by_join_code(db, join_code=join_code) is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, "no session with this join code")
+    return FileResponse(settings.web_dir / "tablet.html", media_type="text/html")
+
+
+def _open(factory: Any, join_code: str, protocol_dir: Any) -> tuple[dict[str, Any], TabletView,
+                                                                   int] | None:
+    """The session behind ``join_code``, its protocol's rules and the view its log leads to."""
+    with factory() as db:
+        s = repo.get_session_by_join_code(db, join_code=join_code)
+        if s is None:
+            return None
+        try:
+            proto = protocols.load(s.protocol, protocol_dir)
+            info = {"instructions": proto.instructions, "feedback": proto.feedback,
+                    "may_reject": proto.may_reject}
+        except Exception:  # noqa: BLE001 - a protocol file gone since: the tablet still works
+            log.exception("protocol %r of session %s", s.protocol, s.id)
+            info = {"instructions": "", "feedback": False, "may_reject": False}
+        view = TabletView(s.status, feedback=info["feedback"])
+        last, after = 0, 0
+        while True:
+            events = repo.list_events(db, session_id=s.id, after_seq=after, topics=VIEW_TOPICS)
+            for e in events:
+                view.apply(e.topic, e.payload)
+                last = e.seq
+            if len(events) < 10_000:
+                break
+            after = events[-1].seq
+        hello = {"type": "hello", "session_id": s.id, "protocol": s.protocol, **info,
+                 "status": view.status}
+        return hello, view, last
+
+
+@router.websocket("/ws/tablet/{join_code}")
+async def tablet_socket(ws: WebSocket, join_code: str) -> None:
+    settings, factory, bridge = ws_state(ws)
+    if not origin_ok(ws, settings):
+        await refuse(ws, "origin not allowed")
+        return
+    sid = await run_in_threadpool(_session_id, factory, join_code)
+    if sid is None:
+        await refuse(ws, "unknown join code")
+        return
+    lst = bridge.listen(sid)  # before reading the log: nothing committed from now on is missed
+    try:
+        await _serve(ws, lst, factory, join_code, settings, bridge)
+    except WebSocketDisconnect:
+        pass
+    finally:
+        bridge.unlisten(lst)
+
+
+def _session_id(factory: Any, join_code: str) -> str | None:
+    with factory() as db:
+        s = repo.get_session_by_join_code(db, join_code=join_code)
+        return None if s is None else s.id
+
+
+async def _serve(ws: WebSocket, lst: Any, factory: Any, join_code: str, settings: Any,
+                 bridge: Any) -> None:
+    opened = await run_in_threadpool(_open, factory, join_code, settings.protocol_dir)
+    if opened is None:
+        await refuse(ws, "unknown join code")
+        return
+    hello, view, last_seq = opened
+    sid = hello["session_id"]
+    await ws.accept()
+    await ws.send_json(hello)
+    if view.pending is not None:
+        await ws.send_json(view.pending)
+    sender = asyncio.create_task(pump(ws, lst, last_seq, lambda _s, t, p: view.apply(t, p)))
+    loop = asyncio.get_running_loop()
+    try:
+        while not sender.done():
+            recv = asyncio.ensure_future(receive_text(ws))
+            done, _ = await asyncio.wait({recv, sender}, return_when=asyncio.FIRST_COMPLETED)
+            if recv not in done:
+                recv.cancel()
+                break
+            raw = recv.result()
+            try:
+                frame = parse_frame(raw, max_bytes=settings.max_frame_bytes)
+                if isinstance(frame, AdviceFrame):
+                    view.check_advice(frame)
+            except FrameError as err:
+                queue_error(lst, str(err))
+                if too_big(err):
+                    lst.queue.put_nowait(("close", TOO_BIG, "frame too large"))
+                continue
+            if not isinstance(frame, AdviceFrame):
+                lst.queue.put_nowait(("frame", {"type": "pong"}))
+                continue
+            _publish_advice(bridge, sid, frame, view, lst, loop, settings.ack_timeout_s)
+    finally:
+        sender.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await sender
+
+
+def _publish_advice(bridge: Any, sid: str, frame: AdviceFrame, view: TabletView, lst: Any,
+                    loop: asyncio.AbstractEventLoop, timeout_s: float) -> None:
+    received = now_ms()
+    msg = TabletAdvice(session_id=sid, request_id=frame.request_id, action=frame.action,
+                       response_time_ms=frame.response_time_ms,
+                       options_shown_at_ms=frame.options_shown_at_ms, advisor="tablet",
+                       client_sent_at_ms=frame.client_sent_at_ms,
+                       server_received_at_ms=received)
+    view.awaiting_ack.add(frame.request_id)
+    try:
+        bridge.publish(msg)
+    except Exception as err:  # noqa: BLE001 - the bus is down: tell the page, it may retry
+        view.awaiting_ack.discard(frame.request_id)
+        queue_error(lst, f"advice not sent: {err}")
+        return
+
+    def _late() -> None:
+        if frame.request_id in view.awaiting_ack:
+            view.awaiting_ack.discard(frame.request_id)
+            queue_error(lst, f"advice for {frame.request_id!r} was not recorded within "
+                             f"{timeout_s:g} s; send it again")
+
+    loop.call_later(timeout_s, _late)

@@ -1,0 +1,146 @@
+"""Zenoh side of the study server: Control/Advice out, recorder in, committed events to sockets.
+
+Every ``lunaa/v1/<session>/*`` message is persisted by storage's :class:`Recorder`; only after
+its commit does the bridge hand it to the WebSocket clients of that session (the commit is the
+acknowledgement). Camera frames are a best-effort stream, forwarded straight from Zenoh.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from services.common import bus
+from services.common.keys import SessionKey, Topic, topic_wildcard
+from services.common.messages import CameraFrame, Message
+
+log = logging.getLogger("services.study_server")
+
+#: One committed event as handed to clients: (seq, topic, payload).
+Committed = tuple[int, str, dict[str, Any]]
+#: Sent to a listener when it fell too far behind and must reconnect.
+OVERFLOW = ("overflow",)
+
+
+@dataclass(eq=False)
+class Listener:
+    """One WebSocket client of a session: its inbox of committed events and camera frames."""
+
+    session_id: str
+    limit: int
+    queue: asyncio.Queue[tuple[Any, ...]] = field(default_factory=asyncio.Queue)
+    overflow: bool = False
+
+    def offer(self, item: tuple[Any, ...]) -> None:
+        if self.overflow:
+            return
+        if self.queue.qsize() >= self.limit:
+            self.overflow = True
+            self.queue.put_nowait(OVERFLOW)
+            return
+        self.queue.put_nowait(item)
+
+
+def _payload(raw: Any) -> dict[str, Any]:
+    if isinstance(raw, (bytes, bytearray, str)):
+        raw = json.loads(raw)
+    return dict(raw) if isinstance(raw, dict) else {"value": raw}
+
+
+class Bridge:
+    """Owns the recorder and fans committed events out to the event loop's listeners."""
+
+    def __init__(self, z: zenoh.Session, session_factory: Any, *, client_queue: int = 2000,
+                 recorder: Any = None) -> None:
+        self.z = z
+        self.session_factory = session_factory
+        self.client_queue = client_queue
+        self.rejects = bus.RejectCounter("study_server")
+        self.pubs = bus.Publishers(z)
+        self._listeners: dict[str, set[Listener]] = {}
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._lock = threading.Lock()
+        self._recorder = recorder
+        self._camera_sub: Any = None
+
+    # --- lifecycle --------------------------------------------------------------------------
+    def start(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Start recording (storage's Recorder) and the camera stream; call from the loop."""
+        self._loop = loop
+        if self._recorder is None:
+            from storage.recorder import Recorder
+
+            self._recorder = Recorder(self.z, self.session_factory)
+        self._recorder.on_committed(self._on_committed)
+        start = getattr(self._recorder, "start", None)
+        if callable(start):
+            start()
+        self._camera_sub = bus.subscribe(self.z, topic_wildcard(Topic.CAMERA), self._on_camera,
+                                         self.rejects)
+
+    def close(self) -> None:
+        """Stop the camera stream, flush and close the recorder (committing what it holds)."""
+        if self._camera_sub is not None:
+            self._camera_sub.undeclare()
+            self._camera_sub = None
+        if self._recorder is not None:
+            self._recorder.close()
+        self._loop = None
+
+    @property
+    def recorder(self) -> Any:
+        return self._recorder
+
+    # --- out to Zenoh -----------------------------------------------------------------------
+    def publish(self, message: Message) -> None:
+        """Publish a Control or Advice with its topic's QoS (reliable, express)."""
+        self.pubs.send(message)
+
+    # --- in from the recorder / Zenoh -------------------------------------------------------
+    def listen(self, session_id: str) -> Listener:
+        """A new listener of ``session_id``'s committed events; call from the event loop."""
+        lst = Listener(session_id, self.client_queue)
+        with self._lock:
+            self._listeners.setdefault(session_id, set()).add(lst)
+        return lst
+
+    def unlisten(self, lst: Listener) -> None:
+        with self._lock:
+            group = self._listeners.get(lst.session_id)
+            if group is not None:
+                group.discard(lst)
+                if not group:
+                    del self._listeners[lst.session_id]
+
+    def _targets(self, session_id: str) -> list[Listener]:
+        with self._lock:
+            return list(self._listeners.get(session_id, ()))
+
+    def _on_committed(self, session_id: str, events: list[tuple[int, str, Any]]) -> None:
+        # Recorder's writer thread, after the commit: hop onto the event loop.
+        loop = self._loop
+        if loop is None or not self._targets(session_id):
+            return
+        batch = [(int(seq), str(topic), _payload(p)) for seq, topic, p in events
+                 if str(topic) != Topic.CAMERA]
+        if batch:
+            loop.call_soon_threadsafe(self._dispatch, session_id, ("events", batch))
+
+    def _on_camera(self, key: SessionKey, msg: Message) -> None:
+        loop = self._loop
+        if loop is None or not isinstance(msg, CameraFrame) or not self._targets(key.session_id):
+            return
+        frame = {"type": "camera", "data_b64": msg.data_b64, "encoding": msg.encoding,
+                 "width": msg.width, "height": msg.height, "episode": msg.episode,
+                 "step": msg.step}
+        loop.call_soon_threadsafe(self._dispatch, key.session_id, ("camera", frame))
+
+    def _dispatch(self, session_id: str, item: tuple[Any, ...]) -> None:
+        for lst in self._targets(session_id):
+            lst.offer(item)

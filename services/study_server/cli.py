@@ -1,0 +1,84 @@
+"""``lunaa serve``: the study server (REST, pages, WebSockets) on one host and port."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import secrets
+import sys
+from pathlib import Path
+from typing import Any
+
+from services.study_server.config import TOKEN_ENV
+
+#: uvicorn refuses frames this many times the app's own limit (the app answers in between).
+WS_HARD_LIMIT_FACTOR = 4
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("serve", help="run the study server (dashboard, tablet pages, REST)")
+    p.add_argument("--db", default="lunaa.db", metavar="PATH",
+                   help="SQLite file or SQLAlchemy URL (default ./lunaa.db)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="port (default 8000)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to (repeatable)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on (repeatable)")
+    p.add_argument("--mode", choices=["peer", "client", "router"], help="Zenoh mode")
+    p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                   help="extra WebSocket origin, e.g. http://10.0.0.7:8000 (repeatable)")
+    p.add_argument("--public-url", metavar="URL",
+                   help="base of tablet URLs given to experimenters (default: request URL)")
+    p.add_argument("--log-level", default="info",
+                   choices=["critical", "error", "warning", "info", "debug"])
+    p.set_defaults(func=run_serve)
+
+
+def dashboard_url(host: str, port: int) -> str:
+    shown = {"0.0.0.0": "127.0.0.1", "::": "[::1]"}.get(host, host)
+    if ":" in shown and not shown.startswith("["):
+        shown = f"[{shown}]"
+    return f"http://{shown}:{port}/"
+
+
+def token_from_env() -> tuple[str, bool]:
+    """The experimenter token and whether it was generated here."""
+    token = os.environ.get(TOKEN_ENV, "").strip()
+    if token:
+        return token, False
+    return secrets.token_urlsafe(24), True
+
+
+def build_settings(args: argparse.Namespace, token: str) -> Any:
+    from services.common.settings import load_settings
+    from services.study_server.config import ServerSettings
+    from storage.db import normalise_url
+
+    if not 0 < args.port < 65536:
+        raise ValueError(f"--port {args.port}: must be 1-65535")
+    if len(token) < 16:
+        raise ValueError(f"{TOKEN_ENV} must be at least 16 characters")
+    base = load_settings(connect=args.connect, listen=args.listen, mode=args.mode)
+    db = args.db if "://" in args.db else str(Path(args.db).expanduser().resolve())
+    return ServerSettings(db_url=normalise_url(db), token=token, zenoh=base.zenoh,
+                          protocol_dir=base.protocol_dir, allowed_origins=args.allow_origin,
+                          public_url=args.public_url)
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from services.study_server.main import create_app
+
+    token, generated = token_from_env()
+    settings = build_settings(args, token)
+    app = create_app(settings)
+    print(f"[serve] dashboard: {dashboard_url(args.host, args.port)}", file=sys.stderr, flush=True)
+    print(f"[serve] experimenter token{' (generated)' if generated else ''}: {token}",
+          file=sys.stderr, flush=True)
+    print(f"[serve] database: {settings.db_url}", file=sys.stderr, flush=True)
+    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level,
+                ws_max_size=settings.max_frame_bytes * WS_HARD_LIMIT_FACTOR,
+                ws_ping_interval=20.0, ws_ping_timeout=20.0)
+    return 0

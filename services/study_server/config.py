@@ -1,0 +1,40 @@
+"""Typed settings of the study server (database, token, Zenoh, limits, pages)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import BaseModel, Field
+
+from services.common.settings import ZenohSettings
+
+#: The static pages (tablet.html, index.html, assets) shipped beside the services.
+WEB_DIR = Path(__file__).resolve().parents[2] / "web_tablet"
+TOKEN_ENV = "LUNAA_EXPERIMENTER_TOKEN"
+
+
+class ServerSettings(BaseModel):
+    """Everything ``create_app`` needs; ``lunaa serve`` fills it from flags and environment."""
+
+    db_url: str = "sqlite:///lunaa.db"
+    """SQLAlchemy URL of the study database (SQLite file or PostgreSQL)."""
+    token: str = Field(min_length=16, max_length=256)
+    """Experimenter Bearer token (``LUNAA_EXPERIMENTER_TOKEN``, else generated and printed)."""
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    protocol_dir: Path | None = None
+    """A lab's own protocol directory, searched beside the built-in protocols."""
+    web_dir: Path = WEB_DIR
+    allowed_origins: list[str] = Field(default_factory=list)
+    """Extra WebSocket origins (``http://tablet-host:8000``); the server's own origin always is."""
+    public_url: str | None = None
+    """Base of the ``tablet_url`` returned to experimenters; None: the URL the request came to."""
+    max_body_bytes: int = Field(default=64 * 1024, gt=0)
+    """Largest HTTP request body accepted (413 above)."""
+    max_frame_bytes: int = Field(default=16 * 1024, gt=0)
+    """Largest WebSocket frame a page may send (error frame and close 1009 above)."""
+    replay_events: int = Field(default=500, ge=0)
+    """Committed events replayed to a dashboard WebSocket when it connects."""
+    ack_timeout_s: float = Field(default=5.0, gt=0)
+    """How long a tablet waits for its advice to be committed before an error frame."""
+    client_queue: int = Field(default=2000, gt=0)
+    """Frames buffered per WebSocket client; a client that falls this far behind is dropped."""

@@ -1,0 +1,140 @@
+"""WebSocket frames of the tablet and dashboard: inbound pydantic models, outbound builders."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+
+from services.common.messages import RequestId, summarise
+
+STATUS_AFTER = {"start": "running", "pause": "paused", "resume": "running", "stop": "stopped"}
+
+
+class _Frame(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class AdviceFrame(_Frame):
+    """page -> server: the participant's advice for the pending request."""
+
+    type: Literal["advice"]
+    request_id: RequestId
+    action: int = Field(ge=0)
+    response_time_ms: float = Field(ge=0, le=3_600_000)
+    """Options shown -> tap, measured in the page with ``performance.now()``."""
+    options_shown_at_ms: float | None = Field(default=None, ge=0)
+    """Page's wall clock (epoch ms) when every option was visible."""
+    client_sent_at_ms: float | None = Field(default=None, ge=0)
+
+
+class PingFrame(_Frame):
+    """page -> server: keep-alive; answered with ``{"type": "pong"}``."""
+
+    type: Literal["ping"]
+
+
+TabletInbound = Annotated[AdviceFrame | PingFrame, Field(discriminator="type")]
+DashboardInbound = PingFrame
+_TABLET = TypeAdapter(TabletInbound)
+_DASHBOARD = TypeAdapter(DashboardInbound)
+
+
+class FrameError(ValueError):
+    """A frame the server refuses; ``str()`` is the ``detail`` of the error frame."""
+
+
+def parse_frame(text: str | bytes | None, *, max_bytes: int,
+                dashboard: bool = False) -> AdviceFrame | PingFrame:
+    """Validate one inbound frame; raise :class:`FrameError` saying what is wrong."""
+    if text is None:
+        raise FrameError("binary frames are not accepted; send JSON text")
+    size = len(text.encode() if isinstance(text, str) else text)
+    if size > max_bytes:
+        raise FrameError(f"frame of {size} bytes is larger than the limit of {max_bytes}")
+    try:
+        data = json.loads(text)
+    except ValueError as err:
+        raise FrameError(f"frame is not JSON: {err}") from None
+    if not isinstance(data, dict):
+        raise FrameError("frame must be a JSON object with a 'type'")
+    try:
+        return (_DASHBOARD if dashboard else _TABLET).validate_python(data)
+    except ValidationError as err:
+        raise FrameError(summarise(err)) from None
+
+
+def error(detail: str) -> dict[str, Any]:
+    return {"type": "error", "detail": detail}
+
+
+class TabletView:
+    """What one tablet knows of its session: status, pending advice request, latest state.
+
+    Fed with committed events in sequence order; returns the frames the page must get.
+    """
+
+    def __init__(self, status: str, *, feedback: bool) -> None:
+        self.status = status
+        self.feedback = feedback
+        self.pending: dict[str, Any] | None = None
+        self.awaiting_ack: set[str] = set()
+        self._state: dict[str, Any] = {}
+
+    def apply(self, topic: str, p: dict[str, Any]) -> list[dict[str, Any]]:
+        if topic == "state":
+            self._state = p
+            return []
+        if topic == "advice_request":
+            names = p.get("option_names") or []
+            options = [{"id": a, "name": names[i] if i < len(names) else str(a)}
+                       for i, a in enumerate(p.get("options", []))]
+            state_name = (self._state.get("state_name")
+                          if self._state.get("state_id") == p.get("state_id") else None)
+            self.pending = {"type": "advice_request", "request_id": p.get("request_id"),
+                            "options": options, "state_name": state_name,
+                            "episode": p.get("episode", 0), "step": p.get("step", 0),
+                            "timeout_ms": p.get("timeout_ms")}
+            return [self.pending]
+        if topic == "advice":
+            rid = p.get("request_id")
+            self._answered(rid)
+            if rid in self.awaiting_ack:
+                self.awaiting_ack.discard(rid)
+                return [{"type": "ack", "request_id": rid}]
+            return []
+        if topic == "action":
+            self._answered(p.get("request_id"))
+            return [{"type": "action", **p}]
+        if topic == "episode":
+            if not (self.feedback and p.get("feedback_shown")):
+                return []
+            return [{"type": "episode", "episode": p.get("episode"), "return": p.get("return"),
+                     "feedback_shown": True, "success": p.get("success")}]
+        if topic == "control":
+            status = STATUS_AFTER.get(str(p.get("command")))
+            if status is None:
+                return []
+            self.status = status
+            if status == "stopped":
+                self.pending = None
+            return [{"type": "status", "status": status}]
+        return []
+
+    def _answered(self, request_id: Any) -> None:
+        if self.pending is not None and self.pending.get("request_id") == request_id:
+            self.pending = None
+
+    def check_advice(self, frame: AdviceFrame) -> None:
+        """Raise :class:`FrameError` unless ``frame`` answers the pending request."""
+        if self.status != "running":
+            raise FrameError(f"session is {self.status}; advice is taken while it is running")
+        if frame.request_id in self.awaiting_ack:
+            raise FrameError(f"advice for request {frame.request_id!r} is already being "
+                             "recorded")
+        if self.pending is None or self.pending.get("request_id") != frame.request_id:
+            raise FrameError(f"request {frame.request_id!r} is not the pending advice request")
+        ids = [o["id"] for o in self.pending["options"]]
+        if frame.action not in ids:
+            raise FrameError(f"action {frame.action} is not one of the options {ids}")

@@ -1,0 +1,97 @@
+"""Builds the study server's FastAPI app: lifespan (database, Zenoh, recorder), routers, pages."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+
+from services.study_server.api.routes import dashboard, participants, protocols, sessions, tablet
+from services.study_server.config import ServerSettings
+
+
+class BodyLimit:
+    """ASGI middleware: 413 for an HTTP body above ``max_bytes`` (declared or streamed)."""
+
+    def __init__(self, app: Any, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        declared = dict(scope.get("headers") or []).get(b"content-length")
+        if declared is not None and (not declared.isdigit() or int(declared) > self.max_bytes):
+            await self._reject(send)
+            return
+        seen = 0
+
+        async def limited() -> Any:
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.max_bytes:
+                    raise _TooLarge
+            return msg
+
+        try:
+            await self.app(scope, limited, send)
+        except _TooLarge:
+            await self._reject(send)
+
+    async def _reject(self, send: Any) -> None:
+        body = (b'{"detail":"request body larger than the limit of %d bytes"}'
+                % self.max_bytes)
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", b"application/json"),
+                                (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def create_app(settings: ServerSettings) -> FastAPI:
+    """The app; its lifespan opens the database (migrated), Zenoh and the recorder."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        from services.common import bus
+        from services.study_server.bridge import Bridge
+        from storage.db import init_db, session_factory
+
+        engine = init_db(settings.db_url)
+        app.state.session_factory = session_factory(engine)
+        z = bus.open_session(settings.zenoh)
+        bridge = Bridge(z, app.state.session_factory, client_queue=settings.client_queue)
+        bridge.start(asyncio.get_running_loop())
+        app.state.bridge = bridge
+        try:
+            yield
+        finally:
+            bridge.close()
+            z.close()
+            engine.dispose()
+
+    app = FastAPI(title="LUNAA study server", version="1", lifespan=lifespan,
+                  description="Experimenter REST (Bearer token), tablet and dashboard "
+                              "WebSockets, bridged to the LUNAA Zenoh services.")
+    app.state.settings = settings
+    for module in (participants, sessions, protocols, tablet, dashboard):
+        app.include_router(module.router)
+
+    @app.get("/healthz", tags=["health"])
+    def healthz() -> dict[str, bool]:
+        return {"ok": True}
+
+    if settings.web_dir.is_dir():
+        app.mount("/static", StaticFiles(directory=settings.web_dir), name="static")
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    return app

@@ -1,0 +1,81 @@
+"""REST schemas (XCreate / XPublic) of the study server."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+ParticipantCode = Annotated[str, Field(min_length=1, max_length=32, pattern=r"^[A-Za-z0-9_-]+$",
+                                       description="Pseudonymous code, no names")]
+Name = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
+#: Path parameter of a session id (the Zenoh key chunk; used in the export file name).
+SESSION_ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,128}$"
+JOIN_CODE_PATTERN = r"^[A-Za-z0-9]{8}$"
+
+
+class _In(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ParticipantCreate(_In):
+    code: ParticipantCode
+    study_id: int | None = Field(default=None, ge=1)
+
+
+class ParticipantPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    id: int
+    code: str
+    study_id: int | None
+    created_at: datetime
+
+
+class SessionCreate(_In):
+    participant_id: int = Field(ge=1)
+    protocol: Name
+    variant: Name | None = None
+    """None: the protocol's default variant."""
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+
+
+class SessionPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    id: str
+    participant_id: int
+    protocol: str
+    variant: str
+    seed: int
+    status: str
+    join_code: str
+    created_at: datetime
+    started_at: datetime | None
+    ended_at: datetime | None
+    last_seq: int
+    tablet_url: str = ""
+
+
+class ControlRequest(_In):
+    """Optional body of start/pause/resume/stop."""
+
+    run: int | None = Field(default=None, ge=0)
+
+
+class EventPublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    seq: int
+    mono_ns: int
+    wall_ms: float
+    topic: str
+    payload: dict[str, Any]
+
+
+class ProtocolPublic(BaseModel):
+    name: str
+    instructions: str = ""
+    feedback: bool = False
+    may_reject: bool = False
+    default_variant: str | None = None
+    detail: dict[str, Any] = Field(default_factory=dict)
+    """The whole protocol file, validated."""
