@@ -51,11 +51,12 @@ def test_run_writes_consistent_json(tmp_path: Path) -> None:
 
 
 def test_explicit_self_confidence_is_recorded(tmp_path: Path) -> None:
-    out = tmp_path / "run.json"
     proc = lunaa("run", "--advice", "consistent", "--variants", "t-sc", "--e-start", "3",
-                 "--slope", "0.5", "--wrong-action", "down", "--json", str(out), *TINY)
+                 "--slope", "0.5", "--wrong-action", "down", "--reject-advice",
+                 "--out", str(tmp_path), *TINY)
     assert proc.returncode == 0, proc.stderr
-    doc = json.loads(out.read_text())
+    doc = json.loads((tmp_path / "gridworld_run.json").read_text())
+    assert doc["config"]["reject_advice"] is True
     assert (doc["variants"]["t-sc"]["e_start"], doc["variants"]["t-sc"]["slope"]) == (3.0, 0.5)
     assert doc["kruskal"] is None  # a single group has no test
     assert doc["config"]["wrong_action"] == "down"
