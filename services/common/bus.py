@@ -1,0 +1,315 @@
+"""Zenoh adapter shared by the services: sessions from settings, per-topic QoS, rejects."""
+
+from __future__ import annotations
+
+import json
+import logging
+import socket
+import threading
+from collections import Counter
+from collections.abc import Callable, Iterable
+from typing import Any, NamedTuple
+
+import zenoh
+
+from services.common.keys import (
+    SessionKey,
+    Topic,
+    build_key,
+    build_liveliness_key,
+    parse_key,
+)
+from services.common.messages import DecodeError, Message, decode, decode_sample, encode
+from services.common.settings import ZenohSettings
+
+log = logging.getLogger(__name__)
+
+JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+class QoS(NamedTuple):
+    """How one topic is sent; see docs/PROTOCOL.md for the reasons."""
+
+    reliable: bool
+    """RELIABLE + BLOCK (never lost, the sender waits when a queue is full) or
+    BEST_EFFORT + DROP (latest wins)."""
+    priority: zenoh.Priority = zenoh.Priority.DATA
+    express: bool = False
+    """Send at once instead of batching (lower latency for human-paced decisions)."""
+
+    @property
+    def congestion_control(self) -> zenoh.CongestionControl:
+        return zenoh.CongestionControl.BLOCK if self.reliable else zenoh.CongestionControl.DROP
+
+    @property
+    def reliability(self) -> zenoh.Reliability:
+        return zenoh.Reliability.RELIABLE if self.reliable else zenoh.Reliability.BEST_EFFORT
+
+
+_DECISION = QoS(reliable=True, priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+_RECORD = QoS(reliable=True, priority=zenoh.Priority.DATA)
+_STREAM = QoS(reliable=False, priority=zenoh.Priority.DATA_LOW)
+
+#: Per-topic QoS. Everything a decision waits for is reliable + BLOCK; sensor streams DROP.
+TOPIC_QOS: dict[Topic, QoS] = {
+    Topic.CONTROL: _DECISION,
+    Topic.STATE: _DECISION,
+    Topic.ADVICE_REQUEST: _DECISION,
+    Topic.ADVICE: _DECISION,
+    Topic.CERTAINTY: _DECISION,
+    Topic.ACTION: _DECISION,
+    Topic.TRANSITION: _DECISION,
+    Topic.EPISODE: _RECORD,
+    Topic.TRUST: _RECORD,
+    Topic.TABLES: _RECORD,
+    Topic.FACE_AUS: QoS(reliable=False, priority=zenoh.Priority.DATA),
+    Topic.CAMERA: _STREAM,
+}
+assert set(TOPIC_QOS) == set(Topic)
+
+
+# --- sessions ---------------------------------------------------------------------------------
+def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
+    """A ``zenoh.Config`` from settings (``config_file`` first, then the fields on top)."""
+    conf = (zenoh.Config.from_file(str(settings.config_file)) if settings.config_file
+            else zenoh.Config())
+    conf.insert_json5("mode", json.dumps(settings.mode))
+    if settings.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
+    if settings.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(settings.listen))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
+    conf.insert_json5("scouting/gossip/enabled", json.dumps(settings.gossip_scouting))
+    if settings.connect_timeout_ms is not None:
+        conf.insert_json5("connect/timeout_ms", json.dumps(settings.connect_timeout_ms))
+    if settings.exit_on_failure is not None:
+        conf.insert_json5("connect/exit_on_failure", json.dumps(settings.exit_on_failure))
+    return conf
+
+
+def open_session(settings: ZenohSettings | None = None) -> zenoh.Session:
+    """Open a Zenoh session; use as ``with open_session(s) as session: ...``."""
+    return zenoh.open(zenoh_config(settings or ZenohSettings()))
+
+
+def open_router(listen: str | Iterable[str] = "tcp/127.0.0.1:7447", *,
+                multicast_scouting: bool = False) -> zenoh.Session:
+    """An embedded Zenoh router (the Python binding in router mode) listening on ``listen``."""
+    endpoints = [listen] if isinstance(listen, str) else list(listen)
+    return open_session(ZenohSettings(mode="router", connect=[], listen=endpoints,
+                                      multicast_scouting=multicast_scouting,
+                                      exit_on_failure=None))
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """``tcp/<host>:<port>`` with a port that was free a moment ago (for tests)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        port = s.getsockname()[1]
+    return f"tcp/{host}:{port}"
+
+
+# --- publishing -------------------------------------------------------------------------------
+def qos_for(key: str, reliable: bool | None = None) -> QoS:
+    """The topic's QoS, or ``reliable`` forced on / off."""
+    qos = TOPIC_QOS[parse_key(key).topic]
+    if reliable is None or reliable == qos.reliable:
+        return qos
+    return QoS(reliable=reliable, priority=qos.priority, express=qos.express)
+
+
+def _check(key: str, message: Message) -> None:
+    sk = parse_key(key)
+    if sk.topic != message.topic or sk.session_id != message.session_id:
+        raise ValueError(f"{type(message).__name__} of session {message.session_id!r} "
+                         f"does not belong on {key!r}")
+
+
+def publish(session: zenoh.Session, key: str, message: Message, *,
+            reliable: bool | None = None) -> None:
+    """Put ``message`` on ``key`` with the topic's QoS (``reliable`` overrides it)."""
+    _check(key, message)
+    qos = qos_for(key, reliable)
+    session.put(key, encode(message), encoding=JSON, congestion_control=qos.congestion_control,
+                priority=qos.priority, express=qos.express)
+
+
+def send(session: zenoh.Session, message: Message, *, reliable: bool | None = None) -> None:
+    """Publish on the message's own key ``lunaa/v1/<message.session_id>/<message.topic>``."""
+    publish(session, build_key(message.session_id, message.topic), message, reliable=reliable)
+
+
+def declare_publisher(session: zenoh.Session, key: str,
+                      reliable: bool | None = None) -> zenoh.Publisher:
+    """A publisher with the topic's QoS, reliability included (for hot paths)."""
+    qos = qos_for(key, reliable)
+    return session.declare_publisher(key, encoding=JSON, congestion_control=qos.congestion_control,
+                                     priority=qos.priority, express=qos.express,
+                                     reliability=qos.reliability)
+
+
+class Publishers:
+    """Declared publishers cached per key: ``pubs.send(message)`` on a hot path."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._lock = threading.Lock()
+
+    def send(self, message: Message) -> None:
+        key = build_key(message.session_id, message.topic)
+        pub = self._pubs.get(key)
+        if pub is None:
+            with self._lock:
+                pub = self._pubs.get(key) or declare_publisher(self.session, key)
+                self._pubs[key] = pub
+        pub.put(encode(message))
+
+    def forget(self, session_id: str) -> None:
+        """Undeclare the publishers of a finished session."""
+        with self._lock:
+            for key in [k for k in self._pubs if parse_key(k).session_id == session_id]:
+                self._pubs.pop(key).undeclare()
+
+
+# --- rejects and subscribing ------------------------------------------------------------------
+class RejectCounter:
+    """Counts malformed or unwanted messages per reason and logs them (rate-limited).
+
+    The first ``log_first`` rejects of each reason are logged, then every ``log_every``-th, so a
+    flood of garbage cannot flood the log. Thread-safe: Zenoh callbacks run on Zenoh's threads.
+    """
+
+    def __init__(self, service: str, *, logger: logging.Logger | None = None,
+                 log_first: int = 10, log_every: int = 1000) -> None:
+        self.service = service
+        self.log = logger or logging.getLogger(f"services.{service}")
+        self.log_first = log_first
+        self.log_every = log_every
+        self._counts: Counter[str] = Counter()
+        self._lock = threading.Lock()
+
+    def reject(self, reason: str, detail: str = "", key: str | None = None) -> None:
+        with self._lock:
+            self._counts[reason] += 1
+            n = self._counts[reason]
+        if n <= self.log_first or n % self.log_every == 0:
+            where = f" on {key}" if key else ""
+            self.log.warning("%s rejected a message%s: %s: %s (%d so far)", self.service, where,
+                             reason, detail[:300], n)
+
+    def reject_error(self, err: DecodeError, key: str | None = None) -> None:
+        self.reject(str(err.reason), err.detail, key)
+
+    def __getitem__(self, reason: str) -> int:
+        with self._lock:
+            return self._counts[reason]
+
+    @property
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counts)
+
+    @property
+    def total(self) -> int:
+        with self._lock:
+            return sum(self._counts.values())
+
+
+Handler = Callable[[SessionKey, Message], None]
+
+
+def subscribe(session: zenoh.Session, key_expr: str, handler: Handler,
+              rejects: RejectCounter) -> zenoh.Subscriber[None]:
+    """Subscribe to ``key_expr``; ``handler(session_key, message)`` gets only valid messages.
+
+    Undecodable payloads are counted in ``rejects``; an exception in the handler is logged and
+    counted as ``handler_error`` instead of killing Zenoh's callback thread.
+    """
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            sk, msg = decode_sample(key, sample.payload)
+        except DecodeError as err:
+            rejects.reject_error(err, key)
+            return
+        try:
+            handler(sk, msg)
+        except Exception as exc:  # noqa: BLE001 - a service must survive a bad message
+            rejects.log.exception("handler failed on %s", key)
+            rejects.reject("handler_error", repr(exc), key)
+
+    return session.declare_subscriber(key_expr, on_sample)
+
+
+# --- liveliness and queries -------------------------------------------------------------------
+def declare_token(session: zenoh.Session, service: str, instance: str) -> zenoh.LivelinessToken:
+    """Announce ``lunaa/v1/services/<service>/<instance>`` while the session lives."""
+    return session.liveliness().declare_token(build_liveliness_key(service, instance))
+
+
+def alive(session: zenoh.Session, key_expr: str, timeout_s: float = 2.0) -> list[str]:
+    """Keys of the liveliness tokens currently matching ``key_expr``."""
+    out = []
+    for reply in session.liveliness().get(key_expr, timeout=timeout_s):
+        if reply.ok is not None:
+            out.append(str(reply.ok.key_expr))
+    return sorted(out)
+
+
+def answer(query: zenoh.Query, message: Message) -> None:
+    """Reply to a query with a message on the message's own key."""
+    # QoS of a reply follows the query's (Zenoh >= 1.x ignores per-reply settings).
+    query.reply(build_key(message.session_id, message.topic), encode(message), encoding=JSON)
+
+
+def query(session: zenoh.Session, selector: str, *, timeout_s: float = 2.0,
+          rejects: RejectCounter | None = None, payload: Any = None) -> list[Message]:
+    """All valid replies to a query (e.g. ``lunaa/v1/<s>/tables``); bad ones go to ``rejects``."""
+    out: list[Message] = []
+    kwargs: dict[str, Any] = {"timeout": timeout_s}
+    if payload is not None:
+        kwargs["payload"] = payload
+    for reply in session.get(selector, **kwargs):
+        sample = reply.ok
+        if sample is None:
+            if rejects is not None:
+                err = reply.err
+                rejects.reject("reply_error", str(err.payload.to_string()) if err else "")
+            continue
+        key = str(sample.key_expr)
+        try:
+            out.append(decode_sample(key, sample.payload)[1])
+        except DecodeError as err:
+            if rejects is not None:
+                rejects.reject_error(err, key)
+    return out
+
+
+def declare_queryable(session: zenoh.Session, key_expr: str,
+                      handler: Callable[[zenoh.Query], None],
+                      rejects: RejectCounter) -> zenoh.Queryable[None]:
+    """A queryable whose handler errors are logged and counted, not raised into Zenoh."""
+
+    def on_query(q: zenoh.Query) -> None:
+        try:
+            handler(q)
+        except Exception as exc:  # noqa: BLE001 - a service must survive a bad query
+            rejects.log.exception("query handler failed on %s", q.key_expr)
+            rejects.reject("handler_error", repr(exc), str(q.key_expr))
+
+    return session.declare_queryable(key_expr, on_query)
+
+
+def decode_query_key(q: zenoh.Query) -> SessionKey:
+    """The session and topic a query names (raises ``InvalidKey`` for wildcards)."""
+    return parse_key(str(q.key_expr))
+
+
+__all__ = [
+    "JSON", "QoS", "TOPIC_QOS", "Publishers", "RejectCounter", "alive", "answer",
+    "declare_publisher", "declare_queryable", "declare_token", "decode", "decode_query_key",
+    "free_tcp_endpoint", "open_router", "open_session", "publish", "qos_for", "query", "send",
+    "subscribe", "zenoh_config",
+]

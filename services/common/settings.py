@@ -1,0 +1,133 @@
+"""Typed settings of every service: pydantic-settings, nested groups, ``LUNAA__...`` variables."""
+
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+#: The endpoint ``lunaa up`` listens on (Zenoh's default port, loopback only).
+DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def _endpoints(value: Any) -> Any:
+    # Allow "tcp/a:1,tcp/b:2" from a CLI flag or env var as well as a JSON list.
+    if isinstance(value, str):
+        return [v.strip() for v in value.split(",") if v.strip()]
+    return value
+
+
+class ZenohSettings(BaseModel):
+    """How a service joins the Zenoh network (see docs/OPERATIONS.md)."""
+
+    mode: Literal["peer", "client", "router"] = "peer"
+    """Zenoh mode of the session."""
+    connect: list[str] = Field(default_factory=lambda: [DEFAULT_ROUTER_ENDPOINT])
+    """Endpoints to connect to, e.g. ``tcp/10.0.0.5:7447``; default is the ``lunaa up`` router."""
+    listen: list[str] = Field(default_factory=list)
+    """Endpoints to listen on (empty: Zenoh's default for the mode)."""
+    multicast_scouting: bool = False
+    """UDP multicast discovery; off so a session never joins a neighbouring lab by accident."""
+    gossip_scouting: bool = True
+    """Peers learn about each other through the router (Zenoh default)."""
+    connect_timeout_ms: int | None = None
+    """``connect/timeout_ms``; -1 retries forever, None keeps Zenoh's default for the mode."""
+    exit_on_failure: bool | None = False
+    """``connect/exit_on_failure``; False lets a service start before its router and retry."""
+    config_file: Path | None = None
+    """A Zenoh JSON5 config to start from (TLS, user/password, access control); the fields above
+    override it."""
+
+    _split_connect = field_validator("connect", "listen", mode="before")(_endpoints)
+
+
+class LearnerSettings(BaseModel):
+    """The learner node."""
+
+    default_variant: str | None = None
+    """Variant when neither control nor protocol names one."""
+    advice_timeout_ms: float | None = None
+    """Overrides the protocol's advice timeout when set."""
+    certainty_wait_ms: float = 250.0
+    """How long to wait for cue_fusion's certainty after advice before using b_i = 1."""
+    max_sessions: int = Field(default=10_000, gt=0)
+    """Concurrent sessions one learner process holds."""
+
+
+class CueFusionSettings(BaseModel):
+    """The cue_fusion node (Eq. 4-7)."""
+
+    pool: Literal["lop", "iop"] = "lop"
+    """Opinion pool fusing rt and f: linear (Eq. 6) or independent (Eq. 7)."""
+    rt_min_ms: float = 1270.0
+    """RT_min of Eq. (4)."""
+    rt_max_ms: float = 5000.0
+    """RT_max of Eq. (4)."""
+    fb_min: float = 0.1
+    """FB_min of Eq. (5) (paper: 0.1)."""
+    fb_max: float = 0.5
+    """FB_max of Eq. (5)."""
+    min_confidence: float = Field(default=0.8, ge=0.0, le=1.0)
+    """OpenFace frames below this confidence are ignored."""
+    openface_csv: Path | None = None
+    """An OpenFace 2.0 CSV to tail (live) or import."""
+
+
+class RobotSimSettings(BaseModel):
+    """The robot_sim node."""
+
+    sim: Literal["logic", "pybullet"] = "pybullet"
+    """``logic`` skips the physics (fast tests); ``pybullet`` runs the scene headless."""
+    camera: bool = True
+    """Publish a camera image after each action."""
+    camera_width: int = Field(default=320, gt=0)
+    camera_height: int = Field(default=240, gt=0)
+
+
+def _default_instance() -> str:
+    host = "".join(c if c.isalnum() or c in "-_." else "-" for c in socket.gethostname())
+    return f"{host or 'host'}-{os.getpid()}"
+
+
+class Settings(BaseSettings):
+    """All settings; environment ``LUNAA__ZENOH__MODE=client``, ``LUNAA__ROBOT_SIM__SIM=logic``."""
+
+    model_config = SettingsConfigDict(env_prefix="LUNAA__", env_nested_delimiter="__",
+                                      extra="ignore")
+
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
+    learner: LearnerSettings = Field(default_factory=LearnerSettings)
+    cue_fusion: CueFusionSettings = Field(default_factory=CueFusionSettings)
+    robot_sim: RobotSimSettings = Field(default_factory=RobotSimSettings)
+    instance: str = Field(default_factory=_default_instance)
+    """Instance chunk of the liveliness token ``lunaa/v1/services/<service>/<instance>``."""
+    protocol_dir: Path | None = None
+    """A lab's own protocol directory (also ``LUNAA_PROTOCOL_DIR``)."""
+    log_level: str = "INFO"
+
+
+def load_settings(*, connect: list[str] | str | None = None, listen: list[str] | str | None = None,
+                  mode: str | None = None, **groups: Any) -> Settings:
+    """Environment settings with command-line overrides on top (None = not given).
+
+    ``groups`` are nested dicts, e.g. ``robot_sim={"sim": "logic"}``; they are merged into the
+    environment's values, not replacing the whole group.
+    """
+    zenoh: dict[str, Any] = dict(groups.pop("zenoh", {}) or {})
+    for name, value in (("connect", connect), ("listen", listen), ("mode", mode)):
+        if value is not None:
+            zenoh[name] = value
+    if zenoh:
+        groups["zenoh"] = zenoh
+    base = Settings()
+    merged = base.model_dump()
+    for name, value in groups.items():
+        if isinstance(value, dict) and isinstance(merged.get(name), dict):
+            merged[name].update(value)
+        else:
+            merged[name] = value
+    return Settings.model_validate(merged)
