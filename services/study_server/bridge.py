@@ -2,7 +2,8 @@
 
 Every ``lunaa/v1/<session>/*`` message is persisted by storage's :class:`Recorder`; only after
 its commit does the bridge hand it to the WebSocket clients of that session (the commit is the
-acknowledgement). Camera frames are a best-effort stream, forwarded straight from Zenoh.
+acknowledgement). Camera images are a best-effort stream, forwarded straight from Zenoh
+(the recorder keeps only their metadata).
 """
 
 from __future__ import annotations
@@ -127,10 +128,8 @@ class Bridge:
         loop = self._loop
         if loop is None or not self._targets(session_id):
             return
-        batch = [(int(seq), str(topic), _payload(p)) for seq, topic, p in events
-                 if str(topic) != Topic.CAMERA]
-        if batch:
-            loop.call_soon_threadsafe(self._dispatch, session_id, ("events", batch))
+        batch = [(int(seq), str(topic), _payload(p)) for seq, topic, p in events]
+        loop.call_soon_threadsafe(self._dispatch, session_id, ("events", batch))
 
     def _on_camera(self, key: SessionKey, msg: Message) -> None:
         loop = self._loop

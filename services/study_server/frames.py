@@ -49,10 +49,12 @@ def parse_frame(text: str | bytes | None, *, max_bytes: int,
                 dashboard: bool = False) -> AdviceFrame | PingFrame:
     """Validate one inbound frame; raise :class:`FrameError` saying what is wrong."""
     if text is None:
-        raise FrameError("binary frames are not accepted; send JSON text")
+        raise FrameError("empty frame; send JSON text")
     size = len(text.encode() if isinstance(text, str) else text)
     if size > max_bytes:
         raise FrameError(f"frame of {size} bytes is larger than the limit of {max_bytes}")
+    if not isinstance(text, str):
+        raise FrameError("binary frames are not accepted; send JSON text")
     try:
         data = json.loads(text)
     except ValueError as err:

@@ -29,21 +29,27 @@ class BodyLimit:
         if declared is not None and (not declared.isdigit() or int(declared) > self.max_bytes):
             await self._reject(send)
             return
-        seen = 0
+        seen, refused = 0, False
 
         async def limited() -> Any:
-            nonlocal seen
+            # Past the limit: answer 413 now and tell the app the client has gone.
+            nonlocal seen, refused
+            if refused:
+                return {"type": "http.disconnect"}
             msg = await receive()
             if msg["type"] == "http.request":
                 seen += len(msg.get("body", b""))
                 if seen > self.max_bytes:
-                    raise _TooLarge
+                    refused = True
+                    await self._reject(send)
+                    return {"type": "http.disconnect"}
             return msg
 
-        try:
-            await self.app(scope, limited, send)
-        except _TooLarge:
-            await self._reject(send)
+        async def guarded(msg: Any) -> None:
+            if not refused:
+                await send(msg)
+
+        await self.app(scope, limited, guarded)
 
     async def _reject(self, send: Any) -> None:
         body = (b'{"detail":"request body larger than the limit of %d bytes"}'
@@ -52,10 +58,6 @@ class BodyLimit:
                     "headers": [(b"content-type", b"application/json"),
                                 (b"content-length", str(len(body)).encode())]})
         await send({"type": "http.response.body", "body": body})
-
-
-class _TooLarge(Exception):
-    pass
 
 
 def create_app(settings: ServerSettings) -> FastAPI:

@@ -1,0 +1,178 @@
+"""Study server fixtures: a real Zenoh router, a real uvicorn server on a free port, clients."""
+
+from __future__ import annotations
+
+import json
+import queue
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import uvicorn
+import zenoh
+from websockets.sync.client import ClientConnection, connect
+
+from services.common import bus
+from services.common.keys import build_key
+from services.common.messages import Message
+from services.common.settings import ZenohSettings
+from services.study_server.cli import WS_HARD_LIMIT_FACTOR
+from services.study_server.config import ServerSettings
+from services.study_server.main import create_app
+
+TOKEN = "test-token-0123456789abcdef"
+
+
+def wait_until(pred: Callable[[], Any], timeout: float = 10.0, what: str = "condition") -> Any:
+    deadline = time.monotonic() + timeout
+    while True:
+        value = pred()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.02)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def zsettings(endpoint: str) -> ZenohSettings:
+    return ZenohSettings(mode="peer", connect=[endpoint], multicast_scouting=False)
+
+
+@pytest.fixture(scope="module")
+def router() -> Iterator[str]:
+    endpoint = bus.free_tcp_endpoint()
+    r = bus.open_router(endpoint)
+    yield endpoint
+    r.close()
+
+
+class ThreadServer:
+    """create_app(settings) served by uvicorn in a thread (the real server, in-process)."""
+
+    def __init__(self, settings: ServerSettings) -> None:
+        self.settings = settings
+        self.port = free_port()
+        self.app = create_app(settings)
+        config = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning",
+                                ws_max_size=settings.max_frame_bytes * WS_HARD_LIMIT_FACTOR)
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+        wait_until(lambda: self.server.started, 20, "uvicorn to start")
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def origin(self) -> str:
+        return self.url
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(20)
+
+
+@pytest.fixture(scope="module")
+def server(router: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[ThreadServer]:
+    db = tmp_path_factory.mktemp("db") / "study.db"
+    settings = ServerSettings(db_url=f"sqlite:///{db}", token=TOKEN, zenoh=zsettings(router),
+                              max_frame_bytes=4096, max_body_bytes=8192, ack_timeout_s=5.0)
+    srv = ThreadServer(settings)
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture()
+def api(server: ThreadServer) -> Iterator[httpx.Client]:
+    with httpx.Client(base_url=server.url, headers={"Authorization": f"Bearer {TOKEN}"},
+                      timeout=10) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def peer(router: str) -> Iterator[zenoh.Session]:
+    """The test's own Zenoh session: plays the learner and observes the server's messages."""
+    with bus.open_session(zsettings(router)) as z:
+        yield z
+
+
+class Collector:
+    """Every valid message on a key expression, decoded."""
+
+    def __init__(self, z: zenoh.Session, key_expr: str) -> None:
+        self.items: queue.Queue[Message] = queue.Queue()
+        self.rejects = bus.RejectCounter("test")
+        self.sub = bus.subscribe(z, key_expr, lambda _k, m: self.items.put(m), self.rejects)
+        time.sleep(0.3)  # let the subscription reach the router and the server
+
+    def get(self, pred: Callable[[Message], bool] = lambda m: True,
+            timeout: float = 10.0) -> Message:
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise AssertionError("no matching message on Zenoh")
+            try:
+                m = self.items.get(timeout=left)
+            except queue.Empty:
+                continue
+            if pred(m):
+                return m
+
+    def close(self) -> None:
+        self.sub.undeclare()
+
+
+def publish_when_recorded(z: zenoh.Session, message: Message, timeout: float = 10.0) -> None:
+    """Publish once a subscriber (the server's recorder) matches the message's key."""
+    pub = bus.declare_publisher(z, build_key(message.session_id, message.topic))
+    try:
+        wait_until(lambda: pub.matching_status.matching, timeout, "a recorder subscribed")
+        from services.common.messages import encode
+
+        pub.put(encode(message))
+    finally:
+        pub.undeclare()
+
+
+def new_session(api: httpx.Client, code: str, protocol: str = "ex1a",
+                **extra: Any) -> dict[str, Any]:
+    r = api.post("/api/participants", json={"code": code})
+    assert r.status_code == 201, r.text
+    body = {"participant_id": r.json()["id"], "protocol": protocol, "seed": 3, **extra}
+    r = api.post("/api/sessions", json=body)
+    assert r.status_code == 201, r.text
+    return dict(r.json())
+
+
+def tablet(base_url: str, join_code: str, origin: str | None = None,
+           **kw: Any) -> ClientConnection:
+    ws_url = base_url.replace("http://", "ws://") + f"/ws/tablet/{join_code}"
+    return connect(ws_url, origin=origin or base_url, open_timeout=10, **kw)  # type: ignore[arg-type]
+
+
+def recv_json(ws: ClientConnection, want: str | None = None,
+              timeout: float = 10.0) -> dict[str, Any]:
+    """The next frame (of type ``want``, skipping others)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        frame = json.loads(ws.recv(timeout=max(0.01, deadline - time.monotonic())))
+        if want is None or frame.get("type") == want:
+            return dict(frame)
+
+
+@pytest.fixture()
+def db_path(server: ThreadServer) -> Path:
+    return Path(server.settings.db_url.removeprefix("sqlite:///"))

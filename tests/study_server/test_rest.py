@@ -1,0 +1,167 @@
+"""Experimenter REST against a real uvicorn server and a real Zenoh router."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+
+import httpx
+import pytest
+import zenoh
+
+from services.common.keys import session_wildcard
+from services.common.messages import AdviceRequest, Control, State
+
+from .conftest import TOKEN, Collector, ThreadServer, new_session, publish_when_recorded, wait_until
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.mark.parametrize("method,path", [
+    ("GET", "/api/participants"), ("POST", "/api/participants"), ("GET", "/api/sessions"),
+    ("POST", "/api/sessions"), ("GET", "/api/sessions/s-x"), ("POST", "/api/sessions/s-x/start"),
+    ("GET", "/api/sessions/s-x/events"), ("GET", "/api/sessions/s-x/export?format=csv"),
+    ("GET", "/api/protocols"),
+])
+def test_every_experimenter_endpoint_needs_the_token(server: ThreadServer, method: str,
+                                                     path: str) -> None:
+    for headers in ({}, {"Authorization": "Bearer wrong-token-0123456789"},
+                    {"Authorization": f"Basic {TOKEN}"}, {"Authorization": f"Bearer {TOKEN}x"}):
+        r = httpx.request(method, server.url + path, headers=headers, json={})
+        assert r.status_code == 401, (headers, r.text)
+        assert r.headers["www-authenticate"] == "Bearer"
+        assert "token" in r.json()["detail"]
+
+
+def test_pages_openapi_and_health_are_public(server: ThreadServer) -> None:
+    assert httpx.get(server.url + "/healthz").json() == {"ok": True}
+    spec = httpx.get(server.url + "/openapi.json").json()
+    assert "/api/sessions/{session_id}/export" in spec["paths"]
+    assert httpx.get(server.url + "/docs").status_code == 200
+    page = httpx.get(server.url + "/")
+    assert page.status_code == 200 and "text/html" in page.headers["content-type"]
+    assert httpx.get(server.url + "/tablet/ZZZZZZZZ").status_code == 404
+    assert httpx.get(server.url + "/tablet/../../etc").status_code == 404
+
+
+def test_validation_errors_name_the_field(api: httpx.Client) -> None:
+    r = api.post("/api/participants", json={"code": "has space"})
+    assert r.status_code == 422
+    assert r.json()["detail"][0]["loc"] == ["body", "code"]
+    r = api.post("/api/participants", json={"code": "P1", "name": "Alice"})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "name"]
+    r = api.post("/api/participants", content=b"{not json", headers={"content-type":
+                                                                       "application/json"})
+    assert r.status_code == 422
+    r = api.post("/api/sessions", json={"participant_id": "one", "protocol": "ex1a"})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "participant_id"]
+    r = api.post("/api/sessions", json={"participant_id": 1})
+    assert r.status_code == 422 and ["body", "protocol"] in [e["loc"] for e in r.json()["detail"]]
+    p = api.post("/api/participants", json={"code": "val-1"}).json()
+    for field, body in (("participant_id", {"participant_id": 99999, "protocol": "ex1a"}),
+                        ("protocol", {"participant_id": p["id"], "protocol": "no-such"}),
+                        ("variant", {"participant_id": p["id"], "protocol": "ex1a",
+                                     "variant": "no-such-variant"}),
+                        ("seed", {"participant_id": p["id"], "protocol": "ex1a", "seed": -1})):
+        r = api.post("/api/sessions", json=body)
+        assert r.status_code == 422, (field, r.text)
+        assert r.json()["detail"][0]["loc"] == ["body", field], r.text
+    r = api.get("/api/sessions/bad*id")
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["path", "session_id"]
+    r = api.get("/api/sessions/s-x/export", params={"format": "xml"})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "format"]
+
+
+def test_oversized_body_is_refused(api: httpx.Client) -> None:
+    r = api.post("/api/participants", json={"code": "x" * 20_000})
+    assert r.status_code == 413 and "limit" in r.json()["detail"]
+
+    def chunks():  # no Content-Length: the streamed body is counted
+        for _ in range(20):
+            yield b" " * 1000
+
+    r = api.post("/api/participants", content=chunks(),
+                 headers={"content-type": "application/json"})
+    assert r.status_code == 413
+
+
+def test_create_participant_and_session(api: httpx.Client, server: ThreadServer) -> None:
+    s = new_session(api, "P-create")
+    assert s["status"] == "created" and s["protocol"] == "ex1a" and s["seed"] == 3
+    assert len(s["join_code"]) == 8
+    assert s["tablet_url"] == f"{server.url}/tablet/{s['join_code']}"
+    assert s["variant"]  # the protocol's default or lunaa-bcr
+    r = api.post("/api/participants", json={"code": "P-create"})
+    assert r.status_code == 409 and "exists" in r.json()["detail"]
+    assert "P-create" in [p["code"] for p in api.get("/api/participants").json()]
+    assert api.get(f"/api/sessions/{s['id']}").json()["join_code"] == s["join_code"]
+    assert s["id"] in [x["id"] for x in api.get("/api/sessions").json()]
+    assert api.get("/api/sessions/s-doesnotexist").status_code == 404
+    assert httpx.get(s["tablet_url"]).status_code == 200
+    protocols = api.get("/api/protocols").json()
+    assert {"ex1a", "ex1b", "ex2"} <= {p["name"] for p in protocols}
+    assert all("instructions" in p and "feedback" in p for p in protocols)
+
+
+def test_control_is_published_on_zenoh_and_follows_the_status(api: httpx.Client,
+                                                              peer: zenoh.Session) -> None:
+    s = new_session(api, "P-control", protocol="ex2")
+    seen = Collector(peer, session_wildcard(s["id"]).replace("/**", "/control"))
+    try:
+        assert api.post(f"/api/sessions/{s['id']}/pause").status_code == 409
+        r = api.post(f"/api/sessions/{s['id']}/start")
+        assert r.status_code == 200 and r.json()["status"] == "running"
+        c = seen.get()
+        assert isinstance(c, Control) and c.command == "start"
+        assert (c.session_id, c.protocol, c.seed, c.participant_id) == (s["id"], "ex2", 3,
+                                                                        "P-control")
+        assert api.post(f"/api/sessions/{s['id']}/start").status_code == 409
+        for cmd, status in (("pause", "paused"), ("resume", "running"), ("stop", "stopped")):
+            r = api.post(f"/api/sessions/{s['id']}/{cmd}")
+            assert r.status_code == 200 and r.json()["status"] == status
+            assert seen.get().command == cmd  # type: ignore[attr-defined]
+        r = api.post(f"/api/sessions/{s['id']}/resume")
+        assert r.status_code == 409 and "stopped" in r.json()["detail"]
+        assert api.post(f"/api/sessions/{s['id']}/jump").status_code == 422
+        # the recorder kept the controls as events
+        events = wait_until(lambda: [e for e in api.get(f"/api/sessions/{s['id']}/events")
+                                     .json() if e["topic"] == "control"] or None
+                            if len(api.get(f"/api/sessions/{s['id']}/events").json()) >= 4
+                            else None, what="4 controls recorded")
+        assert [e["payload"]["command"] for e in events] == ["start", "pause", "resume", "stop"]
+    finally:
+        seen.close()
+
+
+def test_events_and_exports(api: httpx.Client, peer: zenoh.Session) -> None:
+    s = new_session(api, "P-export")
+    sid = s["id"]
+    publish_when_recorded(peer, State(session_id=sid, episode=0, step=0, state_id=2,
+                                      actions=[0, 1], action_names=["A", "B"],
+                                      state_name='EMPTY,"quoted"'))
+    publish_when_recorded(peer, AdviceRequest(session_id=sid, request_id="r1", state_id=2,
+                                              options=[0, 1]))
+    events = wait_until(lambda: (e := api.get(f"/api/sessions/{sid}/events").json())
+                        and len(e) == 2 and e, what="2 events")
+    assert [(e["seq"], e["topic"]) for e in events] == [(1, "state"), (2, "advice_request")]
+    assert api.get(f"/api/sessions/{sid}/events", params={"after_seq": 1}).json()[0]["seq"] == 2
+    assert [e["topic"] for e in api.get(f"/api/sessions/{sid}/events",
+                                        params={"topic": "advice_request"}).json()] \
+        == ["advice_request"]
+
+    r = api.get(f"/api/sessions/{sid}/export", params={"format": "jsonl"})
+    assert r.status_code == 200
+    assert r.headers["content-disposition"] == f'attachment; filename="lunaa-{sid}.jsonl"'
+    rows = [json.loads(line) for line in r.text.splitlines()]
+    assert [row["seq"] for row in rows] == [1, 2]
+    assert rows[0]["payload"]["state_name"] == 'EMPTY,"quoted"'
+
+    r = api.get(f"/api/sessions/{sid}/export", params={"format": "csv"})
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
+    assert r.headers["content-disposition"] == f'attachment; filename="lunaa-{sid}.csv"'
+    table = list(csv.DictReader(io.StringIO(r.text)))
+    assert [t["topic"] for t in table] == ["state", "advice_request"]
+    assert json.loads(table[0]["payload"])["state_name"] == 'EMPTY,"quoted"'
+    for bad in ("..%2F..%2Fetc%2Fpasswd", "a%22b", "s-nope"):
+        assert api.get(f"/api/sessions/{bad}/export").status_code in (404, 422)

@@ -1,0 +1,212 @@
+"""Tablet and dashboard WebSockets: real uvicorn, real Zenoh, websockets clients."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import httpx
+import pytest
+import zenoh
+from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.sync.client import connect
+
+from services.common.keys import build_key
+from services.common.messages import Action, Advice, AdviceRequest, CameraFrame, Episode, State
+
+from .conftest import (
+    TOKEN,
+    Collector,
+    ThreadServer,
+    new_session,
+    publish_when_recorded,
+    recv_json,
+    tablet,
+    wait_until,
+)
+
+pytestmark = pytest.mark.integration
+
+
+def _started(api: httpx.Client, code: str, protocol: str = "ex1a") -> dict:
+    s = new_session(api, code, protocol=protocol)
+    assert api.post(f"/api/sessions/{s['id']}/start").status_code == 200
+    return s
+
+
+def _request(peer: zenoh.Session, sid: str, rid: str, step: int = 0) -> None:
+    publish_when_recorded(peer, State(session_id=sid, episode=0, step=step, state_id=4,
+                                      actions=[1, 2, 5], action_names=["GRASP", "GO-TO-BOX-1",
+                                                                       "GO-TO-BOX-2"],
+                                      state_name="EMPTY/AT-HOME"))
+    publish_when_recorded(peer, AdviceRequest(session_id=sid, request_id=rid, state_id=4,
+                                              options=[2, 5],
+                                              option_names=["GO-TO-BOX-1", "GO-TO-BOX-2"],
+                                              episode=0, step=step))
+
+
+def _advice(rid: str, action: int, **kw: object) -> str:
+    return json.dumps({"type": "advice", "request_id": rid, "action": action,
+                       "response_time_ms": 1834.5, "options_shown_at_ms": time.time() * 1000 - 2000,
+                       "client_sent_at_ms": time.time() * 1000, **kw})
+
+
+def test_tablet_gets_request_advice_goes_to_zenoh_and_is_acked(
+        api: httpx.Client, server: ThreadServer, peer: zenoh.Session) -> None:
+    s = _started(api, "T-flow")
+    sid = s["id"]
+    advice_seen = Collector(peer, build_key(sid, "advice"))
+    try:
+        with tablet(server.url, s["join_code"]) as ws:
+            hello = recv_json(ws)
+            assert hello["type"] == "hello" and hello["session_id"] == sid
+            assert hello["protocol"] == "ex1a" and hello["status"] == "running"
+            assert {"instructions", "feedback", "may_reject"} <= set(hello)
+            _request(peer, sid, "req-1")
+            req = recv_json(ws, "advice_request")
+            assert req["request_id"] == "req-1" and req["state_name"] == "EMPTY/AT-HOME"
+            assert req["options"] == [{"id": 2, "name": "GO-TO-BOX-1"},
+                                      {"id": 5, "name": "GO-TO-BOX-2"}]
+            # bad frames: each gets an error that says what is wrong, the socket stays open
+            ws.send(_advice("req-1", 7))
+            assert "not one of the options" in recv_json(ws, "error")["detail"]
+            ws.send(_advice("req-other", 2))
+            assert "not the pending" in recv_json(ws, "error")["detail"]
+            ws.send(json.dumps({"type": "advice", "request_id": "req-1"}))
+            detail = recv_json(ws, "error")["detail"]
+            assert "action" in detail and "response_time_ms" in detail
+            ws.send(json.dumps({"type": "advice", "request_id": "req-1", "action": 2,
+                                "response_time_ms": 5, "session_id": "s-other"}))
+            assert "session_id" in recv_json(ws, "error")["detail"]
+            ws.send("not json")
+            assert "not JSON" in recv_json(ws, "error")["detail"]
+            ws.send(json.dumps({"type": "teleport"}))
+            assert "type" in recv_json(ws, "error")["detail"]
+            ws.send(b"\x00\x01")
+            assert "binary" in recv_json(ws, "error")["detail"]
+            ws.send(json.dumps({"type": "ping"}))
+            assert recv_json(ws)["type"] == "pong"
+
+            ws.send(_advice("req-1", 5))
+            ack = recv_json(ws, "ack")
+            assert ack == {"type": "ack", "request_id": "req-1"}
+            adv = advice_seen.get()
+            assert isinstance(adv, Advice)
+            assert (adv.request_id, adv.action, adv.response_time_ms) == ("req-1", 5, 1834.5)
+            assert adv.advisor == "tablet"
+            # acked means committed: the advice event is already in the database
+            events = api.get(f"/api/sessions/{sid}/events", params={"topic": "advice"}).json()
+            assert len(events) == 1
+            p = events[0]["payload"]
+            assert p["client_sent_at_ms"] <= p["server_received_at_ms"] + 60_000
+            assert p["server_received_at_ms"] <= p["timestamp_ms"]
+            ws.send(_advice("req-1", 5))  # answered: not pending any more
+            assert "not the pending" in recv_json(ws, "error")["detail"]
+
+            # the learner's decision, a camera image and the episode feedback reach the page
+            publish_when_recorded(peer, Action(session_id=sid, request_id="req-1", state_id=4,
+                                               action=2, source="advice_module", advised_action=5,
+                                               rejected=True, p_reject=0.8))
+            act = recv_json(ws, "action")
+            assert act["rejected"] is True and act["advised_action"] == 5
+            publish_when_recorded(peer, CameraFrame(session_id=sid, episode=0, step=1, width=2,
+                                                    height=2, data_b64="iVBORw0KGgo="))
+            assert recv_json(ws, "camera")["data_b64"] == "iVBORw0KGgo="
+            publish_when_recorded(peer, Episode(session_id=sid, episode=0, return_=-3.0,
+                                                feedback_shown=True, success=False))
+            ep = recv_json(ws, "episode")
+            assert ep["return"] == -3.0 and ep["success"] is False
+            assert api.post(f"/api/sessions/{sid}/pause").status_code == 200
+            assert recv_json(ws, "status")["status"] == "paused"
+    finally:
+        advice_seen.close()
+
+
+def test_tablet_reconnect_gets_the_pending_request(api: httpx.Client, server: ThreadServer,
+                                                   peer: zenoh.Session) -> None:
+    s = _started(api, "T-reconnect")
+    _request(peer, s["id"], "req-p")
+    wait_until(lambda: len(api.get(f"/api/sessions/{s['id']}/events").json()) >= 3,
+               what="request recorded")
+    for _ in range(2):  # a dropped tablet comes back and still has the question
+        with tablet(server.url, s["join_code"]) as ws:
+            assert recv_json(ws)["type"] == "hello"
+            req = recv_json(ws)
+            assert req["type"] == "advice_request" and req["request_id"] == "req-p"
+            assert req["state_name"] == "EMPTY/AT-HOME"
+    with tablet(server.url, s["join_code"]) as ws:
+        recv_json(ws, "advice_request")
+        ws.send(_advice("req-p", 2))
+        assert recv_json(ws, "ack")["request_id"] == "req-p"
+    with tablet(server.url, s["join_code"]) as ws:  # answered: nothing pending now
+        assert recv_json(ws)["type"] == "hello"
+        with pytest.raises(TimeoutError):
+            ws.recv(timeout=0.5)
+
+
+def test_advice_only_while_running(api: httpx.Client, server: ThreadServer,
+                                   peer: zenoh.Session) -> None:
+    s = new_session(api, "T-created")
+    _request(peer, s["id"], "req-c")
+    with tablet(server.url, s["join_code"]) as ws:
+        recv_json(ws, "advice_request")
+        ws.send(_advice("req-c", 2))
+        assert "session is created" in recv_json(ws, "error")["detail"]
+
+
+def test_bad_origin_unknown_code_and_oversized_frame(api: httpx.Client,
+                                                     server: ThreadServer) -> None:
+    s = new_session(api, "T-guard")
+    for origin in ("http://evil.example", f"{server.url}.evil.example", "null"):
+        with pytest.raises(InvalidStatus) as exc:
+            tablet(server.url, s["join_code"], origin=origin)
+        assert exc.value.response.status_code == 403
+    ws_url = server.url.replace("http", "ws") + f"/ws/tablet/{s['join_code']}"
+    with pytest.raises(InvalidStatus):
+        connect(ws_url, open_timeout=5)  # no Origin at all
+    with pytest.raises(InvalidStatus):
+        tablet(server.url, "ZZZZZZZZ")
+    with tablet(server.url, s["join_code"]) as ws:
+        recv_json(ws, "hello")
+        ws.send("x" * (server.settings.max_frame_bytes + 1))
+        assert "larger than the limit" in recv_json(ws, "error")["detail"]
+        with pytest.raises(ConnectionClosed) as closed:
+            ws.recv(timeout=5)
+        assert closed.value.rcvd.code == 1009
+    with tablet(server.url, s["join_code"]) as ws:  # far above: uvicorn itself refuses it
+        recv_json(ws, "hello")
+        ws.send("x" * (server.settings.max_frame_bytes * 10))
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                ws.recv(timeout=5)
+        assert closed.value.rcvd.code == 1009
+
+
+def test_dashboard_needs_token_replays_and_streams(api: httpx.Client, server: ThreadServer,
+                                                   peer: zenoh.Session) -> None:
+    s = _started(api, "D-live")
+    sid = s["id"]
+    base = server.url.replace("http", "ws") + f"/ws/sessions/{sid}"
+    for url in (base, base + "?token=wrong-token-0123456789"):
+        with pytest.raises(InvalidStatus) as exc:
+            connect(url, origin=server.url, open_timeout=5)
+        assert exc.value.response.status_code == 403
+    with pytest.raises(InvalidStatus):
+        connect(f"{base}?token={TOKEN}", origin="http://evil.example", open_timeout=5)
+    with pytest.raises(InvalidStatus):
+        connect(server.url.replace("http", "ws") + f"/ws/sessions/s-none?token={TOKEN}",
+                origin=server.url, open_timeout=5)
+    with connect(f"{base}?token={TOKEN}", origin=server.url, open_timeout=5) as ws:
+        assert recv_json(ws)["type"] == "status"
+        first = recv_json(ws, "event")  # the replay: the start control
+        assert (first["seq"], first["topic"]) == (1, "control")
+        _request(peer, sid, "req-d")
+        got = [recv_json(ws, "event"), recv_json(ws, "event")]
+        assert [(g["seq"], g["topic"]) for g in got] == [(2, "state"), (3, "advice_request")]
+        assert got[1]["payload"]["request_id"] == "req-d"
+        ws.send(json.dumps({"type": "advice", "request_id": "x", "action": 1,
+                            "response_time_ms": 1}))
+        assert "type" in recv_json(ws, "error")["detail"]
+    with connect(f"{base}?token={TOKEN}", origin=server.url, open_timeout=5) as ws:
+        recv_json(ws, "status")
+        assert [recv_json(ws, "event")["seq"] for _ in range(3)] == [1, 2, 3]
