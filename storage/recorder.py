@@ -110,7 +110,8 @@ class Recorder:
                     "rejected": self.rejects.counts, "callback_errors": self.callback_errors}
 
     def flush(self, timeout: float | None = 10.0) -> bool:
-        """Wait until everything received before this call is committed (or dropped)."""
+        """Wait until everything received before this call is committed and its callbacks have
+        run (or it was dropped); False if ``timeout`` passed first."""
         deadline = None if timeout is None else time.monotonic() + timeout
         with self._cond:
             target = self._received
@@ -191,11 +192,6 @@ class Recorder:
                             len(items), delay, exc)
                 time.sleep(delay)
                 delay = min(delay * 2, 2.0)
-        with self._cond:
-            self._done += len(items)
-            self.committed += sum(len(v) for v in committed.values())
-            self.batches += 1
-            self._cond.notify_all()
         for sid, n in dropped.items():
             for _ in range(n):
                 self.rejects.reject(UNKNOWN_SESSION, f"session {sid!r} is not in the database")
@@ -206,6 +202,11 @@ class Recorder:
                 except Exception:  # noqa: BLE001 - one bad listener must not stop recording
                     self.callback_errors += 1
                     log.exception("on_committed callback failed")
+        with self._cond:  # after the callbacks: flush() means committed *and* acknowledged
+            self._done += len(items)
+            self.committed += sum(len(v) for v in committed.values())
+            self.batches += 1
+            self._cond.notify_all()
 
     def _commit(self, items: list[_Item]
                 ) -> tuple[dict[str, list[tuple[int, str, dict[str, Any]]]], dict[str, int]]:

@@ -1,0 +1,290 @@
+"""Recorder over real Zenoh on loopback: every message stored, acked after commit, rejects."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+from sqlalchemy.orm import Session, sessionmaker
+
+from services.common import bus
+from services.common.keys import build_key
+from services.common.messages import (
+    Action,
+    Advice,
+    AdviceRequest,
+    CameraFrame,
+    Control,
+    Message,
+    State,
+    Transition,
+    encode,
+)
+from services.common.settings import ZenohSettings
+from storage import repo
+from storage.models import StudySession
+from storage.recorder import UNKNOWN_SESSION, Recorder
+
+pytestmark = pytest.mark.integration
+WAIT = 10.0
+Make = Callable[..., StudySession]
+
+
+@pytest.fixture(scope="module")
+def router() -> Iterator[str]:
+    ep = bus.free_tcp_endpoint()
+    r = bus.open_router(ep)
+    yield ep
+    r.close()
+
+
+def client(ep: str) -> zenoh.Session:
+    return bus.open_session(ZenohSettings(mode="client", connect=[ep], multicast_scouting=False))
+
+
+@pytest.fixture
+def pub_z(router: str) -> Iterator[zenoh.Session]:
+    with client(router) as s:
+        yield s
+
+
+@pytest.fixture
+def rec(router: str, factory: sessionmaker[Session]) -> Iterator[Recorder]:
+    with client(router) as zs:
+        r = Recorder(zs, factory)
+        yield r
+        r.close()
+
+
+def wait_until(cond: Callable[[], bool], timeout: float = WAIT) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError("timed out")
+        time.sleep(0.01)
+
+
+def wait_matched(z: zenoh.Session, key: str) -> None:
+    """Wait until the router knows the recorder's subscription for ``key``."""
+    pub = z.declare_publisher(key)
+    try:
+        wait_until(lambda: pub.matching_status.matching)
+    finally:
+        pub.undeclare()
+
+
+def messages(sid: str, n: int) -> list[Message]:
+    """A plausible stream of one session: control, then state/request/advice/action/transition."""
+    out: list[Message] = [Control(session_id=sid, command="start", protocol="ex1a")]
+    for k in range(n):
+        rid = f"r{k}"
+        out += [
+            State(session_id=sid, episode=0, step=k, state_id=k % 5, actions=[0, 1, 2]),
+            AdviceRequest(session_id=sid, request_id=rid, state_id=k % 5, options=[0, 1, 2]),
+            Advice(session_id=sid, request_id=rid, action=k % 3, response_time_ms=800.0 + k),
+            Action(session_id=sid, request_id=rid, state_id=k % 5, action=k % 3,
+                   source="advice", advised_action=k % 3, t_h=0.5),
+            Transition(session_id=sid, episode=0, step=k, state_id=k % 5, action=k % 3,
+                       reward=-1.0, next_state_id=(k + 1) % 5, done=False),
+        ]
+    return out
+
+
+def test_every_message_persisted_in_order_and_acknowledged_after_commit(
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make,
+        factory: sessionmaker[Session], db_path: Path) -> None:
+    a, b = make_session("P01"), make_session("P02")
+    acks: dict[str, list[tuple[int, str, dict[str, Any]]]] = {a.id: [], b.id: []}
+    not_visible: list[int] = []
+
+    @rec.on_committed
+    def check(sid: str, events: list[tuple[int, str, dict[str, Any]]]) -> None:
+        # Another connection (plain sqlite3, no SQLAlchemy) must already see the events.
+        with sqlite3.connect(db_path) as raw:
+            for seq, _topic, _payload in events:
+                row = raw.execute("SELECT 1 FROM events WHERE session_id=? AND seq=?",
+                                  (sid, seq)).fetchone()
+                if row is None:
+                    not_visible.append(seq)
+        acks[sid].extend(events)
+
+    wait_matched(pub_z, build_key(a.id, "state"))
+    sent = {a.id: messages(a.id, 60), b.id: messages(b.id, 40)}
+    for pair in zip(sent[a.id], sent[b.id] + [None] * 100, strict=False):
+        for m in pair:
+            if m is not None:
+                bus.send(pub_z, m)
+    total = sum(len(v) for v in sent.values())
+    wait_until(lambda: rec.received >= total)
+    assert rec.flush(WAIT)
+    assert not_visible == []
+    assert rec.stats["committed"] == total and rec.rejects.total == 0
+    with factory() as db:
+        for sid, msgs in sent.items():
+            rows = repo.list_events(db, session_id=sid)
+            assert [r.seq for r in rows] == list(range(1, len(msgs) + 1))
+            assert [r.topic for r in rows] == [m.topic.value for m in msgs]
+            # The payload is exactly what was put on the wire.
+            assert [r.payload for r in rows] == [json.loads(encode(m)) for m in msgs]
+            assert [(s, t) for s, t, _ in acks[sid]] == [(r.seq, r.topic) for r in rows]
+            assert [p for _, _, p in acks[sid]] == [r.payload for r in rows]
+            monos = [r.mono_ns for r in rows]
+            assert monos == sorted(monos)
+            assert all(abs(r.wall_ms - time.time() * 1000) < 60_000 for r in rows)
+            assert repo.get_session(db, session_id=sid).last_seq == len(msgs)
+
+
+def test_no_acknowledgement_while_the_database_is_locked(
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make, db_path: Path) -> None:
+    sid = make_session().id
+    acked: list[int] = []
+    rec.on_committed(lambda _sid, events: acked.extend(s for s, _, _ in events))
+    wait_matched(pub_z, build_key(sid, "advice"))
+    blocker = sqlite3.connect(db_path, isolation_level=None, timeout=30)
+    blocker.execute("BEGIN IMMEDIATE")  # holds the write lock: the recorder cannot commit
+    try:
+        for k in range(20):
+            bus.send(pub_z, Advice(session_id=sid, request_id=f"r{k}", action=1,
+                                   response_time_ms=1.0))
+        wait_until(lambda: rec.received >= 20)
+        time.sleep(0.5)
+        assert acked == []
+        assert blocker.execute("SELECT count(*) FROM events").fetchone()[0] == 0
+    finally:
+        blocker.execute("COMMIT")
+        blocker.close()
+    assert rec.flush(WAIT)
+    assert acked == list(range(1, 21))
+
+
+def test_malformed_and_unknown_session_messages_counted_not_stored(
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make,
+        factory: sessionmaker[Session]) -> None:
+    sid = make_session().id
+    other = make_session("P02").id
+    key = build_key(sid, "advice")
+    wait_matched(pub_z, key)
+    good = Advice(session_id=sid, request_id="r1", action=2, response_time_ms=5.0)
+    pub_z.put(key, b"not json {")
+    pub_z.put(key, b"[1, 2]")
+    pub_z.put(key, b'{"schema_version": 1, "session_id": "%s", "request_id": "r1"}'
+              % sid.encode())  # no action
+    pub_z.put(key, encode(good).replace(b'"schema_version":1', b'"schema_version":9'))
+    pub_z.put(key, encode(Advice(session_id=other, request_id="r1", action=2,
+                                 response_time_ms=5.0)))  # payload of another session
+    pub_z.put(f"lunaa/v1/{sid}/bogus_topic", encode(good))
+    bus.send(pub_z, Advice(session_id="s-notindb", request_id="r1", action=0,
+                           response_time_ms=1.0))
+    bus.send(pub_z, good)
+    wait_until(lambda: rec.rejects.total >= 6 and rec.received >= 2)
+    assert rec.flush(WAIT)
+    wait_until(lambda: rec.rejects[UNKNOWN_SESSION] == 1)
+    assert rec.rejects.counts == {"not_json": 1, "not_object": 1, "invalid": 1,
+                                  "schema_version": 1, "session_mismatch": 1, "bad_key": 1,
+                                  UNKNOWN_SESSION: 1}
+    with factory() as db:
+        rows = repo.list_events(db, session_id=sid)
+        assert [(r.seq, r.payload["action"]) for r in rows] == [(1, 2)]
+        assert repo.list_events(db, session_id=other) == []
+        assert repo.list_events(db, session_id="s-notindb") == []
+
+
+def test_camera_frames_stored_as_metadata_and_a_failing_listener_is_survived(
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make,
+        factory: sessionmaker[Session]) -> None:
+    sid = make_session().id
+    seen: list[int] = []
+
+    @rec.on_committed
+    def broken(_sid: str, _events: list[Any]) -> None:
+        raise RuntimeError("listener bug")
+
+    rec.on_committed(lambda _sid, events: seen.extend(s for s, _, _ in events))
+    key = build_key(sid, "camera")
+    wait_matched(pub_z, key)
+    frame = CameraFrame(session_id=sid, episode=1, step=2, width=4, height=3,
+                        data_b64="iVBORw0KGgo=" * 10)
+    bus.publish(pub_z, key, frame, reliable=True)
+    bus.send(pub_z, Control(session_id=sid, command="pause"))
+    wait_until(lambda: rec.received >= 2)
+    assert rec.flush(WAIT)
+    with factory() as db:
+        rows = {e.topic: e for e in repo.list_events(db, session_id=sid)}
+    cam, ctl = rows["camera"], rows["control"]  # priorities differ: either may come first
+    assert "data_b64" not in cam.payload
+    assert cam.payload["data_len"] == 120
+    assert (cam.payload["width"], cam.payload["height"], cam.payload["step"]) == (4, 3, 2)
+    assert ctl.payload["command"] == "pause"
+    assert seen == [1, 2] and rec.stats["callback_errors"] >= 1
+
+
+def test_store_camera_keeps_images_and_close_commits_the_queue(
+        router: str, pub_z: zenoh.Session, make_session: Make,
+        factory: sessionmaker[Session]) -> None:
+    sid = make_session().id
+    key = build_key(sid, "camera")
+    with client(router) as zs:
+        r = Recorder(zs, factory, store_camera=True, max_batch=3)
+        wait_matched(pub_z, key)
+        for step in range(10):
+            bus.publish(pub_z, key, CameraFrame(session_id=sid, episode=0, step=step, width=1,
+                                                height=1, data_b64="QUJD"), reliable=True)
+        wait_until(lambda: r.received >= 10)
+        r.close()  # everything received is committed before close returns
+        assert r.stats["batches"] >= 4  # max_batch bounds each transaction
+    with factory() as db:
+        rows = repo.list_events(db, session_id=sid)
+    assert [r.payload["step"] for r in rows] == list(range(10))
+    assert all(r.payload["data_b64"] == "QUJD" for r in rows)
+
+
+def test_sessions_created_while_recording_are_recorded(
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make,
+        factory: sessionmaker[Session]) -> None:
+    first = make_session().id
+    wait_matched(pub_z, build_key(first, "state"))
+    bus.send(pub_z, Control(session_id=first, command="stop"))
+    wait_until(lambda: rec.received >= 1)
+    late = make_session("P09").id  # created after the recorder started
+    bus.send(pub_z, Control(session_id=late, command="start", protocol="ex2"))
+    wait_until(lambda: rec.received >= 2)
+    assert rec.flush(WAIT)
+    with factory() as db:
+        assert [e.topic for e in repo.list_events(db, session_id=late)] == ["control"]
+    assert rec.rejects.total == 0
+
+
+def test_flush_times_out_while_blocked(rec: Recorder, pub_z: zenoh.Session, make_session: Make,
+                                       db_path: Path) -> None:
+    sid = make_session().id
+    wait_matched(pub_z, build_key(sid, "advice"))
+    blocker = sqlite3.connect(db_path, isolation_level=None, timeout=30)
+    blocker.execute("BEGIN IMMEDIATE")
+    try:
+        bus.send(pub_z, Advice(session_id=sid, request_id="r", action=0, response_time_ms=1.0))
+        wait_until(lambda: rec.received >= 1)
+        assert rec.flush(0.3) is False
+        assert rec.stats["pending"] == 1
+    finally:
+        blocker.execute("COMMIT")
+        blocker.close()
+    assert rec.flush(WAIT) and rec.stats["pending"] == 0
+
+
+def test_callbacks_run_on_the_writer_thread_not_zenoh(
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make) -> None:
+    sid = make_session().id
+    names: list[str] = []
+    rec.on_committed(lambda _s, _e: names.append(threading.current_thread().name))
+    wait_matched(pub_z, build_key(sid, "control"))
+    bus.send(pub_z, Control(session_id=sid, command="resume"))
+    wait_until(lambda: rec.received >= 1)
+    assert rec.flush(WAIT)
+    assert names == ["recorder-writer"]
