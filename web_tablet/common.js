@@ -42,9 +42,11 @@ export function imageSrc(frame) {
  * A WebSocket that reconnects by itself with exponential backoff (0.5 s doubling to 10 s,
  * +-20 % jitter so many tablets do not reconnect in lockstep after a server restart).
  * handlers: onopen(), onmessage(obj), onclose(event, retryInMs | null), giveUp(event) -> bool.
+ * With pingMs a {"type":"ping"} goes out that often, and a socket silent for 3 pings is
+ * dropped and reopened (a dead link is not always reported by the browser at once).
  */
 export class ReconnectingSocket {
-  constructor(urlFn, handlers, { baseMs = 500, maxMs = 10000 } = {}) {
+  constructor(urlFn, handlers, { baseMs = 500, maxMs = 10000, pingMs = 0 } = {}) {
     this.urlFn = urlFn;
     this.handlers = handlers;
     this.baseMs = baseMs;
@@ -53,7 +55,31 @@ export class ReconnectingSocket {
     this.ws = null;
     this.closed = false;
     this.timer = null;
+    this.lastHeard = 0;
+    if (pingMs > 0) this.pinger = setInterval(() => this.heartbeat(pingMs), pingMs);
     this.connect();
+  }
+
+  heartbeat(pingMs) {
+    const ws = this.ws;
+    if (!ws || ws.readyState !== WebSocket.OPEN) return;
+    if (performance.now() - this.lastHeard > 3 * pingMs) {
+      this.drop(ws, { code: 4999, reason: "silent" });
+      return;
+    }
+    ws.send(JSON.stringify({ type: "ping" }));
+  }
+
+  /** Forget a socket without waiting for its close handshake, then retry. */
+  drop(ws, ev) {
+    if (this.ws !== ws) return;
+    this.ws = null;
+    try {
+      ws.close();
+    } catch {
+      /* already closing */
+    }
+    this.scheduleRetry(ev);
   }
 
   connect() {
@@ -69,9 +95,11 @@ export class ReconnectingSocket {
     this.ws = ws;
     ws.addEventListener("open", () => {
       this.attempt = 0;
+      this.lastHeard = performance.now();
       this.handlers.onopen?.();
     });
     ws.addEventListener("message", (ev) => {
+      this.lastHeard = performance.now();
       let obj;
       try {
         obj = JSON.parse(ev.data);
@@ -122,6 +150,7 @@ export class ReconnectingSocket {
   close() {
     this.closed = true;
     if (this.timer) clearTimeout(this.timer);
+    if (this.pinger) clearInterval(this.pinger);
     this.ws?.close();
   }
 }

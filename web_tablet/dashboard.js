@@ -115,6 +115,11 @@ function showProtocolInstructions() {
   const p = protocols.find((x) => (typeof x === "string" ? x : x.name) === $("session-protocol").value);
   const text = p && typeof p === "object" ? (p.instructions || p.description || "") : "";
   $("protocol-instructions").textContent = text ? `Tablet instructions: ${text}` : "";
+  const rules = p && typeof p === "object"
+    ? [p.feedback ? "feedback after each episode" : "no feedback",
+       p.may_reject ? "the robot may reject advice" : "advice never rejected"].join(", ") : "";
+  $("protocol-rules").textContent = rules;
+  $("session-variant").placeholder = (p && p.default_variant) || "protocol default";
 }
 
 async function refresh() {

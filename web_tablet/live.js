@@ -63,8 +63,8 @@ export class LiveView {
         onmessage: (f) => this.onFrame(f),
         onclose: (ev, retry) => conn(retry === null ? "dead" : "offline",
           retry === null ? `Closed (${ev?.code ?? "?"})` : `Reconnecting in ${Math.ceil(retry / 1000)} s`),
-        giveUp: (ev) => ev.code === 1008 || (ev.code >= 4000 && ev.code < 5000),
-      });
+        giveUp: (ev) => ev.code === 1008 || (ev.code >= 4000 && ev.code < 4999),
+      }, { pingMs: 15000 });
   }
 
   close() {
@@ -125,6 +125,7 @@ export class LiveView {
   }
 
   on_camera(p) {
+    if (!p.data_b64) return; // stored frames carry metadata only
     const img = $("live-camera");
     img.src = imageSrc(p);
     img.hidden = false;

@@ -20,6 +20,10 @@ const state = {
   unacked: null,
   names: new Map(),
   over: false,
+  /** Number of the current connection (an advice is sent at most once per connection). */
+  connId: 0,
+  settling: false,
+  settleTimer: null,
 };
 
 function setPhase(phase) {
@@ -122,15 +126,33 @@ function tap(request, action) {
 function sendUnacked() {
   const frame = state.unacked;
   if (!frame) return;
-  frame.client_sent_at_ms = Date.now();
-  if (socket.send(frame)) {
-    setPrompt(`You said: ${actionLabel(nameOf(frame.action))}. Sending\u2026`);
+  const said = `You said: ${actionLabel(nameOf(frame.action))}.`;
+  if (frame.sentOn === state.connId && socket.open) return; // at most once per connection
+  const { sentOn, ...wire } = frame;
+  wire.client_sent_at_ms = Date.now();
+  if (socket.send(wire)) {
+    frame.sentOn = state.connId;
+    setPrompt(`${said} Sending\u2026`);
     setPhase("sent");
   } else {
-    setPrompt(`You said: ${actionLabel(nameOf(frame.action))}. ` +
-      "It will be sent as soon as the connection is back.");
+    setPrompt(`${said} It will be sent as soon as the connection is back.`);
     setPhase("queued");
   }
+}
+
+/** After a reconnect the server repeats the pending request, if any, right after "hello".
+ *  Our unacknowledged advice is sent again only if its request is still the pending one;
+ *  otherwise the server already recorded it (or the robot went ahead without it). */
+function settleAfterHello(frame) {
+  if (!state.settling) return;
+  state.settling = false;
+  clearTimeout(state.settleTimer);
+  const u = state.unacked;
+  if (!u) return;
+  if (frame && frame.type === "advice_request" && frame.request_id === u.request_id) return;
+  state.unacked = null;
+  setPrompt(`You said: ${actionLabel(nameOf(u.action))}. The robot is deciding\u2026`);
+  setPhase("acked");
 }
 
 // --- frames from the server ------------------------------------------------------------------
@@ -140,8 +162,10 @@ const handlers = {
     state.hello = f;
     renderInstructions(f.instructions);
     setStatus(f.status);
-    // A tap made while we were away: send it again (the server ignores a duplicate).
-    if (state.unacked) sendUnacked();
+    if (state.unacked) {
+      state.settling = true;
+      state.settleTimer = setTimeout(() => settleAfterHello(null), 1500);
+    }
   },
 
   advice_request(f) {
@@ -151,8 +175,9 @@ const handlers = {
     for (const o of options) if (!o.name) o.name = nameOf(o.id);
     const current = state.request;
     if (current && current.request_id === f.request_id) {
-      // The server repeats the pending request after a reconnect: keep the original timing.
-      if (current.tapped !== undefined) sendUnacked();
+      // The server repeats the pending request after a reconnect: keep the original timing,
+      // and send the tap made while we were away.
+      if (current.tapped !== undefined && state.unacked?.request_id === f.request_id) sendUnacked();
       return;
     }
     if (state.unacked && state.unacked.request_id !== f.request_id) state.unacked = null;
@@ -215,8 +240,13 @@ const handlers = {
   },
 
   error(f) {
-    if (state.unacked && f.request_id && f.request_id === state.unacked.request_id) {
-      state.unacked = null;
+    const u = state.unacked;
+    if (u && f.request_id && f.request_id === u.request_id) state.unacked = null;
+    if (u && /send it again/.test(String(f.detail))) {
+      // Not recorded in time on the server's side: try once more on this connection.
+      u.sentOn = undefined;
+      sendUnacked();
+      return;
     }
     showNotice(`Problem: ${f.detail ?? "unknown error"}`, "error");
   },
@@ -259,12 +289,14 @@ function setConn(kind, text) {
 
 const socket = new ReconnectingSocket(() => wsUrl(`/ws/tablet/${encodeURIComponent(joinCode)}`), {
   onopen() {
+    state.connId += 1;
     setConn("online", "Connected");
   },
   onmessage(frame) {
+    if (frame?.type !== "hello") settleAfterHello(frame);
     const handler = handlers[frame?.type];
     if (handler) handler(frame);
-    else console.warn("unknown frame", frame);
+    else if (frame?.type !== "pong") console.warn("unknown frame", frame);
   },
   onclose(ev, retryMs) {
     if (retryMs === null) {
@@ -278,8 +310,8 @@ const socket = new ReconnectingSocket(() => wsUrl(`/ws/tablet/${encodeURICompone
     setConn("offline", `Connection lost, retrying in ${Math.ceil(retryMs / 1000)} s\u2026`);
   },
   // Application close codes (4000-4999) and policy violations mean: do not try again.
-  giveUp: (ev) => state.over || ev.code === 1008 || (ev.code >= 4000 && ev.code < 5000),
-});
+  giveUp: (ev) => state.over || ev.code === 1008 || (ev.code >= 4000 && ev.code < 4999),
+}, { pingMs: 10000 });
 
 window.addEventListener("online", () => socket.kick());
 if (!joinCode) showNotice("This page needs a join code in its address.", "error");
