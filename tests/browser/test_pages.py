@@ -1,0 +1,303 @@
+"""Tablet and dashboard in headless Chromium against the real study server and services."""
+
+from __future__ import annotations
+
+import re
+import time
+from typing import Any
+
+import pytest
+
+from .conftest import (
+    DESKTOP_SIZE,
+    TABLET_SIZE,
+    TOKEN,
+    LinkProxy,
+    Stack,
+    page_errors,
+    screenshot,
+    wait_until,
+)
+
+pytestmark = [pytest.mark.browser, pytest.mark.integration, pytest.mark.slow]
+PHASE = "document.body.dataset.phase"
+RECORDED_TOPICS = {"control", "state", "advice_request", "advice", "action", "transition",
+                   "episode", "trust"}
+
+
+def human(state_name: str | None, names: list[str], wrong_box: bool = False) -> str:
+    """A plausible participant: task structure right, the box by a (possibly false) prior."""
+    weight, _, where = (state_name or "").partition("/")
+    boxes = sorted(n for n in names if n.startswith("GO-TO-BOX-"))
+    if weight == "EMPTY" and where == "AT-OBJECT" and "GRASP" in names:
+        return "GRASP"
+    if weight == "EMPTY" and "GO-TO-OBJECT" in names:
+        return "GO-TO-OBJECT"
+    if weight in {"HIGH", "LOW"} and where.startswith("AT-BOX") and "DROP" in names:
+        return "DROP"
+    if weight in {"HIGH", "LOW"} and boxes:
+        pick = 0 if weight == "HIGH" else len(boxes) - 1
+        return boxes[len(boxes) - 1 - pick] if wrong_box else boxes[pick]
+    return names[0]
+
+
+class Tablet:
+    """The participant's page: read the options on screen, tap one."""
+
+    def __init__(self, page: Any, stack: Stack, session_id: str) -> None:
+        self.page, self.stack, self.session_id = page, stack, session_id
+        self.taps: list[tuple[str, int, str]] = []  # (request_id, action id, action name)
+
+    def phase(self) -> str:
+        return str(self.page.evaluate(PHASE) or "")
+
+    def wait_choosing(self, timeout_ms: float = 20_000) -> str:
+        """Wait until options are on screen (or the session is over); the request id or ''."""
+        self.page.wait_for_function(f"['choosing', 'over'].includes({PHASE})", timeout=timeout_ms)
+        if self.phase() == "over":
+            return ""
+        return str(self.page.get_attribute("#options", "data-request-id"))
+
+    def try_choosing(self, timeout_ms: float) -> str:
+        """Like :meth:`wait_choosing`, '' when no options came within ``timeout_ms``."""
+        try:
+            return self.wait_choosing(timeout_ms)
+        except Exception:  # noqa: BLE001 - playwright's TimeoutError
+            return ""
+
+    def names(self) -> list[str]:
+        return [str(b.get_attribute("data-action"))
+                for b in self.page.locator("#options button.option").all()]
+
+    def state_name(self, request_id: str) -> str | None:
+        """The state the request was made in, from the server's committed log."""
+        def find() -> Any:
+            events = self.stack.events(self.session_id)
+            req = next((e for e in events if e["topic"] == "advice_request"
+                        and e["payload"]["request_id"] == request_id), None)
+            if req is None:
+                return None
+            states = [e["payload"] for e in events if e["topic"] == "state"
+                      and e["seq"] < req["seq"]
+                      and e["payload"]["state_id"] == req["payload"]["state_id"]]
+            return states[-1] if states else {"state_name": None}
+        return wait_until(find, 10, 0.05, f"state of request {request_id}")["state_name"]
+
+    def tap(self, request_id: str, name: str) -> None:
+        button = self.page.locator(f"#options button[data-action='{name}']")
+        action = int(button.get_attribute("data-action-id") or -1)
+        button.tap()
+        self.taps.append((request_id, action, name))
+        self.page.wait_for_function(f"{PHASE} !== 'choosing' || document.getElementById("
+                                    f"'options').dataset.requestId !== '{request_id}'")
+
+
+def advice_episodes(stack: Stack, protocol: str) -> int:
+    for p in stack.api("GET", "/api/protocols"):
+        if p["name"] == protocol:
+            return int(p["detail"]["advice"]["episodes"])
+    raise AssertionError(f"protocol {protocol} not listed")
+
+
+def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
+        stack: Stack, browser: Any) -> None:
+    session = stack.new_session("P-ex1a", "ex1a", seed=3)
+    sid = session["id"]
+    n_advice = advice_episodes(stack, "ex1a")
+
+    dash_ctx = browser.new_context(viewport=DESKTOP_SIZE)
+    dash = dash_ctx.new_page()
+    dash_errors = page_errors(dash)
+    dash.goto(f"{stack.base}/")
+    dash.fill("#token", TOKEN)
+    dash.click("#login-form button[type=submit]")
+    row = dash.locator(f"#sessions tr[data-session-id='{sid}']")
+    row.wait_for()
+    row.locator("button.watch").click()
+    dash.wait_for_selector("#live:not([hidden])")
+
+    tab_ctx = browser.new_context(viewport=TABLET_SIZE, has_touch=True, is_mobile=False)
+    tab = tab_ctx.new_page()
+    tab_errors = page_errors(tab)
+    tab.goto(session["tablet_url"])
+    tab.wait_for_selector("#conn[data-state='online']")
+    assert tab.locator("#options button").count() == 0
+
+    row.locator("button[data-command='start']").click()  # the experimenter starts it
+    tablet = Tablet(tab, stack, sid)
+    deadline = time.monotonic() + 120
+    while sum(1 for e in stack.events(sid) if e["topic"] == "episode") < n_advice:
+        assert time.monotonic() < deadline, f"session did not progress\n{stack.logs()}"
+        rid = tablet.try_choosing(5_000)  # the last advice episode may end without a request
+        if not rid:
+            continue
+        names = tablet.names()
+        assert names and all(re.fullmatch(r"[A-Z0-9-]+", n) for n in names), names
+        tablet.tap(rid, human(tablet.state_name(rid), names))
+
+    # The dashboard shows the session live: every committed event, decisions, plot, heat map.
+    def shown() -> bool:
+        rows = stack.db_rows(sid)
+        last = max(s for s, t, _ in rows if t != "camera")
+        return int(dash.get_attribute("#live", "data-last-seq") or 0) >= last
+    wait_until(shown, 15, 0.1, "dashboard caught up with the database")
+    rows = stack.db_rows(sid)
+    actions = [p for _, t, p in rows if t == "action"]
+    episode_rows = [p for _, t, p in rows if t == "episode"]
+    trust_rows = [p for _, t, p in rows if t == "trust"]
+    assert dash.locator("#decisions tr").count() == min(len(actions), 300)
+    followed = sum(1 for a in actions if a["source"] == "advice" and not a["rejected"])
+    assert dash.locator("#decisions tr[data-reason='followed']").count() == followed > 0
+    assert int(dash.get_attribute("#returns-plot svg", "data-points") or -1) == \
+        len({e["episode"] for e in episode_rows}) >= n_advice
+    if trust_rows:
+        assert int(dash.get_attribute("#trust-map svg", "data-episodes") or -1) == \
+            min(len({t["episode"] for t in trust_rows}), 40)
+    assert dash.locator("#live-decision").inner_text().strip() not in {"", "\u2013"}
+    for size in (TABLET_SIZE, DESKTOP_SIZE):
+        screenshot(dash, "dashboard", size)
+
+    # The experimenter stops the session; the tablet says it is over.
+    dash.set_viewport_size(DESKTOP_SIZE)
+    row.locator("button[data-command='stop']").click()
+    tab.wait_for_function(f"{PHASE} === 'over'", timeout=15_000)
+    assert "over" in tab.inner_text("#prompt").lower()
+
+    # The database holds every event: consecutive seqs, each tap as an advice with both clocks.
+    rows = wait_until(lambda: (r := stack.db_rows(sid)) and r[-1][1] == "control"
+                      and r[-1][2]["command"] == "stop" and r, 10, 0.1, "stop recorded")
+    assert [s for s, _, _ in rows] == list(range(1, len(rows) + 1))
+    assert {t for _, t, _ in rows} >= RECORDED_TOPICS
+    advice = [p for _, t, p in rows if t == "advice"]
+    assert [(a["request_id"], a["action"]) for a in advice] == \
+        [(r, a) for r, a, _ in tablet.taps]
+    asked = [p["request_id"] for _, t, p in rows if t == "advice_request"]
+    assert set(asked) == {r for r, _, _ in tablet.taps}, "every request was answered by a tap"
+    for a in advice:
+        assert a["advisor"] == "tablet"
+        assert 0 < a["response_time_ms"] < 60_000
+        # Page clock: shown <= sent; the server's receipt follows (same host, ms tolerance).
+        assert a["options_shown_at_ms"] <= a["client_sent_at_ms"] <= \
+            a["server_received_at_ms"] + 50
+        assert a["client_sent_at_ms"] - a["options_shown_at_ms"] >= a["response_time_ms"] - 50
+    answered = {a["request_id"] for a in actions if a.get("request_id")}
+    assert {r for r, _, _ in tablet.taps} <= answered
+    assert len(stack.events(sid)) == len(rows)
+    assert not dash_errors and not tab_errors, dash_errors + tab_errors
+    tab_ctx.close()
+    dash_ctx.close()
+
+
+def test_ex2_rejected_advice_is_shown_on_the_tablet(stack: Stack, browser: Any) -> None:
+    session = stack.new_session("P-ex2", "ex2", seed=1)
+    sid = session["id"]
+    ctx = browser.new_context(viewport=TABLET_SIZE, has_touch=True)
+    tab = ctx.new_page()
+    errors = page_errors(tab)
+    tab.goto(session["tablet_url"])
+    tab.wait_for_selector("#conn[data-state='online']")
+    instructions = tab.inner_text("#instructions").strip()
+    assert instructions, "the protocol's instructions are shown"
+    stack.api("POST", f"/api/sessions/{sid}/start")
+    tablet = Tablet(tab, stack, sid)
+    notice = tab.locator("#notice[data-kind='rejected']")
+    for _ in range(80):
+        rid = tablet.wait_choosing()
+        assert rid, "session ended before any rejection"
+        names = tablet.names()
+        tablet.tap(rid, human(tablet.state_name(rid), names, wrong_box=True))
+        try:
+            notice.wait_for(state="visible", timeout=1500)
+            break
+        except Exception:  # noqa: BLE001 - not rejected this time
+            continue
+    else:
+        raise AssertionError(f"no rejection shown after {len(tablet.taps)} taps")
+    text = notice.inner_text()
+    rejected = wait_until(lambda: [p for _, t, p in stack.db_rows(sid)
+                                   if t == "action" and p["rejected"]], 10, 0.1, "rejection row")
+    last = rejected[-1]
+    rid, action, name = tablet.taps[-1]
+    assert last["request_id"] == rid and last["advised_action"] == action
+    assert "did not follow" in text
+    assert name.replace("-", " ").lower() in text.lower()
+    for size in (TABLET_SIZE, DESKTOP_SIZE):
+        screenshot(tab, "tablet-rejection", size)
+    # Episode feedback is part of Ex.2: it appears once an episode ends.
+    assert not errors, errors
+    ctx.close()
+
+
+def test_tablet_keeps_pending_advice_across_a_network_drop(
+        stack: Stack, browser: Any, proxy: LinkProxy) -> None:
+    session = stack.new_session("P-drop", "ex1a", seed=5)
+    sid = session["id"]
+    ctx = browser.new_context(viewport=TABLET_SIZE, has_touch=True)
+    tab = ctx.new_page()
+    errors = page_errors(tab)
+    tab.goto(f"http://127.0.0.1:{proxy.port}/tablet/{session['join_code']}")
+    tab.wait_for_selector("#conn[data-state='online']")
+    stack.api("POST", f"/api/sessions/{sid}/start")
+    tablet = Tablet(tab, stack, sid)
+    for size in (TABLET_SIZE, DESKTOP_SIZE):
+        tablet.wait_choosing()
+        screenshot(tab, "tablet", size)
+
+    # 1) The link drops while options are shown; they stay, and a tap after reconnecting counts.
+    rid = tablet.wait_choosing()
+    proxy.cut()
+    tab.wait_for_selector("#conn[data-state='offline']", timeout=10_000)
+    proxy.restore()
+    tab.wait_for_selector("#conn[data-state='online']", timeout=20_000)
+    assert tablet.wait_choosing() == rid, "the pending request survives the reconnect"
+    tablet.tap(rid, human(tablet.state_name(rid), tablet.names()))
+
+    # 2) The tap happens while offline: queued, then sent once the link is back.
+    rid2 = tablet.wait_choosing()
+    assert rid2 != rid
+    name = human(tablet.state_name(rid2), tablet.names())
+    proxy.cut()
+    tab.wait_for_selector("#conn[data-state='offline']", timeout=10_000)
+    offline_at = time.monotonic()
+    tablet.tap(rid2, name)
+    assert tablet.phase() == "queued"
+    assert "sent as soon as" in tab.inner_text("#prompt")
+    time.sleep(1.0)
+    offline_ms = (time.monotonic() - offline_at) * 1000
+    proxy.restore()
+    tab.wait_for_selector("#conn[data-state='online']", timeout=20_000)
+    given = wait_until(lambda: [p for _, t, p in stack.db_rows(sid)
+                                if t == "advice" and p["request_id"] == rid2], 15, 0.1,
+                       "the advice tapped offline recorded")
+    assert len(given) == 1, "sent exactly once"
+    assert given[0]["action"] == tablet.taps[-1][1]
+    # Response time is the participant's (options shown -> tap), not the time spent offline.
+    assert given[0]["response_time_ms"] < given[0]["client_sent_at_ms"] - \
+        given[0]["options_shown_at_ms"] - offline_ms * 0.5
+    wait_until(lambda: tablet.phase() in {"acked", "waiting", "choosing"}, 10, 0.05,
+               "the page settled after resending")
+    stack.api("POST", f"/api/sessions/{sid}/stop")
+    tab.wait_for_function(f"{PHASE} === 'over'", timeout=15_000)
+    assert not errors, errors
+    ctx.close()
+
+
+def test_tablet_reaches_no_experimenter_control(stack: Stack, browser: Any) -> None:
+    session = stack.new_session("P-sec", "ex1a")
+    ctx = browser.new_context(viewport=TABLET_SIZE)
+    tab = ctx.new_page()
+    tab.goto(session["tablet_url"])
+    tab.wait_for_selector("#conn[data-state='online']")
+    assert tab.locator("a, form, input, select").count() == 0
+    assert tab.locator("button:not([data-action])").count() == 0
+    # The page's own code never names the experimenter API, and the API refuses it anyway.
+    for src in ("/static/tablet.js", "/static/common.js"):
+        assert "/api/" not in tab.evaluate(f"fetch('{src}').then(r => r.text())")
+    status = tab.evaluate(f"fetch('/api/sessions/{session['id']}/start', {{method: 'POST'}})"
+                          ".then(r => r.status)")
+    assert status == 401
+    assert stack.api("GET", f"/api/sessions/{session['id']}")["status"] == "created"
+    bad = ctx.new_page()
+    resp = bad.goto(f"{stack.base}/tablet/ZZZZZZZZ")
+    assert resp is not None and resp.status == 404
+    ctx.close()
