@@ -46,4 +46,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Under `python -m services.cli` this module is __main__, a second copy whose UsageError
+    # differs from the one the subcommand modules import: run the package module's main.
+    from services.cli import main as _main
+
+    sys.exit(_main())

@@ -1,0 +1,117 @@
+"""`lunaa up`: embedded router + every service supervised; a SIGKILLed child comes back; Ctrl-C."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from services.cli import build_parser
+from services.common import bus
+from services.service_cli import SERVICES
+
+from .conftest import ROOT, Lab, wait_until
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+STARTED = re.compile(r"\[up\] started (\w+) \(pid (\d+)\)")
+
+
+def _started(log: Path) -> list[tuple[str, int]]:
+    text = log.read_text(errors="replace") if log.exists() else ""
+    return [(m.group(1), int(m.group(2))) for m in STARTED.finditer(text)]
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    # A zombie still answers kill(0); it is gone for our purposes once nobody waits on it.
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
+    except OSError:
+        return True
+
+
+def _server_flags(tmp_path: Path) -> list[str]:
+    """Run the study server too when `lunaa up` has one, on a free port and a temporary db."""
+    opts = {a for action in _up_parser()._actions for a in action.option_strings}
+    if "--port" not in opts:
+        return []
+    port = bus.free_tcp_endpoint().rsplit(":", 1)[1]
+    return ["--port", port, "--db", str(tmp_path / "study.db")]
+
+
+def _up_parser() -> argparse.ArgumentParser:
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return sub.choices["up"]
+
+
+def test_up_supervises_restarts_and_stops_cleanly(lab: Lab, tmp_path: Path) -> None:
+    log = tmp_path / "up.log"
+    argv = [sys.executable, "-m", "services.cli", "up", "--listen", lab.endpoint, "--sim",
+            "logic", *_server_flags(tmp_path)]
+    with open(log, "wb") as out:
+        up = subprocess.Popen(argv, stdout=out, stderr=out, cwd=ROOT,
+                              env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    pids: set[int] = set()
+    try:
+        wait_until(lambda: {n for n, _ in _started(log)} >= set(SERVICES), 20,
+                   what="every service started")
+        z = lab.client()
+        lab.wait_alive(z, *SERVICES)
+        pids |= {p for _, p in _started(log)}
+
+        victim = "cue_fusion"
+        old_pid = dict(_started(log))[victim]
+        os.kill(old_pid, signal.SIGKILL)
+        wait_until(lambda: not lab.alive(z, victim), 10, 0.1, f"{victim} token gone")
+        wait_until(lambda: re.search(rf"\[up\] {victim} exited with code -9", log.read_text()),
+                   10, what="the supervisor reporting the exit")
+        wait_until(lambda: [p for n, p in _started(log) if n == victim and p != old_pid], 15,
+                   what=f"{victim} restarted")
+        lab.wait_alive(z, victim, timeout=30)
+        pids |= {p for _, p in _started(log)}
+        # the other services kept running throughout
+        for name, pid in _started(log):
+            if name != victim:
+                assert not _gone(pid), f"{name} died when {victim} was killed"
+        assert lab.alive(z, "learner") and lab.alive(z, "robot_sim")
+    finally:
+        up.send_signal(signal.SIGINT)
+        try:
+            code = up.wait(30)
+        except subprocess.TimeoutExpired:
+            up.kill()
+            raise
+    text = log.read_text()
+    assert code == 0, text[-2000:]
+    assert "[up] stopped" in text
+    for pid in pids:
+        assert _gone(pid), f"orphan process {pid} after Ctrl-C"
+    assert "Traceback" not in text, text[-3000:]
+
+
+def test_up_unknown_service_is_a_one_line_error() -> None:
+    r = subprocess.run([sys.executable, "-m", "services.cli", "up", "--services", "learner,nope"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and "nope" in r.stderr
+
+
+def test_up_port_taken_is_a_one_line_error(lab: Lab) -> None:
+    router = lab.router_process()
+    assert router.alive()
+    r = subprocess.run([sys.executable, "-m", "services.cli", "up", "--listen", lab.endpoint,
+                        *_server_flags(lab.tmp_path)],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 2, r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("lunaa: error: cannot start the Zenoh router"), r.stderr
+    assert "Traceback" not in r.stderr and "[up] started" not in r.stderr
