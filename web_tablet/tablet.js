@@ -84,6 +84,7 @@ function renderOptions(request) {
     if (state.request !== request) return;
     request.shownPerf = performance.now();
     request.shownWall = Date.now();
+    if (state.status === "paused") request.pausedAt = Date.now();
     for (const b of buttons) b.disabled = state.status === "paused";
     setPhase("choosing");
   });
@@ -260,6 +261,7 @@ function setStatus(status) {
   state.status = status;
   document.body.dataset.status = status || "";
   if (status === "paused") {
+    if (state.request && state.request.tapped === undefined) state.request.pausedAt = Date.now();
     for (const b of $("options").querySelectorAll("button.option")) b.disabled = true;
     setPrompt("Paused. Please wait.");
   } else if (status === "stopped" || status === "finished") {
@@ -270,9 +272,16 @@ function setStatus(status) {
     setPhase("over");
   } else if (status === "running" && state.request) {
     const req = state.request;
-    if (req.tapped === undefined && req.shownPerf !== undefined) {
-      for (const b of $("options").querySelectorAll("button.option")) b.disabled = false;
+    if (req.tapped === undefined && req.shownPerf !== undefined && req.pausedAt !== undefined) {
+      // Options given back after a pause: the response time starts again from here.
+      delete req.pausedAt;
       setPrompt("What should the robot do?");
+      requestAnimationFrame(() => {
+        if (state.request !== req || state.status !== "running") return;
+        req.shownPerf = performance.now();
+        req.shownWall = Date.now();
+        for (const b of $("options").querySelectorAll("button.option")) b.disabled = false;
+      });
     }
   } else if (status === "created") {
     setPrompt("Waiting for the experimenter to start\u2026");

@@ -92,6 +92,16 @@ class Tablet:
                                     f"'options').dataset.requestId !== '{request_id}'")
 
 
+def pause_and_resume(dash: Any, row: Any, tab: Any) -> None:
+    """Experimenter pauses: the tablet says so and takes no tap; resume gives the options back."""
+    row.locator("button[data-command='pause']").click()
+    tab.wait_for_selector("body[data-status='paused']", timeout=10_000)
+    assert "paused" in tab.inner_text("#prompt").lower()
+    assert tab.locator("#options button.option:enabled").count() == 0
+    row.locator("button[data-command='resume']").click()
+    tab.wait_for_selector("body[data-status='running']", timeout=10_000)
+
+
 def advice_episodes(stack: Stack, protocol: str) -> int:
     for p in stack.api("GET", "/api/protocols"):
         if p["name"] == protocol:
@@ -134,7 +144,11 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
         names = tablet.names()
         assert names and all(re.fullmatch(r"[A-Z0-9-]+", n) for n in names), names
         tablet.tap(rid, human(tablet.state_name(rid), names))
+        if len(tablet.taps) == 3:
+            pause_and_resume(dash, row, tab)
 
+    assert tab.locator("#camera").is_visible(), "the robot's camera image is on the tablet"
+    assert dash.locator("#live-camera").is_visible(), "and on the dashboard"
     # The dashboard shows the session live: every committed event, decisions, plot, heat map.
     def shown() -> bool:
         rows = stack.db_rows(sid)
@@ -150,9 +164,9 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     assert dash.locator("#decisions tr[data-reason='followed']").count() == followed > 0
     assert int(dash.get_attribute("#returns-plot svg", "data-points") or -1) == \
         len({e["episode"] for e in episode_rows}) >= n_advice
-    if trust_rows:
-        assert int(dash.get_attribute("#trust-map svg", "data-episodes") or -1) == \
-            min(len({t["episode"] for t in trust_rows}), 40)
+    assert trust_rows, "the learner sends its trust table after each episode"
+    assert int(dash.get_attribute("#trust-map svg", "data-episodes") or -1) == \
+        min(len({t["episode"] for t in trust_rows}), 40)
     assert dash.locator("#live-decision").inner_text().strip() not in {"", "\u2013"}
     for size in (TABLET_SIZE, DESKTOP_SIZE):
         screenshot(dash, "dashboard", size)
