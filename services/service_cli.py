@@ -48,6 +48,11 @@ def register(sub: Any) -> None:
     up.add_argument("--sim", choices=["logic", "pybullet"], default="pybullet")
     up.add_argument("--services", default=",".join(SERVICES),
                     help="comma-separated services to start")
+    up.add_argument("--db", default="lunaa.db", metavar="PATH",
+                    help="study server: SQLite file or SQLAlchemy URL (default ./lunaa.db)")
+    up.add_argument("--host", default="127.0.0.1", help="study server address (default 127.0.0.1)")
+    up.add_argument("--port", type=int, default=8000, help="study server port (default 8000)")
+    up.add_argument("--no-server", action="store_true", help="do not start the study server")
     up.set_defaults(func=run_up)
 
 
@@ -85,6 +90,27 @@ def run_service(args: argparse.Namespace) -> int:
     return 0
 
 
+def _study_server(args: argparse.Namespace, connect: str) -> Any:
+    """The study server child; its token (``LUNAA_EXPERIMENTER_TOKEN`` or generated) is printed
+    here and handed down through the environment, so a restarted child keeps it."""
+    import os
+
+    from services.study_server.cli import dashboard_url, token_from_env
+    from services.study_server.config import TOKEN_ENV
+    from services.supervisor import Child
+
+    if not 0 < args.port < 65536:
+        raise UsageError(f"--port {args.port}: must be 1-65535")
+    token, generated = token_from_env()
+    os.environ[TOKEN_ENV] = token
+    print(f"[up] dashboard: {dashboard_url(args.host, args.port)}", file=sys.stderr, flush=True)
+    print(f"[up] experimenter token{' (generated)' if generated else ''}: {token}",
+          file=sys.stderr, flush=True)
+    return Child("study_server", [sys.executable, "-m", "services.cli", "serve", "--mode",
+                                  "client", "--connect", connect, "--db", args.db, "--host",
+                                  args.host, "--port", str(args.port)])
+
+
 def run_up(args: argparse.Namespace) -> int:
     from services.common import bus
     from services.common.settings import DEFAULT_ROUTER_ENDPOINT
@@ -97,6 +123,7 @@ def run_up(args: argparse.Namespace) -> int:
                          f"{', '.join(SERVICES)}")
     listen = args.listen or DEFAULT_ROUTER_ENDPOINT
     connect = listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
+    server = None if args.no_server else _study_server(args, connect)
     try:
         router = bus.open_router(listen)
     except Exception as exc:  # zenoh raises a plain ZError when the port is taken
@@ -109,6 +136,8 @@ def run_up(args: argparse.Namespace) -> int:
         if name == "robot_sim":
             argv += ["--sim", args.sim]
         children.append(Child(name, argv))
+    if server is not None:
+        children.append(server)
     try:
         Supervisor(children).run()
     finally:

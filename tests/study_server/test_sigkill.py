@@ -1,0 +1,262 @@
+"""SIGKILL the study server mid-session, start it again on the same database: nothing acked lost."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from websockets.sync.client import connect
+
+from services.common import bus
+from services.common.keys import build_key
+from services.common.messages import AdviceRequest, Message, State, encode
+from services.common.settings import ZenohSettings
+
+from .conftest import (
+    TOKEN,
+    Collector,
+    free_port,
+    new_session,
+    publish_when_recorded,
+    recv_json,
+    tablet,
+    wait_until,
+)
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+ROOT = Path(__file__).resolve().parents[2]
+
+
+class ServerProc:
+    """``lunaa serve`` as a subprocess (stderr to a log file)."""
+
+    def __init__(self, db: Path, router: str, log: Path, argv: list[str] | None = None) -> None:
+        self.port = free_port()
+        self.log = log
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "LUNAA_EXPERIMENTER_TOKEN": TOKEN}
+        cmd = argv or [sys.executable, "-m", "services.cli", "serve", "--db", str(db),
+                       "--port", str(self.port), "--connect", router, "--log-level", "warning"]
+        with open(log, "ab") as out:
+            self.proc = subprocess.Popen(cmd, stdout=out, stderr=out, cwd=ROOT, env=env)
+        wait_until(self._up, 30, "the study server to answer")
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def _up(self) -> bool:
+        if self.proc.poll() is not None:
+            raise AssertionError(f"server exited: {self.log.read_text()[-2000:]}")
+        try:
+            return httpx.get(self.url + "/healthz", timeout=1).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    def api(self) -> httpx.Client:
+        return httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {TOKEN}"},
+                            timeout=10)
+
+    def kill(self) -> None:
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+def _state(sid: str, step: int) -> State:
+    return State(session_id=sid, episode=0, step=step, state_id=step % 7, actions=[0, 1],
+                 action_names=["GRASP", "GO-TO-BOX-1"], state_name=f"S{step % 7}")
+
+
+def _request(sid: str, rid: str, step: int) -> AdviceRequest:
+    return AdviceRequest(session_id=sid, request_id=rid, state_id=step % 7, options=[0, 1],
+                         option_names=["GRASP", "GO-TO-BOX-1"], step=step)
+
+
+def _advise(ws: Any, rid: str, action: int) -> None:
+    ws.send(json.dumps({"type": "advice", "request_id": rid, "action": action,
+                        "response_time_ms": 1500.0, "options_shown_at_ms": time.time() * 1e3,
+                        "client_sent_at_ms": time.time() * 1e3}))
+
+
+@pytest.fixture()
+def router() -> Any:
+    endpoint = bus.free_tcp_endpoint()
+    r = bus.open_router(endpoint)
+    yield endpoint
+    r.close()
+
+
+def test_sigkill_mid_session_loses_nothing_acknowledged(router: str, tmp_path: Path) -> None:
+    db = tmp_path / "study.db"
+    log = tmp_path / "server.log"
+    srv = ServerProc(db, router, log)
+    text = log.read_text()
+    assert re.search(rf"dashboard: http://127\.0\.0\.1:{srv.port}/", text), text
+    assert TOKEN in text
+    acked: list[tuple[int, str, dict[str, Any]]] = []  # what the dashboard saw (committed)
+    acked_advice: list[str] = []
+    with bus.open_session(ZenohSettings(mode="peer", connect=[router])) as z, srv.api() as api, \
+            contextlib.ExitStack() as stack:
+        s = new_session(api, "K-1")
+        sid = s["id"]
+        assert api.post(f"/api/sessions/{sid}/start").status_code == 200
+        dash = stack.enter_context(connect(srv.url.replace("http", "ws")
+                                           + f"/ws/sessions/{sid}?token={TOKEN}",
+                                           origin=srv.url, open_timeout=10))
+        stop_dash = threading.Event()
+
+        def watch() -> None:
+            try:
+                while not stop_dash.is_set():
+                    f = json.loads(dash.recv(timeout=30))
+                    if f["type"] == "event":
+                        acked.append((f["seq"], f["topic"], f["payload"]))
+            except Exception:  # noqa: BLE001 - the server was killed: the stream ends
+                return
+
+        watcher = threading.Thread(target=watch, daemon=True)
+        watcher.start()
+        with tablet(srv.url, s["join_code"]) as ws:
+            recv_json(ws, "hello")
+            for i in range(3):  # three answered requests
+                publish_when_recorded(z, _state(sid, i))
+                publish_when_recorded(z, _request(sid, f"r{i}", i))
+                assert recv_json(ws, "advice_request")["request_id"] == f"r{i}"
+                _advise(ws, f"r{i}", i % 2)
+                assert recv_json(ws, "ack")["request_id"] == f"r{i}"
+                acked_advice.append(f"r{i}")
+            publish_when_recorded(z, _request(sid, "r-pending", 3))
+            assert recv_json(ws, "advice_request")["request_id"] == "r-pending"
+        # a steady stream of messages, and the kill lands in the middle of it
+        pub = bus.declare_publisher(z, build_key(sid, "state"))
+        streaming = threading.Event()
+        sent = [0]
+
+        def stream() -> None:
+            step = 100
+            while not streaming.is_set():
+                pub.put(encode(_state(sid, step)))
+                sent[0] += 1
+                step += 1
+                time.sleep(0.001)
+
+        streamer = threading.Thread(target=stream, daemon=True)
+        streamer.start()
+        wait_until(lambda: len(acked) > 200, 20, "the stream to be recorded")
+        srv.kill()
+        streaming.set()
+        streamer.join(5)
+        pub.undeclare()
+        stop_dash.set()
+        watcher.join(5)
+
+        # every acknowledged event is in the database, the file is intact
+        con = sqlite3.connect(db)
+        try:
+            assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+            rows = {seq: (topic, json.loads(p)) for seq, topic, p in con.execute(
+                "SELECT seq, topic, payload FROM events WHERE session_id = ?", (sid,))}
+            status, last_seq = con.execute("SELECT status, last_seq FROM sessions WHERE id = ?",
+                                           (sid,)).fetchone()
+        finally:
+            con.close()
+        assert len(acked) > 200
+        for seq, topic, payload in acked:
+            assert rows[seq] == (topic, payload), seq
+        assert sorted(rows) == list(range(1, len(rows) + 1)) and last_seq == len(rows)
+        advice_ids = [p["request_id"] for t, p in rows.values() if t == "advice"]
+        assert advice_ids == acked_advice
+        assert status == "running"
+        n_before = len(rows)
+
+        # start again on the same database: the session resumes, the tablet gets its question
+        srv2 = ServerProc(db, router, log)
+        try:
+            with srv2.api() as api2:
+                assert api2.get(f"/api/sessions/{sid}").json()["status"] == "running"
+                seen = Collector(z, build_key(sid, "advice"))
+                with tablet(srv2.url, s["join_code"]) as ws:
+                    hello = recv_json(ws, "hello")
+                    assert hello["status"] == "running"
+                    req = recv_json(ws)
+                    assert req["type"] == "advice_request" and req["request_id"] == "r-pending"
+                    _advise(ws, "r-pending", 1)
+                    assert recv_json(ws, "ack")["request_id"] == "r-pending"
+                    msg: Message = seen.get(lambda m: m.request_id == "r-pending")  # type: ignore[attr-defined]
+                    assert msg.action == 1  # type: ignore[attr-defined]
+                    publish_when_recorded(z, _request(sid, "r-after", 5))
+                    assert recv_json(ws, "advice_request")["request_id"] == "r-after"
+                seen.close()
+                events = api2.get(f"/api/sessions/{sid}/events",
+                                  params={"after_seq": n_before}).json()
+                assert [e["seq"] for e in events] == list(range(n_before + 1,
+                                                                n_before + 1 + len(events)))
+                assert [e["topic"] for e in events] == ["advice", "advice_request"]
+        finally:
+            srv2.stop()
+    assert "Traceback" not in log.read_text()
+
+
+def test_up_starts_the_study_server_with_the_token(router: str, tmp_path: Path) -> None:
+    listen = bus.free_tcp_endpoint()
+    port = free_port()
+    log = tmp_path / "up.log"
+    env = {k: v for k, v in os.environ.items() if k != "LUNAA_EXPERIMENTER_TOKEN"}
+    with open(log, "wb") as out:
+        up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--services", "",
+                               "--listen", listen, "--port", str(port), "--db",
+                               str(tmp_path / "up.db")], stdout=out, stderr=out, cwd=ROOT,
+                              env={**env, "PYTHONUNBUFFERED": "1"})
+    try:
+        token = wait_until(lambda: re.search(r"experimenter token \(generated\): (\S+)",
+                                             log.read_text()), 20, "the token").group(1)
+        assert f"dashboard: http://127.0.0.1:{port}/" in log.read_text()
+
+        def ready() -> bool:
+            try:
+                return httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).is_success
+            except httpx.HTTPError:
+                return False
+
+        wait_until(ready, 30, "the study server child")
+        url = f"http://127.0.0.1:{port}/api/participants"
+        assert httpx.get(url, headers={"Authorization": f"Bearer {token}"}).status_code == 200
+        assert httpx.get(url, headers={"Authorization": "Bearer nope-nope-nope-nope"}
+                         ).status_code == 401
+    finally:
+        up.send_signal(signal.SIGINT)
+        up.wait(30)
+    assert up.returncode == 0, log.read_text()[-2000:]
+    assert "[up] stopped study_server" in log.read_text()
+
+
+def test_serve_bad_arguments_are_one_line_errors(tmp_path: Path) -> None:
+    env = {**os.environ, "LUNAA_EXPERIMENTER_TOKEN": "short"}
+    r = subprocess.run([sys.executable, "-m", "services.cli", "serve", "--db",
+                        str(tmp_path / "x.db")], capture_output=True, text=True, env=env,
+                       cwd=ROOT, timeout=60)
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0
+    assert "LUNAA_EXPERIMENTER_TOKEN" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "services.cli", "serve", "--port", "70000"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 2 and "--port" in r.stderr and "Traceback" not in r.stderr
