@@ -6,6 +6,7 @@ import json
 import logging
 import socket
 import threading
+import time
 from collections import Counter
 from collections.abc import Callable, Iterable
 from typing import Any, NamedTuple
@@ -88,8 +89,25 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
 
 
 def open_session(settings: ZenohSettings | None = None) -> zenoh.Session:
-    """Open a Zenoh session; use as ``with open_session(s) as session: ...``."""
-    return zenoh.open(zenoh_config(settings or ZenohSettings()))
+    """Open a Zenoh session; use as ``with open_session(s) as session: ...``.
+
+    A client cannot open while its router is down, so opening is retried for
+    ``settings.open_timeout_s`` (services may start before the router); the last error is
+    raised after that. Once open, Zenoh reconnects by itself when the router restarts.
+    """
+    settings = settings or ZenohSettings()
+    deadline = time.monotonic() + settings.open_timeout_s
+    delay = 0.1
+    while True:
+        try:
+            return zenoh.open(zenoh_config(settings))
+        except zenoh.ZError as err:
+            if time.monotonic() + delay > deadline:
+                raise ConnectionError(f"cannot open a zenoh {settings.mode} session connecting to "
+                                      f"{settings.connect or 'nothing'}: {err}") from err
+            log.info("zenoh not reachable yet (%s), retrying in %.1f s", err, delay)
+            time.sleep(delay)
+            delay = min(delay * 2, 2.0)
 
 
 def open_router(listen: str | Iterable[str] = "tcp/127.0.0.1:7447", *,
@@ -97,8 +115,7 @@ def open_router(listen: str | Iterable[str] = "tcp/127.0.0.1:7447", *,
     """An embedded Zenoh router (the Python binding in router mode) listening on ``listen``."""
     endpoints = [listen] if isinstance(listen, str) else list(listen)
     return open_session(ZenohSettings(mode="router", connect=[], listen=endpoints,
-                                      multicast_scouting=multicast_scouting,
-                                      exit_on_failure=None))
+                                      multicast_scouting=multicast_scouting, open_timeout_s=0))
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:

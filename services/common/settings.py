@@ -24,8 +24,8 @@ def _endpoints(value: Any) -> Any:
 class ZenohSettings(BaseModel):
     """How a service joins the Zenoh network (see docs/OPERATIONS.md)."""
 
-    mode: Literal["peer", "client", "router"] = "peer"
-    """Zenoh mode of the session."""
+    mode: Literal["peer", "client", "router"] = "client"
+    """Zenoh mode: ``client`` (default) talks only through the router and opens no port."""
     connect: list[str] = Field(default_factory=lambda: [DEFAULT_ROUTER_ENDPOINT])
     """Endpoints to connect to, e.g. ``tcp/10.0.0.5:7447``; default is the ``lunaa up`` router."""
     listen: list[str] = Field(default_factory=list)
@@ -36,8 +36,11 @@ class ZenohSettings(BaseModel):
     """Peers learn about each other through the router (Zenoh default)."""
     connect_timeout_ms: int | None = None
     """``connect/timeout_ms``; -1 retries forever, None keeps Zenoh's default for the mode."""
-    exit_on_failure: bool | None = False
-    """``connect/exit_on_failure``; False lets a service start before its router and retry."""
+    exit_on_failure: bool | None = None
+    """``connect/exit_on_failure``; None keeps Zenoh's default for the mode."""
+    open_timeout_s: float = Field(default=30.0, ge=0)
+    """How long :func:`services.common.bus.open_session` retries when no router answers yet
+    (a client cannot open without one)."""
     config_file: Path | None = None
     """A Zenoh JSON5 config to start from (TLS, user/password, access control); the fields above
     override it."""

@@ -1,0 +1,215 @@
+"""Real zenoh on loopback (multicast scouting off): publish/subscribe, liveliness, queries."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+import zenoh
+
+from services.common import bus
+from services.common import messages as m
+from services.common.keys import build_key, liveliness_wildcard, topic_wildcard
+from services.common.settings import ZenohSettings
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
+
+S = "s-bus"
+
+
+def _peers():
+    ep = bus.free_tcp_endpoint()
+    a = bus.open_session(ZenohSettings(mode="peer", listen=[ep], connect=[]))
+    b = bus.open_session(ZenohSettings(mode="peer", connect=[ep]))
+    return a, b
+
+
+@pytest.fixture
+def peers():
+    a, b = _peers()
+    yield a, b
+    b.close()
+    a.close()
+
+
+def _wait(predicate, timeout_s: float = 5.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+class Inbox:
+    def __init__(self) -> None:
+        self.items: list[tuple] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, sk, msg) -> None:
+        with self.lock:
+            self.items.append((sk, msg))
+
+
+def _publish_until_received(pub_session, key, msg, inbox, n=1):
+    # A subscription needs a moment to propagate to the other peer: re-send until it arrives.
+    return _wait(lambda: (bus.publish(pub_session, key, msg), len(inbox.items) >= n)[1])
+
+
+def test_publish_subscribe_between_two_peers(peers):
+    a, b = peers
+    inbox, rejects = Inbox(), bus.RejectCounter("test")
+    sub = bus.subscribe(b, topic_wildcard("advice"), inbox, rejects)
+    advice = m.Advice(session_id=S, request_id="r1", action=3, response_time_ms=1500.0)
+    assert _publish_until_received(a, build_key(S, "advice"), advice, inbox)
+    sk, got = inbox.items[0]
+    assert sk == (S, "advice") and got == advice
+    assert rejects.total == 0
+    sub.undeclare()
+
+
+def test_qos_table_reaches_the_wire(peers):
+    a, b = peers
+    seen: dict[str, zenoh.CongestionControl] = {}
+    b.declare_subscriber(f"lunaa/v1/{S}/*",
+                         lambda s: seen.setdefault(str(s.key_expr).rsplit("/", 1)[1],
+                                                   s.congestion_control))
+    action = m.Action(session_id=S, state_id=0, action=1, source="policy")
+    frame = m.CameraFrame(session_id=S, episode=0, step=0, width=1, height=1, data_b64="")
+
+    def both_seen():
+        bus.send(a, action)
+        bus.send(a, frame)
+        return {"action", "camera"} <= set(seen)
+
+    assert _wait(both_seen)
+    assert seen["action"] == zenoh.CongestionControl.BLOCK
+    assert seen["camera"] == zenoh.CongestionControl.DROP
+    assert bus.qos_for(build_key(S, "camera"), reliable=True).reliable
+
+
+def test_publishers_cache_sends_with_declared_publishers(peers):
+    a, b = peers
+    inbox = Inbox()
+    bus.subscribe(b, f"lunaa/v1/{S}/**", inbox, bus.RejectCounter("test"))
+    pubs = bus.Publishers(a)
+    t = m.Transition(session_id=S, episode=0, step=1, state_id=1, action=1, reward=10.0,
+                     next_state_id=0, done=True)
+    assert _wait(lambda: (pubs.send(t), len(inbox.items) >= 1)[1])
+    assert inbox.items[0][1] == t
+    pubs.forget(S)
+    assert pubs._pubs == {}
+
+
+def test_publish_refuses_a_message_on_another_key(peers):
+    a, _ = peers
+    advice = m.Advice(session_id=S, request_id="r1", action=3, response_time_ms=1.0)
+    with pytest.raises(ValueError, match="does not belong"):
+        bus.publish(a, build_key(S, "action"), advice)
+    with pytest.raises(ValueError, match="does not belong"):
+        bus.publish(a, build_key("other", "advice"), advice)
+
+
+def test_malformed_payloads_are_counted_not_raised(peers):
+    a, b = peers
+    inbox, rejects = Inbox(), bus.RejectCounter("test", log_first=2)
+
+    def boom(sk, msg):
+        raise RuntimeError("handler bug")
+
+    bus.subscribe(b, topic_wildcard("advice"), inbox, rejects)
+    bus.subscribe(b, topic_wildcard("control"), boom, rejects)
+    good = m.encode(m.Advice(session_id=S, request_id="r", action=0, response_time_ms=1))
+
+    def all_rejected():
+        a.put(build_key(S, "advice"), b"not json")
+        a.put(build_key(S, "advice"), good.replace(b'"schema_version":1', b'"schema_version":9'))
+        a.put(build_key("other", "advice"), good)
+        a.put(build_key(S, "control"), m.encode(m.Control(session_id=S, command="stop")))
+        counts = rejects.counts
+        return all(counts.get(r, 0) >= 1 for r in
+                   ("not_json", "schema_version", "session_mismatch", "handler_error"))
+
+    assert _wait(all_rejected)
+    assert inbox.items == []
+    assert rejects["not_json"] >= 1 and rejects.total >= 4
+
+
+def test_liveliness_token_appears_and_disappears(peers):
+    a, b = peers
+    events: list[tuple[str, str]] = []
+    b.liveliness().declare_subscriber(liveliness_wildcard(),
+                                      lambda s: events.append((str(s.kind), str(s.key_expr))))
+    token = bus.declare_token(a, "learner", "test-1")
+    key = "lunaa/v1/services/learner/test-1"
+    assert _wait(lambda: bus.alive(b, liveliness_wildcard("learner")) == [key])
+    token.undeclare()
+    assert _wait(lambda: bus.alive(b, liveliness_wildcard()) == [])
+    assert _wait(lambda: len(events) >= 2)
+    assert [k for _, k in events[:2]] == [key, key]
+    assert "PUT" in events[0][0] and "DELETE" in events[1][0]
+
+
+def test_tables_query_gets_a_reply(peers):
+    a, b = peers
+    rejects = bus.RejectCounter("learner")
+
+    def tables(q: zenoh.Query) -> None:
+        sk = bus.decode_query_key(q)
+        bus.answer(q, m.TablesReply(session_id=sk.session_id, episode=4, q=[[1.0, 2.0]],
+                                    h=[[0.0, 0.1]], trust=[0.5], variant="lunaa-cr"))
+
+    bus.declare_queryable(a, topic_wildcard("tables"), tables, rejects)
+    replies: list[m.Message] = []
+    assert _wait(lambda: bool(replies.extend(bus.query(b, build_key(S, "tables"),
+                                                       timeout_s=1.0)) or replies))
+    reply = replies[0]
+    assert isinstance(reply, m.TablesReply) and reply.session_id == S and reply.q == [[1.0, 2.0]]
+    # A wildcard query cannot be answered for one session: counted, the queryable survives.
+    assert bus.query(b, topic_wildcard("tables"), timeout_s=0.5) == []
+    assert _wait(lambda: rejects["handler_error"] >= 1)
+    assert bus.query(b, build_key(S, "tables"), timeout_s=1.0)
+
+
+def test_clients_talk_through_an_embedded_router():
+    ep = bus.free_tcp_endpoint()
+    router = bus.open_router(ep)
+    try:
+        a = bus.open_session(ZenohSettings(mode="client", connect=[ep]))
+        b = bus.open_session(ZenohSettings(mode="client", connect=[ep]))
+        inbox = Inbox()
+        bus.subscribe(b, topic_wildcard("state"), inbox, bus.RejectCounter("test"))
+        st = m.State(session_id=S, episode=0, step=0, state_id=0, actions=[0])
+        assert _publish_until_received(a, build_key(S, "state"), st, inbox)
+        a.close()
+        b.close()
+    finally:
+        router.close()
+
+
+def test_client_without_router_fails_with_a_clear_error():
+    ep = bus.free_tcp_endpoint()
+    with pytest.raises(ConnectionError, match="cannot open a zenoh client session"):
+        bus.open_session(ZenohSettings(mode="client", connect=[ep], open_timeout_s=0.3))
+
+
+def test_router_on_a_busy_port_fails_with_a_clear_error():
+    ep = bus.free_tcp_endpoint()
+    router = bus.open_router(ep)
+    try:
+        with pytest.raises(ConnectionError, match="router"):
+            bus.open_router(ep)
+    finally:
+        router.close()
+
+
+def test_zenoh_config_applies_settings(tmp_path):
+    conf_file = tmp_path / "z.json5"
+    conf_file.write_text('{ metadata: { name: "lab-7" }, mode: "peer" }')
+    conf = bus.zenoh_config(ZenohSettings(mode="client", connect=["tcp/10.1.2.3:7447"],
+                                          multicast_scouting=False, config_file=conf_file))
+    assert conf.get_json("mode") == '"client"'
+    assert "10.1.2.3" in conf.get_json("connect/endpoints")
+    assert conf.get_json("scouting/multicast/enabled") == "false"
+    assert "lab-7" in conf.get_json("metadata")

@@ -1,0 +1,58 @@
+"""Settings: defaults, LUNAA__ nested environment variables, command-line overrides."""
+
+import pytest
+from pydantic import ValidationError
+
+from services.common.settings import DEFAULT_ROUTER_ENDPOINT, Settings, load_settings
+
+
+@pytest.fixture(autouse=True)
+def clean_env(monkeypatch):
+    import os
+
+    for name in list(os.environ):
+        if name.startswith("LUNAA__"):
+            monkeypatch.delenv(name)
+
+
+def test_defaults():
+    s = Settings()
+    assert s.zenoh.mode == "client" and s.zenoh.connect == [DEFAULT_ROUTER_ENDPOINT]
+    assert s.zenoh.multicast_scouting is False
+    assert s.robot_sim.sim == "pybullet" and s.cue_fusion.pool == "lop"
+    assert s.instance and "/" not in s.instance
+
+
+def test_nested_environment(monkeypatch):
+    monkeypatch.setenv("LUNAA__ZENOH__MODE", "peer")
+    monkeypatch.setenv("LUNAA__ZENOH__CONNECT", '["tcp/10.0.0.5:7447", "tcp/10.0.0.6:7447"]')
+    monkeypatch.setenv("LUNAA__ZENOH__MULTICAST_SCOUTING", "true")
+    monkeypatch.setenv("LUNAA__ROBOT_SIM__SIM", "logic")
+    monkeypatch.setenv("LUNAA__CUE_FUSION__RT_MAX_MS", "4200")
+    monkeypatch.setenv("LUNAA__PROTOCOL_DIR", "/labs/protocols")
+    s = Settings()
+    assert s.zenoh.mode == "peer"
+    assert s.zenoh.connect == ["tcp/10.0.0.5:7447", "tcp/10.0.0.6:7447"]
+    assert s.zenoh.multicast_scouting is True
+    assert s.robot_sim.sim == "logic" and s.cue_fusion.rt_max_ms == 4200
+    assert str(s.protocol_dir) == "/labs/protocols"
+
+
+def test_cli_overrides_merge_with_environment(monkeypatch):
+    monkeypatch.setenv("LUNAA__ZENOH__LISTEN", '["tcp/127.0.0.1:9000"]')
+    monkeypatch.setenv("LUNAA__ROBOT_SIM__CAMERA", "false")
+    s = load_settings(connect="tcp/127.0.0.1:7448,tcp/127.0.0.1:7449", mode="peer",
+                      robot_sim={"sim": "logic"})
+    assert s.zenoh.connect == ["tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449"]
+    assert s.zenoh.listen == ["tcp/127.0.0.1:9000"] and s.zenoh.mode == "peer"
+    assert s.robot_sim.sim == "logic" and s.robot_sim.camera is False
+    assert load_settings().zenoh.connect == [DEFAULT_ROUTER_ENDPOINT]
+
+
+def test_bad_values_name_the_field(monkeypatch):
+    monkeypatch.setenv("LUNAA__ZENOH__MODE", "satellite")
+    with pytest.raises(ValidationError, match="zenoh.mode"):
+        Settings()
+    monkeypatch.delenv("LUNAA__ZENOH__MODE")
+    with pytest.raises(ValidationError, match="robot_sim.sim"):
+        load_settings(robot_sim={"sim": "unreal"})
