@@ -69,6 +69,7 @@ class Bridge:
         self._lock = threading.Lock()
         self._recorder = recorder
         self._camera_sub: Any = None
+        self._in_flight: set[tuple[str, str]] = set()
 
     # --- lifecycle --------------------------------------------------------------------------
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -103,6 +104,19 @@ class Bridge:
         """Publish a Control or Advice with its topic's QoS (reliable, express)."""
         self.pubs.send(message)
 
+    def claim_advice(self, session_id: str, request_id: str) -> bool:
+        """True if this advice is new and must be published; False while the same request's
+        advice (from another connection of the tablet) is still waiting for its commit."""
+        with self._lock:
+            if (session_id, request_id) in self._in_flight:
+                return False
+            self._in_flight.add((session_id, request_id))
+            return True
+
+    def release_advice(self, session_id: str, request_id: str) -> None:
+        with self._lock:
+            self._in_flight.discard((session_id, request_id))
+
     # --- in from the recorder / Zenoh -------------------------------------------------------
     def listen(self, session_id: str) -> Listener:
         """A new listener of ``session_id``'s committed events; call from the event loop."""
@@ -125,6 +139,9 @@ class Bridge:
 
     def _on_committed(self, session_id: str, events: list[tuple[int, str, Any]]) -> None:
         # Recorder's writer thread, after the commit: hop onto the event loop.
+        for _seq, topic, p in events:
+            if topic == Topic.ADVICE and isinstance(p, dict):
+                self.release_advice(session_id, str(p.get("request_id")))
         loop = self._loop
         if loop is None or not self._targets(session_id):
             return

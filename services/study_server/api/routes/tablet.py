@@ -154,16 +154,20 @@ def _publish_advice(bridge: Any, sid: str, frame: AdviceFrame, view: TabletView,
                        client_sent_at_ms=frame.client_sent_at_ms,
                        server_received_at_ms=received)
     view.awaiting_ack.add(frame.request_id)
-    try:
-        bridge.publish(msg)
-    except Exception as err:  # noqa: BLE001 - the bus is down: tell the page, it may retry
-        view.awaiting_ack.discard(frame.request_id)
-        queue_error(lst, f"advice not sent: {err}")
-        return
+    if bridge.claim_advice(sid, frame.request_id):
+        try:
+            bridge.publish(msg)
+        except Exception as err:  # noqa: BLE001 - the bus is down: tell the page, it may retry
+            view.awaiting_ack.discard(frame.request_id)
+            bridge.release_advice(sid, frame.request_id)
+            queue_error(lst, f"advice not sent: {err}")
+            return
+    # else: a previous connection's advice for this request is on its way; ack on its commit
 
     def _late() -> None:
         if frame.request_id in view.awaiting_ack:
             view.awaiting_ack.discard(frame.request_id)
+            bridge.release_advice(sid, frame.request_id)
             queue_error(lst, f"advice for {frame.request_id!r} was not recorded within "
                              f"{timeout_s:g} s; send it again")
 
