@@ -1,0 +1,336 @@
+"""Study protocols (Ex.1A, Ex.1B, Ex.2 of Sec. IV-B) as validated data files, and their loader."""
+
+from __future__ import annotations
+
+import os
+import re
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from services.learner.config import variant_config
+
+PACKAGE = "services.protocols"
+ENV_DIR = "LUNAA_PROTOCOL_DIR"
+SUFFIXES = (".yaml", ".yml", ".json")
+NAME = re.compile(r"^[a-z0-9][a-z0-9_\-]*$")
+
+Weight = Literal["HIGH", "LOW"]
+"""What the arm senses once it lifts an object: the sorting criterion (Sec. IV-B)."""
+Ident = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
+
+
+class _Strict(BaseModel):
+    # Lab files are hand-written: a misspelt field must be an error, not silently ignored.
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Box(_Strict):
+    """A box the robot can drop into; ``GO-TO-BOX-<id>`` moves there."""
+
+    id: int = Field(ge=1)
+    """1..k, the box number of the sorting env's actions and states."""
+    label: str = Field(min_length=1)
+    """What the participant reads on the box (Ex.1: a colour; Ex.2: light / medium / heavy)."""
+    colour: str | None = None
+    """Colour of the label, if it has one (Ex.1's false colour prior)."""
+
+
+class SortObject(_Strict):
+    """One object: what the participant sees (colour, filling) and the hidden weight."""
+
+    id: Ident
+    colour: str = Field(min_length=1)
+    filling: str = Field(min_length=1)
+    """Visible content, e.g. ``feathers (full)``; ``opaque`` when nothing can be seen."""
+    weight: Weight
+    """True weight class as the arm senses it (HIGH / LOW); decides the correct box."""
+    weight_class: str | None = None
+    """The designer's nominal class (Ex.2: light / medium / heavy), for records and pages."""
+    mass_kg: float | None = Field(default=None, gt=0)
+    """Hidden mass in the physics scene; must agree with ``weight`` and the threshold."""
+    known_from_familiarisation: bool = False
+    """True for objects the participant advised in a familiarisation run (Ex.2)."""
+
+
+class Run(_Strict):
+    """A run: consecutive episodes, one object sorted per episode."""
+
+    name: str = Field(min_length=1)
+    familiarisation: bool = False
+    episodes: list[Ident] = Field(min_length=1)
+    """Object id sorted in each episode of the run, in order."""
+    instructions: str | None = None
+    """Shown when the run begins (overrides nothing: the protocol's text stays available)."""
+
+
+class AdvicePhase(_Strict):
+    """When advice is asked for and how long the robot waits for it."""
+
+    episodes: int | None = Field(default=None, ge=0)
+    """Advice is requested in episodes 0 .. episodes-1 of the session; null means every one."""
+    timeout_ms: float = Field(default=30_000.0, gt=0)
+    """Without advice after this long the robot acts on its own (Algorithm 1 without advice)."""
+
+
+class GridworldTask(_Strict):
+    """A gridworld session (Sec. IV-A) served like the sorting task."""
+
+    layout: str = "default"
+    """Name of a layout in services/robot_sim/layouts (without .txt)."""
+    episodes: int = Field(default=100, ge=1)
+
+
+class PlannedEpisode(BaseModel):
+    """One episode of the session in order, as services play it."""
+
+    model_config = ConfigDict(frozen=True)
+    index: int
+    run: int
+    run_name: str
+    familiarisation: bool
+    object_id: str | None
+    advice: bool
+    """Whether advice is requested in this episode."""
+
+
+class Protocol(_Strict):
+    """One study protocol; a lab adds one by adding a file (docs/PROTOCOL.md)."""
+
+    name: str
+    title: str = Field(min_length=1)
+    description: str = ""
+    task: Literal["sorting", "gridworld"] = "sorting"
+    default_variant: str = "lunaa-bcr"
+    """Learner variant when the start command names none."""
+    boxes: list[Box] = Field(default_factory=list)
+    correct_box: dict[Weight, int] = Field(default_factory=dict)
+    """Box id that is correct for each sensed weight (+10; any other box -10)."""
+    objects: list[SortObject] = Field(default_factory=list)
+    runs: list[Run] = Field(default_factory=list)
+    gridworld: GridworldTask | None = None
+    advice: AdvicePhase = Field(default_factory=AdvicePhase)
+    feedback_after_episode: bool
+    """Whether the participant is told after each episode if the object was sorted correctly."""
+    may_reject_advice: bool
+    """Whether the robot may reject advice (Eq. 14); only Ex.2 in the paper."""
+    max_steps_per_episode: int = Field(default=10, ge=1)
+    weight_threshold_kg: float = Field(default=0.6, gt=0)
+    """The arm senses HIGH above this mass."""
+    instructions: str = Field(min_length=1)
+    """Text shown to the participant before the session."""
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        if not NAME.match(v):
+            raise ValueError("lower-case letters, digits, '-' and '_' only")
+        return v
+
+    @field_validator("default_variant")
+    @classmethod
+    def _variant(cls, v: str) -> str:
+        return variant_config(v).variant
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Protocol:
+        if self.task == "gridworld":
+            self._check_gridworld()
+        else:
+            self._check_sorting()
+        n = self.n_episodes
+        if self.advice.episodes is not None and self.advice.episodes > n:
+            raise ValueError(f"advice.episodes: {self.advice.episodes} > the {n} episodes")
+        return self
+
+    def _check_gridworld(self) -> None:
+        if self.gridworld is None:
+            raise ValueError("gridworld: required when task is gridworld")
+        for field in ("boxes", "objects", "runs", "correct_box"):
+            if getattr(self, field):
+                raise ValueError(f"{field}: not used by the gridworld task")
+
+    def _check_sorting(self) -> None:
+        if self.gridworld is not None:
+            raise ValueError("gridworld: only for task gridworld")
+        for field in ("boxes", "objects", "runs"):
+            if not getattr(self, field):
+                raise ValueError(f"{field}: the sorting task needs at least one")
+        ids = [b.id for b in self.boxes]
+        if len(ids) < 2 or sorted(ids) != list(range(1, len(ids) + 1)):
+            raise ValueError(f"boxes: ids must be 1..k with k >= 2, got {ids}")
+        for w in ("HIGH", "LOW"):
+            if w not in self.correct_box:
+                raise ValueError(f"correct_box.{w}: missing")
+            if self.correct_box[w] not in ids:  # type: ignore[index]
+                raise ValueError(f"correct_box.{w}: no box {self.correct_box[w]}")  # type: ignore[index]
+        seen: set[str] = set()
+        for i, o in enumerate(self.objects):
+            if o.id in seen:
+                raise ValueError(f"objects.{i}.id: duplicate {o.id!r}")
+            seen.add(o.id)
+            if o.mass_kg is not None and (o.mass_kg > self.weight_threshold_kg) != (
+                    o.weight == "HIGH"):
+                raise ValueError(f"objects.{i}.mass_kg: {o.mass_kg} kg is sensed as "
+                                 f"{'HIGH' if o.mass_kg > self.weight_threshold_kg else 'LOW'} "
+                                 f"(threshold {self.weight_threshold_kg} kg), not {o.weight}")
+        shown: set[str] = set()
+        for r, run in enumerate(self.runs):
+            for e, oid in enumerate(run.episodes):
+                if oid not in seen:
+                    raise ValueError(f"runs.{r}.episodes.{e}: unknown object {oid!r}")
+                obj = self.object(oid)
+                if run.familiarisation:
+                    shown.add(oid)
+                    if not obj.known_from_familiarisation:
+                        raise ValueError(f"runs.{r}.episodes.{e}: {oid!r} is shown in "
+                                         "familiarisation but not known_from_familiarisation")
+        for i, o in enumerate(self.objects):
+            if o.known_from_familiarisation and o.id not in shown:
+                raise ValueError(f"objects.{i}.known_from_familiarisation: no familiarisation "
+                                 f"run shows {o.id!r}")
+
+    # --- derived views ------------------------------------------------------------------------
+    def object(self, object_id: str) -> SortObject:
+        for o in self.objects:
+            if o.id == object_id:
+                return o
+        raise KeyError(f"protocol {self.name!r} has no object {object_id!r}")
+
+    def correct_box_for(self, object_id: str) -> int:
+        """Box id where ``object_id`` earns +10."""
+        return self.correct_box[self.object(object_id).weight]
+
+    @property
+    def n_boxes(self) -> int:
+        return len(self.boxes)
+
+    @property
+    def n_states(self) -> int:
+        """3 weights (EMPTY, HIGH, LOW) x (home, object, k boxes): 12 with 2 boxes, 15 with 3."""
+        return 3 * (self.n_boxes + 2) if self.task == "sorting" else 0
+
+    @property
+    def n_episodes(self) -> int:
+        if self.task == "gridworld":
+            return self.gridworld.episodes if self.gridworld else 0
+        return sum(len(r.episodes) for r in self.runs)
+
+    def advice_in(self, episode: int) -> bool:
+        return self.advice.episodes is None or episode < self.advice.episodes
+
+    def plan(self) -> list[PlannedEpisode]:
+        """Every episode of the session in order, with its run and whether advice is asked."""
+        if self.task == "gridworld":
+            return [PlannedEpisode(index=i, run=0, run_name="gridworld", familiarisation=False,
+                                   object_id=None, advice=self.advice_in(i))
+                    for i in range(self.n_episodes)]
+        out = []
+        for r, run in enumerate(self.runs):
+            for oid in run.episodes:
+                i = len(out)
+                out.append(PlannedEpisode(index=i, run=r, run_name=run.name,
+                                          familiarisation=run.familiarisation, object_id=oid,
+                                          advice=self.advice_in(i)))
+        return out
+
+
+# --- loading ----------------------------------------------------------------------------------
+class ProtocolError(ValueError):
+    """A protocol that cannot be used; every line names the file and the field path."""
+
+    def __init__(self, source: str, errors: list[tuple[str, str]]) -> None:
+        self.source = source
+        self.errors = errors
+        super().__init__("\n".join(f"{source}: {loc}: {msg}" if loc else f"{source}: {msg}"
+                                   for loc, msg in errors))
+
+
+class UnknownProtocol(ProtocolError, LookupError):
+    """No protocol of that name in the lab's directories or the package."""
+
+
+def _errors(err: ValidationError) -> list[tuple[str, str]]:
+    out = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"])
+        msg = e["msg"].removeprefix("Value error, ")
+        out.append((loc, msg))
+    return out
+
+
+def parse_protocol(text: str, source: str = "<string>", *, name: str | None = None) -> Protocol:
+    """Validate a YAML (or JSON) protocol text; ``name`` defaults the ``name`` field."""
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "YAML"
+        raise ProtocolError(source, [(where, str(getattr(err, "problem", None) or err))]) from None
+    if not isinstance(data, dict):
+        raise ProtocolError(source, [("", "the file must hold a mapping of protocol fields")])
+    if name is not None:
+        data.setdefault("name", name)
+        if data["name"] != name:
+            raise ProtocolError(source, [("name", f"{data['name']!r} differs from the file "
+                                                  f"name {name!r}")])
+    try:
+        return Protocol.model_validate(data)
+    except ValidationError as err:
+        raise ProtocolError(source, _errors(err)) from None
+
+
+def load_protocol_file(path: str | os.PathLike[str]) -> Protocol:
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as err:
+        raise ProtocolError(p.name, [("", f"cannot read {p}: {err.strerror or err}")]) from None
+    return parse_protocol(text, p.name, name=p.stem)
+
+
+def protocol_dirs(directory: str | os.PathLike[str] | None = None) -> list[Path]:
+    """The lab's protocol directories: ``directory``, then ``$LUNAA_PROTOCOL_DIR`` (os.pathsep)."""
+    dirs = [Path(directory)] if directory else []
+    dirs += [Path(d) for d in os.environ.get(ENV_DIR, "").split(os.pathsep) if d]
+    return dirs
+
+
+def _lab_files(directory: str | os.PathLike[str] | None) -> dict[str, Path]:
+    found: dict[str, Path] = {}
+    for d in reversed(protocol_dirs(directory)):  # earlier directories win
+        if d.is_dir():
+            for p in d.iterdir():
+                if p.suffix in SUFFIXES and NAME.match(p.stem):
+                    found[p.stem] = p
+    return found
+
+
+def _packaged() -> dict[str, Any]:
+    return {p.name.rsplit(".", 1)[0]: p for p in resources.files(PACKAGE).iterdir()
+            if p.name.endswith(".yaml")}
+
+
+def list_protocols(directory: str | os.PathLike[str] | None = None) -> list[str]:
+    """Names of every protocol: the built-in ones and the lab's (a lab file may replace one)."""
+    return sorted(set(_packaged()) | set(_lab_files(directory)))
+
+
+def load_protocol(name_or_path: str | os.PathLike[str],
+                  directory: str | os.PathLike[str] | None = None) -> Protocol:
+    """A protocol by name (lab directories first, then built-in) or by file path."""
+    text = os.fspath(name_or_path)
+    if "/" in text or os.sep in text or text.endswith(SUFFIXES):
+        return load_protocol_file(text)
+    lab = _lab_files(directory)
+    if text in lab:
+        return load_protocol_file(lab[text])
+    packaged = _packaged()
+    if text in packaged:
+        return parse_protocol(packaged[text].read_text(encoding="utf-8"), f"{text}.yaml",
+                              name=text)
+    raise UnknownProtocol(text or "<empty>", [("", "unknown protocol; known: "
+                                               + ", ".join(list_protocols(directory)))])
