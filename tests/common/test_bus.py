@@ -213,3 +213,12 @@ def test_zenoh_config_applies_settings(tmp_path):
     assert "10.1.2.3" in conf.get_json("connect/endpoints")
     assert conf.get_json("scouting/multicast/enabled") == "false"
     assert "lab-7" in conf.get_json("metadata")
+
+
+def test_query_error_replies_are_counted(peers):
+    a, b = peers
+    a.declare_queryable(topic_wildcard("tables"),
+                        lambda q: q.reply_err(f"no learner session for {q.key_expr}".encode()))
+    rejects = bus.RejectCounter("dashboard")
+    assert _wait(lambda: (bus.query(b, build_key(S, "tables"), timeout_s=0.5, rejects=rejects),
+                          rejects["reply_error"] >= 1)[1])
