@@ -1,0 +1,447 @@
+"""Zenoh adapter of robot_sim: one task env per session, states out, actions in, outcomes out.
+
+Zenoh callbacks only decode and enqueue; one worker thread owns every :class:`RobotSession`
+(a protocol's episodes played on one env: messages in, messages out) and executes actions in
+arrival order. With ``sim = "pybullet"`` each session has its own physics client (pybullet DIRECT
+runs several in one process).
+
+Per step of a session: ``state`` (the state, its possible actions) -> the learner's ``action``
+(checked against the current episode, step and state; anything else is rejected and counted) ->
+``transition`` (reward, next state, done / truncated) -> at an episode's end ``episode`` (return,
+feedback shown, success) -> the next ``state`` (the next step, or the next episode's first
+state) -> ``camera`` (PNG after the action; a flat schematic in logic mode, the pybullet camera
+with physics; none for the gridworld). After the protocol's last episode nothing more is sent.
+A real robot replaces this service by honouring the same topics (docs/PROTOCOL.md).
+"""
+
+from __future__ import annotations
+
+import base64
+import logging
+import queue
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+import zenoh
+
+from services.common import bus
+from services.common.keys import SessionKey, Topic, topic_wildcard
+from services.common.messages import (
+    Action,
+    CameraFrame,
+    Control,
+    Episode,
+    Message,
+    State,
+    Transition,
+)
+from services.common.settings import RobotSimSettings, Settings
+from services.robot_sim.gridworld import MAX_STEPS as GRID_MAX_STEPS
+from services.robot_sim.gridworld import Action as GridAction
+from services.robot_sim.gridworld import GridWorldEnv, Layout
+from services.robot_sim.sorting import (
+    GRASP,
+    SortingEnv,
+    SortObject,
+    Weight,
+    encode_png,
+    make_sorting_env,
+)
+
+if TYPE_CHECKING:
+    from services.protocols import Protocol
+
+log = logging.getLogger("services.robot_sim")
+SERVICE = "robot_sim"
+MAX_SESSIONS = 1000
+"""Concurrent sessions of one process (each pybullet session holds a physics client)."""
+
+
+class Rejected(ValueError):
+    """A well-formed message that does not fit the session; ``reason`` is a counter key."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        self.reason = reason
+        super().__init__(f"{reason}: {detail}")
+
+
+# --- what a session plays -------------------------------------------------------------------
+@dataclass(frozen=True)
+class EpisodePlan:
+    """One episode of a protocol: the object to sort (sorting task) and what the page shows."""
+
+    obj: SortObject | None = None
+    object_id: str | None = None
+    run: int | None = None
+    phase: str | None = None
+    feedback_shown: bool = False
+
+
+@dataclass(frozen=True)
+class TaskPlan:
+    """The task of a session and its episodes in order (episode numbers 0, 1, ...)."""
+
+    episodes: tuple[EpisodePlan, ...]
+    kind: Literal["sorting", "gridworld"] = "sorting"
+    n_boxes: int = 2
+    correct_box: dict[Weight, int] = field(default_factory=lambda: {Weight.HIGH: 1,
+                                                                     Weight.LOW: 2})
+    box_labels: tuple[str, ...] = ()
+    max_steps: int | None = None
+    layout: Layout | None = None
+    threshold_kg: float | None = None
+    """Mass above which the physics arm senses HIGH."""
+    first_episode: int = 0
+    """Number of the first episode (a single run of a protocol keeps the protocol's numbers)."""
+
+    def make_env(self, rs: RobotSimSettings) -> SortingEnv | GridWorldEnv:
+        if self.kind == "gridworld":
+            return GridWorldEnv(self.layout, max_steps=self.max_steps or GRID_MAX_STEPS)
+        kwargs: dict[str, Any] = {"n_boxes": self.n_boxes, "correct_box": self.correct_box,
+                                  "box_labels": self.box_labels or None,
+                                  "image_size": (rs.camera_width, rs.camera_height)}
+        if self.max_steps:
+            kwargs["max_steps"] = self.max_steps
+        if self.threshold_kg is not None:
+            kwargs["threshold_kg"] = self.threshold_kg
+        return make_sorting_env(rs.sim, **kwargs)
+
+
+def _layout(name: str) -> Layout:
+    if name == "default":
+        return Layout.load()
+    path = resources.files("services.robot_sim").joinpath(f"layouts/{name}.txt")
+    if not path.is_file():
+        raise ValueError(f"gridworld.layout: no layout {name!r} in services/robot_sim/layouts")
+    return Layout.parse(path.read_text(), f"{name}.txt")
+
+
+def plan_from_protocol(protocol: Protocol, run: int | None = None) -> TaskPlan:
+    """The robot's share of a protocol: boxes, correct boxes, objects, episodes and runs.
+
+    Episodes are numbered as in ``protocol.plan()`` (0, 1, ... over all runs, familiarisation
+    included). ``run`` (the Control's) plays only the episodes of ``protocol.runs[run]``; they
+    keep their numbers, so the protocol's advice phase means the same either way.
+    """
+    planned = protocol.plan()
+    if run is not None:
+        n_runs = len(protocol.runs) if protocol.task == "sorting" else 1
+        if not 0 <= run < n_runs:
+            raise ValueError(f"run {run}: protocol {protocol.name!r} has runs 0..{n_runs - 1}")
+        planned = [p for p in planned if p.run == run]
+    names = [r.name for r in protocol.runs]
+    if protocol.task == "gridworld":
+        assert protocol.gridworld is not None
+        return TaskPlan(
+            episodes=tuple(EpisodePlan(run=p.run, phase=p.run_name,
+                                       feedback_shown=protocol.feedback_after_episode)
+                           for p in planned),
+            first_episode=planned[0].index if planned else 0, kind="gridworld",
+            layout=_layout(protocol.gridworld.layout),
+            max_steps=protocol.max_steps_per_episode)
+    objects = {o.id: SortObject(Weight[o.weight], colour=o.colour, filling=o.filling, name=o.id,
+                                mass_kg=o.mass_kg, weight_class=o.weight_class or "",
+                                known=o.known_from_familiarisation)
+               for o in protocol.objects}
+    episodes = tuple(
+        EpisodePlan(obj=objects[p.object_id or ""], object_id=p.object_id, run=p.run,
+                    phase="familiarisation" if p.familiarisation else names[p.run],
+                    feedback_shown=protocol.feedback_after_episode)
+        for p in planned)
+    boxes = sorted(protocol.boxes, key=lambda b: b.id)
+    return TaskPlan(episodes=episodes, first_episode=planned[0].index if planned else 0,
+                    n_boxes=len(boxes),
+                    correct_box={Weight[w]: b for w, b in protocol.correct_box.items()},
+                    box_labels=tuple(b.label for b in boxes),
+                    max_steps=protocol.max_steps_per_episode,
+                    threshold_kg=protocol.weight_threshold_kg)
+
+
+# --- one session ----------------------------------------------------------------------------
+class RobotSession:
+    """One session's env and the step protocol around it; pure apart from the env's physics."""
+
+    def __init__(self, session_id: str, plan: TaskPlan, env: SortingEnv | GridWorldEnv,
+                 seed: int = 0, camera: RobotSimSettings | None = None) -> None:
+        if not plan.episodes:
+            raise ValueError("the protocol has no episodes to play")
+        self.session_id = session_id
+        self.plan = plan
+        self.env = env
+        self.seed = seed
+        self.index = -1
+        """Position in ``plan.episodes`` of the episode being played."""
+        self.step = 0
+        self.state_id = 0
+        self.episode_return = 0.0
+        self.paused = False
+        self.held: Action | None = None
+        self.finished = False
+        self.last_info: dict[str, Any] = {}
+        self.camera = camera
+        """Camera settings, or None for no camera frames."""
+        self.pending_camera: CameraFrame | None = None
+        """The last picture of an episode, taken before the scene is reset for the next one."""
+
+    @property
+    def sorting(self) -> bool:
+        return isinstance(self.env, SortingEnv)
+
+    @property
+    def episode(self) -> int:
+        """Episode number on the wire (the protocol's numbering)."""
+        return self.plan.first_episode + self.index
+
+    @property
+    def current(self) -> EpisodePlan:
+        return self.plan.episodes[self.index]
+
+    def possible_actions(self) -> list[int]:
+        if isinstance(self.env, SortingEnv):
+            return [int(a) for a in np.flatnonzero(self.env.tables.valid[self.state_id])]
+        return [int(a) for a in np.flatnonzero(self.env.tables.valid[self.state_id])]
+
+    def action_names(self, actions: Sequence[int]) -> list[str]:
+        if isinstance(self.env, SortingEnv):
+            return [self.env.action_names[a] for a in actions]
+        return [GridAction(a).name for a in actions]
+
+    def state_name(self) -> str:
+        if isinstance(self.env, SortingEnv):
+            return self.env.state_names[self.state_id]
+        r, c = divmod(self.state_id, self.env.layout.shape[1])
+        return f"({r},{c}) {self.env.layout.cell(self.state_id)}"
+
+    def state_message(self) -> State:
+        ep = self.current
+        actions = self.possible_actions()
+        return State(session_id=self.session_id, episode=self.episode, step=self.step,
+                     state_id=self.state_id, actions=actions,
+                     action_names=self.action_names(actions), state_name=self.state_name(),
+                     object_id=ep.object_id, run=ep.run, phase=ep.phase)
+
+    def begin(self) -> list[Message]:
+        """Reset for the next episode and return its first state (nothing after the last)."""
+        self.index += 1
+        if self.index >= len(self.plan.episodes):
+            self.finished = True
+            return []
+        ep = self.current
+        options: dict[str, Any] = {}
+        if isinstance(self.env, SortingEnv) and ep.obj is not None:
+            options["object"] = ep.obj
+        s, info = self.env.reset(seed=self.seed + self.episode, options=options or None)
+        self.state_id, self.step, self.episode_return, self.last_info = int(s), 0, 0.0, info
+        return [self.state_message()]
+
+    # --- actions ----------------------------------------------------------------------------
+    def check(self, a: Action) -> None:
+        """Raise :class:`Rejected` unless ``a`` answers the current state with a possible action."""
+        if self.finished:
+            raise Rejected("session_finished", f"action after the last episode ({a.episode})")
+        if (a.episode, a.step) != (self.episode, self.step):
+            raise Rejected("stale_action", f"action for episode {a.episode} step {a.step}, the "
+                           f"robot is at episode {self.episode} step {self.step}")
+        if a.state_id != self.state_id:
+            raise Rejected("state_mismatch", f"action for state {a.state_id}, the robot is in "
+                           f"state {self.state_id}")
+        n = int(self.env.tables.valid.shape[1])
+        if not 0 <= a.action < n:
+            raise Rejected("unknown_action", f"action {a.action} does not exist (0..{n - 1})")
+        if a.action not in self.possible_actions():
+            raise Rejected("action_not_possible", f"action {a.action} is not possible in "
+                           f"state {self.state_name()}")
+        if self.held is not None:
+            raise Rejected("duplicate_action", "an action for this step is already held")
+
+    def handle_action(self, a: Action) -> list[Message]:
+        self.check(a)
+        if self.paused:
+            self.held = a
+            return []
+        return self._execute(a)
+
+    def _execute(self, a: Action) -> list[Message]:
+        s = self.state_id
+        s2, reward, terminated, truncated, info = self.env.step(a.action)
+        self.last_info = info
+        s2 = int(s2)
+        sensed = info.get("sensed_weight")
+        if sensed is None and self.sorting and a.action == GRASP and s2 != s:
+            assert isinstance(self.env, SortingEnv)
+            sensed = self.env.decode(s2)[0].name
+        out: list[Message] = [Transition(
+            session_id=self.session_id, episode=self.episode, step=self.step, state_id=s,
+            action=a.action, reward=float(reward), next_state_id=s2, done=bool(terminated),
+            truncated=bool(truncated), request_id=a.request_id,
+            sensed_weight=str(sensed) if sensed is not None else None)]
+        self.episode_return += float(reward)
+        self.step += 1
+        self.state_id = s2
+        if terminated or truncated:
+            if self.camera is not None:
+                self.pending_camera = self.camera_frame(self.episode, self.step - 1)
+            ep = self.current
+            success = bool(info.get("correct", False)) if self.sorting else \
+                bool(terminated and reward > 0)
+            out.append(Episode.model_validate({
+                "session_id": self.session_id, "episode": self.episode,
+                "return": self.episode_return, "steps": self.step,
+                "feedback_shown": ep.feedback_shown, "success": success,
+                "object_id": ep.object_id, "run": ep.run}))
+            out += self.begin()
+        else:
+            out.append(self.state_message())
+        return out
+
+    # --- control ----------------------------------------------------------------------------
+    def pause(self) -> None:
+        self.paused = True
+
+    def resume(self) -> list[Message]:
+        """Continue; an action that arrived while paused is executed now."""
+        self.paused = False
+        held, self.held = self.held, None
+        return self._execute(held) if held is not None else []
+
+    def camera_frame(self, episode: int, step: int) -> CameraFrame | None:
+        """The scene after an action: pybullet's camera, or the logic env's schematic."""
+        rs = self.camera
+        if rs is None or not isinstance(self.env, SortingEnv):
+            return None
+        png = self.env.render_png() if rs.sim == "pybullet" else encode_png(
+            self.env.schematic(rs.camera_width, rs.camera_height))
+        return CameraFrame(session_id=self.session_id, episode=episode, step=step,
+                           width=rs.camera_width, height=rs.camera_height, encoding="png",
+                           data_b64=base64.b64encode(png).decode())
+
+    def close(self) -> None:
+        self.env.close()
+
+
+# --- the node -------------------------------------------------------------------------------
+PlanLoader = Callable[[Control], TaskPlan]
+
+
+class RobotSimNode:
+    """All robot sessions of this process, fed by Zenoh and answering on Zenoh."""
+
+    def __init__(self, z: zenoh.Session, settings: Settings,
+                 plan_loader: PlanLoader | None = None) -> None:
+        self.z = z
+        self.settings = settings
+        self.rs = settings.robot_sim
+        self.rejects = bus.RejectCounter(SERVICE)
+        self.pubs = bus.Publishers(z)
+        self.sessions: dict[str, RobotSession] = {}
+        self.inbox: queue.Queue[tuple[SessionKey, Message]] = queue.Queue()
+        self.plan_loader = plan_loader or self.load_plan
+        self.transitions = 0
+
+    def _on_message(self, key: SessionKey, msg: Message) -> None:
+        self.inbox.put((key, msg))
+
+    def load_plan(self, c: Control) -> TaskPlan:
+        from services.protocols import load_protocol
+
+        protocol = load_protocol(c.protocol or "", self.settings.protocol_dir)
+        return plan_from_protocol(protocol, c.run)
+
+    def _start(self, sid: str, c: Control) -> list[Message]:
+        try:
+            plan = self.plan_loader(c)
+        except Exception as exc:  # noqa: BLE001 - a bad protocol rejects this start only
+            raise Rejected("bad_protocol", f"{c.protocol!r}: {exc}") from None
+        self._stop(sid)
+        if len(self.sessions) >= MAX_SESSIONS:
+            raise Rejected("too_many_sessions", f"{len(self.sessions)} sessions running")
+        env = plan.make_env(self.rs)
+        rs = self.sessions[sid] = RobotSession(sid, plan, env, seed=c.seed or 0,
+                                                camera=self.rs if self.rs.camera else None)
+        log.info("session %s started: %s, %d episodes, %s sim", sid, c.protocol,
+                 len(plan.episodes), self.rs.sim if plan.kind == "sorting" else plan.kind)
+        return rs.begin()
+
+    def _stop(self, sid: str) -> None:
+        old = self.sessions.pop(sid, None)
+        if old is not None:
+            old.close()
+            self.pubs.forget(sid)
+
+    def handle(self, key: SessionKey, msg: Message) -> list[Message]:
+        sid = key.session_id
+        if isinstance(msg, Control):
+            if msg.command == "start":
+                return self._start(sid, msg)
+            rs = self.sessions.get(sid)
+            if rs is None:
+                raise Rejected("unknown_session", f"{msg.command} for unknown session {sid!r}")
+            if msg.command == "stop":
+                self._stop(sid)
+                log.info("session %s stopped", sid)
+            elif msg.command == "pause":
+                rs.pause()
+            else:
+                return rs.resume()
+            return []
+        if isinstance(msg, Action):
+            rs = self.sessions.get(sid)
+            if rs is None:
+                raise Rejected("unknown_session", f"action for unknown session {sid!r}")
+            return rs.handle_action(msg)
+        return []
+
+    def process(self, key: SessionKey, msg: Message) -> None:
+        """Handle one message: publish its outcome, then the camera frame of an executed action."""
+        out = self.handle(key, msg)
+        for m in out:
+            self.pubs.send(m)
+        t = next((m for m in out if isinstance(m, Transition)), None)
+        rs = self.sessions.get(key.session_id)
+        if t is None or rs is None:
+            return
+        self.transitions += 1
+        if rs.finished:
+            log.info("session %s: all %d episodes played", rs.session_id, len(rs.plan.episodes))
+        frame, rs.pending_camera = rs.pending_camera, None
+        if self.rs.camera and frame is None:
+            frame = rs.camera_frame(t.episode, t.step)
+        if frame is not None:
+            self.pubs.send(frame)
+
+    def run(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                key, msg = self.inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                self.process(key, msg)
+            except Rejected as err:
+                self.rejects.reject(err.reason, str(err), f"{key.session_id}/{key.topic}")
+            except Exception as exc:  # noqa: BLE001 - one session must not stop the others
+                log.exception("failed on %s/%s", key.session_id, key.topic)
+                self.rejects.reject("handler_error", repr(exc), key.session_id)
+        for sid in list(self.sessions):
+            self._stop(sid)
+
+
+def main(settings: Settings, stop: threading.Event | None = None,
+         on_ready: Callable[[RobotSimNode], None] | None = None) -> None:
+    """Run the robot_sim service until ``stop`` is set; ``on_ready(node)`` once it is up."""
+    stop = stop or threading.Event()
+    with bus.open_session(settings.zenoh) as z:
+        node = RobotSimNode(z, settings)
+        _subs = [bus.subscribe(z, topic_wildcard(t), node._on_message, node.rejects)
+                 for t in (Topic.CONTROL, Topic.ACTION)]
+        _token = bus.declare_token(z, SERVICE, settings.instance)
+        log.info("robot_sim %s up (%s sim, camera %s)", settings.instance, settings.robot_sim.sim,
+                 "on" if settings.robot_sim.camera else "off")
+        if on_ready is not None:
+            on_ready(node)
+        node.run(stop)
+        del _subs, _token
