@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
 import queue
+import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -299,3 +303,35 @@ def test_feeder_anchor_resets_when_openface_restarts(tmp_path: Path) -> None:
     assert f.capture_ms(AUFrame(2.5, 75, 0.9, True), read_at_ms=5e6) == 1_000_500.0
     assert f.capture_ms(AUFrame(0.0, 1, 0.9, True), read_at_ms=7e6) == 7e6  # timestamps restart
     f.tail.close()
+
+
+def test_service_subprocess_answers_and_exits_on_sigterm(router: str, z: zenoh.Session,
+                                                         tmp_path: Path) -> None:
+    root = Path(__file__).resolve().parents[2]
+    log_path = tmp_path / "cue_fusion.log"
+    with log_path.open("wb") as log:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "service", "cue_fusion", "--mode", "client",
+             "--connect", router, "--pool", "iop"], cwd=root, stdout=log,
+            stderr=subprocess.STDOUT, env={**os.environ, "LUNAA__INSTANCE": "t-proc",
+                                           "LUNAA__CUE_FUSION__RT_MAX_MS": "3270"})
+    token = "lunaa/v1/services/cue_fusion/t-proc"
+    try:
+        deadline = time.monotonic() + 30
+        while token not in bus.alive(z, liveliness_wildcard("cue_fusion"), 1.0):
+            assert proc.poll() is None, log_path.read_text()
+            assert time.monotonic() < deadline, "no token"
+        inbox = Inbox(z, Topic.CERTAINTY)
+        bus.send(z, Advice(session_id="s-proc", request_id="p1", action=0,
+                           response_time_ms=2270.0))
+        c = inbox.get()
+        assert isinstance(c, Certainty)
+        # RT_max from the environment: rt = 1 - (2270 - 1270) / (3270 - 1270) = 0.5.
+        assert c.rt == pytest.approx(0.5) and c.pool == "rt_only"
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(20)
+    assert rc == 0, log_path.read_text()
+    deadline = time.monotonic() + WAIT
+    while token in bus.alive(z, liveliness_wildcard("cue_fusion"), 1.0):
+        assert time.monotonic() < deadline, "token still alive after exit"
