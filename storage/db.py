@@ -1,22 +1,4 @@
-"""Engines, sessions and migrations: SQLite in WAL mode by default, any SQLAlchemy URL works.
-
-Durability (SQLite). An event is acknowledged (``Recorder.on_committed``, the tablet's ``ack``,
-the dashboard) only after its transaction has committed. The journal is WAL; the
-``synchronous`` level decides what a commit survives:
-
-- ``NORMAL``: a commit is written to the WAL file (in the OS page cache) but not fsync'ed. It
-  survives any crash of *the process* (SIGKILL, segfault, OOM kill), because the data is already
-  in the kernel; only an OS crash or power loss can lose the last transactions (never corrupts).
-- ``FULL`` (our default): the WAL is fsync'ed at every commit, so an acknowledged event also
-  survives a power cut or kernel panic. A lab laptop running out of battery in the middle of a
-  session is a real risk, and a participant's session cannot be redone, so we pay for it. The
-  price is one fsync per *batch*: the recorder commits many events per transaction (group
-  commit), so the ingest rate stays far above what a study produces (see docs/PERFORMANCE.md).
-
-Set ``LUNAA_SQLITE_SYNCHRONOUS=NORMAL`` (or ``make_engine(url, synchronous="NORMAL")``) on a
-machine with a slow disk where losing the last second on power loss is acceptable; ``OFF`` is
-refused, it could lose acknowledged events. Other backends (PostgreSQL) keep their own settings.
-"""
+"""Engines, sessions and migrations: SQLite in WAL mode by default; any SQLAlchemy URL works."""
 
 from __future__ import annotations
 
@@ -57,8 +39,26 @@ def _synchronous(level: str | None) -> str:
 
 def make_engine(url: str | os.PathLike[str] = DEFAULT_URL, *, synchronous: str | None = None,
                 echo: bool = False, **kwargs: Any) -> Engine:
-    """An engine for ``url``; on SQLite every connection gets WAL, ``synchronous`` (see module
-    docstring; default ``$LUNAA_SQLITE_SYNCHRONOUS`` or FULL), foreign keys and a busy timeout."""
+    """An engine for ``url``; on SQLite every connection gets WAL, ``synchronous`` (default
+    ``$LUNAA_SQLITE_SYNCHRONOUS``, else FULL), foreign keys on and a busy timeout.
+
+    Durability (SQLite). An event is acknowledged (``Recorder.on_committed``, the tablet's ``ack``,
+    the dashboard) only after its transaction has committed. The journal is WAL; the
+    ``synchronous`` level decides what a commit survives:
+
+    - ``NORMAL``: a commit is written to the WAL file (in the OS page cache) but not fsync'ed. It
+      survives any crash of *the process* (SIGKILL, segfault, OOM kill), because the data is already
+      in the kernel; only an OS crash or power loss can lose the last transactions (never corrupts).
+    - ``FULL`` (our default): the WAL is fsync'ed at every commit, so an acknowledged event also
+      survives a power cut or kernel panic. A lab laptop running out of battery in the middle of a
+      session is a real risk, and a participant's session cannot be redone, so we pay for it. The
+      price is one fsync per *batch*: the recorder commits many events per transaction (group
+      commit), so the ingest rate stays far above what a study produces (see docs/PERFORMANCE.md).
+
+    Set ``LUNAA_SQLITE_SYNCHRONOUS=NORMAL`` (or ``make_engine(url, synchronous="NORMAL")``) on a
+    machine with a slow disk where losing the last second on power loss is acceptable; ``OFF`` is
+    refused, it could lose acknowledged events. Other backends (PostgreSQL) keep their own settings.
+    """
     text = normalise_url(url)
     if not is_sqlite(text):
         return create_engine(text, echo=echo, pool_pre_ping=True, **kwargs)

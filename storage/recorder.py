@@ -1,25 +1,4 @@
-"""Recorder: persists every message on ``lunaa/v1/<session>/*`` and acknowledges it after commit.
-
-Zenoh callbacks decode and validate each sample (bad ones are counted in a
-:class:`~services.common.bus.RejectCounter`, never stored) and queue it with its receipt times;
-one writer thread takes everything queued, appends it per session in one transaction (group
-commit: one fsync for the whole batch) and only then calls the ``on_committed`` callbacks. An
-event is *acknowledged* when a callback has seen it: it is in the database and survives a
-SIGKILL of the process (and, with ``synchronous=FULL``, a power cut; see :mod:`storage.db`).
-
-Decisions:
-
-- Messages of a session that is not in the database are dropped and counted as
-  ``unknown_session`` (sessions are created by the study server before anything is published).
-- Camera frames are stored as metadata only (episode, step, size, encoding and ``data_len``, the
-  length of the base64 image, instead of ``data_b64``): they are a best-effort stream for the
-  live view, a few tens of kB each, and the state, decision and transition events already
-  describe everything a replay needs. ``store_camera=True`` keeps the images.
-- If the database is unavailable (locked, disk full) the batch is retried with back-off and
-  nothing is acknowledged until it commits; the queue is bounded, so a stuck database finally
-  blocks Zenoh's callback (reliable topics then push back on their publishers) instead of
-  dropping or eating all memory.
-"""
+"""Recorder: persists every message on ``lunaa/v1/<session>/*`` and acknowledges it after commit."""
 
 from __future__ import annotations
 
@@ -36,7 +15,7 @@ from typing import Any, NamedTuple
 
 import zenoh
 from sqlalchemy import select
-from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.common import bus
@@ -49,7 +28,10 @@ log = logging.getLogger(__name__)
 
 #: ``callback(session_id, [(seq, topic, payload), ...])``, called after the commit.
 CommittedCallback = Callable[[str, list[tuple[int, str, dict[str, Any]]]], None]
+Committed = dict[str, list[tuple[int, str, dict[str, Any]]]]
 UNKNOWN_SESSION = "unknown_session"
+#: A batch that failed for a reason other than an unavailable database (logged with the cause).
+WRITE_ERROR = "write_error"
 
 
 class _Item(NamedTuple):
@@ -65,6 +47,28 @@ class Recorder:
 
     Use as a context manager or call :meth:`close`. ``max_batch`` bounds one transaction,
     ``max_queue`` the events waiting for the writer.
+
+    Zenoh callbacks decode and validate each sample (bad ones are counted in a
+    :class:`~services.common.bus.RejectCounter`, never stored) and queue it with its receipt times;
+    one writer thread takes everything queued, appends it per session in one transaction (group
+    commit: one fsync for the whole batch) and only then calls the ``on_committed`` callbacks. An
+    event is *acknowledged* when a callback has seen it: it is in the database and survives a
+    SIGKILL of the process (and, with ``synchronous=FULL``, a power cut; see :mod:`storage.db`).
+
+    Decisions:
+
+    - Messages of a session that is not in the database are dropped and counted as
+      ``unknown_session`` (sessions are created by the study server before anything is published).
+    - Camera frames are stored as metadata only (episode, step, size, encoding and ``data_len``, the
+      length of the base64 image, instead of ``data_b64``): they are a best-effort stream for the
+      live view, a few tens of kB each, and the state, decision and transition events already
+      describe everything a replay needs. ``store_camera=True`` keeps the images.
+    - If the database is unavailable (locked, disk I/O: ``OperationalError``) the batch is retried
+      with back-off and nothing is acknowledged until it commits; any other failure (a session
+      deleted meanwhile) writes the batch session by session, and what still fails is logged and
+      counted as ``write_error``; the queue is bounded, so a stuck database finally
+      blocks Zenoh's callback (reliable topics then push back on their publishers) instead of
+      dropping or eating all memory.
     """
 
     def __init__(self, zenoh_session: zenoh.Session, factory: sessionmaker[Session], *,
@@ -182,16 +186,23 @@ class Recorder:
             self._write(items)
 
     def _write(self, items: list[_Item]) -> None:
-        delay = 0.05
-        while True:
-            try:
-                committed, dropped = self._commit(items)
-                break
-            except SQLAlchemyError as exc:
-                log.warning("recorder could not commit %d events (retrying in %.2fs): %s",
-                            len(items), delay, exc)
-                time.sleep(delay)
-                delay = min(delay * 2, 2.0)
+        try:
+            committed, dropped = self._commit_retrying(items)
+        except Exception:  # noqa: BLE001 - not transient: one session at a time, so a bad
+            # session (e.g. deleted meanwhile) cannot hold back the others
+            log.warning("recorder batch failed; writing it session by session", exc_info=True)
+            self._known.clear()
+            committed, dropped = {}, {}
+            for sid, group in _by_session(items).items():
+                try:
+                    c, d = self._commit_retrying(group)
+                except Exception as exc:  # noqa: BLE001
+                    log.exception("recorder dropped %d events of session %r", len(group), sid)
+                    for _ in group:
+                        self.rejects.reject(WRITE_ERROR, repr(exc))
+                    continue
+                committed.update(c)
+                dropped.update(d)
         for sid, n in dropped.items():
             for _ in range(n):
                 self.rejects.reject(UNKNOWN_SESSION, f"session {sid!r} is not in the database")
@@ -208,11 +219,20 @@ class Recorder:
             self.batches += 1
             self._cond.notify_all()
 
-    def _commit(self, items: list[_Item]
-                ) -> tuple[dict[str, list[tuple[int, str, dict[str, Any]]]], dict[str, int]]:
-        by_session: dict[str, list[_Item]] = {}
-        for it in items:
-            by_session.setdefault(it.session_id, []).append(it)
+    def _commit_retrying(self, items: list[_Item]) -> tuple[Committed, dict[str, int]]:
+        """Commit, retrying with back-off while the database is unavailable (locked, I/O)."""
+        delay = 0.05
+        while True:
+            try:
+                return self._commit(items)
+            except OperationalError as exc:
+                log.warning("recorder could not commit %d events (retrying in %.2fs): %s",
+                            len(items), delay, exc)
+                time.sleep(delay)
+                delay = min(delay * 2, 2.0)
+
+    def _commit(self, items: list[_Item]) -> tuple[Committed, dict[str, int]]:
+        by_session = _by_session(items)
         with self.factory() as db:
             unknown = set(by_session) - self._known
             if unknown:
@@ -227,6 +247,13 @@ class Recorder:
                                                                       strict=True)]
                      for sid, s in seqs.items()}
         return committed, dropped
+
+
+def _by_session(items: list[_Item]) -> dict[str, list[_Item]]:
+    out: dict[str, list[_Item]] = {}
+    for it in items:
+        out.setdefault(it.session_id, []).append(it)
+    return out
 
 
 # --- a standalone recorder process -------------------------------------------------------------

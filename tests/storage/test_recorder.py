@@ -288,3 +288,30 @@ def test_callbacks_run_on_the_writer_thread_not_zenoh(
     wait_until(lambda: rec.received >= 1)
     assert rec.flush(WAIT)
     assert names == ["recorder-writer"]
+
+
+def test_a_session_deleted_meanwhile_does_not_hold_back_the_others(
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make,
+        factory: sessionmaker[Session], db_path: Path) -> None:
+    gone, kept = make_session("P01").id, make_session("P02").id
+    wait_matched(pub_z, build_key(gone, "control"))
+    bus.send(pub_z, Control(session_id=gone, command="pause"))
+    wait_until(lambda: rec.received >= 1)
+    assert rec.flush(WAIT)  # the recorder now knows the session
+    with sqlite3.connect(db_path) as raw:  # plain sqlite3: foreign keys off, delete behind its back
+        raw.execute("DELETE FROM events WHERE session_id = ?", (gone,))
+        raw.execute("DELETE FROM sessions WHERE id = ?", (gone,))
+    blocker = sqlite3.connect(db_path, isolation_level=None, timeout=30)
+    blocker.execute("BEGIN IMMEDIATE")  # so both messages land in one batch
+    try:
+        bus.send(pub_z, Control(session_id=gone, command="resume"))
+        bus.send(pub_z, Control(session_id=kept, command="resume"))
+        wait_until(lambda: rec.received >= 3)
+    finally:
+        blocker.execute("COMMIT")
+        blocker.close()
+    assert rec.flush(WAIT)
+    assert rec.rejects.counts == {UNKNOWN_SESSION: 1}
+    with factory() as db:
+        assert [e.payload["command"] for e in repo.list_events(db, session_id=kept)] == ["resume"]
+        assert repo.list_events(db, session_id=gone) == []
