@@ -20,6 +20,8 @@ def public(protocol: Any, name: str | None = None) -> ProtocolPublic:
         instructions = "\n".join(str(i) for i in instructions)
     return ProtocolPublic(
         name=str(name or getattr(protocol, "name", "")),
+        title=str(getattr(protocol, "title", "") or ""),
+        description=str(getattr(protocol, "description", "") or ""),
         instructions=str(instructions),
         feedback=bool(getattr(protocol, "feedback_after_episode", False)),
         may_reject=bool(getattr(protocol, "may_reject_advice", False)),
@@ -29,9 +31,12 @@ def public(protocol: Any, name: str | None = None) -> ProtocolPublic:
 
 
 def load(name: str, protocol_dir: Path | None) -> ProtocolPublic:
-    """One protocol by name; ValueError / LookupError (from services.protocols) if unknown."""
-    from services.protocols import load_protocol
+    """One protocol by name (never a path); LookupError if unknown, ValueError if invalid."""
+    from services.protocols import list_protocols, load_protocol
 
+    known = list_protocols(protocol_dir)
+    if name not in known:
+        raise LookupError(f"unknown protocol {name!r}; known: {', '.join(known)}")
     return public(load_protocol(name, protocol_dir), name)
 
 

@@ -34,7 +34,8 @@ class ParticipantPublic(BaseModel):
 
 class SessionCreate(_In):
     participant_id: int = Field(ge=1)
-    protocol: Name
+    protocol: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[a-z0-9][a-z0-9_\-]*$",
+                                   description="Name of a protocol file (GET /api/protocols)")]
     variant: Name | None = None
     """None: the protocol's default variant."""
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
@@ -73,6 +74,8 @@ class EventPublic(BaseModel):
 
 class ProtocolPublic(BaseModel):
     name: str
+    title: str = ""
+    description: str = ""
     instructions: str = ""
     feedback: bool = False
     may_reject: bool = False

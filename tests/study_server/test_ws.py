@@ -53,15 +53,16 @@ def _advice(rid: str, action: int, **kw: object) -> str:
 
 def test_tablet_gets_request_advice_goes_to_zenoh_and_is_acked(
         api: httpx.Client, server: ThreadServer, peer: zenoh.Session) -> None:
-    s = _started(api, "T-flow")
+    s = _started(api, "T-flow", protocol="ex1b")  # Ex.1B: feedback after each episode
     sid = s["id"]
     advice_seen = Collector(peer, build_key(sid, "advice"))
     try:
         with tablet(server.url, s["join_code"]) as ws:
             hello = recv_json(ws)
             assert hello["type"] == "hello" and hello["session_id"] == sid
-            assert hello["protocol"] == "ex1a" and hello["status"] == "running"
-            assert {"instructions", "feedback", "may_reject"} <= set(hello)
+            assert hello["protocol"] == "ex1b" and hello["status"] == "running"
+            assert hello["feedback"] is True and hello["may_reject"] is False
+            assert hello["instructions"]
             _request(peer, sid, "req-1")
             req = recv_json(ws, "advice_request")
             assert req["request_id"] == "req-1" and req["state_name"] == "EMPTY/AT-HOME"
@@ -142,6 +143,23 @@ def test_tablet_reconnect_gets_the_pending_request(api: httpx.Client, server: Th
         assert recv_json(ws)["type"] == "hello"
         with pytest.raises(TimeoutError):
             ws.recv(timeout=0.5)
+
+
+def test_no_episode_feedback_where_the_protocol_hides_it(
+        api: httpx.Client, server: ThreadServer, peer: zenoh.Session) -> None:
+    s = _started(api, "T-nofeedback", protocol="ex1a")
+    with tablet(server.url, s["join_code"]) as ws:
+        hello = recv_json(ws, "hello")
+        assert hello["feedback"] is False and hello["may_reject"] is False
+        publish_when_recorded(peer, Episode(session_id=s["id"], episode=0, return_=10.0,
+                                            feedback_shown=True, success=True))
+        wait_until(lambda: api.get(f"/api/sessions/{s['id']}/events",
+                                   params={"topic": "episode"}).json(), what="episode recorded")
+        assert api.post(f"/api/sessions/{s['id']}/stop").status_code == 200
+        frames = [recv_json(ws)]
+        while frames[-1] != {"type": "status", "status": "stopped"}:
+            frames.append(recv_json(ws))
+        assert "episode" not in [f["type"] for f in frames], frames
 
 
 def test_advice_only_while_running(api: httpx.Client, server: ThreadServer,

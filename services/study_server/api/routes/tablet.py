@@ -64,7 +64,7 @@ def _open(factory: Any, join_code: str, protocol_dir: Any) -> tuple[dict[str, An
         except Exception:  # noqa: BLE001 - a protocol file gone since: the tablet still works
             log.exception("protocol %r of session %s", s.protocol, s.id)
             info = {"instructions": "", "feedback": False, "may_reject": False}
-        view = TabletView(s.status, feedback=info["feedback"])
+        view = TabletView(s.status, feedback=bool(info["feedback"]))
         last, after = 0, 0
         while True:
             events = repo.list_events(db, session_id=s.id, after_seq=after, topics=VIEW_TOPICS)
