@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/lunaa gridworld figures --out results/gridworld
+	$(BIN)/lunaa up
 
 test: $(STAMP)
 	$(BIN)/ruff check services storage tests bench
