@@ -1,0 +1,96 @@
+"""The study server with the real learner and robot_sim nodes: a tablet plays an Ex.1B episode."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Iterator
+
+import httpx
+import pytest
+import zenoh
+
+from services.common import bus
+from services.common.keys import liveliness_wildcard
+from services.common.settings import load_settings
+
+from .conftest import TOKEN, ThreadServer, new_session, recv_json, tablet, wait_until
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+
+@pytest.fixture()
+def services(router: str, peer: zenoh.Session) -> Iterator[None]:
+    from services.learner import node as learner
+    from services.robot_sim import node as robot_sim
+
+    settings = load_settings(connect=[router], mode="peer", robot_sim={"sim": "logic"})
+    stop = threading.Event()
+    threads = [threading.Thread(target=m.main, args=(settings, stop), daemon=True)
+               for m in (learner, robot_sim)]
+    for t in threads:
+        t.start()
+    for name in ("learner", "robot_sim"):
+        wait_until(lambda n=name: bus.alive(peer, liveliness_wildcard(n), 0.5), 20,
+                   f"{name} alive")
+    yield
+    stop.set()
+    for t in threads:
+        t.join(10)
+
+
+def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
+        services: None, api: httpx.Client, server: ThreadServer) -> None:
+    s = new_session(api, "L-1", protocol="ex1b")
+    sid = s["id"]
+    dash_url = server.url.replace("http", "ws") + f"/ws/sessions/{sid}?token={TOKEN}"
+    from websockets.sync.client import connect
+
+    with tablet(server.url, s["join_code"]) as ws, \
+            connect(dash_url, origin=server.url, open_timeout=10) as dash:
+        assert recv_json(ws, "hello")["feedback"] is True
+        assert api.post(f"/api/sessions/{sid}/start").status_code == 200
+        answered: list[tuple[str, int]] = []
+        actions: list[dict] = []
+        episode = None
+        cameras = 0
+        deadline = time.monotonic() + 60
+        while episode is None and time.monotonic() < deadline:
+            f = recv_json(ws, timeout=20)
+            if f["type"] == "advice_request":
+                assert f["options"] and all(isinstance(o["name"], str) for o in f["options"])
+                assert f["state_name"]  # from the robot's state message
+                choice = f["options"][0]["id"]
+                ws.send(json.dumps({"type": "advice", "request_id": f["request_id"],
+                                    "action": choice, "response_time_ms": 1400.0,
+                                    "options_shown_at_ms": time.time() * 1e3 - 1400,
+                                    "client_sent_at_ms": time.time() * 1e3}))
+                answered.append((f["request_id"], choice))
+            elif f["type"] == "action":
+                actions.append(f)
+            elif f["type"] == "camera":
+                cameras += 1
+            elif f["type"] == "episode":
+                episode = f
+            elif f["type"] == "error":
+                raise AssertionError(f["detail"])
+        assert episode is not None and episode["feedback_shown"] is True
+        assert isinstance(episode["success"], bool) and isinstance(episode["return"], float)
+        assert answered and cameras >= 1
+        decided = {a["request_id"]: a for a in actions}
+        for rid, choice in answered:  # every advice reached the learner, which decided on it
+            assert decided[rid]["advised_action"] == choice
+            assert decided[rid]["source"] in ("advice", "advice_module", "policy")
+        # the dashboard saw the whole exchange live, from the committed log
+        topics: set[str] = set()
+        while "episode" not in topics:
+            e = recv_json(dash, "event", timeout=20)
+            topics.add(e["topic"])
+        assert {"control", "state", "advice_request", "advice", "action", "transition",
+                "camera"} <= topics
+    events = api.get(f"/api/sessions/{sid}/events", params={"limit": 10000}).json()
+    advice = [e["payload"] for e in events if e["topic"] == "advice"]
+    assert [(a["request_id"], a["action"]) for a in advice] == answered
+    assert all(a["advisor"] == "tablet" and a["response_time_ms"] == 1400.0 for a in advice)
+    assert [e["seq"] for e in events] == list(range(1, len(events) + 1))
