@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import asyncio
+import logging
+import re
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -60,6 +62,25 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
+class RedactToken(logging.Filter):
+    """Hide ``token=...`` of dashboard WebSocket URLs in uvicorn's log lines."""
+
+    _TOKEN = re.compile(r"(token=)[^&\s\"']+")
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        text = record.getMessage()
+        if "token=" in text:
+            record.msg, record.args = self._TOKEN.sub(r"\1<redacted>", text), None
+        return True
+
+
+def redact_uvicorn_logs() -> None:
+    for name in ("uvicorn.error", "uvicorn.access"):
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, RedactToken) for f in logger.filters):
+            logger.addFilter(RedactToken())
+
+
 def create_app(settings: ServerSettings) -> FastAPI:
     """The app; its lifespan opens the database (migrated), Zenoh and the recorder."""
 
@@ -69,6 +90,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         from services.study_server.bridge import Bridge
         from storage.db import init_db, session_factory
 
+        redact_uvicorn_logs()  # after uvicorn configured its loggers
         engine = init_db(settings.db_url)
         app.state.session_factory = session_factory(engine)
         z = bus.open_session(settings.zenoh)

@@ -228,3 +228,29 @@ def test_dashboard_needs_token_replays_and_streams(api: httpx.Client, server: Th
     with connect(f"{base}?token={TOKEN}", origin=server.url, open_timeout=5) as ws:
         recv_json(ws, "status")
         assert [recv_json(ws, "event")["seq"] for _ in range(3)] == [1, 2, 3]
+
+
+def test_the_token_never_reaches_uvicorns_log(server: ThreadServer) -> None:
+    import logging
+
+    logger = logging.getLogger("uvicorn.error")
+    lines: list[str] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            lines.append(record.getMessage())
+
+    handler, level = Keep(), logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    try:
+        with connect(server.url.replace("http", "ws") + f"/ws/sessions/s-none?token={TOKEN}",
+                     origin=server.url, open_timeout=5):
+            pass
+    except InvalidStatus:
+        pass
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(level)
+    assert any("/ws/sessions/s-none?token=<redacted>" in line for line in lines), lines
+    assert not any(TOKEN in line for line in lines)
