@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, field_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 #: The endpoint ``lunaa up`` listens on (Zenoh's default port, loopback only).
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -17,8 +18,13 @@ DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 def _endpoints(value: Any) -> Any:
     # Allow "tcp/a:1,tcp/b:2" from a CLI flag or env var as well as a JSON list.
     if isinstance(value, str):
+        if value.lstrip().startswith("["):
+            return json.loads(value)
         return [v.strip() for v in value.split(",") if v.strip()]
     return value
+
+
+Endpoints = Annotated[list[str], NoDecode]
 
 
 class ZenohSettings(BaseModel):
@@ -26,9 +32,9 @@ class ZenohSettings(BaseModel):
 
     mode: Literal["peer", "client", "router"] = "client"
     """Zenoh mode: ``client`` (default) talks only through the router and opens no port."""
-    connect: list[str] = Field(default_factory=lambda: [DEFAULT_ROUTER_ENDPOINT])
+    connect: Endpoints = Field(default_factory=lambda: [DEFAULT_ROUTER_ENDPOINT])
     """Endpoints to connect to, e.g. ``tcp/10.0.0.5:7447``; default is the ``lunaa up`` router."""
-    listen: list[str] = Field(default_factory=list)
+    listen: Endpoints = Field(default_factory=list)
     """Endpoints to listen on (empty: Zenoh's default for the mode)."""
     multicast_scouting: bool = False
     """UDP multicast discovery; off so a session never joins a neighbouring lab by accident."""

@@ -36,6 +36,8 @@ def test_nested_environment(monkeypatch):
     assert s.zenoh.multicast_scouting is True
     assert s.robot_sim.sim == "logic" and s.cue_fusion.rt_max_ms == 4200
     assert str(s.protocol_dir) == "/labs/protocols"
+    monkeypatch.setenv("LUNAA__ZENOH__CONNECT", "tcp/10.0.0.7:7447, tcp/10.0.0.8:7447")
+    assert Settings().zenoh.connect == ["tcp/10.0.0.7:7447", "tcp/10.0.0.8:7447"]
 
 
 def test_cli_overrides_merge_with_environment(monkeypatch):
