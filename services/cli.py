@@ -16,6 +16,7 @@ from collections.abc import Sequence
 GROUPS: tuple[str, ...] = (
     "services.experiments.gridworld_cli",
     "services.service_cli",
+    "services.play.cli",
     "services.study_server.cli",
 )
 

@@ -9,8 +9,6 @@ from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
-import scikit_posthocs
-from scipy import stats
 
 from services.learner.config import LunaaConfig, variant_config
 from services.learner.engine import run_experiments
@@ -219,6 +217,11 @@ def group_statistics(groups: dict[str, np.ndarray]) -> dict[str, Any]:
     if np.all(pooled == pooled[0]):  # kruskal refuses identical values: no difference at all
         return {"kruskal": {"statistic": 0.0, "p": 1.0, "note": "all values identical"},
                 "posthoc_conover": {a: {b: 1.0 for b in names} for a in names}}
+    # scipy / scikit-posthocs take ~2 s to import: only when statistics are asked for, so that
+    # every other `lunaa` command (services included) starts fast.
+    import scikit_posthocs
+    from scipy import stats
+
     h, p = stats.kruskal(*samples)
     table = scikit_posthocs.posthoc_conover(samples).to_numpy()
     conover = {a: {b: _finite(table[i, j]) for j, b in enumerate(names)}

@@ -1,0 +1,1 @@
+"""Stream replay of recorded sessions over Zenoh (``lunaa play``), like rosbag play."""

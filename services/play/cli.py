@@ -1,0 +1,114 @@
+"""``lunaa play``: republish a recorded session over Zenoh with its timing (the I/O side)."""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import sys
+import threading
+import time
+from typing import Any
+
+from services.cli import UsageError
+from services.play.player import Player, with_episodes
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("play", help="republish a recorded session over Zenoh (like rosbag play)")
+    p.add_argument("--db", required=True, help="SQLite file (or SQLAlchemy URL) of the study")
+    p.add_argument("--session", required=True, help="recorded session id")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="time factor: 2 = twice as fast, 0 = as fast as possible")
+    p.add_argument("--start-episode", type=int, default=None, help="seek to this episode first")
+    p.add_argument("--topics", default=None,
+                   help="comma-separated topics to play (default: all but tables)")
+    p.add_argument("--as-session", default=None,
+                   help="publish under this session id instead (the payloads are rewritten)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint (default: the lunaa up router)")
+    p.add_argument("--mode", choices=["peer", "client"], default="client")
+    p.set_defaults(func=run_play)
+
+
+def _load(db_url: str, session_id: str) -> list[tuple[int, int, str, dict[str, Any]]]:
+    from storage import repo
+    from storage.db import make_engine, session_factory
+
+    engine = make_engine(db_url)
+    try:
+        with session_factory(engine)() as db:
+            if repo.get_session(db, session_id=session_id) is None:
+                raise UsageError(f"no session {session_id!r} in {db_url}")
+            return [(r["seq"], r["mono_ns"], r["topic"], r["payload"])
+                    for r in repo.iter_export_rows(db, session_id=session_id)]
+    finally:
+        engine.dispose()
+
+
+def _commands(out: queue.Queue[str]) -> None:
+    for line in sys.stdin:
+        out.put(line.strip())
+
+
+def run_play(args: argparse.Namespace) -> int:
+    from services.common import bus
+    from services.common.keys import TOPICS, Topic, validate_session_id
+    from services.common.messages import model_for
+    from services.common.settings import load_settings
+
+    topics = None
+    if args.topics:
+        topics = frozenset(t.strip() for t in args.topics.split(",") if t.strip())
+        unknown = sorted(topics - set(TOPICS))
+        if unknown:
+            raise UsageError(f"unknown topic(s) {', '.join(unknown)}; known: {', '.join(TOPICS)}")
+    else:
+        topics = frozenset(TOPICS) - {Topic.TABLES.value}
+    target = validate_session_id(args.as_session or args.session)
+    player = Player(with_episodes(_load(args.db, args.session)), args.speed, topics)
+    if not player.events:
+        raise UsageError(f"session {args.session!r} has no events to play")
+    now = time.monotonic()
+    if args.start_episode is not None:
+        player.seek_episode(args.start_episode, now)
+    rejects = bus.RejectCounter("play")
+    commands: queue.Queue[str] = queue.Queue()
+    if sys.stdin.isatty():
+        print("[play] keys: p + Enter pause/resume, e N + Enter seek to episode N, q quit",
+              file=sys.stderr)
+        threading.Thread(target=_commands, args=(commands,), daemon=True).start()
+    settings = load_settings(connect=args.connect, mode=args.mode)
+    sent = 0
+    with bus.open_session(settings.zenoh) as z:
+        pubs = bus.Publishers(z)
+        time.sleep(0.2)  # let the session's routes settle before the first put
+        while not player.finished:
+            try:
+                cmd = commands.get(timeout=min(player.wait_s(time.monotonic()) or 0.05, 0.05))
+            except queue.Empty:
+                cmd = ""
+            now = time.monotonic()
+            if cmd == "q":
+                break
+            if cmd == "p":
+                player.toggle(now)
+                print(f"[play] {'paused' if player.paused else 'playing'}", file=sys.stderr)
+            elif cmd.startswith("e "):
+                try:
+                    player.seek_episode(int(cmd[2:]), now)
+                except ValueError as exc:
+                    print(f"[play] {exc}", file=sys.stderr)
+            for event in player.due(now):
+                payload = {**event.payload, "session_id": target}
+                try:
+                    message = model_for(event.topic).model_validate(payload)
+                except ValueError as exc:
+                    rejects.reject("invalid_recorded", str(exc)[:200], event.topic)
+                    continue
+                pubs.send(message)
+                sent += 1
+        time.sleep(0.2)  # let the last reliable puts leave before the session closes
+    skipped = rejects.total
+    print(f"[play] published {sent} events of {args.session} as {target}"
+          + (f", skipped {skipped} invalid" if skipped else ""), file=sys.stderr)
+    return 0

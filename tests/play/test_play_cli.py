@@ -1,0 +1,109 @@
+"""lunaa play republishes a recorded session from a real SQLite file over real Zenoh."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from services.common import bus
+from services.common.keys import ALL_SESSIONS_WILDCARD
+from services.common.messages import Episode, Message, State, Transition, encode
+from services.common.settings import ZenohSettings
+from storage import repo
+from storage.db import init_db, session_factory
+
+pytestmark = pytest.mark.integration
+SID = "s-recorded"
+
+
+def _record(db_path: Path) -> list[Message]:
+    messages: list[Message] = []
+    for episode in range(3):
+        messages += [
+            State(session_id=SID, episode=episode, step=0, state_id=0, actions=[0, 1]),
+            Transition(session_id=SID, episode=episode, step=0, state_id=0, action=1,
+                       reward=10.0, next_state_id=3, done=True),
+            Episode(session_id=SID, episode=episode, return_=10.0, feedback_shown=True),
+        ]
+    engine = init_db(f"sqlite:///{db_path}")
+    with session_factory(engine)() as db:
+        p = repo.create_participant(db, code="P01")
+        s = repo.create_session(db, participant_id=p.id, protocol="ex1a", variant="t-sc", seed=0)
+        s.id = SID  # a stable id for the test
+        db.commit()
+        events = [(m.topic.value, json.loads(encode(m)), i * 50_000_000,
+                   1000.0 + i) for i, m in enumerate(messages)]
+        events.append(("state", {"schema_version": 1, "session_id": SID, "bad": 1}, 10**9, 0.0))
+        repo.append_events(db, session_id=SID, events=events)
+    engine.dispose()
+    return messages
+
+
+def _play(db: Path, endpoint: str, *extra: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", "play", "--db", str(db), "--session", SID,
+         "--connect", endpoint, *extra],
+        capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+
+
+def test_play_republishes_in_order_with_filter_seek_and_rename(tmp_path: Path) -> None:
+    db = tmp_path / "study.db"
+    recorded = _record(db)
+    endpoint = bus.free_tcp_endpoint()
+    with bus.open_router(endpoint) as _router, bus.open_session(
+            ZenohSettings(mode="client", connect=[endpoint])) as z:
+        got: list[tuple[str, Message]] = []
+        lock = threading.Lock()
+
+        def on(key, msg):  # type: ignore[no-untyped-def]
+            with lock:
+                got.append((key.session_id, msg))
+
+        rejects = bus.RejectCounter("test")
+        _sub = bus.subscribe(z, ALL_SESSIONS_WILDCARD, on, rejects)
+        time.sleep(0.3)
+        t0 = time.monotonic()
+        done = _play(db, endpoint, "--speed", "2")
+        elapsed = time.monotonic() - t0
+        assert done.returncode == 0, done.stderr
+        assert "published 9 events" in done.stderr and "skipped 1 invalid" in done.stderr
+        time.sleep(0.3)
+        with lock:
+            assert [type(m) for _, m in got] == [type(m) for m in recorded]
+            assert [m.episode for _, m in got] == [m.episode for m in recorded]  # type: ignore[attr-defined]
+            got.clear()
+        # 8 gaps of 50 ms at speed 2 are at least 0.2 s of playing
+        assert elapsed >= 0.2
+        done = _play(db, endpoint, "--speed", "0", "--topics", "state,episode",
+                     "--start-episode", "1", "--as-session", "s-copy")
+        assert done.returncode == 0, done.stderr
+        time.sleep(0.3)
+        with lock:
+            # Zenoh keeps order per priority; state (interactive) may overtake episode (data).
+            seen = [(sid, type(m).__name__, m.episode) for sid, m in got]  # type: ignore[attr-defined]
+            assert sorted(seen) == [("s-copy", "Episode", 1), ("s-copy", "Episode", 2),
+                                    ("s-copy", "State", 1), ("s-copy", "State", 2)]
+            assert [e for e in seen if e[1] == "State"] == [("s-copy", "State", 1),
+                                                           ("s-copy", "State", 2)]
+        assert rejects.total == 0
+
+
+def test_play_bad_arguments_are_one_line(tmp_path: Path) -> None:
+    db = tmp_path / "study.db"
+    _record(db)
+    for extra, expected in ((["--topics", "nope"], "unknown topic(s) nope"),
+                            (["--start-episode", "9"], "no events at or after episode 9")):
+        done = _play(db, "tcp/127.0.0.1:1", *extra)
+        assert done.returncode == 2
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("lunaa: error: ")
+        assert expected in done.stderr
+    done = subprocess.run([sys.executable, "-m", "services.cli", "play", "--db", str(db),
+                           "--session", "s-missing"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "no session 's-missing'" in done.stderr
