@@ -97,6 +97,12 @@ class LearnerNode:
             self._start(sid, c)
             return []
         ls = self.sessions.get(sid)
+        if ls is None and c.command == "resume" and c.protocol:
+            # Re-attach after a learner restart: the session is made afresh (empty tables);
+            # robot_sim answers the same resume by publishing its current state again.
+            self._start(sid, c)
+            log.warning("session %s re-attached by resume: its tables start empty", sid)
+            return []
         if ls is None:
             raise Rejected("unknown_session", f"{c.command} for unknown session {sid!r}")
         if c.command == "pause":

@@ -324,6 +324,12 @@ class RobotSession:
 
 
 # --- the node -------------------------------------------------------------------------------
+def is_reattach(c: Control) -> bool:
+    """A ``resume`` carrying the session's protocol re-attaches a restarted learner."""
+    return c.command == "resume" and bool(c.protocol)
+
+
+
 PlanLoader = Callable[[Control], TaskPlan]
 
 
@@ -386,7 +392,10 @@ class RobotSimNode:
             elif msg.command == "pause":
                 rs.pause()
             else:
-                return rs.resume()
+                out = rs.resume()
+                if is_reattach(msg) and not out and not rs.finished:
+                    out = [rs.state_message()]  # a restarted learner needs the state again
+                return out
             return []
         if isinstance(msg, Action):
             rs = self.sessions.get(sid)
