@@ -137,3 +137,6 @@ class Event(Base):
 
 __all__ = ["Base", "CODE_PATTERN", "Event", "FINAL_STATUSES", "JOIN_CODE_LENGTH", "Participant",
            "STATUSES", "Study", "StudySession", "UTCDateTime", "utcnow"]
+
+# Tables defined beside this module share Base.metadata, so models and migrations compare whole.
+from storage import replay_results as _replay_results  # noqa: E402, F401

@@ -115,3 +115,16 @@ def test_foreign_keys_are_enforced(tmp_path: Path) -> None:
         conn.execute(text("INSERT INTO events (session_id, seq, mono_ns, wall_ms, topic, "
                           "payload) VALUES ('s-nope', 1, 0, 0, 'state', '{}')"))
     engine.dispose()
+
+
+def test_migrations_ship_inside_the_storage_package() -> None:
+    import tomllib
+
+    root = Path(__file__).resolve().parents[2]
+    conf = tomllib.loads((root / "pyproject.toml").read_text())
+    assert "storage" in conf["tool"]["hatch"]["build"]["targets"]["wheel"]["packages"]
+    assert {"sqlalchemy>=2", "alembic>=1.13"} <= set(conf["project"]["dependencies"])
+    mig = storage_db.MIGRATIONS_DIR
+    assert mig.parent == root / "storage"
+    assert (mig / "env.py").is_file() and (mig / "script.py.mako").is_file()
+    assert list((mig / "versions").glob("*.py"))
