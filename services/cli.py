@@ -17,6 +17,7 @@ GROUPS: tuple[str, ...] = (
     "services.experiments.gridworld_cli",
     "services.service_cli",
     "services.play.cli",
+    "services.export.cli",
     "services.study_server.cli",
 )
 

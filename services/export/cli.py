@@ -1,0 +1,63 @@
+"""``lunaa export``: sessions of a study database as CSV or Parquet files (the I/O side)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from services.cli import UsageError
+from services.export.tables import COLUMNS, event_rows
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("export", help="sessions and their events as CSV or Parquet tables")
+    p.add_argument("--db", required=True, help="SQLite file (or SQLAlchemy URL) of the study")
+    p.add_argument("--sessions", default=None, help="comma-separated session ids (default: all)")
+    p.add_argument("--format", choices=["csv", "parquet"], default="csv")
+    p.add_argument("--out", required=True, help="directory for <table>.<format> files")
+    p.set_defaults(func=run_export)
+
+
+def run_export(args: argparse.Namespace) -> int:
+    import pandas as pd
+
+    from storage import repo
+    from storage.db import make_engine, session_factory
+
+    engine = make_engine(args.db)
+    tables: dict[str, list[dict[str, Any]]] = {t: [] for t in COLUMNS}
+    try:
+        with session_factory(engine)() as db:
+            sessions = repo.list_sessions(db)
+            if args.sessions:
+                wanted = [s.strip() for s in args.sessions.split(",") if s.strip()]
+                known = {s.id for s in sessions}
+                missing = [s for s in wanted if s not in known]
+                if missing:
+                    raise UsageError(f"no session(s) {', '.join(missing)} in {args.db}")
+                sessions = [s for s in sessions if s.id in wanted]
+            for s in sessions:
+                rows = event_rows(s.id, repo.iter_export_rows(db, session_id=s.id))
+                for name, values in rows.items():
+                    tables[name] += values
+                tables["sessions"].append({
+                    "session_id": s.id, "participant_code": s.participant.code,
+                    "protocol": s.protocol, "variant": s.variant, "seed": s.seed,
+                    "status": s.status,
+                    "started_at": s.started_at.isoformat() if s.started_at else None,
+                    "ended_at": s.ended_at.isoformat() if s.ended_at else None,
+                    "n_events": len(rows["events"])})
+    finally:
+        engine.dispose()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, rows in tables.items():
+        frame = pd.DataFrame(rows, columns=list(COLUMNS[name]))
+        path = out / f"{name}.{args.format}"
+        if args.format == "csv":
+            frame.to_csv(path, index=False)
+        else:
+            frame.to_parquet(path, index=False)
+        print(f"{path}: {len(frame)} rows")
+    return 0

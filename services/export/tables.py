@@ -1,0 +1,94 @@
+"""Flat tables from recorded events: one row per session, event, decision, advice, episode.
+
+Pure: takes event dicts (``seq, mono_ns, wall_ms, topic, payload``) and returns column-ordered
+row dicts; the column dictionary (docs/EXPORT.md) is :data:`COLUMNS`, checked by the tests.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+#: table -> column -> description; the order of columns is the order in the files.
+COLUMNS: dict[str, dict[str, str]] = {
+    "sessions": {
+        "session_id": "study session id (key chunk of lunaa/v1/<session_id>/...)",
+        "participant_code": "pseudonymous participant code",
+        "protocol": "protocol name (ex1a, ex1b, ex2 or a lab's own)",
+        "variant": "learner variant (policy, t-sc, lunaa-bcr, ...)",
+        "seed": "seed of the learner's and simulator's random draws",
+        "status": "created / running / paused / stopped / finished",
+        "started_at": "ISO 8601 UTC time the session was first started, empty if never",
+        "ended_at": "ISO 8601 UTC time the session stopped or finished, empty if not",
+        "n_events": "number of recorded events",
+    },
+    "events": {
+        "session_id": "study session id",
+        "seq": "event number within the session, from 1, gap-free",
+        "mono_ns": "monotonic clock of the recorder at receipt, ns (differences are durations)",
+        "wall_ms": "wall clock of the recorder at receipt, ms since the Unix epoch",
+        "topic": "message topic (control, state, advice_request, advice, certainty, action, ...)",
+        "payload_json": "the message as JSON, exactly as recorded",
+    },
+    "decisions": {
+        "session_id": "study session id",
+        "seq": "event number of the action message",
+        "episode": "episode (0-based)",
+        "step": "step within the episode (0-based)",
+        "state_id": "state index of the task",
+        "action": "action index the learner took",
+        "source": "advice (followed) / advice_module (learned H) / policy (own Q)",
+        "advised_action": "action the human advised, empty if none",
+        "rejected": "true if the advice was rejected (Eq. 14)",
+        "t_h": "trust t_h(s, a_h), Eq. (10), empty if not computed",
+        "t_q": "self-confidence t_q, Eq. (11)",
+        "beta": "shared-control weight beta, Eq. (12), empty if not used",
+        "p_reject": "rejection probability, Eq. (14), empty if rejection was off",
+        "b_i": "behavioural certainty used for the advice, empty without advice",
+        "b_i_source": "cue_fusion, or default (b_i = 1 because no certainty arrived)",
+        "advice_timed_out": "true if the learner acted alone after the advice timeout",
+        "request_id": "advice request the decision answers, empty if none",
+    },
+    "advice": {
+        "session_id": "study session id",
+        "seq": "event number of the advice message",
+        "request_id": "advice request answered",
+        "action": "advised action index",
+        "response_time_ms": "RT of Eq. (4): options shown -> tap, ms (measured in the page)",
+        "wall_ms": "recorder wall clock at receipt, ms since the Unix epoch",
+    },
+    "episodes": {
+        "session_id": "study session id",
+        "seq": "event number of the episode message",
+        "episode": "episode (0-based)",
+        "return": "cumulative reward R_xi of the episode",
+        "steps": "steps taken",
+        "success": "true if the object was sorted correctly (sorting task), empty if unknown",
+        "feedback_shown": "true if the participant was shown the outcome",
+        "object_id": "protocol id of the sorted object, empty if none",
+        "run": "protocol run (Ex.2), empty if none",
+    },
+}
+
+_FIELDS = {"decisions": "action", "advice": "advice", "episodes": "episode"}
+
+
+def _row(table: str, values: Mapping[str, Any]) -> dict[str, Any]:
+    return {col: values.get(col) for col in COLUMNS[table]}
+
+
+def event_rows(session_id: str,
+               events: Iterable[Mapping[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Rows of the per-event tables (events, decisions, advice, episodes) of one session."""
+    out: dict[str, list[dict[str, Any]]] = {t: [] for t in ("events", *_FIELDS)}
+    for ev in events:
+        payload = ev["payload"] if isinstance(ev["payload"], dict) else {}
+        base = {"session_id": session_id, "seq": ev["seq"]}
+        out["events"].append(_row("events", {**base, "mono_ns": ev["mono_ns"],
+                                             "wall_ms": ev["wall_ms"], "topic": ev["topic"],
+                                             "payload_json": json.dumps(ev["payload"])}))
+        for table, topic in _FIELDS.items():
+            if ev["topic"] == topic:
+                out[table].append(_row(table, {**payload, **base, "wall_ms": ev["wall_ms"]}))
+    return out

@@ -1,0 +1,82 @@
+"""lunaa export writes every table with the documented columns, as CSV and Parquet."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from services.common.messages import Action, Advice, Episode, State, encode
+from services.export.tables import COLUMNS
+from storage import repo
+from storage.db import init_db, session_factory
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _db(path: Path) -> str:
+    engine = init_db(f"sqlite:///{path}")
+    with session_factory(engine)() as db:
+        p = repo.create_participant(db, code="P07")
+        s = repo.create_session(db, participant_id=p.id, protocol="ex2", variant="lunaa-bcr",
+                                seed=4)
+        sid = s.id
+        msgs = [
+            State(session_id=sid, episode=0, step=0, state_id=0, actions=[0, 3]),
+            Advice(session_id=sid, request_id="r1", action=3, response_time_ms=2560.0),
+            Action(session_id=sid, request_id="r1", state_id=0, action=0, source="policy",
+                   advised_action=3, rejected=True, t_h=0.2, t_q=0.1, p_reject=0.8, b_i=0.4,
+                   b_i_source="cue_fusion"),
+            Episode(session_id=sid, episode=0, return_=-10.0, steps=4, feedback_shown=True,
+                    success=False, object_id="o3", run=1),
+        ]
+        repo.append_events(db, session_id=sid, events=[
+            (m.topic.value, json.loads(encode(m)), 1000 * i, 5.0 + i) for i, m in enumerate(msgs)])
+    engine.dispose()
+    return sid
+
+
+@pytest.mark.parametrize("fmt", ["csv", "parquet"])
+def test_export_tables(tmp_path: Path, fmt: str) -> None:
+    sid = _db(tmp_path / "s.db")
+    out = tmp_path / "out"
+    done = subprocess.run([sys.executable, "-m", "services.cli", "export", "--db",
+                           str(tmp_path / "s.db"), "--format", fmt, "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    read = pd.read_csv if fmt == "csv" else pd.read_parquet
+    frames = {name: read(out / f"{name}.{fmt}") for name in COLUMNS}
+    for name, frame in frames.items():
+        assert list(frame.columns) == list(COLUMNS[name]), name
+    assert frames["sessions"].loc[0, "participant_code"] == "P07"
+    assert frames["sessions"].loc[0, "n_events"] == 4
+    assert list(frames["events"]["seq"]) == [1, 2, 3, 4]
+    d = frames["decisions"].iloc[0]
+    assert (d["session_id"], d["action"], d["advised_action"]) == (sid, 0, 3)
+    assert bool(d["rejected"])
+    assert d["p_reject"] == pytest.approx(0.8)
+    assert frames["advice"].loc[0, "response_time_ms"] == pytest.approx(2560.0)
+    e = frames["episodes"].iloc[0]
+    assert (e["return"], e["object_id"], e["run"]) == (-10.0, "o3", 1)
+    assert json.loads(frames["events"].loc[1, "payload_json"])["action"] == 3
+
+
+def test_unknown_session_is_a_one_line_error(tmp_path: Path) -> None:
+    _db(tmp_path / "s.db")
+    done = subprocess.run([sys.executable, "-m", "services.cli", "export", "--db",
+                           str(tmp_path / "s.db"), "--sessions", "s-nope", "--out",
+                           str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and done.stderr.strip() == (
+        f"lunaa: error: no session(s) s-nope in {tmp_path / 's.db'}")
+
+
+def test_column_dictionary_is_documented() -> None:
+    doc = (ROOT / "docs" / "EXPORT.md").read_text()
+    for table, columns in COLUMNS.items():
+        assert f"## {table}" in doc
+        for col, desc in columns.items():
+            assert f"| `{col}` | {desc} |" in doc, (table, col)
