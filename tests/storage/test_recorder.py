@@ -315,3 +315,21 @@ def test_a_session_deleted_meanwhile_does_not_hold_back_the_others(
     with factory() as db:
         assert [e.payload["command"] for e in repo.list_events(db, session_id=kept)] == ["resume"]
         assert repo.list_events(db, session_id=gone) == []
+
+
+def test_messages_published_on_the_recorders_own_session_are_recorded(
+        router: str, make_session: Make, factory: sessionmaker[Session]) -> None:
+    sid = make_session().id
+    with client(router) as zs:  # the study server publishes Advice on the session it records
+        r = Recorder(zs, factory)
+        acked: list[int] = []
+        r.on_committed(lambda _s, events: acked.extend(q for q, _, _ in events))
+        bus.Publishers(zs).send(Advice(session_id=sid, request_id="r1", action=1,
+                                       response_time_ms=900.0))
+        bus.send(zs, Control(session_id=sid, command="stop"))
+        wait_until(lambda: r.received >= 2)
+        assert r.flush(WAIT)
+        r.close()
+    assert acked == [1, 2]
+    with factory() as db:
+        assert {e.topic for e in repo.list_events(db, session_id=sid)} == {"advice", "control"}
