@@ -12,6 +12,7 @@ import asyncio
 import json
 import logging
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -58,7 +59,7 @@ class Bridge:
     """Owns the recorder and fans committed events out to the event loop's listeners."""
 
     def __init__(self, z: zenoh.Session, session_factory: Any, *, client_queue: int = 2000,
-                 recorder: Any = None) -> None:
+                 recorder: Any = None, protocol_dir: Any = None) -> None:
         self.z = z
         self.session_factory = session_factory
         self.client_queue = client_queue
@@ -70,6 +71,9 @@ class Bridge:
         self._recorder = recorder
         self._camera_sub: Any = None
         self._in_flight: set[tuple[str, str]] = set()
+        self.protocol_dir = protocol_dir
+        self._last_episode: dict[str, int | None] = {}
+        self._db_worker = ThreadPoolExecutor(1, thread_name_prefix="study-server-status")
 
     # --- lifecycle --------------------------------------------------------------------------
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -93,6 +97,7 @@ class Bridge:
             self._camera_sub = None
         if self._recorder is not None:
             self._recorder.close()
+        self._db_worker.shutdown(wait=True)
         self._loop = None
 
     @property
@@ -139,9 +144,14 @@ class Bridge:
 
     def _on_committed(self, session_id: str, events: list[tuple[int, str, Any]]) -> None:
         # Recorder's writer thread, after the commit: hop onto the event loop.
+        episodes = []
         for _seq, topic, p in events:
             if topic == Topic.ADVICE and isinstance(p, dict):
                 self.release_advice(session_id, str(p.get("request_id")))
+            elif topic == Topic.EPISODE and isinstance(p, dict):
+                episodes.append(int(p.get("episode", -1)))
+        if episodes:
+            self._db_worker.submit(self._finish_if_done, session_id, max(episodes))
         loop = self._loop
         if loop is None or not self._targets(session_id):
             return
@@ -157,6 +167,46 @@ class Bridge:
                  "step": msg.step}
         loop.call_soon_threadsafe(self._dispatch, key.session_id, ("camera", frame))
 
+    # --- the end of a session -----------------------------------------------------------------
+    def _finish_if_done(self, session_id: str, episode: int) -> None:
+        """Mark the session ``finished`` once its protocol's last episode is committed."""
+        from storage import repo
+
+        try:
+            with self.session_factory() as db:
+                if session_id not in self._last_episode:
+                    self._last_episode[session_id] = _last_episode(db, session_id,
+                                                                   self.protocol_dir)
+                last = self._last_episode[session_id]
+                s = repo.get_session(db, session_id=session_id)
+                if last is None or episode < last or s is None or \
+                        s.status not in ("running", "paused"):
+                    return
+                repo.set_status(db, session_id=session_id, status="finished")
+        except Exception:  # noqa: BLE001 - the session goes on; the experimenter can stop it
+            log.exception("could not mark session %s finished", session_id)
+            return
+        log.info("session %s finished (episode %d was the protocol's last)", session_id, episode)
+        loop = self._loop
+        if loop is not None:
+            loop.call_soon_threadsafe(self._dispatch, session_id, ("status", "finished"))
+
     def _dispatch(self, session_id: str, item: tuple[Any, ...]) -> None:
         for lst in self._targets(session_id):
             lst.offer(item)
+
+
+def _last_episode(db: Any, session_id: str, protocol_dir: Any) -> int | None:
+    """Index of the last episode the session plays: its protocol's, or its run's (start)."""
+    from services.protocols import load_protocol
+    from storage import repo
+
+    s = repo.get_session(db, session_id=session_id)
+    if s is None:
+        return None
+    starts = [e.payload for e in repo.list_events(db, session_id=session_id, topics=["control"])
+              if e.payload.get("command") == "start"]
+    run = starts[-1].get("run") if starts else None
+    plan = load_protocol(s.protocol, protocol_dir).plan()
+    indices = [p.index for p in plan if run is None or p.run == run]
+    return max(indices) if indices else None

@@ -124,6 +124,11 @@ class TabletView:
             return [{"type": "status", "status": status}]
         return []
 
+    def set_status(self, status: str) -> None:
+        self.status = status
+        if status in ("stopped", "finished"):
+            self.pending = None
+
     def _answered(self, request_id: Any) -> None:
         if self.pending is not None and self.pending.get("request_id") == request_id:
             self.pending = None

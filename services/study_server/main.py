@@ -94,7 +94,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
         engine = init_db(settings.db_url)
         app.state.session_factory = session_factory(engine)
         z = bus.open_session(settings.zenoh)
-        bridge = Bridge(z, app.state.session_factory, client_queue=settings.client_queue)
+        bridge = Bridge(z, app.state.session_factory, client_queue=settings.client_queue,
+                        protocol_dir=settings.protocol_dir)
         bridge.start(asyncio.get_running_loop())
         app.state.bridge = bridge
         try:

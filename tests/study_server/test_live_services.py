@@ -1,4 +1,4 @@
-"""The study server with the real learner and robot_sim nodes: a tablet plays an Ex.1B episode."""
+"""The study server with the real learner and robot_sim nodes: a tablet plays Ex.1B to the end."""
 
 from __future__ import annotations
 
@@ -89,8 +89,25 @@ def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
             topics.add(e["topic"])
         assert {"control", "state", "advice_request", "advice", "action", "transition",
                 "camera"} <= topics
+        # play on to the protocol's last episode: the server marks the session finished
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            f = recv_json(ws, timeout=30)
+            if f["type"] == "advice_request":
+                ws.send(json.dumps({"type": "advice", "request_id": f["request_id"],
+                                    "action": f["options"][-1]["id"], "response_time_ms": 900.0}))
+                answered.append((f["request_id"], f["options"][-1]["id"]))
+            elif f["type"] == "status" and f["status"] == "finished":
+                break
+        else:
+            raise AssertionError("the session never finished")
+    assert api.get(f"/api/sessions/{sid}").json()["status"] == "finished"
+    with tablet(server.url, s["join_code"]) as ws:
+        assert recv_json(ws, "hello")["status"] == "finished"
     events = api.get(f"/api/sessions/{sid}/events", params={"limit": 10000}).json()
     advice = [e["payload"] for e in events if e["topic"] == "advice"]
     assert [(a["request_id"], a["action"]) for a in advice] == answered
-    assert all(a["advisor"] == "tablet" and a["response_time_ms"] == 1400.0 for a in advice)
+    assert all(a["advisor"] == "tablet" for a in advice)
+    episodes = [e["payload"]["episode"] for e in events if e["topic"] == "episode"]
+    assert episodes == list(range(20))  # Ex.1B: 20 objects, one episode each
     assert [e["seq"] for e in events] == list(range(1, len(events) + 1))

@@ -35,7 +35,8 @@ def too_big(err: FrameError) -> bool:
 
 
 async def pump(ws: WebSocket, lst: Listener, last_seq: int,
-               on_event: Callable[[int, str, dict[str, Any]], list[dict[str, Any]]]) -> None:
+               on_event: Callable[[int, str, dict[str, Any]], list[dict[str, Any]]],
+               on_status: Callable[[str], None] | None = None) -> None:
     """Send what reaches ``lst``: committed events (after ``last_seq``) mapped by ``on_event``,
     camera frames and frames the receiver queued; close when the client fell behind."""
     while True:
@@ -51,6 +52,10 @@ async def pump(ws: WebSocket, lst: Listener, last_seq: int,
                 last_seq = seq
                 for frame in on_event(seq, topic, payload):
                     await ws.send_json(frame)
+        elif kind == "status":  # set by the server itself (finished), not a control
+            if on_status is not None:
+                on_status(item[1])
+            await ws.send_json({"type": "status", "status": item[1]})
         elif kind in ("camera", "frame"):
             await ws.send_json(item[1])
         elif kind == "close":

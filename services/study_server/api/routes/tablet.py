@@ -74,6 +74,8 @@ def _open(factory: Any, join_code: str, protocol_dir: Any) -> tuple[dict[str, An
             if len(events) < 10_000:
                 break
             after = events[-1].seq
+        db.refresh(s)  # the row's status is the truth (controls are committed after it)
+        view.set_status(s.status)
         hello = {"type": "hello", "session_id": s.id, "protocol": s.protocol, **info,
                  "status": view.status}
         return hello, view, last
@@ -116,7 +118,8 @@ async def _serve(ws: WebSocket, lst: Any, factory: Any, join_code: str, settings
     await ws.send_json(hello)
     if view.pending is not None:
         await ws.send_json(view.pending)
-    sender = asyncio.create_task(pump(ws, lst, last_seq, lambda _s, t, p: view.apply(t, p)))
+    sender = asyncio.create_task(pump(ws, lst, last_seq, lambda _s, t, p: view.apply(t, p),
+                                      view.set_status))
     loop = asyncio.get_running_loop()
     try:
         while not sender.done():
