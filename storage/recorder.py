@@ -66,9 +66,9 @@ class Recorder:
     - If the database is unavailable (locked, disk I/O: ``OperationalError``) the batch is retried
       with back-off and nothing is acknowledged until it commits; any other failure (a session
       deleted meanwhile) writes the batch session by session, and what still fails is logged and
-      counted as ``write_error``; the queue is bounded, so a stuck database finally
-      blocks Zenoh's callback (reliable topics then push back on their publishers) instead of
-      dropping or eating all memory.
+      counted as ``write_error``. The queue is bounded, so a stuck database finally blocks
+      Zenoh's callback (reliable topics then push back on their publishers) instead of dropping
+      or eating all memory.
     """
 
     def __init__(self, zenoh_session: zenoh.Session, factory: sessionmaker[Session], *,
@@ -115,7 +115,9 @@ class Recorder:
 
     def flush(self, timeout: float | None = 10.0) -> bool:
         """Wait until everything received before this call is committed and its callbacks have
-        run (or it was dropped); False if ``timeout`` passed first."""
+        run (or it was dropped); False if ``timeout`` passed first. Not from a callback."""
+        if threading.current_thread() is self._writer:
+            raise RuntimeError("flush() from an on_committed callback would wait for itself")
         deadline = None if timeout is None else time.monotonic() + timeout
         with self._cond:
             target = self._received
