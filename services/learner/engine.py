@@ -10,11 +10,17 @@ reading its experiment's frozen tables through per-state policy tables built onc
 
 Internally every per-experiment table is stored flat, one row per (experiment, state):
 ``Q[exp * S + s, a]``; :class:`EngineTables` gives them back as ``[exp, s, a]``.
+
+:func:`run_replay` is the same loop for recorded sessions (services/replay): one MDP table per
+episode (the sorting task's transitions depend on the episode's object), evaluation run j on
+``eval_tables[j % len(eval_tables)]``, advice from :class:`RecordedAdvice` instead of the
+simulated teacher (a state without recorded advice gets none: shared control), and one explicit
+``SeedSequence`` per experiment.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -76,6 +82,55 @@ class EngineResult:
     tables: EngineTables
     training_steps: int
     eval_steps: int
+
+
+@dataclass(frozen=True)
+class RecordedAdvice:
+    """Recorded advice (a_h, b_i) per (group, episode, state, k), groups being sessions.
+
+    ``count[g, e, s]`` advice were recorded at s in episode e of group g; ``action[g, e, s, k]``
+    and ``b_i[g, e, s, k]`` is the k-th of them. Experiment x replays group ``group[x]``: its
+    k-th visit of s in episode e gets advice k, the last one again once they run out, and none
+    where ``count`` is 0 or e is beyond the recorded episodes.
+    """
+
+    action: Ints
+    b_i: Floats
+    count: Ints
+    group: Ints
+
+    def __post_init__(self) -> None:
+        if not (self.action.shape == self.b_i.shape and self.action.ndim == 4
+                and self.count.shape == self.action.shape[:3] and self.group.ndim == 1):
+            raise ValueError("RecordedAdvice: action, b_i (G, E, S, K), count (G, E, S), "
+                             "group (n,) do not fit together")
+
+    @property
+    def episodes(self) -> int:
+        return int(self.count.shape[1])
+
+
+class _Recorded:
+    """The advice source of run_replay: looks up advice and counts visits per episode."""
+
+    def __init__(self, advice: RecordedAdvice, n: int, n_s: int) -> None:
+        if len(advice.group) != n:
+            raise ValueError(f"RecordedAdvice.group has {len(advice.group)} entries for {n} "
+                             "experiments")
+        self.advice = advice
+        self.visits: Ints = np.zeros((n, n_s), dtype=np.int64)
+
+    def lookup(self, episode: int, e: Ints, s: Ints) -> tuple[Ints, Floats, Bools]:
+        """a_h, b_i and whether there is advice, for experiments e in states s; counts visits."""
+        adv = self.advice
+        if episode >= adv.episodes:
+            none = np.zeros(len(e), dtype=bool)
+            return np.zeros(len(e), dtype=np.int64), np.ones(len(e)), none
+        g = adv.group[e]
+        n = adv.count[g, episode, s]
+        k = np.minimum(self.visits[e, s], np.maximum(n - 1, 0))
+        self.visits[e, s] += 1
+        return adv.action[g, episode, s, k], adv.b_i[g, episode, s, k], n > 0
 
 
 def advise_many(teacher: SimulatedTeacher, s: Ints, u_wrong: Floats, u_flip: Floats,
@@ -231,14 +286,18 @@ class _Learners:
             r_max=self.r_max.reshape(n, n_s, n_a), r_max_seen=self.seen.reshape(n, n_s, n_a))
 
 
-def _train_episode(lrn: _Learners, tables: Tables, teacher: SimulatedTeacher, block: Floats,
-                   advising: bool, t_q: float,
-                   module: tuple[Ints, Floats] | None) -> tuple[Floats, int]:
+def _train_episode(lrn: _Learners, tables: Tables, teacher: SimulatedTeacher | _Recorded,
+                   block: Floats, advising: bool, t_q: float,
+                   module: tuple[Ints, Floats] | None, episode: int = 0) -> tuple[Floats, int]:
     """One training episode of every experiment in lockstep (lines 5-25); returns R_xi, steps.
 
     ``module`` is ``advice_module`` of every row with this episode's t_q: without advice, H and
-    the indicators do not change during the episode, so it is tabulated once.
+    the indicators do not change during the episode, so it is tabulated once. With recorded
+    advice (``teacher`` a :class:`_Recorded`) a state without advice acts on the shared-control
+    policy of the tables as they are at that step.
     """
+    if isinstance(teacher, _Recorded):
+        teacher.visits[:] = 0
     n, m = block.shape[0], block.shape[1]
     n_a, n_s = lrn.n_a, lrn.n_s
     starts = tables.start_states
@@ -253,7 +312,9 @@ def _train_episode(lrn: _Learners, tables: Tables, teacher: SimulatedTeacher, bl
         rows = base[e] + s
         steps += len(e)
         lrn.v[rows] += 1  # line 7
-        if advising:  # lines 8-12
+        if advising and isinstance(teacher, _Recorded):
+            a = _recorded_step(lrn, teacher, episode, e, rows, s, u, t_q)
+        elif advising and isinstance(teacher, SimulatedTeacher):  # lines 8-12
             a_h, b_i = advise_many(teacher, s, u[:, U_TEACHER], u[:, U_FLIP], u[:, U_B])
             lrn.receive_advice(rows, s, a_h, b_i)
             a = a_h
@@ -289,14 +350,41 @@ def _train_episode(lrn: _Learners, tables: Tables, teacher: SimulatedTeacher, bl
     return r_xi, steps
 
 
+def _recorded_step(lrn: _Learners, source: _Recorded, episode: int, e: Ints, rows: Ints,
+                   s: Ints, u: Floats, t_q: float) -> Ints:
+    """One advising step on recorded advice: lines 8-12 where there is advice, else 13-20."""
+    a_h, b_i, has = source.lookup(episode, e, s)
+    a: Ints = np.empty(len(e), dtype=np.int64)
+    if has.any():
+        r, sh, ah, uh = rows[has], s[has], a_h[has], u[has]
+        lrn.receive_advice(r, sh, ah, b_i[has])
+        act = ah
+        if lrn.config.reject_advice:
+            p_reject = np.maximum(1.0 - lrn.trust(r, ah), t_q)  # Eq. (14)
+            rejected = uh[:, U_REJECT] < p_reject
+            if rejected.any():
+                act = np.where(rejected, lrn.epsilon_greedy(r, sh, uh), ah)
+        a[has] = act
+    no = ~has
+    if no.any():
+        r, un = rows[no], u[no]
+        act = lrn.epsilon_greedy(r, s[no], un)
+        a_mod, threshold = lrn.advice_module(r, t_q)
+        a[no] = np.where(un[:, U_SHARE] < threshold, a_mod, act)
+    return a
+
+
 def _evaluate(lrn: _Learners, tables: Tables, block: Floats, explore: bool,
-              module: tuple[Ints, Floats] | None, integral: bool) -> tuple[Floats, int]:
+              module: tuple[Ints, Floats] | None, integral: bool,
+              stacked: tuple[Floats, Floats, Bools, Ints] | None = None) -> tuple[Floats, int]:
     """Mean return of every experiment's evaluation runs, all runs in lockstep; and steps.
 
     ``block`` is (n, eval_runs, M, N_UNIFORMS). Tables are frozen, so the shared-control policy
     (Eq. 13) is tabulated per (experiment, state) (``module`` from advice_module with the
     next episode's t_q, greedy Q, epsilon) and the runs only look it up. ``integral`` says
     that every return is a sum of small integers, so any order of summation gives the same mean.
+    ``stacked`` is (next_state, reward, terminal) of several tables flattened ``[t, s, a]`` and
+    the offset ``t * S * A`` of every evaluation run's table (run_replay); None uses ``tables``.
     """
     n, runs, m = block.shape[0], block.shape[1], block.shape[2]
     n_s, n_a = lrn.n_s, lrn.n_a
@@ -308,8 +396,13 @@ def _evaluate(lrn: _Learners, tables: Tables, block: Floats, explore: bool,
     base = np.repeat(np.arange(n, dtype=np.int64) * n_s, runs)
     starts = tables.start_states
     s: Ints = starts[(u[:, 0, U_START] * len(starts)).astype(np.int64)]
-    next_state, reward = tables.next_state.ravel(), tables.reward.ravel()
-    terminal = tables.terminal.ravel()
+    if stacked is None:
+        next_state, reward = tables.next_state.ravel(), tables.reward.ravel()
+        terminal = tables.terminal.ravel()
+        offset = None
+    else:
+        next_state, reward, terminal, run_offset = stacked
+        offset = np.tile(run_offset, n)
     returns = np.zeros(g)
     rewards = None if integral else np.zeros((g, m))
     agents: Ints = np.arange(g, dtype=np.int64)  # runs still going
@@ -322,7 +415,7 @@ def _evaluate(lrn: _Learners, tables: Tables, block: Floats, explore: bool,
                          lrn.random_action(s, u[agents, i, U_ACTION]), a)
         if module is not None:
             a = np.where(u[agents, i, U_SHARE] < module[1][rows], module[0][rows], a)
-        sa = s * n_a + a
+        sa = s * n_a + a if offset is None else offset[agents] + s * n_a + a
         r = reward[sa]
         term = terminal[sa]
         if i == m - 1:
@@ -353,29 +446,72 @@ def run_engine(config: LunaaConfig, env: GridWorldEnv, teacher: SimulatedTeacher
     """
     if n_experiments < 1:
         raise ValueError(f"n_experiments must be at least 1, got {n_experiments}")
+    seeds = np.random.SeedSequence(seed).spawn(n_experiments)
+    return _run(config, [env.tables], None, teacher, spec, seeds, env.max_steps, on_episode)
+
+
+def run_replay(config: LunaaConfig, episode_tables: Sequence[Tables],
+               eval_tables: Sequence[Tables], advice: RecordedAdvice, spec: RunSpec,
+               seeds: Sequence[np.random.SeedSequence],
+               on_episode: Callable[[int], None] | None = None) -> EngineResult:
+    """Algorithm 1 on recorded advice, one experiment per seed (services/replay's fast path).
+
+    Training episode e runs on ``episode_tables[e % len(episode_tables)]`` and gets recorded
+    advice (see :class:`RecordedAdvice`) while ``e < spec.advice_episodes``; evaluation run j
+    after every episode runs on ``eval_tables[j % len(eval_tables)]``. Experiment k draws from
+    ``seeds[k]`` the blocks the module docstring describes. All tables share ``valid``.
+    """
+    if not seeds:
+        raise ValueError("run_replay needs at least one seed")
+    if not episode_tables or not eval_tables:
+        raise ValueError("run_replay needs episode and evaluation tables")
+    first = episode_tables[0]
+    for t in (*episode_tables, *eval_tables):
+        if t.next_state.shape != first.next_state.shape or not np.array_equal(t.valid,
+                                                                               first.valid):
+            raise ValueError("run_replay: every table needs the same states, actions and valid")
+    m = max(t.max_steps for t in (*episode_tables, *eval_tables))
+    return _run(config, episode_tables, eval_tables, _Recorded(advice, len(seeds),
+                                                               first.valid.shape[0]),
+                spec, seeds, m, on_episode)
+
+
+def _run(config: LunaaConfig, episode_tables: Sequence[Tables],
+         eval_tables: Sequence[Tables] | None, teacher: SimulatedTeacher | _Recorded,
+         spec: RunSpec, seeds: Sequence[np.random.SeedSequence], m: int,
+         on_episode: Callable[[int], None] | None) -> EngineResult:
     if spec.eval_runs < 1:
         raise ValueError(f"eval_runs must be at least 1, got {spec.eval_runs}")
     if spec.episodes < 0:
         raise ValueError(f"episodes must not be negative, got {spec.episodes}")
-    tables = env.tables
-    m, runs, n = env.max_steps, spec.eval_runs, n_experiments
-    rngs = [np.random.default_rng(c) for c in np.random.SeedSequence(seed).spawn(n)]
+    tables = episode_tables[0]
+    runs, n = spec.eval_runs, len(seeds)
+    rngs = [np.random.default_rng(c) for c in seeds]
     lrn = _Learners(config, tables, n)
     curves: Floats = np.empty((n, spec.episodes))
     train_block: Floats = np.empty((n, m, N_UNIFORMS))
     eval_block: Floats = np.empty((n, runs, m, N_UNIFORMS))
     every = np.arange(n * lrn.n_s, dtype=np.int64)
-    r_all = np.append(tables.reward.ravel(), REWARD_TRUNCATED)
+    every_table = [*episode_tables, *(eval_tables or ())]
+    r_all = np.append(np.concatenate([t.reward.ravel() for t in every_table]), REWARD_TRUNCATED)
     integral = bool(np.all(r_all == np.round(r_all))
                     and np.abs(r_all).max() * m * runs < 2.0**52)
+    stacked = None
+    if eval_tables is not None:
+        size = lrn.n_s * lrn.n_a
+        stacked = (np.concatenate([t.next_state.ravel() for t in eval_tables]),
+                   np.concatenate([t.reward.ravel() for t in eval_tables]),
+                   np.concatenate([t.terminal.ravel() for t in eval_tables]),
+                   (np.arange(runs, dtype=np.int64) % len(eval_tables)) * size)
     module = lrn.advice_module(every, _t_q(config, 0)) if config.uses_advice else None
     training_steps = eval_steps = 0
     for episode in range(spec.episodes):  # line 4
         for k, rng in enumerate(rngs):
             rng.random(out=train_block[k])
         advising = config.uses_advice and episode < spec.advice_episodes
-        r_xi, steps = _train_episode(lrn, tables, teacher, train_block, advising,
-                                     _t_q(config, episode), module)
+        r_xi, steps = _train_episode(lrn, episode_tables[episode % len(episode_tables)],
+                                     teacher, train_block, advising, _t_q(config, episode),
+                                     module, episode)
         training_steps += steps
         lrn.end_episode(r_xi)  # lines 26-30
         if config.uses_advice:  # the tables the evaluation and the next episode act on
@@ -383,7 +519,7 @@ def run_engine(config: LunaaConfig, env: GridWorldEnv, teacher: SimulatedTeacher
         for k, rng in enumerate(rngs):
             rng.random(out=eval_block[k])
         curves[:, episode], steps = _evaluate(lrn, tables, eval_block, spec.eval_explore, module,
-                                              integral)
+                                              integral, stacked)
         eval_steps += steps
         if on_episode is not None:
             on_episode(episode)

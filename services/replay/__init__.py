@@ -1,0 +1,1 @@
+"""Batch replay of recorded sessions through the algorithm variants (lunaa replay)."""
