@@ -62,6 +62,28 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
+class SecurityHeaders:
+    """ASGI middleware: no framing, no MIME sniffing, no Referer (tablet URLs carry join codes)."""
+
+    HEADERS = [(b"x-frame-options", b"DENY"), (b"x-content-type-options", b"nosniff"),
+               (b"referrer-policy", b"no-referrer")]
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def with_headers(msg: Any) -> None:
+            if msg["type"] == "http.response.start":
+                msg = {**msg, "headers": [*msg.get("headers", []), *self.HEADERS]}
+            await send(msg)
+
+        await self.app(scope, receive, with_headers)
+
+
 class RedactToken(logging.Filter):
     """Hide ``token=...`` of dashboard WebSocket URLs in uvicorn's log lines."""
 
@@ -119,4 +141,5 @@ def create_app(settings: ServerSettings) -> FastAPI:
     if settings.web_dir.is_dir():
         app.mount("/static", StaticFiles(directory=settings.web_dir), name="static")
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(SecurityHeaders)
     return app

@@ -41,6 +41,8 @@ def test_pages_openapi_and_health_are_public(server: ThreadServer) -> None:
     assert httpx.get(server.url + "/docs").status_code == 200
     page = httpx.get(server.url + "/")
     assert page.status_code == 200 and "text/html" in page.headers["content-type"]
+    assert page.headers["referrer-policy"] == "no-referrer"  # tablet URLs hold join codes
+    assert page.headers["x-frame-options"] == "DENY"
     assert httpx.get(server.url + "/tablet/ZZZZZZZZ").status_code == 404
     assert httpx.get(server.url + "/tablet/../../etc").status_code == 404
 
