@@ -144,17 +144,25 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
         names = tablet.names()
         assert names and all(re.fullmatch(r"[A-Z0-9-]+", n) for n in names), names
         tablet.tap(rid, human(tablet.state_name(rid), names))
-        if len(tablet.taps) == 3:
+        if len(tablet.taps) == 3:  # live, not afterwards: decisions appear while playing
+            wait_until(lambda: dash.locator("#decisions tr").count() >= 2, 10, 0.05,
+                       "decisions on the dashboard during the session")
             pause_and_resume(dash, row, tab)
 
     assert tab.locator("#camera").is_visible(), "the robot's camera image is on the tablet"
     assert dash.locator("#live-camera").is_visible(), "and on the dashboard"
-    # The dashboard shows the session live: every committed event, decisions, plot, heat map.
-    def shown() -> bool:
-        rows = stack.db_rows(sid)
-        last = max(s for s, t, _ in rows if t != "camera")
+    # After the advice phase the learner plays the protocol's remaining episodes on its own;
+    # the server marks the session finished and the tablet says so.
+    tab.wait_for_function(f"{PHASE} === 'over'", timeout=60_000)
+    assert "over" in tab.inner_text("#prompt").lower()
+    assert stack.api("GET", f"/api/sessions/{sid}")["status"] == "finished"
+    row.locator(".status[data-status='finished']").wait_for(timeout=10_000)
+
+    # The dashboard showed it live: every committed event, decisions, returns, trust heat map.
+    def caught_up() -> bool:
+        last = max(s for s, t, _ in stack.db_rows(sid) if t != "camera")
         return int(dash.get_attribute("#live", "data-last-seq") or 0) >= last
-    wait_until(shown, 15, 0.1, "dashboard caught up with the database")
+    wait_until(caught_up, 15, 0.1, "dashboard caught up with the database")
     rows = stack.db_rows(sid)
     actions = [p for _, t, p in rows if t == "action"]
     episode_rows = [p for _, t, p in rows if t == "episode"]
@@ -163,7 +171,7 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     followed = sum(1 for a in actions if a["source"] == "advice" and not a["rejected"])
     assert dash.locator("#decisions tr[data-reason='followed']").count() == followed > 0
     assert int(dash.get_attribute("#returns-plot svg", "data-points") or -1) == \
-        len({e["episode"] for e in episode_rows}) >= n_advice
+        len({e["episode"] for e in episode_rows}) > n_advice
     assert trust_rows, "the learner sends its trust table after each episode"
     assert int(dash.get_attribute("#trust-map svg", "data-episodes") or -1) == \
         min(len({t["episode"] for t in trust_rows}), 40)
@@ -171,22 +179,18 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     for size in (TABLET_SIZE, DESKTOP_SIZE):
         screenshot(dash, "dashboard", size)
 
-    # The experimenter stops the session; the tablet says it is over.
-    dash.set_viewport_size(DESKTOP_SIZE)
-    row.locator("button[data-command='stop']").click()
-    tab.wait_for_function(f"{PHASE} === 'over'", timeout=15_000)
-    assert "over" in tab.inner_text("#prompt").lower()
-
     # The database holds every event: consecutive seqs, each tap as an advice with both clocks.
-    rows = wait_until(lambda: (r := stack.db_rows(sid)) and r[-1][1] == "control"
-                      and r[-1][2]["command"] == "stop" and r, 10, 0.1, "stop recorded")
     assert [s for s, _, _ in rows] == list(range(1, len(rows) + 1))
     assert {t for _, t, _ in rows} >= RECORDED_TOPICS
     advice = [p for _, t, p in rows if t == "advice"]
     assert [(a["request_id"], a["action"]) for a in advice] == \
         [(r, a) for r, a, _ in tablet.taps]
-    asked = [p["request_id"] for _, t, p in rows if t == "advice_request"]
-    assert set(asked) == {r for r, _, _ in tablet.taps}, "every request was answered by a tap"
+    # Every step that asked was answered by a tap (after the resume the learner re-asks the
+    # step with a new request, which supersedes the one shown before the pause).
+    asked = {p["request_id"]: (p["episode"], p["step"]) for _, t, p in rows
+             if t == "advice_request"}
+    assert {r for r, _, _ in tablet.taps} <= set(asked)
+    assert set(asked.values()) == {asked[r] for r, _, _ in tablet.taps}
     for a in advice:
         assert a["advisor"] == "tablet"
         assert 0 < a["response_time_ms"] < 60_000
@@ -292,7 +296,8 @@ def test_tablet_keeps_pending_advice_across_a_network_drop(
                "the page settled after resending")
     stack.api("POST", f"/api/sessions/{sid}/stop")
     tab.wait_for_function(f"{PHASE} === 'over'", timeout=15_000)
-    assert not errors, errors
+    # Chromium logs each reconnect attempt refused while the link was down; nothing else.
+    assert [e for e in errors if "WebSocket connection to" not in e] == [], errors
     ctx.close()
 
 
