@@ -19,6 +19,8 @@ GROUPS: tuple[str, ...] = (
     "services.play.cli",
     "services.export.cli",
     "services.study_server.cli",
+    "services.simulate.cli",
+    "services.analysis.cli",
 )
 
 

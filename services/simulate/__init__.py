@@ -1,0 +1,1 @@
+"""Simulated participants: a pure participant model and a driver through the real study stack."""

@@ -1,0 +1,107 @@
+"""``lunaa simulate``: simulated participants through the real study server and services."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from services.cli import UsageError
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "simulate", help="run simulated participants through the study server and services",
+        description="Create participants and sessions over REST and advise on each session's "
+                    "tablet WebSocket with a simulated participant (colour prior in Ex.1, "
+                    "feedback learning in Ex.1B, uncertainty on unknown objects in Ex.2, "
+                    "response times around the paper's medians, synthetic OpenFace AUs).")
+    p.add_argument("--protocol", required=True, help="ex1a, ex1b, ex2 or a lab's sorting protocol")
+    p.add_argument("--participants", type=int, required=True, metavar="N")
+    p.add_argument("--db", metavar="PATH",
+                   help="SQLite file (or URL) of the study server started here; required "
+                        "unless --server is given")
+    p.add_argument("--seed", type=int, default=0, help="participants' draws (default 0)")
+    p.add_argument("--variant", help="learner variant (default: the protocol's)")
+    p.add_argument("--speed", choices=["real", "fast"], default="real",
+                   help="fast: wait 2%% of each drawn RT (recorded RTs stay as drawn; the "
+                        "participant's clock is then virtual, see services/simulate/driver.py)")
+    p.add_argument("--server", metavar="URL",
+                   help="use a running study server (e.g. from lunaa up) instead of starting one")
+    p.add_argument("--token", help="experimenter token of --server (default "
+                                   "$LUNAA_EXPERIMENTER_TOKEN)")
+    p.add_argument("--connect", metavar="ENDPOINT",
+                   help="with --server: Zenoh router for the face_aus frames (none: no faces)")
+    p.add_argument("--prefix", default="sim", help="participant codes <prefix>-01 ... (reused "
+                                                   "across protocols)")
+    p.add_argument("--concurrency", type=int, default=4, help="sessions at a time (default 4)")
+    p.add_argument("--camera", action="store_true", help="robot_sim sends camera frames")
+    p.add_argument("--log-dir", help="logs of the started stack (default: a temporary dir)")
+    p.add_argument("--json", metavar="FILE", help="write the per-session summary as JSON")
+    p.set_defaults(func=run_simulate)
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    from services.common import bus
+    from services.common.settings import ZenohSettings
+    from services.protocols import load_protocol
+    from services.simulate.driver import SimConfig, simulate
+    from services.simulate.stack import Api, OwnStack
+
+    if args.participants < 1:
+        raise UsageError(f"--participants {args.participants}: must be at least 1")
+    if args.concurrency < 1:
+        raise UsageError(f"--concurrency {args.concurrency}: must be at least 1")
+    try:
+        load_protocol(args.protocol)
+    except (LookupError, ValueError) as err:
+        raise UsageError(f"--protocol {args.protocol}: {str(err).splitlines()[0]}") from None
+    if args.server is None and not args.db:
+        raise UsageError("--db PATH is required (or --server URL of a running study server)")
+    cfg = SimConfig(protocol=args.protocol, participants=args.participants, seed=args.seed,
+                    variant=args.variant, speed=args.speed, prefix=args.prefix,
+                    concurrency=args.concurrency)
+    stack = None
+    z = None
+    try:
+        if args.server is None:
+            db = args.db if "://" in args.db else str(Path(args.db).expanduser().resolve())
+            print(f"[simulate] starting router, services and study server (db {db})",
+                  file=sys.stderr, flush=True)
+            stack = OwnStack(db, camera=args.camera, log_dir=args.log_dir)
+            api, endpoint = stack.api, stack.endpoint
+            print(f"[simulate] dashboard {stack.base_url}/  token {stack.token}  logs "
+                  f"{stack.log_dir}", file=sys.stderr, flush=True)
+        else:
+            token = args.token or os.environ.get("LUNAA_EXPERIMENTER_TOKEN", "")
+            if not token:
+                raise UsageError("--server needs --token or $LUNAA_EXPERIMENTER_TOKEN")
+            api, endpoint = Api(args.server, token), args.connect
+            if not api.healthy():
+                raise UsageError(f"--server {args.server}: no study server answers /healthz")
+        if endpoint:
+            z = bus.open_session(ZenohSettings(mode="client", connect=[endpoint]))
+
+        def progress(r: Any) -> None:
+            print(f"[simulate] {r.code} {r.session_id}: {r.advice} advice "
+                  f"({r.wrong_advice} wrong), {r.rejected} rejected, {r.episodes} episodes, "
+                  f"{r.face_frames} face frames, {r.seconds:.1f} s", file=sys.stderr, flush=True)
+
+        results = simulate(api, cfg, z, progress)
+    finally:
+        if z is not None:
+            z.close()
+        if stack is not None:
+            stack.close()
+    out = [r.as_dict() for r in results]
+    if args.json:
+        Path(args.json).write_text(json.dumps({"protocol": args.protocol, "seed": args.seed,
+                                               "speed": args.speed, "sessions": out}, indent=2))
+    n = sum(r.advice for r in results)
+    wrong = sum(r.wrong_advice for r in results)
+    print(f"{len(results)} sessions of {args.protocol}: {n} advice, "
+          f"{wrong / n if n else 0:.1%} not optimal", flush=True)
+    return 0

@@ -1,0 +1,274 @@
+"""Drives simulated participants through the study server: REST for sessions, tablet WebSocket.
+
+Each participant is one session: created and started over the experimenter REST API, advised
+over the tablet WebSocket ``/ws/tablet/<join_code>`` exactly as the tablet page does, while
+synthetic OpenFace AU frames of each advice window go out on ``face_aus`` over Zenoh.
+
+Clocks. ``--speed real`` waits the drawn response time before tapping, streaming the face
+frames live at 30 fps. ``--speed fast`` waits only ``FAST_SCALE`` x the drawn time, but the
+advice still carries the drawn (unscaled) ``response_time_ms``; so that the face window of
+Eq. (5) (``options_shown_at_ms`` .. ``+ response_time_ms``) keeps its drawn length, the
+participant then runs on a *virtual clock*: ``options_shown_at_ms``, ``client_sent_at_ms`` and
+the frames' ``capture_ms`` are ``max(now, end of the previous window)``, running ahead of the
+wall clock by the time saved. Server-side timestamps stay real.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+import zlib
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from services.simulate.face import SyntheticFace
+from services.simulate.participant import Participant, ProtocolView, Traits
+
+log = logging.getLogger("services.simulate")
+FAST_SCALE = 0.02
+"""``--speed fast``: real waiting time per advice = drawn RT x this (1.8 s -> 36 ms)."""
+
+
+@dataclass
+class SessionResult:
+    """What one simulated session did (the report line of ``lunaa simulate``)."""
+
+    code: str
+    session_id: str
+    protocol: str
+    variant: str
+    advice: int = 0
+    wrong_advice: int = 0
+    rejected: int = 0
+    errors: list[str] = field(default_factory=list)
+    face_frames: int = 0
+    episodes: int = 0
+    rule: str | None = None
+    switches: int = 0
+    seconds: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def correct_names(protocol: Any) -> Callable[[int, str | None], str | None]:
+    """(episode, state name) -> name of the optimal action (for the simulator's own report)."""
+    plan = protocol.plan()
+
+    def optimal(episode: int, state_name: str | None) -> str | None:
+        if not state_name or "/" not in state_name:
+            return None
+        weight, pos = state_name.split("/", 1)
+        if weight == "EMPTY":
+            return "GRASP" if pos == "AT-OBJECT" else "GO-TO-OBJECT"
+        if weight not in protocol.correct_box or not 0 <= episode < len(plan):
+            return None
+        box = protocol.correct_box[weight]
+        return "DROP" if pos == f"AT-BOX-{box}" else f"GO-TO-BOX-{box}"
+
+    return optimal
+
+
+class Tablet:
+    """One participant on one session's tablet WebSocket, with its face on Zenoh."""
+
+    def __init__(self, base_url: str, join_code: str, session_id: str, participant: Participant,
+                 face: SyntheticFace, zenoh_session: Any, scale: float,
+                 optimal: Callable[[int, str | None], str | None]) -> None:
+        self.url = base_url.replace("http://", "ws://").replace("https://", "wss://") + \
+            f"/ws/tablet/{join_code}"
+        self.origin = base_url.rstrip("/")
+        self.session_id = session_id
+        self.participant = participant
+        self.face = face
+        self.z = zenoh_session
+        self.scale = scale
+        self.optimal = optimal
+        self.clock_ms = 0.0
+        self.answered: set[str] = set()
+        self.ws: Any = None
+
+    def connect(self) -> None:
+        from websockets.sync.client import connect
+
+        self.ws = connect(self.url, origin=self.origin, open_timeout=15)  # type: ignore[arg-type]
+
+    def close(self) -> None:
+        if self.ws is not None:
+            self.ws.close()
+
+    def run(self, done: Callable[[], bool], result: SessionResult, timeout_s: float) -> None:
+        """Answer frames until ``done()`` (checked twice a second) or the timeout."""
+        deadline = time.monotonic() + timeout_s
+        last_check = 0.0
+        while True:
+            now = time.monotonic()
+            if now > deadline:
+                raise TimeoutError(f"session {self.session_id} not finished after "
+                                   f"{timeout_s:g} s")
+            if now - last_check > 0.5:
+                last_check = now
+                if done():
+                    return
+            try:
+                raw = self.ws.recv(timeout=0.25)
+            except TimeoutError:
+                continue
+            self.handle(json.loads(raw), result)
+
+    def handle(self, frame: dict[str, Any], result: SessionResult) -> None:
+        kind = frame.get("type")
+        if kind == "advice_request":
+            self._advise(frame, result)
+        elif kind == "episode":
+            self.participant.feedback(int(frame.get("episode") or 0), frame.get("success"))
+        elif kind == "action" and frame.get("rejected"):
+            result.rejected += 1
+        elif kind == "error":
+            result.errors.append(str(frame.get("detail")))
+            log.warning("session %s: tablet error: %s", self.session_id, frame.get("detail"))
+
+    def _advise(self, frame: dict[str, Any], result: SessionResult) -> None:
+        from services.common import bus
+        from services.common.messages import FaceAUs, now_ms
+
+        rid = str(frame["request_id"])
+        if rid in self.answered:
+            return
+        episode = int(frame.get("episode") or 0)
+        options = [(int(o["id"]), str(o["name"])) for o in frame.get("options", [])]
+        state_name = frame.get("state_name")
+        d = self.participant.advise(episode, state_name, options)
+        shown = now_ms() if self.scale >= 1.0 else max(now_ms(), self.clock_ms)
+        frames = self.face.window(shown, d.response_time_ms, d.uncertainty)
+        wait_s = d.response_time_ms * self.scale / 1000.0
+        t0 = time.monotonic()
+        for i, fr in enumerate(frames):
+            if self.z is not None:
+                bus.send(self.z, FaceAUs(session_id=self.session_id, frame=fr.frame,
+                                         capture_ms=fr.capture_ms, confidence=fr.confidence,
+                                         success=fr.success, intensities=fr.intensities,
+                                         timestamp_ms=fr.capture_ms), reliable=True)
+                result.face_frames += 1
+            if self.scale >= 1.0:  # a live camera: frame i is due at its capture time
+                lag = (fr.capture_ms - shown) / 1000.0 - (time.monotonic() - t0)
+                if lag > 0 and i < len(frames) - 1:
+                    time.sleep(lag)
+        left = wait_s - (time.monotonic() - t0)
+        if left > 0:
+            time.sleep(left)
+        end = shown + d.response_time_ms
+        self.clock_ms = end + 1.0
+        self.ws.send(json.dumps({"type": "advice", "request_id": rid, "action": d.action,
+                                 "response_time_ms": round(d.response_time_ms, 3),
+                                 "options_shown_at_ms": shown, "client_sent_at_ms": end}))
+        self.answered.add(rid)
+        result.advice += 1
+        want = self.optimal(episode, state_name)
+        if want is not None and want != d.action_name:
+            result.wrong_advice += 1
+
+
+@dataclass
+class SimConfig:
+    protocol: str
+    participants: int
+    seed: int = 0
+    variant: str | None = None
+    speed: str = "real"
+    prefix: str = "sim"
+    concurrency: int = 4
+    session_timeout_s: float | None = None
+
+
+def participant_rngs(seed: int, index: int, protocol: str) -> tuple[np.random.Generator,
+                                                                   np.random.Generator]:
+    """Trait draws depend on (seed, participant) only, so participant i is the same person in
+    every protocol; behaviour draws also on the protocol."""
+    return (np.random.default_rng([seed, index]),
+            np.random.default_rng([seed, index, zlib.crc32(protocol.encode())]))
+
+
+def _participant_id(api: Any, code: str, lock: threading.Lock) -> int:
+    with lock:
+        for p in api.call("GET", "/api/participants"):
+            if p["code"] == code:
+                return int(p["id"])
+        return int(api.call("POST", "/api/participants", {"code": code})["id"])
+
+
+def run_one(api: Any, cfg: SimConfig, index: int, zenoh_session: Any,
+            lock: threading.Lock) -> SessionResult:
+    """One participant's whole session, from creation to ``stop``."""
+    from services.protocols import load_protocol
+
+    protocol = load_protocol(cfg.protocol)
+    code = f"{cfg.prefix}-{index + 1:02d}"
+    pid = _participant_id(api, code, lock)
+    body: dict[str, Any] = {"participant_id": pid, "protocol": cfg.protocol,
+                            "seed": cfg.seed * 1000 + index}
+    if cfg.variant:
+        body["variant"] = cfg.variant
+    s = api.call("POST", "/api/sessions", body)
+    sid = str(s["id"])
+    result = SessionResult(code, sid, cfg.protocol, str(s.get("variant")))
+    trait_rng, rng = participant_rngs(cfg.seed, index, cfg.protocol)
+    traits = Traits.draw(trait_rng)
+    person = Participant(ProtocolView.of(protocol), traits, rng)
+    face = SyntheticFace(np.random.default_rng([cfg.seed, index, 7]), traits.face_jitter,
+                         traits.expressiveness)
+    scale = FAST_SCALE if cfg.speed == "fast" else 1.0
+    tablet = Tablet(api.base, str(s["join_code"]), sid, person, face, zenoh_session, scale,
+                    correct_names(protocol))
+    n_episodes = protocol.n_episodes
+
+    def done() -> bool:
+        # the server marks a session finished when its last episode is recorded
+        return api.call("GET", f"/api/sessions/{sid}")["status"] in ("finished", "stopped")
+
+    advised = sum(1 for p in protocol.plan() if p.advice)
+    timeout = cfg.session_timeout_s or (120.0 + advised * protocol.max_steps_per_episode
+                                        * 12.0 * scale + n_episodes * 2.0)
+    t0 = time.monotonic()
+    tablet.connect()
+    try:
+        api.call("POST", f"/api/sessions/{sid}/start")
+        tablet.run(done, result, timeout)
+    finally:
+        tablet.close()
+        if api.call("GET", f"/api/sessions/{sid}")["status"] in ("created", "running", "paused"):
+            api.call("POST", f"/api/sessions/{sid}/stop")
+    result.episodes = len(api.call("GET", f"/api/sessions/{sid}/events?topic=episode"
+                                          "&limit=10000"))
+    result.rule, result.switches = person.rule, person.switches
+    result.seconds = round(time.monotonic() - t0, 2)
+    return result
+
+
+def simulate(api: Any, cfg: SimConfig, zenoh_session: Any,
+             progress: Callable[[SessionResult], None] | None = None) -> list[SessionResult]:
+    """All participants, ``cfg.concurrency`` sessions at a time; results in participant order."""
+    from services.protocols import load_protocol
+
+    if cfg.participants < 1:
+        raise ValueError(f"--participants {cfg.participants}: must be at least 1")
+    if cfg.speed not in ("real", "fast"):
+        raise ValueError(f"--speed {cfg.speed!r}: real or fast")
+    ProtocolView.of(load_protocol(cfg.protocol))  # a bad protocol fails before any session
+    lock = threading.Lock()
+    with ThreadPoolExecutor(max_workers=max(1, cfg.concurrency)) as pool:
+        futures = [pool.submit(run_one, api, cfg, i, zenoh_session, lock)
+                   for i in range(cfg.participants)]
+        results = []
+        for f in futures:
+            r = f.result()
+            if progress is not None:
+                progress(r)
+            results.append(r)
+    return results
