@@ -15,6 +15,7 @@ from collections.abc import Sequence
 #: Modules that register subcommand groups; add one line per group.
 GROUPS: tuple[str, ...] = (
     "services.experiments.gridworld_cli",
+    "services.replay.cli",
     "services.service_cli",
     "services.play.cli",
     "services.export.cli",

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -37,7 +37,7 @@ from services.common.messages import (
 from services.cue_fusion.fusion import AUFrame, CueThresholds, fuse
 from services.learner.agent import N_UNIFORMS, LunaaAgent, Uniforms
 from services.learner.config import LunaaConfig, variant_config
-from services.learner.engine import RecordedAdvice
+from services.learner.engine import RecordedAdvice, run_replay
 from services.learner.reference import RunSpec
 from services.protocols import Protocol
 from services.robot_sim.gridworld import Tables
@@ -290,3 +290,29 @@ def replay_reference(config: LunaaConfig, record: SessionRecord, protocol: Proto
                     break
         curve[e] = total / spec.eval_runs
     return curve
+
+
+# --- one unit of a batch (run in a worker process) ---------------------------------------------
+@dataclass(frozen=True)
+class ReplayUnit:
+    """Experiments of one variant on one protocol: (record index, seed) pairs over ``records``."""
+
+    variant: str
+    config: LunaaConfig
+    protocol: Protocol
+    records: tuple[SessionRecord, ...]
+    pairs: tuple[tuple[int, int], ...]
+    spec: RunSpec
+    base_seed: int
+
+
+def run_unit(unit: ReplayUnit) -> tuple[ReplayUnit, np.ndarray]:
+    """The curves (len(pairs), episodes) of a unit, by the vectorised engine."""
+    env = sorting_env(unit.protocol)
+    objects = episode_objects(unit.protocol, unit.spec.episodes)
+    tables = episode_tables(env, objects)
+    advice = advice_table(unit.records, len(env.state_names), unit.spec.advice_episodes)
+    advice = replace(advice, group=np.array([g for g, _ in unit.pairs], dtype=np.int64))
+    seeds = [seed_sequence(unit.base_seed, unit.records[g].session_id, k) for g, k in unit.pairs]
+    result = run_replay(unit.config, tables, tables, advice, unit.spec, seeds)
+    return unit, result.curves

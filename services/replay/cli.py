@@ -1,0 +1,95 @@
+"""``lunaa replay``: rerun recorded sessions through algorithm variants, with statistics."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+from services.cli import UsageError
+from services.replay.jobs import ReplayArgs, default_workers, run_batch
+from services.replay.report import write_outputs
+
+
+def _ids(text: str) -> tuple[str, ...]:
+    ids = tuple(p.strip() for p in text.split(",") if p.strip())
+    if not ids:
+        raise argparse.ArgumentTypeError("expected comma-separated session ids")
+    return ids
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = subparsers.add_parser(
+        "replay", help="replay recorded sessions through algorithm variants (Sec. IV-B.1)",
+        description="For each recorded session: the participant's advice in the first N "
+                    "episodes, then learning on the shared-control policy; learning curves, "
+                    "per-participant summary, Wilcoxon / Mann-Whitney tests, figures. Results "
+                    "are stored in the database; a re-run with the same arguments reuses them.")
+    p.add_argument("--db", required=True, help="study database (path or SQLAlchemy URL)")
+    p.add_argument("--protocol", help="only sessions of this protocol (ex1a, ex1b, ex2, ...)")
+    p.add_argument("--sessions", type=_ids, help="comma-separated session ids (default: all)")
+    p.add_argument("--variants", default="lunaa-cr,t-sc,policy",
+                   help="comma-separated variants (default: lunaa-cr,t-sc,policy)")
+    p.add_argument("--seeds", type=int, default=50, help="experiments per session and variant")
+    p.add_argument("--eval-runs", type=int, default=50, help="evaluation runs after each episode")
+    p.add_argument("--advice-episodes", type=int, default=None,
+                   help="episodes with recorded advice (default: the protocol's advice phase)")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="episodes in total (default: the protocol's; objects cycle beyond)")
+    p.add_argument("--seed", type=int, default=0, help="base seed of the experiments' draws")
+    p.add_argument("--e-start", type=float, default=None,
+                   help="self-confidence start e_tq,start of Eq. (11) (default: tuned per variant)")
+    p.add_argument("--slope", type=float, default=None,
+                   help="self-confidence slope m_tq of Eq. (11) (default: tuned per variant)")
+    p.add_argument("--workers", type=int, default=default_workers(), help="worker processes")
+    p.add_argument("--protocol-dir", help="the lab's protocol directory")
+    p.add_argument("--out", type=Path, default=Path("replay-out"),
+                   help="directory for report.md, summary.json and the PNG figures")
+    p.add_argument("--json", type=Path, default=None, help="also write the JSON summary here")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
+
+
+def _run(ns: argparse.Namespace) -> int:
+    variants = tuple(v.strip() for v in ns.variants.split(",") if v.strip())
+    args = ReplayArgs(db=ns.db, variants=variants, protocol=ns.protocol, sessions=ns.sessions,
+                      seeds=ns.seeds, eval_runs=ns.eval_runs,
+                      advice_episodes=ns.advice_episodes, episodes=ns.episodes,
+                      base_seed=ns.seed, e_start=ns.e_start, slope=ns.slope,
+                      workers=ns.workers, progress=not ns.no_progress,
+                      protocol_dir=ns.protocol_dir)
+    if "://" not in args.db and not Path(args.db).is_file():
+        raise UsageError(f"--db {args.db}: no such database file")
+    result = run_batch(args)
+    if not result.loaded.records:
+        for s in result.loaded.skipped:
+            print(f"skipped {s['session']}: {s['reason']}", file=sys.stderr)
+        raise UsageError("no session to replay (see the skipped sessions above)")
+    summary = write_outputs(result, ns.out, ns.json, _command(ns))
+    for s in summary["skipped"]:
+        print(f"skipped {s['session']}: {s['reason']}", file=sys.stderr)
+    print(f"{len(summary['sessions'])} sessions x {args.seeds} seeds x {len(variants)} variants "
+          f"({result.computed} experiments computed, {result.reused} reused)")
+    for v, d in summary["variants"].items():
+        median = "n/a" if d["median"] is None else f"{d['median']:.2f}"
+        print(f"  {v:<12} median score {median}")
+    for t in summary["tests"]:
+        print(f"  {t['test']} {t['a']} vs {t['b']}: statistic {t['statistic']}, p {t['p']}")
+    print(f"report: {ns.out / 'report.md'}")
+    return 0
+
+
+def _command(ns: argparse.Namespace) -> str:
+    """The command line that reproduces this run (for report.md)."""
+    parts = ["lunaa", "replay", "--db", str(ns.db)]
+    for flag, value in (("--protocol", ns.protocol), ("--variants", ns.variants),
+                        ("--seeds", ns.seeds), ("--eval-runs", ns.eval_runs),
+                        ("--advice-episodes", ns.advice_episodes), ("--episodes", ns.episodes),
+                        ("--seed", ns.seed), ("--e-start", ns.e_start), ("--slope", ns.slope),
+                        ("--out", ns.out)):
+        if value is not None:
+            parts += [flag, str(value)]
+    if ns.sessions:
+        parts += ["--sessions", ",".join(ns.sessions)]
+    return " ".join(shlex.quote(p) for p in parts)

@@ -1,0 +1,289 @@
+"""Batch replay over sessions x seeds x variants: worker processes, progress, resume from the DB."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import multiprocessing
+import os
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
+from tqdm import tqdm
+
+from services.learner.config import variant_config
+from services.learner.reference import RunSpec
+from services.protocols import Protocol, ProtocolError, load_protocol
+from services.replay.replay import (
+    TOPICS,
+    CorruptSession,
+    ReplayUnit,
+    SessionRecord,
+    check_complete,
+    extract_session,
+    replay_config,
+    run_unit,
+)
+from storage import repo
+from storage.db import init_db, session_factory
+from storage.models import StudySession
+from storage.replay_results import ReplayResult
+
+log = logging.getLogger(__name__)
+
+#: Bump when a change to the replay changes its results: old rows are then not reused.
+REPLAY_VERSION = 1
+UNIT_EXPERIMENTS = 400
+"""Experiments per work unit: large enough to vectorise well, small enough to resume finely."""
+
+
+@dataclass(frozen=True)
+class ReplayArgs:
+    """What ``lunaa replay`` was asked to do."""
+
+    db: str
+    variants: tuple[str, ...] = ("lunaa-cr", "t-sc", "policy")
+    protocol: str | None = None
+    sessions: tuple[str, ...] | None = None
+    seeds: int = 50
+    eval_runs: int = 50
+    advice_episodes: int | None = None
+    """None: the protocol's own advice phase (8 episodes in Ex.1A/B, every episode in Ex.2)."""
+    episodes: int | None = None
+    """None: the protocol's episodes."""
+    base_seed: int = 0
+    e_start: float | None = None
+    slope: float | None = None
+    workers: int = 2
+    progress: bool = True
+    protocol_dir: str | None = None
+
+    def __post_init__(self) -> None:
+        if not self.variants:
+            raise ValueError("--variants: name at least one variant")
+        for v in self.variants:
+            variant_config(v)  # ValueError naming the known variants
+        if len(set(self.variants)) != len(self.variants):
+            raise ValueError("--variants: a variant is named twice")
+        for name in ("seeds", "eval_runs", "workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
+        if self.episodes is not None and self.episodes < 1:
+            raise ValueError("--episodes must be at least 1")
+        if self.advice_episodes is not None and self.advice_episodes < 0:
+            raise ValueError("--advice-episodes must not be negative")
+
+
+@dataclass
+class Loaded:
+    """Sessions that can be replayed (with their protocols) and the ones that were skipped."""
+
+    records: list[tuple[SessionRecord, Protocol]] = field(default_factory=list)
+    skipped: list[dict[str, str]] = field(default_factory=list)
+
+
+@dataclass
+class BatchResult:
+    """Curves per variant and session, (seeds, episodes) each, plus what was computed now."""
+
+    args: ReplayArgs
+    loaded: Loaded
+    episodes: int
+    advice_episodes: dict[str, int]
+    curves: dict[str, dict[str, np.ndarray]]
+    computed: int
+    reused: int
+
+
+def spec_for(args: ReplayArgs, protocol: Protocol) -> RunSpec:
+    episodes = args.episodes if args.episodes is not None else protocol.n_episodes
+    n_adv = args.advice_episodes
+    if n_adv is None:
+        n_adv = protocol.advice.episodes if protocol.advice.episodes is not None else episodes
+    return RunSpec(episodes=episodes, advice_episodes=min(n_adv, episodes),
+                   eval_runs=args.eval_runs)
+
+
+def params_of(args: ReplayArgs, protocol: Protocol) -> tuple[str, dict[str, Any]]:
+    """The arguments a result depends on, and their key (resume finds rows by it)."""
+    spec = spec_for(args, protocol)
+    params = {"protocol": protocol.name, "episodes": spec.episodes,
+              "advice_episodes": spec.advice_episodes, "eval_runs": spec.eval_runs,
+              "base_seed": args.base_seed, "e_start": args.e_start, "slope": args.slope,
+              "version": REPLAY_VERSION}
+    text = json.dumps(params, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:32], params
+
+
+# --- loading -----------------------------------------------------------------------------------
+def _events(db: Session, session_id: str) -> Iterator[tuple[int, str, Any]]:
+    after = 0
+    while True:
+        rows = repo.list_events(db, session_id=session_id, after_seq=after, limit=5000,
+                                topics=TOPICS)
+        for ev in rows:
+            yield ev.seq, ev.topic, ev.payload
+        if len(rows) < 5000:
+            return
+        after = rows[-1].seq
+
+
+def load_sessions(factory: sessionmaker[Session], args: ReplayArgs) -> Loaded:
+    """Every selected session extracted; corrupt or partial ones reported in ``skipped``."""
+    out = Loaded()
+    protocols: dict[str, Protocol | Exception] = {}
+    with factory() as db:
+        sessions = repo.list_sessions(db)
+        if args.sessions is not None:
+            wanted = set(args.sessions)
+            missing = wanted - {s.id for s in sessions}
+            for sid in sorted(missing):
+                out.skipped.append({"session": sid, "reason": "not in the database"})
+            sessions = [s for s in sessions if s.id in wanted]
+        for s in sessions:
+            if args.protocol is not None and s.protocol != args.protocol:
+                continue
+            try:
+                out.records.append(_load_one(db, s, args, protocols))
+            except (CorruptSession, ProtocolError, ValueError, KeyError, TypeError) as err:
+                reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+                log.warning("session %s skipped: %s", s.id, reason)
+                out.skipped.append({"session": s.id, "reason": reason})
+    return out
+
+
+def _load_one(db: Session, s: StudySession, args: ReplayArgs,
+              protocols: dict[str, Protocol | Exception]) -> tuple[SessionRecord, Protocol]:
+    if s.protocol not in protocols:
+        try:
+            protocols[s.protocol] = load_protocol(s.protocol, args.protocol_dir)
+        except ProtocolError as err:
+            protocols[s.protocol] = err
+    protocol = protocols[s.protocol]
+    if isinstance(protocol, Exception):
+        raise CorruptSession(f"protocol {s.protocol!r}: {str(protocol).splitlines()[0]}")
+    record = extract_session(s.id, s.participant.code, protocol, _events(db, s.id))
+    check_complete(record, spec_for(args, protocol).advice_episodes)
+    return record, protocol
+
+
+# --- running -----------------------------------------------------------------------------------
+def _existing(db: Session, session_ids: Sequence[str], variant: str,
+              key: str) -> dict[tuple[str, int], list[float]]:
+    rows = db.execute(select(ReplayResult.session_id, ReplayResult.seed, ReplayResult.curve)
+                      .where(ReplayResult.variant == variant, ReplayResult.params_key == key,
+                             ReplayResult.session_id.in_(list(session_ids)))).all()
+    return {(r.session_id, int(r.seed)): list(r.curve) for r in rows}
+
+
+def plan_units(args: ReplayArgs, loaded: Loaded,
+               done: Callable[[Sequence[str], str, str], set[tuple[str, int]]]
+               ) -> list[ReplayUnit]:
+    """Work units of at most :data:`UNIT_EXPERIMENTS` experiments for what is not ``done``."""
+    units: list[ReplayUnit] = []
+    by_protocol: dict[str, list[tuple[SessionRecord, Protocol]]] = {}
+    for rec, protocol in loaded.records:
+        by_protocol.setdefault(protocol.name, []).append((rec, protocol))
+    for group in by_protocol.values():
+        protocol = group[0][1]
+        records = [r for r, _ in group]
+        key, _ = params_of(args, protocol)
+        spec = spec_for(args, protocol)
+        for variant in args.variants:
+            config = replay_config(variant, protocol, e_start=args.e_start, slope=args.slope)
+            have = done([r.session_id for r in records], variant, key)
+            todo = [(r, k) for r in records for k in range(args.seeds)
+                    if (r.session_id, k) not in have]
+            for i in range(0, len(todo), UNIT_EXPERIMENTS):
+                chunk = todo[i:i + UNIT_EXPERIMENTS]
+                recs = list(dict.fromkeys(r for r, _ in chunk))
+                index = {r.session_id: g for g, r in enumerate(recs)}
+                units.append(ReplayUnit(variant, config, protocol, tuple(recs),
+                                        tuple((index[r.session_id], k) for r, k in chunk),
+                                        spec, args.base_seed))
+    return units
+
+
+def _store(factory: sessionmaker[Session], args: ReplayArgs, unit: ReplayUnit,
+           curves: np.ndarray) -> None:
+    key, params = params_of(args, unit.protocol)
+    rows = [ReplayResult(session_id=unit.records[g].session_id, variant=unit.variant, seed=k,
+                         params_key=key, params=params, curve=[float(x) for x in curve],
+                         mean_return=float(np.mean(curve)))
+            for (g, k), curve in zip(unit.pairs, curves, strict=True)]
+    with factory() as db:
+        db.add_all(rows)
+        db.commit()
+
+
+def _pool_map(units: list[ReplayUnit], workers: int
+              ) -> Iterator[tuple[ReplayUnit, np.ndarray]]:
+    if workers <= 1 or len(units) <= 1:
+        yield from map(run_unit, units)
+        return
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process holding DB connections
+    with ctx.Pool(min(workers, len(units))) as pool:
+        yield from pool.imap_unordered(run_unit, units)
+
+
+def run_batch(args: ReplayArgs) -> BatchResult:
+    """Replay the selected sessions; results are stored as they come (an interrupted run keeps
+    every finished unit) and a re-run with the same arguments reuses them."""
+    engine = init_db(args.db)
+    try:
+        factory = session_factory(engine)
+        loaded = load_sessions(factory, args)
+        protos = {p.name: p for _, p in loaded.records}
+        episodes = {spec_for(args, p).episodes for p in protos.values()}
+        if len(episodes) > 1:
+            raise ValueError(f"the selected sessions' protocols ({', '.join(sorted(protos))}) "
+                             "have different numbers of episodes: pass --protocol or --episodes")
+
+        def done(ids: Sequence[str], variant: str, key: str) -> set[tuple[str, int]]:
+            with factory() as db:
+                return set(_existing(db, ids, variant, key))
+
+        units = plan_units(args, loaded, done)
+        total = sum(len(u.pairs) for u in units)
+        computed = 0
+        with tqdm(total=total, unit="exp", desc="replay", disable=not args.progress,
+                  dynamic_ncols=True) as bar:
+            for unit, curves in _pool_map(units, args.workers):
+                _store(factory, args, unit, curves)
+                computed += len(unit.pairs)
+                bar.update(len(unit.pairs))
+        curves = _collect(factory, args, loaded)
+        n_exp = sum(len(loaded.records) for _ in args.variants) * args.seeds
+        return BatchResult(args, loaded, episodes.pop() if episodes else 0,
+                           {n: spec_for(args, p).advice_episodes for n, p in protos.items()},
+                           curves, computed, n_exp - computed)
+    finally:
+        engine.dispose()
+
+
+def _collect(factory: sessionmaker[Session], args: ReplayArgs,
+             loaded: Loaded) -> dict[str, dict[str, np.ndarray]]:
+    out: dict[str, dict[str, np.ndarray]] = {v: {} for v in args.variants}
+    with factory() as db:
+        for rec, protocol in loaded.records:
+            key, _ = params_of(args, protocol)
+            for v in args.variants:
+                have = _existing(db, [rec.session_id], v, key)
+                rows = [have[(rec.session_id, k)] for k in range(args.seeds)
+                        if (rec.session_id, k) in have]
+                if len(rows) == args.seeds:
+                    out[v][rec.session_id] = np.array(rows)
+    return out
+
+
+def default_workers() -> int:
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+__all__ = ["BatchResult", "Loaded", "REPLAY_VERSION", "ReplayArgs", "default_workers",
+           "load_sessions", "params_of", "plan_units", "run_batch", "spec_for"]

@@ -1,0 +1,84 @@
+"""Replay statistics: per-session scores, curves, Wilcoxon signed-rank, Mann-Whitney U."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Mapping, Sequence
+from itertools import combinations
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+POLICY = "policy"
+
+
+def session_scores(curves: Mapping[str, np.ndarray]) -> dict[str, float]:
+    """Per session: the mean evaluation return over episodes and seeds ((seeds, episodes) each),
+    i.e. the area under the learning curve divided by the episodes; higher learns faster."""
+    return {sid: float(c.mean()) for sid, c in curves.items()}
+
+
+def learning_curve(curves: Mapping[str, np.ndarray]) -> tuple[list[float], list[float]]:
+    """Mean and standard deviation per episode over every (session, seed) experiment."""
+    stacked = np.concatenate([c for c in curves.values()], axis=0)
+    return stacked.mean(axis=0).tolist(), stacked.std(axis=0).tolist()
+
+
+def _num(x: float) -> float | None:
+    return None if x is None or not math.isfinite(float(x)) else float(x)
+
+
+def wilcoxon(a: Sequence[float], b: Sequence[float]) -> dict[str, Any]:
+    """Wilcoxon signed-rank test of paired a vs b (two-sided; exact p for small n without ties),
+    with the normal approximation's z as the paper reports it."""
+    x, y = np.asarray(a, float), np.asarray(b, float)
+    d = x - y
+    out: dict[str, Any] = {"n": len(d), "median_a": _num(np.median(x)) if len(x) else None,
+                           "median_b": _num(np.median(y)) if len(y) else None}
+    if len(d) == 0 or np.all(d == 0):
+        return {**out, "statistic": 0.0, "z": 0.0, "p": 1.0,
+                "note": "no sessions" if len(d) == 0 else "all differences are zero"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        res = stats.wilcoxon(x, y)
+        approx = stats.wilcoxon(x, y, method="approx")
+    return {**out, "statistic": _num(res.statistic), "z": _num(getattr(approx, "zstatistic",
+                                                                        math.nan)),
+            "p": _num(res.pvalue)}
+
+
+def mann_whitney(a: Sequence[float], b: Sequence[float]) -> dict[str, Any]:
+    """Two-sided Mann-Whitney U test of a against b (independent samples)."""
+    x, y = np.asarray(a, float), np.asarray(b, float)
+    out: dict[str, Any] = {"n_a": len(x), "n_b": len(y),
+                           "median_a": _num(np.median(x)) if len(x) else None,
+                           "median_b": _num(np.median(y)) if len(y) else None}
+    if len(x) == 0 or len(y) == 0:
+        return {**out, "statistic": None, "p": None, "note": "no sessions"}
+    res = stats.mannwhitneyu(x, y, alternative="two-sided")
+    return {**out, "statistic": _num(res.statistic), "p": _num(res.pvalue)}
+
+
+def compare(scores: Mapping[str, Mapping[str, float]]) -> list[dict[str, Any]]:
+    """Wilcoxon signed-rank between every pair of advice variants (paired by session), and
+    Mann-Whitney U of every advice variant against policy-only, if it was replayed."""
+    variants = list(scores)
+    advised = [v for v in variants if v != POLICY]
+    tests: list[dict[str, Any]] = []
+    for a, b in combinations(advised, 2):
+        common = sorted(set(scores[a]) & set(scores[b]))
+        res = wilcoxon([scores[a][s] for s in common], [scores[b][s] for s in common])
+        tests.append({"test": "wilcoxon", "a": a, "b": b, **res})
+    if POLICY in scores:
+        for a in advised:
+            res = mann_whitney(list(scores[a].values()), list(scores[POLICY].values()))
+            tests.append({"test": "mann-whitney-u", "a": a, "b": POLICY, **res})
+    return tests
+
+
+def fmt_p(p: float | None) -> str:
+    if p is None:
+        return "n/a"
+    return "< 0.001" if p < 0.001 else f"{p:.3f}"

@@ -1,0 +1,159 @@
+"""lunaa replay on a real SQLite study: statistics on Ex.1-like false-prior data, corrupt and
+partial sessions skipped, results stored beside the sessions, resume, CLI errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from sqlalchemy import Engine, delete, func, select
+
+from services.protocols import load_protocol
+from services.replay.jobs import ReplayArgs, run_batch
+from storage import repo
+from storage.db import session_factory
+from storage.replay_results import ReplayResult
+
+from .conftest import colour_prior, make_study, play_session, record
+
+ROOT = Path(__file__).resolve().parents[2]
+N_SESSIONS = 8
+SEEDS = 6
+FAST = ["--seeds", str(SEEDS), "--eval-runs", "20", "--no-progress"]
+
+
+def _broken_sessions(engine: Engine) -> dict[str, str]:
+    """A corrupt session (an advice payload that is not an action), a partial one (stopped in
+    episode 3) and one of a protocol the lab no longer has."""
+    protocol = load_protocol("ex1a")
+    out = {}
+    with session_factory(engine)() as db:
+        for code, kind in (("C01", "corrupt"), ("C02", "partial"), ("C03", "unknown")):
+            p = repo.create_participant(db, code=code)
+            s = repo.create_session(db, participant_id=p.id,
+                                    protocol="gone" if kind == "unknown" else "ex1a",
+                                    variant="lunaa-cr")
+            msgs = play_session(protocol, s.id, colour_prior(protocol), seed=9,
+                                stop_after=3 if kind == "partial" else None)
+            if kind == "corrupt":
+                i = next(k for k, (t, _) in enumerate(msgs) if t == "advice")
+                msgs[i] = ("advice", {**msgs[i][1], "action": "the blue box"})
+            record(db, msgs, s.id)
+            out[kind] = s.id
+    return out
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run([sys.executable, "-m", "services.cli", "replay", *args],
+                          capture_output=True, text=True, cwd=ROOT, env=env, timeout=180)
+
+
+def _count(engine: Engine) -> int:
+    with session_factory(engine)() as db:
+        return int(db.scalar(select(func.count()).select_from(ReplayResult)) or 0)
+
+
+def test_replay_cli_statistics_skips_and_resume(engine: Engine, db_url: str,
+                                               tmp_path: Path) -> None:
+    good = make_study(engine, "ex1a", N_SESSIONS, p_prior=0.9, seed=100)
+    broken = _broken_sessions(engine)
+    out, js = tmp_path / "out", tmp_path / "replay.json"
+    res = _cli("--db", db_url, "--variants", "lunaa-cr,t-sc,policy", "--workers", "2",
+               "--out", str(out), "--json", str(js), *FAST)
+    assert res.returncode == 0, res.stderr
+    summary = json.loads(js.read_text())
+    assert summary == json.loads((out / "summary.json").read_text())
+    # Every good session replayed for every variant; the broken ones skipped, with reasons.
+    for v in ("lunaa-cr", "t-sc", "policy"):
+        assert set(summary["variants"][v]["per_session"]) == set(good)
+        assert len(summary["variants"][v]["curve_mean"]) == 20
+    reasons = {s["session"]: s["reason"] for s in summary["skipped"]}
+    assert set(reasons) == set(broken.values())
+    assert "advice" in reasons[broken["corrupt"]]
+    assert "partial" in reasons[broken["partial"]]
+    assert "gone" in reasons[broken["unknown"]]
+    assert f"skipped {broken['corrupt']}" in res.stderr
+    # The false colour prior: consistency and retro-optimality beat time-dependent
+    # self-confidence on every participant, and LUNAA-CR beats policy-only.
+    tests = {(t["test"], t["a"], t["b"]): t for t in summary["tests"]}
+    w = tests[("wilcoxon", "lunaa-cr", "t-sc")]
+    assert w["n"] == N_SESSIONS and w["p"] < 0.05 and w["median_a"] > w["median_b"]
+    cr, tsc = (summary["variants"][v]["per_session"] for v in ("lunaa-cr", "t-sc"))
+    assert all(cr[s] >= tsc[s] for s in good)
+    m = tests[("mann-whitney-u", "lunaa-cr", "policy")]
+    assert m["p"] < 0.05 and m["median_a"] > m["median_b"]
+    assert summary["participants"][0]["share_incorrect"] > 0.1
+    for png in ("curves.png", "sessions.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (out / "report.md").read_text()
+    assert "| wilcoxon | lunaa-cr | t-sc | 8 |" in report and broken["partial"] in report
+    # Results land in the database beside the sessions.
+    assert _count(engine) == N_SESSIONS * 3 * SEEDS
+    # Resume: the same arguments compute nothing and give the same summary.
+    again = _cli("--db", db_url, "--variants", "lunaa-cr,t-sc,policy", "--workers", "1",
+                 "--out", str(tmp_path / "out2"), *FAST)
+    assert again.returncode == 0, again.stderr
+    assert "(0 experiments computed, 144 reused)" in again.stdout
+    second = json.loads((tmp_path / "out2" / "summary.json").read_text())
+    assert second["variants"] == summary["variants"]
+    assert _count(engine) == N_SESSIONS * 3 * SEEDS
+
+
+def test_interrupted_batch_resumes_only_the_missing_experiments(engine: Engine,
+                                                                db_url: str) -> None:
+    ids = make_study(engine, "ex1a", 3, p_prior=0.8, seed=7)
+    args = ReplayArgs(db=db_url, variants=("lunaa-cr", "t-sc"), seeds=4, eval_runs=10,
+                      workers=1, progress=False)
+    first = run_batch(args)
+    assert first.computed == 3 * 2 * 4 and first.reused == 0
+    # An interruption loses the experiments whose unit had not been stored yet.
+    with session_factory(engine)() as db:
+        db.execute(delete(ReplayResult).where(ReplayResult.session_id == ids[1],
+                                              ReplayResult.variant == "t-sc",
+                                              ReplayResult.seed >= 2))
+        db.commit()
+    resumed = run_batch(args)
+    assert resumed.computed == 2 and resumed.reused == 22
+    for v in args.variants:  # recomputed results are the same draws, hence the same curves
+        for sid in ids:
+            assert (resumed.curves[v][sid] == first.curves[v][sid]).all()
+    # Other arguments are another job: nothing reused, old rows kept.
+    other = run_batch(ReplayArgs(db=db_url, variants=("t-sc",), seeds=4, eval_runs=12,
+                                 workers=1, progress=False))
+    assert other.computed == 12 and other.reused == 0
+    assert _count(engine) == 24 + 12
+
+
+def test_ex2_with_rejection_and_advice_in_every_episode(engine: Engine, db_url: str) -> None:
+    make_study(engine, "ex2", 2, p_prior=0.7, seed=3, faces=True, certainty=False)
+    result = run_batch(ReplayArgs(db=db_url, variants=("lunaa-bcr", "lunaa-cr"), seeds=3,
+                                  eval_runs=5, workers=1, progress=False))
+    assert result.advice_episodes == {"ex2": 22} and result.episodes == 22
+    assert not result.loaded.skipped
+    rec = result.loaded.records[0][0]
+    assert {a.b_source for a in rec.advice} == {"fused"}
+    assert all(c.shape == (3, 22) for c in result.curves["lunaa-bcr"].values())
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--variants", "lunaa-xyz"], "unknown variant"),
+    (["--seeds", "0"], "--seeds must be at least 1"),
+])
+def test_cli_bad_arguments_are_one_line_errors(db_url: str, engine: Engine, argv: list[str],
+                                               message: str) -> None:
+    res = _cli("--db", db_url, *argv)
+    assert res.returncode == 2
+    assert message in res.stderr and len(res.stderr.strip().splitlines()) == 1
+
+
+def test_cli_missing_database_and_empty_study(tmp_path: Path, db_url: str,
+                                              engine: Engine) -> None:
+    res = _cli("--db", str(tmp_path / "nope.db"))
+    assert res.returncode == 2 and "no such database file" in res.stderr
+    res = _cli("--db", db_url, "--out", str(tmp_path / "o"))
+    assert res.returncode == 2 and "no session to replay" in res.stderr
