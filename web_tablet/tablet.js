@@ -200,8 +200,13 @@ const handlers = {
     const forPending = state.request && f.request_id && state.request.request_id === f.request_id;
     if (f.rejected) {
       const advised = f.advised_action ?? state.request?.tapped;
-      showNotice(`The robot did not follow your advice. You said \u201c${actionLabel(nameOf(advised))}\u201d, ` +
-        `but it decided to \u201c${actionLabel(nameOf(f.action))}\u201d instead.`, "rejected");
+      const said = `\u201c${actionLabel(nameOf(advised))}\u201d`;
+      const did = `\u201c${actionLabel(nameOf(f.action))}\u201d`;
+      showNotice(advised === f.action
+        ? `The robot did not follow your advice this time (you said ${said}): it decided on ` +
+          `its own, and its own choice was also ${did}.`
+        : `The robot did not follow your advice. You said ${said}, but it decided to ${did} ` +
+          "instead.", "rejected");
     } else if (forPending && f.advice_timed_out && state.request.tapped === undefined) {
       showNotice("The robot went ahead on its own this time.", "timeout");
     }

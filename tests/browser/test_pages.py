@@ -155,6 +155,7 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     # the server marks the session finished and the tablet says so.
     tab.wait_for_function(f"{PHASE} === 'over'", timeout=60_000)
     assert "over" in tab.inner_text("#prompt").lower()
+    assert tab.locator("#feedback").is_hidden(), "Ex.1A shows no episode feedback"
     assert stack.api("GET", f"/api/sessions/{sid}")["status"] == "finished"
     row.locator(".status[data-status='finished']").wait_for(timeout=10_000)
 
@@ -237,11 +238,23 @@ def test_ex2_rejected_advice_is_shown_on_the_tablet(stack: Stack, browser: Any) 
     last = rejected[-1]
     rid, action, name = tablet.taps[-1]
     assert last["request_id"] == rid and last["advised_action"] == action
-    assert "did not follow" in text
+    assert "did not follow your advice" in text
     assert name.replace("-", " ").lower() in text.lower()
     for size in (TABLET_SIZE, DESKTOP_SIZE):
         screenshot(tab, "tablet-rejection", size)
-    # Episode feedback is part of Ex.2: it appears once an episode ends.
+    # Ex.2 shows the outcome after each episode (Ex.1A never does, see above).
+    feedback = tab.locator("#feedback")
+    for _ in range(40):
+        if feedback.is_visible():
+            break
+        rid = tablet.wait_choosing()
+        assert rid, "session ended before any feedback"
+        tablet.tap(rid, human(tablet.state_name(rid), tablet.names()))
+        tab.wait_for_timeout(300)
+    assert re.fullmatch(r"Object \d+: sorted into the (right|wrong) box\. Points: [+-]?\d+(\.\d+)?",
+                        feedback.inner_text().strip()), feedback.inner_text()
+    assert any(t == "episode" and p["feedback_shown"] for _, t, p in stack.db_rows(sid))
+    stack.api("POST", f"/api/sessions/{sid}/stop")
     assert not errors, errors
     ctx.close()
 
@@ -257,6 +270,9 @@ def test_tablet_keeps_pending_advice_across_a_network_drop(
     tab.wait_for_selector("#conn[data-state='online']")
     stack.api("POST", f"/api/sessions/{sid}/start")
     tablet = Tablet(tab, stack, sid)
+    rid = tablet.wait_choosing()
+    tablet.tap(rid, human(tablet.state_name(rid), tablet.names()))
+    tab.locator("#camera").wait_for(state="visible")  # sent after each action
     for size in (TABLET_SIZE, DESKTOP_SIZE):
         tablet.wait_choosing()
         screenshot(tab, "tablet", size)
