@@ -67,20 +67,26 @@ class LearnerSettings(BaseModel):
     """Concurrent sessions one learner process holds."""
 
 
-class CueFusionSettings(BaseModel):
-    """The cue_fusion node (Eq. 4-7)."""
+def _cue_default(name: str) -> Any:
+    from services.cue_fusion.fusion import CueThresholds
 
-    pool: Literal["lop", "iop"] = "lop"
+    return CueThresholds.model_fields[name].default
+
+
+class CueFusionSettings(BaseModel):
+    """The cue_fusion node (Eq. 4-7); defaults are :class:`CueThresholds`' (one place)."""
+
+    pool: Literal["lop", "iop"] = _cue_default("pool")
     """Opinion pool fusing rt and f: linear (Eq. 6) or independent (Eq. 7)."""
-    rt_min_ms: float = 1270.0
+    rt_min_ms: float = _cue_default("rt_min_ms")
     """RT_min of Eq. (4)."""
-    rt_max_ms: float = 5000.0
+    rt_max_ms: float = _cue_default("rt_max_ms")
     """RT_max of Eq. (4)."""
-    fb_min: float = 0.1
+    fb_min: float = _cue_default("fb_min")
     """FB_min of Eq. (5) (paper: 0.1)."""
-    fb_max: float = 0.5
+    fb_max: float = _cue_default("fb_max")
     """FB_max of Eq. (5)."""
-    min_confidence: float = Field(default=0.8, ge=0.0, le=1.0)
+    min_confidence: float = Field(default=_cue_default("min_confidence"), ge=0.0, le=1.0)
     """OpenFace frames below this confidence are ignored."""
     openface_csv: Path | None = None
     """An OpenFace 2.0 CSV to tail (live) or import."""

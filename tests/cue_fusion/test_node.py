@@ -129,9 +129,9 @@ def test_rt_only_without_face_frames(lop: Running, z: zenoh.Session) -> None:
         assert c.pool == "rt_only" and c.f is None and c.n_face_frames == 0
         assert c.b_i == pytest.approx(expected.b_i) and c.rt == pytest.approx(expected.rt)
         assert c.response_time_ms == rt_ms
-    # Eq. (4) with the settings' RT_min 1270 / RT_max 5000: 1000 ms is certain, 3000 ms is not.
+    # Eq. (4) with the default RT_min 1800 / RT_max 6300: 1000 ms is certain, 3000 ms is not.
     assert fuse(1000.0, None, thresholds()).b_i == 1.0
-    assert fuse(3000.0, None, thresholds()).b_i == pytest.approx(1 - 1730 / 3730)
+    assert fuse(3000.0, None, thresholds()).b_i == pytest.approx(1 - 1200 / 4500)
 
 
 def _face_session(z: zenoh.Session, sid: str, shown: float, rt_ms: float) -> list[FaceAUs]:
@@ -314,7 +314,8 @@ def test_service_subprocess_answers_and_exits_on_sigterm(router: str, z: zenoh.S
             [sys.executable, "-m", "services.cli", "service", "cue_fusion", "--mode", "client",
              "--connect", router, "--pool", "iop"], cwd=root, stdout=log,
             stderr=subprocess.STDOUT, env={**os.environ, "LUNAA__INSTANCE": "t-proc",
-                                           "LUNAA__CUE_FUSION__RT_MAX_MS": "3270"})
+                                           "LUNAA__CUE_FUSION__RT_MAX_MS": "3270",
+                                           "LUNAA__CUE_FUSION__RT_MIN_MS": "1270"})
     token = "lunaa/v1/services/cue_fusion/t-proc"
     try:
         deadline = time.monotonic() + 30
@@ -326,7 +327,7 @@ def test_service_subprocess_answers_and_exits_on_sigterm(router: str, z: zenoh.S
                            response_time_ms=2270.0))
         c = inbox.get()
         assert isinstance(c, Certainty)
-        # RT_max from the environment: rt = 1 - (2270 - 1270) / (3270 - 1270) = 0.5.
+        # RT_min / RT_max from the environment: rt = 1 - (2270 - 1270) / (3270 - 1270) = 0.5.
         assert c.rt == pytest.approx(0.5) and c.pool == "rt_only"
     finally:
         proc.send_signal(signal.SIGTERM)
