@@ -42,7 +42,9 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                    help="self-confidence start e_tq,start of Eq. (11) (default: tuned per variant)")
     p.add_argument("--slope", type=float, default=None,
                    help="self-confidence slope m_tq of Eq. (11) (default: tuned per variant)")
-    p.add_argument("--workers", type=int, default=default_workers(), help="worker processes")
+    p.add_argument("--workers", type=int, default=None,
+                   help=f"worker processes (default: {default_workers()}, the cores; one for a "
+                        "small batch)")
     p.add_argument("--protocol-dir", help="the lab's protocol directory")
     p.add_argument("--out", type=Path, default=Path("replay-out"),
                    help="directory for report.md, summary.json and the PNG figures")
@@ -70,7 +72,8 @@ def _run(ns: argparse.Namespace) -> int:
     for s in summary["skipped"]:
         print(f"skipped {s['session']}: {s['reason']}", file=sys.stderr)
     print(f"{len(summary['sessions'])} sessions x {args.seeds} seeds x {len(variants)} variants "
-          f"({result.computed} experiments computed, {result.reused} reused)")
+          f"({result.computed} experiments computed, {result.reused} reused, "
+          f"{result.workers} process{'es' if result.workers > 1 else ''})")
     for v, d in summary["variants"].items():
         median = "n/a" if d["median"] is None else f"{d['median']:.2f}"
         print(f"  {v:<12} median score {median}")

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import insert, select
 from sqlalchemy.orm import Session, sessionmaker
 from tqdm import tqdm
 
@@ -31,13 +31,18 @@ from services.replay.replay import (
 )
 from storage import repo
 from storage.db import init_db, session_factory
-from storage.models import StudySession
+from storage.models import StudySession, utcnow
 from storage.replay_results import ReplayResult
 
 log = logging.getLogger(__name__)
 
 #: Bump when a change to the replay changes its results: old rows are then not reused.
 REPLAY_VERSION = 1
+START_METHOD = os.environ.get("LUNAA_REPLAY_START_METHOD", "spawn")
+"""How worker processes start; spawn: nothing of the parent (DB connections, threads) is shared."""
+PARALLEL_MIN_WORK = 8_000_000
+"""Below this many evaluation runs (experiments x episodes x runs; about 4 s on one core) the
+default is one process: starting worker processes would cost more than they save."""
 UNIT_EXPERIMENTS = 400
 """Experiments per work unit: large enough to vectorise well, small enough to resume finely."""
 
@@ -59,7 +64,8 @@ class ReplayArgs:
     base_seed: int = 0
     e_start: float | None = None
     slope: float | None = None
-    workers: int = 2
+    workers: int | None = None
+    """None: every core, but one process for a small batch (see :data:`PARALLEL_MIN_WORK`)."""
     progress: bool = True
     protocol_dir: str | None = None
 
@@ -71,7 +77,7 @@ class ReplayArgs:
         if len(set(self.variants)) != len(self.variants):
             raise ValueError("--variants: a variant is named twice")
         for name in ("seeds", "eval_runs", "workers"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1")
         if self.episodes is not None and self.episodes < 1:
             raise ValueError("--episodes must be at least 1")
@@ -98,6 +104,8 @@ class BatchResult:
     curves: dict[str, dict[str, np.ndarray]]
     computed: int
     reused: int
+    workers: int = 1
+    """Processes the computation used."""
 
 
 def spec_for(args: ReplayArgs, protocol: Protocol) -> RunSpec:
@@ -212,12 +220,13 @@ def plan_units(args: ReplayArgs, loaded: Loaded,
 def _store(factory: sessionmaker[Session], args: ReplayArgs, unit: ReplayUnit,
            curves: np.ndarray) -> None:
     key, params = params_of(args, unit.protocol)
-    rows = [ReplayResult(session_id=unit.records[g].session_id, variant=unit.variant, seed=k,
-                         params_key=key, params=params, curve=[float(x) for x in curve],
-                         mean_return=float(np.mean(curve)))
+    now = utcnow()
+    rows = [{"session_id": unit.records[g].session_id, "variant": unit.variant, "seed": k,
+             "params_key": key, "params": params, "curve": [float(x) for x in curve],
+             "mean_return": float(np.mean(curve)), "created_at": now}
             for (g, k), curve in zip(unit.pairs, curves, strict=True)]
-    with factory() as db:
-        db.add_all(rows)
+    with factory() as db:  # one transaction per unit: an interruption keeps whole units
+        db.execute(insert(ReplayResult), rows)
         db.commit()
 
 
@@ -226,7 +235,7 @@ def _pool_map(units: list[ReplayUnit], workers: int
     if workers <= 1 or len(units) <= 1:
         yield from map(run_unit, units)
         return
-    ctx = multiprocessing.get_context("spawn")  # no fork of a process holding DB connections
+    ctx = multiprocessing.get_context(START_METHOD)
     with ctx.Pool(min(workers, len(units))) as pool:
         yield from pool.imap_unordered(run_unit, units)
 
@@ -250,10 +259,14 @@ def run_batch(args: ReplayArgs) -> BatchResult:
 
         units = plan_units(args, loaded, done)
         total = sum(len(u.pairs) for u in units)
+        workers = args.workers
+        if workers is None:
+            work = sum(len(u.pairs) * u.spec.episodes * u.spec.eval_runs for u in units)
+            workers = default_workers() if work >= PARALLEL_MIN_WORK else 1
         computed = 0
         with tqdm(total=total, unit="exp", desc="replay", disable=not args.progress,
                   dynamic_ncols=True) as bar:
-            for unit, curves in _pool_map(units, args.workers):
+            for unit, curves in _pool_map(units, workers):
                 _store(factory, args, unit, curves)
                 computed += len(unit.pairs)
                 bar.update(len(unit.pairs))
@@ -261,7 +274,7 @@ def run_batch(args: ReplayArgs) -> BatchResult:
         n_exp = sum(len(loaded.records) for _ in args.variants) * args.seeds
         return BatchResult(args, loaded, episodes.pop() if episodes else 0,
                            {n: spec_for(args, p).advice_episodes for n, p in protos.items()},
-                           curves, computed, n_exp - computed)
+                           curves, computed, n_exp - computed, workers)
     finally:
         engine.dispose()
 

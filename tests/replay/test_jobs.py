@@ -66,6 +66,7 @@ def test_replay_cli_statistics_skips_and_resume(engine: Engine, db_url: str,
     res = _cli("--db", db_url, "--variants", "lunaa-cr,t-sc,policy", "--workers", "2",
                "--out", str(out), "--json", str(js), *FAST)
     assert res.returncode == 0, res.stderr
+    assert "144 experiments computed, 0 reused, 2 processes" in res.stdout
     summary = json.loads(js.read_text())
     assert summary == json.loads((out / "summary.json").read_text())
     # Every good session replayed for every variant; the broken ones skipped, with reasons.
@@ -98,7 +99,7 @@ def test_replay_cli_statistics_skips_and_resume(engine: Engine, db_url: str,
     again = _cli("--db", db_url, "--variants", "lunaa-cr,t-sc,policy", "--workers", "1",
                  "--out", str(tmp_path / "out2"), *FAST)
     assert again.returncode == 0, again.stderr
-    assert "(0 experiments computed, 144 reused)" in again.stdout
+    assert "(0 experiments computed, 144 reused, 1 process)" in again.stdout
     second = json.loads((tmp_path / "out2" / "summary.json").read_text())
     assert second["variants"] == summary["variants"]
     assert _count(engine) == N_SESSIONS * 3 * SEEDS
