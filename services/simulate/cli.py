@@ -88,7 +88,9 @@ def run_simulate(args: argparse.Namespace) -> int:
         def progress(r: Any) -> None:
             print(f"[simulate] {r.code} {r.session_id}: {r.advice} advice "
                   f"({r.wrong_advice} wrong), {r.rejected} rejected, {r.episodes} episodes, "
-                  f"{r.face_frames} face frames, {r.seconds:.1f} s", file=sys.stderr, flush=True)
+                  f"{r.face_frames} face frames, {r.seconds:.1f} s"
+                  + (f"; ERRORS: {'; '.join(r.errors)}" if r.errors else ""),
+                  file=sys.stderr, flush=True)
 
         results = simulate(api, cfg, z, progress)
     finally:
@@ -102,6 +104,9 @@ def run_simulate(args: argparse.Namespace) -> int:
                                                "speed": args.speed, "sessions": out}, indent=2))
     n = sum(r.advice for r in results)
     wrong = sum(r.wrong_advice for r in results)
+    stuck = [r for r in results if any(e.startswith("stuck") for e in r.errors)]
     print(f"{len(results)} sessions of {args.protocol}: {n} advice, "
-          f"{wrong / n if n else 0:.1%} not optimal", flush=True)
-    return 0
+          f"{wrong / n if n else 0:.1%} not optimal" +
+          (f"; {len(stuck)} stuck: {', '.join(r.session_id for r in stuck)}" if stuck else ""),
+          flush=True)
+    return 1 if stuck else 0

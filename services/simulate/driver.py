@@ -35,6 +35,10 @@ FAST_SCALE = 0.02
 """``--speed fast``: real waiting time per advice = drawn RT x this (1.8 s -> 36 ms)."""
 
 
+class SessionStuck(RuntimeError):
+    """A session that stopped making progress; it is stopped and reported, the batch goes on."""
+
+
 @dataclass
 class SessionResult:
     """What one simulated session did (the report line of ``lunaa simulate``)."""
@@ -46,6 +50,7 @@ class SessionResult:
     advice: int = 0
     wrong_advice: int = 0
     rejected: int = 0
+    feedback: int = 0
     errors: list[str] = field(default_factory=list)
     face_frames: int = 0
     episodes: int = 0
@@ -103,15 +108,19 @@ class Tablet:
         if self.ws is not None:
             self.ws.close()
 
-    def run(self, done: Callable[[], bool], result: SessionResult, timeout_s: float) -> None:
-        """Answer frames until ``done()`` (checked twice a second) or the timeout."""
-        deadline = time.monotonic() + timeout_s
-        last_check = 0.0
+    def run(self, done: Callable[[], bool], result: SessionResult, timeout_s: float,
+            stall_s: float) -> None:
+        """Answer frames until ``done()`` (checked twice a second); raise :class:`SessionStuck`
+        after ``timeout_s`` in all or ``stall_s`` without any frame from the server."""
+        t0 = time.monotonic()
+        last_frame = last_check = t0
         while True:
             now = time.monotonic()
-            if now > deadline:
-                raise TimeoutError(f"session {self.session_id} not finished after "
-                                   f"{timeout_s:g} s")
+            if now - t0 > timeout_s:
+                raise SessionStuck(f"not finished after {timeout_s:g} s")
+            if now - last_frame > stall_s:
+                raise SessionStuck(f"no frame from the server for {stall_s:g} s (is the "
+                                   "learner / robot_sim running?)")
             if now - last_check > 0.5:
                 last_check = now
                 if done():
@@ -120,6 +129,7 @@ class Tablet:
                 raw = self.ws.recv(timeout=0.25)
             except TimeoutError:
                 continue
+            last_frame = time.monotonic()
             self.handle(json.loads(raw), result)
 
     def handle(self, frame: dict[str, Any], result: SessionResult) -> None:
@@ -127,6 +137,7 @@ class Tablet:
         if kind == "advice_request":
             self._advise(frame, result)
         elif kind == "episode":
+            result.feedback += 1
             self.participant.feedback(int(frame.get("episode") or 0), frame.get("success"))
         elif kind == "action" and frame.get("rejected"):
             result.rejected += 1
@@ -185,6 +196,8 @@ class SimConfig:
     prefix: str = "sim"
     concurrency: int = 4
     session_timeout_s: float | None = None
+    stall_s: float | None = None
+    """No server frame for this long: the session is stuck (default 20 s fast, 90 s real)."""
 
 
 def participant_rngs(seed: int, index: int, protocol: str) -> tuple[np.random.Generator,
@@ -239,7 +252,10 @@ def run_one(api: Any, cfg: SimConfig, index: int, zenoh_session: Any,
     tablet.connect()
     try:
         api.call("POST", f"/api/sessions/{sid}/start")
-        tablet.run(done, result, timeout)
+        tablet.run(done, result, timeout, cfg.stall_s or (20.0 if scale < 1.0 else 90.0))
+    except SessionStuck as err:
+        result.errors.append(f"stuck: {err}")
+        log.error("session %s (%s) stuck: %s", sid, code, err)
     finally:
         tablet.close()
         if api.call("GET", f"/api/sessions/{sid}")["status"] in ("created", "running", "paused"):

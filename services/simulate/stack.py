@@ -71,6 +71,19 @@ class Api:
             return False
 
 
+#: Runs a child with PR_SET_PDEATHSIG = SIGTERM (Linux), then execs it: a killed ``lunaa simulate``
+#: leaves no services behind. (A preexec_fn is unsafe once the router's threads run.)
+_ORPHAN_GUARD = (
+    "import ctypes, os, signal, sys\n"
+    "try:\n"
+    "    ctypes.CDLL('libc.so.6', use_errno=True).prctl(1, signal.SIGTERM)\n"
+    "except (OSError, AttributeError):\n"
+    "    pass\n"
+    "if os.getppid() == int(sys.argv[1]):\n"
+    "    os.execv(sys.argv[2], sys.argv[2:])\n"
+)
+
+
 class Child:
     """A subprocess with its output in a log file; SIGTERM, then SIGKILL, on stop."""
 
@@ -78,6 +91,8 @@ class Child:
         self.name = name
         self.log_path = log_path
         with open(log_path, "ab") as out:
+            if sys.platform == "linux":
+                argv = [sys.executable, "-c", _ORPHAN_GUARD, str(os.getpid()), *argv]
             self.proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
                                          env={**os.environ, "PYTHONUNBUFFERED": "1", **env})
 

@@ -1,0 +1,154 @@
+"""`lunaa simulate` through the real stack (router, services, study server) into a SQLite file."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from services.protocols import load_protocol
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def lunaa(*args: str, timeout: float = 150) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def rows(db: Path, sql: str, *params: Any) -> list[tuple[Any, ...]]:
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        return con.execute(sql, params).fetchall()
+    finally:
+        con.close()
+
+
+def payloads(db: Path, session_id: str, topic: str) -> list[dict[str, Any]]:
+    return [json.loads(p) for (p,) in rows(
+        db, "SELECT payload FROM events WHERE session_id = ? AND topic = ? ORDER BY seq",
+        session_id, topic)]
+
+
+@pytest.fixture(scope="module")
+def ex1b(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
+    tmp = tmp_path_factory.mktemp("sim")
+    db, out = tmp / "study.db", tmp / "sim.json"
+    r = lunaa("simulate", "--protocol", "ex1b", "--participants", "3", "--db", str(db),
+              "--speed", "fast", "--seed", "5", "--variant", "lunaa-bcr", "--json", str(out),
+              "--log-dir", str(tmp / "logs"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    for log in (tmp / "logs").glob("*.log"):
+        text = log.read_text()
+        assert "Traceback" not in text, (log, text[-2000:])
+    return db, json.loads(out.read_text())
+
+
+def test_sessions_recorded_whole_through_the_tablet(ex1b: tuple[Path, dict[str, Any]]) -> None:
+    db, summary = ex1b
+    proto = load_protocol("ex1b")
+    sessions = rows(db, "SELECT s.id, s.status, s.variant, s.protocol, p.code FROM sessions s "
+                        "JOIN participants p ON p.id = s.participant_id ORDER BY p.code")
+    assert [(st, v, pr, c) for _, st, v, pr, c in sessions] == [
+        ("finished", "lunaa-bcr", "ex1b", f"sim-0{i}") for i in (1, 2, 3)]
+    by_id = {s["session_id"]: s for s in summary["sessions"]}
+    for sid, *_ in sessions:
+        s = by_id[sid]
+        assert s["errors"] == [] and s["episodes"] == proto.n_episodes
+        # the protocol shows feedback after every episode and the tablet received it
+        assert s["feedback"] == proto.n_episodes
+        requests = payloads(db, sid, "advice_request")
+        advice = payloads(db, sid, "advice")
+        assert len(advice) == len(requests) == s["advice"] > 0
+        assert {a["request_id"] for a in advice} == {r["request_id"] for r in requests}
+        # every advice came through the study server's tablet socket with its timestamps
+        assert all(a["advisor"] == "tablet" and a["server_received_at_ms"] > 0 for a in advice)
+        # advice only in the protocol's advice phase (8 episodes), then the robot alone
+        assert {r["episode"] for r in requests} == set(range(proto.advice.episodes or 0))
+
+
+def test_fast_speed_records_drawn_response_times(ex1b: tuple[Path, dict[str, Any]]) -> None:
+    db, summary = ex1b
+    for s in summary["sessions"]:
+        sid = s["session_id"]
+        advice = payloads(db, sid, "advice")
+        rts = np.array([a["response_time_ms"] for a in advice])
+        assert 1000 < np.median(rts) < 3500  # around the paper's 1.6-1.8 s, not 2 % of it
+        (first, last), = rows(db, "SELECT min(wall_ms), max(wall_ms) FROM events WHERE "
+                                  "session_id = ? AND topic != 'face_aus'", sid)
+        assert last - first < 0.5 * rts.sum(), "fast mode waits much less than the drawn RTs"
+        # the participant's virtual clock: windows keep their drawn length and never overlap
+        windows = sorted((a["options_shown_at_ms"], a["options_shown_at_ms"]
+                          + a["response_time_ms"]) for a in advice)
+        assert all(b[0] >= a[1] for a, b in zip(windows, windows[1:], strict=False))
+        assert all(a["client_sent_at_ms"] == pytest.approx(a["options_shown_at_ms"]
+                                                           + a["response_time_ms"], abs=0.01)
+                   for a in advice)
+
+
+def test_face_frames_reach_cue_fusion_and_the_db(ex1b: tuple[Path, dict[str, Any]]) -> None:
+    db, summary = ex1b
+    for s in summary["sessions"]:
+        sid = s["session_id"]
+        faces = payloads(db, sid, "face_aus")
+        assert len(faces) == s["face_frames"] > 30 * s["advice"]
+        assert set(faces[0]["intensities"]) >= {"AU01", "AU04", "AU45"}
+        cert = {c["request_id"]: c for c in payloads(db, sid, "certainty")}
+        advice = payloads(db, sid, "advice")
+        assert set(cert) == {a["request_id"] for a in advice}
+        # cue_fusion fused rt with f from the frames of each window (LOP)
+        used = [c for c in cert.values() if c["pool"] == "lop" and c["n_face_frames"] >= 2]
+        assert len(used) >= 0.9 * len(cert)
+        # the learner (lunaa-bcr) waited for that certainty
+        actions = [a for a in payloads(db, sid, "action") if a.get("request_id")]
+        assert actions and all(a["b_i_source"] == "cue_fusion" for a in actions)
+
+
+def test_participants_follow_the_colour_prior(ex1b: tuple[Path, dict[str, Any]]) -> None:
+    """Structure advice right, sorting advice often wrong: partially incorrect advice."""
+    db, summary = ex1b
+    wrong_sorting = wrong_structure = n_sorting = n_structure = 0
+    from services.simulate.driver import correct_names
+
+    optimal = correct_names(load_protocol("ex1b"))
+    for s in summary["sessions"]:
+        sid = s["session_id"]
+        states = {(p["episode"], p["step"]): p for p in payloads(db, sid, "state")}
+        reqs = {r["request_id"]: r for r in payloads(db, sid, "advice_request")}
+        for a in payloads(db, sid, "advice"):
+            r = reqs[a["request_id"]]
+            st = states[(r["episode"], r["step"])]
+            name = r["option_names"][r["options"].index(a["action"])]
+            wrong = name != optimal(r["episode"], st["state_name"])
+            if st["state_name"].startswith("EMPTY/"):
+                n_structure += 1
+                wrong_structure += wrong
+            else:
+                n_sorting += 1
+                wrong_sorting += wrong
+    assert wrong_sorting / n_sorting > 0.15
+    assert wrong_structure / n_structure < 0.1
+    assert wrong_sorting + wrong_structure == sum(s["wrong_advice"] for s in summary["sessions"])
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--protocol", "nope", "--participants", "1", "--db", "x.db"], "--protocol nope"),
+    (["--protocol", "ex1a", "--participants", "0", "--db", "x.db"], "--participants 0"),
+    (["--protocol", "ex1a", "--participants", "1"], "--db PATH is required"),
+    (["--protocol", "ex1a", "--participants", "1", "--server", "http://127.0.0.1:9",
+      "--token", "t" * 20], "no study server answers"),
+])
+def test_bad_arguments_one_line(args: list[str], message: str, tmp_path: Path) -> None:
+    r = subprocess.run([sys.executable, "-m", "services.cli", "simulate", *args], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=60,
+                       env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 2, r.stderr
+    assert message in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
