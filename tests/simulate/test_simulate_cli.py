@@ -51,6 +51,20 @@ def ex1b(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]
     return db, json.loads(out.read_text())
 
 
+@pytest.fixture(scope="module")
+def logs(ex1b: tuple[Path, dict[str, Any]]) -> dict[str, str]:
+    return {p.stem: p.read_text() for p in (ex1b[0].parent / "logs").glob("*.log")}
+
+
+def test_services_rejected_nothing(logs: dict[str, str]) -> None:
+    """Messages of a simulated session all fit; an ``unexpected_transition`` or an
+    ``unknown_session`` state here means a service saw its input topics out of order."""
+    assert set(logs) == {"learner", "robot_sim", "cue_fusion", "serve"}
+    for name, text in logs.items():
+        bad = [line for line in text.splitlines() if "rejected a message" in line]
+        assert not bad, f"{name}: {len(bad)} rejected, e.g. {bad[:3]}"
+
+
 def test_sessions_recorded_whole_through_the_tablet(ex1b: tuple[Path, dict[str, Any]]) -> None:
     db, summary = ex1b
     proto = load_protocol("ex1b")
