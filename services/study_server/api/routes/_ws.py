@@ -64,4 +64,4 @@ async def pump(ws: WebSocket, lst: Listener, last_seq: int,
 
 
 def queue_error(lst: Listener, detail: str) -> None:
-    lst.queue.put_nowait(("frame", error(detail)))
+    lst.offer(("frame", error(detail)))

@@ -76,7 +76,7 @@ async def session_socket(ws: WebSocket, session_id: str) -> None:
         sender = asyncio.create_task(pump(ws, lst, last_seq,
                                           lambda s, t, p: [event_frame(s, t, p)]))
         try:
-            while not sender.done():
+            while not sender.done() and not lst.overflow:
                 recv = asyncio.ensure_future(receive_text(ws))
                 done, _ = await asyncio.wait({recv, sender}, return_when=asyncio.FIRST_COMPLETED)
                 if recv not in done:
@@ -88,9 +88,9 @@ async def session_socket(ws: WebSocket, session_id: str) -> None:
                 except FrameError as err:
                     queue_error(lst, str(err))
                     if too_big(err):
-                        lst.queue.put_nowait(("close", TOO_BIG, "frame too large"))
+                        lst.offer(("close", TOO_BIG, "frame too large"))
                     continue
-                lst.queue.put_nowait(("frame", {"type": "pong"}))
+                lst.offer(("frame", {"type": "pong"}))
         finally:
             sender.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):

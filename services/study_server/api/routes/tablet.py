@@ -122,7 +122,7 @@ async def _serve(ws: WebSocket, lst: Any, factory: Any, join_code: str, settings
                                       view.set_status))
     loop = asyncio.get_running_loop()
     try:
-        while not sender.done():
+        while not sender.done() and not lst.overflow:
             recv = asyncio.ensure_future(receive_text(ws))
             done, _ = await asyncio.wait({recv, sender}, return_when=asyncio.FIRST_COMPLETED)
             if recv not in done:
@@ -136,10 +136,10 @@ async def _serve(ws: WebSocket, lst: Any, factory: Any, join_code: str, settings
             except FrameError as err:
                 queue_error(lst, str(err))
                 if too_big(err):
-                    lst.queue.put_nowait(("close", TOO_BIG, "frame too large"))
+                    lst.offer(("close", TOO_BIG, "frame too large"))
                 continue
             if not isinstance(frame, AdviceFrame):
-                lst.queue.put_nowait(("frame", {"type": "pong"}))
+                lst.offer(("frame", {"type": "pong"}))
                 continue
             _publish_advice(bridge, sid, frame, view, lst, loop, settings.ack_timeout_s)
     finally:
