@@ -25,8 +25,12 @@ RECORDED_TOPICS = {"control", "state", "advice_request", "advice", "action", "tr
                    "episode", "trust"}
 
 
-def human(state_name: str | None, names: list[str], wrong_box: bool = False) -> str:
-    """A plausible participant: task structure right, the box by a (possibly false) prior."""
+def human(state_name: str | None, names: list[str], visits: dict[str, int] | None = None) -> str:
+    """A plausible participant: task structure right, the box by a colour-like prior.
+
+    With ``visits`` the participant is unsure about the box: each time a state comes back it
+    names the next box, so its advice there is inconsistent (consistency c = 0, Eq. 2).
+    """
     weight, _, where = (state_name or "").partition("/")
     boxes = sorted(n for n in names if n.startswith("GO-TO-BOX-"))
     if weight == "EMPTY" and where == "AT-OBJECT" and "GRASP" in names:
@@ -36,8 +40,10 @@ def human(state_name: str | None, names: list[str], wrong_box: bool = False) -> 
     if weight in {"HIGH", "LOW"} and where.startswith("AT-BOX") and "DROP" in names:
         return "DROP"
     if weight in {"HIGH", "LOW"} and boxes:
-        pick = 0 if weight == "HIGH" else len(boxes) - 1
-        return boxes[len(boxes) - 1 - pick] if wrong_box else boxes[pick]
+        if visits is None:
+            return boxes[0] if weight == "HIGH" else boxes[-1]
+        n = visits[state_name or ""] = visits.get(state_name or "", -1) + 1
+        return boxes[n % len(boxes)]
     return names[0]
 
 
@@ -220,16 +226,14 @@ def test_ex2_rejected_advice_is_shown_on_the_tablet(stack: Stack, browser: Any) 
     stack.api("POST", f"/api/sessions/{sid}/start")
     tablet = Tablet(tab, stack, sid)
     notice = tab.locator("#notice[data-kind='rejected']")
-    for _ in range(80):
+    visits: dict[str, int] = {}
+    for _ in range(60):
         rid = tablet.wait_choosing()
         assert rid, "session ended before any rejection"
-        names = tablet.names()
-        tablet.tap(rid, human(tablet.state_name(rid), names, wrong_box=True))
-        try:
-            notice.wait_for(state="visible", timeout=1500)
+        tablet.tap(rid, human(tablet.state_name(rid), tablet.names(), visits))
+        tablet.wait_choosing()  # the decision on this advice arrives before the next request
+        if notice.is_visible():
             break
-        except Exception:  # noqa: BLE001 - not rejected this time
-            continue
     else:
         raise AssertionError(f"no rejection shown after {len(tablet.taps)} taps")
     text = notice.inner_text()
