@@ -12,7 +12,14 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
-from services.study_server.api.routes import dashboard, participants, protocols, sessions, tablet
+from services.study_server.api.routes import (
+    dashboard,
+    participants,
+    protocols,
+    sessions,
+    system,
+    tablet,
+)
 from services.study_server.config import ServerSettings
 
 
@@ -131,7 +138,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
                   description="Experimenter REST (Bearer token), tablet and dashboard "
                               "WebSockets, bridged to the LUNAA Zenoh services.")
     app.state.settings = settings
-    for module in (participants, sessions, protocols, tablet, dashboard):
+    for module in (participants, sessions, protocols, system, tablet, dashboard):
         app.include_router(module.router)
 
     @app.get("/healthz", tags=["health"])

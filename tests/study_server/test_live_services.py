@@ -42,6 +42,9 @@ def services(router: str, peer: zenoh.Session) -> Iterator[None]:
 
 def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
         services: None, api: httpx.Client, server: ThreadServer) -> None:
+    seen = api.get("/api/system").json()
+    assert {"learner", "robot_sim"} <= set(seen["services"]) and "committed" in seen["recorder"]
+    assert httpx.get(f"{server.url}/api/system").status_code == 401
     s = new_session(api, "L-1", protocol="ex1b")
     sid = s["id"]
     dash_url = server.url.replace("http", "ws") + f"/ws/sessions/{sid}?token={TOKEN}"
