@@ -127,10 +127,11 @@ def test_control_is_published_on_zenoh_and_follows_the_status(api: httpx.Client,
         assert r.status_code == 409 and "stopped" in r.json()["detail"]
         assert api.post(f"/api/sessions/{s['id']}/jump").status_code == 422
         # the recorder kept the controls as events
-        events = wait_until(lambda: [e for e in api.get(f"/api/sessions/{s['id']}/events")
-                                     .json() if e["topic"] == "control"] or None
-                            if len(api.get(f"/api/sessions/{s['id']}/events").json()) >= 4
-                            else None, what="4 controls recorded")
+        def controls() -> list[dict] | None:
+            got = api.get(f"/api/sessions/{s['id']}/events", params={"topic": "control"}).json()
+            return got if len(got) >= 4 else None
+
+        events = wait_until(controls, what="4 controls recorded")
         assert [e["payload"]["command"] for e in events] == ["start", "pause", "resume", "stop"]
     finally:
         seen.close()
