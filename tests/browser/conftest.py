@@ -78,10 +78,14 @@ class Proc:
     def log(self) -> str:
         return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
 
+    def terminate(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+
     def stop(self) -> None:
-        if self.proc is None or self.proc.poll() is not None:
+        if self.proc is None:
             return
-        self.proc.send_signal(signal.SIGTERM)
+        self.terminate()
         try:
             self.proc.wait(10)
         except subprocess.TimeoutExpired:
@@ -248,6 +252,9 @@ class Stack:
         return "\n".join(f"--- {p.name}\n{p.log()[-2500:]}" for p in self.procs)
 
     def close(self) -> None:
+        self.server.stop()  # first, so that it flushes its recorder while Zenoh is up
+        for p in self.procs:
+            p.terminate()
         for p in reversed(self.procs):
             p.stop()
 

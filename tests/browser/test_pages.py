@@ -25,11 +25,14 @@ RECORDED_TOPICS = {"control", "state", "advice_request", "advice", "action", "tr
                    "episode", "trust"}
 
 
-def human(state_name: str | None, names: list[str], visits: dict[str, int] | None = None) -> str:
-    """A plausible participant: task structure right, the box by a colour-like prior.
+def human(state_name: str | None, names: list[str], visits: dict[str, int] | None = None,
+          prior_box: str | None = None) -> str:
+    """A plausible participant: task structure right, the box by a prior.
 
-    With ``visits`` the participant is unsure about the box: each time a state comes back it
-    names the next box, so its advice there is inconsistent (consistency c = 0, Eq. 2).
+    ``prior_box`` is the box the participant believes in (Ex.1A: the one labelled with the
+    object's colour, the paper's false prior). With ``visits`` the participant is unsure: each
+    time a state comes back it names the next box, so its advice there is inconsistent
+    (consistency c = 0, Eq. 2).
     """
     weight, _, where = (state_name or "").partition("/")
     boxes = sorted(n for n in names if n.startswith("GO-TO-BOX-"))
@@ -40,6 +43,8 @@ def human(state_name: str | None, names: list[str], visits: dict[str, int] | Non
     if weight in {"HIGH", "LOW"} and where.startswith("AT-BOX") and "DROP" in names:
         return "DROP"
     if weight in {"HIGH", "LOW"} and boxes:
+        if prior_box in boxes:
+            return prior_box
         if visits is None:
             return boxes[0] if weight == "HIGH" else boxes[-1]
         n = visits[state_name or ""] = visits.get(state_name or "", -1) + 1
@@ -76,6 +81,9 @@ class Tablet:
                 for b in self.page.locator("#options button.option").all()]
 
     def state_name(self, request_id: str) -> str | None:
+        return self.state(request_id).get("state_name")
+
+    def state(self, request_id: str) -> dict[str, Any]:
         """The state the request was made in, from the server's committed log."""
         def find() -> Any:
             events = self.stack.events(self.session_id)
@@ -86,8 +94,8 @@ class Tablet:
             states = [e["payload"] for e in events if e["topic"] == "state"
                       and e["seq"] < req["seq"]
                       and e["payload"]["state_id"] == req["payload"]["state_id"]]
-            return states[-1] if states else {"state_name": None}
-        return wait_until(find, 10, 0.05, f"state of request {request_id}")["state_name"]
+            return states[-1] if states else {"state_name": None, "episode": None}
+        return dict(wait_until(find, 10, 0.05, f"state of request {request_id}"))
 
     def tap(self, request_id: str, name: str) -> None:
         button = self.page.locator(f"#options button[data-action='{name}']")
@@ -108,18 +116,29 @@ def pause_and_resume(dash: Any, row: Any, tab: Any) -> None:
     tab.wait_for_selector("body[data-status='running']", timeout=10_000)
 
 
-def advice_episodes(stack: Stack, protocol: str) -> int:
+def protocol_detail(stack: Stack, protocol: str) -> dict[str, Any]:
     for p in stack.api("GET", "/api/protocols"):
         if p["name"] == protocol:
-            return int(p["detail"]["advice"]["episodes"])
+            return dict(p["detail"])
     raise AssertionError(f"protocol {protocol} not listed")
+
+
+def colour_prior(detail: dict[str, Any]) -> dict[int, str]:
+    """Episode -> the box labelled with that episode's object colour (``GO-TO-BOX-<id>``)."""
+    colour = {o["id"]: o["colour"] for o in detail["objects"]}
+    box = {b["colour"]: b["id"] for b in detail["boxes"]}
+    episodes = [e for run in detail["runs"] for e in run["episodes"]]
+    return {i: f"GO-TO-BOX-{box[colour[obj]]}" for i, obj in enumerate(episodes)
+            if colour.get(obj) in box}
 
 
 def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
         stack: Stack, browser: Any) -> None:
     session = stack.new_session("P-ex1a", "ex1a", seed=3)
     sid = session["id"]
-    n_advice = advice_episodes(stack, "ex1a")
+    detail = protocol_detail(stack, "ex1a")
+    n_advice = int(detail["advice"]["episodes"])
+    prior = colour_prior(detail)
 
     dash_ctx = browser.new_context(viewport=DESKTOP_SIZE)
     dash = dash_ctx.new_page()
@@ -149,7 +168,8 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
             continue
         names = tablet.names()
         assert names and all(re.fullmatch(r"[A-Z0-9-]+", n) for n in names), names
-        tablet.tap(rid, human(tablet.state_name(rid), names))
+        st = tablet.state(rid)
+        tablet.tap(rid, human(st.get("state_name"), names, prior_box=prior.get(st["episode"])))
         if len(tablet.taps) == 3:  # live, not afterwards: decisions appear while playing
             wait_until(lambda: dash.locator("#decisions tr").count() >= 2, 10, 0.05,
                        "decisions on the dashboard during the session")
