@@ -15,8 +15,13 @@ from typing import Any
 import zenoh
 
 from services.common import bus
-from services.common.keys import ALL_SESSIONS_WILDCARD, SessionKey, Topic, liveliness_wildcard
-from services.common.messages import Control, Message
+from services.common.keys import (
+    ALL_SESSIONS_WILDCARD,
+    SessionKey,
+    Topic,
+    liveliness_wildcard,
+)
+from services.common.messages import Control, DecodeError, Message, decode_sample
 from services.common.settings import Settings
 from services.learner.config import variant_config
 from services.learner.sessions import LearnerSession, Rejected, SessionRules
@@ -24,6 +29,7 @@ from services.learner.sessions import LearnerSession, Rejected, SessionRules
 log = logging.getLogger("services.learner")
 SERVICE = "learner"
 _INPUT_TOPICS = {Topic.CONTROL, Topic.STATE, Topic.ADVICE, Topic.CERTAINTY, Topic.TRANSITION}
+_INPUT_TOPIC_NAMES = frozenset(t.value for t in _INPUT_TOPICS)
 
 
 def session_rules(protocol: Any, settings: Settings) -> tuple[SessionRules, bool, str | None]:
@@ -46,12 +52,28 @@ class LearnerNode:
         self.inbox: queue.Queue[tuple[SessionKey, Message] | None] = queue.Queue()
         self.cue_fusion_alive = False
         self.cue_fusion_tokens: set[str] = set()
+        self.deadlines: dict[str, float] = {}
+        """Session -> its next advice / certainty deadline (ms); only the worker touches it."""
         self._lock = threading.Lock()  # guards self.sessions for the tables queryable
 
     # --- Zenoh side ----------------------------------------------------------------------
-    def _on_message(self, key: SessionKey, msg: Message) -> None:
-        if key.topic in _INPUT_TOPICS:
-            self.inbox.put((key, msg))
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """Decode and enqueue the input topics; others are skipped before decoding.
+
+        One subscriber for every topic keeps a robot's ``transition`` before its next
+        ``state`` (separate per-topic subscribers may deliver them the other way round), and
+        skipping the rest by key (actions, camera frames, ...) keeps the callback threads off
+        the GIL the worker needs.
+        """
+        key = str(sample.key_expr)
+        if key.rsplit("/", 1)[-1] not in _INPUT_TOPIC_NAMES:
+            return
+        try:
+            sk, msg = decode_sample(key, sample.payload)
+        except DecodeError as err:
+            self.rejects.reject_error(err, key)
+            return
+        self.inbox.put((sk, msg))
 
     def _on_query(self, q: zenoh.Query) -> None:
         key = bus.decode_query_key(q)
@@ -78,9 +100,9 @@ class LearnerNode:
 
     # --- worker side --------------------------------------------------------------------
     def _start(self, sid: str, c: Control) -> None:
-        from services.protocols import load_protocol  # the protocol files, validated
+        from services.protocols import load_protocol_cached  # the protocol files, validated
 
-        protocol = load_protocol(c.protocol or "", self.settings.protocol_dir)
+        protocol = load_protocol_cached(c.protocol or "", self.settings.protocol_dir)
         rules, may_reject, default = session_rules(protocol, self.settings)
         variant = c.variant or default or self.settings.learner.default_variant or "lunaa-bcr"
         config = variant_config(variant, reject_advice=may_reject)
@@ -125,22 +147,39 @@ class LearnerNode:
         with self._lock:
             return ls.handle(msg, now)
 
+    def _track(self, sid: str) -> None:
+        """Note the session's next deadline after it handled something."""
+        ls = self.sessions.get(sid)
+        d = ls.next_deadline_ms() if ls is not None else None
+        if d is None:
+            self.deadlines.pop(sid, None)
+        else:
+            self.deadlines[sid] = d
+
     def _tick(self, now: float) -> float | None:
-        """Fire due deadlines; return seconds until the next one."""
-        nxt: float | None = None
-        for ls in list(self.sessions.values()):
-            for out in ls.tick(now):
-                self.pubs.send(out)
-            d = ls.next_deadline_ms()
-            if d is not None:
-                nxt = d if nxt is None else min(nxt, d)
-        return None if nxt is None else max(0.0, (nxt - now) / 1000.0)
+        """Fire due deadlines; return seconds until the next one.
+
+        Only sessions with a deadline are looked at, so a message costs the same with 10 or
+        10,000 sessions (min() over the deadlines runs in C).
+        """
+        if not self.deadlines:
+            return None
+        if min(self.deadlines.values()) <= now:
+            for sid in [s for s, d in self.deadlines.items() if d <= now]:
+                ls = self.sessions.get(sid)
+                if ls is not None:
+                    for out in ls.tick(now):
+                        self.pubs.send(out)
+                self._track(sid)
+            if not self.deadlines:
+                return None
+        return max(0.0, (min(self.deadlines.values()) - now) / 1000.0)
 
     def run(self, stop: threading.Event) -> None:
         wait: float | None = 0.1
         while not stop.is_set():
             try:
-                item = self.inbox.get(timeout=min(wait or 0.1, 0.1))
+                item = self.inbox.get(timeout=0.1 if wait is None else min(wait, 0.1))
             except queue.Empty:
                 item = None
             now = time.time() * 1000.0
@@ -154,6 +193,7 @@ class LearnerNode:
                 except Exception as exc:  # noqa: BLE001 - one session must not stop the others
                     log.exception("failed on %s/%s", key.session_id, key.topic)
                     self.rejects.reject("handler_error", repr(exc), key.session_id)
+                self._track(key.session_id)
             wait = self._tick(now)
 
 
@@ -163,7 +203,7 @@ def main(settings: Settings, stop: threading.Event | None = None) -> None:
     with bus.open_session(settings.zenoh) as z:
         node = LearnerNode(z, settings)
         _subs = [
-            bus.subscribe(z, ALL_SESSIONS_WILDCARD, node._on_message, node.rejects),
+            z.declare_subscriber(ALL_SESSIONS_WILDCARD, node._on_sample),
             bus.declare_queryable(z, f"{ALL_SESSIONS_WILDCARD.rsplit('/', 1)[0]}/"
                                   f"{Topic.TABLES.value}", node._on_query, node.rejects),
             z.liveliness().declare_subscriber(liveliness_wildcard("cue_fusion"),

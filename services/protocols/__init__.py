@@ -12,6 +12,7 @@ from services.protocols.models import (
     UnknownProtocol,
     list_protocols,
     load_protocol,
+    load_protocol_cached,
     load_protocol_file,
     parse_protocol,
     protocol_dirs,
@@ -19,6 +20,7 @@ from services.protocols.models import (
 
 __all__ = [
     "AdvicePhase", "Box", "GridworldTask", "PlannedEpisode", "Protocol", "ProtocolError", "Run",
-    "SortObject", "UnknownProtocol", "list_protocols", "load_protocol", "load_protocol_file",
+    "SortObject", "UnknownProtocol", "list_protocols", "load_protocol", "load_protocol_cached",
+    "load_protocol_file",
     "parse_protocol", "protocol_dirs",
 ]

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import re
+import time
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -334,3 +336,25 @@ def load_protocol(name_or_path: str | os.PathLike[str],
                               name=text)
     raise UnknownProtocol(text or "<empty>", [("", "unknown protocol; known: "
                                                + ", ".join(list_protocols(directory)))])
+
+
+PROTOCOL_CACHE_S = 10.0
+"""How long :func:`load_protocol_cached` reuses a parsed protocol (a lab's edit shows up after)."""
+
+
+def load_protocol_cached(name_or_path: str | os.PathLike[str],
+                         directory: str | os.PathLike[str] | None = None) -> Protocol:
+    """:func:`load_protocol`, parsed at most once per ``PROTOCOL_CACHE_S`` seconds per name.
+
+    For the services' session starts: parsing and validating a YAML file takes tens of ms,
+    which would stall every other session of a node's single worker thread. Errors are not
+    cached. The returned object is shared: treat it as read-only.
+    """
+    return _cached_protocol(os.fspath(name_or_path),
+                            None if directory is None else os.fspath(directory),
+                            int(time.monotonic() // PROTOCOL_CACHE_S))
+
+
+@functools.lru_cache(maxsize=128)
+def _cached_protocol(name: str, directory: str | None, _epoch: int) -> Protocol:
+    return load_protocol(name, directory)

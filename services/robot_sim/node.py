@@ -352,9 +352,9 @@ class RobotSimNode:
         self.inbox.put((key, msg))
 
     def load_plan(self, c: Control) -> TaskPlan:
-        from services.protocols import load_protocol
+        from services.protocols import load_protocol_cached
 
-        protocol = load_protocol(c.protocol or "", self.settings.protocol_dir)
+        protocol = load_protocol_cached(c.protocol or "", self.settings.protocol_dir)
         return plan_from_protocol(protocol, c.run)
 
     def _start(self, sid: str, c: Control) -> list[Message]:

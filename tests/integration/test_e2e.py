@@ -108,14 +108,15 @@ def _run_ex1a(lab: Lab, sim: str, variant: str,
     advisor = lab.advisor(z, sid, prior)
     lab.control(z, sid, "start", protocol="ex1a", variant=variant, seed=3)
     n = protocol.n_episodes
-    rec.wait(lambda r: len(r.of("trust")) >= n, timeout, f"{n} trust tables")
+    rec.wait(lambda r: len(r.of("trust")) >= n, timeout,
+             f"{n} trust tables (got {len(rec.of('trust'))}, {len(rec.of('episode'))} episodes)")
     tables = bus.query(z, build_tables_key(sid), timeout_s=5.0)
     assert len(tables) == 1 and isinstance(tables[0], TablesReply), tables
     return rec, prior, advisor, tables[0]
 
 
 def _check_session(rec: Recorder, prior: ColourPrior, advisor: Advisor, tables: TablesReply,
-                   b_source: str) -> None:
+                   b_source: str | None) -> None:
     protocol = prior.protocol
     advice_episodes = protocol.advice.episodes
     assert advice_episodes == 8
@@ -143,8 +144,9 @@ def _check_session(rec: Recorder, prior: ColourPrior, advisor: Advisor, tables: 
             _, advice = given[a.request_id]
             assert a.source == "advice" and a.action == advice.action == a.advised_action
             assert not a.rejected and not a.advice_timed_out
-            assert a.b_i_source == b_source, a
-            if b_source == "cue_fusion":
+            # lunaa-cr does not wait for certainty, but takes one that is already there
+            assert a.b_i_source in ((b_source,) if b_source else ("default", "cue_fusion")), a
+            if a.b_i_source == "cue_fusion":
                 assert a.b_i == pytest.approx(certainties[a.request_id].b_i)
         else:
             assert a.request_id is None and a.source in ("policy", "advice_module"), a
@@ -186,8 +188,8 @@ def test_ex1a_session_logic_sim_lunaa_bcr(lab: Lab, router: zenoh.Session) -> No
 
 def test_ex1a_session_pybullet_lunaa_cr(lab: Lab, router: zenoh.Session) -> None:
     rec, prior, advisor, tables = _run_ex1a(lab, "pybullet", "lunaa-cr", 150)
-    # lunaa-cr does not wait for certainty (no b indicator): b_i stays at its default
-    _check_session(rec, prior, advisor, tables, "default")
+    # lunaa-cr does not wait for certainty (no b indicator): usually b_i = 1 by default
+    _check_session(rec, prior, advisor, tables, None)
     # the physics sensed the weight on every successful grasp and camera frames were sent
     grasps = [t for t in rec.of("transition") if t.sensed_weight is not None]
     assert grasps and all(t.sensed_weight in ("HIGH", "LOW") for t in grasps)

@@ -1,0 +1,421 @@
+"""Services over real Zenoh on loopback: advice -> action latency and learner decisions per second.
+
+    .venv/bin/python bench/bench_services.py                 # everything, defaults below
+    .venv/bin/python bench/bench_services.py --samples 2000 --sessions 60 --pace-hz 3
+
+One run starts an embedded router (in this process), the learner, robot_sim (``--sim logic``) and
+cue_fusion as ``lunaa service`` subprocesses in client mode, and an echo subprocess for the bare
+Zenoh round trip, then measures:
+
+1. bare round trip: ``put`` on ``bench/ping`` -> echo process -> ``bench/pong`` received, with the
+   QoS of decision topics (reliable, BLOCK, INTERACTIVE_HIGH, express); the same topology as
+   advice -> learner -> action (client -> router -> client -> router -> client);
+2. advice -> action at human pace: many sessions in parallel, each answering every
+   ``advice_request`` after a think time of ``1 / pace-hz`` s; latency from just before the
+   ``advice`` put to the ``action`` with that ``request_id`` arriving;
+3. the same back-to-back (advice put as soon as the request arrives, one session);
+4. sustained decisions per second: many concurrent sessions, advice answered at once, every
+   ``action`` counted; the learner's CPU time (``/proc/<pid>/stat``) gives decisions per
+   learner CPU-second.
+
+Figures are printed; docs/PERFORMANCE.md ("Services") records them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import json
+import os
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from services.common import bus  # noqa: E402
+from services.common.keys import Topic, liveliness_wildcard, topic_wildcard  # noqa: E402
+from services.common.messages import Advice, Control, encode  # noqa: E402
+from services.common.settings import ZenohSettings  # noqa: E402
+
+ECHO_CODE = """
+import sys, threading, zenoh
+from services.common import bus
+from services.common.settings import ZenohSettings
+z = bus.open_session(ZenohSettings(mode="client", connect=[sys.argv[1]]))
+pub = z.declare_publisher("bench/pong", congestion_control=zenoh.CongestionControl.BLOCK,
+                          priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+sub = z.declare_subscriber("bench/ping", lambda s: pub.put(s.payload))
+tok = z.liveliness().declare_token("bench/echo")
+threading.Event().wait()
+"""
+SERVICES = ("learner", "robot_sim", "cue_fusion")
+NO_EXPRESS = """
+import sys
+from services.common import bus
+bus.TOPIC_QOS.update({t: q._replace(express=False) for t, q in bus.TOPIC_QOS.items()})
+from services.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def percentiles(xs: list[float]) -> dict[str, float]:
+    s = sorted(xs)
+
+    def q(p: float) -> float:
+        return s[min(len(s) - 1, int(round(p * (len(s) - 1))))]
+
+    return {"n": len(s), "p50": q(0.50), "p99": q(0.99), "max": s[-1],
+            "mean": statistics.fmean(s)}
+
+
+def fmt(name: str, st: dict[str, float]) -> str:
+    return (f"{name:<34} n={st['n']:>6,.0f}  p50 {st['p50']:7.3f} ms  p99 {st['p99']:7.3f} ms  "
+            f"max {st['max']:8.3f} ms  mean {st['mean']:7.3f} ms")
+
+
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of a process from /proc (Linux)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class Stack:
+    """Router in this process, services and the echo as subprocesses, one client session."""
+
+    def __init__(self, variant: str, log_dir: Path, camera: bool,
+                 profile_learner: str | None = None, no_express: bool = False) -> None:
+        self.endpoint = bus.free_tcp_endpoint()
+        self.router = bus.open_router(self.endpoint)
+        self.log_dir = log_dir
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "LUNAA__LOG_LEVEL": "WARNING",
+               "LUNAA__ROBOT_SIM__CAMERA": "true" if camera else "false"}
+        for name in SERVICES:
+            argv = [sys.executable, "-m", "services.cli", "service", name, "--mode", "client",
+                    "--connect", self.endpoint]
+            if name == "robot_sim":
+                argv += ["--sim", "logic"]
+            if name == "learner" and profile_learner:
+                argv[1:1] = ["-m", "cProfile", "-o", profile_learner]
+            if no_express:  # experiment: decision topics batched instead of sent at once
+                argv[1:3] = ["-c", NO_EXPRESS]
+            self.procs[name] = self._spawn(name, argv, env)
+        self.procs["echo"] = self._spawn("echo", [sys.executable, "-c", ECHO_CODE,
+                                                  self.endpoint], env)
+        self.z = bus.open_session(ZenohSettings(mode="client", connect=[self.endpoint]))
+        deadline = time.monotonic() + 60
+        for name in SERVICES:
+            while not bus.alive(self.z, liveliness_wildcard(name), 1.0):
+                if time.monotonic() > deadline or self.procs[name].poll() is not None:
+                    raise RuntimeError(f"{name} did not come up; see {log_dir}/{name}.log")
+                time.sleep(0.1)
+        while not list(self.z.liveliness().get("bench/echo", timeout=1.0)):
+            if time.monotonic() > deadline:
+                raise RuntimeError("echo did not come up")
+            time.sleep(0.1)
+        self.variant = variant
+
+    @staticmethod
+    def n_episodes(protocol: str) -> int:
+        from services.protocols import load_protocol
+
+        return load_protocol(protocol).n_episodes
+
+    def _spawn(self, name: str, argv: list[str], env: dict[str, str]) -> subprocess.Popen[bytes]:
+        log = open(self.log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
+        return subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
+
+    def close(self) -> None:
+        self.z.close()
+        for p in self.procs.values():
+            p.terminate()
+        for p in self.procs.values():
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        self.router.close()
+
+
+# --- 1. bare zenoh round trip ----------------------------------------------------------------
+def bare_round_trip(z: zenoh.Session, n: int, pace_hz: float | None) -> list[float]:
+    got = threading.Event()
+    t_recv = [0.0]
+
+    def on_pong(_s: zenoh.Sample) -> None:
+        t_recv[0] = time.perf_counter()
+        got.set()
+
+    sub = z.declare_subscriber("bench/pong", on_pong)
+    pub = z.declare_publisher("bench/ping", congestion_control=zenoh.CongestionControl.BLOCK,
+                              priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+    payload = b"x" * 300  # about the size of an advice payload
+    out = []
+    for _ in range(20):  # warm-up
+        got.clear()
+        pub.put(payload)
+        got.wait(2)
+    for _ in range(n):
+        got.clear()
+        t0 = time.perf_counter()
+        pub.put(payload)
+        if not got.wait(5):
+            raise RuntimeError("echo did not answer")
+        out.append((t_recv[0] - t0) * 1000.0)
+        if pace_hz:
+            time.sleep(1.0 / pace_hz)
+    sub.undeclare()
+    pub.undeclare()
+    return out
+
+
+# --- 2-4. through the services ---------------------------------------------------------------
+@dataclass
+class Driver:
+    """Plays the tablet for many sessions: answers advice requests, times advice -> action.
+
+    A session counts as *advising* until its first action without a request (the protocol's
+    advice phase is over) and as *finished* after the protocol's last episode.
+    """
+
+    z: zenoh.Session
+    protocol: str
+    variant: str
+    n_episodes: int
+    think_s: float = 0.0
+    sent: dict[str, float] = field(default_factory=dict)
+    latencies: list[float] = field(default_factory=list)
+    actions: int = 0
+    advised_over: list[str] = field(default_factory=list)
+    finished: list[str] = field(default_factory=list)
+    episodes: dict[str, int] = field(default_factory=dict)
+    _heap: list[tuple[float, int, bytes, str, str]] = field(default_factory=list)
+    _cv: threading.Condition = field(default_factory=threading.Condition)
+    _stop: threading.Event = field(default_factory=threading.Event)
+    _advising: set[str] = field(default_factory=set)
+    _pubs: dict[str, zenoh.Publisher] = field(default_factory=dict)
+    _n: int = 0
+
+    def __post_init__(self) -> None:
+        self._subs = [
+            self.z.declare_subscriber(topic_wildcard(Topic.ADVICE_REQUEST), self._on_request),
+            self.z.declare_subscriber(topic_wildcard(Topic.ACTION), self._on_action),
+            self.z.declare_subscriber(topic_wildcard(Topic.EPISODE), self._on_episode),
+        ]
+        self._thread = threading.Thread(target=self._timer, daemon=True)
+        self._thread.start()
+
+    def start(self, session_id: str, seed: int) -> None:
+        self._advising.add(session_id)
+        bus.send(self.z, Control(session_id=session_id, command="start", protocol=self.protocol,
+                                 variant=self.variant, seed=seed))
+
+    def stop_session(self, session_id: str) -> None:
+        bus.send(self.z, Control(session_id=session_id, command="stop"))
+
+    def _on_request(self, sample: zenoh.Sample) -> None:
+        req = json.loads(sample.payload.to_bytes())
+        sid, rid = req["session_id"], req["request_id"]
+        # the first option: structure advice at the start of an episode, a box later on
+        advice = Advice(session_id=sid, request_id=rid, action=req["options"][0],
+                        response_time_ms=max(1.0, self.think_s * 1000.0))
+        raw = encode(advice)
+        if self.think_s <= 0:
+            self._put(sid, rid, raw)
+            return
+        with self._cv:
+            self._n += 1
+            heapq.heappush(self._heap, (time.perf_counter() + self.think_s, self._n, raw, sid,
+                                        rid))
+            self._cv.notify()
+
+    def _put(self, sid: str, rid: str, raw: bytes) -> None:
+        if self._stop.is_set():
+            return
+        key = f"lunaa/v1/{sid}/advice"
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = bus.declare_publisher(self.z, key)
+        self.sent[rid] = time.perf_counter()
+        pub.put(raw)
+
+    def _timer(self) -> None:
+        while not self._stop.is_set():
+            with self._cv:
+                if not self._heap:
+                    self._cv.wait(0.1)
+                    continue
+                due = self._heap[0][0] - time.perf_counter()
+                if due > 0:
+                    self._cv.wait(due)
+                    continue
+                _, _, raw, sid, rid = heapq.heappop(self._heap)
+            self._put(sid, rid, raw)
+
+    def _on_action(self, sample: zenoh.Sample) -> None:
+        t = time.perf_counter()
+        act = json.loads(sample.payload.to_bytes())
+        self.actions += 1
+        rid = act.get("request_id")
+        if rid is None:
+            sid = act["session_id"]
+            if sid in self._advising:
+                self._advising.discard(sid)
+                self.advised_over.append(sid)
+            return
+        t0 = self.sent.pop(rid, None)
+        if t0 is not None:
+            self.latencies.append((t - t0) * 1000.0)
+
+    def _on_episode(self, sample: zenoh.Sample) -> None:
+        sid = json.loads(sample.payload.to_bytes())["session_id"]
+        n = self.episodes[sid] = self.episodes.get(sid, 0) + 1
+        if n >= self.n_episodes:
+            self.finished.append(sid)
+
+    def close(self) -> None:
+        self._stop.set()
+        for s in self._subs:
+            s.undeclare()
+        for p in self._pubs.values():
+            p.undeclare()
+
+
+def latency_run(stack: Stack, protocol: str, samples: int, sessions: int, think_s: float,
+                timeout_s: float, tag: str) -> list[float]:
+    """Advice -> action latencies until ``samples`` were collected.
+
+    ``sessions`` sessions advise at once; one whose advice phase is over is stopped and a new
+    one started, so the load stays ``sessions`` advisors.
+    """
+    d = Driver(stack.z, protocol, stack.variant, stack.n_episodes(protocol), think_s=think_s)
+    started = 0
+    t_end = time.monotonic() + timeout_s
+    try:
+        for _ in range(sessions):
+            d.start(f"bench-{tag}-{started}", seed=started)
+            started += 1
+            time.sleep(think_s / sessions)  # spread the sessions' phases over a think time
+        while len(d.latencies) < samples and time.monotonic() < t_end:
+            while d.advised_over:
+                d.stop_session(d.advised_over.pop())
+                if len(d.latencies) + 8 * sessions < samples * 1.5:
+                    d.start(f"bench-{tag}-{started}", seed=started)
+                    started += 1
+            time.sleep(0.02)
+        for i in range(started):
+            d.stop_session(f"bench-{tag}-{i}")
+    finally:
+        d.close()
+    return d.latencies[:samples]
+
+
+def throughput_run(stack: Stack, protocol: str, sessions: int, seconds: float) -> dict[str, float]:
+    """``sessions`` concurrent back-to-back sessions (a finished one is replaced at once)."""
+    d = Driver(stack.z, protocol, stack.variant, stack.n_episodes(protocol))
+    learner = stack.procs["learner"].pid
+    started = 0
+
+    def refill() -> None:
+        nonlocal started
+        while d.finished:
+            d.stop_session(d.finished.pop())
+            d.start(f"bench-tp{sessions}-{started}", seed=started)
+            started += 1
+
+    for _ in range(sessions):
+        d.start(f"bench-tp{sessions}-{started}", seed=started)
+        started += 1
+    t_warm = time.monotonic() + 1.5
+    while time.monotonic() < t_warm:
+        refill()
+        time.sleep(0.01)
+    pids = {n: p.pid for n, p in stack.procs.items() if n != "echo"}
+    cpu0 = {n: cpu_seconds(pid) for n, pid in pids.items()}
+    own0 = time.process_time()
+    a0, c0, t0 = d.actions, cpu_seconds(learner), time.perf_counter()
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        refill()
+        time.sleep(0.01)
+    a1, c1, t1 = d.actions, cpu_seconds(learner), time.perf_counter()
+    cpu = {n: (cpu_seconds(pid) - cpu0[n]) / (t1 - t0) for n, pid in pids.items()}
+    cpu["bench+router"] = (time.process_time() - own0) / (t1 - t0)
+    for i in range(started):
+        d.stop_session(f"bench-tp{sessions}-{i}")
+    d.close()
+    time.sleep(0.5)
+    dec = a1 - a0
+    return {"decisions": dec, "seconds": t1 - t0, "per_s": dec / (t1 - t0),
+            "learner_cpu_s": c1 - c0, "per_cpu_s": dec / max(1e-9, c1 - c0),
+            "sessions_started": started, "cpu": cpu}
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--samples", type=int, default=1000, help="decisions per latency figure")
+    p.add_argument("--sessions", type=int, default=40, help="parallel sessions at human pace")
+    p.add_argument("--pace-hz", type=float, default=3.0,
+                   help="advice per second per session at human pace")
+    p.add_argument("--throughput-sessions", type=int, nargs="+", default=[50, 200])
+    p.add_argument("--seconds", type=float, default=8.0, help="throughput window")
+    p.add_argument("--protocol", default="ex1a")
+    p.add_argument("--throughput-protocol", default=None,
+                   help="protocol of the throughput sessions (default: --protocol)")
+    p.add_argument("--variant", default="lunaa-bcr")
+    p.add_argument("--logs", default=None, help="directory for the services' logs")
+    p.add_argument("--profile-learner", metavar="FILE", default=None,
+                   help="run the learner under cProfile, stats written to FILE at the end")
+    p.add_argument("--no-express", action="store_true",
+                   help="experiment: the services send decision topics without Zenoh's express "
+                        "flag (batched), to see what express costs")
+    p.add_argument("--skip-latency", action="store_true", help="throughput only")
+    p.add_argument("--camera", action="store_true",
+                   help="robot_sim publishes a camera frame after each action (off by default: "
+                        "a logic-mode frame costs robot_sim about 9 ms)")
+    args = p.parse_args(argv)
+    if args.samples < 1 or args.sessions < 1 or args.pace_hz <= 0:
+        p.error("--samples, --sessions and --pace-hz must be positive")
+
+    import tempfile
+
+    log_dir = Path(args.logs or tempfile.mkdtemp(prefix="bench-services-"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    print(f"stack: router in-process, learner + robot_sim (logic) + cue_fusion + echo as "
+          f"subprocesses, variant {args.variant}, protocol {args.protocol}; logs in {log_dir}")
+    stack = Stack(args.variant, log_dir, args.camera, args.profile_learner, args.no_express)
+    try:
+        think = 1.0 / args.pace_hz
+        if not args.skip_latency:
+            bare_pace = bare_round_trip(stack.z, args.samples, args.pace_hz * args.sessions)
+            print(fmt("bare zenoh round trip, paced", percentiles(bare_pace)))
+            bare = bare_round_trip(stack.z, args.samples, None)
+            print(fmt("bare zenoh round trip, back-to-back", percentiles(bare)))
+            human = latency_run(stack, args.protocol, args.samples, args.sessions, think, 600,
+                                "h")
+            print(fmt(f"advice->action, human pace ({args.sessions} x {args.pace_hz:g}/s)",
+                      percentiles(human)))
+            b2b = latency_run(stack, args.protocol, args.samples, 1, 0.0, 300, "b")
+            print(fmt("advice->action, back-to-back (1 session)", percentiles(b2b)))
+        for n in args.throughput_sessions:
+            r = throughput_run(stack, args.throughput_protocol or args.protocol, n, args.seconds)
+            print(f"throughput, {n:>4} sessions: {r['per_s']:8,.0f} decisions/s "
+                  f"({r['decisions']:,.0f} in {r['seconds']:.1f} s; learner CPU "
+                  f"{r['learner_cpu_s']:.2f} s = {r['per_cpu_s']:,.0f} decisions per learner "
+                  f"CPU-second; {r['sessions_started']:.0f} sessions played)")
+            print("  CPU use (cores): " + ", ".join(f"{n} {c:.2f}" for n, c in r["cpu"].items())
+                  + f"; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    finally:
+        stack.close()
+
+
+if __name__ == "__main__":
+    main()
