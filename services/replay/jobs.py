@@ -26,6 +26,7 @@ from services.replay.replay import (
     SessionRecord,
     check_complete,
     extract_session,
+    object_sequence,
     replay_config,
     run_unit,
 )
@@ -194,9 +195,10 @@ def plan_units(args: ReplayArgs, loaded: Loaded,
                ) -> list[ReplayUnit]:
     """Work units of at most :data:`UNIT_EXPERIMENTS` experiments for what is not ``done``."""
     units: list[ReplayUnit] = []
-    by_protocol: dict[str, list[tuple[SessionRecord, Protocol]]] = {}
-    for rec, protocol in loaded.records:
-        by_protocol.setdefault(protocol.name, []).append((rec, protocol))
+    by_protocol: dict[tuple[str, tuple[str, ...]], list[tuple[SessionRecord, Protocol]]] = {}
+    for rec, protocol in loaded.records:  # one unit replays one object sequence
+        seq = object_sequence(rec, protocol, spec_for(args, protocol).episodes)
+        by_protocol.setdefault((protocol.name, seq), []).append((rec, protocol))
     for group in by_protocol.values():
         protocol = group[0][1]
         records = [r for r, _ in group]

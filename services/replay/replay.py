@@ -30,6 +30,7 @@ from services.common.messages import (
     Episode,
     FaceAUs,
     Message,
+    State,
     Transition,
     model_for,
     summarise,
@@ -44,7 +45,7 @@ from services.robot_sim.gridworld import Tables
 from services.robot_sim.sorting import SortingEnv, SortObject, Weight, make_sorting_env
 
 #: Topics the replay reads; everything else in a session's log is ignored.
-TOPICS = ("advice_request", "advice", "certainty", "face_aus", "transition", "episode")
+TOPICS = ("state", "advice_request", "advice", "certainty", "face_aus", "transition", "episode")
 
 
 class CorruptSession(ValueError):
@@ -78,6 +79,8 @@ class SessionRecord:
     episodes_done: int
     """Number of leading episodes 0, 1, ... that were recorded to their end."""
     notes: tuple[str, ...] = field(default_factory=tuple)
+    objects: tuple[str | None, ...] = ()
+    """Object id sorted in each recorded episode 0, 1, ... (from its states); None: unknown."""
 
     @property
     def share_incorrect(self) -> float:
@@ -95,12 +98,16 @@ def sorting_env(protocol: Protocol) -> SortingEnv:
         max_steps=protocol.max_steps_per_episode)
 
 
-def episode_objects(protocol: Protocol, episodes: int | None = None) -> list[SortObject]:
-    """The object of every replayed episode: the protocol's plan, cycled up to ``episodes``."""
-    plan = [protocol.object(p.object_id) for p in protocol.plan() if p.object_id is not None]
+def episode_objects(protocol: Protocol, episodes: int | None = None,
+                    recorded: Sequence[str | None] = ()) -> list[SortObject]:
+    """The object of every replayed episode: the one the session sorted in that episode where
+    it was recorded, else the protocol's plan (cycled up to ``episodes``)."""
+    plan = [p.object_id for p in protocol.plan() if p.object_id is not None]
     n = len(plan) if episodes is None else episodes
+    ids = [recorded[i] if i < len(recorded) and recorded[i] else plan[i % len(plan)]
+           for i in range(n)]
     return [SortObject(Weight[o.weight], colour=o.colour, filling=o.filling, name=o.id)
-            for o in (plan[i % len(plan)] for i in range(n))]
+            for o in (protocol.object(str(i)) for i in ids)]
 
 
 def episode_tables(env: SortingEnv, objects: Sequence[SortObject]) -> list[Tables]:
@@ -143,19 +150,26 @@ def extract_session(session_id: str, participant: str, protocol: Protocol,
     log does not hold together (an invalid payload, advice for an unknown request, an advised
     action that was not possible, a state outside the protocol's task)."""
     env = sorting_env(protocol)
+    known = {o.id for o in protocol.objects}
     requests: dict[str, tuple[int, AdviceRequest]] = {}
     advice: dict[str, Advice] = {}
     certainty: dict[str, Certainty] = {}
     faces: list[FaceAUs] = []
     done: set[int] = set()
     notes: list[str] = []
+    objects: dict[int, str | None] = {}
     for seq, topic, payload in events:
         if topic not in TOPICS:
             continue
         msg = _parse(seq, topic, payload)
         if msg.session_id != session_id:
             raise CorruptSession(f"event {seq} ({topic}) names session {msg.session_id!r}")
-        if isinstance(msg, AdviceRequest):
+        if isinstance(msg, State):
+            if msg.object_id is not None and msg.object_id not in known:
+                raise CorruptSession(f"event {seq}: object {msg.object_id!r} is not one of "
+                                     f"{protocol.name}'s")
+            objects.setdefault(msg.episode, msg.object_id)
+        elif isinstance(msg, AdviceRequest):
             requests.setdefault(msg.request_id, (seq, msg))
         elif isinstance(msg, Advice):
             if msg.request_id not in requests:
@@ -200,8 +214,9 @@ def extract_session(session_id: str, participant: str, protocol: Protocol,
     n_done = 0
     while n_done in done:
         n_done += 1
+    recorded = tuple(objects.get(e) for e in range(max(objects, default=-1) + 1))
     return SessionRecord(session_id, participant, protocol.name, tuple(out), n_done,
-                         tuple(notes))
+                         tuple(notes), recorded)
 
 
 def check_complete(record: SessionRecord, advice_episodes: int) -> None:
@@ -256,7 +271,7 @@ def replay_reference(config: LunaaConfig, record: SessionRecord, protocol: Proto
     sorting env: the ground truth :func:`services.learner.engine.run_replay` is tested against.
     Evaluation run j sorts ``eval_objects[j % len]`` (default: the episode objects)."""
     env = sorting_env(protocol)
-    objects = episode_objects(protocol, spec.episodes)
+    objects = episode_objects(protocol, spec.episodes, record.objects)
     evals = list(eval_objects) if eval_objects is not None else objects
     rng = np.random.default_rng(seed)
     m = env.max_steps
@@ -295,7 +310,8 @@ def replay_reference(config: LunaaConfig, record: SessionRecord, protocol: Proto
 # --- one unit of a batch (run in a worker process) ---------------------------------------------
 @dataclass(frozen=True)
 class ReplayUnit:
-    """Experiments of one variant on one protocol: (record index, seed) pairs over ``records``."""
+    """Experiments of one variant on one protocol: (record index, seed) pairs over ``records``,
+    which all sorted the same object sequence (:func:`object_sequence`)."""
 
     variant: str
     config: LunaaConfig
@@ -306,10 +322,15 @@ class ReplayUnit:
     base_seed: int
 
 
+def object_sequence(record: SessionRecord, protocol: Protocol, episodes: int) -> tuple[str, ...]:
+    """The object ids a replay of ``record`` sorts, episode by episode."""
+    return tuple(o.name for o in episode_objects(protocol, episodes, record.objects))
+
+
 def run_unit(unit: ReplayUnit) -> tuple[ReplayUnit, np.ndarray]:
     """The curves (len(pairs), episodes) of a unit, by the vectorised engine."""
     env = sorting_env(unit.protocol)
-    objects = episode_objects(unit.protocol, unit.spec.episodes)
+    objects = episode_objects(unit.protocol, unit.spec.episodes, unit.records[0].objects)
     tables = episode_tables(env, objects)
     advice = advice_table(unit.records, len(env.state_names), unit.spec.advice_episodes)
     advice = replace(advice, group=np.array([g for g, _ in unit.pairs], dtype=np.int64))

@@ -74,9 +74,11 @@ def _dump(msg: Message) -> dict[str, Any]:
 
 def play_session(protocol: Protocol, session_id: str, advisor: Advisor, *, seed: int = 0,
                  variant: str = "lunaa-cr", certainty: bool = True, faces: bool = False,
-                 stop_after: int | None = None) -> list[tuple[str, dict[str, Any]]]:
+                 stop_after: int | None = None,
+                 objects: list[str] | None = None) -> list[tuple[str, dict[str, Any]]]:
     """Every message one session produces: state, advice_request, advice, certainty (optional,
-    b_i from rt as cue_fusion would), face_aus (optional), action, transition, episode."""
+    b_i from rt as cue_fusion would), face_aus (optional), action, transition, episode.
+    ``objects`` overrides the protocol's object order (a lab that shuffles it)."""
     env = sorting_env(protocol)
     rng = np.random.default_rng(seed)
     rules = SessionRules(advice_episodes=protocol.advice.episodes)
@@ -89,8 +91,7 @@ def play_session(protocol: Protocol, session_id: str, advisor: Advisor, *, seed:
     def emit(msg: Message) -> None:
         out.append((msg.topic.value, _dump(msg)))
 
-    objects = episode_objects(protocol)
-    for e, obj in enumerate(objects):
+    for e, obj in enumerate(episode_objects(protocol, recorded=objects or ())):
         if stop_after is not None and e >= stop_after:
             break
         s, info = env.reset(options={"object": obj})

@@ -13,7 +13,8 @@ import pytest
 from sqlalchemy import Engine, delete, func, select
 
 from services.protocols import load_protocol
-from services.replay.jobs import ReplayArgs, run_batch
+from services.replay.jobs import ReplayArgs, load_sessions, plan_units, run_batch
+from services.replay.replay import episode_objects
 from storage import repo
 from storage.db import session_factory
 from storage.replay_results import ReplayResult
@@ -158,3 +159,17 @@ def test_cli_missing_database_and_empty_study(tmp_path: Path, db_url: str,
     assert res.returncode == 2 and "no such database file" in res.stderr
     res = _cli("--db", db_url, "--out", str(tmp_path / "o"))
     assert res.returncode == 2 and "no session to replay" in res.stderr
+
+
+def test_sessions_with_other_object_orders_get_their_own_units(engine: Engine,
+                                                                db_url: str) -> None:
+    plan = [o.name for o in episode_objects(load_protocol("ex1a"))]
+    make_study(engine, "ex1a", 2, seed=1)
+    make_study(engine, "ex1a", 1, seed=2, objects=plan[::-1])
+    args = ReplayArgs(db=db_url, variants=("lunaa-cr",), seeds=2, eval_runs=4, workers=1,
+                      progress=False)
+    loaded = load_sessions(session_factory(engine), args)
+    units = plan_units(args, loaded, lambda ids, variant, key: set())
+    assert sorted(len(u.records) for u in units) == [1, 2]
+    result = run_batch(args)
+    assert len(result.curves["lunaa-cr"]) == 3 and result.computed == 6

@@ -120,3 +120,29 @@ def test_corrupt_and_partial_sessions_are_refused() -> None:
     with pytest.raises(CorruptSession, match="partial"):
         replay.check_complete(rec, 8)
     replay.check_complete(replay.extract_session("s-c", "P01", protocol, _events(msgs)), 8)
+
+
+def test_a_session_is_replayed_on_the_objects_it_sorted() -> None:
+    """A session that sorted the objects in another order is replayed (and evaluated) on its
+    own sequence; run_unit (the batch's path) equals the reference loop on it."""
+    protocol = load_protocol("ex1a")
+    plan = [o.name for o in replay.episode_objects(protocol)]
+    order = plan[::-1]
+    msgs = play_session(protocol, "s-rev", colour_prior(protocol, 0.8), seed=6, objects=order)
+    rec = replay.extract_session("s-rev", "P09", protocol, _events(msgs))
+    assert list(rec.objects) == order
+    assert replay.object_sequence(rec, protocol, 22) == (*order, *plan[:2])
+    spec = RunSpec(episodes=20, advice_episodes=8, eval_runs=6)
+    config = replay.replay_config("lunaa-cr", protocol, **SC)
+    unit = replay.ReplayUnit("lunaa-cr", config, protocol, (rec,), ((0, 0), (0, 3)), spec, 9)
+    _, curves = replay.run_unit(unit)
+    for row, k in zip(curves, (0, 3), strict=True):
+        ref = replay.replay_reference(config, rec, protocol, spec,
+                                      replay.seed_sequence(9, "s-rev", k))
+        np.testing.assert_array_equal(row, ref)
+    forward = replay.extract_session("s-fwd", "P10", protocol, _events(
+        play_session(protocol, "s-fwd", colour_prior(protocol, 0.8), seed=6)))
+    assert replay.object_sequence(forward, protocol, 20) == tuple(plan)
+    bad = [(t, {**p, "object_id": "red-9"} if t == "state" else p) for t, p in msgs]
+    with pytest.raises(CorruptSession, match="red-9"):
+        replay.extract_session("s-rev", "P09", protocol, _events(bad))
