@@ -376,7 +376,7 @@ def _recorded_step(lrn: _Learners, source: _Recorded, episode: int, e: Ints, row
 
 def _evaluate(lrn: _Learners, tables: Tables, block: Floats, explore: bool,
               module: tuple[Ints, Floats] | None, integral: bool,
-              stacked: tuple[Floats, Floats, Bools, Ints] | None = None) -> tuple[Floats, int]:
+              stacked: tuple[Ints, Floats, Bools, Ints] | None = None) -> tuple[Floats, int]:
     """Mean return of every experiment's evaluation runs, all runs in lockstep; and steps.
 
     ``block`` is (n, eval_runs, M, N_UNIFORMS). Tables are frozen, so the shared-control policy
