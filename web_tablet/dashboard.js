@@ -222,7 +222,10 @@ async function exportSession(sessionId, format) {
 function watch(sessionId) {
   if (live?.sessionId === sessionId) return;
   live?.close();
+  const session = sessions.find((x) => x.id === sessionId);
+  const proto = protocols.find((p) => typeof p === "object" && p.name === session?.protocol);
   live = new LiveView(sessionId, token, {
+    protocol: proto?.detail ?? null,
     conn: (kind, text) => {
       $("conn").dataset.state = kind;
       $("conn").textContent = text;

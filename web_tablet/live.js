@@ -25,6 +25,19 @@ function correctness(payload) {
   return undefined;
 }
 
+/**
+ * The right actions of the sorting task (Sec. IV-B) in a state named "WEIGHT/POSITION", from
+ * the protocol's correct_box ({HIGH: 1, LOW: 2}); null when the state cannot be judged.
+ */
+export function sortingOptimal(stateName, correctBox) {
+  const [weight, where] = String(stateName || "").split("/");
+  if (!where || !correctBox) return null;
+  if (weight === "EMPTY") return where === "AT-OBJECT" ? ["GRASP"] : ["GO-TO-OBJECT"];
+  const box = correctBox[weight];
+  if (box === undefined) return null;
+  return where === `AT-BOX-${box}` ? ["DROP"] : [`GO-TO-BOX-${box}`];
+}
+
 /** The learner's reason for a decision (Action.source / rejected / advice_timed_out). */
 export function decisionReason(a) {
   if (a.rejected) return { key: "rejected", text: "rejected the advice" };
@@ -41,8 +54,11 @@ function trustColour(t) {
 }
 
 export class LiveView {
-  constructor(sessionId, token, { conn }) {
+  constructor(sessionId, token, { conn, protocol = null }) {
     this.sessionId = sessionId;
+    /** The session's protocol file (GET /api/protocols detail): judges advice correctness. */
+    this.protocol = protocol;
+    this.requestState = new Map(); // request_id -> state_id
     this.lastSeq = 0;
     this.count = 0;
     this.stateNames = new Map();
@@ -140,14 +156,31 @@ export class LiveView {
   }
 
   on_advice_request(p) {
+    this.requestState.set(p.request_id, p.state_id);
     (p.options || []).forEach((a, i) => p.option_names?.[i] && this.optionNames.set(a, p.option_names[i]));
     $("live-options").textContent = (p.options || []).map((a) => this.name(a)).join(", ");
     $("live-advice").textContent = "waiting for the participant\u2026";
   }
 
+  /** Whether advice was right: the event's own verdict, else the protocol's correct box. */
+  judge(p) {
+    const said = correctness(p);
+    if (said !== undefined) return said;
+    return this.judgeAction(this.requestState.get(p.request_id), p.action);
+  }
+
+  /** Whether advising ``action`` in state ``stateId`` is right by the protocol (sorting). */
+  judgeAction(stateId, action) {
+    if (this.protocol?.task !== "sorting" || stateId === undefined) return undefined;
+    const right = sortingOptimal(this.stateNames.get(stateId), this.protocol.correct_box);
+    const name = this.optionNames.get(action);
+    return right && name ? right.includes(name) : undefined;
+  }
+
   on_advice(p) {
+    const ok = this.judge(p);
+    p = { ...p, correct: ok };
     this.advice.set(p.request_id, p);
-    const ok = correctness(p);
     const box = $("live-advice");
     box.replaceChildren(this.name(p.action), ` after ${fmt(p.response_time_ms / 1000, 2)} s `);
     if (ok !== undefined) {
@@ -171,7 +204,8 @@ export class LiveView {
       (p.p_reject !== null && p.p_reject !== undefined ? ` \u00b7 p_reject ${fmt(p.p_reject)}` : "");
     const advice = p.request_id ? this.advice.get(p.request_id) : undefined;
     const advised = p.advised_action ?? advice?.action;
-    const ok = advice ? correctness(advice) : undefined;
+    const ok = (advice ? correctness(advice) : undefined) ??
+      (advised !== undefined && advised !== null ? this.judgeAction(p.state_id, advised) : undefined);
     const row = el("tr", { dataset: { reason: reason.key } },
       el("td", {}, `${p.episode}/${p.step}`),
       el("td", { class: "mono" }, this.stateNames.get(p.state_id) ?? `s${p.state_id}`),

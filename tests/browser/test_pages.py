@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import csv
+import io
+import json
 import re
 import time
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -58,6 +62,7 @@ class Tablet:
     def __init__(self, page: Any, stack: Stack, session_id: str) -> None:
         self.page, self.stack, self.session_id = page, stack, session_id
         self.taps: list[tuple[str, int, str]] = []  # (request_id, action id, action name)
+        self.where: dict[str, str | None] = {}  # request_id -> state name
 
     def phase(self) -> str:
         return str(self.page.evaluate(PHASE) or "")
@@ -81,7 +86,8 @@ class Tablet:
                 for b in self.page.locator("#options button.option").all()]
 
     def state_name(self, request_id: str) -> str | None:
-        return self.state(request_id).get("state_name")
+        name = self.where[request_id] = self.state(request_id).get("state_name")
+        return name
 
     def state(self, request_id: str) -> dict[str, Any]:
         """The state the request was made in, from the server's committed log."""
@@ -134,22 +140,33 @@ def colour_prior(detail: dict[str, Any]) -> dict[int, str]:
 
 def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
         stack: Stack, browser: Any) -> None:
-    session = stack.new_session("P-ex1a", "ex1a", seed=3)
-    sid = session["id"]
     detail = protocol_detail(stack, "ex1a")
     n_advice = int(detail["advice"]["episodes"])
     prior = colour_prior(detail)
 
-    dash_ctx = browser.new_context(viewport=DESKTOP_SIZE)
+    # The experimenter: token, a participant and an Ex.1A session, all from the dashboard.
+    dash_ctx = browser.new_context(viewport=DESKTOP_SIZE, accept_downloads=True)
     dash = dash_ctx.new_page()
     dash_errors = page_errors(dash)
     dash.goto(f"{stack.base}/")
+    dash.fill("#token", "not-the-token-at-all")
+    dash.click("#login-form button[type=submit]")
+    dash.wait_for_selector("#login-error:text('not accepted')")
+    dash_errors.clear()  # the browser logs the 401 of the wrong token
     dash.fill("#token", TOKEN)
     dash.click("#login-form button[type=submit]")
+    dash.fill("#participant-code", "P-ex1a")
+    dash.click("#participant-form button[type=submit]")
+    dash.locator("#participants td:text-is('P-ex1a')").wait_for()
+    dash.select_option("#session-protocol", "ex1a")
+    dash.fill("#session-seed", "3")
+    dash.click("#session-form button[type=submit]")
+    dash.wait_for_selector("#live:not([hidden])")  # a new session is watched at once
+    sid = str(dash.inner_text("#live-title")).strip()
+    session = stack.api("GET", f"/api/sessions/{sid}")
+    assert (session["protocol"], session["seed"], session["status"]) == ("ex1a", 3, "created")
     row = dash.locator(f"#sessions tr[data-session-id='{sid}']")
     row.wait_for()
-    row.locator("button.watch").click()
-    dash.wait_for_selector("#live:not([hidden])")
 
     tab_ctx = browser.new_context(viewport=TABLET_SIZE, has_touch=True, is_mobile=False)
     tab = tab_ctx.new_page()
@@ -169,6 +186,7 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
         names = tablet.names()
         assert names and all(re.fullmatch(r"[A-Z0-9-]+", n) for n in names), names
         st = tablet.state(rid)
+        tablet.where[rid] = st.get("state_name")
         tablet.tap(rid, human(st.get("state_name"), names, prior_box=prior.get(st["episode"])))
         if len(tablet.taps) == 3:  # live, not afterwards: decisions appear while playing
             wait_until(lambda: dash.locator("#decisions tr").count() >= 2, 10, 0.05,
@@ -203,8 +221,35 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     assert int(dash.get_attribute("#trust-map svg", "data-episodes") or -1) == \
         min(len({t["episode"] for t in trust_rows}), 40)
     assert dash.locator("#live-decision").inner_text().strip() not in {"", "\u2013"}
+    # Correctness of each advice as the protocol defines it (colour prior: partly wrong boxes).
+    def is_wrong(request_id: str, name: str) -> bool:
+        weight, _, where = str(tablet.where[request_id]).partition("/")
+        box = detail["correct_box"].get(weight)
+        if name.startswith("GO-TO-BOX-"):
+            return name != f"GO-TO-BOX-{box}"
+        return name == "DROP" and where != f"AT-BOX-{box}"  # into the wrong box
+    wrong = sum(1 for r, _, n in tablet.taps if is_wrong(r, n))
+    assert 0 < wrong < len(tablet.taps)
+    assert dash.locator("#decisions .verdict-wrong").count() == wrong
+    assert dash.locator("#decisions .verdict-correct").count() == len(tablet.taps) - wrong, \
+        [r.inner_text() for r in dash.locator("#decisions tr").all()]
     for size in (TABLET_SIZE, DESKTOP_SIZE):
         screenshot(dash, "dashboard", size)
+    dash.set_viewport_size(DESKTOP_SIZE)
+
+    # Export buttons: the whole log as CSV and as JSON lines.
+    n_rows = len(stack.db_rows(sid))
+    for fmt in ("csv", "jsonl"):
+        with dash.expect_download() as info:
+            row.locator(f"button[data-export='{fmt}']").click()
+        download = info.value
+        assert download.suggested_filename == f"lunaa-{sid}.{fmt}"
+        text = Path(download.path()).read_text()
+        lines = [line for line in text.splitlines() if line.strip()]
+        if fmt == "jsonl":
+            assert [json.loads(line)["seq"] for line in lines] == list(range(1, n_rows + 1))
+        else:
+            assert len(list(csv.DictReader(io.StringIO(text)))) == n_rows
 
     # The database holds every event: consecutive seqs, each tap as an advice with both clocks.
     assert [s for s, _, _ in rows] == list(range(1, len(rows) + 1))
