@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from services.cli import UsageError
-from services.export.tables import COLUMNS, event_rows
+from services.export.tables import COLUMNS, event_rows, replay_rows
 
 
 def register(sub: Any) -> None:
@@ -17,6 +17,18 @@ def register(sub: Any) -> None:
     p.add_argument("--format", choices=["csv", "parquet"], default="csv")
     p.add_argument("--out", required=True, help="directory for <table>.<format> files")
     p.set_defaults(func=run_export)
+
+
+def _replay_results(db: Any, session_ids: list[str]) -> list[Any]:
+    from sqlalchemy import inspect, select
+
+    from storage.replay_results import ReplayResult
+
+    if not inspect(db.get_bind()).has_table(ReplayResult.__tablename__):
+        return []  # a database from before the replay migration
+    query = (select(ReplayResult).where(ReplayResult.session_id.in_(session_ids))
+             .order_by(ReplayResult.session_id, ReplayResult.variant, ReplayResult.seed))
+    return list(db.scalars(query))
 
 
 def run_export(args: argparse.Namespace) -> int:
@@ -48,6 +60,9 @@ def run_export(args: argparse.Namespace) -> int:
                     "started_at": s.started_at.isoformat() if s.started_at else None,
                     "ended_at": s.ended_at.isoformat() if s.ended_at else None,
                     "n_events": len(rows["events"])})
+            for result in _replay_results(db, [s.id for s in sessions]):
+                for name, values in replay_rows(result).items():
+                    tables[name] += values
     finally:
         engine.dispose()
     out = Path(args.out)

@@ -69,6 +69,24 @@ COLUMNS: dict[str, dict[str, str]] = {
         "object_id": "protocol id of the sorted object, empty if none",
         "run": "protocol run (Ex.2), empty if none",
     },
+    "replay_results": {
+        "session_id": "recorded session that was replayed (lunaa replay)",
+        "variant": "learner variant of the replay",
+        "seed": "seed of the replayed experiment",
+        "params_key": "hash of the replay job's arguments (same key = same job)",
+        "mean_return": "mean evaluation return over all episodes: the per-experiment score",
+        "n_episodes": "number of episodes in the curve",
+        "params_json": "the replay job's arguments as JSON",
+        "created_at": "ISO 8601 UTC time the result was stored",
+    },
+    "replay_curves": {
+        "session_id": "recorded session that was replayed",
+        "variant": "learner variant of the replay",
+        "seed": "seed of the replayed experiment",
+        "params_key": "hash of the replay job's arguments",
+        "episode": "episode (0-based)",
+        "return": "mean evaluation return after that episode",
+    },
 }
 
 _FIELDS = {"decisions": "action", "advice": "advice", "episodes": "episode"}
@@ -92,3 +110,16 @@ def event_rows(session_id: str,
             if ev["topic"] == topic:
                 out[table].append(_row(table, {**payload, **base, "wall_ms": ev["wall_ms"]}))
     return out
+
+
+def replay_rows(result: Any) -> dict[str, list[dict[str, Any]]]:
+    """Rows of the replay tables for one stored replay result (``storage.ReplayResult``)."""
+    key = {"session_id": result.session_id, "variant": result.variant, "seed": result.seed,
+           "params_key": result.params_key}
+    summary = _row("replay_results", {
+        **key, "mean_return": result.mean_return, "n_episodes": len(result.curve),
+        "params_json": json.dumps(result.params),
+        "created_at": result.created_at.isoformat() if result.created_at else None})
+    curve = [_row("replay_curves", {**key, "episode": e, "return": r})
+             for e, r in enumerate(result.curve)]
+    return {"replay_results": [summary], "replay_curves": curve}

@@ -14,6 +14,7 @@ from services.common.messages import Action, Advice, Episode, State, encode
 from services.export.tables import COLUMNS
 from storage import repo
 from storage.db import init_db, session_factory
+from storage.replay_results import ReplayResult
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -36,6 +37,9 @@ def _db(path: Path) -> str:
         ]
         repo.append_events(db, session_id=sid, events=[
             (m.topic.value, json.loads(encode(m)), 1000 * i, 5.0 + i) for i, m in enumerate(msgs)])
+        db.add(ReplayResult(session_id=sid, variant="lunaa-cr", seed=3, params_key="k1",
+                            params={"episodes": 3}, curve=[1.0, 5.0, 9.0], mean_return=5.0))
+        db.commit()
     engine.dispose()
     return sid
 
@@ -63,6 +67,10 @@ def test_export_tables(tmp_path: Path, fmt: str) -> None:
     e = frames["episodes"].iloc[0]
     assert (e["return"], e["object_id"], e["run"]) == (-10.0, "o3", 1)
     assert json.loads(frames["events"].loc[1, "payload_json"])["action"] == 3
+    r = frames["replay_results"].iloc[0]
+    assert (r["session_id"], r["variant"], r["seed"], r["n_episodes"]) == (sid, "lunaa-cr", 3, 3)
+    assert list(frames["replay_curves"]["return"]) == [1.0, 5.0, 9.0]
+    assert list(frames["replay_curves"]["episode"]) == [0, 1, 2]
 
 
 def test_unknown_session_is_a_one_line_error(tmp_path: Path) -> None:
