@@ -215,7 +215,10 @@ const handlers = {
       state.request = null;
       clearOptions("The robot is moving\u2026");
       setPhase("waiting");
+    } else if (!f.request_id && !state.request && !state.over) {
+      setPrompt("The robot carries on by itself now. Please watch.");
     }
+    if (typeof f.episode === "number") $("where").textContent = `Object ${f.episode + 1}`;
   },
 
   episode(f) {
