@@ -21,6 +21,8 @@ def register(sub: Any) -> None:
     cues.add_argument("--json", metavar="FILE", help="write the results as JSON")
     cues.add_argument("--include-partial", action="store_true",
                       help="also analyse sessions that did not play the whole protocol")
+    cues.add_argument("--exclude-face", metavar="CODES",
+                      help="comma-separated participant codes whose face data is left out")
     cues.set_defaults(func=run_cues)
 
     imp = sub.add_parser("import", help="attach external recordings to recorded sessions")
@@ -49,7 +51,9 @@ def run_cues(args: argparse.Namespace) -> int:
         print("lunaa analyze cues: no --out or --json; printing the summary only",
               file=sys.stderr)
     doc = analyze_cues(args.db, protocols=protocols, out=args.out, json_path=args.json,
-                       include_partial=args.include_partial)
+                       include_partial=args.include_partial,
+                       exclude_face={c.strip() for c in (args.exclude_face or "").split(",")
+                                     if c.strip()})
     for k in doc["skipped"]:
         print(f"skipped {k['session_id']} ({k['protocol']}): {k['reason']}", file=sys.stderr)
     if not doc["protocols"]:

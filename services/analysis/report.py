@@ -26,8 +26,13 @@ PAPER: dict[tuple[str, str, str, str], str] = {
 
 
 def analyze_cues(db: str, *, protocols: list[str] | None = None, out: str | None = None,
-                 json_path: str | None = None, include_partial: bool = False) -> dict[str, Any]:
-    """The whole analysis; returns the JSON document (also written to ``json_path``)."""
+                 json_path: str | None = None, include_partial: bool = False,
+                 exclude_face: set[str] | None = None) -> dict[str, Any]:
+    """The whole analysis; returns the JSON document (also written to ``json_path``).
+
+    ``exclude_face``: participant codes whose face data is left out (the paper excluded
+    subjects whose beards spoiled the AUs); their RTs still count.
+    """
     from services.analysis.load import load_sessions, open_db
     from services.analysis.plots import fig6
 
@@ -43,9 +48,14 @@ def analyze_cues(db: str, *, protocols: list[str] | None = None, out: str | None
 
             skipped.append(Skipped(s.session_id, s.protocol, f"corrupt: {err}"))
             continue
+        if exclude_face and s.participant in exclude_face:
+            for r in recs:
+                r.fb, r.n_frames = None, 0
         if recs:
             by_protocol.setdefault(s.protocol, []).extend(recs)
-    doc: dict[str, Any] = {"db": db, "protocols": {}, "skipped": [k.as_dict() for k in skipped],
+    doc: dict[str, Any] = {"db": db, "protocols": {},
+                           "face_excluded": sorted(exclude_face or ()),
+                           "skipped": [k.as_dict() for k in skipped],
                            "sessions": sorted({r.session_id for rs in by_protocol.values()
                                                for r in rs})}
     plot_input = {}

@@ -49,7 +49,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     from services.common.settings import ZenohSettings
     from services.protocols import load_protocol
     from services.simulate.driver import SimConfig, simulate
-    from services.simulate.stack import Api, OwnStack
+    from services.simulate.stack import Api, OwnStack, StackError
 
     if args.participants < 1:
         raise UsageError(f"--participants {args.participants}: must be at least 1")
@@ -71,7 +71,12 @@ def run_simulate(args: argparse.Namespace) -> int:
             db = args.db if "://" in args.db else str(Path(args.db).expanduser().resolve())
             print(f"[simulate] starting router, services and study server (db {db})",
                   file=sys.stderr, flush=True)
-            stack = OwnStack(db, camera=args.camera, log_dir=args.log_dir)
+            try:
+                stack = OwnStack(db, camera=args.camera, log_dir=args.log_dir)
+            except StackError as err:
+                print(str(err), file=sys.stderr)
+                raise UsageError(f"the stack did not start: {str(err).splitlines()[0]}"
+                                 ) from None
             api, endpoint = stack.api, stack.endpoint
             print(f"[simulate] dashboard {stack.base_url}/  token {stack.token}  logs "
                   f"{stack.log_dir}", file=sys.stderr, flush=True)
@@ -92,7 +97,10 @@ def run_simulate(args: argparse.Namespace) -> int:
                   + (f"; ERRORS: {'; '.join(r.errors)}" if r.errors else ""),
                   file=sys.stderr, flush=True)
 
-        results = simulate(api, cfg, z, progress)
+        try:
+            results = simulate(api, cfg, z, progress)
+        except RuntimeError as err:  # the server refused a participant or session
+            raise UsageError(str(err).splitlines()[0]) from None
     finally:
         if z is not None:
             z.close()

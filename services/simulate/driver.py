@@ -15,6 +15,7 @@ wall clock by the time saved. Server-side timestamps stay real.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import threading
@@ -26,6 +27,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
 from services.simulate.face import SyntheticFace
 from services.simulate.participant import Participant, ProtocolView, Traits
@@ -51,6 +53,7 @@ class SessionResult:
     wrong_advice: int = 0
     rejected: int = 0
     feedback: int = 0
+    reconnects: int = 0
     errors: list[str] = field(default_factory=list)
     face_frames: int = 0
     episodes: int = 0
@@ -70,6 +73,8 @@ def correct_names(protocol: Any) -> Callable[[int, str | None], str | None]:
         if not state_name or "/" not in state_name:
             return None
         weight, pos = state_name.split("/", 1)
+        if weight == "UNKNOWN" and 0 <= episode < len(plan) and plan[episode].object_id:
+            weight = protocol.object(plan[episode].object_id).weight
         if weight == "EMPTY":
             return "GRASP" if pos == "AT-OBJECT" else "GO-TO-OBJECT"
         if weight not in protocol.correct_box or not 0 <= episode < len(plan):
@@ -129,6 +134,12 @@ class Tablet:
                 raw = self.ws.recv(timeout=0.25)
             except TimeoutError:
                 continue
+            except ConnectionClosed:  # like the tablet page: reconnect, the server resends
+                time.sleep(0.5)       # the pending advice request
+                with contextlib.suppress(OSError, ConnectionClosed, InvalidHandshake):
+                    self.connect()
+                    result.reconnects += 1
+                continue
             last_frame = time.monotonic()
             self.handle(json.loads(raw), result)
 
@@ -181,7 +192,7 @@ class Tablet:
                                  "options_shown_at_ms": shown, "client_sent_at_ms": end}))
         self.answered.add(rid)
         result.advice += 1
-        want = self.optimal(episode, state_name)
+        want = self.optimal(episode, state_name or d.state)
         if want is not None and want != d.action_name:
             result.wrong_advice += 1
 
@@ -249,13 +260,16 @@ def run_one(api: Any, cfg: SimConfig, index: int, zenoh_session: Any,
     timeout = cfg.session_timeout_s or (120.0 + advised * protocol.max_steps_per_episode
                                         * 12.0 * scale + n_episodes * 2.0)
     t0 = time.monotonic()
-    tablet.connect()
     try:
+        tablet.connect()
         api.call("POST", f"/api/sessions/{sid}/start")
         tablet.run(done, result, timeout, cfg.stall_s or (20.0 if scale < 1.0 else 90.0))
     except SessionStuck as err:
         result.errors.append(f"stuck: {err}")
         log.error("session %s (%s) stuck: %s", sid, code, err)
+    except Exception as err:  # noqa: BLE001 - one broken session must not end the batch
+        result.errors.append(f"stuck: failed: {type(err).__name__}: {err}")
+        log.error("session %s (%s) failed: %r", sid, code, err)
     finally:
         tablet.close()
         if api.call("GET", f"/api/sessions/{sid}")["status"] in ("created", "running", "paused"):

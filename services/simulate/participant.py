@@ -116,6 +116,8 @@ class Decision:
     uncertainty: float
     category: Category
     rule: str | None = None
+    state: str = ""
+    """The state as the participant took it (``UNKNOWN/...`` when the weight was not shown)."""
 
 
 @dataclass
@@ -130,6 +132,8 @@ class Participant:
     switches: int = 0
     _targets: dict[int, int] = field(default_factory=dict)
     """Episode -> the box this participant decided on (drawn once per episode)."""
+    _weights: dict[int, str] = field(default_factory=dict)
+    """Episode -> the sensed weight the tablet showed once the object was lifted."""
 
     # --- advice -------------------------------------------------------------------------------
     def advise(self, episode: int, state_name: str | None,
@@ -138,23 +142,27 @@ class Participant:
         if not options:
             raise ValueError("an advice request without options")
         names = {n: a for a, n in options}
-        weight, pos = _split(state_name, names)
+        weight, pos = _split(state_name, names, len(self.view.box_labels))
+        if weight in ("HIGH", "LOW"):
+            self._weights[episode] = weight
+        elif weight == "UNKNOWN":
+            weight = self._weights.get(episode, "UNKNOWN")
         oid = self.view.episode_objects[episode] if 0 <= episode < len(
             self.view.episode_objects) else None
         if weight == "EMPTY":
             want = "GRASP" if pos == "AT-OBJECT" else "GO-TO-OBJECT"
             name = self._lapse(want, names, self.traits.lapse)
-            return self._decision(names, name, "non_sorting", 0.0)
+            return self._decision(names, name, "non_sorting", 0.0, f"{weight}/{pos}")
         box, u, category = self._target(episode, oid, weight)
         want = "DROP" if pos == f"AT-BOX-{box}" else f"GO-TO-BOX-{box}"
         if want not in names:  # e.g. the state was not shown: any box move
             want = next((n for n in names if n.startswith("GO-TO-BOX-")), options[0][1])
-        return self._decision(names, want, category, u)
+        return self._decision(names, want, category, u, f"{weight}/{pos}")
 
     def _decision(self, names: dict[str, int], name: str, category: Category,
-                  u: float) -> Decision:
+                  u: float, state: str) -> Decision:
         return Decision(names[name], name, self.response_time(category, u), u, category,
-                        self.rule if self.view.kind == "colour" else None)
+                        self.rule if self.view.kind == "colour" else None, state)
 
     def _lapse(self, want: str, names: dict[str, int], p: float) -> str:
         others = [n for n in names if n != want]
@@ -230,13 +238,20 @@ class Participant:
             self.switches += 1
 
 
-def _split(state_name: str | None, names: dict[str, int]) -> tuple[str, str]:
-    """(weight, position) from ``EMPTY/AT-HOME``; guessed from the options when not shown."""
+def _split(state_name: str | None, names: dict[str, int], n_boxes: int) -> tuple[str, str]:
+    """(weight, position) from ``EMPTY/AT-HOME``; from the options when the tablet shows no state
+    (the request can reach the server before its state). The options give the position and
+    whether the arm holds the object (see SortingEnv's possible actions), not the weight:
+    that is ``UNKNOWN`` then."""
     if state_name and "/" in state_name:
         weight, pos = state_name.split("/", 1)
         return weight, pos
+    boxes = {int(n.rsplit("-", 1)[1]) for n in names if n.startswith("GO-TO-BOX-")}
+    missing = [b for b in range(1, n_boxes + 1) if b not in boxes]
     if "GRASP" in names:
         return "EMPTY", "AT-OBJECT"
     if "DROP" in names:
-        return "UNKNOWN", "AT-BOX-?"
-    return "EMPTY", "AT-HOME"
+        return "UNKNOWN", f"AT-BOX-{missing[0]}" if missing else "AT-BOX-?"
+    if "GO-TO-OBJECT" in names:
+        return "EMPTY", f"AT-BOX-{missing[0]}" if missing else "AT-HOME"
+    return "UNKNOWN", "AT-OBJECT"

@@ -227,3 +227,19 @@ def test_bad_input_one_line_errors(study: dict[str, Any], tmp_path: Path) -> Non
         r = lunaa(*args)
         assert r.returncode == 2, (args, r.stderr)
         assert msg in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_exclude_face_keeps_response_times(study: dict[str, Any]) -> None:
+    js = study["tmp"] / "noface.json"
+    r = lunaa("analyze", "cues", "--db", str(study["db"]), "--protocol", "ex2",
+              "--exclude-face", "sim-01,sim-02", "--json", str(js))
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(js.read_text())
+    before, after = study["doc"]["protocols"]["ex2"], doc["protocols"]["ex2"]
+    assert doc["face_excluded"] == ["sim-01", "sim-02"]
+    assert after["n_advice"] == before["n_advice"]
+    g_before, g_after = before["groups"]["sorting"], after["groups"]["sorting"]
+    assert g_after["rt_ms"] == g_before["rt_ms"]
+    assert 0 < g_after["fb"]["n"] < g_before["fb"]["n"]
+    assert "fb" not in after["per_participant"]["sim-01"]["sorting"]
+    assert "fb" in after["per_participant"]["sim-03"]["sorting"]

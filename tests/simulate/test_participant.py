@@ -159,3 +159,31 @@ def test_synthetic_face_moves_more_when_uncertain(tmp_path) -> None:  # type: ig
     assert len(frames) == len(w)
     assert frames[0].timestamp == pytest.approx(1.0) and frames[-1].timestamp == pytest.approx(2.0)
     assert frames[5].aus["AU04_r"] == pytest.approx(w[5].intensities["AU04"], abs=1e-4)
+
+
+@pytest.mark.parametrize("protocol", ["ex1a", "ex2"])
+def test_state_read_from_the_options_when_the_tablet_shows_none(protocol: str) -> None:
+    """Every state's possible actions give its position and whether the arm holds the object."""
+    from services.robot_sim.sorting import SortingEnv
+    from services.simulate.participant import _split
+
+    proto = load_protocol(protocol)
+    env = SortingEnv(n_boxes=proto.n_boxes, correct_box=dict(proto.correct_box))
+    for s, name in enumerate(env.state_names):
+        options = {env.action_names[a]: a for a in np.flatnonzero(env.tables.valid[s])}
+        weight, pos = name.split("/")
+        if weight != "EMPTY" and pos == "AT-HOME":
+            continue  # unreachable: nothing carries the object back home
+        got_w, got_pos = _split(None, options, proto.n_boxes)
+        assert got_pos == pos, name
+        assert got_w == ("EMPTY" if weight == "EMPTY" else "UNKNOWN"), name
+
+
+def test_unshown_weight_is_remembered_within_the_episode() -> None:
+    p = person("ex1b", p_switch=1.0)
+    p.rule = "weight"
+    shown = p.advise(3, "LOW/AT-OBJECT", opts("GO-TO-BOX-1", "GO-TO-BOX-2"))
+    assert shown.action_name == "GO-TO-BOX-2"  # weight rule: LOW -> box 2
+    # the next request arrives before its state: at box 1, holding, name not shown
+    d = p.advise(3, None, opts("DROP", "GO-TO-BOX-2"))
+    assert d.state == "LOW/AT-BOX-1" and d.action_name == "GO-TO-BOX-2"
