@@ -66,6 +66,21 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
+NO_ADVICE = "ex1a-noadvice"
+
+
+def write_no_advice_protocol(directory: Path) -> None:
+    """Ex.1A without its advice phase: every decision is the learner's own (Eq. 12-13)."""
+    import yaml
+
+    from services.protocols import load_protocol
+
+    data = load_protocol("ex1a").model_dump(mode="json", exclude_none=True)
+    data["name"] = NO_ADVICE
+    data["advice"]["episodes"] = 0
+    (directory / f"{NO_ADVICE}.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+
+
 def percentiles(xs: list[float]) -> dict[str, float]:
     s = sorted(xs)
 
@@ -96,7 +111,12 @@ class Stack:
         self.router = bus.open_router(self.endpoint)
         self.log_dir = log_dir
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        proto_dir = log_dir / "protocols"
+        proto_dir.mkdir(exist_ok=True)
+        write_no_advice_protocol(proto_dir)
+        self.protocol_dir = proto_dir
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "LUNAA__LOG_LEVEL": "WARNING",
+               "LUNAA__PROTOCOL_DIR": str(proto_dir), "LUNAA_PROTOCOL_DIR": str(proto_dir),
                "LUNAA__ROBOT_SIM__CAMERA": "true" if camera else "false"}
         for name in SERVICES:
             argv = [sys.executable, "-m", "services.cli", "service", name, "--mode", "client",
@@ -123,11 +143,10 @@ class Stack:
             time.sleep(0.1)
         self.variant = variant
 
-    @staticmethod
-    def n_episodes(protocol: str) -> int:
+    def n_episodes(self, protocol: str) -> int:
         from services.protocols import load_protocol
 
-        return load_protocol(protocol).n_episodes
+        return load_protocol(protocol, self.protocol_dir).n_episodes
 
     def _spawn(self, name: str, argv: list[str], env: dict[str, str]) -> subprocess.Popen[bytes]:
         log = open(self.log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
@@ -285,7 +304,8 @@ class Driver:
         self._stop.set()
         for s in self._subs:
             s.undeclare()
-        for p in self._pubs.values():
+        time.sleep(0.2)  # let callbacks that were running finish with their publishers
+        for p in list(self._pubs.values()):
             p.undeclare()
 
 
@@ -405,9 +425,11 @@ def main(argv: list[str] | None = None) -> None:
                       percentiles(human)))
             b2b = latency_run(stack, args.protocol, args.samples, 1, 0.0, 300, "b")
             print(fmt("advice->action, back-to-back (1 session)", percentiles(b2b)))
-        for n in args.throughput_sessions:
-            r = throughput_run(stack, args.throughput_protocol or args.protocol, n, args.seconds)
-            print(f"throughput, {n:>4} sessions: {r['per_s']:8,.0f} decisions/s "
+        runs = [(args.throughput_protocol or args.protocol, n) for n in args.throughput_sessions]
+        runs += [(NO_ADVICE, n) for n in args.throughput_sessions]
+        for protocol, n in runs:
+            r = throughput_run(stack, protocol, n, args.seconds)
+            print(f"throughput, {protocol}, {n:>4} sessions: {r['per_s']:8,.0f} decisions/s "
                   f"({r['decisions']:,.0f} in {r['seconds']:.1f} s; learner CPU "
                   f"{r['learner_cpu_s']:.2f} s = {r['per_cpu_s']:,.0f} decisions per learner "
                   f"CPU-second; {r['sessions_started']:.0f} sessions played)")

@@ -203,7 +203,9 @@ def main(settings: Settings, stop: threading.Event | None = None) -> None:
     with bus.open_session(settings.zenoh) as z:
         node = LearnerNode(z, settings)
         _subs = [
-            z.declare_subscriber(ALL_SESSIONS_WILDCARD, node._on_sample),
+            # REMOTE: the learner's own actions and requests do not come back to it
+            z.declare_subscriber(ALL_SESSIONS_WILDCARD, node._on_sample,
+                                 allowed_origin=zenoh.Locality.REMOTE),
             bus.declare_queryable(z, f"{ALL_SESSIONS_WILDCARD.rsplit('/', 1)[0]}/"
                                   f"{Topic.TABLES.value}", node._on_query, node.rejects),
             z.liveliness().declare_subscriber(liveliness_wildcard("cue_fusion"),
