@@ -46,16 +46,12 @@ def open_db(db: str) -> Any:
 
 
 def read_events(db: Any, session_id: str) -> list[Event]:
+    """(seq, topic, payload, wall_ms) of every event, in seq order (Core rows, no ORM objects:
+    a session holds thousands of face frames)."""
     from storage import repo
 
-    out: list[Event] = []
-    after = 0
-    while True:
-        page = repo.list_events(db, session_id=session_id, after_seq=after, limit=PAGE)
-        out.extend((e.seq, e.topic, e.payload, e.wall_ms) for e in page)
-        if len(page) < PAGE:
-            return out
-        after = page[-1].seq
+    return [(r["seq"], r["topic"], r["payload"], r["wall_ms"])
+            for r in repo.iter_export_rows(db, session_id=session_id, chunk=PAGE)]
 
 
 def load_sessions(factory: Any, *, protocols: Iterable[str] | None = None,
