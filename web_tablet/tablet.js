@@ -6,7 +6,7 @@
 // A tap made while the connection is down is kept and sent again after reconnecting, until
 // the server acknowledges it. The page never learns the experimenter token and has no control
 // of the session: its only frame to the server is "advice".
-import { ReconnectingSocket, actionLabel, el, imageSrc, wsUrl } from "/static/common.js";
+import { ReconnectingSocket, actionLabel as plainLabel, el, imageSrc, wsUrl } from "/static/common.js";
 
 const $ = (id) => document.getElementById(id);
 const joinCode = decodeURIComponent(location.pathname.replace(/\/+$/, "").split("/").pop() || "");
@@ -48,6 +48,14 @@ function clearNotice(kind) {
     box.textContent = "";
     delete box.dataset.kind;
   }
+}
+
+/** Button text of an action; a box is named by its label when the server sends the boxes
+ *  (hello.boxes = [{id, label}]): "GO-TO-BOX-1" -> "Go to the blue box". */
+function actionLabel(name) {
+  const m = /^GO-TO-BOX-(\d+)$/.exec(String(name));
+  const box = m && (state.hello?.boxes || []).find((b) => String(b.id) === m[1]);
+  return box?.label ? `Go to the ${box.label} box` : plainLabel(name);
 }
 
 function nameOf(action) {

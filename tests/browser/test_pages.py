@@ -63,6 +63,7 @@ class Tablet:
         self.page, self.stack, self.session_id = page, stack, session_id
         self.taps: list[tuple[str, int, str]] = []  # (request_id, action id, action name)
         self.where: dict[str, str | None] = {}  # request_id -> state name
+        self.labels: dict[str, str] = {}  # request_id -> text of the tapped button
 
     def phase(self) -> str:
         return str(self.page.evaluate(PHASE) or "")
@@ -106,6 +107,7 @@ class Tablet:
     def tap(self, request_id: str, name: str) -> None:
         button = self.page.locator(f"#options button[data-action='{name}']")
         action = int(button.get_attribute("data-action-id") or -1)
+        self.labels[request_id] = " ".join(button.inner_text().split())
         button.tap()
         self.taps.append((request_id, action, name))
         self.page.wait_for_function(f"{PHASE} !== 'choosing' || document.getElementById("
@@ -308,7 +310,8 @@ def test_ex2_rejected_advice_is_shown_on_the_tablet(stack: Stack, browser: Any) 
     rid, action, name = tablet.taps[-1]
     assert last["request_id"] == rid and last["advised_action"] == action
     assert "did not follow your advice" in text
-    assert name.replace("-", " ").lower() in text.lower()
+    assert name.startswith(("GO-TO-", "GRASP", "DROP"))
+    assert f"\u201c{tablet.labels[rid]}\u201d" in " ".join(text.split())  # what was tapped
     for size in (TABLET_SIZE, DESKTOP_SIZE):
         screenshot(tab, "tablet-rejection", size)
     # Ex.2 shows the outcome after each episode (Ex.1A never does, see above).
