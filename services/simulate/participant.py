@@ -3,7 +3,8 @@
 Pure: numpy random draws in, advice and response times out; no I/O.
 
 - Ex.1 (boxes with colour labels): task-structure advice (GO-TO-OBJECT, GRASP) is right except
-  for rare lapses; the box is chosen by a *sorting rule*, first the false colour prior (the box
+  for rare lapses (which also, per episode, send the object to another box than the rule's);
+  the box is chosen by a *sorting rule*, first the false colour prior (the box
   whose label colour is the object's colour). With feedback (Ex.1B) a negative outcome lowers
   the participant's confidence and, with probability ``p_switch``, makes it try another rule
   (the opposite colour, or one of the two weight -> box mappings read off the sensed weight the
@@ -177,7 +178,10 @@ class Participant:
             category: Category = "sorting"
             u = 0.0 if not self.view.feedback else 1.0 - self.confidence
             if episode not in self._targets:
-                self._targets[episode] = self._rule_box(obj.get("colour", ""), weight, boxes)
+                box = self._rule_box(obj.get("colour", ""), weight, boxes)
+                if self.rng.random() < self.traits.lapse:  # a slip against the own rule
+                    box = int(self.rng.choice([b for b in boxes if b != box]))
+                self._targets[episode] = box
             return self._targets[episode], u, category
         known = bool(obj.get("known"))
         category = "sorting_known" if known else "sorting_unknown"
