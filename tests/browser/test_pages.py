@@ -408,3 +408,29 @@ def test_tablet_reaches_no_experimenter_control(stack: Stack, browser: Any) -> N
     resp = bad.goto(f"{stack.base}/tablet/ZZZZZZZZ")
     assert resp is not None and resp.status == 404
     ctx.close()
+
+
+@pytest.mark.parametrize("protocol", ["ex1a", "ex2"])
+def test_dashboard_judges_advice_like_the_sorting_env(stack: Stack, browser: Any,
+                                                      protocol: str) -> None:
+    """The page's rule for correct advice agrees with SortingEnv.optimal_action in every state."""
+    from services.robot_sim.sorting import SortingEnv
+
+    detail = protocol_detail(stack, protocol)
+    env = SortingEnv(n_boxes=len(detail["boxes"]), correct_box=detail["correct_box"])
+    page = browser.new_page()
+    page.goto(f"{stack.base}/")
+    judged = page.evaluate(
+        "async ([names, box]) => { const m = await import('/static/live.js');"
+        " return names.map((n) => m.sortingOptimal(n, box)); }",
+        [list(env.state_names), detail["correct_box"]])
+    for s, right in zip(env.state_names, judged, strict=True):
+        assert right == [env.action_names[env.optimal_action(env.state_by_name(s))]], s
+    reasons = page.evaluate(
+        "async () => { const m = await import('/static/live.js'); return ["
+        "m.decisionReason({source: 'advice', rejected: false}).key,"
+        "m.decisionReason({source: 'policy', rejected: true}).key,"
+        "m.decisionReason({source: 'advice_module', rejected: false}).key,"
+        "m.decisionReason({source: 'policy', rejected: false, advice_timed_out: true}).text]; }")
+    assert reasons == ["followed", "rejected", "advice_module", "own policy (advice timed out)"]
+    page.close()
