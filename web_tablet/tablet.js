@@ -315,6 +315,7 @@ function setConn(kind, text) {
 const socket = new ReconnectingSocket(() => wsUrl(`/ws/tablet/${encodeURIComponent(joinCode)}`), {
   onopen() {
     state.connId += 1;
+    $("conn").dataset.connections = String(state.connId);
     setConn("online", "Connected");
   },
   onmessage(frame) {

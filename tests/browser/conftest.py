@@ -190,6 +190,14 @@ class Stack:
         wait_until(self._healthy, 40, 0.2, "study server /healthz")
         self._wait_services()
 
+    def restart_server(self) -> None:
+        """SIGKILL the study server (no cleanup, like a crash) and start it again."""
+        assert self.server.proc is not None
+        self.server.proc.kill()
+        self.server.proc.wait(10)
+        self.server.start()
+        wait_until(self._healthy, 40, 0.2, "restarted study server /healthz")
+
     def _spawn(self, name: str, argv: list[str], env: dict[str, str]) -> Proc:
         p = Proc(name, argv, self.tmp / f"{name}.log", env)
         self.procs.append(p)

@@ -434,3 +434,32 @@ def test_dashboard_judges_advice_like_the_sorting_env(stack: Stack, browser: Any
         "m.decisionReason({source: 'policy', rejected: false, advice_timed_out: true}).text]; }")
     assert reasons == ["followed", "rejected", "advice_module", "own policy (advice timed out)"]
     page.close()
+
+
+def test_tablet_reconnects_to_a_restarted_server(stack: Stack, browser: Any) -> None:
+    """SIGKILL the study server with options on screen: the page comes back by itself."""
+    session = stack.new_session("P-kill", "ex1a", seed=7)
+    sid = session["id"]
+    ctx = browser.new_context(viewport=TABLET_SIZE, has_touch=True)
+    tab = ctx.new_page()
+    errors = page_errors(tab)
+    tab.goto(session["tablet_url"])
+    tab.wait_for_selector("#conn[data-state='online']")
+    stack.api("POST", f"/api/sessions/{sid}/start")
+    tablet = Tablet(tab, stack, sid)
+    rid = tablet.wait_choosing()
+    tablet.tap(rid, human(tablet.state_name(rid), tablet.names()))
+    rid = tablet.wait_choosing()
+    assert tab.get_attribute("#conn", "data-connections") == "1"
+    stack.restart_server()
+    tab.wait_for_selector("#conn[data-state='online'][data-connections='2']", timeout=30_000)
+    assert tablet.wait_choosing() == rid, "the restarted server re-sends the pending request"
+    tablet.tap(rid, human(tablet.state_name(rid), tablet.names()))
+    wait_until(lambda: [p for _, t, p in stack.db_rows(sid)
+                        if t == "action" and p.get("request_id") == rid], 15, 0.1,
+               "the learner acting on advice given after the restart")
+    assert tab.locator("#notice[data-kind='error']").count() == 0
+    stack.api("POST", f"/api/sessions/{sid}/stop")
+    tab.wait_for_function(f"{PHASE} === 'over'", timeout=15_000)
+    assert [e for e in errors if "WebSocket connection to" not in e] == [], errors
+    ctx.close()
