@@ -398,6 +398,7 @@ def main(argv: list[str] | None = None) -> None:
                    help="experiment: the services send decision topics without Zenoh's express "
                         "flag (batched), to see what express costs")
     p.add_argument("--skip-latency", action="store_true", help="throughput only")
+    p.add_argument("--skip-throughput", action="store_true", help="latency only")
     p.add_argument("--camera", action="store_true",
                    help="robot_sim publishes a camera frame after each action (off by default: "
                         "a logic-mode frame costs robot_sim about 9 ms)")
@@ -427,6 +428,8 @@ def main(argv: list[str] | None = None) -> None:
             print(fmt("advice->action, back-to-back (1 session)", percentiles(b2b)))
         runs = [(args.throughput_protocol or args.protocol, n) for n in args.throughput_sessions]
         runs += [(NO_ADVICE, n) for n in args.throughput_sessions]
+        if args.skip_throughput:
+            runs = []
         for protocol, n in runs:
             r = throughput_run(stack, protocol, n, args.seconds)
             print(f"throughput, {protocol}, {n:>4} sessions: {r['per_s']:8,.0f} decisions/s "
