@@ -1,0 +1,196 @@
+"""Experimenter dashboard in Chromium: a whole Ex.1A session live, exports, advice verdicts."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import re
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from .conftest import DESKTOP_SIZE, TABLET_SIZE, TOKEN, Stack, page_errors, screenshot, wait_until
+from .participant import PHASE, Tablet, colour_prior, human, protocol_detail
+
+pytestmark = [pytest.mark.browser, pytest.mark.integration, pytest.mark.slow]
+RECORDED_TOPICS = {"control", "state", "advice_request", "advice", "action", "transition",
+                   "episode", "trust"}
+
+
+def pause_and_resume(dash: Any, row: Any, tab: Any) -> None:
+    """Experimenter pauses: the tablet says so and takes no tap; resume gives the options back."""
+    row.locator("button[data-command='pause']").click()
+    tab.wait_for_selector("body[data-status='paused']", timeout=10_000)
+    assert "paused" in tab.inner_text("#prompt").lower()
+    assert tab.locator("#options button.option:enabled").count() == 0
+    row.locator("button[data-command='resume']").click()
+    tab.wait_for_selector("body[data-status='running']", timeout=10_000)
+
+
+def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
+        stack: Stack, browser: Any) -> None:
+    detail = protocol_detail(stack, "ex1a")
+    n_advice = int(detail["advice"]["episodes"])
+    prior = colour_prior(detail)
+
+    # The experimenter: token, a participant and an Ex.1A session, all from the dashboard.
+    dash_ctx = browser.new_context(viewport=DESKTOP_SIZE, accept_downloads=True)
+    dash = dash_ctx.new_page()
+    dash_errors = page_errors(dash)
+    dash.goto(f"{stack.base}/")
+    dash.fill("#token", "not-the-token-at-all")
+    dash.click("#login-form button[type=submit]")
+    dash.wait_for_selector("#login-error:text('not accepted')")
+    dash_errors.clear()  # the browser logs the 401 of the wrong token
+    dash.fill("#token", TOKEN)
+    dash.click("#login-form button[type=submit]")
+    dash.fill("#participant-code", "P-ex1a")
+    dash.click("#participant-form button[type=submit]")
+    dash.locator("#participants td:text-is('P-ex1a')").wait_for()
+    dash.select_option("#session-protocol", "ex1a")
+    dash.fill("#session-seed", "3")
+    dash.click("#session-form button[type=submit]")
+    dash.wait_for_selector("#live:not([hidden])")  # a new session is watched at once
+    sid = str(dash.inner_text("#live-title")).strip()
+    session = stack.api("GET", f"/api/sessions/{sid}")
+    assert (session["protocol"], session["seed"], session["status"]) == ("ex1a", 3, "created")
+    row = dash.locator(f"#sessions tr[data-session-id='{sid}']")
+    row.wait_for()
+
+    tab_ctx = browser.new_context(viewport=TABLET_SIZE, has_touch=True, is_mobile=False)
+    tab = tab_ctx.new_page()
+    tab_errors = page_errors(tab)
+    tab.goto(session["tablet_url"])
+    tab.wait_for_selector("#conn[data-state='online']")
+    assert tab.locator("#options button").count() == 0
+
+    row.locator("button[data-command='start']").click()  # the experimenter starts it
+    tablet = Tablet(tab, stack, sid)
+    deadline = time.monotonic() + 120
+    while sum(1 for e in stack.events(sid) if e["topic"] == "episode") < n_advice:
+        assert time.monotonic() < deadline, f"session did not progress\n{stack.logs()}"
+        rid = tablet.try_choosing(5_000)  # the last advice episode may end without a request
+        if not rid:
+            continue
+        names = tablet.names()
+        assert names and all(re.fullmatch(r"[A-Z0-9-]+", n) for n in names), names
+        st = tablet.state(rid)
+        tablet.where[rid] = st.get("state_name")
+        tablet.tap(rid, human(st.get("state_name"), names, prior_box=prior.get(st["episode"])))
+        if len(tablet.taps) == 3:  # live, not afterwards: decisions appear while playing
+            wait_until(lambda: dash.locator("#decisions tr").count() >= 2, 10, 0.05,
+                       "decisions on the dashboard during the session")
+            pause_and_resume(dash, row, tab)
+
+    assert tab.locator("#camera").is_visible(), "the robot's camera image is on the tablet"
+    assert dash.locator("#live-camera").is_visible(), "and on the dashboard"
+    # After the advice phase the learner plays the protocol's remaining episodes on its own;
+    # the server marks the session finished and the tablet says so.
+    tab.wait_for_function(f"{PHASE} === 'over'", timeout=60_000)
+    assert "over" in tab.inner_text("#prompt").lower()
+    assert tab.locator("#feedback").is_hidden(), "Ex.1A shows no episode feedback"
+    assert stack.api("GET", f"/api/sessions/{sid}")["status"] == "finished"
+    row.locator(".status[data-status='finished']").wait_for(timeout=10_000)
+
+    # The dashboard showed it live: every committed event, decisions, returns, trust heat map.
+    def caught_up() -> bool:
+        last = max(s for s, t, _ in stack.db_rows(sid) if t != "camera")
+        return int(dash.get_attribute("#live", "data-last-seq") or 0) >= last
+    wait_until(caught_up, 15, 0.1, "dashboard caught up with the database")
+    rows = stack.db_rows(sid)
+    actions = [p for _, t, p in rows if t == "action"]
+    episode_rows = [p for _, t, p in rows if t == "episode"]
+    trust_rows = [p for _, t, p in rows if t == "trust"]
+    assert dash.locator("#decisions tr").count() == min(len(actions), 300)
+    followed = sum(1 for a in actions if a["source"] == "advice" and not a["rejected"])
+    assert dash.locator("#decisions tr[data-reason='followed']").count() == followed > 0
+    assert int(dash.get_attribute("#returns-plot svg", "data-points") or -1) == \
+        len({e["episode"] for e in episode_rows}) > n_advice
+    assert trust_rows, "the learner sends its trust table after each episode"
+    assert int(dash.get_attribute("#trust-map svg", "data-episodes") or -1) == \
+        min(len({t["episode"] for t in trust_rows}), 40)
+    assert dash.locator("#live-decision").inner_text().strip() not in {"", "\u2013"}
+    # Correctness of each advice as the protocol defines it (colour prior: partly wrong boxes).
+    def is_wrong(request_id: str, name: str) -> bool:
+        weight, _, where = str(tablet.where[request_id]).partition("/")
+        box = detail["correct_box"].get(weight)
+        if name.startswith("GO-TO-BOX-"):
+            return name != f"GO-TO-BOX-{box}"
+        return name == "DROP" and where != f"AT-BOX-{box}"  # into the wrong box
+    wrong = sum(1 for r, _, n in tablet.taps if is_wrong(r, n))
+    assert 0 < wrong < len(tablet.taps)
+    assert dash.locator("#decisions .verdict-wrong").count() == wrong
+    assert dash.locator("#decisions .verdict-correct").count() == len(tablet.taps) - wrong, \
+        [r.inner_text() for r in dash.locator("#decisions tr").all()]
+    for size in (TABLET_SIZE, DESKTOP_SIZE):
+        screenshot(dash, "dashboard", size)
+    dash.set_viewport_size(DESKTOP_SIZE)
+
+    # Export buttons: the whole log as CSV and as JSON lines.
+    n_rows = len(stack.db_rows(sid))
+    for fmt in ("csv", "jsonl"):
+        with dash.expect_download() as info:
+            row.locator(f"button[data-export='{fmt}']").click()
+        download = info.value
+        assert download.suggested_filename == f"lunaa-{sid}.{fmt}"
+        text = Path(download.path()).read_text()
+        lines = [line for line in text.splitlines() if line.strip()]
+        if fmt == "jsonl":
+            assert [json.loads(line)["seq"] for line in lines] == list(range(1, n_rows + 1))
+        else:
+            assert len(list(csv.DictReader(io.StringIO(text)))) == n_rows
+
+    # The database holds every event: consecutive seqs, each tap as an advice with both clocks.
+    assert [s for s, _, _ in rows] == list(range(1, len(rows) + 1))
+    assert {t for _, t, _ in rows} >= RECORDED_TOPICS
+    advice = [p for _, t, p in rows if t == "advice"]
+    assert [(a["request_id"], a["action"]) for a in advice] == \
+        [(r, a) for r, a, _ in tablet.taps]
+    # Every step that asked was answered by a tap (after the resume the learner re-asks the
+    # step with a new request, which supersedes the one shown before the pause).
+    asked = {p["request_id"]: (p["episode"], p["step"]) for _, t, p in rows
+             if t == "advice_request"}
+    assert {r for r, _, _ in tablet.taps} <= set(asked)
+    assert set(asked.values()) == {asked[r] for r, _, _ in tablet.taps}
+    for a in advice:
+        assert a["advisor"] == "tablet"
+        assert 0 < a["response_time_ms"] < 60_000
+        # Page clock: shown <= sent; the server's receipt follows (same host, ms tolerance).
+        assert a["options_shown_at_ms"] <= a["client_sent_at_ms"] <= \
+            a["server_received_at_ms"] + 50
+        assert a["client_sent_at_ms"] - a["options_shown_at_ms"] >= a["response_time_ms"] - 50
+    answered = {a["request_id"] for a in actions if a.get("request_id")}
+    assert {r for r, _, _ in tablet.taps} <= answered
+    assert len(stack.events(sid)) == len(rows)
+    assert not dash_errors and not tab_errors, dash_errors + tab_errors
+    tab_ctx.close()
+    dash_ctx.close()
+
+
+@pytest.mark.parametrize("protocol", ["ex1a", "ex2"])
+def test_dashboard_judges_advice_like_the_sorting_env(stack: Stack, browser: Any,
+                                                      protocol: str) -> None:
+    """The page's rule for correct advice agrees with SortingEnv.optimal_action in every state."""
+    from services.robot_sim.sorting import SortingEnv
+
+    detail = protocol_detail(stack, protocol)
+    env = SortingEnv(n_boxes=len(detail["boxes"]), correct_box=detail["correct_box"])
+    page = browser.new_page()
+    page.goto(f"{stack.base}/")
+    judged = page.evaluate(
+        "async ([names, box]) => { const m = await import('/static/live.js');"
+        " return names.map((n) => m.sortingOptimal(n, box)); }",
+        [list(env.state_names), detail["correct_box"]])
+    for s, right in zip(env.state_names, judged, strict=True):
+        assert right == [env.action_names[env.optimal_action(env.state_by_name(s))]], s
+    reasons = page.evaluate(
+        "async () => { const m = await import('/static/live.js'); return ["
+        "m.decisionReason({source: 'advice', rejected: false}).key,"
+        "m.decisionReason({source: 'policy', rejected: true}).key,"
+        "m.decisionReason({source: 'advice_module', rejected: false}).key,"
+        "m.decisionReason({source: 'policy', rejected: false, advice_timed_out: true}).text]; }")
+    assert reasons == ["followed", "rejected", "advice_module", "own policy (advice timed out)"]
+    page.close()
