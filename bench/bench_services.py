@@ -212,6 +212,11 @@ class Driver:
     think_s: float = 0.0
     sent: dict[str, float] = field(default_factory=dict)
     latencies: list[float] = field(default_factory=list)
+    sent_wall: dict[str, float] = field(default_factory=dict)
+    certainty_made: dict[str, float] = field(default_factory=dict)
+    stages: list[tuple[float, float, float]] = field(default_factory=list)
+    """Per advised decision (wall clock, ms): advice put -> certainty made (cue_fusion),
+    max(that, advice put) -> action made (learner), action made -> received (bench)."""
     actions: int = 0
     advised_over: list[str] = field(default_factory=list)
     finished: list[str] = field(default_factory=list)
@@ -228,6 +233,7 @@ class Driver:
             self.z.declare_subscriber(topic_wildcard(Topic.ADVICE_REQUEST), self._on_request),
             self.z.declare_subscriber(topic_wildcard(Topic.ACTION), self._on_action),
             self.z.declare_subscriber(topic_wildcard(Topic.EPISODE), self._on_episode),
+            self.z.declare_subscriber(topic_wildcard(Topic.CERTAINTY), self._on_certainty),
         ]
         self._thread = threading.Thread(target=self._timer, daemon=True)
         self._thread.start()
@@ -263,6 +269,7 @@ class Driver:
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = bus.declare_publisher(self.z, key)
+        self.sent_wall[rid] = time.time() * 1000.0
         self.sent[rid] = time.perf_counter()
         pub.put(raw)
 
@@ -293,6 +300,15 @@ class Driver:
         t0 = self.sent.pop(rid, None)
         if t0 is not None:
             self.latencies.append((t - t0) * 1000.0)
+            now_wall = time.time() * 1000.0
+            put = self.sent_wall.pop(rid, now_wall)
+            made = self.certainty_made.pop(rid, put)
+            self.stages.append((made - put, act["timestamp_ms"] - max(made, put),
+                                now_wall - act["timestamp_ms"]))
+
+    def _on_certainty(self, sample: zenoh.Sample) -> None:
+        c = json.loads(sample.payload.to_bytes())
+        self.certainty_made[c["request_id"]] = c["timestamp_ms"]
 
     def _on_episode(self, sample: zenoh.Sample) -> None:
         sid = json.loads(sample.payload.to_bytes())["session_id"]
@@ -335,6 +351,11 @@ def latency_run(stack: Stack, protocol: str, samples: int, sessions: int, think_
             d.stop_session(f"bench-{tag}-{i}")
     finally:
         d.close()
+    n = min(samples, len(d.stages))
+    for i, name in enumerate(("  stage: advice put -> certainty made (cue_fusion)",
+                              "  stage: -> action made (learner)",
+                              "  stage: action made -> received (bench)")):
+        print(fmt(name, percentiles([st[i] for st in d.stages[:n]])))
     return d.latencies[:samples]
 
 
