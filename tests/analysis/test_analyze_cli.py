@@ -29,6 +29,16 @@ def lunaa(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
                           capture_output=True, text=True, timeout=timeout)
 
 
+def run_main(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
+    """The ``lunaa`` command in this process (no interpreter start-up): code, stdout, stderr."""
+    from services.cli import main
+
+    capsys.readouterr()
+    code = main(list(args))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
 def query(db: Path, sql: str, *params: Any) -> list[tuple[Any, ...]]:
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
     try:
@@ -165,7 +175,8 @@ def _span(db: Path, sid: str) -> tuple[float, float]:
     return float(first), float(last)
 
 
-def test_import_openface_aligns_frames_by_timestamps(study: dict[str, Any]) -> None:
+def test_import_openface_aligns_frames_by_timestamps(study: dict[str, Any],
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
     db, tmp = study["db"], study["tmp"]
     doc = study["doc"]
     ex1a = sorted(r for r, in query(db, "SELECT id FROM sessions WHERE protocol = 'ex1a'")
@@ -179,11 +190,11 @@ def test_import_openface_aligns_frames_by_timestamps(study: dict[str, Any]) -> N
     write_openface_csv(csv, frames, video_start)
     inside = [f for f in frames if first <= video_start + round(
         (f.capture_ms - video_start) / 1000.0, 3) * 1000.0 <= last]
-    r = lunaa("import", "openface", "--session", sid, "--csv", str(csv), "--db", str(db),
-              "--start-wall-ms", str(video_start))
-    assert r.returncode == 0, r.stderr
+    code, out, err = run_main(capsys, "import", "openface", "--session", sid, "--csv", str(csv),
+                              "--db", str(db), "--start-wall-ms", str(video_start))
+    assert code == 0, err
     stored, outside = map(int, re.search(r"(\d+) frames stored as face_aus, (\d+) outside",
-                                         r.stdout).groups())
+                                         out).groups())
     assert stored == len(inside) > 0 and outside == len(frames) - len(inside) > 0
     rows = [json.loads(p) for p, in query(db, "SELECT payload FROM events WHERE session_id = ? "
                                               "AND topic = 'face_aus' ORDER BY seq", sid)]
@@ -196,26 +207,28 @@ def test_import_openface_aligns_frames_by_timestamps(study: dict[str, Any]) -> N
         assert row["intensities"]["AU04"] == pytest.approx(src.intensities["AU04"], abs=1e-4)
         assert row["source"] == "openface.csv"
     # a second stream for the same session is refused, one line
-    again = lunaa("import", "openface", "--session", sid, "--csv", str(csv), "--db", str(db),
-                  "--start-wall-ms", str(video_start))
-    assert again.returncode == 2 and "already has face_aus" in again.stderr
+    code, _, err = run_main(capsys, "import", "openface", "--session", sid, "--csv", str(csv),
+                            "--db", str(db), "--start-wall-ms", str(video_start))
+    assert code == 2 and "already has face_aus" in err
     # --offset-ms is relative to the session's first event
     first2, _ = _span(db, sid2)
-    r2 = lunaa("import", "openface", "--session", sid2, "--csv", str(csv), "--db", str(db),
-               "--offset-ms", "-3000")
-    assert r2.returncode == 0, r2.stderr
+    code, _, err = run_main(capsys, "import", "openface", "--session", sid2, "--csv", str(csv),
+                            "--db", str(db), "--offset-ms", "-3000")
+    assert code == 0, err
     (min_capture,), = query(db, "SELECT min(json_extract(payload, '$.capture_ms')) FROM "
                                 "events WHERE session_id = ? AND topic = 'face_aus'", sid2)
     assert min_capture >= first2 and min_capture - first2 < 1000.0 / 30 + 1
     # the facial analysis now sees the imported frames
     js = tmp / "after.json"
-    r3 = lunaa("analyze", "cues", "--db", str(db), "--protocol", "ex1a", "--json", str(js))
-    assert r3.returncode == 0, r3.stderr
+    code, _, err = run_main(capsys, "analyze", "cues", "--db", str(db), "--protocol", "ex1a",
+                            "--json", str(js))
+    assert code == 0, err
     after = json.loads(js.read_text())["protocols"]["ex1a"]
     assert after["groups"]["non_sorting"]["fb"]["n"] + after["groups"]["sorting"]["fb"]["n"] > 0
 
 
-def test_bad_input_one_line_errors(study: dict[str, Any], tmp_path: Path) -> None:
+def test_bad_input_one_line_errors(study: dict[str, Any], tmp_path: Path,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
     db = study["db"]
     for args, msg in (
             (["analyze", "cues", "--db", str(tmp_path / "none.db")], "no such database file"),
@@ -224,16 +237,18 @@ def test_bad_input_one_line_errors(study: dict[str, Any], tmp_path: Path) -> Non
               "--db", str(db)], "no such file"),
             (["import", "openface", "--session", "s-nope", "--csv", __file__, "--db", str(db)],
              "no such session")):
-        r = lunaa(*args)
-        assert r.returncode == 2, (args, r.stderr)
-        assert msg in r.stderr and "Traceback" not in r.stderr, r.stderr
+        code, _, err = run_main(capsys, *args)
+        assert code == 2, (args, err)
+        lines = [ln for ln in err.splitlines() if ln.startswith("lunaa: error:")]
+        assert len(lines) == 1 and msg in lines[0], err
 
 
-def test_exclude_face_keeps_response_times(study: dict[str, Any]) -> None:
+def test_exclude_face_keeps_response_times(study: dict[str, Any],
+                                           capsys: pytest.CaptureFixture[str]) -> None:
     js = study["tmp"] / "noface.json"
-    r = lunaa("analyze", "cues", "--db", str(study["db"]), "--protocol", "ex2",
-              "--exclude-face", "sim-01,sim-02", "--json", str(js))
-    assert r.returncode == 0, r.stderr
+    code, _, err = run_main(capsys, "analyze", "cues", "--db", str(study["db"]), "--protocol",
+                            "ex2", "--exclude-face", "sim-01,sim-02", "--json", str(js))
+    assert code == 0, err
     doc = json.loads(js.read_text())
     before, after = study["doc"]["protocols"]["ex2"], doc["protocols"]["ex2"]
     assert doc["face_excluded"] == ["sim-01", "sim-02"]
@@ -243,3 +258,21 @@ def test_exclude_face_keeps_response_times(study: dict[str, Any]) -> None:
     assert 0 < g_after["fb"]["n"] < g_before["fb"]["n"]
     assert "fb" not in after["per_participant"]["sim-01"]["sorting"]
     assert "fb" in after["per_participant"]["sim-03"]["sorting"]
+
+
+def test_simulated_ex1a_replayed_lunaa_cr_beats_t_sc(study: dict[str, Any]) -> None:
+    """simulate -> replay: with the colour prior's partly wrong advice, consistency and
+    retro-optimality (LUNAA-CR) learn faster than time-dependent self-confidence (T-SC)."""
+    copy = study["tmp"] / "replay.db"
+    src, dst = sqlite3.connect(study["db"]), sqlite3.connect(copy)
+    src.backup(dst)
+    src.close()
+    dst.close()
+    js = study["tmp"] / "replay.json"
+    r = lunaa("replay", "--db", str(copy), "--protocol", "ex1a", "--variants", "lunaa-cr,t-sc",
+              "--seeds", "10", "--eval-runs", "10", "--no-progress", "--json", str(js))
+    assert r.returncode == 0, r.stderr[-2000:]
+    v = json.loads(js.read_text())["variants"]
+    cr, tsc = v["lunaa-cr"]["per_session"], v["t-sc"]["per_session"]
+    assert set(cr) == set(tsc) and len(cr) == N
+    assert all(cr[s] > tsc[s] for s in cr), (cr, tsc)

@@ -161,10 +161,13 @@ def test_participants_follow_the_colour_prior(ex1b: tuple[Path, dict[str, Any]])
     (["--protocol", "ex1a", "--participants", "1", "--server", "http://127.0.0.1:9",
       "--token", "t" * 20], "no study server answers"),
 ])
-def test_bad_arguments_one_line(args: list[str], message: str, tmp_path: Path) -> None:
-    r = subprocess.run([sys.executable, "-m", "services.cli", "simulate", *args], cwd=tmp_path,
-                       capture_output=True, text=True, timeout=60,
-                       env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
-    assert r.returncode == 2, r.stderr
-    assert message in r.stderr and "Traceback" not in r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+def test_bad_arguments_one_line(args: list[str], message: str, tmp_path: Path,
+                                capsys: pytest.CaptureFixture[str],
+                                monkeypatch: pytest.MonkeyPatch) -> None:
+    from services.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["simulate", *args]) == 2
+    err = capsys.readouterr().err
+    assert err.count("lunaa: error:") == 1 and message in err, err
+    assert not list(tmp_path.iterdir()), "nothing is created for a refused command"
