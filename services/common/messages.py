@@ -78,7 +78,7 @@ class Control(Message):
     seed: int | None = None
     """Seed of the learner's and simulator's random draws; None means 0."""
     run: int | None = Field(default=None, ge=0)
-    """Run of the protocol to play (Ex.2 has runs 0..2 after familiarisation); None: all."""
+    """Index into the protocol's ``runs`` to play (Ex.2: 0 familiarisation, 1-3); None: all."""
     participant_id: str | None = None
 
     @model_validator(mode="after")
