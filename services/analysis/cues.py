@@ -98,14 +98,23 @@ class AdviceRecord:
         return None if v is None else float(v)
 
 
+#: Topics whose payloads the analysis reads; they are validated against their models. Others
+#: need only be JSON objects (camera frames, e.g., are stored as metadata without the image).
+ANALYSED_TOPICS = frozenset({Topic.STATE, Topic.ADVICE_REQUEST, Topic.ADVICE, Topic.FACE_AUS,
+                             Topic.EPISODE})
+
+
 def validate(events: Iterable[Event]) -> list[Event]:
-    """Every payload checked against its topic's model; :class:`CorruptSession` otherwise."""
+    """Payloads of :data:`ANALYSED_TOPICS` checked against their topic's model, every payload
+    a JSON object of a known topic; :class:`CorruptSession` otherwise."""
     out = []
     for seq, topic, payload, wall_ms in events:
         if not isinstance(payload, dict):
             raise CorruptSession(f"event {seq} ({topic}): payload is not a JSON object")
         try:
-            model_for(topic).model_validate(payload)
+            model = model_for(topic)
+            if topic in ANALYSED_TOPICS:
+                model.model_validate(payload)
         except Exception as err:  # noqa: BLE001 - pydantic or unknown topic: the reason is kept
             first = str(err).splitlines()
             raise CorruptSession(f"event {seq} ({topic}): "

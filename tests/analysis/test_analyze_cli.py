@@ -81,7 +81,8 @@ def add_broken_sessions(db: Path) -> dict[str, str]:
 def study(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     tmp = tmp_path_factory.mktemp("study")
     db = tmp / "study.db"
-    stack = OwnStack(str(db), log_dir=str(tmp / "logs"))
+    # camera on: its frames are recorded as metadata only, which must not look corrupt
+    stack = OwnStack(str(db), log_dir=str(tmp / "logs"), camera=True)
     try:
         server = ["--server", stack.base_url, "--token", stack.token, "--speed", "fast"]
         # Ex.2 with faces on Zenoh; Ex.1A without (no --connect): faces come from import below
@@ -112,6 +113,8 @@ def test_broken_sessions_reported_and_skipped(study: dict[str, Any]) -> None:
     assert reasons[broken["not_json"]].startswith("corrupt:")
     assert all(f"skipped {sid}" in study["stderr"] for sid in broken.values())
     assert doc["protocols"]["ex1a"]["n_sessions"] == doc["protocols"]["ex2"]["n_sessions"] == N
+    (n_camera,), = query(study["db"], "SELECT count(*) FROM events WHERE topic = 'camera'")
+    assert n_camera > 0
     assert "## Skipped sessions" in (study["out"] / "report.md").read_text()
 
 

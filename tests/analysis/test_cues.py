@@ -90,6 +90,10 @@ def test_validate_names_the_bad_event() -> None:
         validate([(1, "state", "oops", 0.0)])  # type: ignore[list-item]
     with pytest.raises(CorruptSession, match="event 1 \\(weird\\)"):
         validate([(1, "weird", {}, 0.0)])
+    # camera frames are recorded as metadata (no image): not a reason to skip a session
+    meta = {"schema_version": 1, "session_id": SID, "episode": 0, "step": 0, "width": 320,
+            "height": 240, "encoding": "png", "data_len": 1234}
+    assert validate([(1, "camera", meta, 0.0)]) == [(1, "camera", meta, 0.0)]
 
 
 def _records(rts: dict[str, list[float]]) -> list[Any]:
