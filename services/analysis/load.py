@@ -54,6 +54,16 @@ def read_events(db: Any, session_id: str) -> list[Event]:
             for r in repo.iter_export_rows(db, session_id=session_id, chunk=PAGE)]
 
 
+def expected_episodes(protocol: Any, events: list[Event]) -> int:
+    """Episodes a complete session plays: all of the protocol's, or those of the run(s) its
+    ``start`` commands named (``Control.run``)."""
+    runs = [p.get("run") for _, t, p, _ in events if t == "control" and p.get("command") ==
+            "start"]
+    if not runs or any(r is None for r in runs) or protocol.task != "sorting":
+        return int(protocol.n_episodes)
+    return sum(1 for p in protocol.plan() if p.run in set(runs))
+
+
 def load_sessions(factory: Any, *, protocols: Iterable[str] | None = None,
                   include_partial: bool = False, protocol_dir: Any = None
                   ) -> tuple[list[tuple[SessionData, Any]], list[Skipped]]:
@@ -94,9 +104,10 @@ def load_sessions(factory: Any, *, protocols: Iterable[str] | None = None,
                                                     f"{str(err).splitlines()[0][:200]}"))
             continue
         n_ep = sum(1 for _, t, _, _ in events if t == "episode")
-        if not include_partial and (status not in FINAL or n_ep < proto.n_episodes):
+        want = expected_episodes(proto, events)
+        if not include_partial and (status not in FINAL or n_ep < want):
             skipped.append(Skipped(sid, proto_name, f"partial: status {status}, {n_ep} of "
-                                                    f"{proto.n_episodes} episodes"))
+                                                    f"{want} episodes"))
             continue
         if not any(t == "advice" for _, t, _, _ in events):
             skipped.append(Skipped(sid, proto_name, "no advice recorded"))

@@ -166,3 +166,14 @@ def test_summarise_compares_every_pair_present() -> None:
              if (t["metric"], t["a"], t["b"]) == ("rt_ms", "sorting_unknown", "sorting_known"))
     assert t["n"] == 5 and t["median_a"] == 2500 and t["median_b"] == 1125
     assert s["groups"]["sorting_unknown"]["rt"]["median"] < 1.0
+
+
+def test_a_session_of_one_run_is_complete_with_that_run() -> None:
+    from services.analysis.load import expected_episodes
+
+    proto = load_protocol("ex2")
+    start = {"schema_version": 1, "session_id": SID, "command": "start", "protocol": "ex2"}
+    assert expected_episodes(proto, [(1, "control", start, 0.0)]) == 22
+    assert expected_episodes(proto, [(1, "control", {**start, "run": 0}, 0.0)]) == 4
+    assert expected_episodes(proto, [(1, "control", {**start, "run": 2}, 0.0)]) == 6
+    assert expected_episodes(proto, []) == 22
