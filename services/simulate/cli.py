@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +43,8 @@ def register(sub: Any) -> None:
     p.add_argument("--camera", action="store_true", help="robot_sim sends camera frames")
     p.add_argument("--log-dir", help="logs of the started stack (default: a temporary dir)")
     p.add_argument("--json", metavar="FILE", help="write the per-session summary as JSON")
+    p.add_argument("--keep-running", action="store_true",
+                   help="keep the started stack (dashboard) up afterwards until Ctrl-C")
     p.set_defaults(func=run_simulate)
 
 
@@ -98,9 +102,17 @@ def run_simulate(args: argparse.Namespace) -> int:
                   file=sys.stderr, flush=True)
 
         try:
-            results = simulate(api, cfg, z, progress)
+            results = simulate(api, cfg, z, progress,
+                               lambda line: print(f"[simulate] {line}", file=sys.stderr,
+                                                  flush=True))
         except RuntimeError as err:  # the server refused a participant or session
             raise UsageError(str(err).splitlines()[0]) from None
+        if stack is not None and args.keep_running:
+            print(f"[simulate] done; dashboard {stack.base_url}/ stays up, Ctrl-C to stop",
+                  file=sys.stderr, flush=True)
+            with contextlib.suppress(KeyboardInterrupt):
+                while all(c.alive() for c in stack.children):
+                    time.sleep(0.5)
     finally:
         if z is not None:
             z.close()

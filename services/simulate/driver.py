@@ -228,7 +228,8 @@ def _participant_id(api: Any, code: str, lock: threading.Lock) -> int:
 
 
 def run_one(api: Any, cfg: SimConfig, index: int, zenoh_session: Any,
-            lock: threading.Lock) -> SessionResult:
+            lock: threading.Lock, announce: Callable[[str], None] | None = None
+            ) -> SessionResult:
     """One participant's whole session, from creation to ``stop``."""
     from services.protocols import load_protocol
 
@@ -263,6 +264,9 @@ def run_one(api: Any, cfg: SimConfig, index: int, zenoh_session: Any,
     try:
         tablet.connect()
         api.call("POST", f"/api/sessions/{sid}/start")
+        if announce is not None:
+            announce(f"{code} {sid} started ({cfg.protocol}, {result.variant}); tablet "
+                     f"{s.get('tablet_url')}")
         tablet.run(done, result, timeout, cfg.stall_s or (20.0 if scale < 1.0 else 90.0))
     except SessionStuck as err:
         result.errors.append(f"stuck: {err}")
@@ -282,7 +286,8 @@ def run_one(api: Any, cfg: SimConfig, index: int, zenoh_session: Any,
 
 
 def simulate(api: Any, cfg: SimConfig, zenoh_session: Any,
-             progress: Callable[[SessionResult], None] | None = None) -> list[SessionResult]:
+             progress: Callable[[SessionResult], None] | None = None,
+             announce: Callable[[str], None] | None = None) -> list[SessionResult]:
     """All participants, ``cfg.concurrency`` sessions at a time; results in participant order."""
     from services.protocols import load_protocol
 
@@ -293,7 +298,7 @@ def simulate(api: Any, cfg: SimConfig, zenoh_session: Any,
     ProtocolView.of(load_protocol(cfg.protocol))  # a bad protocol fails before any session
     lock = threading.Lock()
     with ThreadPoolExecutor(max_workers=max(1, cfg.concurrency)) as pool:
-        futures = [pool.submit(run_one, api, cfg, i, zenoh_session, lock)
+        futures = [pool.submit(run_one, api, cfg, i, zenoh_session, lock, announce)
                    for i in range(cfg.participants)]
         results = []
         for f in futures:
