@@ -35,9 +35,18 @@ ROUTER_CODE = (
     "while True: time.sleep(3600)\n"
 )
 
-if not os.path.exists(CHROMIUM):  # .ci/run installs it; elsewhere: apt-get install chromium
-    pytest.skip(f"{CHROMIUM} is absent (apt-get install chromium); browser tests skipped",
-                allow_module_level=True)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Skip this folder's tests, saying why, where Debian's Chromium is not installed
+    (.ci/run installs it; elsewhere: apt-get install chromium)."""
+    if os.path.exists(CHROMIUM):
+        return
+    here = Path(__file__).resolve().parent
+    skip = pytest.mark.skip(reason=f"{CHROMIUM} is absent (apt-get install chromium)")
+    for item in items:
+        if here in Path(str(item.path)).resolve().parents:
+            item.add_marker(skip)
 
 
 def free_port() -> int:
