@@ -99,6 +99,10 @@ def run_play(args: argparse.Namespace) -> int:
                 except ValueError as exc:
                     print(f"[play] {exc}", file=sys.stderr)
             for event in player.due(now):
+                if event.topic == Topic.CAMERA.value and "data_b64" not in event.payload:
+                    # The recorder keeps camera frames as metadata only (no image to show).
+                    rejects.reject("camera_metadata_only", "", event.topic)
+                    continue
                 payload = {**event.payload, "session_id": target}
                 try:
                     message = model_for(event.topic).model_validate(payload)
@@ -108,7 +112,7 @@ def run_play(args: argparse.Namespace) -> int:
                 pubs.send(message)
                 sent += 1
         time.sleep(0.2)  # let the last reliable puts leave before the session closes
-    skipped = rejects.total
+    skipped = ", ".join(f"{n} {reason}" for reason, n in sorted(rejects.counts.items()))
     print(f"[play] published {sent} events of {args.session} as {target}"
-          + (f", skipped {skipped} invalid" if skipped else ""), file=sys.stderr)
+          + (f", skipped {skipped}" if skipped else ""), file=sys.stderr)
     return 0

@@ -40,6 +40,8 @@ def _record(db_path: Path) -> list[Message]:
         events = [(m.topic.value, json.loads(encode(m)), i * 50_000_000,
                    1000.0 + i) for i, m in enumerate(messages)]
         events.append(("state", {"schema_version": 1, "session_id": SID, "bad": 1}, 10**9, 0.0))
+        events.append(("camera", {"schema_version": 1, "session_id": SID, "episode": 2, "step": 0,
+                                  "width": 8, "height": 8, "data_len": 99}, 10**9, 0.0))
         repo.append_events(db, session_id=SID, events=events)
     engine.dispose()
     return messages
@@ -72,7 +74,8 @@ def test_play_republishes_in_order_with_filter_seek_and_rename(tmp_path: Path) -
         done = _play(db, endpoint, "--speed", "2")
         elapsed = time.monotonic() - t0
         assert done.returncode == 0, done.stderr
-        assert "published 9 events" in done.stderr and "skipped 1 invalid" in done.stderr
+        assert "published 9 events" in done.stderr
+        assert "skipped 1 camera_metadata_only, 1 invalid_recorded" in done.stderr
         time.sleep(0.3)
         with lock:
             assert [type(m) for _, m in got] == [type(m) for m in recorded]
