@@ -121,6 +121,9 @@ class AdviceRequest(Message):
     state_id: StateId
     options: list[ActionId] = Field(min_length=1)
     option_names: list[str] = Field(default_factory=list)
+    state_name: str | None = None
+    """Readable state (copied from the robot's ``state``), so a receiver needs no other topic:
+    Zenoh orders messages per publisher only, and state and request come from two services."""
     episode: int = Field(default=0, ge=0)
     step: int = Field(default=0, ge=0)
     timeout_ms: float | None = Field(default=None, gt=0)

@@ -127,7 +127,8 @@ class LearnerSession:
             return [self._decide(msg, None)]
         request = AdviceRequest(
             session_id=self.session_id, request_id=new_request_id(), state_id=msg.state_id,
-            options=msg.actions, option_names=msg.action_names, episode=msg.episode,
+            options=msg.actions, option_names=msg.action_names, state_name=msg.state_name,
+            episode=msg.episode,
             step=msg.step, timeout_ms=self.rules.advice_timeout_ms)
         self.pending = _Pending(request, now_ms + self.rules.advice_timeout_ms)
         return [request]

@@ -92,8 +92,9 @@ class TabletView:
             names = p.get("option_names") or []
             options = [{"id": a, "name": names[i] if i < len(names) else str(a)}
                        for i, a in enumerate(p.get("options", []))]
-            state_name = (self._state.get("state_name")
-                          if self._state.get("state_id") == p.get("state_id") else None)
+            state_name = p.get("state_name") or (
+                self._state.get("state_name")
+                if self._state.get("state_id") == p.get("state_id") else None)
             self.pending = {"type": "advice_request", "request_id": p.get("request_id"),
                             "options": options, "state_name": state_name,
                             "episode": p.get("episode", 0), "step": p.get("step", 0),
