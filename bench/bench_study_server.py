@@ -24,7 +24,6 @@ import asyncio
 import json
 import os
 import random
-import socket
 import statistics
 import subprocess
 import sys
@@ -40,6 +39,7 @@ sys.path.insert(0, str(ROOT))
 
 from services.common import bus  # noqa: E402
 from services.common.keys import liveliness_wildcard  # noqa: E402
+from services.common.polling import free_port  # noqa: E402
 from services.common.settings import ZenohSettings  # noqa: E402
 
 SERVICES = ("learner", "robot_sim", "cue_fusion")
@@ -62,12 +62,6 @@ def cpu_seconds(pid: int) -> float:
     """utime + stime of a process from /proc (Linux)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def spawn(name: str, argv: list[str], log_dir: Path, env: dict[str, str]) -> subprocess.Popen:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import logging
-import socket
 import threading
 import time
 from collections import Counter
@@ -21,6 +20,7 @@ from services.common.keys import (
     parse_key,
 )
 from services.common.messages import DecodeError, Message, decode, decode_sample, encode
+from services.common.polling import free_port
 from services.common.settings import ZenohSettings
 
 log = logging.getLogger(__name__)
@@ -120,10 +120,7 @@ def open_router(listen: str | Iterable[str] = "tcp/127.0.0.1:7447", *,
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
     """``tcp/<host>:<port>`` with a port that was free a moment ago (for tests)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        port = s.getsockname()[1]
-    return f"tcp/{host}:{port}"
+    return f"tcp/{host}:{free_port(host)}"
 
 
 # --- publishing -------------------------------------------------------------------------------

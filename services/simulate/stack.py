@@ -7,7 +7,6 @@ import json
 import os
 import secrets
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -18,6 +17,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from services.common.polling import free_port, wait_until
+
 SERVICES = ("learner", "robot_sim", "cue_fusion")
 START_TIMEOUT_S = 60.0
 
@@ -26,21 +27,8 @@ class StackError(RuntimeError):
     """The stack did not come up (a child died or a timeout passed); the message says which."""
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _wait(pred: Callable[[], Any], timeout: float, what: str, interval: float = 0.1) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        value = pred()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise StackError(f"timed out after {timeout:g} s waiting for {what}")
-        time.sleep(interval)
+    return wait_until(pred, timeout, what, interval=interval, error=StackError)
 
 
 class Api:

@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 import zenoh
 
-from services.common import bus
+from services.common import bus, polling
 from services.common.keys import Topic, build_key, liveliness_wildcard, session_wildcard
 from services.common.messages import Advice, AdviceRequest, Control, Message, State
 from services.common.settings import ZenohSettings
@@ -33,15 +33,8 @@ ROUTER_CODE = (
 
 def wait_until(pred: Callable[[], Any], timeout: float = 10.0, interval: float = 0.02,
                what: str = "condition") -> Any:
-    """Poll ``pred`` until it returns something truthy; fail the test after ``timeout`` s."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = pred()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(interval)
+    """`services.common.polling.wait_until` with the interval third, as these tests call it."""
+    return polling.wait_until(pred, timeout, what, interval=interval)
 
 
 class ServiceProc:

@@ -11,7 +11,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +30,7 @@ from services.common.messages import (
     Transition,
     encode,
 )
+from services.common.polling import wait_until
 from services.common.settings import RobotSimSettings, Settings, ZenohSettings
 from services.protocols import load_protocol
 from services.robot_sim import node as rn
@@ -84,14 +85,6 @@ def client_settings(ep: str) -> ZenohSettings:
 def z(router: str) -> Iterator[zenoh.Session]:
     with bus.open_session(client_settings(router)) as s:
         yield s
-
-
-def wait_until(pred: Callable[[], Any], timeout: float = WAIT, what: str = "condition") -> Any:
-    deadline = time.monotonic() + timeout
-    while not (value := pred()):
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.01)
-    return value
 
 
 @pytest.fixture(scope="module")

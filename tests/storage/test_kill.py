@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from services.common import bus
+from services.common import bus, polling
 from services.common.keys import build_key
 from services.common.messages import Transition
 from services.common.settings import ZenohSettings
@@ -72,11 +72,7 @@ class Child:
 
 
 def wait_until(cond: Callable[[], bool], timeout: float = WAIT) -> None:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError("timed out")
-        time.sleep(0.005)
+    polling.wait_until(cond, timeout, interval=0.005)
 
 
 @pytest.mark.parametrize("synchronous", ["NORMAL", "FULL"])

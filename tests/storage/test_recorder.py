@@ -14,7 +14,7 @@ import pytest
 import zenoh
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.common import bus
+from services.common import bus, polling
 from services.common.keys import build_key
 from services.common.messages import (
     Action,
@@ -64,11 +64,7 @@ def rec(router: str, factory: sessionmaker[Session]) -> Iterator[Recorder]:
 
 
 def wait_until(cond: Callable[[], bool], timeout: float = WAIT) -> None:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError("timed out")
-        time.sleep(0.01)
+    polling.wait_until(cond, timeout, interval=0.01)
 
 
 def wait_matched(z: zenoh.Session, key: str) -> None:

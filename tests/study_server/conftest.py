@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import queue
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -20,29 +19,13 @@ from websockets.sync.client import ClientConnection, connect
 from services.common import bus
 from services.common.keys import build_key
 from services.common.messages import Message
+from services.common.polling import free_port, wait_until
 from services.common.settings import ZenohSettings
 from services.study_server.cli import WS_HARD_LIMIT_FACTOR
 from services.study_server.config import ServerSettings
 from services.study_server.main import create_app
 
 TOKEN = "test-token-0123456789abcdef"
-
-
-def wait_until(pred: Callable[[], Any], timeout: float = 10.0, what: str = "condition") -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        value = pred()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def zsettings(endpoint: str) -> ZenohSettings:
