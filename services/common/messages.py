@@ -335,6 +335,15 @@ class DecodeError(ValueError):
                          else f"{topic}: {reason.value}: {detail}")
 
 
+class Rejected(ValueError):
+    """A well-formed message that does not fit the receiver's state (stale request, unknown
+    session, impossible action); ``reason`` is the key of the reject counter."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        self.reason = reason
+        super().__init__(f"{reason}: {detail}")
+
+
 def encode(message: Message) -> bytes:
     """JSON bytes of a message (``return_`` serialised as ``return``)."""
     return message.model_dump_json(by_alias=True).encode()

@@ -40,6 +40,7 @@ from services.common.messages import (
     Control,
     FaceAUs,
     Message,
+    Rejected,
     now_ms,
 )
 from services.common.settings import CueFusionSettings, Settings
@@ -65,14 +66,6 @@ MAX_REQUESTS = 256
 MAX_SESSIONS = 10_000
 SESSION_IDLE_MS = 3_600_000.0
 """A session not heard of for an hour is forgotten."""
-
-
-class Rejected(ValueError):
-    """A well-formed message that does not fit; ``reason`` is the reject counter's key."""
-
-    def __init__(self, reason: str, detail: str) -> None:
-        self.reason = reason
-        super().__init__(f"{reason}: {detail}")
 
 
 def thresholds_from(settings: CueFusionSettings) -> CueThresholds:

@@ -21,10 +21,10 @@ from services.common.keys import (
     Topic,
     liveliness_wildcard,
 )
-from services.common.messages import Control, DecodeError, Message, decode_sample
+from services.common.messages import Control, DecodeError, Message, Rejected, decode_sample
 from services.common.settings import Settings
 from services.learner.config import variant_config
-from services.learner.sessions import LearnerSession, Rejected, SessionRules
+from services.learner.sessions import LearnerSession, SessionRules
 
 log = logging.getLogger("services.learner")
 SERVICE = "learner"

@@ -18,6 +18,7 @@ from services.common.messages import (
     AdviceRequest,
     Certainty,
     Message,
+    Rejected,
     State,
     TablesReply,
     Transition,
@@ -26,14 +27,6 @@ from services.common.messages import (
 )
 from services.learner.agent import Decision, LunaaAgent, Uniforms
 from services.learner.config import LunaaConfig
-
-
-class Rejected(ValueError):
-    """A message that is well formed but does not fit the session; ``reason`` is a counter key."""
-
-    def __init__(self, reason: str, detail: str) -> None:
-        self.reason = reason
-        super().__init__(f"{reason}: {detail}")
 
 
 @dataclass(frozen=True)

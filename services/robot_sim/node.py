@@ -36,6 +36,7 @@ from services.common.messages import (
     Control,
     Episode,
     Message,
+    Rejected,
     State,
     Transition,
 )
@@ -59,14 +60,6 @@ log = logging.getLogger("services.robot_sim")
 SERVICE = "robot_sim"
 MAX_SESSIONS = 1000
 """Concurrent sessions of one process (each pybullet session holds a physics client)."""
-
-
-class Rejected(ValueError):
-    """A well-formed message that does not fit the session; ``reason`` is a counter key."""
-
-    def __init__(self, reason: str, detail: str) -> None:
-        self.reason = reason
-        super().__init__(f"{reason}: {detail}")
 
 
 # --- what a session plays -------------------------------------------------------------------

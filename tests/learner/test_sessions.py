@@ -9,12 +9,13 @@ from services.common.messages import (
     Advice,
     AdviceRequest,
     Certainty,
+    Rejected,
     State,
     Transition,
     Trust,
 )
 from services.learner.config import variant_config
-from services.learner.sessions import LearnerSession, Rejected, SessionRules
+from services.learner.sessions import LearnerSession, SessionRules
 
 SID = "s-test"
 
