@@ -69,14 +69,6 @@ instructions: reach the goal
 """
 
 
-@pytest.fixture(scope="module")
-def router() -> Iterator[str]:
-    ep = bus.free_tcp_endpoint()
-    r = bus.open_router(ep)
-    yield ep
-    r.close()
-
-
 def client_settings(ep: str) -> ZenohSettings:
     return ZenohSettings(mode="client", connect=[ep], multicast_scouting=False)
 

@@ -9,7 +9,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -26,14 +26,6 @@ from storage.recorder import Recorder
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 ROOT = Path(__file__).resolve().parents[2]
 WAIT = 20.0
-
-
-@pytest.fixture(scope="module")
-def router() -> Iterator[str]:
-    ep = bus.free_tcp_endpoint()
-    r = bus.open_router(ep)
-    yield ep
-    r.close()
 
 
 def client(ep: str) -> zenoh.Session:

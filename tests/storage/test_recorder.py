@@ -37,14 +37,6 @@ WAIT = 10.0
 Make = Callable[..., StudySession]
 
 
-@pytest.fixture(scope="module")
-def router() -> Iterator[str]:
-    ep = bus.free_tcp_endpoint()
-    r = bus.open_router(ep)
-    yield ep
-    r.close()
-
-
 def client(ep: str) -> zenoh.Session:
     return bus.open_session(ZenohSettings(mode="client", connect=[ep], multicast_scouting=False))
 

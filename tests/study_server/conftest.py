@@ -32,14 +32,6 @@ def zsettings(endpoint: str) -> ZenohSettings:
     return ZenohSettings(mode="peer", connect=[endpoint], multicast_scouting=False)
 
 
-@pytest.fixture(scope="module")
-def router() -> Iterator[str]:
-    endpoint = bus.free_tcp_endpoint()
-    r = bus.open_router(endpoint)
-    yield endpoint
-    r.close()
-
-
 class ThreadServer:
     """create_app(settings) served by uvicorn in a thread (the real server, in-process)."""
 
