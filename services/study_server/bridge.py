@@ -32,7 +32,8 @@ OVERFLOW = ("overflow",)
 
 @dataclass(eq=False)
 class Listener:
-    """One WebSocket client of a session: its inbox of committed events and camera frames."""
+    """One WebSocket client of a session: its inbox of committed events, live advice requests
+    and camera frames."""
 
     session_id: str
     limit: int
@@ -70,6 +71,7 @@ class Bridge:
         self._lock = threading.Lock()
         self._recorder = recorder
         self._camera_sub: Any = None
+        self._request_sub: Any = None
         self._in_flight: set[tuple[str, str]] = set()
         self.protocol_dir = protocol_dir
         self._last_episode: dict[str, int | None] = {}
@@ -89,12 +91,18 @@ class Bridge:
             start()
         self._camera_sub = bus.subscribe(self.z, topic_wildcard(Topic.CAMERA), self._on_camera,
                                          self.rejects)
+        # Advice requests also go to tablets straight from Zenoh: waiting for their commit (an
+        # fsync) would be on every advice -> next options round trip. The tablet view drops the
+        # committed copy; the advice itself is still acknowledged only after its commit.
+        self._request_sub = bus.subscribe(self.z, topic_wildcard(Topic.ADVICE_REQUEST),
+                                          self._on_request, self.rejects)
 
     def close(self) -> None:
         """Stop the camera stream, flush and close the recorder (committing what it holds)."""
-        if self._camera_sub is not None:
-            self._camera_sub.undeclare()
-            self._camera_sub = None
+        for sub in (self._camera_sub, self._request_sub):
+            if sub is not None:
+                sub.undeclare()
+        self._camera_sub = self._request_sub = None
         if self._recorder is not None:
             self._recorder.close()
         self._db_worker.shutdown(wait=True)
@@ -166,6 +174,14 @@ class Bridge:
                  "width": msg.width, "height": msg.height, "episode": msg.episode,
                  "step": msg.step}
         loop.call_soon_threadsafe(self._dispatch, key.session_id, ("camera", frame))
+
+    def _on_request(self, key: SessionKey, msg: Message) -> None:
+        loop = self._loop
+        if loop is None or not self._targets(key.session_id):
+            return
+        payload = msg.model_dump(mode="json", by_alias=True)
+        loop.call_soon_threadsafe(self._dispatch, key.session_id,
+                                  ("live", Topic.ADVICE_REQUEST.value, payload))
 
     # --- the end of a session -----------------------------------------------------------------
     def _finish_if_done(self, session_id: str, episode: int) -> None:

@@ -74,7 +74,8 @@ def error(detail: str) -> dict[str, Any]:
 class TabletView:
     """What one tablet knows of its session: status, pending advice request, latest state.
 
-    Fed with committed events in sequence order; returns the frames the page must get.
+    Fed with committed events in sequence order, and with advice requests as they arrive live
+    (each request is shown once, whichever copy comes first); returns the frames the page must get.
     """
 
     def __init__(self, status: str, *, feedback: bool) -> None:
@@ -83,12 +84,19 @@ class TabletView:
         self.pending: dict[str, Any] | None = None
         self.awaiting_ack: set[str] = set()
         self._state: dict[str, Any] = {}
+        self._requests_seen: dict[Any, None] = {}  # insertion-ordered, bounded
 
     def apply(self, topic: str, p: dict[str, Any]) -> list[dict[str, Any]]:
         if topic == "state":
             self._state = p
             return []
         if topic == "advice_request":
+            rid = p.get("request_id")
+            if rid in self._requests_seen:  # the live copy came first, or the committed one
+                return []
+            self._requests_seen[rid] = None
+            if len(self._requests_seen) > 256:
+                self._requests_seen.pop(next(iter(self._requests_seen)))
             names = p.get("option_names") or []
             options = [{"id": a, "name": names[i] if i < len(names) else str(a)}
                        for i, a in enumerate(p.get("options", []))]
@@ -124,6 +132,23 @@ class TabletView:
                 self.pending = None
             return [{"type": "status", "status": status}]
         return []
+
+    def apply_live(self, topic: str, p: dict[str, Any]) -> list[dict[str, Any]]:
+        """A message straight from Zenoh, not yet committed: an advice request is shown now when
+        it names its state (the learner copies it from the robot's), else its committed copy,
+        which follows the robot's committed state, is waited for."""
+        if topic != "advice_request" or self.status in ("stopped", "finished"):
+            return []
+        known = self._state.get("state_id") == p.get("state_id") and self._state.get("state_name")
+        if not (p.get("state_name") or known):
+            return []
+        frames = self.apply(topic, p)
+        if frames and self.status != "running":
+            # The learner asks only in a running session: the start / resume that made it so
+            # is on its way through the recorder; the page may take advice now.
+            self.status = "running"
+            frames.insert(0, {"type": "status", "status": "running"})
+        return frames
 
     def set_status(self, status: str) -> None:
         self.status = status

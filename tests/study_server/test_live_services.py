@@ -55,6 +55,7 @@ def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
         assert recv_json(ws, "hello")["feedback"] is True
         assert api.post(f"/api/sessions/{sid}/start").status_code == 200
         answered: list[tuple[str, int]] = []
+        request_episode: dict[str, int] = {}
         actions: list[dict] = []
         episode = None
         cameras = 0
@@ -70,6 +71,7 @@ def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
                                     "options_shown_at_ms": time.time() * 1e3 - 1400,
                                     "client_sent_at_ms": time.time() * 1e3}))
                 answered.append((f["request_id"], choice))
+                request_episode[f["request_id"]] = f["episode"]
             elif f["type"] == "action":
                 actions.append(f)
             elif f["type"] == "camera":
@@ -82,7 +84,12 @@ def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
         assert isinstance(episode["success"], bool) and isinstance(episode["return"], float)
         assert answered and cameras >= 1
         decided = {a["request_id"]: a for a in actions}
+        # Requests reach the tablet live, so the next episode's first request may come before
+        # this episode's (committed) feedback: check the advice of the finished episode here,
+        # every advice of the session against the database at the end.
         for rid, choice in answered:  # every advice reached the learner, which decided on it
+            if request_episode[rid] != episode["episode"]:
+                continue
             assert decided[rid]["advised_action"] == choice
             assert decided[rid]["source"] in ("advice", "advice_module", "policy")
         # the dashboard saw the whole exchange live, from the committed log
@@ -110,6 +117,9 @@ def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
     events = api.get(f"/api/sessions/{sid}/events", params={"limit": 10000}).json()
     advice = [e["payload"] for e in events if e["topic"] == "advice"]
     assert [(a["request_id"], a["action"]) for a in advice] == answered
+    decisions = {e["payload"]["request_id"]: e["payload"] for e in events
+                 if e["topic"] == "action" and e["payload"].get("request_id")}
+    assert all(decisions[rid]["advised_action"] == choice for rid, choice in answered)
     assert all(a["advisor"] == "tablet" for a in advice)
     episodes = [e["payload"]["episode"] for e in events if e["topic"] == "episode"]
     assert episodes == list(range(20))  # Ex.1B: 20 objects, one episode each

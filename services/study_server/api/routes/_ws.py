@@ -36,9 +36,12 @@ def too_big(err: FrameError) -> bool:
 
 async def pump(ws: WebSocket, lst: Listener, last_seq: int,
                on_event: Callable[[int, str, dict[str, Any]], list[dict[str, Any]]],
-               on_status: Callable[[str], None] | None = None) -> None:
+               on_status: Callable[[str], None] | None = None,
+               on_live: Callable[[str, dict[str, Any]], list[dict[str, Any]]] | None = None,
+               ) -> None:
     """Send what reaches ``lst``: committed events (after ``last_seq``) mapped by ``on_event``,
-    camera frames and frames the receiver queued; close when the client fell behind."""
+    live (not yet committed) messages mapped by ``on_live`` (dropped without it), camera frames
+    and frames the receiver queued; close when the client fell behind."""
     while True:
         item = await lst.queue.get()
         kind = item[0]
@@ -56,6 +59,9 @@ async def pump(ws: WebSocket, lst: Listener, last_seq: int,
             if on_status is not None:
                 on_status(item[1])
             await ws.send_json({"type": "status", "status": item[1]})
+        elif kind == "live":
+            for frame in on_live(item[1], item[2]) if on_live is not None else []:
+                await ws.send_json(frame)
         elif kind in ("camera", "frame"):
             await ws.send_json(item[1])
         elif kind == "close":

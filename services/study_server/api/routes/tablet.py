@@ -119,7 +119,7 @@ async def _serve(ws: WebSocket, lst: Any, factory: Any, join_code: str, settings
     if view.pending is not None:
         await ws.send_json(view.pending)
     sender = asyncio.create_task(pump(ws, lst, last_seq, lambda _s, t, p: view.apply(t, p),
-                                      view.set_status))
+                                      view.set_status, view.apply_live))
     loop = asyncio.get_running_loop()
     try:
         while not sender.done() and not lst.overflow:

@@ -1,0 +1,47 @@
+"""TabletView: a live advice request is shown once, whichever copy (live, committed) comes first."""
+
+from __future__ import annotations
+
+from services.study_server.frames import TabletView
+
+
+def _request(rid: str, state_name: str | None = "EMPTY/AT-HOME") -> dict:
+    return {"request_id": rid, "state_id": 0, "options": [0, 3],
+            "option_names": ["GO-TO-OBJECT", "GO-TO-BOX-1"], "state_name": state_name,
+            "episode": 0, "step": 0}
+
+
+def test_live_request_first_then_committed_copy_is_dropped() -> None:
+    view = TabletView("running", feedback=False)
+    (frame,) = view.apply_live("advice_request", _request("r1"))
+    assert frame["request_id"] == "r1" and frame["state_name"] == "EMPTY/AT-HOME"
+    assert [o["name"] for o in frame["options"]] == ["GO-TO-OBJECT", "GO-TO-BOX-1"]
+    assert view.apply("advice_request", _request("r1")) == []  # the committed copy
+    assert view.pending is not None and view.pending["request_id"] == "r1"
+
+
+def test_committed_first_then_live_copy_is_dropped_even_after_the_answer() -> None:
+    view = TabletView("running", feedback=False)
+    assert len(view.apply("advice_request", _request("r2"))) == 1
+    view.apply("action", {"request_id": "r2", "action": 0})
+    assert view.pending is None
+    assert view.apply_live("advice_request", _request("r2")) == []
+    assert view.pending is None  # an answered request never comes back
+
+
+def test_live_request_without_a_state_name_waits_for_the_committed_one() -> None:
+    view = TabletView("running", feedback=False)
+    assert view.apply_live("advice_request", _request("r3", state_name=None)) == []
+    view.apply("state", {"state_id": 0, "state_name": "EMPTY/AT-HOME"})
+    (frame,) = view.apply("advice_request", _request("r3", state_name=None))
+    assert frame["state_name"] == "EMPTY/AT-HOME"
+    assert view.apply_live("control", {"command": "pause"}) == []  # only requests go live
+
+
+def test_a_live_request_means_the_session_runs_before_its_start_is_committed() -> None:
+    view = TabletView("created", feedback=False)
+    status, frame = view.apply_live("advice_request", _request("r4"))
+    assert status == {"type": "status", "status": "running"} and view.status == "running"
+    assert frame["request_id"] == "r4"
+    stopped = TabletView("stopped", feedback=False)
+    assert stopped.apply_live("advice_request", _request("r5")) == []
