@@ -273,7 +273,8 @@ def test_simulated_ex1a_replayed_lunaa_cr_beats_t_sc(study: dict[str, Any]) -> N
     dst.close()
     js = study["tmp"] / "replay.json"
     r = lunaa("replay", "--db", str(copy), "--protocol", "ex1a", "--variants", "lunaa-cr,t-sc",
-              "--seeds", "10", "--eval-runs", "10", "--no-progress", "--json", str(js))
+              "--seeds", "10", "--eval-runs", "10", "--no-progress", "--json", str(js),
+              "--out", str(study["tmp"] / "replay-out"))
     assert r.returncode == 0, r.stderr[-2000:]
     v = json.loads(js.read_text())["variants"]
     cr, tsc = v["lunaa-cr"]["per_session"], v["t-sc"]["per_session"]
