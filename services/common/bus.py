@@ -153,13 +153,14 @@ def send(session: zenoh.Session, message: Message, *, reliable: bool | None = No
     publish(session, build_key(message.session_id, message.topic), message, reliable=reliable)
 
 
-def declare_publisher(session: zenoh.Session, key: str,
-                      reliable: bool | None = None) -> zenoh.Publisher:
-    """A publisher with the topic's QoS, reliability included (for hot paths)."""
+def declare_publisher(session: zenoh.Session, key: str, reliable: bool | None = None,
+                      express: bool | None = None) -> zenoh.Publisher:
+    """A publisher with the topic's QoS, reliability included (for hot paths); ``express``
+    overrides the topic's (None keeps it)."""
     qos = qos_for(key, reliable)
-    return session.declare_publisher(key, encoding=JSON, congestion_control=qos.congestion_control,
-                                     priority=qos.priority, express=qos.express,
-                                     reliability=qos.reliability)
+    return session.declare_publisher(
+        key, encoding=JSON, congestion_control=qos.congestion_control, priority=qos.priority,
+        express=qos.express if express is None else express, reliability=qos.reliability)
 
 
 class Publishers:
@@ -167,23 +168,28 @@ class Publishers:
 
     def __init__(self, session: zenoh.Session) -> None:
         self.session = session
-        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._pubs: dict[tuple[str, bool], zenoh.Publisher] = {}
         self._lock = threading.Lock()
 
-    def send(self, message: Message) -> None:
+    def send(self, message: Message, *, batch: bool = False) -> None:
+        """Put ``message`` with its topic's QoS; ``batch=True`` lets Zenoh batch it even on an
+        express topic (a sender with more messages queued: the last one, sent express, flushes
+        the batch, and within one priority Zenoh keeps the order)."""
         key = build_key(message.session_id, message.topic)
-        pub = self._pubs.get(key)
+        cache = (key, batch)
+        pub = self._pubs.get(cache)
         if pub is None:
             with self._lock:
-                pub = self._pubs.get(key) or declare_publisher(self.session, key)
-                self._pubs[key] = pub
+                pub = self._pubs.get(cache) or declare_publisher(
+                    self.session, key, express=False if batch else None)
+                self._pubs[cache] = pub
         pub.put(encode(message))
 
     def forget(self, session_id: str) -> None:
         """Undeclare the publishers of a finished session."""
         with self._lock:
-            for key in [k for k in self._pubs if parse_key(k).session_id == session_id]:
-                self._pubs.pop(key).undeclare()
+            for cache in [c for c in self._pubs if parse_key(c[0]).session_id == session_id]:
+                self._pubs.pop(cache).undeclare()
 
 
 # --- rejects and subscribing ------------------------------------------------------------------

@@ -246,7 +246,7 @@ class CueFusionNode:
         return None if nxt is None else max(0.0, (nxt - now) / 1000.0)
 
     def _send(self, c: Certainty) -> None:
-        self.pubs.send(c)
+        self.pubs.send(c, batch=not self.inbox.empty())  # express unless more input waits
         self.certainties += 1
         log.debug("certainty %s/%s b_i=%.3f (%s, %d frames)", c.session_id, c.request_id,
                   c.b_i, c.pool, c.n_face_frames)

@@ -169,13 +169,16 @@ class LearnerNode:
                 ls = self.sessions.get(sid)
                 if ls is not None:
                     for out in ls.tick(now):
-                        self.pubs.send(out)
+                        self.pubs.send(out, batch=not self.inbox.empty())
                 self._track(sid)
             if not self.deadlines:
                 return None
         return max(0.0, (min(self.deadlines.values()) - now) / 1000.0)
 
     def run(self, stop: threading.Event) -> None:
+        """Handle messages one by one. Decisions go out express (at once) when nothing else is
+        waiting, and batched while messages queue up, so that a busy learner spends its CPU on
+        decisions instead of one network send per message (the express one flushes the batch)."""
         wait: float | None = 0.1
         while not stop.is_set():
             try:
@@ -187,7 +190,7 @@ class LearnerNode:
                 key, msg = item
                 try:
                     for out in self.handle(key, msg, now):
-                        self.pubs.send(out)
+                        self.pubs.send(out, batch=not self.inbox.empty())
                 except Rejected as err:
                     self.rejects.reject(err.reason, str(err), f"{key.session_id}/{key.topic}")
                 except Exception as exc:  # noqa: BLE001 - one session must not stop the others

@@ -400,8 +400,9 @@ class RobotSimNode:
     def process(self, key: SessionKey, msg: Message) -> None:
         """Handle one message: publish its outcome, then the camera frame of an executed action."""
         out = self.handle(key, msg)
-        for m in out:
-            self.pubs.send(m)
+        # Batched but for the last one, which flushes them (express) unless more input waits.
+        for i, m in enumerate(out):
+            self.pubs.send(m, batch=i < len(out) - 1 or not self.inbox.empty())
         t = next((m for m in out if isinstance(m, Transition)), None)
         rs = self.sessions.get(key.session_id)
         if t is None or rs is None:
