@@ -140,7 +140,7 @@ class LunaaAgent:
     def advice_module_action(self, s: int) -> int | None:
         """argmax_a H(s, a), ties broken by the larger t_h (then the lower index); None if H = 0."""
         h = self.H[s]
-        if not np.any(h != 0.0):
+        if not h.any():
             return None
         best = np.flatnonzero(h == h.max())
         if len(best) == 1:

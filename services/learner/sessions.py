@@ -68,6 +68,7 @@ class LearnerSession:
     last_action: Action | None = None
     episode_return: float = 0.0
     decisions: int = 0
+    _actions_of: dict[int, list[int]] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         self.agent = LunaaAgent(self.config, np.zeros((0, 0), dtype=bool))
@@ -75,6 +76,9 @@ class LearnerSession:
 
     # --- table capacity: states and actions are learnt from the robot's messages ------------
     def _ensure(self, state: int, actions: list[int]) -> None:
+        if self._actions_of.get(state) == actions:
+            return  # the usual case: a state seen before offers the same actions
+        self._actions_of[state] = list(actions)
         a = self.agent
         n_s = max(a.valid.shape[0], state + 1)
         n_a = max(a.valid.shape[1], max(actions) + 1)
@@ -217,11 +221,11 @@ class LearnerSession:
 
     # --- explanation --------------------------------------------------------------------
     def trust_message(self, episode: int) -> Trust:
-        table = self.agent.trust_table()
-        advised = [self.agent.advice_module_action(s) for s in range(len(table))]
+        agent = self.agent
+        advised = [agent.advice_module_action(s) for s in range(agent.H.shape[0])]
         return Trust(session_id=self.session_id, episode=episode,
-                     trust=[None if np.isnan(t) else float(t) for t in table],
-                     advised_actions=advised, t_q=self.agent.t_q)
+                     trust=[None if a is None else agent.t_h(s, a) for s, a in enumerate(advised)],
+                     advised_actions=advised, t_q=agent.t_q)
 
     def tables(self) -> TablesReply:
         q = np.where(np.isfinite(self.agent.Q), self.agent.Q, -1e308)
