@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 from collections.abc import Callable
 from typing import Any
 
 from fastapi import WebSocket, WebSocketDisconnect
 
 from services.study_server.bridge import Listener
-from services.study_server.frames import FrameError, error
+from services.study_server.frames import AdviceFrame, FrameError, PingFrame, error, parse_frame
 
 #: Close codes (RFC 6455 / IANA).
 POLICY = 1008
@@ -71,3 +73,30 @@ async def pump(ws: WebSocket, lst: Listener, last_seq: int,
 
 def queue_error(lst: Listener, detail: str) -> None:
     lst.offer(("frame", error(detail)))
+
+
+async def read_frames(ws: WebSocket, lst: Listener, sender: asyncio.Task[None], max_bytes: int,
+                      handle: Callable[[AdviceFrame | PingFrame], None], *,
+                      dashboard: bool = False) -> None:
+    """Read the client's frames until it leaves or ``sender`` stops, then stop ``sender``.
+
+    Each frame is validated; ``handle`` gets the valid ones and may raise :class:`FrameError`.
+    A bad frame gets an error frame (and a close when it was too large); the socket stays open.
+    """
+    try:
+        while not sender.done() and not lst.overflow:
+            recv = asyncio.ensure_future(receive_text(ws))
+            done, _ = await asyncio.wait({recv, sender}, return_when=asyncio.FIRST_COMPLETED)
+            if recv not in done:
+                recv.cancel()
+                break
+            try:
+                handle(parse_frame(recv.result(), max_bytes=max_bytes, dashboard=dashboard))
+            except FrameError as err:
+                queue_error(lst, str(err))
+                if too_big(err):
+                    lst.offer(("close", TOO_BIG, "frame too large"))
+    finally:
+        sender.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await sender

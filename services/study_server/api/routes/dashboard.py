@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import re
 from typing import Any
 
@@ -12,15 +11,11 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
 from services.study_server.api.routes._ws import (
-    TOO_BIG,
     pump,
-    queue_error,
-    receive_text,
+    read_frames,
     refuse,
-    too_big,
 )
 from services.study_server.deps import SettingsDep, origin_ok, token_ok, ws_state
-from services.study_server.frames import FrameError, parse_frame
 from services.study_server.schemas import SESSION_ID_PATTERN
 from storage import repo
 
@@ -75,26 +70,8 @@ async def session_socket(ws: WebSocket, session_id: str) -> None:
             await ws.send_json(frame)
         sender = asyncio.create_task(pump(ws, lst, last_seq,
                                           lambda s, t, p: [event_frame(s, t, p)]))
-        try:
-            while not sender.done() and not lst.overflow:
-                recv = asyncio.ensure_future(receive_text(ws))
-                done, _ = await asyncio.wait({recv, sender}, return_when=asyncio.FIRST_COMPLETED)
-                if recv not in done:
-                    recv.cancel()
-                    break
-                try:
-                    parse_frame(recv.result(), max_bytes=settings.max_frame_bytes,
-                                dashboard=True)
-                except FrameError as err:
-                    queue_error(lst, str(err))
-                    if too_big(err):
-                        lst.offer(("close", TOO_BIG, "frame too large"))
-                    continue
-                lst.offer(("frame", {"type": "pong"}))
-        finally:
-            sender.cancel()
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await sender
+        await read_frames(ws, lst, sender, settings.max_frame_bytes,
+                          lambda _frame: lst.offer(("frame", {"type": "pong"})), dashboard=True)
     except WebSocketDisconnect:
         pass
     finally:

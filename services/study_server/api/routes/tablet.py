@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import re
 from typing import Any
@@ -15,15 +14,13 @@ from fastapi.responses import FileResponse
 from services.common.messages import Advice, now_ms
 from services.study_server import protocols
 from services.study_server.api.routes._ws import (
-    TOO_BIG,
     pump,
     queue_error,
-    receive_text,
+    read_frames,
     refuse,
-    too_big,
 )
 from services.study_server.deps import DbDep, SettingsDep, origin_ok, ws_state
-from services.study_server.frames import AdviceFrame, FrameError, TabletView, parse_frame
+from services.study_server.frames import AdviceFrame, PingFrame, TabletView
 from services.study_server.schemas import JOIN_CODE_PATTERN
 from storage import repo
 
@@ -121,31 +118,15 @@ async def _serve(ws: WebSocket, lst: Any, factory: Any, join_code: str, settings
     sender = asyncio.create_task(pump(ws, lst, last_seq, lambda _s, t, p: view.apply(t, p),
                                       view.set_status, view.apply_live))
     loop = asyncio.get_running_loop()
-    try:
-        while not sender.done() and not lst.overflow:
-            recv = asyncio.ensure_future(receive_text(ws))
-            done, _ = await asyncio.wait({recv, sender}, return_when=asyncio.FIRST_COMPLETED)
-            if recv not in done:
-                recv.cancel()
-                break
-            raw = recv.result()
-            try:
-                frame = parse_frame(raw, max_bytes=settings.max_frame_bytes)
-                if isinstance(frame, AdviceFrame):
-                    view.check_advice(frame)
-            except FrameError as err:
-                queue_error(lst, str(err))
-                if too_big(err):
-                    lst.offer(("close", TOO_BIG, "frame too large"))
-                continue
-            if not isinstance(frame, AdviceFrame):
-                lst.offer(("frame", {"type": "pong"}))
-                continue
-            _publish_advice(bridge, sid, frame, view, lst, loop, settings.ack_timeout_s)
-    finally:
-        sender.cancel()
-        with contextlib.suppress(asyncio.CancelledError, Exception):
-            await sender
+
+    def handle(frame: AdviceFrame | PingFrame) -> None:
+        if not isinstance(frame, AdviceFrame):
+            lst.offer(("frame", {"type": "pong"}))
+            return
+        view.check_advice(frame)  # FrameError: not the pending request, not an option, ...
+        _publish_advice(bridge, sid, frame, view, lst, loop, settings.ack_timeout_s)
+
+    await read_frames(ws, lst, sender, settings.max_frame_bytes, handle)
 
 
 def _publish_advice(bridge: Any, sid: str, frame: AdviceFrame, view: TabletView, lst: Any,
