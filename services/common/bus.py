@@ -169,6 +169,7 @@ class Publishers:
     def __init__(self, session: zenoh.Session) -> None:
         self.session = session
         self._pubs: dict[tuple[str, bool], zenoh.Publisher] = {}
+        self._of_session: dict[str, list[tuple[str, bool]]] = {}
         self._lock = threading.Lock()
 
     def send(self, message: Message, *, batch: bool = False) -> None:
@@ -180,15 +181,17 @@ class Publishers:
         pub = self._pubs.get(cache)
         if pub is None:
             with self._lock:
-                pub = self._pubs.get(cache) or declare_publisher(
-                    self.session, key, express=False if batch else None)
-                self._pubs[cache] = pub
+                pub = self._pubs.get(cache)
+                if pub is None:
+                    pub = self._pubs[cache] = declare_publisher(
+                        self.session, key, express=False if batch else None)
+                    self._of_session.setdefault(message.session_id, []).append(cache)
         pub.put(encode(message))
 
     def forget(self, session_id: str) -> None:
         """Undeclare the publishers of a finished session."""
         with self._lock:
-            for cache in [c for c in self._pubs if parse_key(c[0]).session_id == session_id]:
+            for cache in self._of_session.pop(session_id, ()):
                 self._pubs.pop(cache).undeclare()
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 import uuid
 from enum import StrEnum
+from functools import lru_cache
 from typing import NamedTuple
 from urllib.parse import quote, unquote
 
@@ -44,6 +45,13 @@ class Topic(StrEnum):
 TOPICS: tuple[str, ...] = tuple(t.value for t in Topic)
 
 
+#: Ids and keys repeat (one per session and topic), so checking, building and parsing them is
+#: cached: on a service's hot path the checks would otherwise run for every message. Bad input
+#: raises, and an exception is never cached. The bound keeps a flood of distinct keys from
+#: growing memory.
+_KEY_CACHE = 16_384
+
+
 class InvalidKey(ValueError):
     """A key or id that does not follow the layout; the message says which part and why."""
 
@@ -73,6 +81,13 @@ def _check_chunk(value: str, what: str) -> str:
 
 def validate_session_id(session_id: str) -> str:
     """Return ``session_id`` if it is one safe key chunk, else raise :class:`InvalidKey`."""
+    if type(session_id) is str:  # every message's id is checked: remember the valid ones
+        return _valid_session_id(session_id)
+    return _valid_session_id.__wrapped__(session_id)  # not a plain str: check, do not cache
+
+
+@lru_cache(maxsize=_KEY_CACHE)
+def _valid_session_id(session_id: str) -> str:
     _check_chunk(session_id, "session id")
     if session_id in RESERVED_SESSION_IDS:
         raise InvalidKey(f"session id {session_id!r} is reserved")
@@ -119,6 +134,7 @@ def _topic(topic: str) -> Topic:
         raise InvalidKey(f"unknown topic {topic!r}; known: {', '.join(TOPICS)}") from None
 
 
+@lru_cache(maxsize=_KEY_CACHE)
 def build_key(session_id: str, topic: str) -> str:
     """``lunaa/v1/<session_id>/<topic>``."""
     return SESSION_KEY_FORMAT.format(session_id=validate_session_id(session_id),
@@ -127,7 +143,12 @@ def build_key(session_id: str, topic: str) -> str:
 
 def parse_key(key: str) -> SessionKey:
     """Split ``lunaa/v1/<session_id>/<topic>``; raise :class:`InvalidKey` naming the bad part."""
-    parts = str(key).split("/")
+    return _parse_key(str(key))
+
+
+@lru_cache(maxsize=_KEY_CACHE)
+def _parse_key(key: str) -> SessionKey:
+    parts = key.split("/")
     if len(parts) != 4 or parts[0] != PREFIX:
         raise InvalidKey(f"key {key!r} is not of the form {SESSION_KEY_FORMAT}")
     if parts[1] != VERSION:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import logging
 import math
-import queue
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
@@ -32,7 +31,7 @@ from pathlib import Path
 import zenoh
 
 from services.common import bus
-from services.common.keys import SessionKey, Topic, topic_wildcard
+from services.common.keys import SessionKey, Topic
 from services.common.messages import (
     Advice,
     AdviceRequest,
@@ -44,12 +43,13 @@ from services.common.messages import (
     now_ms,
 )
 from services.common.settings import CueFusionSettings, Settings
+from services.common.worker import Worker
 from services.cue_fusion.fusion import AdviceWindow, AUFrame, CueThresholds, fuse
 from services.cue_fusion.openface import OpenFaceTail
 
 log = logging.getLogger("services.cue_fusion")
 SERVICE = "cue_fusion"
-_INPUT_TOPICS = (Topic.CONTROL, Topic.ADVICE_REQUEST, Topic.ADVICE, Topic.FACE_AUS)
+_SIDE_TOPICS = (Topic.CONTROL, Topic.ADVICE_REQUEST, Topic.FACE_AUS)
 
 FACE_LIVE_MS = 2000.0
 """A session's face stream counts as live while its last frame arrived this recently."""
@@ -189,17 +189,14 @@ class CueFusionNode:
         self.rejects = bus.RejectCounter(SERVICE)
         self.pubs = bus.Publishers(z)
         self.sessions: OrderedDict[str, CueSession] = OrderedDict()
-        self.inbox: queue.Queue[tuple[SessionKey, Message]] = queue.Queue()
         self._advising: dict[str, float] = {}
-        self._lock = threading.Lock()  # guards _advising for the OpenFace thread
+        self._advising_lock = threading.Lock()  # guards _advising for the OpenFace thread
         self.certainties = 0
-
-    def _on_message(self, key: SessionKey, msg: Message) -> None:
-        self.inbox.put((key, msg))
+        self.lock = threading.RLock()  # held by the worker around process() and tick()
 
     def advising_sessions(self, now: float) -> list[str]:
         """Sessions that are asking for advice now (or just were): OpenFace frames go there."""
-        with self._lock:
+        with self._advising_lock:
             return [sid for sid, until in self._advising.items() if until > now]
 
     def _session(self, sid: str, now: float) -> CueSession:
@@ -218,22 +215,32 @@ class CueFusionNode:
             if msg.command in ("start", "stop"):
                 self.sessions.pop(sid, None)
                 self.pubs.forget(sid)
-                with self._lock:
+                with self._advising_lock:
                     self._advising.pop(sid, None)
             return []
         cs = self._session(sid, now)
         out = cs.handle(msg, now)
-        with self._lock:
+        with self._advising_lock:
             self._advising[sid] = cs.advising_until_ms
         return out
 
-    def _tick(self, now: float) -> float | None:
+    def process(self, key: SessionKey, msg: Message, more: bool) -> float | None:
+        """Handle one message, send its certainties (express unless more input is queued) and
+        return the session's next deadline (face frames still awaited), if any."""
+        for out in self.handle(key, msg, now_ms()):
+            self._send(out, batch=more)
+        cs = self.sessions.get(key.session_id)
+        return cs.next_deadline_ms() if cs is not None and cs.waiting else None
+
+    def tick(self, now: float) -> float | None:
+        """Drop idle sessions and answer the advice whose face frames did not come in time;
+        return the next such deadline (ms)."""
         nxt: float | None = None
         idle = [sid for sid, cs in self.sessions.items()
                 if now - cs.last_seen_ms > SESSION_IDLE_MS and not cs.waiting]
         for sid in idle:
             del self.sessions[sid]
-            with self._lock:
+            with self._advising_lock:
                 self._advising.pop(sid, None)
         for cs in self.sessions.values():
             if not cs.waiting:
@@ -243,33 +250,13 @@ class CueFusionNode:
             d = cs.next_deadline_ms()
             if d is not None:
                 nxt = d if nxt is None else min(nxt, d)
-        return None if nxt is None else max(0.0, (nxt - now) / 1000.0)
+        return nxt
 
-    def _send(self, c: Certainty) -> None:
-        self.pubs.send(c, batch=not self.inbox.empty())  # express unless more input waits
+    def _send(self, c: Certainty, batch: bool = False) -> None:
+        self.pubs.send(c, batch=batch)
         self.certainties += 1
         log.debug("certainty %s/%s b_i=%.3f (%s, %d frames)", c.session_id, c.request_id,
                   c.b_i, c.pool, c.n_face_frames)
-
-    def run(self, stop: threading.Event) -> None:
-        wait: float | None = None
-        while not stop.is_set():
-            try:
-                item = self.inbox.get(timeout=min(wait if wait is not None else 0.1, 0.1))
-            except queue.Empty:
-                item = None
-            now = now_ms()
-            if item is not None:
-                key, msg = item
-                try:
-                    for out in self.handle(key, msg, now):
-                        self._send(out)
-                except Rejected as err:
-                    self.rejects.reject(err.reason, str(err), f"{key.session_id}/{key.topic}")
-                except Exception as exc:  # noqa: BLE001 - one session must not stop the others
-                    log.exception("failed on %s/%s", key.session_id, key.topic)
-                    self.rejects.reject("handler_error", repr(exc), key.session_id)
-            wait = self._tick(now)
 
 
 class OpenFaceFeeder:
@@ -328,8 +315,9 @@ def main(settings: Settings, stop: threading.Event | None = None,
     stop = stop or threading.Event()
     with bus.open_session(settings.zenoh) as z:
         node = CueFusionNode(z, settings)
-        _subs = [bus.subscribe(z, topic_wildcard(t), node._on_message, node.rejects)
-                 for t in _INPUT_TOPICS]
+        # advice in the channel; requests, face frames and control by callbacks: subscribing
+        # to every topic would bring this service every state, action and transition too
+        worker = Worker(z, node, (Topic.ADVICE,), side_topics=_SIDE_TOPICS, name=SERVICE)
         _token = bus.declare_token(z, SERVICE, settings.instance)
         feeder_thread = None
         csv = settings.cue_fusion.openface_csv
@@ -346,9 +334,9 @@ def main(settings: Settings, stop: threading.Event | None = None,
         if on_ready is not None:
             on_ready(node)
         try:
-            node.run(stop)
+            worker.run(stop)
         finally:
             stop.set()
             if feeder_thread is not None:
                 feeder_thread.join(timeout=2.0)
-            del _subs, _token
+            del _token

@@ -1,15 +1,14 @@
-"""Zenoh adapter of the learner: many LearnerSessions in one process, one worker thread.
+"""Zenoh adapter of the learner: many LearnerSessions in one process.
 
-Zenoh callbacks only decode and enqueue; a single worker thread owns every session, so the
-algorithm needs no locks, and it wakes for the earliest advice / certainty deadline.
+A :class:`~services.common.worker.Worker` takes the input topics straight from Zenoh on one
+thread and fires the advice / certainty deadlines on another, both under the node's lock, so
+the algorithm itself needs no locks.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import threading
-import time
 from typing import Any
 
 import zenoh
@@ -21,15 +20,15 @@ from services.common.keys import (
     Topic,
     liveliness_wildcard,
 )
-from services.common.messages import Control, DecodeError, Message, Rejected, decode_sample
+from services.common.messages import Control, Message, Rejected, now_ms
 from services.common.settings import Settings
+from services.common.worker import Worker
 from services.learner.config import variant_config
 from services.learner.sessions import LearnerSession, SessionRules
 
 log = logging.getLogger("services.learner")
 SERVICE = "learner"
-_INPUT_TOPICS = {Topic.CONTROL, Topic.STATE, Topic.ADVICE, Topic.CERTAINTY, Topic.TRANSITION}
-_INPUT_TOPIC_NAMES = frozenset(t.value for t in _INPUT_TOPICS)
+_INPUT_TOPICS = (Topic.CONTROL, Topic.STATE, Topic.ADVICE, Topic.CERTAINTY, Topic.TRANSITION)
 
 
 def session_rules(protocol: Any, settings: Settings) -> tuple[SessionRules, bool, str | None]:
@@ -49,35 +48,18 @@ class LearnerNode:
         self.rejects = bus.RejectCounter(SERVICE)
         self.pubs = bus.Publishers(z)
         self.sessions: dict[str, LearnerSession] = {}
-        self.inbox: queue.Queue[tuple[SessionKey, Message] | None] = queue.Queue()
         self.cue_fusion_alive = False
         self.cue_fusion_tokens: set[str] = set()
         self.deadlines: dict[str, float] = {}
-        """Session -> its next advice / certainty deadline (ms); only the worker touches it."""
-        self._lock = threading.Lock()  # guards self.sessions for the tables queryable
+        """Session -> its next advice / certainty deadline (ms)."""
+        self.lock = threading.RLock()
+        """Held by the worker while it handles a message or fires deadlines, and by the tables
+        queryable and the liveliness callback."""
 
-    # --- Zenoh side ----------------------------------------------------------------------
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        """Decode and enqueue the input topics; others are skipped before decoding.
-
-        One subscriber for every topic keeps a robot's ``transition`` before its next
-        ``state`` (separate per-topic subscribers may deliver them the other way round), and
-        skipping the rest by key (actions, camera frames, ...) keeps the callback threads off
-        the GIL the worker needs.
-        """
-        key = str(sample.key_expr)
-        if key.rsplit("/", 1)[-1] not in _INPUT_TOPIC_NAMES:
-            return
-        try:
-            sk, msg = decode_sample(key, sample.payload)
-        except DecodeError as err:
-            self.rejects.reject_error(err, key)
-            return
-        self.inbox.put((sk, msg))
-
+    # --- Zenoh callbacks ------------------------------------------------------------------
     def _on_query(self, q: zenoh.Query) -> None:
         key = bus.decode_query_key(q)
-        with self._lock:
+        with self.lock:
             ls = self.sessions.get(key.session_id)
             reply = ls.tables() if ls is not None else None
         if reply is None:
@@ -92,7 +74,7 @@ class LearnerNode:
         else:
             self.cue_fusion_tokens.discard(key)
         self.cue_fusion_alive = bool(self.cue_fusion_tokens)
-        with self._lock:
+        with self.lock:
             for ls in self.sessions.values():
                 ls.expect_certainty = self.cue_fusion_alive
         log.info("cue_fusion %s", "available" if self.cue_fusion_alive
@@ -106,12 +88,11 @@ class LearnerNode:
         rules, may_reject, default = session_rules(protocol, self.settings)
         variant = c.variant or default or self.settings.learner.default_variant or "lunaa-bcr"
         config = variant_config(variant, reject_advice=may_reject)
-        with self._lock:
-            full = len(self.sessions) >= self.settings.learner.max_sessions
-            if full and sid not in self.sessions:
-                raise Rejected("too_many_sessions", f"{len(self.sessions)} sessions running")
-            self.sessions[sid] = LearnerSession(sid, config, rules, seed=c.seed or 0,
-                                                expect_certainty=self.cue_fusion_alive)
+        full = len(self.sessions) >= self.settings.learner.max_sessions
+        if full and sid not in self.sessions:
+            raise Rejected("too_many_sessions", f"{len(self.sessions)} sessions running")
+        self.sessions[sid] = LearnerSession(sid, config, rules, seed=c.seed or 0,
+                                            expect_certainty=self.cue_fusion_alive)
         log.info("session %s started: %s, variant %s", sid, c.protocol, config.variant)
 
     def _control(self, sid: str, c: Control, now: float) -> list[Message]:
@@ -132,8 +113,8 @@ class LearnerNode:
         elif c.command == "resume":
             return ls.resume(now)
         else:
-            with self._lock:
-                del self.sessions[sid]
+            del self.sessions[sid]
+            self.deadlines.pop(sid, None)
             self.pubs.forget(sid)
         return []
 
@@ -144,20 +125,31 @@ class LearnerNode:
         if ls is None:
             raise Rejected("unknown_session", f"{key.topic} for unknown session "
                            f"{key.session_id!r}")
-        with self._lock:
-            return ls.handle(msg, now)
+        return ls.handle(msg, now)
 
-    def _track(self, sid: str) -> None:
-        """Note the session's next deadline after it handled something."""
+    def _track(self, sid: str) -> float | None:
+        """Note the session's next deadline after it handled something; return it."""
         ls = self.sessions.get(sid)
         d = ls.next_deadline_ms() if ls is not None else None
         if d is None:
             self.deadlines.pop(sid, None)
         else:
             self.deadlines[sid] = d
+        return d
 
-    def _tick(self, now: float) -> float | None:
-        """Fire due deadlines; return seconds until the next one.
+    def process(self, key: SessionKey, msg: Message, more: bool) -> float | None:
+        """Handle one message and publish the decisions that follow: batched while more input
+        is queued, so that a busy learner spends its CPU on decisions rather than on one network
+        write per message; express otherwise (the express one flushes the batch)."""
+        try:
+            for out in self.handle(key, msg, now_ms()):
+                self.pubs.send(out, batch=more)
+        finally:
+            deadline = self._track(key.session_id)
+        return deadline
+
+    def tick(self, now: float) -> float | None:
+        """Fire due deadlines; return the next one (ms).
 
         Only sessions with a deadline are looked at, so a message costs the same with 10 or
         10,000 sessions (min() over the deadlines runs in C).
@@ -169,35 +161,9 @@ class LearnerNode:
                 ls = self.sessions.get(sid)
                 if ls is not None:
                     for out in ls.tick(now):
-                        self.pubs.send(out, batch=not self.inbox.empty())
+                        self.pubs.send(out)
                 self._track(sid)
-            if not self.deadlines:
-                return None
-        return max(0.0, (min(self.deadlines.values()) - now) / 1000.0)
-
-    def run(self, stop: threading.Event) -> None:
-        """Handle messages one by one. Decisions go out express (at once) when nothing else is
-        waiting, and batched while messages queue up, so that a busy learner spends its CPU on
-        decisions instead of one network send per message (the express one flushes the batch)."""
-        wait: float | None = 0.1
-        while not stop.is_set():
-            try:
-                item = self.inbox.get(timeout=0.1 if wait is None else min(wait, 0.1))
-            except queue.Empty:
-                item = None
-            now = time.time() * 1000.0
-            if item is not None:
-                key, msg = item
-                try:
-                    for out in self.handle(key, msg, now):
-                        self.pubs.send(out, batch=not self.inbox.empty())
-                except Rejected as err:
-                    self.rejects.reject(err.reason, str(err), f"{key.session_id}/{key.topic}")
-                except Exception as exc:  # noqa: BLE001 - one session must not stop the others
-                    log.exception("failed on %s/%s", key.session_id, key.topic)
-                    self.rejects.reject("handler_error", repr(exc), key.session_id)
-                self._track(key.session_id)
-            wait = self._tick(now)
+        return min(self.deadlines.values()) if self.deadlines else None
 
 
 def main(settings: Settings, stop: threading.Event | None = None) -> None:
@@ -205,10 +171,10 @@ def main(settings: Settings, stop: threading.Event | None = None) -> None:
     stop = stop or threading.Event()
     with bus.open_session(settings.zenoh) as z:
         node = LearnerNode(z, settings)
+        # REMOTE: the learner's own actions and requests do not come back to it
+        worker = Worker(z, node, _INPUT_TOPICS, name=SERVICE,
+                        allowed_origin=zenoh.Locality.REMOTE)
         _subs = [
-            # REMOTE: the learner's own actions and requests do not come back to it
-            z.declare_subscriber(ALL_SESSIONS_WILDCARD, node._on_sample,
-                                 allowed_origin=zenoh.Locality.REMOTE),
             bus.declare_queryable(z, f"{ALL_SESSIONS_WILDCARD.rsplit('/', 1)[0]}/"
                                   f"{Topic.TABLES.value}", node._on_query, node.rejects),
             z.liveliness().declare_subscriber(liveliness_wildcard("cue_fusion"),
@@ -219,5 +185,5 @@ def main(settings: Settings, stop: threading.Event | None = None) -> None:
         _token = bus.declare_token(z, SERVICE, settings.instance)
         log.info("learner %s up (cue_fusion %s)", settings.instance,
                  "available" if node.cue_fusion_alive else "absent")
-        node.run(stop)
+        worker.run(stop)
         del _subs, _token

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import base64
 import logging
-import queue
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -29,7 +28,7 @@ import numpy as np
 import zenoh
 
 from services.common import bus
-from services.common.keys import SessionKey, Topic, topic_wildcard
+from services.common.keys import SessionKey, Topic
 from services.common.messages import (
     Action,
     CameraFrame,
@@ -41,6 +40,7 @@ from services.common.messages import (
     Transition,
 )
 from services.common.settings import RobotSimSettings, Settings
+from services.common.worker import Worker
 from services.robot_sim.gridworld import MAX_STEPS as GRID_MAX_STEPS
 from services.robot_sim.gridworld import Action as GridAction
 from services.robot_sim.gridworld import GridWorldEnv, Layout
@@ -337,12 +337,9 @@ class RobotSimNode:
         self.rejects = bus.RejectCounter(SERVICE)
         self.pubs = bus.Publishers(z)
         self.sessions: dict[str, RobotSession] = {}
-        self.inbox: queue.Queue[tuple[SessionKey, Message]] = queue.Queue()
         self.plan_loader = plan_loader or self.load_plan
         self.transitions = 0
-
-    def _on_message(self, key: SessionKey, msg: Message) -> None:
-        self.inbox.put((key, msg))
+        self.lock = threading.RLock()  # held by the worker around process()
 
     def load_plan(self, c: Control) -> TaskPlan:
         from services.protocols import load_protocol_cached
@@ -397,12 +394,14 @@ class RobotSimNode:
             return rs.handle_action(msg)
         return []
 
-    def process(self, key: SessionKey, msg: Message) -> None:
-        """Handle one message: publish its outcome, then the camera frame of an executed action."""
+    def process(self, key: SessionKey, msg: Message, more: bool = False) -> None:
+        """Handle one message: publish its outcome, then the camera frame of an executed action.
+
+        All but the last message are batched; the last one flushes them (express) unless more
+        input is queued (``more``)."""
         out = self.handle(key, msg)
-        # Batched but for the last one, which flushes them (express) unless more input waits.
         for i, m in enumerate(out):
-            self.pubs.send(m, batch=i < len(out) - 1 or not self.inbox.empty())
+            self.pubs.send(m, batch=more or i < len(out) - 1)
         t = next((m for m in out if isinstance(m, Transition)), None)
         rs = self.sessions.get(key.session_id)
         if t is None or rs is None:
@@ -416,19 +415,11 @@ class RobotSimNode:
         if frame is not None:
             self.pubs.send(frame)
 
-    def run(self, stop: threading.Event) -> None:
-        while not stop.is_set():
-            try:
-                key, msg = self.inbox.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            try:
-                self.process(key, msg)
-            except Rejected as err:
-                self.rejects.reject(err.reason, str(err), f"{key.session_id}/{key.topic}")
-            except Exception as exc:  # noqa: BLE001 - one session must not stop the others
-                log.exception("failed on %s/%s", key.session_id, key.topic)
-                self.rejects.reject("handler_error", repr(exc), key.session_id)
+    def tick(self, now: float) -> float | None:
+        """robot_sim has no deadlines: an action is executed when it arrives."""
+        return None
+
+    def close(self) -> None:
         for sid in list(self.sessions):
             self._stop(sid)
 
@@ -439,12 +430,16 @@ def main(settings: Settings, stop: threading.Event | None = None,
     stop = stop or threading.Event()
     with bus.open_session(settings.zenoh) as z:
         node = RobotSimNode(z, settings)
-        _subs = [bus.subscribe(z, topic_wildcard(t), node._on_message, node.rejects)
-                 for t in (Topic.CONTROL, Topic.ACTION)]
+        # REMOTE: robot_sim's own states and transitions do not come back to it
+        worker = Worker(z, node, (Topic.ACTION,), side_topics=(Topic.CONTROL,), name=SERVICE,
+                        allowed_origin=zenoh.Locality.REMOTE)
         _token = bus.declare_token(z, SERVICE, settings.instance)
         log.info("robot_sim %s up (%s sim, camera %s)", settings.instance, settings.robot_sim.sim,
                  "on" if settings.robot_sim.camera else "off")
         if on_ready is not None:
             on_ready(node)
-        node.run(stop)
-        del _subs, _token
+        try:
+            worker.run(stop)
+        finally:
+            node.close()
+        del _token

@@ -1,0 +1,203 @@
+"""The loop every service runs: one thread takes its messages straight from Zenoh, one fires
+its deadlines.
+
+Zenoh queues a subscriber's samples in a bounded FIFO channel on its own side (in Rust,
+without the GIL) and the worker thread takes them from there: no Python callback thread and no
+second queue between Zenoh and the code that handles the message. On a busy service that hop
+was a large share of the CPU per message (two threads handing the GIL back and forth for every
+sample; docs/PERFORMANCE.md has the figures).
+
+The channel holds the service's busiest topic (``lunaa/v1/*/<topic>``), or, for a service that
+must see several topics in the order one publisher sent them, all of them: the channel then
+subscribes to every session topic and skips the others by their key before decoding (Zenoh
+orders per publisher and priority only, so separate subscribers could hand a robot's
+``transition`` and its next ``state`` over in either order). Skipping is not free (each
+sample still crosses the network and enters Python), so rare topics of a service whose busy
+topics come from other publishers go to ordinary Zenoh callbacks (``side_topics``), which
+process them under the same lock.
+
+The worker knows when more input is already queued, so a node can let Zenoh batch what it
+sends and send only the last message of a burst express (which flushes the batch): on a busy
+service one network write per burst instead of one per message, at human pace every message
+at once.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Collection
+from typing import Protocol
+
+import zenoh
+
+from services.common.bus import RejectCounter
+from services.common.keys import ALL_SESSIONS_WILDCARD, SessionKey, topic_wildcard
+from services.common.messages import DecodeError, Message, Rejected, decode_sample, now_ms
+
+log = logging.getLogger(__name__)
+
+#: Samples Zenoh may hold for a worker that is behind. When the channel is full Zenoh waits
+#: (back-pressure, as congestion control BLOCK does): nothing is dropped.
+CHANNEL_CAPACITY = 8192
+#: Longest sleep of the deadline thread, which is also how quickly ``stop`` is noticed.
+IDLE_WAIT_S = 0.1
+
+
+class Inbox:
+    """The samples of one subscriber, taken by the thread that handles them."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str, *,
+                 capacity: int = CHANNEL_CAPACITY,
+                 allowed_origin: zenoh.Locality = zenoh.Locality.ANY) -> None:
+        self._sub = session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(capacity),
+                                               allowed_origin=allowed_origin)
+        # recv() on the handler, not on the subscriber: the subscriber can then be undeclared
+        # from another thread, which ends a waiting recv().
+        self._channel = self._sub.handler
+        self._closed = False
+
+    def get(self) -> zenoh.Sample | None:
+        """The next sample, waiting for it; ``None`` once the inbox is closed."""
+        try:
+            return self._channel.recv()
+        except zenoh.ZError:  # "channel is empty and closed"
+            return None
+
+    def poll(self) -> zenoh.Sample | None:
+        """The next sample if one is queued, else ``None`` (never waits)."""
+        try:
+            return self._channel.try_recv()
+        except zenoh.ZError:
+            return None
+
+    def close(self) -> None:
+        """Stop receiving; a thread waiting in :meth:`get` gets ``None``."""
+        if not self._closed:
+            self._closed = True
+            self._sub.undeclare()
+
+
+class Node(Protocol):
+    """What a service gives its :class:`Worker`."""
+
+    rejects: RejectCounter
+    lock: threading.RLock
+    """Held while the worker processes a message and while deadlines fire; a node's Zenoh
+    callbacks (queries, liveliness) take it too when they touch the sessions."""
+
+    def process(self, key: SessionKey, msg: Message, more: bool) -> float | None:
+        """Handle one valid message and send what follows from it, batched when ``more`` (more
+        input is queued), else express. Raise ``Rejected`` for a message that does not fit.
+        Return the deadline (epoch ms) it set, if any, so the deadline thread wakes for it."""
+        ...
+
+    def tick(self, now: float) -> float | None:
+        """Fire the deadlines due at ``now`` (epoch ms); return the next one (epoch ms)."""
+        ...
+
+
+class Worker:
+    """Runs a :class:`Node`: its input topics of every session, its deadlines, its rejects."""
+
+    def __init__(self, session: zenoh.Session, node: Node, topics: Collection[str], *,
+                 name: str, side_topics: Collection[str] = (), capacity: int = CHANNEL_CAPACITY,
+                 allowed_origin: zenoh.Locality = zenoh.Locality.ANY) -> None:
+        self.node = node
+        self.name = name
+        self.topics = frozenset(str(t) for t in topics)
+        key_expr = (topic_wildcard(next(iter(self.topics))) if len(self.topics) == 1
+                    else ALL_SESSIONS_WILDCARD)
+        self.inbox = Inbox(session, key_expr, capacity=capacity, allowed_origin=allowed_origin)
+        self._side = [session.declare_subscriber(topic_wildcard(str(t)), self._on_side_sample,
+                                                 allowed_origin=allowed_origin)
+                      for t in side_topics]
+        self._wake = threading.Event()
+        self._planned_ms = 0.0  # when the deadline thread will look next
+
+    # --- messages ------------------------------------------------------------------------
+    def _take(self, wait: bool) -> tuple[SessionKey, Message] | None:
+        """The next valid message of our topics; ``None`` when closed (or, without ``wait``,
+        when nothing is queued). Other topics are skipped by key, bad payloads rejected."""
+        while True:
+            sample = self.inbox.get() if wait else self.inbox.poll()
+            if sample is None:
+                return None
+            key = str(sample.key_expr)
+            if key[key.rfind("/") + 1:] not in self.topics:
+                continue
+            try:
+                return decode_sample(key, sample.payload)
+            except DecodeError as err:
+                self.node.rejects.reject_error(err, key)
+
+    def _process(self, key: SessionKey, msg: Message, more: bool) -> None:
+        rejects = self.node.rejects
+        try:
+            with self.node.lock:
+                deadline = self.node.process(key, msg, more)
+        except Rejected as err:
+            rejects.reject(err.reason, str(err), f"{key.session_id}/{key.topic}")
+            return
+        except Exception as exc:  # noqa: BLE001 - one session must not stop the others
+            rejects.log.exception("failed on %s/%s", key.session_id, key.topic)
+            rejects.reject("handler_error", repr(exc), key.session_id)
+            return
+        if deadline is not None and deadline < self._planned_ms:
+            self._wake.set()
+
+    def _on_side_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            sk, msg = decode_sample(key, sample.payload)
+        except DecodeError as err:
+            self.node.rejects.reject_error(err, key)
+            return
+        self._process(sk, msg, more=False)
+
+    def serve(self) -> None:
+        """Handle messages until the inbox is closed (by :meth:`run`'s ``stop``)."""
+        item = self._take(wait=True)
+        while item is not None:
+            following = self._take(wait=False)
+            self._process(item[0], item[1], more=following is not None)
+            item = following if following is not None else self._take(wait=True)
+
+    # --- deadlines -----------------------------------------------------------------------
+    def _deadlines(self, stop: threading.Event) -> None:
+        """Fire due deadlines until ``stop``; then close the inbox, which ends :meth:`serve`."""
+        wait_s = IDLE_WAIT_S
+        while not stop.is_set():
+            self._planned_ms = now_ms() + 1000.0 * wait_s
+            self._wake.wait(wait_s)
+            self._wake.clear()
+            now = now_ms()
+            try:
+                with self.node.lock:
+                    nxt = self.node.tick(now)
+            except Exception as exc:  # noqa: BLE001 - keep firing the other deadlines
+                self.node.rejects.log.exception("%s: deadline handling failed", self.name)
+                self.node.rejects.reject("handler_error", repr(exc), "deadlines")
+                nxt = None
+            wait_s = IDLE_WAIT_S if nxt is None else min(IDLE_WAIT_S,
+                                                         max(0.0, (nxt - now) / 1000.0))
+        self.inbox.close()
+
+    def run(self, stop: threading.Event) -> None:
+        """Serve on this thread and fire deadlines on another until ``stop`` is set."""
+        timer = threading.Thread(target=self._deadlines, args=(stop,), daemon=True,
+                                 name=f"{self.name}-deadlines")
+        timer.start()
+        try:
+            self.serve()
+        finally:
+            stop.set()
+            timer.join()
+            self.close()
+
+    def close(self) -> None:
+        """Undeclare the subscribers (the deadline thread ends with ``stop``)."""
+        self.inbox.close()
+        for sub in self._side:
+            sub.undeclare()
+        self._side = []
