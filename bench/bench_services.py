@@ -3,13 +3,15 @@
     .venv/bin/python bench/bench_services.py                 # everything, defaults below
     .venv/bin/python bench/bench_services.py --samples 2000 --sessions 60 --pace-hz 3
 
-One run starts an embedded router (in this process), the learner, robot_sim (``--sim logic``) and
-cue_fusion as ``lunaa service`` subprocesses in client mode, and an echo subprocess for the bare
-Zenoh round trip, then measures:
+One run starts a Zenoh router (the Python binding in router mode), the learner, robot_sim
+(``--sim logic``) and cue_fusion as ``lunaa service`` subprocesses, and an echo subprocess for the
+bare Zenoh round trip, then measures:
 
 1. bare round trip: ``put`` on ``bench/ping`` -> echo process -> ``bench/pong`` received, with the
    QoS of decision topics (reliable, BLOCK, INTERACTIVE_HIGH, express); the same topology as
-   advice -> learner -> action (client -> router -> client -> router -> client);
+   advice -> learner -> action (``--mode client``: client -> router -> client -> router ->
+   client; ``--mode peer``: the services, the echo and the bench are peers on loopback that
+   find each other through the router and then send to each other directly);
 2. advice -> action at human pace: many sessions in parallel, each answering every
    ``advice_request`` after a think time of ``1 / pace-hz`` s; latency from just before the
    ``advice`` put to the ``action`` with that ``request_id`` arriving;
@@ -45,11 +47,19 @@ from services.common.keys import Topic, liveliness_wildcard, topic_wildcard  # n
 from services.common.messages import Advice, Control, encode  # noqa: E402
 from services.common.settings import ZenohSettings  # noqa: E402
 
+ROUTER_CODE = """
+import sys, threading
+from services.common import bus
+router = bus.open_router(sys.argv[1])
+threading.Event().wait()
+"""
 ECHO_CODE = """
 import sys, threading, zenoh
 from services.common import bus
 from services.common.settings import ZenohSettings
-z = bus.open_session(ZenohSettings(mode="client", connect=[sys.argv[1]]))
+mode = sys.argv[2]
+z = bus.open_session(ZenohSettings(mode=mode, connect=[sys.argv[1]],
+                                   listen=["tcp/127.0.0.1:0"] if mode == "peer" else []))
 pub = z.declare_publisher("bench/pong", congestion_control=zenoh.CongestionControl.BLOCK,
                           priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
 sub = z.declare_subscriber("bench/ping", lambda s: pub.put(s.payload))
@@ -102,13 +112,20 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def zenoh_settings(mode: str, endpoint: str) -> ZenohSettings:
+    """A session joining the bench's router; a peer also listens on loopback for the others."""
+    return ZenohSettings(mode=mode, connect=[endpoint],  # type: ignore[arg-type]
+                         listen=["tcp/127.0.0.1:0"] if mode == "peer" else [])
+
+
 class Stack:
-    """Router in this process, services and the echo as subprocesses, one client session."""
+    """Router, services and the echo as subprocesses; the bench's own session in ``mode``."""
 
     def __init__(self, variant: str, log_dir: Path, camera: bool,
-                 profile_learner: str | None = None, no_express: bool = False) -> None:
+                 profile_learner: str | None = None, no_express: bool = False,
+                 mode: str = "client") -> None:
         self.endpoint = bus.free_tcp_endpoint()
-        self.router = bus.open_router(self.endpoint)
+        self.mode = mode
         self.log_dir = log_dir
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         proto_dir = log_dir / "protocols"
@@ -118,9 +135,13 @@ class Stack:
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "LUNAA__LOG_LEVEL": "WARNING",
                "LUNAA__PROTOCOL_DIR": str(proto_dir), "LUNAA_PROTOCOL_DIR": str(proto_dir),
                "LUNAA__ROBOT_SIM__CAMERA": "true" if camera else "false"}
+        self.procs["router"] = self._spawn("router", [sys.executable, "-c", ROUTER_CODE,
+                                                      self.endpoint], env)
         for name in SERVICES:
-            argv = [sys.executable, "-m", "services.cli", "service", name, "--mode", "client",
+            argv = [sys.executable, "-m", "services.cli", "service", name, "--mode", mode,
                     "--connect", self.endpoint]
+            if mode == "peer":
+                argv += ["--listen", "tcp/127.0.0.1:0"]
             if name == "robot_sim":
                 argv += ["--sim", "logic"]
             if name == "learner" and profile_learner:
@@ -129,8 +150,8 @@ class Stack:
                 argv[1:3] = ["-c", NO_EXPRESS]
             self.procs[name] = self._spawn(name, argv, env)
         self.procs["echo"] = self._spawn("echo", [sys.executable, "-c", ECHO_CODE,
-                                                  self.endpoint], env)
-        self.z = bus.open_session(ZenohSettings(mode="client", connect=[self.endpoint]))
+                                                  self.endpoint, mode], env)
+        self.z = bus.open_session(zenoh_settings(mode, self.endpoint))
         deadline = time.monotonic() + 60
         for name in SERVICES:
             while not bus.alive(self.z, liveliness_wildcard(name), 1.0):
@@ -161,7 +182,6 @@ class Stack:
                 p.wait(10)
             except subprocess.TimeoutExpired:
                 p.kill()
-        self.router.close()
 
 
 # --- 1. bare zenoh round trip ----------------------------------------------------------------
@@ -228,13 +248,19 @@ class Driver:
     _pubs: dict[str, zenoh.Publisher] = field(default_factory=dict)
     _n: int = 0
 
+    stages_wanted: bool = True
+    """Subscribe to ``certainty`` to time the stages (latency runs); throughput runs do not, so
+    that the bench subscribes to what a tablet needs and costs the stack nothing more."""
+
     def __post_init__(self) -> None:
         self._subs = [
             self.z.declare_subscriber(topic_wildcard(Topic.ADVICE_REQUEST), self._on_request),
             self.z.declare_subscriber(topic_wildcard(Topic.ACTION), self._on_action),
             self.z.declare_subscriber(topic_wildcard(Topic.EPISODE), self._on_episode),
-            self.z.declare_subscriber(topic_wildcard(Topic.CERTAINTY), self._on_certainty),
         ]
+        if self.stages_wanted:
+            self._subs.append(self.z.declare_subscriber(topic_wildcard(Topic.CERTAINTY),
+                                                        self._on_certainty))
         self._thread = threading.Thread(target=self._timer, daemon=True)
         self._thread.start()
 
@@ -361,7 +387,7 @@ def latency_run(stack: Stack, protocol: str, samples: int, sessions: int, think_
 
 def throughput_run(stack: Stack, protocol: str, sessions: int, seconds: float) -> dict[str, float]:
     """``sessions`` concurrent back-to-back sessions (a finished one is replaced at once)."""
-    d = Driver(stack.z, protocol, stack.variant, stack.n_episodes(protocol))
+    d = Driver(stack.z, protocol, stack.variant, stack.n_episodes(protocol), stages_wanted=False)
     learner = stack.procs["learner"].pid
     started = 0
 
@@ -389,7 +415,7 @@ def throughput_run(stack: Stack, protocol: str, sessions: int, seconds: float) -
         time.sleep(0.01)
     a1, c1, t1 = d.actions, cpu_seconds(learner), time.perf_counter()
     cpu = {n: (cpu_seconds(pid) - cpu0[n]) / (t1 - t0) for n, pid in pids.items()}
-    cpu["bench+router"] = (time.process_time() - own0) / (t1 - t0)
+    cpu["bench"] = (time.process_time() - own0) / (t1 - t0)
     for i in range(started):
         d.stop_session(f"bench-tp{sessions}-{i}")
     d.close()
@@ -418,6 +444,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-express", action="store_true",
                    help="experiment: the services send decision topics without Zenoh's express "
                         "flag (batched), to see what express costs")
+    p.add_argument("--mode", choices=["client", "peer"], default="client",
+                   help="Zenoh mode of the services and the bench: client (every message "
+                        "through the router, as on a lab network) or peer (direct loopback links "
+                        "between the processes, as `lunaa up` runs them)")
     p.add_argument("--skip-latency", action="store_true", help="throughput only")
     p.add_argument("--skip-throughput", action="store_true", help="latency only")
     p.add_argument("--camera", action="store_true",
@@ -431,9 +461,10 @@ def main(argv: list[str] | None = None) -> None:
 
     log_dir = Path(args.logs or tempfile.mkdtemp(prefix="bench-services-"))
     log_dir.mkdir(parents=True, exist_ok=True)
-    print(f"stack: router in-process, learner + robot_sim (logic) + cue_fusion + echo as "
-          f"subprocesses, variant {args.variant}, protocol {args.protocol}; logs in {log_dir}")
-    stack = Stack(args.variant, log_dir, args.camera, args.profile_learner, args.no_express)
+    print(f"stack: router, learner + robot_sim (logic) + cue_fusion + echo as subprocesses in "
+          f"{args.mode} mode, variant {args.variant}, protocol {args.protocol}; logs in {log_dir}")
+    stack = Stack(args.variant, log_dir, args.camera, args.profile_learner, args.no_express,
+                  args.mode)
     try:
         think = 1.0 / args.pace_hz
         if not args.skip_latency:
