@@ -104,14 +104,14 @@ class LunaaAgent:
         old_s, old_a = self.valid.shape
         if n_states < old_s or n_actions < old_a:
             raise ValueError("tables can only grow")
-        pad = ((0, n_states - old_s), (0, n_actions - old_a))
-        self.valid = np.pad(self.valid, pad, constant_values=False)
-        self.Q = np.pad(self.Q, pad, constant_values=-np.inf)
-        self.H = np.pad(self.H, pad)
-        self.b = np.pad(self.b, pad)
-        self.n_advised = np.pad(self.n_advised, pad)
-        self.o = np.pad(self.o, pad, constant_values=1.0)
-        self.v = np.pad(self.v, (0, n_states - old_s))
+        shape = (n_states, n_actions)
+        self.valid = _enlarged(self.valid, shape, False)
+        self.Q = _enlarged(self.Q, shape, -np.inf)
+        self.H = _enlarged(self.H, shape, 0.0)
+        self.b = _enlarged(self.b, shape, 0.0)
+        self.n_advised = _enlarged(self.n_advised, shape, 0)
+        self.o = _enlarged(self.o, shape, 1.0)
+        self.v = _enlarged(self.v, (n_states,), 0)
         self.history += [deque(maxlen=self.config.n_phi) for _ in range(n_states - old_s)]
 
     def set_valid(self, s: int, valid_row: np.ndarray) -> None:
@@ -234,3 +234,11 @@ class LunaaAgent:
             if a is not None:
                 out[s] = self.t_h(s, a)
         return out
+
+
+def _enlarged(a: np.ndarray, shape: tuple[int, ...], fill: float | bool) -> np.ndarray:
+    """``a`` in the top-left corner of a new array of ``shape`` filled with ``fill`` (what
+    ``np.pad`` does, several times faster for the small tables a session grows state by state)."""
+    out = np.full(shape, fill, dtype=a.dtype)
+    out[tuple(slice(0, n) for n in a.shape)] = a
+    return out

@@ -89,8 +89,7 @@ class LearnerSession:
         a.set_valid(state, row)
 
     def _uniforms(self) -> Uniforms:
-        u = self.rng.random(4)
-        return Uniforms(float(u[0]), float(u[1]), float(u[2]), float(u[3]))
+        return Uniforms(*self.rng.random(4).tolist())
 
     def _in_advice_phase(self, episode: int) -> bool:
         if not self.config.uses_advice:

@@ -185,7 +185,7 @@ class GridWorldEnv(gym.Env[int, int]):
 
     def step(self, action: int) -> tuple[int, float, bool, bool, dict[str, Any]]:
         a = int(action)
-        if not self.action_space.contains(a):
+        if not 0 <= a < len(Action):  # Discrete(n).contains, without its overhead
             raise ValueError(f"invalid action {action!r}")
         s2 = int(self.tables.next_state[self._state, a])
         reward = float(self.tables.reward[self._state, a])

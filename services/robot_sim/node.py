@@ -179,6 +179,8 @@ class RobotSession:
         """Camera settings, or None for no camera frames."""
         self.pending_camera: CameraFrame | None = None
         """The last picture of an episode, taken before the scene is reset for the next one."""
+        self._possible = [tuple(int(a) for a in np.flatnonzero(row)) for row in env.tables.valid]
+        """Possible actions per state (the env's tables do not change)."""
 
     @property
     def sorting(self) -> bool:
@@ -194,9 +196,7 @@ class RobotSession:
         return self.plan.episodes[self.index]
 
     def possible_actions(self) -> list[int]:
-        if isinstance(self.env, SortingEnv):
-            return [int(a) for a in np.flatnonzero(self.env.tables.valid[self.state_id])]
-        return [int(a) for a in np.flatnonzero(self.env.tables.valid[self.state_id])]
+        return list(self._possible[self.state_id])
 
     def action_names(self, actions: Sequence[int]) -> list[str]:
         if isinstance(self.env, SortingEnv):

@@ -323,7 +323,7 @@ class SortingEnv(gym.Env[int, int]):
 
     def step(self, action: int) -> tuple[int, float, bool, bool, dict[str, Any]]:
         a = int(action)
-        if not self.action_space.contains(a):
+        if not 0 <= a < len(self.action_names):  # Discrete(n).contains, without its overhead
             raise ValueError(f"action {action!r} is not in 0..{len(self.action_names) - 1}")
         s = self._state
         extra: dict[str, Any] = {"action_name": self.action_names[a]}
