@@ -186,6 +186,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--part", choices=["puts", "echo", "all"], default="all")
     p.add_argument("--messages", type=int, default=50_000, help="puts per mode (part 1)")
     p.add_argument("--seconds", type=float, default=5.0, help="window per mode (part 2)")
+    p.add_argument("--endpoint", default=None,
+                   help="the router's endpoint (default: TCP on a free loopback port), e.g. "
+                        "unixsock-stream//tmp/lunaa-io.sock")
     p.add_argument("--role", nargs="+", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.role:
@@ -197,7 +200,7 @@ def main(argv: list[str] | None = None) -> None:
         else:
             role_echo(endpoint, rest[0])
         return
-    endpoint = bus.free_tcp_endpoint()
+    endpoint = args.endpoint or bus.free_tcp_endpoint()
     router = bus.open_router(endpoint)
     try:
         if args.part in ("puts", "all"):
