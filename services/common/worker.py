@@ -3,9 +3,9 @@ its deadlines.
 
 Zenoh queues a subscriber's samples in a bounded FIFO channel on its own side (in Rust,
 without the GIL) and the worker thread takes them from there: no Python callback thread and no
-second queue between Zenoh and the code that handles the message. On a busy service that hop
-was a large share of the CPU per message (two threads handing the GIL back and forth for every
-sample; docs/PERFORMANCE.md has the figures).
+second queue between Zenoh and the code that handles the message. That hop (two Python threads
+handing the GIL over for every sample) cost 25-45 % more CPU per message in an echo test
+(``bench/bench_zenoh_io.py``; docs/PERFORMANCE.md has the figures).
 
 The channel holds the service's busiest topic (``lunaa/v1/*/<topic>``), or, for a service that
 must see several topics in the order one publisher sent them, all of them: the channel then
@@ -184,7 +184,10 @@ class Worker:
         self.inbox.close()
 
     def run(self, stop: threading.Event) -> None:
-        """Serve on this thread and fire deadlines on another until ``stop`` is set."""
+        """Serve on this thread and fire deadlines on another until ``stop`` is set.
+
+        If serving ends for another reason (the session closed under it), ``stop`` is set so
+        that the deadline thread and the rest of the service end too."""
         timer = threading.Thread(target=self._deadlines, args=(stop,), daemon=True,
                                  name=f"{self.name}-deadlines")
         timer.start()
