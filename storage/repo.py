@@ -227,6 +227,13 @@ def latest_events(db: Session, *, session_id: str, n: int = 200) -> list[Event]:
     return list(reversed(list(db.scalars(query))))
 
 
+def last_event(db: Session, *, session_id: str, topic: str) -> Event | None:
+    """The session's most recent event of ``topic``, if any."""
+    query = (select(Event).where(Event.session_id == session_id, Event.topic == topic)
+             .order_by(Event.seq.desc()).limit(1))
+    return db.scalars(query).first()
+
+
 def iter_export_rows(db: Session, *, session_id: str,
                      chunk: int = 1000) -> Iterator[dict[str, Any]]:
     """Every event of a session as ``{seq, mono_ns, wall_ms, topic, payload}`` (payload a dict),

@@ -80,6 +80,10 @@ class Control(Message):
     run: int | None = Field(default=None, ge=0)
     """Index into the protocol's ``runs`` to play (Ex.2: 0 familiarisation, 1-3); None: all."""
     participant_id: str | None = None
+    episode: int | None = Field(default=None, ge=0)
+    """With ``resume``: the episode the session is in (from the recorded states). A restarted
+    robot_sim that has lost the session re-attaches there: it plays that episode again from its
+    start. Ignored by a robot_sim that still holds the session."""
 
     @model_validator(mode="after")
     def _start_needs_protocol(self) -> Control:

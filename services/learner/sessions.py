@@ -111,6 +111,14 @@ class LearnerSession:
         return []
 
     def _on_state(self, msg: State, now_ms: float) -> list[Message]:
+        last = self.last_state
+        if last is not None and msg.episode == last.episode and msg.step == 0 < last.step:
+            # The robot plays this episode again from its start (a restarted robot_sim
+            # re-attached): its transitions so far stay learnt (Q), but the interrupted run
+            # has no return, so its return and advised pairs (xi) are dropped.
+            self.episode_return = 0.0
+            self.agent.xi = []
+            self.last_action = None
         self._ensure(msg.state_id, msg.actions)
         self.last_state = msg
         self.pending = None

@@ -347,19 +347,27 @@ class RobotSimNode:
         protocol = load_protocol_cached(c.protocol or "", self.settings.protocol_dir)
         return plan_from_protocol(protocol, c.run)
 
-    def _start(self, sid: str, c: Control) -> list[Message]:
+    def _start(self, sid: str, c: Control, from_episode: int | None = None) -> list[Message]:
         try:
             plan = self.plan_loader(c)
         except Exception as exc:  # noqa: BLE001 - a bad protocol rejects this start only
             raise Rejected("bad_protocol", f"{c.protocol!r}: {exc}") from None
+        index = 0 if from_episode is None else from_episode - plan.first_episode
+        if not 0 <= index < len(plan.episodes):
+            last = plan.first_episode + len(plan.episodes) - 1
+            raise Rejected("bad_episode", f"episode {from_episode} is not in the plan "
+                           f"({plan.first_episode}..{last})")
         self._stop(sid)
         if len(self.sessions) >= MAX_SESSIONS:
             raise Rejected("too_many_sessions", f"{len(self.sessions)} sessions running")
         env = plan.make_env(self.rs)
         rs = self.sessions[sid] = RobotSession(sid, plan, env, seed=c.seed or 0,
                                                 camera=self.rs if self.rs.camera else None)
-        log.info("session %s started: %s, %d episodes, %s sim", sid, c.protocol,
-                 len(plan.episodes), self.rs.sim if plan.kind == "sorting" else plan.kind)
+        rs.index = index - 1  # begin() moves on to the episode at ``index``
+        log.info("session %s %s: %s, %d episodes, %s sim", sid,
+                 "started" if from_episode is None else f"re-attached at episode {from_episode}",
+                 c.protocol, len(plan.episodes),
+                 self.rs.sim if plan.kind == "sorting" else plan.kind)
         return rs.begin()
 
     def _stop(self, sid: str) -> None:
@@ -374,8 +382,15 @@ class RobotSimNode:
             if msg.command == "start":
                 return self._start(sid, msg)
             rs = self.sessions.get(sid)
+            if rs is None and is_reattach(msg) and msg.episode is not None:
+                # This process was restarted and lost the session: play the episode it was
+                # in again from its start (the learner discards the interrupted episode).
+                return self._start(sid, msg, from_episode=msg.episode)
             if rs is None:
-                raise Rejected("unknown_session", f"{msg.command} for unknown session {sid!r}")
+                hint = (" (a resume with the protocol and the episode re-attaches a restarted "
+                        "robot_sim)" if msg.command == "resume" else "")
+                raise Rejected("unknown_session",
+                               f"{msg.command} for unknown session {sid!r}{hint}")
             if msg.command == "stop":
                 self._stop(sid)
                 log.info("session %s stopped", sid)

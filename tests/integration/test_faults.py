@@ -168,7 +168,8 @@ def test_sigkill_cue_fusion_mid_session(lab: Lab, router: zenoh.Session) -> None
     assert episodes, "the session kept playing across the outage"
 
 
-def test_sigkill_robot_sim_leaves_the_others_running(lab: Lab, router: zenoh.Session) -> None:
+def test_sigkill_robot_sim_then_reattach_replays_the_episode(lab: Lab,
+                                                             router: zenoh.Session) -> None:
     z, procs = start_stack(lab)
     sid, rec, tablet = start_session(lab, z)
     tablet.answer()
@@ -188,6 +189,18 @@ def test_sigkill_robot_sim_leaves_the_others_running(lab: Lab, router: zenoh.Ses
     wait_until(lambda: rejects(procs["robot_sim"]).get("unknown_session", 0) >= 1, 10, 0.1,
                "robot_sim rejecting the unknown session")
     assert procs["robot_sim"].alive()
+    # A resume with the protocol and the episode the session is in re-attaches it: the new
+    # robot_sim plays that episode again from its start and the session goes on.
+    tablet.ignore_pending()
+    lab.control(z, sid, "resume", protocol="ex1a", variant="lunaa-bcr", seed=0,
+                episode=a.episode)
+    b = tablet.answer(15)
+    assert (b.episode, b.step) == (a.episode, 0)
+    wait_until(lambda: any(t.request_id == b.request_id for t in rec.of("transition")), 10, 0.05,
+               "the re-attached robot_sim executing the decision")
+    c = tablet.answer()
+    assert (c.episode, c.step) == (a.episode, 1)
+    assert "re-attached at episode" in procs["robot_sim"].log()
 
 
 def test_sigkill_learner_then_reattach_continues_the_session(lab: Lab,

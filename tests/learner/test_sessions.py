@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from services.common.messages import (
@@ -130,3 +131,29 @@ def test_rejection_where_the_protocol_allows_it() -> None:
         ls.handle(Transition(session_id=SID, episode=0, step=0, state_id=0, action=act.action,
                              reward=-1, next_state_id=0, done=False), 2.0)
     assert act.rejected and act.p_reject == 1.0 and act.source == "policy"
+
+
+def test_an_episode_played_again_from_its_start_drops_the_interrupted_run() -> None:
+    """A restarted robot_sim re-attaches by playing the episode again: the learner keeps what
+    it learnt (Q) but not the interrupted run's return and advised pairs."""
+    ls = session(advice_episodes=None, expect_certainty=False)
+    (req,) = ls.handle(state(s=0, actions=[0, 1]), 0.0)
+    ls.handle(Advice(session_id=SID, request_id=req.request_id, action=1, response_time_ms=5),
+              1.0)
+    ls.handle(Transition(session_id=SID, episode=0, step=0, state_id=0, action=1, reward=-1,
+                         next_state_id=2, done=False), 2.0)
+    (req,) = ls.handle(state(step=1, s=2, actions=[0, 1]), 3.0)
+    ls.handle(Advice(session_id=SID, request_id=req.request_id, action=0, response_time_ms=5),
+              4.0)  # acted on; the robot dies before the transition
+    assert ls.episode_return == -1 and len(ls.agent.xi) == 2
+    q = ls.agent.Q.copy()
+    (req,) = ls.handle(state(step=0, s=0, actions=[0, 1]), 5.0)  # episode 0 again
+    assert isinstance(req, AdviceRequest) and (req.episode, req.step) == (0, 0)
+    assert ls.episode_return == 0 and ls.agent.xi == [] and ls.last_action is None
+    assert np.array_equal(ls.agent.Q, q)
+    # the same state published again at a later step (a plain re-attach) changes nothing
+    ls.handle(Advice(session_id=SID, request_id=req.request_id, action=1, response_time_ms=5),
+              6.0)
+    assert len(ls.agent.xi) == 1
+    ls.handle(state(step=0, s=0, actions=[0, 1]), 7.0)
+    assert len(ls.agent.xi) == 1

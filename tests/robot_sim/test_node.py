@@ -343,3 +343,20 @@ def test_pybullet_service_subprocess(router: str, z: zenoh.Session, tmp_path: Pa
     assert rc == 0, log_path.read_text()
     wait_until(lambda: token not in bus.alive(z, liveliness_wildcard("robot_sim"), 1.0), 10,
                "token gone")
+
+
+def test_resume_with_an_episode_reattaches_an_unknown_session(node: rn.RobotSimNode,
+                                                              z: zenoh.Session) -> None:
+    s = Session(z, "s-reattach")
+    before = node.rejects["bad_episode"]
+    bus.send(z, Control(session_id="s-reattach", command="resume", protocol="ex1a",
+                        episode=999))
+    wait_until(lambda: node.rejects["bad_episode"] > before, what="an episode not in the plan")
+    assert "s-reattach" not in node.sessions
+    bus.send(z, Control(session_id="s-reattach", command="resume", protocol="ex1a", episode=3))
+    st = wait_until(lambda: s.of(State), what="the re-attached session's first state")[0]
+    assert (st.episode, st.step, st.state_id) == (3, 0, 0)
+    t = s.act(GO_TO_OBJECT, st)
+    assert (t.episode, t.next_state_id) == (3, 1)
+    s.control("stop")
+    s.close()

@@ -119,10 +119,17 @@ def test_control_is_published_on_zenoh_and_follows_the_status(api: httpx.Client,
         assert (c.session_id, c.protocol, c.seed, c.participant_id) == (s["id"], "ex2", 3,
                                                                         "P-control")
         assert api.post(f"/api/sessions/{s['id']}/start").status_code == 409
+        # the robot's last recorded state: a resume names its episode (robot_sim re-attach)
+        publish_when_recorded(peer, State(session_id=s["id"], episode=2, step=1, state_id=3,
+                                          actions=[0, 1]))
+        wait_until(lambda: api.get(f"/api/sessions/{s['id']}/events",
+                                   params={"topic": "state"}).json(), what="the state recorded")
         for cmd, status in (("pause", "paused"), ("resume", "running"), ("stop", "stopped")):
             r = api.post(f"/api/sessions/{s['id']}/{cmd}")
             assert r.status_code == 200 and r.json()["status"] == status
-            assert seen.get().command == cmd  # type: ignore[attr-defined]
+            c = seen.get()
+            assert c.command == cmd  # type: ignore[attr-defined]
+            assert c.episode == (2 if cmd == "resume" else None)  # type: ignore[attr-defined]
         r = api.post(f"/api/sessions/{s['id']}/resume")
         assert r.status_code == 409 and "stopped" in r.json()["detail"]
         assert api.post(f"/api/sessions/{s['id']}/jump").status_code == 422

@@ -88,6 +88,16 @@ def get_session(session_id: SessionIdPath, db: DbDep, request: Request,
     return public(_get(db, session_id), request, settings.public_url)
 
 
+def _episode_in(db: DbDep, s: StudySession, command: str) -> int | None:
+    """For ``resume``: the episode of the session's last recorded state, so that a robot_sim
+    restarted while the session was paused re-attaches there (docs/OPERATIONS.md)."""
+    if command != "resume":
+        return None
+    last = repo.last_event(db, session_id=s.id, topic="state")
+    episode = last.payload.get("episode") if last is not None else None
+    return episode if isinstance(episode, int) and episode >= 0 else None
+
+
 @router.post("/{session_id}/{command}", response_model=SessionPublic)
 def control(session_id: SessionIdPath, command: Command, db: DbDep, bridge: BridgeDep,
             request: Request, settings: SettingsDep,
@@ -100,7 +110,7 @@ def control(session_id: SessionIdPath, command: Command, db: DbDep, bridge: Brid
                             f"{' or '.join(ALLOWED_FROM[command])}")
     msg = Control(session_id=s.id, command=command, protocol=s.protocol, variant=s.variant,
                   seed=s.seed, run=body.run if body else None,
-                  participant_id=s.participant.code)
+                  participant_id=s.participant.code, episode=_episode_in(db, s, command))
     s = repo.set_status(db, session_id=s.id, status=STATUS_AFTER[command])
     try:
         bridge.publish(msg)
