@@ -192,3 +192,6 @@ def session_wildcard(session_id: str) -> str:
 
 #: Every per-session topic of every session (does not match liveliness tokens: 5 chunks).
 ALL_SESSIONS_WILDCARD = f"{ROOT}/*/*"
+#: ``advice`` and ``advice_request`` of every session and nothing else (``$*`` matches within
+#: a chunk: ``advice`` followed by anything).
+ADVICE_TOPICS_WILDCARD = f"{ROOT}/*/{Topic.ADVICE.value}$*"

@@ -101,13 +101,17 @@ class Worker:
     """Runs a :class:`Node`: its input topics of every session, its deadlines, its rejects."""
 
     def __init__(self, session: zenoh.Session, node: Node, topics: Collection[str], *,
-                 name: str, side_topics: Collection[str] = (), capacity: int = CHANNEL_CAPACITY,
+                 name: str, side_topics: Collection[str] = (), key_expr: str | None = None,
+                 capacity: int = CHANNEL_CAPACITY,
                  allowed_origin: zenoh.Locality = zenoh.Locality.ANY) -> None:
+        """``key_expr`` (default: the one topic's wildcard, else every session topic) is what
+        the channel subscribes to; of what it brings only ``topics`` are taken."""
         self.node = node
         self.name = name
         self.topics = frozenset(str(t) for t in topics)
-        key_expr = (topic_wildcard(next(iter(self.topics))) if len(self.topics) == 1
-                    else ALL_SESSIONS_WILDCARD)
+        if key_expr is None:
+            key_expr = (topic_wildcard(next(iter(self.topics))) if len(self.topics) == 1
+                        else ALL_SESSIONS_WILDCARD)
         self.inbox = Inbox(session, key_expr, capacity=capacity, allowed_origin=allowed_origin)
         self._side = [session.declare_subscriber(topic_wildcard(str(t)), self._on_side_sample,
                                                  allowed_origin=allowed_origin)

@@ -31,7 +31,7 @@ from pathlib import Path
 import zenoh
 
 from services.common import bus
-from services.common.keys import SessionKey, Topic
+from services.common.keys import ADVICE_TOPICS_WILDCARD, SessionKey, Topic
 from services.common.messages import (
     Advice,
     AdviceRequest,
@@ -49,7 +49,7 @@ from services.cue_fusion.openface import OpenFaceTail
 
 log = logging.getLogger("services.cue_fusion")
 SERVICE = "cue_fusion"
-_SIDE_TOPICS = (Topic.CONTROL, Topic.ADVICE_REQUEST, Topic.FACE_AUS)
+_SIDE_TOPICS = (Topic.CONTROL, Topic.FACE_AUS)
 
 FACE_LIVE_MS = 2000.0
 """A session's face stream counts as live while its last frame arrived this recently."""
@@ -315,9 +315,11 @@ def main(settings: Settings, stop: threading.Event | None = None,
     stop = stop or threading.Event()
     with bus.open_session(settings.zenoh) as z:
         node = CueFusionNode(z, settings)
-        # advice in the channel; requests, face frames and control by callbacks: subscribing
-        # to every topic would bring this service every state, action and transition too
-        worker = Worker(z, node, (Topic.ADVICE,), side_topics=_SIDE_TOPICS, name=SERVICE)
+        # advice and its requests in the channel (one key expression matches just those two),
+        # face frames and control by callbacks: subscribing to every topic would bring this
+        # service every state, action and transition too
+        worker = Worker(z, node, (Topic.ADVICE_REQUEST, Topic.ADVICE),
+                        key_expr=ADVICE_TOPICS_WILDCARD, side_topics=_SIDE_TOPICS, name=SERVICE)
         _token = bus.declare_token(z, SERVICE, settings.instance)
         feeder_thread = None
         csv = settings.cue_fusion.openface_csv
