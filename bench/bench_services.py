@@ -47,12 +47,6 @@ from services.common.keys import Topic, liveliness_wildcard, topic_wildcard  # n
 from services.common.messages import Advice, Control, encode  # noqa: E402
 from services.common.settings import ZenohSettings  # noqa: E402
 
-ROUTER_CODE = """
-import sys, threading
-from services.common import bus
-router = bus.open_router(sys.argv[1])
-threading.Event().wait()
-"""
 ECHO_CODE = """
 import sys, threading, zenoh
 from services.common import bus
@@ -135,8 +129,8 @@ class Stack:
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "LUNAA__LOG_LEVEL": "WARNING",
                "LUNAA__PROTOCOL_DIR": str(proto_dir), "LUNAA_PROTOCOL_DIR": str(proto_dir),
                "LUNAA__ROBOT_SIM__CAMERA": "true" if camera else "false"}
-        self.procs["router"] = self._spawn("router", [sys.executable, "-c", ROUTER_CODE,
-                                                      self.endpoint], env)
+        self.procs["router"] = self._spawn("router", [sys.executable, "-m", "services.cli",
+                                                      "router", "--listen", self.endpoint], env)
         for name in SERVICES:
             argv = [sys.executable, "-m", "services.cli", "service", name, "--mode", mode,
                     "--connect", self.endpoint]

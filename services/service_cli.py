@@ -55,6 +55,12 @@ def register(sub: Any) -> None:
     up.add_argument("--no-server", action="store_true", help="do not start the study server")
     up.set_defaults(func=run_up)
 
+    router = sub.add_parser("router", help="a Zenoh router alone (the Python binding in router "
+                                           "mode), until Ctrl-C / SIGTERM")
+    router.add_argument("--listen", default=None, metavar="ENDPOINT",
+                        help="router endpoint (default tcp/127.0.0.1:7447)")
+    router.set_defaults(func=run_router)
+
 
 def _settings(args: argparse.Namespace) -> Any:
     from services.common.settings import load_settings
@@ -111,8 +117,32 @@ def _study_server(args: argparse.Namespace, connect: str) -> Any:
                                   args.host, "--port", str(args.port)])
 
 
-def run_up(args: argparse.Namespace) -> int:
+def _open_router(listen: str) -> Any:
     from services.common import bus
+
+    try:
+        return bus.open_router(listen)
+    except Exception as exc:  # zenoh raises a plain ZError when the port is taken
+        raise UsageError(f"cannot start the Zenoh router on {listen}: {exc}") from None
+
+
+def run_router(args: argparse.Namespace) -> int:
+    """``lunaa router``: what ``lunaa up`` embeds, alone (tests, benches, a lab's own router)."""
+    from services.common.settings import DEFAULT_ROUTER_ENDPOINT
+
+    listen = args.listen or DEFAULT_ROUTER_ENDPOINT
+    stop = _stop_on_signals()
+    router = _open_router(listen)
+    print(f"Zenoh router ready, listening on {listen}", flush=True)
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        router.close()
+    return 0
+
+
+def run_up(args: argparse.Namespace) -> int:
     from services.common.settings import DEFAULT_ROUTER_ENDPOINT
     from services.supervisor import Child, Supervisor
 
@@ -124,10 +154,7 @@ def run_up(args: argparse.Namespace) -> int:
     listen = args.listen or DEFAULT_ROUTER_ENDPOINT
     connect = listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
     server = None if args.no_server else _study_server(args, connect)
-    try:
-        router = bus.open_router(listen)
-    except Exception as exc:  # zenoh raises a plain ZError when the port is taken
-        raise UsageError(f"cannot start the Zenoh router on {listen}: {exc}") from None
+    router = _open_router(listen)
     print(f"[up] Zenoh router listening on {listen}", file=sys.stderr, flush=True)
     children = []
     for name in names:

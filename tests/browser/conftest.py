@@ -29,13 +29,6 @@ TOKEN = "browser-test-token-0123456789"
 SCREENSHOTS = ROOT / "docs" / "screenshots"
 TABLET_SIZE = {"width": 1024, "height": 768}
 DESKTOP_SIZE = {"width": 1440, "height": 900}
-ROUTER_CODE = (
-    "import sys, time\n"
-    "from services.common import bus\n"
-    "r = bus.open_router(sys.argv[1])\n"
-    "print('ready', flush=True)\n"
-    "while True: time.sleep(3600)\n"
-)
 
 
 
@@ -175,7 +168,8 @@ class Stack:
         self.base = f"http://127.0.0.1:{self.port}"
         self.procs: list[Proc] = []
         env = {"LUNAA_EXPERIMENTER_TOKEN": TOKEN}
-        router = self._spawn("router", [sys.executable, "-c", ROUTER_CODE, self.endpoint], env)
+        router = self._spawn("router", [sys.executable, "-m", "services.cli", "router",
+                                        "--listen", self.endpoint], env)
         wait_until(lambda: "ready" in router.log() or not router.alive(), 20, what="router")
         assert router.alive(), router.log()
         for name in ("learner", "robot_sim", "cue_fusion"):

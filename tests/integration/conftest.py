@@ -22,13 +22,6 @@ from services.common.messages import Advice, AdviceRequest, Control, Message, St
 from services.common.settings import ZenohSettings
 
 ROOT = Path(__file__).resolve().parents[2]
-ROUTER_CODE = (
-    "import sys, time\n"
-    "from services.common import bus\n"
-    "r = bus.open_router(sys.argv[1])\n"
-    "print('ready', flush=True)\n"
-    "while True: time.sleep(3600)\n"
-)
 
 
 def wait_until(pred: Callable[[], Any], timeout: float = 10.0, interval: float = 0.02,
@@ -202,7 +195,8 @@ class Lab:
 
     def router_process(self) -> ServiceProc:
         """A router in its own process (killable, restartable on the same port)."""
-        p = ServiceProc("router", [sys.executable, "-c", ROUTER_CODE, self.endpoint],
+        argv = [sys.executable, "-m", "services.cli", "router", "--listen", self.endpoint]
+        p = ServiceProc("router", argv,
                         self.tmp_path / f"router-{len(self.procs)}.log")
         self.procs.append(p)
         wait_until(lambda: "ready" in p.log() or not p.alive(), 20, what="router ready")
