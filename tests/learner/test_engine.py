@@ -39,14 +39,14 @@ def _both(config, env, teacher, spec=SPEC, seed=7, n=4):
 def test_engine_equals_reference(variant: str, kind: str) -> None:
     env, teacher = _world(kind)
     ref, fast = _both(variant_config(variant, **SC), env, teacher)
-    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(fast, ref)
 
 
 @pytest.mark.parametrize("kind", ["inconsistent", "consistent", "correct"])
 def test_engine_equals_reference_with_rejection(kind: str) -> None:
     env, teacher = _world(kind)
     ref, fast = _both(variant_config("lunaa-bcr", reject_advice=True, **SC), env, teacher)
-    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(fast, ref)
 
 
 @pytest.mark.parametrize("variant", ["lunaa-bcr", "t-sc"])
@@ -56,7 +56,7 @@ def test_engine_equals_reference_on_walled_layout(variant: str) -> None:
     assert env.tables.next_state[3, 2] == 3  # the wall at (0, 2) blocks LEFT from (0, 3)
     assert 2 not in env.tables.start_states
     ref, fast = _both(variant_config(variant, reject_advice=True, **SC), env, teacher)
-    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(fast, ref)
 
 
 def test_engine_equals_reference_with_exploring_evaluation_and_short_history() -> None:
@@ -64,7 +64,7 @@ def test_engine_equals_reference_with_exploring_evaluation_and_short_history() -
     config = variant_config("lunaa-bcr", reject_advice=True, n_phi=3, **SC)
     spec = replace(SPEC, eval_explore=True, episodes=20)
     ref, fast = _both(config, env, teacher, spec, seed=11)
-    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(fast, ref)
 
 
 def test_engine_equals_reference_with_fractional_rewards() -> None:
@@ -73,7 +73,7 @@ def test_engine_equals_reference_with_fractional_rewards() -> None:
     env.tables = replace(env.tables, reward=env.tables.reward * 0.37 + 0.011)
     config = variant_config("lunaa-bcr", reject_advice=True, **SC)
     ref, fast = _both(config, env, teacher, seed=5)
-    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(fast, ref)
     assert not np.allclose(ref, np.round(ref))
 
 
