@@ -1,21 +1,15 @@
 """Zenoh adapter of cue_fusion: certainty b_i per advice from response time and face AU frames.
 
-Zenoh callbacks only decode and enqueue; one worker thread owns every session's
-:class:`CueSession` (pure: messages and the clock in, ``Certainty`` messages out). An optional
-second thread tails an OpenFace 2.0 CSV (``settings.cue_fusion.openface_csv``) and publishes its
-rows as ``face_aus`` of the sessions that are advising, which this node then receives like any
-other frames.
-
-Face window of one advice (epoch ms; Eq. 5 uses the frames inside it):
-
-- start: the advice's ``options_shown_at_ms`` if the tablet sent it, else the ``timestamp_ms``
-  of the matching ``advice_request``, else ``advice.timestamp_ms - response_time_ms``;
-- end: ``start + response_time_ms`` when the tablet sent ``options_shown_at_ms`` (one clock),
-  else ``advice.timestamp_ms`` (never before the start).
-
-When the session's face stream is live (a frame arrived in the last ``FACE_LIVE_MS``) but no frame
-at or after the window's end has arrived yet, the certainty waits up to ``FACE_GRACE_MS`` for
-late frames, so it still reaches the learner well inside its ``certainty_wait_ms``.
+The pure core is ``session.py`` (:class:`CueSession`: messages and the clock in, ``Certainty``
+messages out; the face window of an advice is described there). This module routes decoded
+messages to the sessions, passes them the clock and publishes what they answer. It runs in the
+shared loop of ``services/common/worker.py``: one worker thread takes ``advice_request`` and
+``advice`` from one Zenoh FIFO channel (so a request is always handled before its advice),
+``face_aus`` and ``control`` come by Zenoh callbacks under the same lock, and the worker's
+deadline thread answers the advice whose face frames did not come in time. An optional thread
+tails an OpenFace 2.0 CSV (``settings.cue_fusion.openface_csv``) and publishes its rows as
+``face_aus`` of the sessions that are advising, which this node then receives like any other
+frames.
 """
 
 from __future__ import annotations
@@ -25,44 +19,23 @@ import math
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
 from services.common import bus
 from services.common.keys import ADVICE_TOPICS_WILDCARD, SessionKey, Topic
-from services.common.messages import (
-    Advice,
-    AdviceRequest,
-    Certainty,
-    Control,
-    FaceAUs,
-    Message,
-    Rejected,
-    now_ms,
-)
+from services.common.messages import Certainty, Control, FaceAUs, Message, now_ms
 from services.common.settings import CueFusionSettings, Settings
 from services.common.worker import Worker
-from services.cue_fusion.fusion import AdviceWindow, AUFrame, CueThresholds, fuse
+from services.cue_fusion.fusion import AUFrame, CueThresholds
 from services.cue_fusion.openface import OpenFaceTail
+from services.cue_fusion.session import CueSession
 
 log = logging.getLogger("services.cue_fusion")
 SERVICE = "cue_fusion"
 _SIDE_TOPICS = (Topic.CONTROL, Topic.FACE_AUS)
 
-FACE_LIVE_MS = 2000.0
-"""A session's face stream counts as live while its last frame arrived this recently."""
-FACE_GRACE_MS = 100.0
-"""Longest wait for face frames up to the end of an advice window."""
-ADVISING_TAIL_MS = 2000.0
-"""The OpenFace tail keeps feeding a session this long after its last advice."""
-FACE_RETENTION_S = 120.0
-"""Face frames are kept this long behind a session's newest frame ..."""
-MAX_FACE_FRAMES = 10_000
-"""... and at most this many per session (about 5 min at 30 fps)."""
-MAX_REQUESTS = 256
-"""Open / answered request ids remembered per session."""
 MAX_SESSIONS = 10_000
 SESSION_IDLE_MS = 3_600_000.0
 """A session not heard of for an hour is forgotten."""
@@ -74,109 +47,6 @@ def thresholds_from(settings: CueFusionSettings) -> CueThresholds:
                          fb_min=settings.fb_min, fb_max=settings.fb_max, pool=settings.pool,
                          min_confidence=settings.min_confidence)
 
-
-def au_frame(msg: FaceAUs) -> AUFrame:
-    """A ``face_aus`` message as a fusion frame: time in epoch seconds, ``AUxx_r`` names."""
-    return AUFrame(timestamp=msg.capture_ms / 1000.0, frame=msg.frame,
-                   confidence=msg.confidence, success=msg.success,
-                   aus={f"{name}_r": v for name, v in msg.intensities.items()})
-
-
-@dataclass
-class _Waiting:
-    advice: Advice
-    start_ms: float
-    end_ms: float
-    deadline_ms: float
-
-
-class CueSession:
-    """One session's face buffer, open advice requests and certainties still waiting for frames."""
-
-    def __init__(self, session_id: str, thresholds: CueThresholds) -> None:
-        self.session_id = session_id
-        self.thresholds = thresholds
-        self.window = AdviceWindow(thresholds.min_confidence, FACE_RETENTION_S,
-                                   max_frames=MAX_FACE_FRAMES)
-        self.requests: OrderedDict[str, float] = OrderedDict()
-        self.answered: OrderedDict[str, None] = OrderedDict()
-        self.waiting: dict[str, _Waiting] = {}
-        self.frames_seen = 0
-        self.last_frame_rx_ms: float | None = None
-        self.newest_capture_ms = -math.inf
-        self.last_seen_ms = 0.0
-        self.advising_until_ms = 0.0
-
-    # --- messages -------------------------------------------------------------------------
-    def handle(self, msg: Message, now: float) -> list[Certainty]:
-        self.last_seen_ms = now
-        if isinstance(msg, FaceAUs):
-            return self._on_frame(msg, now)
-        if isinstance(msg, AdviceRequest):
-            _remember(self.requests, msg.request_id, msg.timestamp_ms)
-            self.advising_until_ms = math.inf
-            return []
-        if isinstance(msg, Advice):
-            return self._on_advice(msg, now)
-        return []
-
-    def _on_frame(self, msg: FaceAUs, now: float) -> list[Certainty]:
-        self.frames_seen += 1
-        self.last_frame_rx_ms = now
-        if self.window.add_frame(au_frame(msg)):
-            self.newest_capture_ms = max(self.newest_capture_ms, msg.capture_ms)
-        ready = [w for w in self.waiting.values() if w.end_ms <= self.newest_capture_ms]
-        return [self._finish(w) for w in ready]
-
-    def _on_advice(self, msg: Advice, now: float) -> list[Certainty]:
-        rid = msg.request_id
-        if rid in self.answered or rid in self.waiting:
-            raise Rejected("duplicate_advice", f"request {rid!r} already has a certainty")
-        shown = self.requests.pop(rid, None)
-        rt = msg.response_time_ms
-        if msg.options_shown_at_ms is not None:
-            start, end = msg.options_shown_at_ms, msg.options_shown_at_ms + rt
-        elif shown is not None:
-            start, end = shown, max(shown, msg.timestamp_ms)
-        else:
-            start, end = msg.timestamp_ms - rt, msg.timestamp_ms
-        if not self.requests:
-            self.advising_until_ms = now + ADVISING_TAIL_MS
-        w = _Waiting(msg, start, end, now + FACE_GRACE_MS)
-        live = (self.last_frame_rx_ms is not None
-                and now - self.last_frame_rx_ms <= FACE_LIVE_MS)
-        if live and self.newest_capture_ms < end:
-            self.waiting[rid] = w
-            return []
-        return [self._finish(w)]
-
-    def _finish(self, w: _Waiting) -> Certainty:
-        """b_i of one advice by Eq. (4)-(7) (:func:`fusion.fuse`) over its window's frames."""
-        rid = w.advice.request_id
-        self.waiting.pop(rid, None)
-        _remember(self.answered, rid, None)
-        frames = (self.window.frames_between(w.start_ms / 1000.0, w.end_ms / 1000.0)
-                  if self.frames_seen else None)
-        res = fuse(w.advice.response_time_ms, frames, self.thresholds)
-        return Certainty(session_id=self.session_id, request_id=rid, b_i=res.b_i, rt=res.rt,
-                         f=res.f, pool=res.pool, response_time_ms=w.advice.response_time_ms,
-                         n_face_frames=res.n_frames)
-
-    # --- time -----------------------------------------------------------------------------
-    def tick(self, now: float) -> list[Certainty]:
-        due = [w for w in self.waiting.values() if w.deadline_ms <= now]
-        return [self._finish(w) for w in due]
-
-    def next_deadline_ms(self) -> float | None:
-        return min((w.deadline_ms for w in self.waiting.values()), default=None)
-
-
-def _remember(d: OrderedDict[str, float] | OrderedDict[str, None], key: str,
-              value: float | None) -> None:
-    d[key] = value  # type: ignore[assignment]
-    d.move_to_end(key)
-    while len(d) > MAX_REQUESTS:
-        d.popitem(last=False)
 
 
 class CueFusionNode:

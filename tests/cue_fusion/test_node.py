@@ -30,6 +30,7 @@ from services.common.messages import (
 )
 from services.common.settings import CueFusionSettings, Settings, ZenohSettings
 from services.cue_fusion import node as cf
+from services.cue_fusion import session as cs
 from services.cue_fusion.fusion import CueThresholds, fuse
 
 pytestmark = pytest.mark.integration
@@ -156,7 +157,7 @@ def test_lop_and_iop_with_face_frames(router: str, z: zenoh.Session, lop: Runnin
         assert set(got) == {"lop", "iop"}
         # The window holds frames 1..8 (usable, between shown and shown + rt): AU01 ramps 0.3 /
         # frame, AU02 constant, AU45 excluded: FB = 0.3, f = 1 - (0.3 - 0.1) / 0.4 = 0.5.
-        window = [cf.au_frame(frame("s-face", i, shown + 100 * i, 0.3 * i)) for i in range(1, 9)]
+        window = [cs.au_frame(frame("s-face", i, shown + 100 * i, 0.3 * i)) for i in range(1, 9)]
         for pool, c in got.items():
             expected = fuse(rt_ms, window, thresholds(pool=pool))
             assert c.n_face_frames == 8
@@ -273,11 +274,11 @@ def test_openface_tail_feeds_advising_sessions(router: str, z: zenoh.Session, sy
                            options_shown_at_ms=shown))
         c = certs.get()
         assert isinstance(c, Certainty)
-        expected = fuse(rt_ms, [cf.au_frame(m) for m in got], thresholds())
+        expected = fuse(rt_ms, [cs.au_frame(m) for m in got], thresholds())
         assert c.n_face_frames == 13 == expected.n_frames  # the two failed frames are ignored
         assert c.pool == "lop" and c.b_i == pytest.approx(expected.b_i)
         # No session is advising any more after the tail's grace: new rows go nowhere.
-        time.sleep(cf.ADVISING_TAIL_MS / 1000 + 0.2)
+        time.sleep(cs.ADVISING_TAIL_MS / 1000 + 0.2)
         with csv.open("a") as fh:
             fh.write(rec.line(rec.rows[-1]))
         assert faces.empty_for(0.5)

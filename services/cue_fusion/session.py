@@ -1,0 +1,142 @@
+"""cue_fusion's pure core: one session's face buffer, open advice requests and the certainties
+still waiting for face frames (:class:`CueSession`: messages and the clock in, ``Certainty``
+messages out). No Zenoh here: ``services/cue_fusion/node.py`` routes decoded messages to
+sessions and publishes what they answer.
+
+Face window of one advice (epoch ms; Eq. 5 uses the frames inside it):
+
+- start: the advice's ``options_shown_at_ms`` if the tablet sent it, else the ``timestamp_ms``
+  of the matching ``advice_request``, else ``advice.timestamp_ms - response_time_ms``;
+- end: ``start + response_time_ms`` when the tablet sent ``options_shown_at_ms`` (one clock),
+  else ``advice.timestamp_ms`` (never before the start).
+
+When the session's face stream is live (a frame arrived in the last ``FACE_LIVE_MS``) but no frame
+at or after the window's end has arrived yet, the certainty waits up to ``FACE_GRACE_MS`` for
+late frames, so it still reaches the learner well inside its ``certainty_wait_ms``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+
+from services.common.messages import Advice, AdviceRequest, Certainty, FaceAUs, Message, Rejected
+from services.cue_fusion.fusion import AdviceWindow, AUFrame, CueThresholds, fuse
+
+FACE_LIVE_MS = 2000.0
+"""A session's face stream counts as live while its last frame arrived this recently."""
+FACE_GRACE_MS = 100.0
+"""Longest wait for face frames up to the end of an advice window."""
+ADVISING_TAIL_MS = 2000.0
+"""The OpenFace tail keeps feeding a session this long after its last advice."""
+FACE_RETENTION_S = 120.0
+"""Face frames are kept this long behind a session's newest frame ..."""
+MAX_FACE_FRAMES = 10_000
+"""... and at most this many per session (about 5 min at 30 fps)."""
+MAX_REQUESTS = 256
+"""Open / answered request ids remembered per session."""
+
+
+def au_frame(msg: FaceAUs) -> AUFrame:
+    """A ``face_aus`` message as a fusion frame: time in epoch seconds, ``AUxx_r`` names."""
+    return AUFrame(timestamp=msg.capture_ms / 1000.0, frame=msg.frame,
+                   confidence=msg.confidence, success=msg.success,
+                   aus={f"{name}_r": v for name, v in msg.intensities.items()})
+
+
+@dataclass
+class _Waiting:
+    advice: Advice
+    start_ms: float
+    end_ms: float
+    deadline_ms: float
+
+
+class CueSession:
+    """One session's face buffer, open advice requests and certainties still waiting for frames."""
+
+    def __init__(self, session_id: str, thresholds: CueThresholds) -> None:
+        self.session_id = session_id
+        self.thresholds = thresholds
+        self.window = AdviceWindow(thresholds.min_confidence, FACE_RETENTION_S,
+                                   max_frames=MAX_FACE_FRAMES)
+        self.requests: OrderedDict[str, float] = OrderedDict()
+        self.answered: OrderedDict[str, None] = OrderedDict()
+        self.waiting: dict[str, _Waiting] = {}
+        self.frames_seen = 0
+        self.last_frame_rx_ms: float | None = None
+        self.newest_capture_ms = -math.inf
+        self.last_seen_ms = 0.0
+        self.advising_until_ms = 0.0
+
+    # --- messages -------------------------------------------------------------------------
+    def handle(self, msg: Message, now: float) -> list[Certainty]:
+        self.last_seen_ms = now
+        if isinstance(msg, FaceAUs):
+            return self._on_frame(msg, now)
+        if isinstance(msg, AdviceRequest):
+            _remember(self.requests, msg.request_id, msg.timestamp_ms)
+            self.advising_until_ms = math.inf
+            return []
+        if isinstance(msg, Advice):
+            return self._on_advice(msg, now)
+        return []
+
+    def _on_frame(self, msg: FaceAUs, now: float) -> list[Certainty]:
+        self.frames_seen += 1
+        self.last_frame_rx_ms = now
+        if self.window.add_frame(au_frame(msg)):
+            self.newest_capture_ms = max(self.newest_capture_ms, msg.capture_ms)
+        ready = [w for w in self.waiting.values() if w.end_ms <= self.newest_capture_ms]
+        return [self._finish(w) for w in ready]
+
+    def _on_advice(self, msg: Advice, now: float) -> list[Certainty]:
+        rid = msg.request_id
+        if rid in self.answered or rid in self.waiting:
+            raise Rejected("duplicate_advice", f"request {rid!r} already has a certainty")
+        shown = self.requests.pop(rid, None)
+        rt = msg.response_time_ms
+        if msg.options_shown_at_ms is not None:
+            start, end = msg.options_shown_at_ms, msg.options_shown_at_ms + rt
+        elif shown is not None:
+            start, end = shown, max(shown, msg.timestamp_ms)
+        else:
+            start, end = msg.timestamp_ms - rt, msg.timestamp_ms
+        if not self.requests:
+            self.advising_until_ms = now + ADVISING_TAIL_MS
+        w = _Waiting(msg, start, end, now + FACE_GRACE_MS)
+        live = (self.last_frame_rx_ms is not None
+                and now - self.last_frame_rx_ms <= FACE_LIVE_MS)
+        if live and self.newest_capture_ms < end:
+            self.waiting[rid] = w
+            return []
+        return [self._finish(w)]
+
+    def _finish(self, w: _Waiting) -> Certainty:
+        """b_i of one advice by Eq. (4)-(7) (:func:`fusion.fuse`) over its window's frames."""
+        rid = w.advice.request_id
+        self.waiting.pop(rid, None)
+        _remember(self.answered, rid, None)
+        frames = (self.window.frames_between(w.start_ms / 1000.0, w.end_ms / 1000.0)
+                  if self.frames_seen else None)
+        res = fuse(w.advice.response_time_ms, frames, self.thresholds)
+        return Certainty(session_id=self.session_id, request_id=rid, b_i=res.b_i, rt=res.rt,
+                         f=res.f, pool=res.pool, response_time_ms=w.advice.response_time_ms,
+                         n_face_frames=res.n_frames)
+
+    # --- time -----------------------------------------------------------------------------
+    def tick(self, now: float) -> list[Certainty]:
+        due = [w for w in self.waiting.values() if w.deadline_ms <= now]
+        return [self._finish(w) for w in due]
+
+    def next_deadline_ms(self) -> float | None:
+        return min((w.deadline_ms for w in self.waiting.values()), default=None)
+
+
+def _remember(d: OrderedDict[str, float] | OrderedDict[str, None], key: str,
+              value: float | None) -> None:
+    d[key] = value  # type: ignore[assignment]
+    d.move_to_end(key)
+    while len(d) > MAX_REQUESTS:
+        d.popitem(last=False)

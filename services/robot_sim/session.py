@@ -1,0 +1,302 @@
+"""robot_sim's pure core: what a session plays (:class:`TaskPlan`) and one session's step
+protocol around its env (:class:`RobotSession`: messages in, messages out).
+
+No Zenoh here: ``services/robot_sim/node.py`` routes decoded messages to sessions and publishes
+what they answer. The only side effect is the env's own (a pybullet session owns a physics
+client, freed by :meth:`RobotSession.close`).
+"""
+
+from __future__ import annotations
+
+import base64
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+
+from services.common.messages import (
+    Action,
+    CameraFrame,
+    Control,
+    Episode,
+    Message,
+    Rejected,
+    State,
+    Transition,
+)
+from services.common.settings import RobotSimSettings
+from services.robot_sim.gridworld import MAX_STEPS as GRID_MAX_STEPS
+from services.robot_sim.gridworld import Action as GridAction
+from services.robot_sim.gridworld import GridWorldEnv, Layout
+from services.robot_sim.sorting import (
+    GRASP,
+    SortingEnv,
+    SortObject,
+    Weight,
+    encode_png,
+    make_sorting_env,
+)
+
+if TYPE_CHECKING:
+    from services.protocols import Protocol
+
+
+# --- what a session plays -------------------------------------------------------------------
+@dataclass(frozen=True)
+class EpisodePlan:
+    """One episode of a protocol: the object to sort (sorting task) and what the page shows."""
+
+    obj: SortObject | None = None
+    object_id: str | None = None
+    run: int | None = None
+    phase: str | None = None
+    feedback_shown: bool = False
+
+
+@dataclass(frozen=True)
+class TaskPlan:
+    """The task of a session and its episodes in order (episode numbers 0, 1, ...)."""
+
+    episodes: tuple[EpisodePlan, ...]
+    kind: Literal["sorting", "gridworld"] = "sorting"
+    n_boxes: int = 2
+    correct_box: dict[Weight, int] = field(default_factory=lambda: {Weight.HIGH: 1,
+                                                                     Weight.LOW: 2})
+    box_labels: tuple[str, ...] = ()
+    max_steps: int | None = None
+    layout: Layout | None = None
+    threshold_kg: float | None = None
+    """Mass above which the physics arm senses HIGH."""
+    first_episode: int = 0
+    """Number of the first episode (a single run of a protocol keeps the protocol's numbers)."""
+
+    def make_env(self, rs: RobotSimSettings) -> SortingEnv | GridWorldEnv:
+        if self.kind == "gridworld":
+            return GridWorldEnv(self.layout, max_steps=self.max_steps or GRID_MAX_STEPS)
+        kwargs: dict[str, Any] = {"n_boxes": self.n_boxes, "correct_box": self.correct_box,
+                                  "box_labels": self.box_labels or None,
+                                  "image_size": (rs.camera_width, rs.camera_height)}
+        if self.max_steps:
+            kwargs["max_steps"] = self.max_steps
+        if self.threshold_kg is not None:
+            kwargs["threshold_kg"] = self.threshold_kg
+        return make_sorting_env(rs.sim, **kwargs)
+
+
+def _layout(name: str) -> Layout:
+    if name == "default":
+        return Layout.load()
+    path = resources.files("services.robot_sim").joinpath(f"layouts/{name}.txt")
+    if not path.is_file():
+        raise ValueError(f"gridworld.layout: no layout {name!r} in services/robot_sim/layouts")
+    return Layout.parse(path.read_text(), f"{name}.txt")
+
+
+def plan_from_protocol(protocol: Protocol, run: int | None = None) -> TaskPlan:
+    """The robot's share of a protocol: boxes, correct boxes, objects, episodes and runs.
+
+    Episodes are numbered as in ``protocol.plan()`` (0, 1, ... over all runs, familiarisation
+    included). ``run`` (the Control's) plays only the episodes of ``protocol.runs[run]``; they
+    keep their numbers, so the protocol's advice phase means the same either way.
+    """
+    planned = protocol.plan()
+    if run is not None:
+        n_runs = len(protocol.runs) if protocol.task == "sorting" else 1
+        if not 0 <= run < n_runs:
+            raise ValueError(f"run {run}: protocol {protocol.name!r} has runs 0..{n_runs - 1}")
+        planned = [p for p in planned if p.run == run]
+    names = [r.name for r in protocol.runs]
+    if protocol.task == "gridworld":
+        assert protocol.gridworld is not None
+        return TaskPlan(
+            episodes=tuple(EpisodePlan(run=p.run, phase=p.run_name,
+                                       feedback_shown=protocol.feedback_after_episode)
+                           for p in planned),
+            first_episode=planned[0].index if planned else 0, kind="gridworld",
+            layout=_layout(protocol.gridworld.layout),
+            max_steps=protocol.max_steps_per_episode)
+    objects = {o.id: SortObject(Weight[o.weight], colour=o.colour, filling=o.filling, name=o.id,
+                                mass_kg=o.mass_kg, weight_class=o.weight_class or "",
+                                known=o.known_from_familiarisation)
+               for o in protocol.objects}
+    episodes = tuple(
+        EpisodePlan(obj=objects[p.object_id or ""], object_id=p.object_id, run=p.run,
+                    phase="familiarisation" if p.familiarisation else names[p.run],
+                    feedback_shown=protocol.feedback_after_episode)
+        for p in planned)
+    boxes = sorted(protocol.boxes, key=lambda b: b.id)
+    return TaskPlan(episodes=episodes, first_episode=planned[0].index if planned else 0,
+                    n_boxes=len(boxes),
+                    correct_box={Weight[w]: b for w, b in protocol.correct_box.items()},
+                    box_labels=tuple(b.label for b in boxes),
+                    max_steps=protocol.max_steps_per_episode,
+                    threshold_kg=protocol.weight_threshold_kg)
+
+
+# --- one session ----------------------------------------------------------------------------
+class RobotSession:
+    """One session's env and the step protocol around it; pure apart from the env's physics."""
+
+    def __init__(self, session_id: str, plan: TaskPlan, env: SortingEnv | GridWorldEnv,
+                 seed: int = 0, camera: RobotSimSettings | None = None) -> None:
+        if not plan.episodes:
+            raise ValueError("the protocol has no episodes to play")
+        self.session_id = session_id
+        self.plan = plan
+        self.env = env
+        self.seed = seed
+        self.index = -1
+        """Position in ``plan.episodes`` of the episode being played."""
+        self.step = 0
+        self.state_id = 0
+        self.episode_return = 0.0
+        self.paused = False
+        self.held: Action | None = None
+        self.finished = False
+        self.last_info: dict[str, Any] = {}
+        self.camera = camera
+        """Camera settings, or None for no camera frames."""
+        self.pending_camera: CameraFrame | None = None
+        """The last picture of an episode, taken before the scene is reset for the next one."""
+        self._possible = [tuple(int(a) for a in np.flatnonzero(row)) for row in env.tables.valid]
+        """Possible actions per state (the env's tables do not change)."""
+
+    @property
+    def sorting(self) -> bool:
+        return isinstance(self.env, SortingEnv)
+
+    @property
+    def episode(self) -> int:
+        """Episode number on the wire (the protocol's numbering)."""
+        return self.plan.first_episode + self.index
+
+    @property
+    def current(self) -> EpisodePlan:
+        return self.plan.episodes[self.index]
+
+    def possible_actions(self) -> list[int]:
+        return list(self._possible[self.state_id])
+
+    def action_names(self, actions: Sequence[int]) -> list[str]:
+        if isinstance(self.env, SortingEnv):
+            return [self.env.action_names[a] for a in actions]
+        return [GridAction(a).name for a in actions]
+
+    def state_name(self) -> str:
+        if isinstance(self.env, SortingEnv):
+            return self.env.state_names[self.state_id]
+        r, c = divmod(self.state_id, self.env.layout.shape[1])
+        return f"({r},{c}) {self.env.layout.cell(self.state_id)}"
+
+    def state_message(self) -> State:
+        ep = self.current
+        actions = self.possible_actions()
+        return State(session_id=self.session_id, episode=self.episode, step=self.step,
+                     state_id=self.state_id, actions=actions,
+                     action_names=self.action_names(actions), state_name=self.state_name(),
+                     object_id=ep.object_id, run=ep.run, phase=ep.phase)
+
+    def begin(self) -> list[Message]:
+        """Reset for the next episode and return its first state (nothing after the last)."""
+        self.index += 1
+        if self.index >= len(self.plan.episodes):
+            self.finished = True
+            return []
+        ep = self.current
+        options: dict[str, Any] = {}
+        if isinstance(self.env, SortingEnv) and ep.obj is not None:
+            options["object"] = ep.obj
+        s, info = self.env.reset(seed=self.seed + self.episode, options=options or None)
+        self.state_id, self.step, self.episode_return, self.last_info = int(s), 0, 0.0, info
+        return [self.state_message()]
+
+    # --- actions ----------------------------------------------------------------------------
+    def check(self, a: Action) -> None:
+        """Raise :class:`Rejected` unless ``a`` answers the current state with a possible action."""
+        if self.finished:
+            raise Rejected("session_finished", f"action after the last episode ({a.episode})")
+        if (a.episode, a.step) != (self.episode, self.step):
+            raise Rejected("stale_action", f"action for episode {a.episode} step {a.step}, the "
+                           f"robot is at episode {self.episode} step {self.step}")
+        if a.state_id != self.state_id:
+            raise Rejected("state_mismatch", f"action for state {a.state_id}, the robot is in "
+                           f"state {self.state_id}")
+        n = int(self.env.tables.valid.shape[1])
+        if not 0 <= a.action < n:
+            raise Rejected("unknown_action", f"action {a.action} does not exist (0..{n - 1})")
+        if a.action not in self.possible_actions():
+            raise Rejected("action_not_possible", f"action {a.action} is not possible in "
+                           f"state {self.state_name()}")
+        if self.held is not None:
+            raise Rejected("duplicate_action", "an action for this step is already held")
+
+    def handle_action(self, a: Action) -> list[Message]:
+        self.check(a)
+        if self.paused:
+            self.held = a
+            return []
+        return self._execute(a)
+
+    def _execute(self, a: Action) -> list[Message]:
+        s = self.state_id
+        s2, reward, terminated, truncated, info = self.env.step(a.action)
+        self.last_info = info
+        s2 = int(s2)
+        sensed = info.get("sensed_weight")
+        if sensed is None and self.sorting and a.action == GRASP and s2 != s:
+            assert isinstance(self.env, SortingEnv)
+            sensed = self.env.decode(s2)[0].name
+        out: list[Message] = [Transition(
+            session_id=self.session_id, episode=self.episode, step=self.step, state_id=s,
+            action=a.action, reward=float(reward), next_state_id=s2, done=bool(terminated),
+            truncated=bool(truncated), request_id=a.request_id,
+            sensed_weight=str(sensed) if sensed is not None else None)]
+        self.episode_return += float(reward)
+        self.step += 1
+        self.state_id = s2
+        if terminated or truncated:
+            if self.camera is not None:
+                self.pending_camera = self.camera_frame(self.episode, self.step - 1)
+            ep = self.current
+            success = bool(info.get("correct", False)) if self.sorting else \
+                bool(terminated and reward > 0)
+            out.append(Episode.model_validate({
+                "session_id": self.session_id, "episode": self.episode,
+                "return": self.episode_return, "steps": self.step,
+                "feedback_shown": ep.feedback_shown, "success": success,
+                "object_id": ep.object_id, "run": ep.run}))
+            out += self.begin()
+        else:
+            out.append(self.state_message())
+        return out
+
+    # --- control ----------------------------------------------------------------------------
+    def pause(self) -> None:
+        self.paused = True
+
+    def resume(self) -> list[Message]:
+        """Continue; an action that arrived while paused is executed now."""
+        self.paused = False
+        held, self.held = self.held, None
+        return self._execute(held) if held is not None else []
+
+    def camera_frame(self, episode: int, step: int) -> CameraFrame | None:
+        """The scene after an action: pybullet's camera, or the logic env's schematic."""
+        rs = self.camera
+        if rs is None or not isinstance(self.env, SortingEnv):
+            return None
+        png = self.env.render_png() if rs.sim == "pybullet" else encode_png(
+            self.env.schematic(rs.camera_width, rs.camera_height))
+        return CameraFrame(session_id=self.session_id, episode=episode, step=step,
+                           width=rs.camera_width, height=rs.camera_height, encoding="png",
+                           data_b64=base64.b64encode(png).decode())
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def is_reattach(c: Control) -> bool:
+    """A ``resume`` carrying the session's protocol re-attaches a restarted learner."""
+    return c.command == "resume" and bool(c.protocol)

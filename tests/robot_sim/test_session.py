@@ -1,0 +1,131 @@
+"""robot_sim's pure core without Zenoh: plans from protocols, a session's step protocol, rejects."""
+
+from __future__ import annotations
+
+import base64
+
+import pytest
+
+from services.common.messages import (
+    Action,
+    CameraFrame,
+    Control,
+    Episode,
+    Rejected,
+    State,
+    Transition,
+)
+from services.common.settings import RobotSimSettings
+from services.protocols import load_protocol
+from services.robot_sim.session import RobotSession, TaskPlan, is_reattach, plan_from_protocol
+from services.robot_sim.sorting import DROP, GO_TO_OBJECT, GRASP, SortingEnv
+
+EX1A = load_protocol("ex1a")
+EX2 = load_protocol("ex2")
+LOGIC = RobotSimSettings(sim="logic", camera=True)
+
+
+def session(plan: TaskPlan, sid: str = "s", camera: RobotSimSettings | None = None,
+            ) -> RobotSession:
+    return RobotSession(sid, plan, plan.make_env(LOGIC), seed=1, camera=camera)
+
+
+def act(rs: RobotSession, action: int, **kw: object) -> Action:
+    fields = {"session_id": rs.session_id, "episode": rs.episode, "step": rs.step,
+              "state_id": rs.state_id, "action": action, "source": "policy", **kw}
+    return Action.model_validate(fields)
+
+
+def sort_into(box: int) -> list[int]:
+    return [GO_TO_OBJECT, GRASP, 2 + box, DROP]
+
+
+def test_plan_of_a_protocol_and_of_one_run() -> None:
+    plan = plan_from_protocol(EX1A)
+    assert plan.kind == "sorting" and plan.n_boxes == 2 and plan.first_episode == 0
+    assert [e.object_id for e in plan.episodes] == [p.object_id for p in EX1A.plan()]
+    assert plan.box_labels == tuple(b.label for b in sorted(EX1A.boxes, key=lambda b: b.id))
+    run1 = plan_from_protocol(EX2, run=1)
+    first = [p for p in EX2.plan() if p.run == 1][0]
+    assert run1.first_episode == first.index and run1.n_boxes == 3
+    assert all(e.run == 1 for e in run1.episodes)
+    with pytest.raises(ValueError, match="runs 0.."):
+        plan_from_protocol(EX1A, run=99)
+
+
+def test_an_episode_plays_to_its_end_and_the_next_begins() -> None:
+    plan = plan_from_protocol(EX1A)
+    rs = session(plan)
+    (first,) = rs.begin()
+    assert isinstance(first, State) and (first.episode, first.step, first.state_id) == (0, 0, 0)
+    assert first.actions == [0, 3, 4] and first.object_id == plan.episodes[0].object_id
+    good = EX1A.correct_box_for(plan.episodes[0].object_id)
+    outs = [rs.handle_action(act(rs, a, request_id=f"r{i}"))
+            for i, a in enumerate(sort_into(good))]
+    assert all(isinstance(o[0], Transition) for o in outs)
+    assert [o[0].reward for o in outs] == [0.0, 0.0, 0.0, 10.0]  # type: ignore[attr-defined]
+    assert outs[3][0].request_id == "r3"  # type: ignore[attr-defined]
+    last = outs[3]
+    ep = next(m for m in last if isinstance(m, Episode))
+    assert ep.return_ == 10.0 and ep.steps == 4 and ep.success and ep.episode == 0
+    nxt = last[-1]
+    assert isinstance(nxt, State) and (nxt.episode, nxt.step, nxt.state_id) == (1, 0, 0)
+    assert nxt.object_id == plan.episodes[1].object_id
+
+
+def test_the_protocol_ends_after_its_last_episode() -> None:
+    plan = plan_from_protocol(EX1A)
+    rs = session(plan)
+    rs.index = len(plan.episodes) - 2
+    rs.begin()
+    out = []
+    for a in sort_into(1):
+        out = rs.handle_action(act(rs, a))
+    assert rs.finished and not any(isinstance(m, State) for m in out)
+    with pytest.raises(Rejected) as err:
+        rs.check(act(rs, GO_TO_OBJECT))
+    assert err.value.reason == "session_finished"
+
+
+@pytest.mark.parametrize(("change", "reason"), [
+    ({"step": 5}, "stale_action"), ({"episode": 3}, "stale_action"),
+    ({"state_id": 7}, "state_mismatch"), ({"action": 99}, "unknown_action"),
+    ({"action": GRASP}, "action_not_possible")])
+def test_actions_that_do_not_fit_are_rejected(change: dict[str, int], reason: str) -> None:
+    rs = session(plan_from_protocol(EX1A))
+    rs.begin()
+    with pytest.raises(Rejected) as err:
+        rs.handle_action(act(rs, GO_TO_OBJECT).model_copy(update=change))
+    assert err.value.reason == reason
+    assert (rs.step, rs.state_id) == (0, 0)  # untouched
+
+
+def test_pause_holds_one_action_until_resume() -> None:
+    rs = session(plan_from_protocol(EX1A))
+    rs.begin()
+    rs.pause()
+    a = act(rs, GO_TO_OBJECT)
+    assert rs.handle_action(a) == [] and rs.step == 0
+    with pytest.raises(Rejected) as err:
+        rs.handle_action(a)
+    assert err.value.reason == "duplicate_action"
+    out = rs.resume()
+    assert isinstance(out[0], Transition) and out[0].next_state_id == 1 and rs.step == 1
+    assert rs.resume() == []
+
+
+def test_camera_frames_of_the_logic_schematic() -> None:
+    rs = session(plan_from_protocol(EX1A), camera=LOGIC)
+    rs.begin()
+    frame = rs.camera_frame(rs.episode, rs.step)
+    assert isinstance(frame, CameraFrame) and frame.encoding == "png"
+    assert (frame.width, frame.height) == (LOGIC.camera_width, LOGIC.camera_height)
+    assert base64.b64decode(frame.data_b64)[:8] == b"\x89PNG\r\n\x1a\n"
+    assert session(plan_from_protocol(EX1A)).camera_frame(0, 0) is None  # camera off
+    assert isinstance(rs.env, SortingEnv)
+
+
+def test_reattach_is_a_resume_with_the_protocol() -> None:
+    assert is_reattach(Control(session_id="s", command="resume", protocol="ex1a", episode=2))
+    assert not is_reattach(Control(session_id="s", command="resume"))
+    assert not is_reattach(Control(session_id="s", command="start", protocol="ex1a"))
