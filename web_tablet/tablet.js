@@ -166,6 +166,15 @@ function settleAfterHello(frame) {
 
 // --- frames from the server ------------------------------------------------------------------
 
+/** What the participant reads for an error frame's code; the details are for the experimenter. */
+const PLAIN_ERRORS = {
+  not_pending: "That answer came after the robot had already moved on. Please answer the " +
+    "current question.",
+  not_running: "The robot is not waiting for advice right now.",
+  not_an_option: "That choice is not possible right now. Please choose one of the buttons.",
+  default: "Something went wrong on this tablet. Please tell the experimenter.",
+};
+
 const handlers = {
   hello(f) {
     state.hello = f;
@@ -257,15 +266,25 @@ const handlers = {
   },
 
   error(f) {
+    // Decided on f.code (services/study_server/frames.py ErrorCode), never on the text; the
+    // detail goes to the console and the server's log, the participant reads a plain sentence.
+    console.warn("server refused a frame:", f.code, f.detail);
     const u = state.unacked;
-    if (u && f.request_id && f.request_id === u.request_id) state.unacked = null;
-    if (u && /send it again/.test(String(f.detail))) {
+    const mine = u && f.request_id === u.request_id;
+    if (mine && f.code === "not_recorded") {
       // Not recorded in time on the server's side: try once more on this connection.
       u.sentOn = undefined;
       sendUnacked();
       return;
     }
-    showNotice(`Problem: ${f.detail ?? "unknown error"}`, "error");
+    if (mine && f.code === "not_sent") {
+      u.sentOn = undefined;
+      setTimeout(sendUnacked, 1000);
+      return;
+    }
+    if (mine && f.code === "already_recording") return; // its ack follows
+    if (mine) state.unacked = null;
+    showNotice(PLAIN_ERRORS[f.code] ?? PLAIN_ERRORS.default, "error");
   },
 };
 

@@ -26,8 +26,59 @@ log = logging.getLogger("services.study_server")
 
 #: One committed event as handed to clients: (seq, topic, payload).
 Committed = tuple[int, str, dict[str, Any]]
-#: Sent to a listener when it fell too far behind and must reconnect.
-OVERFLOW = ("overflow",)
+
+
+# --- what a listener's queue carries ----------------------------------------------------------
+@dataclass(frozen=True)
+class Events:
+    """Committed events of the session, in sequence order."""
+
+    batch: list[Committed]
+
+
+@dataclass(frozen=True)
+class Live:
+    """A message straight from Zenoh, not yet committed (advice requests)."""
+
+    topic: str
+    payload: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A camera frame for the page, as sent (``{"type": "camera", ...}``)."""
+
+    frame: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class StatusChange:
+    """A status the server set itself (``finished``), not a control."""
+
+    status: str
+
+
+@dataclass(frozen=True)
+class Send:
+    """A frame the socket's own receiver queued for its page (pong, error)."""
+
+    frame: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class Close:
+    """Close the socket with this code and reason."""
+
+    code: int
+    reason: str
+
+
+@dataclass(frozen=True)
+class Overflow:
+    """The listener fell too far behind and must reconnect."""
+
+
+Item = Events | Live | Camera | StatusChange | Send | Close | Overflow
 
 
 @dataclass(eq=False)
@@ -37,15 +88,15 @@ class Listener:
 
     session_id: str
     limit: int
-    queue: asyncio.Queue[tuple[Any, ...]] = field(default_factory=asyncio.Queue)
+    queue: asyncio.Queue[Item] = field(default_factory=asyncio.Queue)
     overflow: bool = False
 
-    def offer(self, item: tuple[Any, ...]) -> None:
+    def offer(self, item: Item) -> None:
         if self.overflow:
             return
         if self.queue.qsize() >= self.limit:
             self.overflow = True
-            self.queue.put_nowait(OVERFLOW)
+            self.queue.put_nowait(Overflow())
             return
         self.queue.put_nowait(item)
 
@@ -164,7 +215,7 @@ class Bridge:
         if loop is None or not self._targets(session_id):
             return
         batch = [(int(seq), str(topic), _payload(p)) for seq, topic, p in events]
-        loop.call_soon_threadsafe(self._dispatch, session_id, ("events", batch))
+        loop.call_soon_threadsafe(self._dispatch, session_id, Events(batch))
 
     def _on_camera(self, key: SessionKey, msg: Message) -> None:
         loop = self._loop
@@ -173,7 +224,7 @@ class Bridge:
         frame = {"type": "camera", "data_b64": msg.data_b64, "encoding": msg.encoding,
                  "width": msg.width, "height": msg.height, "episode": msg.episode,
                  "step": msg.step}
-        loop.call_soon_threadsafe(self._dispatch, key.session_id, ("camera", frame))
+        loop.call_soon_threadsafe(self._dispatch, key.session_id, Camera(frame))
 
     def _on_request(self, key: SessionKey, msg: Message) -> None:
         loop = self._loop
@@ -181,7 +232,7 @@ class Bridge:
             return
         payload = msg.model_dump(mode="json", by_alias=True)
         loop.call_soon_threadsafe(self._dispatch, key.session_id,
-                                  ("live", Topic.ADVICE_REQUEST.value, payload))
+                                  Live(Topic.ADVICE_REQUEST.value, payload))
 
     # --- the end of a session -----------------------------------------------------------------
     def _finish_if_done(self, session_id: str, episode: int) -> None:
@@ -205,9 +256,9 @@ class Bridge:
         log.info("session %s finished (episode %d was the protocol's last)", session_id, episode)
         loop = self._loop
         if loop is not None:
-            loop.call_soon_threadsafe(self._dispatch, session_id, ("status", "finished"))
+            loop.call_soon_threadsafe(self._dispatch, session_id, StatusChange("finished"))
 
-    def _dispatch(self, session_id: str, item: tuple[Any, ...]) -> None:
+    def _dispatch(self, session_id: str, item: Item) -> None:
         for lst in self._targets(session_id):
             lst.offer(item)
 

@@ -1,9 +1,15 @@
-"""WebSocket frames of the tablet and dashboard: inbound pydantic models, outbound builders."""
+"""WebSocket frames of the tablet and dashboard: inbound pydantic models, outbound builders.
+
+Every error sent to a page is ``{"type": "error", "code": ..., "detail": ...}``: pages decide on
+``code`` (an :class:`ErrorCode`), and ``detail`` says what is wrong for the log and the
+dashboard, never for the participant.
+"""
 
 from __future__ import annotations
 
 import json
-from typing import Annotated, Any, Literal
+from enum import StrEnum
+from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
@@ -41,8 +47,58 @@ _TABLET = TypeAdapter(TabletInbound)
 _DASHBOARD = TypeAdapter(DashboardInbound)
 
 
+class ErrorCode(StrEnum):
+    """Machine-readable reason of an error frame; pages decide on it, never on the text."""
+
+    BAD_FRAME = "bad_frame"
+    """Not JSON, not an object, a binary or empty frame, or fields that fail validation."""
+    TOO_BIG = "too_big"
+    """Larger than the server's frame limit; the socket is closed after the error."""
+    NOT_RUNNING = "not_running"
+    """Advice while the session is not running (created, paused, over)."""
+    NOT_PENDING = "not_pending"
+    """Advice for a request that is not (or no longer) the pending one."""
+    NOT_AN_OPTION = "not_an_option"
+    """Advice naming an action that is not among the request's options."""
+    ALREADY_RECORDING = "already_recording"
+    """The same request's advice is already on its way to the database."""
+    NOT_SENT = "not_sent"
+    """The server could not publish the advice (bus down); the page may send it again."""
+    NOT_RECORDED = "not_recorded"
+    """The advice was not committed in time; the page sends it again."""
+
+
 class FrameError(ValueError):
     """A frame the server refuses; ``str()`` is the ``detail`` of the error frame."""
+
+    code: ClassVar[ErrorCode] = ErrorCode.BAD_FRAME
+
+    def __init__(self, detail: str, *, request_id: str | None = None) -> None:
+        super().__init__(detail)
+        self.request_id = request_id
+
+    def frame(self) -> dict[str, Any]:
+        return error(self.code, str(self), request_id=self.request_id)
+
+
+class FrameTooBig(FrameError):
+    code = ErrorCode.TOO_BIG
+
+
+class NotRunning(FrameError):
+    code = ErrorCode.NOT_RUNNING
+
+
+class NotPending(FrameError):
+    code = ErrorCode.NOT_PENDING
+
+
+class NotAnOption(FrameError):
+    code = ErrorCode.NOT_AN_OPTION
+
+
+class AlreadyRecording(FrameError):
+    code = ErrorCode.ALREADY_RECORDING
 
 
 def parse_frame(text: str | bytes | None, *, max_bytes: int,
@@ -52,7 +108,7 @@ def parse_frame(text: str | bytes | None, *, max_bytes: int,
         raise FrameError("empty frame; send JSON text")
     size = len(text.encode() if isinstance(text, str) else text)
     if size > max_bytes:
-        raise FrameError(f"frame of {size} bytes is larger than the limit of {max_bytes}")
+        raise FrameTooBig(f"frame of {size} bytes is larger than the limit of {max_bytes}")
     if not isinstance(text, str):
         raise FrameError("binary frames are not accepted; send JSON text")
     try:
@@ -67,8 +123,12 @@ def parse_frame(text: str | bytes | None, *, max_bytes: int,
         raise FrameError(summarise(err)) from None
 
 
-def error(detail: str) -> dict[str, Any]:
-    return {"type": "error", "detail": detail}
+def error(code: ErrorCode, detail: str, *, request_id: str | None = None) -> dict[str, Any]:
+    """An error frame; ``request_id`` when it concerns one advice."""
+    frame: dict[str, Any] = {"type": "error", "code": code.value, "detail": detail}
+    if request_id is not None:
+        frame["request_id"] = request_id
+    return frame
 
 
 class TabletView:
@@ -160,14 +220,18 @@ class TabletView:
             self.pending = None
 
     def check_advice(self, frame: AdviceFrame) -> None:
-        """Raise :class:`FrameError` unless ``frame`` answers the pending request."""
+        """Raise a :class:`FrameError` subclass unless ``frame`` answers the pending request."""
+        rid = frame.request_id
         if self.status != "running":
-            raise FrameError(f"session is {self.status}; advice is taken while it is running")
-        if frame.request_id in self.awaiting_ack:
-            raise FrameError(f"advice for request {frame.request_id!r} is already being "
-                             "recorded")
-        if self.pending is None or self.pending.get("request_id") != frame.request_id:
-            raise FrameError(f"request {frame.request_id!r} is not the pending advice request")
+            raise NotRunning(f"session is {self.status}; advice is taken while it is running",
+                             request_id=rid)
+        if rid in self.awaiting_ack:
+            raise AlreadyRecording(f"advice for request {rid!r} is already being recorded",
+                                   request_id=rid)
+        if self.pending is None or self.pending.get("request_id") != rid:
+            raise NotPending(f"request {rid!r} is not the pending advice request",
+                             request_id=rid)
         ids = [o["id"] for o in self.pending["options"]]
         if frame.action not in ids:
-            raise FrameError(f"action {frame.action} is not one of the options {ids}")
+            raise NotAnOption(f"action {frame.action} is not one of the options {ids}",
+                              request_id=rid)

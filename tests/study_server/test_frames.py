@@ -45,3 +45,41 @@ def test_a_live_request_means_the_session_runs_before_its_start_is_committed() -
     assert frame["request_id"] == "r4"
     stopped = TabletView("stopped", feedback=False)
     assert stopped.apply_live("advice_request", _request("r5")) == []
+
+
+def test_refused_advice_raises_a_typed_error_whose_frame_carries_its_code() -> None:
+    from services.study_server.frames import (
+        AdviceFrame,
+        ErrorCode,
+        FrameTooBig,
+        NotAnOption,
+        NotPending,
+        NotRunning,
+        parse_frame,
+    )
+
+    def advice(rid: str, action: int) -> AdviceFrame:
+        return AdviceFrame(type="advice", request_id=rid, action=action, response_time_ms=5.0)
+
+    view = TabletView("paused", feedback=False)
+    view.apply("advice_request", _request("r6"))
+    cases: list[tuple[str, AdviceFrame, type]] = [
+        ("paused", advice("r6", 0), NotRunning), ("running", advice("r7", 0), NotPending),
+        ("running", advice("r6", 9), NotAnOption)]
+    for status, frame, kind in cases:
+        view.set_status(status)
+        try:
+            view.check_advice(frame)
+        except kind as err:
+            sent = err.frame()
+            assert sent["type"] == "error" and sent["code"] == kind.code.value
+            assert sent["request_id"] == frame.request_id and sent["detail"] == str(err)
+        else:
+            raise AssertionError(f"{kind.__name__} not raised")
+    view.check_advice(advice("r6", 3))  # the pending request, one of its options
+    try:
+        parse_frame("x" * 11, max_bytes=10)
+    except FrameTooBig as err:
+        assert err.frame()["code"] == ErrorCode.TOO_BIG == "too_big"
+    else:
+        raise AssertionError("FrameTooBig not raised")

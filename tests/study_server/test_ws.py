@@ -70,12 +70,17 @@ def test_tablet_gets_request_advice_goes_to_zenoh_and_is_acked(
                                       {"id": 5, "name": "GO-TO-BOX-2"}]
             # bad frames: each gets an error that says what is wrong, the socket stays open
             ws.send(_advice("req-1", 7))
-            assert "not one of the options" in recv_json(ws, "error")["detail"]
+            err = recv_json(ws, "error")
+            assert (err["code"], err["request_id"]) == ("not_an_option", "req-1")
+            assert "not one of the options" in err["detail"]
             ws.send(_advice("req-other", 2))
-            assert "not the pending" in recv_json(ws, "error")["detail"]
+            err = recv_json(ws, "error")
+            assert err["code"] == "not_pending" and "not the pending" in err["detail"]
             ws.send(json.dumps({"type": "advice", "request_id": "req-1"}))
             detail = recv_json(ws, "error")["detail"]
             assert "action" in detail and "response_time_ms" in detail
+            ws.send("not json")
+            assert recv_json(ws, "error")["code"] == "bad_frame"
             ws.send(json.dumps({"type": "advice", "request_id": "req-1", "action": 2,
                                 "response_time_ms": 5, "session_id": "s-other"}))
             assert "session_id" in recv_json(ws, "error")["detail"]
@@ -102,7 +107,7 @@ def test_tablet_gets_request_advice_goes_to_zenoh_and_is_acked(
             assert p["client_sent_at_ms"] <= p["server_received_at_ms"] + 60_000
             assert p["server_received_at_ms"] <= p["timestamp_ms"]
             ws.send(_advice("req-1", 5))  # answered: not pending any more
-            assert "not the pending" in recv_json(ws, "error")["detail"]
+            assert recv_json(ws, "error")["code"] == "not_pending"
 
             # the learner's decision, a camera image and the episode feedback reach the page
             publish_when_recorded(peer, Action(session_id=sid, request_id="req-1", state_id=4,
@@ -169,7 +174,8 @@ def test_advice_only_while_running(api: httpx.Client, server: ThreadServer,
     with tablet(server.url, s["join_code"]) as ws:
         recv_json(ws, "advice_request")
         ws.send(_advice("req-c", 2))
-        assert "session is created" in recv_json(ws, "error")["detail"]
+        err = recv_json(ws, "error")
+        assert err["code"] == "not_running" and "session is created" in err["detail"]
 
 
 def test_bad_origin_unknown_code_and_oversized_frame(api: httpx.Client,
@@ -187,7 +193,8 @@ def test_bad_origin_unknown_code_and_oversized_frame(api: httpx.Client,
     with tablet(server.url, s["join_code"]) as ws:
         recv_json(ws, "hello")
         ws.send("x" * (server.settings.max_frame_bytes + 1))
-        assert "larger than the limit" in recv_json(ws, "error")["detail"]
+        err = recv_json(ws, "error")
+        assert err["code"] == "too_big" and "larger than the limit" in err["detail"]
         with pytest.raises(ConnectionClosed) as closed:
             ws.recv(timeout=5)
         assert closed.value.rcvd.code == 1009

@@ -4,14 +4,33 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 from collections.abc import Callable
 from typing import Any
 
 from fastapi import WebSocket, WebSocketDisconnect
 
-from services.study_server.bridge import Listener
-from services.study_server.frames import AdviceFrame, FrameError, PingFrame, error, parse_frame
+from services.study_server.bridge import (
+    Camera,
+    Close,
+    Events,
+    Listener,
+    Live,
+    Overflow,
+    Send,
+    StatusChange,
+)
+from services.study_server.frames import (
+    AdviceFrame,
+    ErrorCode,
+    FrameError,
+    FrameTooBig,
+    PingFrame,
+    error,
+    parse_frame,
+)
 
+log = logging.getLogger("services.study_server")
 #: Close codes (RFC 6455 / IANA).
 POLICY = 1008
 TOO_BIG = 1009
@@ -32,10 +51,6 @@ async def receive_text(ws: WebSocket) -> str | bytes | None:
     return text if text is not None else msg.get("bytes")
 
 
-def too_big(err: FrameError) -> bool:
-    return "larger than the limit" in str(err)
-
-
 async def pump(ws: WebSocket, lst: Listener, last_seq: int,
                on_event: Callable[[int, str, dict[str, Any]], list[dict[str, Any]]],
                on_status: Callable[[str], None] | None = None,
@@ -45,34 +60,34 @@ async def pump(ws: WebSocket, lst: Listener, last_seq: int,
     live (not yet committed) messages mapped by ``on_live`` (dropped without it), camera frames
     and frames the receiver queued; close when the client fell behind."""
     while True:
-        item = await lst.queue.get()
-        kind = item[0]
-        if kind == "overflow":
-            await ws.close(code=TRY_AGAIN, reason="client too slow; reconnect")
-            return
-        if kind == "events":
-            for seq, topic, payload in item[1]:
-                if seq <= last_seq:
-                    continue
-                last_seq = seq
-                for frame in on_event(seq, topic, payload):
+        match await lst.queue.get():
+            case Overflow():
+                await ws.close(code=TRY_AGAIN, reason="client too slow; reconnect")
+                return
+            case Events(batch):
+                for seq, topic, payload in batch:
+                    if seq <= last_seq:
+                        continue
+                    last_seq = seq
+                    for frame in on_event(seq, topic, payload):
+                        await ws.send_json(frame)
+            case StatusChange(status):
+                if on_status is not None:
+                    on_status(status)
+                await ws.send_json({"type": "status", "status": status})
+            case Live(topic, payload):
+                for frame in on_live(topic, payload) if on_live is not None else []:
                     await ws.send_json(frame)
-        elif kind == "status":  # set by the server itself (finished), not a control
-            if on_status is not None:
-                on_status(item[1])
-            await ws.send_json({"type": "status", "status": item[1]})
-        elif kind == "live":
-            for frame in on_live(item[1], item[2]) if on_live is not None else []:
+            case Camera(frame) | Send(frame):
                 await ws.send_json(frame)
-        elif kind in ("camera", "frame"):
-            await ws.send_json(item[1])
-        elif kind == "close":
-            await ws.close(code=item[1], reason=item[2])
-            return
+            case Close(code, reason):
+                await ws.close(code=code, reason=reason)
+                return
 
 
-def queue_error(lst: Listener, detail: str) -> None:
-    lst.offer(("frame", error(detail)))
+def queue_error(lst: Listener, code: ErrorCode, detail: str, *,
+                request_id: str | None = None) -> None:
+    lst.offer(Send(error(code, detail, request_id=request_id)))
 
 
 async def read_frames(ws: WebSocket, lst: Listener, sender: asyncio.Task[None], max_bytes: int,
@@ -93,9 +108,10 @@ async def read_frames(ws: WebSocket, lst: Listener, sender: asyncio.Task[None], 
             try:
                 handle(parse_frame(recv.result(), max_bytes=max_bytes, dashboard=dashboard))
             except FrameError as err:
-                queue_error(lst, str(err))
-                if too_big(err):
-                    lst.offer(("close", TOO_BIG, "frame too large"))
+                log.info("refused a frame (%s): %s", err.code, err)
+                lst.offer(Send(err.frame()))
+                if isinstance(err, FrameTooBig):
+                    lst.offer(Close(TOO_BIG, "frame too large"))
     finally:
         sender.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):

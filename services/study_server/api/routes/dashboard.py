@@ -15,6 +15,7 @@ from services.study_server.api.routes._ws import (
     read_frames,
     refuse,
 )
+from services.study_server.bridge import Send
 from services.study_server.deps import SettingsDep, origin_ok, token_ok, ws_state
 from services.study_server.schemas import SESSION_ID_PATTERN
 from storage import repo
@@ -71,7 +72,7 @@ async def session_socket(ws: WebSocket, session_id: str) -> None:
         sender = asyncio.create_task(pump(ws, lst, last_seq,
                                           lambda s, t, p: [event_frame(s, t, p)]))
         await read_frames(ws, lst, sender, settings.max_frame_bytes,
-                          lambda _frame: lst.offer(("frame", {"type": "pong"})), dashboard=True)
+                          lambda _frame: lst.offer(Send({"type": "pong"})), dashboard=True)
     except WebSocketDisconnect:
         pass
     finally:

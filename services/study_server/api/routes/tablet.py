@@ -19,8 +19,9 @@ from services.study_server.api.routes._ws import (
     read_frames,
     refuse,
 )
+from services.study_server.bridge import Send
 from services.study_server.deps import DbDep, SettingsDep, origin_ok, ws_state
-from services.study_server.frames import AdviceFrame, PingFrame, TabletView
+from services.study_server.frames import AdviceFrame, ErrorCode, PingFrame, TabletView
 from services.study_server.schemas import JOIN_CODE_PATTERN
 from storage import repo
 
@@ -121,7 +122,7 @@ async def _serve(ws: WebSocket, lst: Any, factory: Any, join_code: str, settings
 
     def handle(frame: AdviceFrame | PingFrame) -> None:
         if not isinstance(frame, AdviceFrame):
-            lst.offer(("frame", {"type": "pong"}))
+            lst.offer(Send({"type": "pong"}))
             return
         view.check_advice(frame)  # FrameError: not the pending request, not an option, ...
         _publish_advice(bridge, sid, frame, view, lst, loop, settings.ack_timeout_s)
@@ -144,7 +145,8 @@ def _publish_advice(bridge: Any, sid: str, frame: AdviceFrame, view: TabletView,
         except Exception as err:  # noqa: BLE001 - the bus is down: tell the page, it may retry
             view.awaiting_ack.discard(frame.request_id)
             bridge.release_advice(sid, frame.request_id)
-            queue_error(lst, f"advice not sent: {err}")
+            queue_error(lst, ErrorCode.NOT_SENT, f"advice not sent: {err}",
+                        request_id=frame.request_id)
             return
     # else: a previous connection's advice for this request is on its way; ack on its commit
 
@@ -152,7 +154,8 @@ def _publish_advice(bridge: Any, sid: str, frame: AdviceFrame, view: TabletView,
         if frame.request_id in view.awaiting_ack:
             view.awaiting_ack.discard(frame.request_id)
             bridge.release_advice(sid, frame.request_id)
-            queue_error(lst, f"advice for {frame.request_id!r} was not recorded within "
-                             f"{timeout_s:g} s; send it again")
+            queue_error(lst, ErrorCode.NOT_RECORDED, f"advice for {frame.request_id!r} was not "
+                        f"recorded within {timeout_s:g} s; send it again",
+                        request_id=frame.request_id)
 
     loop.call_later(timeout_s, _late)
