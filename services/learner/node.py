@@ -33,7 +33,7 @@ _INPUT_TOPICS = (Topic.CONTROL, Topic.STATE, Topic.ADVICE, Topic.CERTAINTY, Topi
 
 def session_rules(protocol: Any, settings: Settings) -> tuple[SessionRules, bool, str | None]:
     """The learner's share of a protocol: advice phase, timeouts, rejection, default variant."""
-    timeout = settings.learner.advice_timeout_ms or float(protocol.advice.timeout_ms)
+    timeout = settings.learner.advice_timeout_ms or protocol.advice.timeout_ms
     rules = SessionRules(advice_episodes=protocol.advice.episodes, advice_timeout_ms=timeout,
                          certainty_wait_ms=settings.learner.certainty_wait_ms)
     return rules, bool(protocol.may_reject_advice), protocol.default_variant

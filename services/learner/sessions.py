@@ -35,8 +35,9 @@ class SessionRules:
 
     advice_episodes: int | None = 8
     """Advice is asked for in episodes 0 .. advice_episodes-1; None: in every episode."""
-    advice_timeout_ms: float = 30_000.0
-    """Without advice after this long the learner acts on its own (Algorithm 1, no advice)."""
+    advice_timeout_ms: float | None = 30_000.0
+    """Without advice after this long the learner acts on its own (Algorithm 1, no advice);
+    None: advice is always awaited."""
     certainty_wait_ms: float = 500.0
     """How long to wait for cue_fusion's b_i after the advice before using b_i = 1."""
 
@@ -44,7 +45,8 @@ class SessionRules:
 @dataclass
 class _Pending:
     request: AdviceRequest
-    deadline_ms: float
+    deadline_ms: float | None
+    """When the learner acts without advice; None: never."""
     advice: Advice | None = None
     certainty_deadline_ms: float = 0.0
 
@@ -134,7 +136,7 @@ class LearnerSession:
             options=msg.actions, option_names=msg.action_names, state_name=msg.state_name,
             episode=msg.episode,
             step=msg.step, timeout_ms=self.rules.advice_timeout_ms)
-        self.pending = _Pending(request, now_ms + self.rules.advice_timeout_ms)
+        self.pending = _Pending(request, self._advice_deadline(now_ms))
         return [request]
 
     def _on_advice(self, msg: Advice, now_ms: float) -> list[Message]:
@@ -173,13 +175,17 @@ class LearnerSession:
         p = self.pending
         if p is None or self.paused or self.last_state is None:
             return []
-        if p.advice is None and now_ms >= p.deadline_ms:
+        if p.advice is None and p.deadline_ms is not None and now_ms >= p.deadline_ms:
             self.pending = None
             return [self._decide(self.last_state, None, request_id=p.request.request_id,
                                  timed_out=True)]
         if p.advice is not None and now_ms >= p.certainty_deadline_ms:
             return self._answer_pending()
         return []
+
+    def _advice_deadline(self, now_ms: float) -> float | None:
+        timeout = self.rules.advice_timeout_ms
+        return None if timeout is None else now_ms + timeout
 
     def next_deadline_ms(self) -> float | None:
         p = self.pending
@@ -249,7 +255,7 @@ class LearnerSession:
         self.paused = False
         if self.last_state is not None and self.last_action is None:
             if self.pending is not None:
-                self.pending.deadline_ms = now_ms + self.rules.advice_timeout_ms
+                self.pending.deadline_ms = self._advice_deadline(now_ms)
                 return [self.pending.request]
             return self._decide_or_ask(self.last_state, now_ms)
         return []

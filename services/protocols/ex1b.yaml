@@ -35,7 +35,7 @@ runs:
     instructions: "The robot now continues on its own. Please watch."
 advice:
   episodes: 8
-  timeout_ms: 30000
+  timeout_ms: null  # the paper awaits advice: "take the time you need"
 feedback_after_episode: true
 may_reject_advice: false
 max_steps_per_episode: 10

@@ -57,6 +57,7 @@ runs:
 advice:
   episodes: null
   timeout_ms: 30000
+  countdown_ms: 10000  # the tablet counts down the last 10 s
 feedback_after_episode: true
 may_reject_advice: true
 max_steps_per_episode: 10
@@ -66,3 +67,5 @@ instructions: |
   heavy. You can see what each object is filled with; the exact weight limits of the boxes are
   not told. At every step tap the action the robot should take next. The robot may decide not
   to follow your advice. After each object you will see whether it was sorted correctly.
+  Take the time you need: only after 30 seconds does the robot go on by itself, and the
+  tablet counts down the last 10 seconds.

@@ -74,8 +74,12 @@ class AdvicePhase(_Strict):
 
     episodes: int | None = Field(default=None, ge=0)
     """Advice is requested in episodes 0 .. episodes-1 of the session; null means every one."""
-    timeout_ms: float = Field(default=30_000.0, gt=0)
-    """Without advice after this long the robot acts on its own (Algorithm 1 without advice)."""
+    timeout_ms: float | None = Field(default=30_000.0, gt=0)
+    """Without advice after this long the robot acts on its own (Algorithm 1 without advice);
+    null: advice is always awaited, as in the paper's Ex.1."""
+    countdown_ms: float | None = Field(default=10_000.0, gt=0)
+    """With a timeout, the tablet shows a countdown over its last this-many ms; null: the whole
+    time. Unused without a timeout."""
 
 
 class GridworldTask(_Strict):

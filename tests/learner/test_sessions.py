@@ -77,6 +77,20 @@ def test_advice_timeout_acts_on_its_own() -> None:
                          response_time_ms=5), 1001.0)
 
 
+def test_without_a_timeout_advice_is_awaited_through_pause_and_resume() -> None:
+    ls = LearnerSession(SID, variant_config("lunaa-cr"),
+                        SessionRules(advice_episodes=1, advice_timeout_ms=None), seed=3)
+    (req,) = ls.handle(state(), 0.0)
+    assert isinstance(req, AdviceRequest) and req.timeout_ms is None
+    assert ls.next_deadline_ms() is None and ls.tick(1e12) == []
+    ls.pause()
+    (again,) = ls.resume(5e11)
+    assert again.request_id == req.request_id and ls.next_deadline_ms() is None
+    (act,) = ls.handle(Advice(session_id=SID, request_id=req.request_id, action=1,
+                              response_time_ms=4e11), 1e12)
+    assert act.source == "advice" and not act.advice_timed_out
+
+
 def test_bad_advice_is_rejected_and_session_goes_on() -> None:
     ls = session(expect_certainty=False)
     (req,) = ls.handle(state(actions=[0, 1]), 0.0)
