@@ -25,6 +25,14 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 #: Session status values; ``stopped`` and ``finished`` are final.
 STATUSES = ("created", "running", "paused", "stopped", "finished")
 FINAL_STATUSES = frozenset({"stopped", "finished"})
+#: Experimenter command -> (the statuses it may be given in, the status it leads to). The one
+#: copy of the rule: the REST control route, the tablet view and the pages (sent to them) use it.
+COMMANDS: dict[str, tuple[tuple[str, ...], str]] = {
+    "start": (("created",), "running"),
+    "pause": (("running",), "paused"),
+    "resume": (("paused",), "running"),
+    "stop": (("created", "running", "paused"), "stopped"),
+}
 #: A participant's pseudonymous code (no names needed, none wanted).
 CODE_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 JOIN_CODE_LENGTH = 8
@@ -135,8 +143,8 @@ class Event(Base):
     """The message as received (a JSON object; stored as JSON text on SQLite)."""
 
 
-__all__ = ["Base", "CODE_PATTERN", "Event", "FINAL_STATUSES", "JOIN_CODE_LENGTH", "Participant",
-           "STATUSES", "Study", "StudySession", "UTCDateTime", "utcnow"]
+__all__ = ["COMMANDS", "Base", "CODE_PATTERN", "Event", "FINAL_STATUSES", "JOIN_CODE_LENGTH",
+           "Participant", "STATUSES", "Study", "StudySession", "UTCDateTime", "utcnow"]
 
 # Tables defined beside this module share Base.metadata, so models and migrations compare whole.
 from storage import replay_results as _replay_results  # noqa: E402, F401

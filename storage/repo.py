@@ -7,7 +7,7 @@ from collections.abc import Iterable, Iterator, Mapping, Sequence
 from datetime import datetime
 from typing import Any, NamedTuple
 
-from sqlalchemy import insert, select, update
+from sqlalchemy import func, insert, literal, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -21,6 +21,7 @@ from storage.models import (
     Participant,
     Study,
     StudySession,
+    UTCDateTime,
     utcnow,
 )
 
@@ -43,6 +44,16 @@ EventLike = NewEvent | tuple[str, Mapping[str, Any], int, float]
 
 class UnknownSession(LookupError):
     """No session with this id in the database."""
+
+
+class StatusConflict(ValueError):
+    """The session was not in one of the expected statuses when the change was tried."""
+
+    def __init__(self, session_id: str, status: str, expected: Sequence[str], wanted: str) -> None:
+        super().__init__(f"session {session_id!r} is {status}; it cannot become {wanted} "
+                         f"(needs {' or '.join(expected)})")
+        self.session_id, self.status, self.expected, self.wanted = (session_id, status,
+                                                                    tuple(expected), wanted)
 
 
 # --- studies and participants ------------------------------------------------------------------
@@ -139,23 +150,52 @@ def list_sessions(db: Session, *, participant_id: int | None = None,
 def set_status(db: Session, *, session_id: str, status: str,
                at: datetime | None = None) -> StudySession:
     """Change a session's status and commit; ``running`` stamps ``started_at`` the first time,
-    ``stopped`` / ``finished`` stamp ``ended_at``. A stopped or finished session stays so."""
+    ``stopped`` / ``finished`` stamp ``ended_at``. A stopped or finished session stays so
+    (ValueError); the change is atomic like :func:`transition_status`'s."""
     if status not in STATUSES:
         raise ValueError(f"status {status!r}: use one of {', '.join(STATUSES)}")
-    session = db.get(StudySession, session_id)
+    session = db.get(StudySession, session_id, populate_existing=True)
     if session is None:
         raise UnknownSession(f"no session {session_id!r}")
     if session.status == status:
         return session
-    if session.status in FINAL_STATUSES:
-        raise ValueError(f"session {session_id!r} is {session.status}; it cannot become {status}")
-    when = at or utcnow()
-    session.status = status
-    if status == "running" and session.started_at is None:
-        session.started_at = when
+    live = tuple(s for s in STATUSES if s not in FINAL_STATUSES)
+    return transition_status(db, session_id=session_id, expected=live, status=status, at=at)
+
+
+def transition_status(db: Session, *, session_id: str, expected: Sequence[str], status: str,
+                      at: datetime | None = None) -> StudySession:
+    """Move a session from one of ``expected`` to ``status`` and commit, atomically.
+
+    One conditional ``UPDATE ... WHERE id = :id AND status IN (:expected)``: the database decides,
+    so of concurrent callers (several requests, several server processes) exactly one sees
+    rowcount 1 and wins; the others get :class:`StatusConflict` naming the status they found.
+    SQLite serialises writers on its write lock; PostgreSQL's row lock makes a waiting UPDATE
+    re-check the WHERE on the committed row. Stamps the times as :func:`set_status` says.
+    """
+    if status not in STATUSES:
+        raise ValueError(f"status {status!r}: use one of {', '.join(STATUSES)}")
+    when = literal(at or utcnow(), UTCDateTime())
+    values: dict[str, Any] = {"status": status}
+    if status == "running":
+        values["started_at"] = func.coalesce(StudySession.started_at, when)
     if status in FINAL_STATUSES:
-        session.ended_at = when
-    db.commit()
+        values["ended_at"] = when
+    try:
+        result = db.execute(update(StudySession)
+                            .where(StudySession.id == session_id,
+                                   StudySession.status.in_(list(expected)))
+                            .values(**values).execution_options(synchronize_session=False))
+        won = result.rowcount == 1  # type: ignore[attr-defined]
+        db.commit()
+    except BaseException:
+        db.rollback()
+        raise
+    session = db.get(StudySession, session_id, populate_existing=True)
+    if session is None:
+        raise UnknownSession(f"no session {session_id!r}")
+    if not won:
+        raise StatusConflict(session_id, session.status, expected, status)
     return session
 
 
@@ -263,4 +303,5 @@ __all__ = ["EXPORT_COLUMNS", "JOIN_CODE_ALPHABET", "NewEvent", "UnknownSession",
            "append_events", "append_many", "create_participant", "create_session",
            "create_study", "get_participant", "get_session", "get_session_by_join_code",
            "iter_export_rows", "latest_events", "list_events", "list_participants",
-           "list_sessions", "new_join_code", "reserve_seqs", "set_status"]
+           "list_sessions", "new_join_code", "reserve_seqs", "set_status", "StatusConflict",
+           "transition_status"]

@@ -153,18 +153,12 @@ function shortTime(value) {
   return Number.isNaN(d.getTime()) ? String(value) : d.toLocaleString();
 }
 
-const COMMANDS = {
-  created: ["start"],
-  running: ["pause", "stop"],
-  paused: ["resume", "stop"],
-  stopped: [],
-  finished: [],
-};
-
+/** Commands whose request is in flight, "sessionId/command": their buttons stay disabled. */
+const inFlight = new Set();
 function renderSessions() {
   const codes = new Map(participants.map((p) => [p.id, p.code]));
   $("sessions").replaceChildren(...sessions.map((s) => {
-    const commands = COMMANDS[s.status] ?? ["start", "pause", "resume", "stop"];
+    const commands = s.commands ?? []; // the server says what the status allows
     const tablet = s.tablet_url || (s.join_code ? `/tablet/${s.join_code}` : "");
     return el("tr", { class: live?.sessionId === s.id ? "selected" : "", dataset: { sessionId: s.id } },
       el("td", { class: "mono" }, el("button", {
@@ -178,7 +172,7 @@ function renderSessions() {
         s.join_code ?? "tablet") : ""),
       el("td", {}, el("div", { class: "actions-cell" }, commands.map((c) => el("button", {
         type: "button", class: c === "stop" ? "danger" : "", dataset: { command: c },
-        onclick: () => control(s.id, c),
+        disabled: inFlight.has(`${s.id}/${c}`), onclick: (ev) => control(s.id, c, ev.currentTarget),
       }, actionLabel(c))))),
       el("td", {}, el("div", { class: "actions-cell" }, ["csv", "jsonl"].map((f) => el("button", {
         type: "button", dataset: { export: f }, onclick: () => exportSession(s.id, f),
@@ -192,7 +186,13 @@ function renderSessions() {
 
 // --- actions ---------------------------------------------------------------------------------
 
-async function control(sessionId, command) {
+async function control(sessionId, command, button) {
+  const key = `${sessionId}/${command}`;
+  if (inFlight.has(key)) return; // one request per click, however fast the clicks
+  if (command === "stop" && !window.confirm(
+    `Stop session ${sessionId}? A stopped session cannot be started again.`)) return;
+  inFlight.add(key);
+  if (button) button.disabled = true;
   try {
     await api("POST", `/api/sessions/${encodeURIComponent(sessionId)}/${command}`);
     $("sessions-error").textContent = "";
@@ -200,7 +200,12 @@ async function control(sessionId, command) {
   } catch (err) {
     $("sessions-error").textContent = `${actionLabel(command)} failed: ${err.message}`;
   }
-  await refresh();
+  try {
+    await refresh(); // the buttons of the new status replace this one
+  } finally {
+    inFlight.delete(key);
+    renderSessions();
+  }
 }
 
 async function exportSession(sessionId, format) {

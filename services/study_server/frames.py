@@ -14,8 +14,10 @@ from typing import Annotated, Any, ClassVar, Literal
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from services.common.messages import RequestId, summarise
+from storage.models import COMMANDS
 
-STATUS_AFTER = {"start": "running", "pause": "paused", "resume": "running", "stop": "stopped"}
+#: Command -> the status it leads to (from storage's one table of transitions).
+STATUS_AFTER = {command: after for command, (_from, after) in COMMANDS.items()}
 
 
 class _Frame(BaseModel):

@@ -55,6 +55,8 @@ class SessionPublic(BaseModel):
     ended_at: datetime | None
     last_seq: int
     tablet_url: str = ""
+    commands: list[str] = Field(default_factory=list)
+    """The control commands the session accepts in its status now (``POST .../{command}``)."""
 
 
 class ControlRequest(_In):

@@ -67,7 +67,9 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     tab.wait_for_selector("#conn[data-state='online']")
     assert tab.locator("#options button").count() == 0
 
-    row.locator("button[data-command='start']").click()  # the experimenter starts it
+    # The experimenter starts it, with a double click: the button is disabled while its
+    # request is in flight, and the server lets one start through (one `start` control).
+    row.locator("button[data-command='start']").dblclick()
     tablet = Tablet(tab, stack, sid)
     deadline = time.monotonic() + 120
     while sum(1 for e in stack.events(sid) if e["topic"] == "episode") < n_advice:
@@ -146,6 +148,7 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     # The database holds every event: consecutive seqs, each tap as an advice with both clocks.
     assert [s for s, _, _ in rows] == list(range(1, len(rows) + 1))
     assert {t for _, t, _ in rows} >= RECORDED_TOPICS
+    assert [p["command"] for _, t, p in rows if t == "control"].count("start") == 1
     advice = [p for _, t, p in rows if t == "advice"]
     assert [(a["request_id"], a["action"]) for a in advice] == \
         [(r, a) for r, a, _ in tablet.taps]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import threading
 
 import httpx
 import pytest
@@ -175,3 +176,37 @@ def test_events_and_exports(api: httpx.Client, peer: zenoh.Session) -> None:
     assert json.loads(table[0]["payload"])["state_name"] == 'EMPTY,"quoted"'
     for bad in ("..%2F..%2Fetc%2Fpasswd", "a%22b", "s-nope"):
         assert api.get(f"/api/sessions/{bad}/export").status_code in (404, 422)
+
+
+def test_concurrent_starts_give_one_200_and_one_control(api: httpx.Client,
+                                                        server: ThreadServer) -> None:
+    """A double click or two dashboards: the database's conditional UPDATE lets one start win."""
+    s = new_session(api, "P-race")
+    n = 5
+    barrier = threading.Barrier(n)
+    codes: list[int] = []
+
+    def start() -> None:
+        with httpx.Client(base_url=server.url, headers={"Authorization": f"Bearer {TOKEN}"},
+                          timeout=10) as c:
+            barrier.wait()
+            codes.append(c.post(f"/api/sessions/{s['id']}/start").status_code)
+
+    threads = [threading.Thread(target=start) for _ in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(20)
+    assert sorted(codes) == [200] + [409] * (n - 1), codes
+    assert api.get(f"/api/sessions/{s['id']}").json()["commands"] == ["pause", "stop"]
+    # A stop published after every start answered: once it is recorded, so is any start that
+    # was published before it (one publisher, one key: Zenoh keeps their order).
+    assert api.post(f"/api/sessions/{s['id']}/stop").status_code == 200
+
+    def controls() -> list[str] | None:
+        got = [e["payload"]["command"] for e in
+               api.get(f"/api/sessions/{s['id']}/events", params={"topic": "control"}).json()]
+        return got if "stop" in got else None
+
+    assert wait_until(controls, what="the stop recorded") == ["start", "stop"]
+    assert api.get(f"/api/sessions/{s['id']}").json()["commands"] == []

@@ -14,7 +14,6 @@ from fastapi.responses import StreamingResponse
 from services.common.messages import Control
 from services.study_server import protocols
 from services.study_server.deps import BridgeDep, DbDep, Experimenter, SettingsDep
-from services.study_server.frames import STATUS_AFTER
 from services.study_server.schemas import (
     SESSION_ID_PATTERN,
     ControlRequest,
@@ -23,16 +22,11 @@ from services.study_server.schemas import (
     SessionPublic,
 )
 from storage import repo
-from storage.models import StudySession
+from storage.models import COMMANDS, StudySession
 
 router = APIRouter(prefix="/api/sessions", tags=["sessions"], dependencies=[Experimenter])
 SessionIdPath = Annotated[str, Path(pattern=SESSION_ID_PATTERN, description="Session id")]
 Command = Literal["start", "pause", "resume", "stop"]
-#: Command -> statuses it may be given in.
-ALLOWED_FROM: dict[str, tuple[str, ...]] = {
-    "start": ("created",), "pause": ("running",), "resume": ("paused",),
-    "stop": ("created", "running", "paused"),
-}
 
 
 def _unprocessable(field: str, msg: str) -> HTTPException:
@@ -42,8 +36,9 @@ def _unprocessable(field: str, msg: str) -> HTTPException:
 
 def public(s: StudySession, request: Request, base: str | None) -> SessionPublic:
     root = (base or str(request.base_url)).rstrip("/")
+    commands = [c for c, (allowed, _after) in COMMANDS.items() if s.status in allowed]
     return SessionPublic.model_validate(s).model_copy(
-        update={"tablet_url": f"{root}/tablet/{s.join_code}"})
+        update={"tablet_url": f"{root}/tablet/{s.join_code}", "commands": commands})
 
 
 def _get(db: DbDep, session_id: str) -> StudySession:
@@ -102,22 +97,34 @@ def _episode_in(db: DbDep, s: StudySession, command: str) -> int | None:
 def control(session_id: SessionIdPath, command: Command, db: DbDep, bridge: BridgeDep,
             request: Request, settings: SettingsDep,
             body: ControlRequest | None = None) -> SessionPublic:
-    """Change the session's status and publish the Control message on Zenoh."""
+    """Change the session's status and publish the Control message on Zenoh.
+
+    The change is one conditional UPDATE (:func:`storage.repo.transition_status`): of concurrent
+    requests (a double click, two dashboards) exactly one gets 200 and publishes its Control,
+    the others get 409."""
     s = _get(db, session_id)
-    if s.status not in ALLOWED_FROM[command]:
-        raise HTTPException(status.HTTP_409_CONFLICT,
-                            f"session {session_id!r} is {s.status}; {command} needs "
-                            f"{' or '.join(ALLOWED_FROM[command])}")
+    allowed, after = COMMANDS[command]
+    if s.status not in allowed:
+        raise _conflict(session_id, s.status, command)
     msg = Control(session_id=s.id, command=command, protocol=s.protocol, variant=s.variant,
                   seed=s.seed, run=body.run if body else None,
                   participant_id=s.participant.code, episode=_episode_in(db, s, command))
-    s = repo.set_status(db, session_id=s.id, status=STATUS_AFTER[command])
+    try:
+        s = repo.transition_status(db, session_id=s.id, expected=allowed, status=after)
+    except repo.StatusConflict as err:  # another request changed it first
+        raise _conflict(session_id, err.status, command) from None
     try:
         bridge.publish(msg)
     except Exception as err:  # noqa: BLE001 - the bus is down: say so, the status is kept
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE,
                             f"status set to {s.status} but Control not published: {err}") from None
     return public(s, request, settings.public_url)
+
+
+def _conflict(session_id: str, current: str, command: str) -> HTTPException:
+    return HTTPException(status.HTTP_409_CONFLICT,
+                         f"session {session_id!r} is {current}; {command} needs "
+                         f"{' or '.join(COMMANDS[command][0])}")
 
 
 @router.get("/{session_id}/events", response_model=list[EventPublic])
