@@ -41,8 +41,9 @@ from services.learner.config import LunaaConfig, variant_config
 from services.learner.engine import RecordedAdvice, run_replay
 from services.learner.reference import RunSpec
 from services.protocols import Protocol
+from services.robot_sim.factory import make_sorting_env
 from services.robot_sim.gridworld import Tables
-from services.robot_sim.sorting import SortingEnv, SortObject, Weight, make_sorting_env
+from services.robot_sim.sorting import SortingEnv, SortObject, Weight
 
 #: Topics the replay reads; everything else in a session's log is ignored.
 TOPICS = ("state", "advice_request", "advice", "certainty", "face_aus", "transition", "episode")

@@ -14,6 +14,7 @@ import pybullet
 import pybullet_data
 from pybullet_utils import bullet_client
 
+from services.robot_sim.render import encode_png, rgb_for
 from services.robot_sim.sorting import (
     DROP,
     GO_TO_OBJECT,
@@ -24,8 +25,6 @@ from services.robot_sim.sorting import (
     SortingEnv,
     SortObject,
     Weight,
-    encode_png,
-    rgb_for,
     weight_from_mass,
 )
 

@@ -27,17 +27,12 @@ from services.common.messages import (
     Transition,
 )
 from services.common.settings import RobotSimSettings
+from services.robot_sim.factory import make_sorting_env
 from services.robot_sim.gridworld import MAX_STEPS as GRID_MAX_STEPS
 from services.robot_sim.gridworld import Action as GridAction
 from services.robot_sim.gridworld import GridWorldEnv, Layout
-from services.robot_sim.sorting import (
-    GRASP,
-    SortingEnv,
-    SortObject,
-    Weight,
-    encode_png,
-    make_sorting_env,
-)
+from services.robot_sim.render import encode_png
+from services.robot_sim.sorting import GRASP, SortingEnv, SortObject, Weight
 
 if TYPE_CHECKING:
     from services.protocols import Protocol

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import struct
-import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
@@ -14,6 +12,7 @@ import numpy as np
 from gymnasium import spaces
 
 from services.robot_sim.gridworld import Tables
+from services.robot_sim.render import draw_schematic, encode_png
 
 REWARD_CORRECT = 10.0
 REWARD_WRONG = -10.0
@@ -352,97 +351,16 @@ class SortingEnv(gym.Env[int, int]):
 
     def schematic(self, width: int = 320, height: int = 240) -> np.ndarray:
         """A flat top-view picture (boxes, object, gripper) for pages in logic mode."""
-        img = np.full((height, width, 3), 235, dtype=np.uint8)
         w, pos = self.decode(self._state)
-        slot = width // (self.n_boxes + 1)
-
-        def rect(cx: int, cy: int, half: int, rgb: tuple[float, float, float]) -> None:
-            img[max(cy - half, 0):cy + half, max(cx - half, 0):cx + half] = \
-                np.round(np.array(rgb) * 255)
-        centres = {AT_HOME: (width // 2, height - 30), AT_OBJECT: (width // 2, height // 2)}
-        for j in self.boxes:
-            centres[1 + j] = (slot * j, 40)
-            rect(slot * j, 40, 28, (0.45, 0.3, 0.15))
-            rect(slot * j, 40, 22, rgb_for(self.box_labels[j - 1]))
         held = w != Weight.EMPTY
         at = (1 + self.last_box if self.last_box is not None
               else pos if held else AT_OBJECT)
-        ox, oy = centres[at]
-        rect(ox, oy, 14, rgb_for(self.object.colour))
-        rect(ox, oy, 6, rgb_for(self.object.filling, self.object.colour))
-        gx, gy = centres[pos]
-        img[max(gy - 20, 0):gy + 20, gx - 1:gx + 2] = 20
-        img[gy - 1:gy + 2, max(gx - 20, 0):gx + 20] = 20
-        return img
+        return draw_schematic(self.box_labels, pos, at, self.object.colour,
+                              self.object.filling, width, height)
 
     def render_png(self) -> bytes:
         """The current picture as PNG bytes (schematic here; the camera in the physics env)."""
         return encode_png(self.schematic())
-
-
-PALETTE = {
-    "blue": (0.1, 0.35, 0.85), "orange": (0.95, 0.55, 0.1), "red": (0.85, 0.15, 0.15),
-    "green": (0.15, 0.65, 0.25), "yellow": (0.95, 0.85, 0.15), "purple": (0.55, 0.25, 0.7),
-    "grey": (0.55, 0.55, 0.55), "gray": (0.55, 0.55, 0.55), "white": (0.95, 0.95, 0.95),
-    "black": (0.08, 0.08, 0.08), "brown": (0.5, 0.3, 0.12), "pink": (0.95, 0.55, 0.7),
-    "cyan": (0.1, 0.75, 0.85),
-    # fillings (Ex.2) and box labels
-    "feathers": (0.98, 0.97, 0.9), "stones": (0.4, 0.38, 0.36), "screws": (0.72, 0.74, 0.78),
-    "mixed": (0.7, 0.65, 0.55), "light": (0.7, 0.9, 1.0), "medium": (0.4, 0.6, 0.9),
-    "heavy": (0.1, 0.2, 0.55),
-}
-
-
-def rgb_for(name: str, default: str | None = None) -> tuple[float, float, float]:
-    """RGB in 0..1 for a colour / filling / label name, ``#rrggbb``, or a stable hash colour.
-
-    ``"none"`` / ``""`` give ``default``'s colour (an object without a visible filling).
-    """
-    key = name.strip().lower()
-    if key in ("", "none") and default is not None:
-        return rgb_for(default)
-    if key in PALETTE:
-        return PALETTE[key]
-    if len(key) == 7 and key[0] == "#":
-        try:
-            return tuple(int(key[i:i + 2], 16) / 255 for i in (1, 3, 5))  # type: ignore[return-value]
-        except ValueError:
-            pass
-    h = zlib.crc32(key.encode())
-    return ((h & 255) / 255, (h >> 8 & 255) / 255, (h >> 16 & 255) / 255)
-
-
-def encode_png(rgb: np.ndarray) -> bytes:
-    """PNG bytes for an ``(H, W, 3)`` or ``(H, W, 4)`` uint8 image (stdlib zlib, no Pillow)."""
-    img = np.ascontiguousarray(rgb, dtype=np.uint8)
-    if img.ndim != 3 or img.shape[2] not in (3, 4):
-        raise ValueError(f"image of shape {img.shape} is not (H, W, 3|4)")
-    h, w, c = img.shape
-    raw = np.concatenate([np.zeros((h, 1), np.uint8), img.reshape(h, w * c)], axis=1)
-
-    def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(
-            ">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
-    header = struct.pack(">IIBBBBB", w, h, 8, 6 if c == 4 else 2, 0, 0, 0)
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header)
-            + chunk(b"IDAT", zlib.compress(raw.tobytes(), 6)) + chunk(b"IEND", b""))
-
-
-def make_sorting_env(sim: str = "logic", **kwargs: Any) -> SortingEnv:
-    """The sorting env on ``sim="logic"`` (:class:`SortingEnv`) or ``sim="pybullet"``.
-
-    Keyword arguments are the constructor's; the physics-only ``threshold_kg`` and
-    ``image_size`` are ignored by the logic env, so one call site serves both.
-    """
-    if sim == "logic":
-        kwargs.pop("threshold_kg", None)
-        kwargs.pop("image_size", None)
-        return SortingEnv(**kwargs)
-    if sim == "pybullet":
-        from services.robot_sim.scene import PhysicsSortingEnv
-
-        return PhysicsSortingEnv(**kwargs)
-    raise ValueError(f"sim {sim!r} is not one of logic, pybullet")
 
 
 gym.register(id="lunaa/Sorting-v0", entry_point="services.robot_sim.sorting:SortingEnv")

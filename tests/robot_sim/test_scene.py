@@ -11,15 +11,9 @@ import pybullet
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from services.robot_sim.factory import make_sorting_env
 from services.robot_sim.scene import PhysicsSortingEnv, SortingScene
-from services.robot_sim.sorting import (
-    DROP,
-    GO_TO_OBJECT,
-    GRASP,
-    SortObject,
-    Weight,
-    make_sorting_env,
-)
+from services.robot_sim.sorting import DROP, GO_TO_OBJECT, GRASP, SortObject, Weight
 
 
 def read_png(data: bytes) -> np.ndarray:

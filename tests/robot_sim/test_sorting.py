@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from services.robot_sim.factory import make_sorting_env
 from services.robot_sim.gridworld import optimal_actions
+from services.robot_sim.render import encode_png, rgb_for
 from services.robot_sim.sorting import (
     DROP,
     GO_TO_OBJECT,
@@ -20,9 +22,6 @@ from services.robot_sim.sorting import (
     SortingEnv,
     SortObject,
     Weight,
-    encode_png,
-    make_sorting_env,
-    rgb_for,
     sensed_weight,
     weight_from_mass,
 )

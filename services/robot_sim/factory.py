@@ -1,0 +1,31 @@
+"""One call site for both sorting envs: the logic :class:`SortingEnv` or the pybullet one.
+
+Its own module so that the pure env (``sorting.py``) never imports the physics scene, which
+imports the env: ``sorting`` <- ``scene`` <- ``factory``, no cycle. pybullet is imported only
+when ``sim="pybullet"`` is asked for.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from services.robot_sim.sorting import SortingEnv
+
+SIMS = ("logic", "pybullet")
+
+
+def make_sorting_env(sim: str = "logic", **kwargs: Any) -> SortingEnv:
+    """The sorting env on ``sim="logic"`` (:class:`SortingEnv`) or ``sim="pybullet"``.
+
+    Keyword arguments are the constructor's; the physics-only ``threshold_kg`` and
+    ``image_size`` are ignored by the logic env, so one call site serves both.
+    """
+    if sim == "logic":
+        kwargs.pop("threshold_kg", None)
+        kwargs.pop("image_size", None)
+        return SortingEnv(**kwargs)
+    if sim == "pybullet":
+        from services.robot_sim.scene import PhysicsSortingEnv
+
+        return PhysicsSortingEnv(**kwargs)
+    raise ValueError(f"sim {sim!r} is not one of {', '.join(SIMS)}")
