@@ -76,9 +76,12 @@ def _run(ns: argparse.Namespace) -> int:
           f"{result.workers} process{'es' if result.workers > 1 else ''})")
     for v, d in summary["variants"].items():
         median = "n/a" if d["median"] is None else f"{d['median']:.2f}"
-        print(f"  {v:<12} median score {median}")
+        ret = "n/a" if d["median_mean_return"] is None else f"{d['median_mean_return']:.2f}"
+        print(f"  {v:<12} median episodes to convergence {median} (lower is better), "
+              f"median mean return {ret} (higher is better)")
     for t in summary["tests"]:
-        print(f"  {t['test']} {t['a']} vs {t['b']}: statistic {t['statistic']}, p {t['p']}")
+        print(f"  [{t['metric']}] {t['test']} {t['a']} vs {t['b']}: statistic {t['statistic']}, "
+              f"p {t['p']}")
     print(f"report: {ns.out / 'report.md'}")
     return 0
 

@@ -36,7 +36,8 @@ def plot_curves(curves: Mapping[str, tuple[Sequence[float], Sequence[float]]],
     return path
 
 
-def plot_sessions(scores: Mapping[str, Mapping[str, float]], path: Path, title: str) -> Path:
+def plot_sessions(scores: Mapping[str, Mapping[str, float]], path: Path, title: str,
+                  ylabel: str = "mean evaluation return per session") -> Path:
     """Per-session scores per variant: boxplots, each session's values joined by a grey line."""
     names = list(scores)
     sessions = sorted(set().union(*[set(s) for s in scores.values()])) if names else []
@@ -48,7 +49,7 @@ def plot_sessions(scores: Mapping[str, Mapping[str, float]], path: Path, title: 
         xs = [i + 1 for i, n in enumerate(names) if s in scores[n]]
         ys = [scores[n][s] for n in names if s in scores[n]]
         ax.plot(xs, ys, color="grey", alpha=0.35, linewidth=0.8, marker=".", markersize=3)
-    ax.set_ylabel("mean evaluation return per session")
+    ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()

@@ -12,22 +12,51 @@ import numpy as np
 
 from services.replay import plots, stats
 from services.replay.jobs import BatchResult
+from services.replay.replay import episode_objects, episode_tables, sorting_env
+
+CRITERION = (f"first episode e (1-based) from which the mean evaluation return stays >= "
+             f"{stats.CONVERGENCE_FRACTION:g} x the optimal evaluation return of the session's "
+             f"task for {stats.CONVERGENCE_WINDOW} episodes (e included); an experiment that "
+             f"never does within the budget counts as episodes + 1 (censored); averaged over "
+             f"seeds per session")
+
+
+def session_optima(result: BatchResult) -> dict[str, float]:
+    """The optimal evaluation return of every replayed session (its objects, its budget)."""
+    out = {}
+    for rec, protocol in result.loaded.records:
+        objects = episode_objects(protocol, result.episodes, rec.objects)
+        tables = episode_tables(sorting_env(protocol), objects)
+        out[rec.session_id] = stats.optimal_evaluation_return(tables, result.args.eval_runs)
+    return out
+
+
+def _median(vals: list[float]) -> float | None:
+    return float(np.median(vals)) if vals else None
 
 
 def summarise(result: BatchResult) -> dict[str, Any]:
-    """Everything the report shows, as JSON-ready data: ``variants.<name>.per_session``, the
-    learning curves, the per-participant summary and ``tests`` (statistic, p per pair)."""
+    """Everything the report shows, as JSON-ready data: ``variants.<name>.per_session`` (the
+    primary score, episodes to convergence), ``per_session_mean_return`` (the secondary), the
+    learning curves, the per-participant summary and ``tests`` (metric, statistic, p per pair)."""
+    optima = session_optima(result)
+    primary = {v: stats.session_convergence(c, optima) for v, c in result.curves.items()}
     scores = {v: stats.session_scores(c) for v, c in result.curves.items()}
     variants: dict[str, Any] = {}
     for v, curves in result.curves.items():
         mean, std = stats.learning_curve(curves) if curves else ([], [])
-        vals = list(scores[v].values())
+        vals, rets = list(primary[v].values()), list(scores[v].values())
         variants[v] = {
-            "per_session": scores[v],
-            "per_session_std": {s: float(c.mean(axis=1).std()) for s, c in curves.items()},
+            "per_session": primary[v],
+            "per_session_std": {s: float(stats.convergence_per_seed(c, optima[s]).std())
+                                for s, c in curves.items()},
+            "per_session_mean_return": scores[v],
             "curve_mean": mean, "curve_std": std,
-            "median": float(np.median(vals)) if vals else None,
+            "median": _median(vals),
             "mean": float(np.mean(vals)) if vals else None,
+            "censored_share": stats.censored_share(curves, optima),
+            "median_mean_return": _median(rets),
+            "mean_mean_return": float(np.mean(rets)) if rets else None,
             "final_mean": mean[-1] if mean else None,
         }
     participants = []
@@ -38,16 +67,24 @@ def summarise(result: BatchResult) -> dict[str, Any]:
             "advice": len(rec.advice), "share_incorrect": rec.share_incorrect,
             "median_rt_ms": float(np.median(rts)) if rts else None,
             "b_sources": sorted({a.b_source for a in rec.advice}),
-            "scores": {v: scores[v].get(rec.session_id) for v in result.curves},
+            "scores": {v: primary[v].get(rec.session_id) for v in result.curves},
+            "mean_returns": {v: scores[v].get(rec.session_id) for v in result.curves},
             "notes": list(rec.notes)})
     args = asdict(result.args)
     return {
         "args": args, "episodes": result.episodes, "advice_episodes": result.advice_episodes,
         "sessions": [r.session_id for r, _ in result.loaded.records],
         "skipped": result.loaded.skipped, "computed": result.computed, "reused": result.reused,
-        "score": "mean evaluation return over episodes and seeds, per session",
+        "score": {"primary": stats.EPISODES_TO_CONVERGENCE,
+                  "primary_definition": CRITERION, "primary_better": "lower",
+                  "secondary": stats.MEAN_RETURN,
+                  "secondary_definition": "mean evaluation return over episodes and seeds, "
+                                          "per session", "secondary_better": "higher",
+                  "fraction": stats.CONVERGENCE_FRACTION, "window": stats.CONVERGENCE_WINDOW,
+                  "optimum": optima},
         "variants": variants, "participants": participants,
-        "tests": stats.compare(scores),
+        "tests": (stats.compare(primary, stats.EPISODES_TO_CONVERGENCE)
+                  + stats.compare(scores, stats.MEAN_RETURN)),
     }
 
 
@@ -76,7 +113,9 @@ def write_outputs(result: BatchResult, out_dir: Path, json_path: Path | None = N
         figures.append(plots.plot_curves(curves, adv, out_dir / "curves.png", heading))
         figures.append(plots.plot_sessions({v: d["per_session"] for v, d in
                                             summary["variants"].items()},
-                                           out_dir / "sessions.png", "Per-session scores"))
+                                           out_dir / "sessions.png",
+                                           "Per-session episodes to convergence (lower is "
+                                           "better)", "episodes to convergence (mean over seeds)"))
     summary["figures"] = [p.name for p in figures]
     text = json.dumps(summary, indent=2, sort_keys=False)
     (out_dir / "summary.json").write_text(text + "\n", encoding="utf-8")
@@ -103,27 +142,36 @@ def report_md(summary: dict[str, Any], command: str = "") -> str:
         + ", ".join(f"{n} ({p})" for p, n in sorted(summary["advice_episodes"].items()))
         + " episodes, then learning on the shared-control policy (Sec. IV-B.1, Fig. 5e). "
         "Recorded advice is matched to the replayed agent's states as docs/REPLAY.md describes.",
-        "", f"Score: {summary['score']} (higher learns faster).", "",
-        "## Variants", "", "| variant | median score | mean score | final mean return |",
-        "|---|---|---|---|"]
+        "", f"Primary score: episodes to convergence (lower learns faster, the paper's "
+        f"Ex.1 statistic): {summary['score']['primary_definition']}. Secondary score: "
+        f"{summary['score']['secondary_definition']} (higher learns faster).", "",
+        "## Variants", "",
+        "| variant | median episodes to convergence | mean | censored experiments | "
+        "median mean return | final mean return |", "|---|---|---|---|---|---|"]
     for v, d in summary["variants"].items():
-        lines.append(f"| {v} | {_f(d['median'])} | {_f(d['mean'])} | {_f(d['final_mean'])} |")
-    lines += ["", "## Tests", "", "| test | a | b | n | statistic | z | p | median a | median b |",
-              "|---|---|---|---|---|---|---|---|---|"]
-    for t in summary["tests"]:
-        n = t.get("n", f"{t.get('n_a')}/{t.get('n_b')}")
-        lines.append(f"| {t['test']} | {t['a']} | {t['b']} | {n} | {_f(t['statistic'])} | "
-                     f"{_f(t.get('z'))} | {stats.fmt_p(t['p'])} | {_f(t['median_a'])} | "
-                     f"{_f(t['median_b'])} |")
-    if not summary["tests"]:
-        lines.append("| (fewer than two variants with sessions) | | | | | | | | |")
+        lines.append(f"| {v} | {_f(d['median'])} | {_f(d['mean'])} | "
+                     f"{_f(100 * d['censored_share'], 0)} % | "
+                     f"{_f(d['median_mean_return'])} | {_f(d['final_mean'])} |")
+    for metric, better in ((stats.EPISODES_TO_CONVERGENCE, "lower"),
+                           (stats.MEAN_RETURN, "higher")):
+        tests = [t for t in summary["tests"] if t["metric"] == metric]
+        lines += ["", f"## Tests on {metric.replace('_', ' ')} ({better} is better)", "",
+                  "| test | a | b | n | statistic | z | p | median a | median b |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for t in tests:
+            n = t.get("n", f"{t.get('n_a')}/{t.get('n_b')}")
+            lines.append(f"| {t['test']} | {t['a']} | {t['b']} | {n} | {_f(t['statistic'])} | "
+                         f"{_f(t.get('z'))} | {stats.fmt_p(t['p'])} | {_f(t['median_a'])} | "
+                         f"{_f(t['median_b'])} |")
+        if not tests:
+            lines.append("| (fewer than two variants with sessions) | | | | | | | | |")
     lines += ["", "Wilcoxon signed-rank: paired by session, two-sided. Mann-Whitney U: against "
               "policy-only, two-sided.", ""]
     for fig in summary.get("figures", []):
         lines += [f"![{fig}]({fig})", ""]
     names = list(summary["variants"])
-    lines += ["## Participants", "",
-              "| session | participant | protocol | advice | incorrect | median RT (ms) | "
+    lines += ["## Participants", "", "Per variant: episodes to convergence averaged over seeds.",
+              "", "| session | participant | protocol | advice | incorrect | median RT (ms) | "
               + " | ".join(names) + " |", "|---|---|---|---|---|---|" + "---|" * len(names)]
     for p in summary["participants"]:
         lines.append(f"| {p['session']} | {p['participant']} | {p['protocol']} | {p['advice']} | "

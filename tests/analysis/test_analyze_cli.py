@@ -277,6 +277,7 @@ def test_simulated_ex1a_replayed_lunaa_cr_beats_t_sc(study: dict[str, Any]) -> N
               "--out", str(study["tmp"] / "replay-out"))
     assert r.returncode == 0, r.stderr[-2000:]
     v = json.loads(js.read_text())["variants"]
-    cr, tsc = v["lunaa-cr"]["per_session"], v["t-sc"]["per_session"]
+    # the secondary score (mean return, higher is better); per_session is the primary
+    cr, tsc = v["lunaa-cr"]["per_session_mean_return"], v["t-sc"]["per_session_mean_return"]
     assert set(cr) == set(tsc) and len(cr) == N
     assert all(cr[s] > tsc[s] for s in cr), (cr, tsc)

@@ -81,19 +81,29 @@ def test_replay_cli_statistics_skips_and_resume(engine: Engine, db_url: str,
     assert "gone" in reasons[broken["unknown"]]
     assert f"skipped {broken['corrupt']}" in res.stderr
     # The false colour prior: consistency and retro-optimality beat time-dependent
-    # self-confidence on every participant, and LUNAA-CR beats policy-only.
-    tests = {(t["test"], t["a"], t["b"]): t for t in summary["tests"]}
-    w = tests[("wilcoxon", "lunaa-cr", "t-sc")]
-    assert w["n"] == N_SESSIONS and w["p"] < 0.05 and w["median_a"] > w["median_b"]
+    # self-confidence on every participant, and LUNAA-CR beats policy-only, on the primary
+    # score (episodes to convergence, lower is better) and the secondary (mean return, higher).
+    assert all(t["metric"] in ("episodes_to_convergence", "mean_return") for t in summary["tests"])
+    tests = {(t["metric"], t["test"], t["a"], t["b"]): t for t in summary["tests"]}
+    w = tests[("episodes_to_convergence", "wilcoxon", "lunaa-cr", "t-sc")]
+    assert w["n"] == N_SESSIONS and w["p"] < 0.05 and w["median_a"] < w["median_b"]
     cr, tsc = (summary["variants"][v]["per_session"] for v in ("lunaa-cr", "t-sc"))
+    assert all(cr[s] <= tsc[s] for s in good)
+    m = tests[("episodes_to_convergence", "mann-whitney-u", "lunaa-cr", "policy")]
+    assert m["p"] < 0.05 and m["median_a"] < m["median_b"]
+    w = tests[("mean_return", "wilcoxon", "lunaa-cr", "t-sc")]
+    assert w["n"] == N_SESSIONS and w["p"] < 0.05 and w["median_a"] > w["median_b"]
+    cr, tsc = (summary["variants"][v]["per_session_mean_return"] for v in ("lunaa-cr", "t-sc"))
     assert all(cr[s] >= tsc[s] for s in good)
-    m = tests[("mann-whitney-u", "lunaa-cr", "policy")]
+    m = tests[("mean_return", "mann-whitney-u", "lunaa-cr", "policy")]
     assert m["p"] < 0.05 and m["median_a"] > m["median_b"]
     assert summary["participants"][0]["share_incorrect"] > 0.1
     for png in ("curves.png", "sessions.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     report = (out / "report.md").read_text()
     assert "| wilcoxon | lunaa-cr | t-sc | 8 |" in report and broken["partial"] in report
+    assert "## Tests on episodes to convergence (lower is better)" in report
+    assert "## Tests on mean return (higher is better)" in report
     # Results land in the database beside the sessions.
     assert _count(engine) == N_SESSIONS * 3 * SEEDS
     # Resume: the same arguments compute nothing and give the same summary.

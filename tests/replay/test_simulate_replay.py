@@ -36,8 +36,10 @@ def test_simulated_ex1a_study_replayed(tmp_path: Path) -> None:
     for p in summary["participants"]:
         assert 0.1 < p["share_incorrect"] < 0.5, p
         assert "certainty" in p["b_sources"], p  # cue_fusion ran beside the learner
-    tests = {(t["test"], t["a"], t["b"]): t for t in summary["tests"]}
-    w = tests[("wilcoxon", "lunaa-cr", "t-sc")]
+    tests = {(t["metric"], t["test"], t["a"], t["b"]): t for t in summary["tests"]}
+    w = tests[("episodes_to_convergence", "wilcoxon", "lunaa-cr", "t-sc")]  # lower is better
+    assert w["n"] == PARTICIPANTS and w["p"] < 0.05 and w["median_a"] < w["median_b"], w
+    m = tests[("episodes_to_convergence", "mann-whitney-u", "lunaa-cr", "policy")]
+    assert m["p"] < 0.05 and m["median_a"] < m["median_b"], m
+    w = tests[("mean_return", "wilcoxon", "lunaa-cr", "t-sc")]  # higher is better
     assert w["n"] == PARTICIPANTS and w["p"] < 0.05 and w["median_a"] > w["median_b"], w
-    m = tests[("mann-whitney-u", "lunaa-cr", "policy")]
-    assert m["p"] < 0.05 and m["median_a"] > m["median_b"], m
