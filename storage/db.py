@@ -85,6 +85,19 @@ def make_engine(url: str | os.PathLike[str] = DEFAULT_URL, *, synchronous: str |
     return engine
 
 
+def open_existing(url: str | os.PathLike[str], **kwargs: Any) -> Engine:
+    """The engine of a database that must already exist, for the jobs that read one (replay,
+    analyze, export, play, import): a missing SQLite file is a ValueError naming it, where
+    :func:`make_engine` would create an empty file (and its directory)."""
+    text = normalise_url(url)
+    if is_sqlite(text):
+        database = make_url(text).database
+        if database and database != ":memory:" and not database.startswith("file:") \
+                and not Path(database).is_file():
+            raise ValueError(f"--db {os.fspath(url)}: no such database file")
+    return make_engine(text, **kwargs)
+
+
 def session_factory(engine: Engine) -> sessionmaker[Session]:
     """``with factory() as db: ...``; objects stay usable after commit (no expiry)."""
     return sessionmaker(engine, expire_on_commit=False)
@@ -127,4 +140,4 @@ def current_revision(engine: Engine) -> str | None:
 
 __all__ = ["DEFAULT_URL", "MIGRATIONS_DIR", "SYNCHRONOUS_ENV", "alembic_config",
            "current_revision", "init_db", "is_sqlite", "make_engine", "normalise_url",
-           "session_factory", "upgrade"]
+           "open_existing", "session_factory", "upgrade"]

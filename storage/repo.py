@@ -274,16 +274,17 @@ def last_event(db: Session, *, session_id: str, topic: str) -> Event | None:
     return db.scalars(query).first()
 
 
-def iter_export_rows(db: Session, *, session_id: str,
-                     chunk: int = 1000) -> Iterator[dict[str, Any]]:
-    """Every event of a session as ``{seq, mono_ns, wall_ms, topic, payload}`` (payload a dict),
-    in seq order, read ``chunk`` rows at a time (for CSV / JSON-lines exports)."""
+def iter_export_rows(db: Session, *, session_id: str, chunk: int = 1000,
+                     topics: Iterable[str] | None = None) -> Iterator[dict[str, Any]]:
+    """Every event (of ``topics``) of a session as ``{seq, mono_ns, wall_ms, topic, payload}``
+    (payload a dict), in seq order, read ``chunk`` rows at a time (exports, offline jobs)."""
     after = 0
     while True:
-        rows = db.execute(
-            select(Event.seq, Event.mono_ns, Event.wall_ms, Event.topic, Event.payload)
-            .where(Event.session_id == session_id, Event.seq > after)
-            .order_by(Event.seq).limit(chunk)).all()
+        query = (select(Event.seq, Event.mono_ns, Event.wall_ms, Event.topic, Event.payload)
+                 .where(Event.session_id == session_id, Event.seq > after))
+        if topics is not None:
+            query = query.where(Event.topic.in_(list(topics)))
+        rows = db.execute(query.order_by(Event.seq).limit(chunk)).all()
         for row in rows:
             yield dict(zip(EXPORT_COLUMNS, row, strict=True))
         if len(rows) < chunk:

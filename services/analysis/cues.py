@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from services.analysis.load import CorruptSession, Event
 from services.common.keys import Topic
 from services.common.messages import model_for
 from services.cue_fusion.calibration import calibrate_paper
@@ -51,14 +52,6 @@ GROUPS = ("non_sorting", "sorting", "sorting_known", "sorting_unknown")
 #: Comparisons (a, b): a Wilcoxon signed-rank test of every metric for each.
 PAIRS = (("sorting", "non_sorting"), ("sorting_known", "non_sorting"),
          ("sorting_unknown", "non_sorting"), ("sorting_unknown", "sorting_known"))
-Event = tuple[int, str, dict[str, Any], float]
-"""(seq, topic, payload, wall_ms) of one recorded event."""
-
-
-class CorruptSession(ValueError):
-    """A session whose events cannot be analysed; the message says why."""
-
-
 @dataclass
 class AdviceRecord:
     session_id: str

@@ -1,16 +1,28 @@
-"""Recorded sessions from the study database for analyses; corrupt or partial ones skipped."""
+"""Recorded sessions from a study database, for the offline jobs (``analyze``, ``replay``).
+
+One loader: it lists the sessions, keeps those asked for, loads each one's protocol and reads
+its events; a session that cannot be used is *skipped* with the reason, never a crash. What a
+job needs from the events is its own ``build`` step, which raises :class:`CorruptSession`.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
-
-from services.analysis.cues import CorruptSession, Event, validate
+from typing import Any, Generic, TypeVar
 
 FINAL = ("finished", "stopped")
 PAGE = 10_000
+
+Event = tuple[int, str, dict[str, Any], float]
+"""(seq, topic, payload, wall_ms) of one recorded event."""
+
+T = TypeVar("T")
+
+
+class CorruptSession(ValueError):
+    """A recorded session that cannot be analysed or replayed; the message says why (the
+    session is reported as skipped)."""
 
 
 @dataclass
@@ -33,84 +45,127 @@ class Skipped:
         return {"session_id": self.session_id, "protocol": self.protocol, "reason": self.reason}
 
 
+@dataclass
+class Recorded(Generic[T]):
+    """What :func:`load_recorded` found: the jobs' items with their protocols, and the skipped."""
+
+    items: list[tuple[T, Any]] = field(default_factory=list)
+    skipped: list[Skipped] = field(default_factory=list)
+
+
 def open_db(db: str) -> Any:
-    """A session factory for an existing database (a missing SQLite file is an error)."""
-    from storage.db import is_sqlite, make_engine, normalise_url, session_factory
+    """A session factory for an existing database (:func:`storage.db.open_existing`)."""
+    from storage.db import open_existing, session_factory
 
-    url = normalise_url(db)
-    if is_sqlite(url):
-        path = url.split("///", 1)[-1]
-        if path and path != ":memory:" and not Path(path).is_file():
-            raise ValueError(f"--db {db}: no such database file")
-    return session_factory(make_engine(url))
+    return session_factory(open_existing(db))
 
 
-def read_events(db: Any, session_id: str) -> list[Event]:
-    """(seq, topic, payload, wall_ms) of every event, in seq order (Core rows, no ORM objects:
-    a session holds thousands of face frames)."""
+def read_events(db: Any, session_id: str, topics: Iterable[str] | None = None) -> list[Event]:
+    """(seq, topic, payload, wall_ms) of every event (of ``topics``), in seq order (Core rows,
+    no ORM objects: a session holds thousands of face frames)."""
     from storage import repo
 
     return [(r["seq"], r["topic"], r["payload"], r["wall_ms"])
-            for r in repo.iter_export_rows(db, session_id=session_id, chunk=PAGE)]
+            for r in repo.iter_export_rows(db, session_id=session_id, chunk=PAGE,
+                                           topics=topics)]
 
 
-def expected_episodes(protocol: Any, events: list[Event]) -> int:
-    """Episodes a complete session plays: all of the protocol's, or those of the run(s) its
-    ``start`` commands named (``Control.run``)."""
-    runs = [p.get("run") for _, t, p, _ in events if t == "control" and p.get("command") ==
-            "start"]
-    if not runs or any(r is None for r in runs) or protocol.task != "sorting":
-        return int(protocol.n_episodes)
-    return sum(1 for p in protocol.plan() if p.run in set(runs))
+def session_run(events: Sequence[Event]) -> int | None:
+    """The run the session's (last) ``start`` command named (``Control.run``); None: all."""
+    starts = [p for _, t, p, _ in events if t == "control" and p.get("command") == "start"]
+    run = starts[-1].get("run") if starts else None
+    return run if isinstance(run, int) else None
+
+
+def expected_episodes(protocol: Any, events: Sequence[Event]) -> int:
+    """Episodes a complete session plays (:func:`services.protocols.planned_episodes`)."""
+    from services.protocols import planned_episodes
+
+    return len(planned_episodes(protocol, session_run(events)))
+
+
+def load_recorded(factory: Any, build: Callable[[SessionData, Any], T], *,
+                  protocols: Collection[str] | None = None,
+                  session_ids: Collection[str] | None = None,
+                  topics: Iterable[str] | None = None,
+                  protocol_dir: Any = None) -> Recorded[T]:
+    """``build(session, protocol)`` of every selected session, with its protocol; skipped:
+
+    - ``session_ids`` not in the database (``not in the database``);
+    - an unknown or broken protocol (``protocol 'name': <first line of the error>``);
+    - events that cannot be read (a payload column that is not JSON, e.g.);
+    - whatever ``build`` refuses with :class:`CorruptSession` (its message is the reason).
+
+    ``topics``: read only these events (default all). Sessions come in creation order.
+    """
+    from services.protocols import load_protocol
+    from storage import repo
+
+    out: Recorded[T] = Recorded()
+    with factory() as db:
+        sessions = [(s.id, s.participant.code, s.protocol, s.variant, s.status)
+                    for s in repo.list_sessions(db)]
+    if session_ids is not None:
+        known = {s[0] for s in sessions}
+        out.skipped += [Skipped(sid, "", "not in the database")
+                        for sid in sorted(set(session_ids) - known)]
+        sessions = [s for s in sessions if s[0] in set(session_ids)]
+    cache: dict[str, Any] = {}
+    for sid, code, proto_name, variant, status in sessions:
+        if protocols is not None and proto_name not in protocols:
+            continue
+        if proto_name not in cache:
+            try:
+                cache[proto_name] = load_protocol(proto_name, protocol_dir)
+            except Exception as err:  # noqa: BLE001 - a protocol file gone or broken
+                cache[proto_name] = err
+        proto = cache[proto_name]
+        if isinstance(proto, Exception):
+            out.skipped.append(Skipped(sid, proto_name, f"protocol {proto_name!r}: "
+                                                        f"{_first_line(proto)}"))
+            continue
+        try:
+            with factory() as db:
+                data = SessionData(sid, code, proto_name, variant, status,
+                                   read_events(db, sid, topics))
+            out.items.append((build(data, proto), proto))
+        except CorruptSession as err:
+            out.skipped.append(Skipped(sid, proto_name, str(err)))
+        except Exception as err:  # noqa: BLE001 - e.g. a payload column that is not JSON
+            out.skipped.append(Skipped(sid, proto_name, f"corrupt: {type(err).__name__}: "
+                                                        f"{_first_line(err)[:200]}"))
+    return out
+
+
+def _first_line(err: BaseException) -> str:
+    lines = str(err).splitlines()
+    return lines[0] if lines else type(err).__name__
 
 
 def load_sessions(factory: Any, *, protocols: Iterable[str] | None = None,
                   include_partial: bool = False, protocol_dir: Any = None
                   ) -> tuple[list[tuple[SessionData, Any]], list[Skipped]]:
-    """Usable sessions with their protocol, and the skipped ones with the reason.
+    """Sessions ``analyze cues`` can use, with their protocol, and the skipped ones.
 
-    Skipped: unknown protocol; corrupt (an event that is not valid JSON or does not validate
-    against its topic's model); partial (not finished or stopped, or fewer episodes recorded
-    than the protocol has; ``include_partial`` keeps them); no advice at all.
+    Skipped besides :func:`load_recorded`'s: corrupt (an event that is not valid JSON or does
+    not validate against its topic's model); partial (not finished or stopped, or fewer
+    episodes recorded than the session plays; ``include_partial`` keeps them); no advice.
     """
-    from services.protocols import load_protocol
-    from storage import repo
+    from services.analysis.cues import validate
 
-    wanted = set(protocols) if protocols else None
-    ok: list[tuple[SessionData, Any]] = []
-    skipped: list[Skipped] = []
-    cache: dict[str, Any] = {}
-    with factory() as db:
-        sessions = [(s.id, s.participant.code, s.protocol, s.variant, s.status)
-                    for s in repo.list_sessions(db)]
-    for sid, code, proto_name, variant, status in sessions:
-        if wanted is not None and proto_name not in wanted:
-            continue
+    def build(s: SessionData, proto: Any) -> SessionData:
         try:
-            if proto_name not in cache:
-                cache[proto_name] = load_protocol(proto_name, protocol_dir)
-            proto = cache[proto_name]
-        except Exception as err:  # noqa: BLE001 - a protocol file gone or broken
-            skipped.append(Skipped(sid, proto_name, f"protocol: {str(err).splitlines()[0]}"))
-            continue
-        try:
-            with factory() as db:
-                events = validate(read_events(db, sid))
-        except CorruptSession as err:
-            skipped.append(Skipped(sid, proto_name, f"corrupt: {err}"))
-            continue
-        except Exception as err:  # noqa: BLE001 - e.g. a payload column that is not JSON
-            skipped.append(Skipped(sid, proto_name, f"corrupt: {type(err).__name__}: "
-                                                    f"{str(err).splitlines()[0][:200]}"))
-            continue
-        n_ep = sum(1 for _, t, _, _ in events if t == "episode")
-        want = expected_episodes(proto, events)
-        if not include_partial and (status not in FINAL or n_ep < want):
-            skipped.append(Skipped(sid, proto_name, f"partial: status {status}, {n_ep} of "
-                                                    f"{want} episodes"))
-            continue
-        if not any(t == "advice" for _, t, _, _ in events):
-            skipped.append(Skipped(sid, proto_name, "no advice recorded"))
-            continue
-        ok.append((SessionData(sid, code, proto_name, variant, status, events), proto))
-    return ok, skipped
+            s.events = validate(s.events)
+            want = expected_episodes(proto, s.events)
+        except (CorruptSession, ValueError) as err:
+            raise CorruptSession(f"corrupt: {err}") from None
+        n_ep = sum(1 for _, t, _, _ in s.events if t == "episode")
+        if not include_partial and (s.status not in FINAL or n_ep < want):
+            raise CorruptSession(f"partial: status {s.status}, {n_ep} of {want} episodes")
+        if not any(t == "advice" for _, t, _, _ in s.events):
+            raise CorruptSession("no advice recorded")
+        return s
+
+    found = load_recorded(factory, build, protocols=set(protocols) if protocols else None,
+                          protocol_dir=protocol_dir)
+    return found.items, found.skipped

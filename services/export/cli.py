@@ -22,7 +22,7 @@ def register(sub: Any) -> None:
 def _replay_results(db: Any, session_ids: list[str]) -> list[Any]:
     from sqlalchemy import inspect, select
 
-    from storage.replay_results import ReplayResult
+    from storage.models import ReplayResult
 
     if not inspect(db.get_bind()).has_table(ReplayResult.__tablename__):
         return []  # a database from before the replay migration
@@ -35,9 +35,9 @@ def run_export(args: argparse.Namespace) -> int:
     import pandas as pd
 
     from storage import repo
-    from storage.db import make_engine, session_factory
+    from storage.db import open_existing, session_factory
 
-    engine = make_engine(args.db)
+    engine = open_existing(args.db)
     tables: dict[str, list[dict[str, Any]]] = {t: [] for t in COLUMNS}
     try:
         with session_factory(engine)() as db:

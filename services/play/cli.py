@@ -32,9 +32,9 @@ def register(sub: Any) -> None:
 
 def _load(db_url: str, session_id: str) -> list[tuple[int, int, str, dict[str, Any]]]:
     from storage import repo
-    from storage.db import make_engine, session_factory
+    from storage.db import open_existing, session_factory
 
-    engine = make_engine(db_url)
+    engine = open_existing(db_url)
     try:
         with session_factory(engine)() as db:
             if repo.get_session(db, session_id=session_id) is None:

@@ -15,6 +15,7 @@ from services.protocols.models import (
     load_protocol_cached,
     load_protocol_file,
     parse_protocol,
+    planned_episodes,
     protocol_dirs,
 )
 
@@ -22,5 +23,5 @@ __all__ = [
     "AdvicePhase", "Box", "GridworldTask", "PlannedEpisode", "Protocol", "ProtocolError", "Run",
     "SortObject", "UnknownProtocol", "list_protocols", "load_protocol", "load_protocol_cached",
     "load_protocol_file",
-    "parse_protocol", "protocol_dirs",
+    "parse_protocol", "planned_episodes", "protocol_dirs",
 ]

@@ -244,6 +244,23 @@ class Protocol(_Strict):
         return out
 
 
+def planned_episodes(protocol: Protocol, run: int | None = None) -> list[PlannedEpisode]:
+    """The episodes a session of ``protocol`` plays, in order: every one of ``protocol.plan()``,
+    or, when its start named a ``run`` (``Control.run``), only that run's.
+
+    The episodes keep their session-wide numbers (``PlannedEpisode.index``), so the advice phase
+    means the same either way. The one rule for robot_sim's plan, the study server's "finished"
+    and the offline jobs' "complete"; ValueError for a run the protocol does not have.
+    """
+    plan = protocol.plan()
+    if run is None:
+        return plan
+    n_runs = len(protocol.runs) if protocol.task == "sorting" else 1
+    if not 0 <= run < n_runs:
+        raise ValueError(f"run {run}: protocol {protocol.name!r} has runs 0..{n_runs - 1}")
+    return [p for p in plan if p.run == run]
+
+
 # --- loading ----------------------------------------------------------------------------------
 class ProtocolError(ValueError):
     """A protocol that cannot be used; every line names the file and the field path."""

@@ -61,8 +61,6 @@ def _run(ns: argparse.Namespace) -> int:
                       base_seed=ns.seed, e_start=ns.e_start, slope=ns.slope,
                       workers=ns.workers, progress=not ns.no_progress,
                       protocol_dir=ns.protocol_dir)
-    if "://" not in args.db and not Path(args.db).is_file():
-        raise UsageError(f"--db {args.db}: no such database file")
     result = run_batch(args)
     if not result.loaded.records:
         for s in result.loaded.skipped:

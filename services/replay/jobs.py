@@ -16,12 +16,12 @@ from sqlalchemy import insert, select
 from sqlalchemy.orm import Session, sessionmaker
 from tqdm import tqdm
 
+from services.analysis.load import CorruptSession, SessionData, load_recorded
 from services.learner.config import variant_config
 from services.learner.reference import RunSpec
-from services.protocols import Protocol, ProtocolError, load_protocol
+from services.protocols import Protocol, planned_episodes
 from services.replay.replay import (
     TOPICS,
-    CorruptSession,
     ReplayUnit,
     SessionRecord,
     check_complete,
@@ -30,10 +30,8 @@ from services.replay.replay import (
     replay_config,
     run_unit,
 )
-from storage import repo
-from storage.db import init_db, session_factory
-from storage.models import StudySession, utcnow
-from storage.replay_results import ReplayResult
+from storage.db import open_existing, session_factory, upgrade
+from storage.models import ReplayResult, utcnow
 
 log = logging.getLogger(__name__)
 
@@ -110,7 +108,7 @@ class BatchResult:
 
 
 def spec_for(args: ReplayArgs, protocol: Protocol) -> RunSpec:
-    episodes = args.episodes if args.episodes is not None else protocol.n_episodes
+    episodes = args.episodes if args.episodes is not None else len(planned_episodes(protocol))
     n_adv = args.advice_episodes
     if n_adv is None:
         n_adv = protocol.advice.episodes if protocol.advice.episodes is not None else episodes
@@ -130,55 +128,29 @@ def params_of(args: ReplayArgs, protocol: Protocol) -> tuple[str, dict[str, Any]
 
 
 # --- loading -----------------------------------------------------------------------------------
-def _events(db: Session, session_id: str) -> Iterator[tuple[int, str, Any]]:
-    after = 0
-    while True:
-        rows = repo.list_events(db, session_id=session_id, after_seq=after, limit=5000,
-                                topics=TOPICS)
-        for ev in rows:
-            yield ev.seq, ev.topic, ev.payload
-        if len(rows) < 5000:
-            return
-        after = rows[-1].seq
-
-
 def load_sessions(factory: sessionmaker[Session], args: ReplayArgs) -> Loaded:
-    """Every selected session extracted; corrupt or partial ones reported in ``skipped``."""
-    out = Loaded()
-    protocols: dict[str, Protocol | Exception] = {}
-    with factory() as db:
-        sessions = repo.list_sessions(db)
-        if args.sessions is not None:
-            wanted = set(args.sessions)
-            missing = wanted - {s.id for s in sessions}
-            for sid in sorted(missing):
-                out.skipped.append({"session": sid, "reason": "not in the database"})
-            sessions = [s for s in sessions if s.id in wanted]
-        for s in sessions:
-            if args.protocol is not None and s.protocol != args.protocol:
-                continue
-            try:
-                out.records.append(_load_one(db, s, args, protocols))
-            except (CorruptSession, ProtocolError, ValueError, KeyError, TypeError) as err:
-                reason = str(err).splitlines()[0] if str(err) else type(err).__name__
-                log.warning("session %s skipped: %s", s.id, reason)
-                out.skipped.append({"session": s.id, "reason": reason})
-    return out
+    """Every selected session extracted (:func:`services.analysis.load.load_recorded`); corrupt
+    or partial ones reported in ``skipped``."""
 
-
-def _load_one(db: Session, s: StudySession, args: ReplayArgs,
-              protocols: dict[str, Protocol | Exception]) -> tuple[SessionRecord, Protocol]:
-    if s.protocol not in protocols:
+    def build(s: SessionData, protocol: Protocol) -> SessionRecord:
         try:
-            protocols[s.protocol] = load_protocol(s.protocol, args.protocol_dir)
-        except ProtocolError as err:
-            protocols[s.protocol] = err
-    protocol = protocols[s.protocol]
-    if isinstance(protocol, Exception):
-        raise CorruptSession(f"protocol {s.protocol!r}: {str(protocol).splitlines()[0]}")
-    record = extract_session(s.id, s.participant.code, protocol, _events(db, s.id))
-    check_complete(record, spec_for(args, protocol).advice_episodes)
-    return record, protocol
+            record = extract_session(s.session_id, s.participant, protocol,
+                                     ((seq, t, p) for seq, t, p, _ in s.events))
+            check_complete(record, spec_for(args, protocol).advice_episodes)
+        except (ValueError, KeyError, TypeError) as err:  # CorruptSession is a ValueError
+            raise CorruptSession(str(err).splitlines()[0] if str(err) else
+                                 type(err).__name__) from None
+        return record
+
+    found = load_recorded(factory, build,
+                          protocols=None if args.protocol is None else {args.protocol},
+                          session_ids=args.sessions, topics=TOPICS,
+                          protocol_dir=args.protocol_dir)
+    out = Loaded(records=found.items)
+    for k in found.skipped:
+        log.warning("session %s skipped: %s", k.session_id, k.reason)
+        out.skipped.append({"session": k.session_id, "reason": k.reason})
+    return out
 
 
 # --- running -----------------------------------------------------------------------------------
@@ -245,8 +217,9 @@ def _pool_map(units: list[ReplayUnit], workers: int
 def run_batch(args: ReplayArgs) -> BatchResult:
     """Replay the selected sessions; results are stored as they come (an interrupted run keeps
     every finished unit) and a re-run with the same arguments reuses them."""
-    engine = init_db(args.db)
+    engine = open_existing(args.db)
     try:
+        upgrade(engine)  # the replay_results table of a database from before its migration
         factory = session_factory(engine)
         loaded = load_sessions(factory, args)
         protos = {p.name: p for _, p in loaded.records}

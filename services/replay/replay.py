@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
+from services.analysis.load import CorruptSession
 from services.common.messages import (
     Advice,
     AdviceRequest,
@@ -40,17 +41,13 @@ from services.learner.agent import N_UNIFORMS, LunaaAgent, Uniforms
 from services.learner.config import LunaaConfig, variant_config
 from services.learner.engine import RecordedAdvice, run_replay
 from services.learner.reference import RunSpec
-from services.protocols import Protocol
+from services.protocols import Protocol, planned_episodes
 from services.robot_sim.factory import make_sorting_env
 from services.robot_sim.gridworld import Tables
 from services.robot_sim.sorting import SortingEnv, SortObject, Weight
 
 #: Topics the replay reads; everything else in a session's log is ignored.
 TOPICS = ("state", "advice_request", "advice", "certainty", "face_aus", "transition", "episode")
-
-
-class CorruptSession(ValueError):
-    """A recorded session that cannot be replayed; the message says why (reported, skipped)."""
 
 
 @dataclass(frozen=True)
@@ -103,7 +100,7 @@ def episode_objects(protocol: Protocol, episodes: int | None = None,
                     recorded: Sequence[str | None] = ()) -> list[SortObject]:
     """The object of every replayed episode: the one the session sorted in that episode where
     it was recorded, else the protocol's plan (cycled up to ``episodes``)."""
-    plan = [p.object_id for p in protocol.plan() if p.object_id is not None]
+    plan = [p.object_id for p in planned_episodes(protocol) if p.object_id is not None]
     n = len(plan) if episodes is None else episodes
     ids = [recorded[i] if i < len(recorded) and recorded[i] else plan[i % len(plan)]
            for i in range(n)]

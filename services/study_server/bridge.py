@@ -265,7 +265,7 @@ class Bridge:
 
 def _last_episode(db: Any, session_id: str, protocol_dir: Any) -> int | None:
     """Index of the last episode the session plays: its protocol's, or its run's (start)."""
-    from services.protocols import load_protocol
+    from services.protocols import load_protocol, planned_episodes
     from storage import repo
 
     s = repo.get_session(db, session_id=session_id)
@@ -274,6 +274,5 @@ def _last_episode(db: Any, session_id: str, protocol_dir: Any) -> int | None:
     starts = [e.payload for e in repo.list_events(db, session_id=session_id, topics=["control"])
               if e.payload.get("command") == "start"]
     run = starts[-1].get("run") if starts else None
-    plan = load_protocol(s.protocol, protocol_dir).plan()
-    indices = [p.index for p in plan if run is None or p.run == run]
+    indices = [p.index for p in planned_episodes(load_protocol(s.protocol, protocol_dir), run)]
     return max(indices) if indices else None

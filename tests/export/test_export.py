@@ -14,7 +14,7 @@ from services.common.messages import Action, Advice, Episode, State, encode
 from services.export.tables import COLUMNS
 from storage import repo
 from storage.db import init_db, session_factory
-from storage.replay_results import ReplayResult
+from storage.models import ReplayResult
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -158,3 +158,18 @@ instructions: Watch the agent.
     with pytest.raises(ProtocolError, match="grid.yaml: gridworld: required"):
         parse_protocol(text.replace("gridworld: {layout: default, episodes: 50}", ""),
                        "grid.yaml")
+
+
+def test_planned_episodes_of_a_run_keep_their_numbers():
+    from services.protocols import planned_episodes
+
+    p = load_protocol("ex2")
+    assert planned_episodes(p) == p.plan()
+    run1 = planned_episodes(p, 1)
+    assert [e.index for e in run1] == list(range(4, 10))
+    assert [e.object_id for e in run1] == p.runs[1].episodes
+    assert {e.run for e in run1} == {1}
+    with pytest.raises(ValueError, match=r"run 4: protocol 'ex2' has runs 0..3"):
+        planned_episodes(p, 4)
+    with pytest.raises(ValueError, match="has runs 0..3"):
+        planned_episodes(p, -1)

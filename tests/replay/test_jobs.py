@@ -17,7 +17,7 @@ from services.replay.jobs import ReplayArgs, load_sessions, plan_units, run_batc
 from services.replay.replay import episode_objects
 from storage import repo
 from storage.db import session_factory
-from storage.replay_results import ReplayResult
+from storage.models import ReplayResult
 
 from .conftest import colour_prior, make_study, play_session, record
 

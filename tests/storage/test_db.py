@@ -128,3 +128,19 @@ def test_migrations_ship_inside_the_storage_package() -> None:
     assert mig.parent == root / "storage"
     assert (mig / "env.py").is_file() and (mig / "script.py.mako").is_file()
     assert list((mig / "versions").glob("*.py"))
+
+
+def test_open_existing_refuses_a_missing_file_and_creates_nothing(tmp_path: Path) -> None:
+    missing = tmp_path / "no" / "such.db"
+    for url in (str(missing), f"sqlite:///{missing}"):
+        with pytest.raises(ValueError, match=r"no such database file") as info:
+            storage_db.open_existing(url)
+        assert url in str(info.value)
+    assert not missing.parent.exists()
+    path = tmp_path / "study.db"
+    storage_db.init_db(str(path)).dispose()
+    engine = storage_db.open_existing(str(path))
+    try:
+        assert "sessions" in inspect(engine).get_table_names()
+    finally:
+        engine.dispose()
