@@ -144,7 +144,6 @@ class Event(Base):
     """The message as received (a JSON object; stored as JSON text on SQLite)."""
 
 
-
 class ReplayResult(Base):
     """The learning curve of one replayed experiment (``lunaa replay``, services/replay).
 
