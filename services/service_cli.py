@@ -96,41 +96,23 @@ def run_service(args: argparse.Namespace) -> int:
     return 0
 
 
-def _study_server(args: argparse.Namespace, connect: str) -> Any:
-    """The study server child; its token (``LUNAA_EXPERIMENTER_TOKEN`` or generated) is printed
-    here and handed down through the environment, so a restarted child keeps it."""
-    import os
-
-    from services.study_server.cli import dashboard_url, token_from_env
-    from services.study_server.config import TOKEN_ENV
-    from services.supervisor import Child
-
-    if not 0 < args.port < 65536:
-        raise UsageError(f"--port {args.port}: must be 1-65535")
-    token, generated = token_from_env()
-    os.environ[TOKEN_ENV] = token
-    print(f"[up] dashboard: {dashboard_url(args.host, args.port)}", file=sys.stderr, flush=True)
-    print(f"[up] experimenter token{' (generated)' if generated else ''}: {token}",
-          file=sys.stderr, flush=True)
-    return Child("study_server", [sys.executable, "-m", "services.cli", "serve", "--mode",
-                                  "client", "--connect", connect, "--db", args.db, "--host",
-                                  args.host, "--port", str(args.port)])
-
-
 def _open_router(listen: str) -> Any:
     from services.common import bus
 
     try:
         return bus.open_router(listen)
     except Exception as exc:  # zenoh raises a plain ZError when the port is taken
-        raise UsageError(f"cannot start the Zenoh router on {listen}: {exc}") from None
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise UsageError(f"cannot start the Zenoh router on {listen}: {reason[:200]}") from None
 
 
 def run_router(args: argparse.Namespace) -> int:
     """``lunaa router``: what ``lunaa up`` embeds, alone (tests, benches, a lab's own router)."""
     from services.common.settings import DEFAULT_ROUTER_ENDPOINT
+    from services.stack import check_endpoint
 
     listen = args.listen or DEFAULT_ROUTER_ENDPOINT
+    check_endpoint(listen, f"--listen {listen}")
     stop = _stop_on_signals()
     router = _open_router(listen)
     print(f"Zenoh router ready, listening on {listen}", flush=True)
@@ -142,9 +124,26 @@ def run_router(args: argparse.Namespace) -> int:
     return 0
 
 
+def _announce_token(db: str) -> None:
+    """Resolve the study server's token (environment, the file beside the database, or new)
+    and hand it to the child through the environment, so a restarted server keeps it."""
+    import os
+
+    from services.study_server.config import TOKEN_ENV
+    from services.study_server.token import describe, resolve_token
+
+    token, source, path = resolve_token(db)
+    os.environ[TOKEN_ENV] = token
+    print(f"[up] {describe(token, source, path)}", file=sys.stderr, flush=True)
+
+
 def run_up(args: argparse.Namespace) -> int:
+    """Check the ports and the database, open the router, then supervise the children; stop
+    with the child's own message when one exits with a usage or configuration error."""
+    from services import stack
     from services.common.settings import DEFAULT_ROUTER_ENDPOINT
-    from services.supervisor import Child, Supervisor
+    from services.study_server.cli import dashboard_url
+    from services.supervisor import Child, ChildFailed, Supervisor
 
     names = [n.strip() for n in args.services.split(",") if n.strip()]
     unknown = sorted(set(names) - set(SERVICES))
@@ -152,22 +151,35 @@ def run_up(args: argparse.Namespace) -> int:
         raise UsageError(f"unknown service(s) {', '.join(unknown)}; known: "
                          f"{', '.join(SERVICES)}")
     listen = args.listen or DEFAULT_ROUTER_ENDPOINT
-    connect = listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
-    server = None if args.no_server else _study_server(args, connect)
+    connect = stack.client_endpoint(listen)
+    # every check before the first line is printed: a busy port is one line, not a half start
+    stack.check_endpoint(listen, f"--listen {listen}")
+    if not args.no_server:
+        if not 0 < args.port < 65536:
+            raise UsageError(f"--port {args.port}: must be 1-65535")
+        stack.check_port(args.host, args.port, f"--port {args.port}")
+        stack.check_database(args.db)
     router = _open_router(listen)
     print(f"[up] Zenoh router listening on {listen}", file=sys.stderr, flush=True)
-    children = []
-    for name in names:
-        argv = [sys.executable, "-m", "services.cli", "service", name, "--mode", "client",
-                "--connect", connect]
-        if name == "robot_sim":
-            argv += ["--sim", args.sim]
-        children.append(Child(name, argv))
-    if server is not None:
-        children.append(server)
+    children = [Child(name, stack.service_argv(name, connect, sim=args.sim)) for name in names]
+    if not args.no_server:
+        _announce_token(args.db)
+        print(f"[up] dashboard: {dashboard_url(args.host, args.port)}", file=sys.stderr,
+              flush=True)
+        children.append(Child("study_server", stack.serve_argv(
+            connect, db=args.db, host=args.host, port=args.port)))
+    live = stack.LiveServices(router)
+    health = None if args.no_server else f"{dashboard_url(args.host, args.port)}healthz"
+    alive = ", ".join(names) + (" on the bus" if names else "")
+    server = "" if health is None else (" and " if names else "") + "the study server answering"
     try:
-        Supervisor(children).run()
+        Supervisor(children).run(
+            ready=lambda: not live.missing(names) and (health is None or stack.http_ok(health)),
+            on_ready=lambda: print(f"[up] ready: {alive}{server}", file=sys.stderr, flush=True))
+    except ChildFailed as failed:
+        raise UsageError(str(failed)) from None
     finally:
+        live.close()
         time.sleep(0.1)
         router.close()
         print("[up] stopped", file=sys.stderr, flush=True)

@@ -4,11 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
-import secrets
-import signal
-import subprocess
-import sys
 import tempfile
 import time
 import urllib.error
@@ -18,8 +13,13 @@ from pathlib import Path
 from typing import Any
 
 from services.common.polling import free_port, wait_until
+from services.service_cli import SERVICES as _SERVICES
+from services.stack import LiveServices, http_ok, serve_argv, service_argv
+from services.study_server.config import TOKEN_ENV
+from services.study_server.token import new_token
+from services.supervisor import Child, Supervisor
 
-SERVICES = ("learner", "robot_sim", "cue_fusion")
+SERVICES = tuple(_SERVICES)
 START_TIMEOUT_S = 60.0
 
 
@@ -52,61 +52,17 @@ class Api:
         return json.loads(text) if text else None
 
     def healthy(self) -> bool:
-        try:
-            with urllib.request.urlopen(f"{self.base}/healthz", timeout=1) as r:
-                return bool(r.status == 200)
-        except OSError:
-            return False
-
-
-#: Runs a child with PR_SET_PDEATHSIG = SIGTERM (Linux), then execs it: a killed ``lunaa simulate``
-#: leaves no services behind. (A preexec_fn is unsafe once the router's threads run.)
-_ORPHAN_GUARD = (
-    "import ctypes, os, signal, sys\n"
-    "try:\n"
-    "    ctypes.CDLL('libc.so.6', use_errno=True).prctl(1, signal.SIGTERM)\n"
-    "except (OSError, AttributeError):\n"
-    "    pass\n"
-    "if os.getppid() == int(sys.argv[1]):\n"
-    "    os.execv(sys.argv[2], sys.argv[2:])\n"
-)
-
-
-class Child:
-    """A subprocess with its output in a log file; SIGTERM, then SIGKILL, on stop."""
-
-    def __init__(self, name: str, argv: list[str], log_path: Path, env: dict[str, str]) -> None:
-        self.name = name
-        self.log_path = log_path
-        with open(log_path, "ab") as out:
-            if sys.platform == "linux":
-                argv = [sys.executable, "-c", _ORPHAN_GUARD, str(os.getpid()), *argv]
-            self.proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
-                                         env={**os.environ, "PYTHONUNBUFFERED": "1", **env})
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
-
-    def stop(self, timeout: float = 10.0) -> None:
-        if self.proc.poll() is not None:
-            return
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(5)
+        return http_ok(f"{self.base}/healthz")
 
 
 class OwnStack:
     """Router (in this process), learner, robot_sim ``--sim logic``, cue_fusion and the server.
 
-    The services run as ``lunaa service <name> --mode client --connect <router>`` children and
-    the server as ``lunaa serve --db <db>``, exactly as ``lunaa up`` starts them; logs go to
-    ``log_dir`` (a temporary directory by default, named in errors).
+    The children are those of ``lunaa up``: the same command lines (``services/stack.py``) under
+    the same :class:`~services.supervisor.Supervisor`, here without restarts (a child that dies
+    is an error of the simulation). Ready once every service's liveliness token is on the bus
+    and the server answers ``/healthz``. Logs go to ``log_dir`` (a temporary directory by
+    default, named in errors).
     """
 
     def __init__(self, db: str, *, camera: bool = False, log_dir: str | None = None,
@@ -117,47 +73,44 @@ class OwnStack:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.endpoint = bus.free_tcp_endpoint()
         self.port = free_port()
-        self.token = secrets.token_urlsafe(24)
-        self.children: list[Child] = []
+        self.token = new_token()
         self.router = bus.open_router(self.endpoint)
-        env = {"LUNAA_EXPERIMENTER_TOKEN": self.token,
-               "LUNAA__ROBOT_SIM__CAMERA": "true" if camera else "false"}
-        cli = [sys.executable, "-m", "services.cli"]
+        env = {TOKEN_ENV: self.token, "LUNAA__ROBOT_SIM__CAMERA": "true" if camera else "false"}
+        children = [Child(name, service_argv(name, self.endpoint, sim=sim), env=env,
+                          log_path=self.log_dir / f"{name}.log") for name in SERVICES]
+        children.append(Child("serve", serve_argv(
+            self.endpoint, db=db, host="127.0.0.1", port=self.port, log_level="warning"),
+            env=env, log_path=self.log_dir / "serve.log"))
+        self.supervisor = Supervisor(children, report=lambda _msg: None)
+        self.live = LiveServices(self.router)
+        self.api = Api(f"http://127.0.0.1:{self.port}", self.token)
         try:
-            for name in SERVICES:
-                extra = ["--sim", sim] if name == "robot_sim" else []
-                self._spawn(name, [*cli, "service", name, "--mode", "client", "--connect",
-                                   self.endpoint, *extra], env)
-            self.server = self._spawn("serve", [
-                *cli, "serve", "--db", db, "--host", "127.0.0.1", "--port", str(self.port),
-                "--mode", "client", "--connect", self.endpoint, "--log-level", "warning"], env)
-            self.api = Api(f"http://127.0.0.1:{self.port}", self.token)
+            self.supervisor.start_all()
             _wait(self._ready, START_TIMEOUT_S, "the study server and services")
         except BaseException:
             self.close()
             raise
 
-    def _spawn(self, name: str, argv: list[str], env: dict[str, str]) -> Child:
-        c = Child(name, argv, self.log_dir / f"{name}.log", env)
-        self.children.append(c)
-        return c
+    @property
+    def children(self) -> list[Child]:
+        return self.supervisor.children
 
     def _ready(self) -> bool:
-        for c in self.children:
-            if not c.alive():
-                raise StackError(f"{c.name} exited ({c.proc.returncode}); log "
-                                 f"{c.log_path}:\n{c.log()[-1500:]}")
-        learner = self.children[0]
-        return "cue_fusion available" in learner.log() and self.api.healthy()
+        for c in self.supervisor.dead():
+            assert c.process is not None
+            raise StackError(f"{c.name} exited ({c.process.returncode}); log "
+                             f"{c.log_path}:\n{c.output()[-1500:]}")
+        return not self.live.missing(SERVICES) and self.api.healthy()
 
     @property
     def base_url(self) -> str:
         return self.api.base
 
     def close(self) -> None:
-        for c in reversed(self.children):
-            with contextlib.suppress(Exception):
-                c.stop()
+        with contextlib.suppress(Exception):
+            self.live.close()
+        with contextlib.suppress(Exception):
+            self.supervisor.stop_all(10.0)
         time.sleep(0.1)
         with contextlib.suppress(Exception):
             self.router.close()

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
-import secrets
 import sys
 from pathlib import Path
 from typing import Any
@@ -42,14 +40,6 @@ def dashboard_url(host: str, port: int) -> str:
     return f"http://{shown}:{port}/"
 
 
-def token_from_env() -> tuple[str, bool]:
-    """The experimenter token and whether it was generated here."""
-    token = os.environ.get(TOKEN_ENV, "").strip()
-    if token:
-        return token, False
-    return secrets.token_urlsafe(24), True
-
-
 def build_settings(args: argparse.Namespace, token: str) -> Any:
     from services.common.settings import load_settings
     from services.study_server.config import ServerSettings
@@ -70,13 +60,13 @@ def run_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from services.study_server.main import create_app
+    from services.study_server.token import describe, resolve_token
 
-    token, generated = token_from_env()
+    token, source, path = resolve_token(args.db)
     settings = build_settings(args, token)
     app = create_app(settings)
     print(f"[serve] dashboard: {dashboard_url(args.host, args.port)}", file=sys.stderr, flush=True)
-    print(f"[serve] experimenter token{' (generated)' if generated else ''}: {token}",
-          file=sys.stderr, flush=True)
+    print(f"[serve] {describe(token, source, path)}", file=sys.stderr, flush=True)
     print(f"[serve] database: {settings.db_url}", file=sys.stderr, flush=True)
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level,
                 ws_max_size=settings.max_frame_bytes * WS_HARD_LIMIT_FACTOR,

@@ -19,7 +19,8 @@ class ServerSettings(BaseModel):
     db_url: str = "sqlite:///lunaa.db"
     """SQLAlchemy URL of the study database (SQLite file or PostgreSQL)."""
     token: str = Field(min_length=16, max_length=256)
-    """Experimenter Bearer token (``LUNAA_EXPERIMENTER_TOKEN``, else generated and printed)."""
+    """Experimenter Bearer token (``LUNAA_EXPERIMENTER_TOKEN``, else the one kept beside the
+    database, else generated, kept there and printed: ``services/study_server/token.py``)."""
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings)
     protocol_dir: Path | None = None
     """A lab's own protocol directory, searched beside the built-in protocols."""

@@ -20,6 +20,7 @@ from services.common import bus, polling
 from services.common.keys import Topic, build_key, liveliness_wildcard, session_wildcard
 from services.common.messages import Advice, AdviceRequest, Control, Message, State
 from services.common.settings import ZenohSettings
+from services.stack import service_argv
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -186,8 +187,7 @@ class Lab:
         return z
 
     def service(self, name: str, *args: str, env: dict[str, str] | None = None) -> ServiceProc:
-        argv = [sys.executable, "-m", "services.cli", "service", name, "--mode", "client",
-                "--connect", self.endpoint, *args]
+        argv = [*service_argv(name, self.endpoint), *args]
         n = sum(1 for p in self.procs if p.name == name)
         p = ServiceProc(name, argv, self.tmp_path / f"{name}-{n}.log", {**self.env, **(env or {})})
         self.procs.append(p)

@@ -6,6 +6,7 @@ import argparse
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +15,7 @@ import pytest
 
 from services.cli import build_parser
 from services.common import bus
+from services.common.polling import free_port
 from services.service_cli import SERVICES
 
 from .conftest import ROOT, Lab, wait_until
@@ -23,8 +25,7 @@ STARTED = re.compile(r"\[up\] started (\w+) \(pid (\d+)\)")
 
 
 def _started(log: Path) -> list[tuple[str, int]]:
-    text = log.read_text(errors="replace") if log.exists() else ""
-    return [(m.group(1), int(m.group(2))) for m in STARTED.finditer(text)]
+    return _started_text(log.read_text(errors="replace") if log.exists() else "")
 
 
 def _gone(pid: int) -> bool:
@@ -105,13 +106,64 @@ def test_up_unknown_service_is_a_one_line_error() -> None:
     assert r.stderr.strip().count("\n") == 0 and "nope" in r.stderr
 
 
-def test_up_port_taken_is_a_one_line_error(lab: Lab) -> None:
+def _up(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "services.cli", "up", *args],
+                          capture_output=True, text=True, cwd=ROOT, timeout=180,
+                          env={**os.environ, **(env or {})})
+
+
+def test_up_router_port_taken_is_one_line_naming_the_holder(lab: Lab) -> None:
     router = lab.router_process()
     assert router.alive()
-    r = subprocess.run([sys.executable, "-m", "services.cli", "up", "--listen", lab.endpoint,
-                        *_server_flags(lab.tmp_path)],
-                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    r = _up("--listen", lab.endpoint, *_server_flags(lab.tmp_path))
     assert r.returncode == 2, r.stderr
+    assert r.stderr.count("\n") == 1, r.stderr  # one line, before anything else is printed
+    port = lab.endpoint.rsplit(":", 1)[1]
+    assert r.stderr.startswith(f"lunaa: error: --listen {lab.endpoint}: port {port} is "
+                               f"already in use by pid {router.pid} ("), r.stderr
+    assert "services.cli router" in r.stderr
+
+
+def test_up_http_port_taken_is_one_line_naming_the_holder(tmp_path: Path) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        port = s.getsockname()[1]
+        r = _up("--listen", bus.free_tcp_endpoint(), "--port", str(port), "--db",
+                str(tmp_path / "study.db"))
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.count("\n") == 1, r.stderr
+    assert r.stderr.startswith(f"lunaa: error: --port {port}: port {port} is already in use by "
+                               f"pid {os.getpid()} ("), r.stderr
+    assert not (tmp_path / "study.db.token").exists()  # no token made for a stack not started
+
+
+def test_up_unusable_database_is_one_line(tmp_path: Path) -> None:
+    junk = tmp_path / "notes.txt"
+    junk.write_text("these are my notes, not a database " * 30)
+    r = _up("--listen", bus.free_tcp_endpoint(), "--port", str(free_port()), "--db", str(junk))
+    assert r.returncode == 2, r.stderr
+    assert r.stderr == f"lunaa: error: --db {junk}: cannot open the database: file is not a " \
+                       f"database\n", r.stderr
+
+
+def test_up_stops_on_a_childs_configuration_error(tmp_path: Path) -> None:
+    """A token under 16 characters: the study server exits with code 2, and `up` stops with
+    its message instead of restarting it forever (the learner beside it is stopped too)."""
+    r = _up("--listen", bus.free_tcp_endpoint(), "--port", str(free_port()), "--db",
+            str(tmp_path / "study.db"), "--services", "learner",
+            env={"LUNAA_EXPERIMENTER_TOKEN": "short"})
+    assert r.returncode == 2, r.stderr[-3000:]
     last = r.stderr.strip().splitlines()[-1]
-    assert last.startswith("lunaa: error: cannot start the Zenoh router"), r.stderr
-    assert "Traceback" not in r.stderr and "[up] started" not in r.stderr
+    assert last == ("lunaa: error: study_server: LUNAA_EXPERIMENTER_TOKEN must be at least 16 "
+                    "characters"), r.stderr[-3000:]
+    started = _started_text(r.stderr)
+    assert [n for n, _ in started].count("study_server") == 1, r.stderr  # never restarted
+    assert "[up] stopped learner" in r.stderr
+    for _, pid in started:
+        assert _gone(pid)
+    assert "Traceback" not in r.stderr
+
+
+def _started_text(text: str) -> list[tuple[str, int]]:
+    return [(m.group(1), int(m.group(2))) for m in STARTED.finditer(text)]

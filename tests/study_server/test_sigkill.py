@@ -248,6 +248,8 @@ def test_up_starts_the_study_server_with_the_token(router: str, tmp_path: Path) 
         up.wait(30)
     assert up.returncode == 0, log.read_text()[-2000:]
     assert "[up] stopped study_server" in log.read_text()
+    kept = tmp_path / "up.db.token"  # the generated token is kept beside the database, 0600
+    assert kept.read_text().strip() == token and kept.stat().st_mode & 0o777 == 0o600
 
 
 def test_serve_bad_arguments_are_one_line_errors(tmp_path: Path) -> None:

@@ -1,0 +1,226 @@
+"""What a stack is made of, for ``lunaa up`` and ``lunaa simulate`` alike.
+
+- The children's command lines (:func:`service_argv`, :func:`serve_argv`): one place, so the
+  two launchers (and the tests) start the services the same way.
+- The checks before anything starts (:func:`check_port`, :func:`check_database`): a busy
+  port or an unusable database is one line naming the problem (and the process holding the
+  port, when ``/proc`` tells it).
+- Readiness from liveliness (:class:`LiveServices`): a service is up once its token
+  ``lunaa/v1/services/<service>/<instance>`` is on the bus (docs/PROTOCOL.md §5).
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+from services.cli import UsageError
+
+
+def cli_argv() -> list[str]:
+    """``lunaa`` as a child command line: this interpreter running ``services.cli``."""
+    return [sys.executable, "-m", "services.cli"]
+
+
+def service_argv(name: str, connect: str, *, sim: str | None = None) -> list[str]:
+    """``lunaa service <name>`` as a client of the router at ``connect``."""
+    argv = [*cli_argv(), "service", name, "--mode", "client", "--connect", connect]
+    if sim is not None and name == "robot_sim":
+        argv += ["--sim", sim]
+    return argv
+
+
+def serve_argv(connect: str, *, db: str, host: str, port: int,
+               log_level: str | None = None) -> list[str]:
+    """``lunaa serve`` (the study server) as a client of the router at ``connect``."""
+    argv = [*cli_argv(), "serve", "--mode", "client", "--connect", connect, "--db", db,
+            "--host", host, "--port", str(port)]
+    if log_level is not None:
+        argv += ["--log-level", log_level]
+    return argv
+
+
+def client_endpoint(listen: str) -> str:
+    """The endpoint a local client connects to for a router listening on ``listen``."""
+    return listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
+
+
+# --- checks before start ----------------------------------------------------------------------
+def _listening_inodes(port: int) -> set[str]:
+    inodes = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            f = line.split()
+            # f[1] local address hex "0100007F:1D27", f[3] state (0A = LISTEN), f[9] inode
+            if len(f) > 9 and f[3] == "0A" and int(f[1].rsplit(":", 1)[1], 16) == port:
+                inodes.add(f[9])
+    return inodes
+
+
+def port_holder(port: int) -> str | None:
+    """``pid N (command line)`` of the process listening on TCP ``port``, when visible."""
+    inodes = {f"socket:[{i}]" for i in _listening_inodes(port)}
+    if not inodes:
+        return None
+    for pid in sorted((p for p in os.listdir("/proc") if p.isdigit()), key=int):
+        try:
+            fds = os.listdir(f"/proc/{pid}/fd")
+        except OSError:
+            continue
+        for fd in fds:
+            try:
+                if os.readlink(f"/proc/{pid}/fd/{fd}") in inodes:
+                    raw = Path(f"/proc/{pid}/cmdline").read_bytes()
+                    cmd = raw.replace(b"\0", b" ").decode(errors="replace").strip()
+                    return f"pid {pid} ({cmd[:100]}{'...' if len(cmd) > 100 else ''})"
+            except OSError:
+                continue
+    return None
+
+
+def check_port(host: str, port: int, what: str) -> None:
+    """Raise :class:`UsageError` when TCP ``host:port`` cannot be listened on (``what`` names
+    the flag, e.g. ``--port 8000``), naming the process that holds it when it can."""
+    family = socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        # as uvicorn and Zenoh do: a port in TIME_WAIT is free, a listener is not
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host.strip("[]"), port))
+            s.listen(1)
+        except OSError as err:
+            if err.errno == errno.EADDRINUSE:
+                holder = port_holder(port)
+                by = f"by {holder}" if holder else "by another process"
+                raise UsageError(f"{what}: port {port} is already in use {by}; stop it or "
+                                 f"choose another port") from None
+            raise UsageError(f"{what}: cannot listen on {host}:{port}: "
+                             f"{err.strerror or err}") from None
+
+
+def check_endpoint(listen: str, what: str) -> None:
+    """:func:`check_port` for a Zenoh ``tcp/<host>:<port>`` endpoint (other kinds: unchecked)."""
+    if not listen.startswith("tcp/"):
+        return
+    host, _, port = listen[4:].rpartition(":")
+    if not host or not port.isdigit():
+        raise UsageError(f"{what}: expected tcp/<host>:<port>, got {listen!r}")
+    check_port(host, int(port), what)
+
+
+def check_database(db: str) -> None:
+    """Raise :class:`UsageError` when the study database ``db`` cannot be opened: a SQLite
+    path that is a directory, not a database, or in an unwritable place; a server that does
+    not answer. A missing SQLite file is fine (the server creates it)."""
+    from sqlalchemy import text
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from storage.db import is_sqlite, make_engine, normalise_url
+
+    url = normalise_url(db if "://" in db else str(Path(db).expanduser().resolve()))
+    if is_sqlite(url) and "://" not in db:
+        path = Path(db).expanduser().resolve()
+        if path.is_dir():
+            raise UsageError(f"--db {db}: is a directory, not a database file")
+        parent = next(p for p in [path.parent, *path.parents] if p.exists())
+        if not path.exists() and not os.access(parent, os.W_OK | os.X_OK):
+            raise UsageError(f"--db {db}: cannot create it, {parent} is not writable")
+        if path.exists() and not os.access(path, os.R_OK | os.W_OK):
+            raise UsageError(f"--db {db}: not readable and writable by this user")
+        if not path.exists():
+            return  # nothing to open yet, and opening would create it here
+    try:
+        engine = make_engine(url)
+        try:
+            with engine.connect() as conn:
+                conn.execute(text("SELECT 1 FROM sqlite_master LIMIT 1" if is_sqlite(url)
+                                  else "SELECT 1"))
+        finally:
+            engine.dispose()
+    except SQLAlchemyError as err:
+        reason = str(getattr(err, "orig", None) or err).splitlines()[0]
+        raise UsageError(f"--db {db}: cannot open the database: {reason}") from None
+
+
+# --- readiness --------------------------------------------------------------------------------
+def http_ok(url: str, timeout_s: float = 1.0) -> bool:
+    """Whether ``GET url`` answers 200 (e.g. a study server's ``/healthz``)."""
+    import urllib.request
+
+    try:
+        with urllib.request.urlopen(url, timeout=timeout_s) as r:
+            return bool(r.status == 200)
+    except OSError:
+        return False
+
+
+class LiveServices:
+    """Which services have a liveliness token right now, kept by a liveliness subscriber with
+    history (the tokens already there, then each PUT and DELETE)."""
+
+    def __init__(self, z: Any) -> None:
+        from services.common.keys import liveliness_wildcard
+
+        self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
+        self._keys: set[str] = set()
+        self._sub = z.liveliness().declare_subscriber(liveliness_wildcard(), self._on,
+                                                      history=True)
+
+    def _on(self, sample: Any) -> None:
+        import zenoh
+
+        key = str(sample.key_expr)
+        with self._changed:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._keys.add(key)
+            else:
+                self._keys.discard(key)
+            self._changed.notify_all()
+
+    def _services(self) -> set[str]:
+        from services.common.keys import InvalidKey, parse_liveliness_key
+
+        out = set()
+        for key in self._keys:
+            try:
+                out.add(parse_liveliness_key(key).service)
+            except InvalidKey:
+                continue
+        return out
+
+    def services(self) -> set[str]:
+        """Names of the services with at least one live token."""
+        with self._lock:
+            return self._services()
+
+    def missing(self, names: Iterable[str]) -> list[str]:
+        """Those of ``names`` without a live token, in order."""
+        alive = self.services()
+        return [n for n in names if n not in alive]
+
+    def wait(self, pred: Callable[[set[str]], bool], timeout_s: float) -> bool:
+        """Block until ``pred(services)`` holds (re-checked at each token change); False when
+        ``timeout_s`` passes first."""
+        deadline = time.monotonic() + timeout_s
+        with self._changed:
+            while not pred(self._services()):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._changed.wait(left)
+        return True
+
+    def close(self) -> None:
+        self._sub.undeclare()

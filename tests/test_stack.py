@@ -1,0 +1,95 @@
+"""services/stack.py: the children's command lines, the checks before start, liveliness."""
+
+from __future__ import annotations
+
+import os
+import socket
+import sqlite3
+from pathlib import Path
+
+import pytest
+
+from services.cli import UsageError, build_parser
+from services.common import bus
+from services.common.settings import ZenohSettings
+from services.service_cli import SERVICES
+from services.stack import (
+    LiveServices,
+    check_database,
+    check_endpoint,
+    check_port,
+    serve_argv,
+    service_argv,
+)
+
+
+@pytest.mark.parametrize("name", sorted(SERVICES))
+def test_service_argv_parses_with_our_parser(name: str) -> None:
+    argv = service_argv(name, "tcp/127.0.0.1:7447", sim="logic")
+    args = build_parser().parse_args(argv[3:])  # after `python -m services.cli`
+    assert (args.command, args.name, args.mode, args.connect) == (
+        "service", name, "client", ["tcp/127.0.0.1:7447"])
+    assert (args.sim == "logic") == (name == "robot_sim")
+
+
+def test_serve_argv_parses_with_our_parser() -> None:
+    argv = serve_argv("tcp/127.0.0.1:7447", db="x.db", host="0.0.0.0", port=8123,
+                      log_level="warning")
+    args = build_parser().parse_args(argv[3:])
+    assert (args.command, args.db, args.host, args.port, args.log_level, args.connect) == (
+        "serve", "x.db", "0.0.0.0", 8123, "warning", ["tcp/127.0.0.1:7447"])
+
+
+def test_a_busy_port_names_its_process() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        port = s.getsockname()[1]
+        with pytest.raises(UsageError) as err:
+            check_port("127.0.0.1", port, f"--port {port}")
+        assert str(err.value).startswith(f"--port {port}: port {port} is already in use by "
+                                         f"pid {os.getpid()} (")
+        with pytest.raises(UsageError, match=f"pid {os.getpid()}"):
+            check_endpoint(f"tcp/127.0.0.1:{port}", "--listen")
+    check_port("127.0.0.1", port, "--port")  # free again
+
+
+def test_bad_endpoint_is_refused() -> None:
+    with pytest.raises(UsageError, match="expected tcp/<host>:<port>"):
+        check_endpoint("tcp/nohostport", "--listen tcp/nohostport")
+
+
+def test_database_checks(tmp_path: Path) -> None:
+    check_database(str(tmp_path / "new" / "study.db"))  # missing: the server creates it
+    assert not (tmp_path / "new").exists()  # and the check created nothing
+    good = tmp_path / "good.db"
+    sqlite3.connect(good).close()
+    check_database(str(good))
+    with pytest.raises(UsageError, match="is a directory"):
+        check_database(str(tmp_path))
+    junk = tmp_path / "junk.db"
+    junk.write_text("not a database at all, just some text " * 20)
+    with pytest.raises(UsageError, match=r"junk\.db: cannot open the database: file is not a "
+                                         r"database"):
+        check_database(str(junk))
+
+
+def test_live_services_follow_tokens(router: str) -> None:
+    watcher_z = bus.open_session(ZenohSettings(mode="client", connect=[router]))
+    z = bus.open_session(ZenohSettings(mode="client", connect=[router]))
+    try:
+        before = bus.declare_token(z, "learner", "early")  # there before the watcher: history
+        live = LiveServices(watcher_z)
+        try:
+            assert live.wait(lambda alive: "learner" in alive, 30), live.services()
+            assert live.missing(["learner", "robot_sim"]) == ["robot_sim"]
+            token = bus.declare_token(z, "robot_sim", "late")
+            assert live.wait(lambda alive: {"learner", "robot_sim"} <= alive, 30)
+            token.undeclare()
+            before.undeclare()
+            assert live.wait(lambda alive: not alive, 30), live.services()
+        finally:
+            live.close()
+    finally:
+        z.close()
+        watcher_z.close()
