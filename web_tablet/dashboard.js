@@ -5,6 +5,8 @@ import { LiveView } from "/static/live.js";
 const $ = (id) => document.getElementById(id);
 const TOKEN_KEY = "lunaa.experimenter_token";
 const REFRESH_MS = 3000;
+/** How long an error message stays on screen (a later success clears it sooner). */
+const ERROR_SHOWN_MS = 10000;
 
 let token = sessionStorage.getItem(TOKEN_KEY);
 let participants = [];
@@ -12,6 +14,15 @@ let sessions = [];
 let protocols = [];
 let live = null;
 let refreshTimer = null;
+const errorTimers = new Map();
+
+/** Show ``text`` in the error line ``id`` for a while; "" clears it at once. */
+function flash(id, text) {
+  clearTimeout(errorTimers.get(id));
+  errorTimers.delete(id);
+  $(id).textContent = text;
+  if (text) errorTimers.set(id, setTimeout(() => flash(id, ""), ERROR_SHOWN_MS));
+}
 
 class ApiError extends Error {
   constructor(status, detail) {
@@ -89,8 +100,17 @@ async function enter(candidate) {
   $("login").hidden = true;
   $("app").hidden = false;
   $("logout").hidden = false;
-  await Promise.all([loadProtocols(), refresh()]);
+  await Promise.all([loadProtocols(), loadVariants(), refresh()]);
   refreshTimer = setInterval(refresh, REFRESH_MS);
+}
+
+/** A dashboard opened while a session runs (a new tab, a reload) watches it at once. */
+function watchRunning() {
+  if (live) return;
+  const active = sessions.filter((s) => s.status === "running" || s.status === "paused");
+  const latest = active.sort((a, b) => String(b.started_at ?? "").localeCompare(
+    String(a.started_at ?? "")))[0];
+  if (latest) watch(latest.id);
 }
 
 // --- lists -----------------------------------------------------------------------------------
@@ -99,7 +119,7 @@ async function loadProtocols() {
   try {
     protocols = listOf(await api("GET", "/api/protocols"), "protocols");
   } catch (err) {
-    $("session-error").textContent = `Protocols: ${err.message}`;
+    flash("session-error", `Protocols: ${err.message}`);
     protocols = [];
   }
   const select = $("session-protocol");
@@ -109,6 +129,17 @@ async function loadProtocols() {
     return el("option", { value: name }, title === name ? name : `${name} \u2013 ${title}`);
   }));
   showProtocolInstructions();
+}
+
+/** The learner's variants, from the server, as the variant field's suggestions. */
+async function loadVariants() {
+  let names = [];
+  try {
+    names = listOf(await api("GET", "/api/variants"), "variants");
+  } catch (err) {
+    flash("session-error", `Variants: ${err.message}`);
+  }
+  $("variants").replaceChildren(...names.map((v) => el("option", { value: v })));
 }
 
 function showProtocolInstructions() {
@@ -127,13 +158,13 @@ async function refresh() {
     const [ps, ss] = await Promise.all([api("GET", "/api/participants"), api("GET", "/api/sessions")]);
     participants = listOf(ps, "participants");
     sessions = listOf(ss, "sessions");
-    $("sessions-error").textContent = "";
   } catch (err) {
-    if (token) $("sessions-error").textContent = `Refresh failed: ${err.message}`;
+    if (token) flash("sessions-error", `Refresh failed: ${err.message}`);
     return;
   }
   renderParticipants();
   renderSessions();
+  watchRunning(); // also one started elsewhere (another tab, the CLI) while nothing is watched
 }
 
 function renderParticipants() {
@@ -195,10 +226,10 @@ async function control(sessionId, command, button) {
   if (button) button.disabled = true;
   try {
     await api("POST", `/api/sessions/${encodeURIComponent(sessionId)}/${command}`);
-    $("sessions-error").textContent = "";
+    flash("sessions-error", "");
     if (command === "start" || command === "resume") watch(sessionId);
   } catch (err) {
-    $("sessions-error").textContent = `${actionLabel(command)} failed: ${err.message}`;
+    flash("sessions-error", `${actionLabel(command)} failed: ${err.message}`);
   }
   try {
     await refresh(); // the buttons of the new status replace this one
@@ -220,17 +251,14 @@ async function exportSession(sessionId, format) {
     a.remove();
     setTimeout(() => URL.revokeObjectURL(url), 10000);
   } catch (err) {
-    $("sessions-error").textContent = `Export failed: ${err.message}`;
+    flash("sessions-error", `Export failed: ${err.message}`);
   }
 }
 
 function watch(sessionId) {
   if (live?.sessionId === sessionId) return;
   live?.close();
-  const session = sessions.find((x) => x.id === sessionId);
-  const proto = protocols.find((p) => typeof p === "object" && p.name === session?.protocol);
   live = new LiveView(sessionId, token, {
-    protocol: proto?.detail ?? null,
     conn: (kind, text) => {
       $("conn").dataset.state = kind;
       $("conn").textContent = text;
@@ -253,12 +281,12 @@ $("participant-form").addEventListener("submit", async (ev) => {
   const code = $("participant-code").value.trim();
   try {
     const p = await api("POST", "/api/participants", { code });
-    $("participant-error").textContent = "";
+    flash("participant-error", "");
     $("participant-code").value = "";
     await refresh();
     if (p?.id !== undefined) $("session-participant").value = String(p.id);
   } catch (err) {
-    $("participant-error").textContent = err.message;
+    flash("participant-error", err.message);
   }
 });
 
@@ -274,11 +302,11 @@ $("session-form").addEventListener("submit", async (ev) => {
   };
   try {
     const s = await api("POST", "/api/sessions", body);
-    $("session-error").textContent = "";
+    flash("session-error", "");
     await refresh();
     if (s?.id) watch(s.id);
   } catch (err) {
-    $("session-error").textContent = err.message;
+    flash("session-error", err.message);
   }
 });
 

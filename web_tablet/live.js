@@ -17,25 +17,9 @@ function fmt(x, digits = 2) {
   return typeof x === "number" && Number.isFinite(x) ? x.toFixed(digits) : "\u2013";
 }
 
-/** Whether an advice event says it was correct; undefined when it does not say. */
-function correctness(payload) {
-  for (const key of ["correct", "advice_correct", "is_correct", "optimal"]) {
-    if (typeof payload?.[key] === "boolean") return payload[key];
-  }
-  return undefined;
-}
-
-/**
- * The right actions of the sorting task (Sec. IV-B) in a state named "WEIGHT/POSITION", from
- * the protocol's correct_box ({HIGH: 1, LOW: 2}); null when the state cannot be judged.
- */
-export function sortingOptimal(stateName, correctBox) {
-  const [weight, where] = String(stateName || "").split("/");
-  if (!where || !correctBox) return null;
-  if (weight === "EMPTY") return where === "AT-OBJECT" ? ["GRASP"] : ["GO-TO-OBJECT"];
-  const box = correctBox[weight];
-  if (box === undefined) return null;
-  return where === `AT-BOX-${box}` ? ["DROP"] : [`GO-TO-BOX-${box}`];
+/** Episodes and steps are stored from 0 and shown from 1, as on the tablet ("Object 1"). */
+export function shown(n) {
+  return typeof n === "number" && Number.isFinite(n) ? n + 1 : "\u2013";
 }
 
 /** The learner's reason for a decision (Action.source / rejected / advice_timed_out). */
@@ -53,21 +37,22 @@ function trustColour(t) {
   return `hsl(${hue.toFixed(0)}, 65%, ${(52 - 8 * x).toFixed(0)}%)`;
 }
 
+/** How long a refused-frame error stays on the live view (it also clears at the next event). */
+const ERROR_SHOWN_MS = 10000;
+
 export class LiveView {
-  constructor(sessionId, token, { conn, protocol = null }) {
+  constructor(sessionId, token, { conn }) {
     this.sessionId = sessionId;
-    /** The session's protocol file (GET /api/protocols detail): judges advice correctness. */
-    this.protocol = protocol;
-    this.requestState = new Map(); // request_id -> state_id
     this.lastSeq = 0;
     this.count = 0;
-    this.stateNames = new Map();
+    this.stateNames = new Map(); // from the server's session frame, then from state events
     this.optionNames = new Map();
+    this.plan = new Map(); // episode -> {advice, run_name, object_id} (session frame)
     this.advice = new Map(); // request_id -> advice payload
     this.returns = []; // [{episode, return}]
     this.trust = []; // [{episode, trust: [...]}]
-    this.rows = [];
     this.pending = false;
+    this.errorTimer = null;
     this.conn = conn;
     $("live").hidden = false;
     $("live-title").textContent = sessionId;
@@ -85,6 +70,7 @@ export class LiveView {
 
   close() {
     this.socket.close();
+    this.showError("");
     this.conn("idle", "Not watching");
   }
 
@@ -95,6 +81,7 @@ export class LiveView {
     $("live-camera").hidden = true;
     $("live-camera-placeholder").hidden = false;
     $("decisions").replaceChildren();
+    this.showError("");
     this.drawReturns();
     this.drawTrust();
   }
@@ -105,13 +92,31 @@ export class LiveView {
     s.dataset.status = status || "";
   }
 
+  /** A refused frame, shown for a while with its code; "" clears it. */
+  showError(text) {
+    if (this.errorTimer) clearTimeout(this.errorTimer);
+    this.errorTimer = null;
+    $("live-error").textContent = text;
+    if (text) this.errorTimer = setTimeout(() => this.showError(""), ERROR_SHOWN_MS);
+  }
+
   name(action) {
     return actionLabel(this.optionNames.get(action) ?? `action ${action}`);
   }
 
+  stateLabel(stateId) {
+    return this.stateNames.get(stateId) ?? `s${stateId}`;
+  }
+
   onFrame(f) {
     if (f.type === "error") {
-      this.conn("dead", `Error: ${f.detail}`);
+      // The dashboard sends only pings: a refusal is the server's word on one frame (its code
+      // decides; too_big also closes the socket, which reconnects by itself).
+      this.showError(`The server refused a frame (${f.code ?? "error"}): ${f.detail ?? ""}`);
+      return;
+    }
+    if (f.type === "session") {
+      this.onSession(f);
       return;
     }
     if (f.type === "camera") {
@@ -132,12 +137,16 @@ export class LiveView {
     $("live").dataset.lastSeq = String(this.lastSeq);
     const p = f.payload || {};
     const handler = this[`on_${f.topic}`];
-    if (handler) handler.call(this, p);
+    if (handler) handler.call(this, p, f);
   }
 
-  on_control(p) {
-    const status = { start: "running", pause: "paused", resume: "running", stop: "stopped" }[p.command];
-    if (status) this.setStatus(status);
+  /** The server's names and plan of the session (first frame after the status). */
+  onSession(f) {
+    (f.state_names || []).forEach((n, s) => this.stateNames.set(s, n));
+    (f.action_names || []).forEach((n, a) => this.optionNames.set(a, n));
+    for (const e of f.episodes || []) this.plan.set(e.episode, e);
+    if (f.status) this.setStatus(f.status);
+    this.schedule();
   }
 
   on_camera(p) {
@@ -151,37 +160,37 @@ export class LiveView {
   on_state(p) {
     if (p.state_name) this.stateNames.set(p.state_id, p.state_name);
     (p.actions || []).forEach((a, i) => p.action_names?.[i] && this.optionNames.set(a, p.action_names[i]));
-    $("live-where").textContent = `${p.episode} / ${p.step}${p.phase ? ` (${p.phase})` : ""}`;
-    $("live-state").textContent = p.state_name ?? `s${p.state_id}`;
+    const planned = this.plan.get(p.episode);
+    const run = planned?.run_name ?? p.phase;
+    $("live-where").textContent = `Episode ${shown(p.episode)}, step ${shown(p.step)}` +
+      (run ? ` (${run})` : "");
+    $("live-where").dataset.episode = String(p.episode);
+    $("live-state").textContent = this.stateLabel(p.state_id);
+    if (planned && !planned.advice) {
+      // The robot plays alone from here: the last advice and its options are history.
+      $("live-options").textContent = "\u2013";
+      $("live-advice").textContent = "no advice in this episode (the robot acts alone)";
+      $("live-advice").dataset.phase = "alone";
+    }
   }
 
   on_advice_request(p) {
-    this.requestState.set(p.request_id, p.state_id);
     (p.options || []).forEach((a, i) => p.option_names?.[i] && this.optionNames.set(a, p.option_names[i]));
     $("live-options").textContent = (p.options || []).map((a) => this.name(a)).join(", ");
     $("live-advice").textContent = "waiting for the participant\u2026";
+    $("live-advice").dataset.phase = "waiting";
   }
 
-  /** Whether advice was right: the event's own verdict, else the protocol's correct box. */
-  judge(p) {
-    const said = correctness(p);
-    if (said !== undefined) return said;
-    return this.judgeAction(this.requestState.get(p.request_id), p.action);
+  /** The server's verdict on an advice (the task's optimal action), or undefined. */
+  static verdict(frame) {
+    return typeof frame?.advice_correct === "boolean" ? frame.advice_correct : undefined;
   }
 
-  /** Whether advising ``action`` in state ``stateId`` is right by the protocol (sorting). */
-  judgeAction(stateId, action) {
-    if (this.protocol?.task !== "sorting" || stateId === undefined) return undefined;
-    const right = sortingOptimal(this.stateNames.get(stateId), this.protocol.correct_box);
-    const name = this.optionNames.get(action);
-    return right && name ? right.includes(name) : undefined;
-  }
-
-  on_advice(p) {
-    const ok = this.judge(p);
-    p = { ...p, correct: ok };
-    this.advice.set(p.request_id, p);
+  on_advice(p, f) {
+    const ok = LiveView.verdict(f);
+    this.advice.set(p.request_id, { ...p, correct: ok });
     const box = $("live-advice");
+    box.dataset.phase = "given";
     box.replaceChildren(this.name(p.action), ` after ${fmt(p.response_time_ms / 1000, 2)} s `);
     if (ok !== undefined) {
       box.append(el("span", { class: ok ? "verdict-correct" : "verdict-wrong" },
@@ -194,7 +203,7 @@ export class LiveView {
     if (a) a.b_i = p.b_i;
   }
 
-  on_action(p) {
+  on_action(p, f) {
     const reason = decisionReason(p);
     const dec = $("live-decision");
     dec.replaceChildren(this.name(p.action), " \u2013 ",
@@ -204,11 +213,10 @@ export class LiveView {
       (p.p_reject !== null && p.p_reject !== undefined ? ` \u00b7 p_reject ${fmt(p.p_reject)}` : "");
     const advice = p.request_id ? this.advice.get(p.request_id) : undefined;
     const advised = p.advised_action ?? advice?.action;
-    const ok = (advice ? correctness(advice) : undefined) ??
-      (advised !== undefined && advised !== null ? this.judgeAction(p.state_id, advised) : undefined);
-    const row = el("tr", { dataset: { reason: reason.key } },
-      el("td", {}, `${p.episode}/${p.step}`),
-      el("td", { class: "mono" }, this.stateNames.get(p.state_id) ?? `s${p.state_id}`),
+    const ok = LiveView.verdict(f) ?? advice?.correct;
+    const row = el("tr", { dataset: { reason: reason.key, episode: String(p.episode) } },
+      el("td", {}, `${shown(p.episode)}/${shown(p.step)}`),
+      el("td", { class: "mono" }, this.stateLabel(p.state_id)),
       el("td", {}, advised !== undefined && advised !== null ? this.name(advised) : "\u2013"),
       el("td", {}, ok === undefined ? "\u2013" : el("span",
         { class: ok ? "verdict-correct" : "verdict-wrong" }, ok ? "yes" : "no")),
@@ -267,13 +275,13 @@ export class LiveView {
         fill: "#5d6678" }, String(Math.round(v))));
     }
     root.append(svg("text", { x: (L + W - R) / 2, y: H - 6, "text-anchor": "middle", "font-size": 11,
-      fill: "#5d6678" }, `episode (0\u2013${maxEp})`));
+      fill: "#5d6678" }, `episode (1\u2013${shown(maxEp)})`));
     if (data.length) {
       root.append(svg("polyline", { points: data.map((d) => `${x(d.episode)},${y(d.value)}`).join(" "),
         fill: "none", stroke: "#1f6feb", "stroke-width": 2 }));
       for (const d of data) {
         root.append(svg("circle", { cx: x(d.episode), cy: y(d.value), r: 3.5, fill: "#1f6feb" },
-          svg("title", {}, `episode ${d.episode}: ${d.value}`)));
+          svg("title", {}, `episode ${shown(d.episode)}: ${d.value}`)));
       }
     } else {
       root.append(svg("text", { x: (L + W) / 2, y: H / 2, "text-anchor": "middle", fill: "#5d6678",
@@ -291,7 +299,7 @@ export class LiveView {
       box.replaceChildren(el("p", { class: "muted" }, "no trust table yet (sent after each episode)"));
       return;
     }
-    const label = (s) => this.stateNames.get(s) ?? `s${s}`;
+    const label = (s) => this.stateLabel(s);
     const L = 8 + 7 * Math.max(...Array.from({ length: nStates }, (_, s) => label(s).length));
     const cw = Math.max(10, Math.min(24, Math.floor((470 - L) / cols.length)));
     const ch = 16, T = 4, B = 4;
@@ -308,12 +316,12 @@ export class LiveView {
         root.append(svg("rect", {
           x: L + cw * j, y: T + ch * s, width: cw - 1, height: ch - 1,
           fill: known ? trustColour(t) : "#eef1f5", "data-t-h": known ? t.toFixed(3) : "",
-        }, svg("title", {}, `${label(s)}, after episode ${c.episode}: ` +
+        }, svg("title", {}, `${label(s)}, after episode ${shown(c.episode)}: ` +
           (known ? `t_h = ${t.toFixed(2)}` : "no advice yet"))));
       });
     }
     const first = cols[0].episode, last = cols[cols.length - 1].episode;
-    const legend = el("p", { class: "muted legend" }, `Columns: after episodes ${first}\u2013${last}. `,
+    const legend = el("p", { class: "muted legend" }, `Columns: after episodes ${shown(first)}\u2013${shown(last)}. `,
       el("span", { class: "swatch", style: `background:${trustColour(0)}` }), " t_h = 0 ",
       el("span", { class: "swatch", style: `background:${trustColour(0.5)}` }), " 0.5 ",
       el("span", { class: "swatch", style: `background:${trustColour(1)}` }), " 1 ",

@@ -19,6 +19,7 @@ from services.study_server.api.routes import (
     sessions,
     system,
     tablet,
+    variants,
 )
 from services.study_server.config import ServerSettings
 
@@ -138,7 +139,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
                   description="Experimenter REST (Bearer token), tablet and dashboard "
                               "WebSockets, bridged to the LUNAA Zenoh services.")
     app.state.settings = settings
-    for module in (participants, sessions, protocols, system, tablet, dashboard):
+    for module in (participants, sessions, protocols, variants, system, tablet, dashboard):
         app.include_router(module.router)
 
     @app.get("/healthz", tags=["health"])

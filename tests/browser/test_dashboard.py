@@ -115,6 +115,18 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     assert int(dash.get_attribute("#trust-map svg", "data-episodes") or -1) == \
         min(len({t["episode"] for t in trust_rows}), 40)
     assert dash.locator("#live-decision").inner_text().strip() not in {"", "\u2013"}
+    # Heat-map rows carry the task's state names (sent by the server), every one of them.
+    labels = dash.eval_on_selector_all("#trust-map svg text", "ts => ts.map((t) => t.textContent)")
+    assert len(labels) == int(dash.get_attribute("#trust-map svg", "data-states") or -1)
+    assert all(re.fullmatch(r"(EMPTY|HIGH|LOW)/AT-[A-Z0-9-]+", t) for t in labels), labels
+    # Episodes are shown from 1, as the tablet's "Object 1": the oldest decision row is 1/1.
+    assert dash.locator("#decisions tr").last.locator("td").first.inner_text() == "1/1"
+    last_episode = max(a["episode"] for a in actions)
+    assert dash.locator("#decisions tr").first.locator("td").first.inner_text() \
+        .startswith(f"{last_episode + 1}/")
+    # The robot-alone run: the last advice was cleared, not left on screen.
+    assert dash.get_attribute("#live-advice", "data-phase") == "alone"
+    assert "acts alone" in dash.inner_text("#live-advice")
     # Correctness of each advice as the protocol defines it (colour prior: partly wrong boxes).
     def is_wrong(request_id: str, name: str) -> bool:
         weight, _, where = str(tablet.where[request_id]).partition("/")
@@ -173,27 +185,60 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     dash_ctx.close()
 
 
-@pytest.mark.parametrize("protocol", ["ex1a", "ex2"])
-def test_dashboard_judges_advice_like_the_sorting_env(stack: Stack, browser: Any,
-                                                      protocol: str) -> None:
-    """The page's rule for correct advice agrees with SortingEnv.optimal_action in every state."""
-    from services.robot_sim.sorting import SortingEnv
-
-    detail = protocol_detail(stack, protocol)
-    env = SortingEnv(n_boxes=len(detail["boxes"]), correct_box=detail["correct_box"])
+def test_decision_reasons_and_numbering_in_the_page(stack: Stack, browser: Any) -> None:
+    """The page's wording of the learner's reasons; episodes shown from 1 like the tablet."""
     page = browser.new_page()
     page.goto(f"{stack.base}/")
-    judged = page.evaluate(
-        "async ([names, box]) => { const m = await import('/static/live.js');"
-        " return names.map((n) => m.sortingOptimal(n, box)); }",
-        [list(env.state_names), detail["correct_box"]])
-    for s, right in zip(env.state_names, judged, strict=True):
-        assert right == [env.action_names[env.optimal_action(env.state_by_name(s))]], s
     reasons = page.evaluate(
         "async () => { const m = await import('/static/live.js'); return ["
         "m.decisionReason({source: 'advice', rejected: false}).key,"
         "m.decisionReason({source: 'policy', rejected: true}).key,"
         "m.decisionReason({source: 'advice_module', rejected: false}).key,"
-        "m.decisionReason({source: 'policy', rejected: false, advice_timed_out: true}).text]; }")
-    assert reasons == ["followed", "rejected", "advice_module", "own policy (advice timed out)"]
+        "m.decisionReason({source: 'policy', rejected: false, advice_timed_out: true}).text,"
+        "m.shown(0), m.shown(11), m.shown(undefined)]; }")
+    assert reasons == ["followed", "rejected", "advice_module", "own policy (advice timed out)",
+                       1, 12, "\u2013"]
     page.close()
+
+
+def test_stop_asks_first_and_a_new_tab_watches_the_running_session(stack: Stack,
+                                                                    browser: Any) -> None:
+    s = stack.new_session("P-stop", "ex1a")
+    ctx = browser.new_context(viewport=DESKTOP_SIZE)
+    dash = ctx.new_page()
+    errors = page_errors(dash)
+    dash.goto(f"{stack.base}/#token={TOKEN}")
+    row = dash.locator(f"#sessions tr[data-session-id='{s['id']}']")
+    stop = row.locator("button[data-command='stop']")
+    dash.once("dialog", lambda d: d.dismiss())
+    stop.click()
+    other = stack.new_session("P-stop-2", "ex1a")  # a later refresh would show a stop by now
+    dash.locator(f"#sessions tr[data-session-id='{other['id']}']").wait_for()
+    assert stack.api("GET", f"/api/sessions/{s['id']}")["status"] == "created"
+    dash.once("dialog", lambda d: d.accept())
+    stop.click()
+    row.locator(".status[data-status='stopped']").wait_for(timeout=10_000)
+    assert row.locator("button[data-command]").count() == 0  # the server's commands: none
+
+    # A session running while a dashboard is opened in a new tab: that tab watches it.
+    stack.api("POST", f"/api/sessions/{other['id']}/start")
+    tab = ctx.new_page()
+    tab.goto(f"{stack.base}/#token={TOKEN}")
+    tab.wait_for_selector("#live:not([hidden])")
+    assert tab.inner_text("#live-title").strip() == other["id"]
+    tab.wait_for_selector("#conn[data-state='online']")
+    # The learner waits for advice (Ex.1A has no timeout): the server's state names label the
+    # whole heat map's rows once a trust table comes; here at least the state shown is named.
+    tab.wait_for_function("document.getElementById('live-state').textContent.includes('/')")
+    assert tab.inner_text("#live-where").startswith("Episode 1, step 1")
+    stack.api("POST", f"/api/sessions/{other['id']}/stop")
+    tab.wait_for_selector("#live-status[data-status='stopped']")
+    # A failed action shows its error; the next success clears it (no old error stays).
+    dash.fill("#participant-code", "P-stop")  # taken
+    dash.click("#participant-form button[type=submit]")
+    dash.wait_for_selector("#participant-error:text('exists')")
+    dash.fill("#participant-code", "P-stop-3")
+    dash.click("#participant-form button[type=submit]")
+    dash.wait_for_function("document.getElementById('participant-error').textContent === ''")
+    assert not [e for e in errors if "409" not in e], errors  # the taken code's 409 is logged
+    ctx.close()

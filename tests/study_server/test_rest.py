@@ -23,7 +23,7 @@ pytestmark = pytest.mark.integration
     ("GET", "/api/participants"), ("POST", "/api/participants"), ("GET", "/api/sessions"),
     ("POST", "/api/sessions"), ("GET", "/api/sessions/s-x"), ("POST", "/api/sessions/s-x/start"),
     ("GET", "/api/sessions/s-x/events"), ("GET", "/api/sessions/s-x/export?format=csv"),
-    ("GET", "/api/protocols"),
+    ("GET", "/api/protocols"), ("GET", "/api/variants"),
 ])
 def test_every_experimenter_endpoint_needs_the_token(server: ThreadServer, method: str,
                                                      path: str) -> None:
@@ -105,6 +105,10 @@ def test_create_participant_and_session(api: httpx.Client, server: ThreadServer)
     protocols = api.get("/api/protocols").json()
     assert {"ex1a", "ex1b", "ex2"} <= {p["name"] for p in protocols}
     assert all("instructions" in p and "feedback" in p for p in protocols)
+    from services.learner.config import all_variants
+
+    assert api.get("/api/variants").json() == all_variants()  # the form's choices
+    assert s["commands"] == ["start", "stop"]  # what the status allows, from the server
 
 
 def test_control_is_published_on_zenoh_and_follows_the_status(api: httpx.Client,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import re
 from typing import Any
 
@@ -16,10 +17,12 @@ from services.study_server.api.routes._ws import (
     refuse,
 )
 from services.study_server.bridge import Send
+from services.study_server.dashboard_view import DashboardView
 from services.study_server.deps import SettingsDep, origin_ok, token_ok, ws_state
 from services.study_server.schemas import SESSION_ID_PATTERN
 from storage import repo
 
+log = logging.getLogger("services.study_server")
 router = APIRouter(tags=["dashboard"])
 
 
@@ -28,22 +31,26 @@ def index(settings: SettingsDep) -> FileResponse:
     return FileResponse(settings.web_dir / "index.html", media_type="text/html")
 
 
-def event_frame(seq: int, topic: str, payload: dict[str, Any]) -> dict[str, Any]:
-    if topic == "camera" and "data_b64" in payload:  # stored frames are shown live only
-        payload = {k: v for k, v in payload.items() if k != "data_b64"}
-    return {"type": "event", "seq": seq, "topic": topic, "payload": payload}
+def _replay(factory: Any, session_id: str, n: int,
+            protocol_dir: Any) -> tuple[list[dict[str, Any]], int, DashboardView] | None:
+    from services.protocols import load_protocol
 
-
-def _replay(factory: Any, session_id: str, n: int) -> tuple[list[dict[str, Any]], int] | None:
     with factory() as db:
         s = repo.get_session(db, session_id=session_id)
         if s is None:
             return None
+        try:
+            view = DashboardView(load_protocol(s.protocol, protocol_dir))
+        except Exception:  # noqa: BLE001 - a protocol file gone since: the events still show
+            log.exception("protocol %r of session %s", s.protocol, s.id)
+            view = DashboardView(None)
         events = repo.latest_events(db, session_id=session_id, n=n) if n else []
-        frames = [event_frame(e.seq, e.topic, e.payload) for e in events]
+        frames = [f for e in events for f in view.frames(e.seq, e.topic, e.payload)
+                  if f["type"] == "event"]  # the replay ends in the row's status, sent first
         last = events[-1].seq if events else 0
         status = {"type": "status", "status": s.status, "last_seq": s.last_seq}
-        return [status, *frames], last
+        hello = view.hello(session_id=s.id, status=s.status, last_seq=s.last_seq)
+        return [status, hello, *frames], last, view
 
 
 @router.websocket("/ws/sessions/{session_id}")
@@ -61,16 +68,16 @@ async def session_socket(ws: WebSocket, session_id: str) -> None:
         return
     lst = bridge.listen(session_id)
     try:
-        replay = await run_in_threadpool(_replay, factory, session_id, settings.replay_events)
+        replay = await run_in_threadpool(_replay, factory, session_id, settings.replay_events,
+                                         settings.protocol_dir)
         if replay is None:
             await refuse(ws, "unknown session")
             return
-        frames, last_seq = replay
+        frames, last_seq, view = replay
         await ws.accept()
         for frame in frames:
             await ws.send_json(frame)
-        sender = asyncio.create_task(pump(ws, lst, last_seq,
-                                          lambda s, t, p: [event_frame(s, t, p)]))
+        sender = asyncio.create_task(pump(ws, lst, last_seq, view.frames))
         await read_frames(ws, lst, sender, settings.max_frame_bytes,
                           lambda _frame: lst.offer(Send({"type": "pong"})), dashboard=True)
     except WebSocketDisconnect:

@@ -1,0 +1,85 @@
+"""What a dashboard socket sends beside the raw events: the session's names and plan, the status
+each control leads to, and whether each advice was right, judged by the task's own code."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from services.study_server.frames import STATUS_AFTER
+
+#: Advice requests remembered per socket to judge the advice that answers them.
+MAX_REQUESTS = 512
+
+
+class DashboardView:
+    """One dashboard socket's view of a session: built from its protocol, fed events in order.
+
+    ``env`` is the sorting task's pure environment (:class:`~services.robot_sim.sorting.SortingEnv`)
+    built from the protocol; its ``optimal_action`` decides whether an advised action was right
+    (the paper's correct / incorrect advice, Sec. IV-B). Without a sorting protocol nothing is
+    judged (``None``).
+    """
+
+    def __init__(self, protocol: Any = None) -> None:
+        self.protocol = protocol
+        self.env = _sorting_env(protocol)
+        self._request_state: dict[str, int] = {}
+
+    def hello(self, *, session_id: str, status: str, last_seq: int) -> dict[str, Any]:
+        """The first frame: status, state and action names, and the episodes the protocol plans
+        (0-based ``episode`` as stored; pages show ``episode + 1``)."""
+        p = self.protocol
+        episodes = [{"episode": e.index, "run": e.run, "run_name": e.run_name,
+                     "object_id": e.object_id, "advice": e.advice,
+                     "familiarisation": e.familiarisation} for e in p.plan()] if p else []
+        env = self.env
+        return {"type": "session", "session_id": session_id, "status": status,
+                "last_seq": last_seq, "protocol": getattr(p, "name", None),
+                "state_names": list(env.state_names) if env is not None else [],
+                "action_names": list(env.action_names) if env is not None else [],
+                "episodes": episodes}
+
+    def correct(self, state_id: Any, action: Any) -> bool | None:
+        """Whether advising ``action`` in ``state_id`` is the task's optimal action."""
+        env = self.env
+        if env is None or not isinstance(state_id, int) or not isinstance(action, int) \
+                or not 0 <= state_id < len(env.state_names):
+            return None
+        return bool(env.optimal_action(state_id) == action)
+
+    def frames(self, seq: int, topic: str, payload: dict[str, Any]) -> list[dict[str, Any]]:
+        """The frames of one committed event: the event (advice and action labelled with
+        ``advice_correct``), and after a control the status it led to."""
+        frame = event_frame(seq, topic, payload)
+        if topic == "advice_request":
+            rid, sid = payload.get("request_id"), payload.get("state_id")
+            if isinstance(rid, str) and isinstance(sid, int):
+                self._request_state[rid] = sid
+                if len(self._request_state) > MAX_REQUESTS:
+                    self._request_state.pop(next(iter(self._request_state)))
+        elif topic == "advice":
+            state = self._request_state.get(str(payload.get("request_id")))
+            frame["advice_correct"] = self.correct(state, payload.get("action"))
+        elif topic == "action":
+            advised = payload.get("advised_action")
+            frame["advice_correct"] = (None if advised is None
+                                       else self.correct(payload.get("state_id"), advised))
+        elif topic == "control":
+            status = STATUS_AFTER.get(str(payload.get("command")))
+            if status is not None:
+                return [frame, {"type": "status", "status": status}]
+        return [frame]
+
+
+def event_frame(seq: int, topic: str, payload: dict[str, Any]) -> dict[str, Any]:
+    if topic == "camera" and "data_b64" in payload:  # stored frames are shown live only
+        payload = {k: v for k, v in payload.items() if k != "data_b64"}
+    return {"type": "event", "seq": seq, "topic": topic, "payload": payload}
+
+
+def _sorting_env(protocol: Any) -> Any:
+    if protocol is None or getattr(protocol, "task", None) != "sorting":
+        return None
+    from services.replay.replay import sorting_env  # the one protocol -> env rule
+
+    return sorting_env(protocol)

@@ -1,0 +1,62 @@
+"""The dashboard's server-side labels: names, plan, status after a control, advice verdicts."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.protocols import load_protocol
+from services.robot_sim.sorting import SortingEnv
+from services.study_server.dashboard_view import DashboardView
+
+
+@pytest.mark.parametrize("name", ["ex1a", "ex2"])
+def test_hello_names_every_state_and_plans_every_episode(name: str) -> None:
+    protocol = load_protocol(name)
+    hello = DashboardView(protocol).hello(session_id="s-1", status="running", last_seq=7)
+    n_boxes = len(protocol.boxes)
+    assert len(hello["state_names"]) == 3 * (n_boxes + 2)  # 12 states with 2 boxes, 15 with 3
+    assert "HIGH/AT-BOX-2" in hello["state_names"] and "GO-TO-BOX-1" in hello["action_names"]
+    plan = protocol.plan()
+    assert [e["episode"] for e in hello["episodes"]] == list(range(len(plan)))
+    assert [e["advice"] for e in hello["episodes"]] == [p.advice for p in plan]
+    assert (hello["type"], hello["status"], hello["last_seq"]) == ("session", "running", 7)
+
+
+@pytest.mark.parametrize("name", ["ex1a", "ex2"])
+def test_advice_and_actions_are_judged_by_the_tasks_optimal_action(name: str) -> None:
+    protocol = load_protocol(name)
+    view = DashboardView(protocol)
+    names = view.hello(session_id="s", status="running", last_seq=0)["state_names"]
+    boxes = {w: b for w, b in protocol.correct_box.items()}
+    # Independent of SortingEnv: the protocol's correct box for a held object, Sec. IV-B.
+    for s, state in enumerate(names):
+        weight, where = state.split("/")
+        if weight == "EMPTY":
+            right = "GRASP" if where == "AT-OBJECT" else "GO-TO-OBJECT"
+        else:
+            box = boxes[weight]
+            right = "DROP" if where == f"AT-BOX-{box}" else f"GO-TO-BOX-{box}"
+        env = SortingEnv(n_boxes=len(protocol.boxes), correct_box=boxes)
+        for a, action in enumerate(env.action_names):
+            rid = f"r-{s}-{a}"
+            view.frames(1, "advice_request", {"request_id": rid, "state_id": s, "options": [a]})
+            [advice] = view.frames(2, "advice", {"request_id": rid, "action": a})
+            [act] = view.frames(3, "action", {"state_id": s, "action": a, "advised_action": a})
+            assert advice["advice_correct"] is act["advice_correct"] is (action == right), \
+                (state, action)
+    [own] = view.frames(4, "action", {"state_id": 0, "action": 0, "advised_action": None})
+    assert own["advice_correct"] is None  # no advice, no verdict
+    [unknown] = view.frames(5, "advice", {"request_id": "never-asked", "action": 0})
+    assert unknown["advice_correct"] is None
+
+
+def test_a_control_is_followed_by_the_status_it_leads_to_and_camera_data_is_dropped() -> None:
+    view = DashboardView(None)  # no protocol file: events still go out, nothing is judged
+    event, status = view.frames(3, "control", {"command": "pause"})
+    assert event == {"type": "event", "seq": 3, "topic": "control",
+                     "payload": {"command": "pause"}}
+    assert status == {"type": "status", "status": "paused"}
+    [cam] = view.frames(4, "camera", {"episode": 0, "step": 0, "data_b64": "AAAA"})
+    assert "data_b64" not in cam["payload"]
+    assert view.frames(5, "advice", {"request_id": "r", "action": 1})[0]["advice_correct"] is None
+    assert view.hello(session_id="s", status="created", last_seq=0)["state_names"] == []
