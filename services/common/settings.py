@@ -8,8 +8,10 @@ import socket
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from services.common.cue_thresholds import CueThresholds
 
 #: The endpoint ``lunaa up`` listens on (Zenoh's default port, loopback only).
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -67,29 +69,20 @@ class LearnerSettings(BaseModel):
     """Concurrent sessions one learner process holds."""
 
 
-def _cue_default(name: str) -> Any:
-    from services.cue_fusion.fusion import CueThresholds
+class CueFusionSettings(CueThresholds):
+    """The cue_fusion node: the study's :class:`CueThresholds` of Eq. (4)-(7) (their fields and
+    defaults, declared once there) and where to read OpenFace output."""
 
-    return CueThresholds.model_fields[name].default
+    # Settings groups are plain models (unknown keys ignored, mutable), not frozen thresholds.
+    model_config = ConfigDict(frozen=False, extra="ignore")
 
-
-class CueFusionSettings(BaseModel):
-    """The cue_fusion node (Eq. 4-7); defaults are :class:`CueThresholds`' (one place)."""
-
-    pool: Literal["lop", "iop"] = _cue_default("pool")
-    """Opinion pool fusing rt and f: linear (Eq. 6) or independent (Eq. 7)."""
-    rt_min_ms: float = _cue_default("rt_min_ms")
-    """RT_min of Eq. (4)."""
-    rt_max_ms: float = _cue_default("rt_max_ms")
-    """RT_max of Eq. (4)."""
-    fb_min: float = _cue_default("fb_min")
-    """FB_min of Eq. (5) (paper: 0.1)."""
-    fb_max: float = _cue_default("fb_max")
-    """FB_max of Eq. (5)."""
-    min_confidence: float = Field(default=_cue_default("min_confidence"), ge=0.0, le=1.0)
-    """OpenFace frames below this confidence are ignored."""
     openface_csv: Path | None = None
     """An OpenFace 2.0 CSV to tail (live) or import."""
+
+    def thresholds(self) -> CueThresholds:
+        """The thresholds alone, as the cue maths takes them."""
+        fields = set(CueThresholds.model_fields)
+        return CueThresholds.model_validate(self.model_dump(include=fields))
 
 
 class RobotSimSettings(BaseModel):

@@ -11,8 +11,9 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from services.common.cue_thresholds import CueThresholds as CueThresholds  # re-exported
+from services.common.cue_thresholds import Pool as Pool  # re-exported
 from services.learner.indicators import (
     EXCLUDED_AUS,
     facial_certainty,
@@ -22,7 +23,6 @@ from services.learner.indicators import (
     response_time_certainty,
 )
 
-Pool = Literal["lop", "iop"]
 #: What :func:`fuse` actually did: one of the pools, or response time alone.
 PoolUsed = Literal["lop", "iop", "rt_only"]
 
@@ -49,46 +49,6 @@ class AUFrame:
     def usable(self, min_confidence: float) -> bool:
         """OpenFace tracked the face (success) with at least ``min_confidence``."""
         return self.success and self.confidence >= min_confidence
-
-
-class CueThresholds(BaseModel):
-    """Per-study thresholds of Eq. (4) and (5) and the pool of Eq. (6)/(7).
-
-    The defaults are a starting point only; calibrate them from a study's recordings
-    (:mod:`services.cue_fusion.calibration`). RT defaults are read off the paper's Ex.2 (Fig. 6(f):
-    median rt 0.83 at a median RT of 2.56 s, with RT_min the mean RT of about 1.8 s, gives
-    RT_max of about 6.3 s); FB_min = 0.1 is the paper's, FB_max has no published value.
-    """
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    rt_min_ms: float = Field(
-        default=1800.0, ge=0.0, allow_inf_nan=False, description="RT_min of Eq. (4)"
-    )
-    rt_max_ms: float = Field(
-        default=6300.0, ge=0.0, allow_inf_nan=False, description="RT_max of Eq. (4)"
-    )
-    fb_min: float = Field(default=0.1, ge=0.0, allow_inf_nan=False, description="FB_min of Eq. (5)")
-    fb_max: float = Field(default=0.5, ge=0.0, allow_inf_nan=False, description="FB_max of Eq. (5)")
-    pool: Pool = Field(
-        default="lop", description="Combine rt and f by LOP, Eq. (6), or IOP, Eq. (7)"
-    )
-    min_confidence: float = Field(
-        default=0.8, ge=0.0, le=1.0, description="OpenFace frames below this confidence are ignored"
-    )
-    min_frames: int = Field(
-        default=2,
-        ge=2,
-        description="Fewer usable frames in the window than this: response time alone",
-    )
-
-    @model_validator(mode="after")
-    def _max_not_below_min(self) -> CueThresholds:
-        if self.rt_max_ms < self.rt_min_ms:
-            raise ValueError(f"rt_max_ms ({self.rt_max_ms}) is below rt_min_ms ({self.rt_min_ms})")
-        if self.fb_max < self.fb_min:
-            raise ValueError(f"fb_max ({self.fb_max}) is below fb_min ({self.fb_min})")
-        return self
 
 
 @dataclass(frozen=True, slots=True)

@@ -43,9 +43,7 @@ SESSION_IDLE_MS = 3_600_000.0
 
 def thresholds_from(settings: CueFusionSettings) -> CueThresholds:
     """The Eq. (4)-(7) thresholds and pool of one study from the service settings."""
-    return CueThresholds(rt_min_ms=settings.rt_min_ms, rt_max_ms=settings.rt_max_ms,
-                         fb_min=settings.fb_min, fb_max=settings.fb_max, pool=settings.pool,
-                         min_confidence=settings.min_confidence)
+    return settings.thresholds()
 
 
 

@@ -153,16 +153,22 @@ def independent_opinion_pool(rt: float, f: float) -> float:
     return certain / total
 
 
+ALPHA_B_CAP = 10
+"""Cap of N_Phi in alpha_b = 1 / N_Phi of Eq. (8): the paper's history length. A fixed
+constant, not ``LunaaConfig.n_phi``: a configured history length leaves Eq. (8) as it is."""
+
+
 def behavioural_certainty_update(b: float, b_i: float, n_phi: int) -> float:
     """Weighted behavioural indicator b(s, a_h), Eq. (8): ``(1 - alpha_b) b + alpha_b b_i``.
 
     ``alpha_b = 1 / N_Phi`` where ``N_Phi`` is the number of advices of a_h seen in s so far,
-    capped at 10 (the history length), so the first advice sets b = b_i and b is the running mean
-    of the cues until the cap, an exponential average after it. ``n_phi`` must be >= 1.
+    capped at :data:`ALPHA_B_CAP` (10, the paper's history length), so the first advice sets
+    b = b_i and b is the running mean of the cues until the cap, an exponential average after
+    it. ``n_phi`` must be >= 1.
     """
     if n_phi < 1:
         raise ValueError("n_phi must be at least 1 (the advice being added counts)")
-    alpha_b = 1.0 / min(n_phi, 10)
+    alpha_b = 1.0 / min(n_phi, ALPHA_B_CAP)
     return (1.0 - alpha_b) * b + alpha_b * b_i
 
 

@@ -15,15 +15,12 @@ from numpy.typing import NDArray
 
 from services.learner.agent import U_ACTION, U_EPS
 from services.learner.config import LunaaConfig
+from services.learner.indicators import ALPHA_B_CAP
 from services.robot_sim.gridworld import Tables
 
 Floats = NDArray[np.float64]
 Ints = NDArray[np.int64]
 Bools = NDArray[np.bool_]
-
-#: Cap of N_Phi in alpha_b = 1 / N_Phi of Eq. (8), as indicators.behavioural_certainty_update.
-_ALPHA_B_CAP = 10
-
 
 @dataclass(frozen=True)
 class EngineTables:
@@ -145,7 +142,7 @@ class Learners:
         self.xi[rows, a_h] = True
         self.H[rows, a_h] += np.minimum(self.config.h_increment_cap, b_i)
         self.n_advised[rows, a_h] += 1
-        alpha_b = 1.0 / np.minimum(self.n_advised[rows, a_h], _ALPHA_B_CAP)
+        alpha_b = 1.0 / np.minimum(self.n_advised[rows, a_h], ALPHA_B_CAP)
         self.b[rows, a_h] = (1.0 - alpha_b) * self.b[rows, a_h] + alpha_b * b_i
         if self.n_phi > 0:
             pos = self.ring_pos[rows]

@@ -25,6 +25,7 @@ from services.common.messages import (
     Trust,
     new_request_id,
 )
+from services.common.settings import LearnerSettings
 from services.learner.agent import Decision, LunaaAgent, Uniforms
 from services.learner.config import LunaaConfig
 
@@ -38,8 +39,9 @@ class SessionRules:
     advice_timeout_ms: float | None = 30_000.0
     """Without advice after this long the learner acts on its own (Algorithm 1, no advice);
     None: advice is always awaited."""
-    certainty_wait_ms: float = 500.0
-    """How long to wait for cue_fusion's b_i after the advice before using b_i = 1."""
+    certainty_wait_ms: float = LearnerSettings.model_fields["certainty_wait_ms"].default
+    """How long to wait for cue_fusion's b_i after the advice before using b_i = 1 (default:
+    the learner settings', 250 ms, the one in effect; declared once there)."""
 
 
 @dataclass

@@ -58,3 +58,43 @@ def test_bad_values_name_the_field(monkeypatch):
     monkeypatch.delenv("LUNAA__ZENOH__MODE")
     with pytest.raises(ValidationError, match="robot_sim.sim"):
         load_settings(robot_sim={"sim": "unreal"})
+
+
+def test_cue_fusion_settings_are_the_cue_thresholds_declared_once():
+    from services.common.cue_thresholds import CueThresholds
+    from services.common.settings import CueFusionSettings
+    from services.cue_fusion import fusion
+
+    assert fusion.CueThresholds is CueThresholds  # the cue maths uses the same model
+    s = CueFusionSettings()
+    assert s.thresholds() == CueThresholds()
+    for name, field in CueThresholds.model_fields.items():
+        assert CueFusionSettings.model_fields[name].default == field.default, name
+    s = load_settings(cue_fusion={"rt_max_ms": 4200, "pool": "iop", "min_frames": 3}).cue_fusion
+    assert s.thresholds() == CueThresholds(rt_max_ms=4200, pool="iop", min_frames=3)
+    with pytest.raises(ValidationError, match="rt_max_ms .* is below rt_min_ms"):
+        CueFusionSettings(rt_min_ms=2000, rt_max_ms=1000)
+
+
+def test_the_learner_session_default_wait_is_the_settings_one():
+    from services.common.settings import LearnerSettings
+    from services.learner.sessions import SessionRules
+
+    assert SessionRules().certainty_wait_ms == LearnerSettings().certainty_wait_ms == 250.0
+
+
+def test_the_contract_layer_imports_no_service():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    modules = sorted(p.stem for p in (root / "services" / "common").glob("*.py")
+                     if p.stem != "__init__")
+    code = ("import sys\n"
+            + "".join(f"import services.common.{m}\n" for m in modules)
+            + "print(sorted({n.split('.')[1] for n in sys.modules if n.startswith('services.')"
+              " and n.count('.') >= 1}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=root, check=True).stdout
+    assert out.strip() == "['common']", out
