@@ -62,6 +62,8 @@ def run_serve(args: argparse.Namespace) -> int:
     from services.study_server.main import create_app
     from services.study_server.token import describe, resolve_token
 
+    if not 0 < args.port < 65536:  # before the token: a refused start leaves no token file
+        raise ValueError(f"--port {args.port}: must be 1-65535")
     token, source, path = resolve_token(args.db)
     settings = build_settings(args, token)
     app = create_app(settings)

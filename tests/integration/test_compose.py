@@ -1,4 +1,5 @@
-"""docker-compose.yml: a Zenoh router and one container per service, each a real `lunaa` command."""
+"""docker-compose.yml: a Zenoh router, the study server and one container per service, each a real
+`lunaa` command (checked statically: each command parses with our CLI parser)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from services.cli import build_parser
 from services.service_cli import SERVICES
 
 ROOT = Path(__file__).resolve().parents[2]
+SERVER = "study_server"
 pytestmark = pytest.mark.integration
 
 
@@ -39,7 +41,23 @@ def test_router_uses_the_official_image_and_listens_on_7447(compose: dict) -> No
 def test_one_service_per_lunaa_service(compose: dict) -> None:
     router_name, _ = _router(compose)
     others = set(compose["services"]) - {router_name}
-    assert others == set(SERVICES)
+    assert others == set(SERVICES) | {SERVER}
+
+
+def _connects_to_the_router(compose: dict, name: str, connect: list[str] | None) -> None:
+    router_name, _ = _router(compose)
+    assert connect, f"{name} does not --connect"
+    for endpoint in connect:
+        m = re.fullmatch(r"tcp/([^:]+):(\d+)", endpoint)
+        assert m, f"{name}: endpoint {endpoint!r} is not tcp/<host>:<port>"
+        assert m.group(1) == router_name
+        assert m.group(2) == "7447"
+    svc = compose["services"][name]
+    deps = svc.get("depends_on", [])
+    assert router_name in (deps if isinstance(deps, list) else list(deps))
+    # multicast scouting stays off in containers (settings read LUNAA__ZENOH__...)
+    env = svc.get("environment", {})
+    assert str(env.get("LUNAA__ZENOH__MULTICAST_SCOUTING", "false")).lower() == "false"
 
 
 @pytest.mark.parametrize("name", sorted(SERVICES))
@@ -51,22 +69,45 @@ def test_service_command_parses_and_connects_to_the_router(compose: dict, name: 
     args = build_parser().parse_args(cmd)
     assert args.command == "service"
     assert args.name == name
-    assert args.connect, f"{name} does not --connect"
-    for endpoint in args.connect:
-        m = re.fullmatch(r"tcp/([^:]+):(\d+)", endpoint)
-        assert m, f"{name}: endpoint {endpoint!r} is not tcp/<host>:<port>"
-        assert m.group(1) == router_name
-        assert m.group(2) == "7447"
-    deps = svc.get("depends_on", [])
-    assert router_name in (deps if isinstance(deps, list) else list(deps))
-    # multicast scouting stays off in containers (settings read LUNAA__ZENOH__...)
-    env = svc.get("environment", {})
-    assert str(env.get("LUNAA__ZENOH__MULTICAST_SCOUTING", "false")).lower() == "false"
+    _connects_to_the_router(compose, name, args.connect)
+
+
+def test_study_server_parses_keeps_its_database_in_a_volume_and_its_token_in_an_env_file(
+        compose: dict) -> None:
+    svc = compose["services"][SERVER]
+    cmd = svc["command"]
+    assert isinstance(cmd, list), "exec-form command, no shell in between"
+    args = build_parser().parse_args(cmd)
+    assert args.command == "serve" and args.mode == "client"
+    _connects_to_the_router(compose, SERVER, args.connect)
+    assert args.host == "0.0.0.0", "the server must listen beyond the container"
+    assert any(str(p).split(":")[-1] == str(args.port) for p in svc.get("ports", [])), \
+        f"port {args.port} not published: {svc.get('ports')}"
+    # the database is a file inside a named volume declared at the top level
+    mounts = dict(str(v).split(":")[:2] for v in svc.get("volumes", []))
+    named = {src: dst for src, dst in mounts.items() if not src.startswith((".", "/", "~"))}
+    assert named, f"{SERVER} has no named volume: {svc.get('volumes')}"
+    assert set(named) <= set(compose.get("volumes") or {}), "volume not declared at the top"
+    db = Path(args.db)
+    assert "://" not in args.db and db.is_absolute()
+    assert any(db.is_relative_to(dst) for dst in named.values()), \
+        f"--db {args.db} is not inside a volume ({named})"
+    # the token comes from an env file, which the repository ships as an example
+    env_files = svc.get("env_file", [])
+    env_files = [env_files] if isinstance(env_files, str) else env_files
+    assert env_files, f"{SERVER} has no env_file"
+    for f in env_files:
+        path = f if isinstance(f, str) else f["path"]
+        example = ROOT / f"{path}.example"
+        assert example.is_file(), f"no {example.name} to copy to {path}"
+        assert re.search(r"^LUNAA_EXPERIMENTER_TOKEN=", example.read_text(), flags=re.M)
+        assert path in (ROOT / ".gitignore").read_text().split(), f"{path} is not ignored"
+    assert "LUNAA_EXPERIMENTER_TOKEN" not in svc.get("environment", {})
 
 
 def test_one_build_context_with_a_lunaa_entrypoint(compose: dict) -> None:
     contexts = set()
-    for name in SERVICES:
+    for name in [*SERVICES, SERVER]:
         build = compose["services"][name]["build"]
         context = build if isinstance(build, str) else build.get("context", ".")
         dockerfile = "Dockerfile" if isinstance(build, str) else build.get("dockerfile",
@@ -84,3 +125,4 @@ def test_one_build_context_with_a_lunaa_entrypoint(compose: dict) -> None:
         for part in line.split()[:-1]:  # the last word is the destination
             assert (ROOT / context / part).exists(), f"Dockerfile copies missing {part}"
     assert re.search(r"^COPY\s+services\b", text, flags=re.M)
+    assert re.search(r"^COPY\s+web_tablet\b", text, flags=re.M), "the pages are not copied"
