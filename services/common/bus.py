@@ -49,9 +49,9 @@ class QoS(NamedTuple):
 
 _DECISION = QoS(reliable=True, priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
 _RECORD = QoS(reliable=True, priority=zenoh.Priority.DATA)
-_STREAM = QoS(reliable=False, priority=zenoh.Priority.DATA_LOW)
 
-#: Per-topic QoS. Everything a decision waits for is reliable + BLOCK; sensor streams DROP.
+#: Per-topic QoS. Everything a decision waits for is reliable + BLOCK (the camera too: the
+#: participant decides on its picture); the face stream DROPs.
 TOPIC_QOS: dict[Topic, QoS] = {
     Topic.CONTROL: _DECISION,
     Topic.STATE: _DECISION,
@@ -64,7 +64,7 @@ TOPIC_QOS: dict[Topic, QoS] = {
     Topic.TRUST: _RECORD,
     Topic.TABLES: _RECORD,
     Topic.FACE_AUS: QoS(reliable=False, priority=zenoh.Priority.DATA),
-    Topic.CAMERA: _STREAM,
+    Topic.CAMERA: QoS(reliable=True, priority=zenoh.Priority.INTERACTIVE_HIGH),
 }
 assert set(TOPIC_QOS) == set(Topic)
 
@@ -243,11 +243,17 @@ Handler = Callable[[SessionKey, Message], None]
 
 
 def subscribe(session: zenoh.Session, key_expr: str, handler: Handler,
-              rejects: RejectCounter) -> zenoh.Subscriber[None]:
+              rejects: RejectCounter, *, direct: bool = False) -> zenoh.Subscriber[None]:
     """Subscribe to ``key_expr``; ``handler(session_key, message)`` gets only valid messages.
 
     Undecodable payloads are counted in ``rejects``; an exception in the handler is logged and
     counted as ``handler_error`` instead of killing Zenoh's callback thread.
+
+    zenoh-python runs each subscriber's callback on a Python thread of its own, so two
+    subscribers of one session may see their samples in either order. ``direct=True`` runs the
+    handler on Zenoh's receiving thread instead: the direct subscribers of a session then see
+    samples in arrival order (what one publisher sent in one priority stays in order). The
+    handler must then be quick and never block (e.g. hand over to an event loop).
     """
 
     def on_sample(sample: zenoh.Sample) -> None:
@@ -263,6 +269,9 @@ def subscribe(session: zenoh.Session, key_expr: str, handler: Handler,
             rejects.log.exception("handler failed on %s", key)
             rejects.reject("handler_error", repr(exc), key)
 
+    if direct:
+        return session.declare_subscriber(key_expr,
+                                          zenoh.handlers.Callback(on_sample, indirect=False))
     return session.declare_subscriber(key_expr, on_sample)
 
 

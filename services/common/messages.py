@@ -266,7 +266,10 @@ class Trust(Message):
 
 
 class CameraFrame(Message):
-    """robot_sim -> pages: a camera image of the scene after an action."""
+    """robot_sim -> pages: a camera image of the scene.
+
+    Without ``motion``: the state (episode, step) as the robot entered it, sent before that
+    ``state``. With ``motion``: a picture during the action taken in state (episode, step)."""
 
     topic: ClassVar[Topic] = Topic.CAMERA
     episode: int = Field(ge=0)
@@ -276,6 +279,8 @@ class CameraFrame(Message):
     encoding: Literal["png", "jpeg"] = "png"
     data_b64: str
     """The encoded image, base64."""
+    motion: bool = False
+    """A frame of the robot moving (the action of state (episode, step)), not a state's still."""
 
 
 class TablesReply(Message):

@@ -91,9 +91,14 @@ class RobotSimSettings(BaseModel):
     sim: Literal["logic", "pybullet"] = "pybullet"
     """``logic`` skips the physics (fast tests); ``pybullet`` runs the scene headless."""
     camera: bool = True
-    """Publish a camera image after each action."""
-    camera_width: int = Field(default=320, gt=0)
-    camera_height: int = Field(default=240, gt=0)
+    """Publish a camera image of every state the robot enters (before the state)."""
+    camera_width: int = Field(default=640, gt=0, le=4096)
+    """Camera image width in pixels (640x480 reads well on a 10-inch tablet)."""
+    camera_height: int = Field(default=480, gt=0, le=4096)
+    camera_encoding: Literal["png", "jpeg"] = "jpeg"
+    """JPEG is about a sixth of the PNG at 640x480 (the logic schematic is small either way)."""
+    jpeg_quality: int | None = Field(default=None, ge=1, le=95)
+    """None: the renderer's default (``services/robot_sim/render.py``)."""
 
 
 def _default_instance() -> str:

@@ -11,8 +11,10 @@ Per step of a session: ``state`` (the state, its possible actions) -> the learne
 (checked against the current episode, step and state; anything else is rejected and counted) ->
 ``transition`` (reward, next state, done / truncated) -> at an episode's end ``episode`` (return,
 feedback shown, success) -> the next ``state`` (the next step, or the next episode's first
-state) -> ``camera`` (PNG after the action; a flat schematic in logic mode, the pybullet camera
-with physics; none for the gridworld). After the protocol's last episode nothing more is sent.
+state). Every state the robot enters (an episode's first state after the reset, each next
+state, an episode's last) gets a ``camera`` frame tagged with its (episode, step), sent before
+the ``state`` (JPEG by default; the pybullet camera with physics, a flat schematic in logic
+mode; none for the gridworld). After the protocol's last episode nothing more is sent.
 A real robot replaces this service by honouring the same topics (docs/PROTOCOL.md).
 """
 
@@ -113,7 +115,7 @@ class RobotSimNode:
             else:
                 out = rs.resume()
                 if is_reattach(msg) and not out and not rs.finished:
-                    out = [rs.state_message()]  # a restarted learner needs the state again
+                    out = rs.announce()  # a restarted learner needs the state again
                 return out
             return []
         if isinstance(msg, Action):
@@ -124,25 +126,20 @@ class RobotSimNode:
         return []
 
     def process(self, key: SessionKey, msg: Message, more: bool = False) -> None:
-        """Handle one message: publish its outcome, then the camera frame of an executed action.
+        """Handle one message and publish what follows from it, in order (a state's camera
+        frame before the state).
 
         All but the last message are batched; the last one flushes them (express) unless more
         input is queued (``more``)."""
         out = self.handle(key, msg)
         for i, m in enumerate(out):
             self.pubs.send(m, batch=more or i < len(out) - 1)
-        t = next((m for m in out if isinstance(m, Transition)), None)
-        rs = self.sessions.get(key.session_id)
-        if t is None or rs is None:
+        if not any(isinstance(m, Transition) for m in out):
             return
         self.transitions += 1
-        if rs.finished:
+        rs = self.sessions.get(key.session_id)
+        if rs is not None and rs.finished:
             log.info("session %s: all %d episodes played", rs.session_id, len(rs.plan.episodes))
-        frame, rs.pending_camera = rs.pending_camera, None
-        if self.rs.camera and frame is None:
-            frame = rs.camera_frame(t.episode, t.step)
-        if frame is not None:
-            self.pubs.send(frame)
 
     def tick(self, now: float) -> float | None:
         """robot_sim has no deadlines: an action is executed when it arrives."""

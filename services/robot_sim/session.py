@@ -27,11 +27,12 @@ from services.common.messages import (
     Transition,
 )
 from services.common.settings import RobotSimSettings
+from services.robot_sim import frames
 from services.robot_sim.factory import make_sorting_env
 from services.robot_sim.gridworld import MAX_STEPS as GRID_MAX_STEPS
 from services.robot_sim.gridworld import Action as GridAction
 from services.robot_sim.gridworld import GridWorldEnv, Layout
-from services.robot_sim.render import encode_png
+from services.robot_sim.render import encode_image
 from services.robot_sim.sorting import GRASP, SortingEnv, SortObject, Weight
 
 if TYPE_CHECKING:
@@ -153,8 +154,6 @@ class RobotSession:
         self.last_info: dict[str, Any] = {}
         self.camera = camera
         """Camera settings, or None for no camera frames."""
-        self.pending_camera: CameraFrame | None = None
-        """The last picture of an episode, taken before the scene is reset for the next one."""
         self._possible = [tuple(int(a) for a in np.flatnonzero(row)) for row in env.tables.valid]
         """Possible actions per state (the env's tables do not change)."""
 
@@ -193,6 +192,14 @@ class RobotSession:
                      action_names=self.action_names(actions), state_name=self.state_name(),
                      object_id=ep.object_id, run=ep.run, phase=ep.phase)
 
+    def announce(self) -> list[Message]:
+        """The current state as robot_sim sends it: its camera frame first, then ``state``.
+
+        The frame goes first (same priority, so Zenoh keeps the order) so that it is on the
+        bus before the learner can ask for advice on the state (docs/PROTOCOL.md)."""
+        frame = self.camera_frame()
+        return [frame, self.state_message()] if frame is not None else [self.state_message()]
+
     def begin(self) -> list[Message]:
         """Reset for the next episode and return its first state (nothing after the last)."""
         self.index += 1
@@ -205,7 +212,7 @@ class RobotSession:
             options["object"] = ep.obj
         s, info = self.env.reset(seed=self.seed + self.episode, options=options or None)
         self.state_id, self.step, self.episode_return, self.last_info = int(s), 0, 0.0, info
-        return [self.state_message()]
+        return self.announce()
 
     # --- actions ----------------------------------------------------------------------------
     def check(self, a: Action) -> None:
@@ -252,8 +259,9 @@ class RobotSession:
         self.step += 1
         self.state_id = s2
         if terminated or truncated:
-            if self.camera is not None:
-                self.pending_camera = self.camera_frame(self.episode, self.step - 1)
+            last = self.camera_frame()  # the end of the episode: the object where it fell
+            if last is not None:
+                out.append(last)
             ep = self.current
             success = bool(info.get("correct", False)) if self.sorting else \
                 bool(terminated and reward > 0)
@@ -264,7 +272,7 @@ class RobotSession:
                 "object_id": ep.object_id, "run": ep.run}))
             out += self.begin()
         else:
-            out.append(self.state_message())
+            out += self.announce()
         return out
 
     # --- control ----------------------------------------------------------------------------
@@ -277,16 +285,24 @@ class RobotSession:
         held, self.held = self.held, None
         return self._execute(held) if held is not None else []
 
-    def camera_frame(self, episode: int, step: int) -> CameraFrame | None:
-        """The scene after an action: pybullet's camera, or the logic env's schematic."""
+    def camera_frame(self, motion: bool = False) -> CameraFrame | None:
+        """The scene now, tagged with the current (episode, step): pybullet's camera or the
+        logic env's schematic; None without a camera or for the gridworld."""
         rs = self.camera
         if rs is None or not isinstance(self.env, SortingEnv):
             return None
-        png = self.env.render_png() if rs.sim == "pybullet" else encode_png(
-            self.env.schematic(rs.camera_width, rs.camera_height))
-        return CameraFrame(session_id=self.session_id, episode=episode, step=step,
-                           width=rs.camera_width, height=rs.camera_height, encoding="png",
-                           data_b64=base64.b64encode(png).decode())
+        return self.encode_frame(frames.picture(self.env, rs.camera_width, rs.camera_height),
+                                 motion)
+
+    def encode_frame(self, rgb: np.ndarray, motion: bool = False) -> CameraFrame:
+        rs = self.camera
+        assert rs is not None
+        h, w = rgb.shape[:2]
+        data = (encode_image(rgb, rs.camera_encoding) if rs.jpeg_quality is None
+                else encode_image(rgb, rs.camera_encoding, rs.jpeg_quality))
+        return CameraFrame(session_id=self.session_id, episode=self.episode, step=self.step,
+                           width=w, height=h, encoding=rs.camera_encoding, motion=motion,
+                           data_b64=base64.b64encode(data).decode())
 
     def close(self) -> None:
         self.env.close()

@@ -140,13 +140,16 @@ class Bridge:
         start = getattr(self._recorder, "start", None)
         if callable(start):
             start()
+        # Both on Zenoh's receiving thread (direct), so a state's camera frame, which robot_sim
+        # sends before the state, reaches the pages before the advice request for that state
+        # (two ordinary subscribers run on two Python threads, in either order).
         self._camera_sub = bus.subscribe(self.z, topic_wildcard(Topic.CAMERA), self._on_camera,
-                                         self.rejects)
+                                         self.rejects, direct=True)
         # Advice requests also go to tablets straight from Zenoh: waiting for their commit (an
         # fsync) would be on every advice -> next options round trip. The tablet view drops the
         # committed copy; the advice itself is still acknowledged only after its commit.
         self._request_sub = bus.subscribe(self.z, topic_wildcard(Topic.ADVICE_REQUEST),
-                                          self._on_request, self.rejects)
+                                          self._on_request, self.rejects, direct=True)
 
     def close(self) -> None:
         """Stop the camera stream, flush and close the recorder (committing what it holds)."""

@@ -10,7 +10,7 @@ import zenoh
 
 from services.common import bus
 from services.common import messages as m
-from services.common.keys import build_key, liveliness_wildcard, topic_wildcard
+from services.common.keys import Topic, build_key, liveliness_wildcard, topic_wildcard
 from services.common.settings import ZenohSettings
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
@@ -77,16 +77,20 @@ def test_qos_table_reaches_the_wire(peers):
                                                    s.congestion_control))
     action = m.Action(session_id=S, state_id=0, action=1, source="policy")
     frame = m.CameraFrame(session_id=S, episode=0, step=0, width=1, height=1, data_b64="")
+    face = m.FaceAUs(session_id=S, frame=0, capture_ms=1.0, confidence=1.0, success=True,
+                     intensities={"AU01": 0.0})
 
-    def both_seen():
-        bus.send(a, action)
-        bus.send(a, frame)
-        return {"action", "camera"} <= set(seen)
+    def all_seen():
+        for msg in (action, frame, face):
+            bus.send(a, msg)
+        return {"action", "camera", "face_aus"} <= set(seen)
 
-    assert _wait(both_seen)
+    assert _wait(all_seen)
     assert seen["action"] == zenoh.CongestionControl.BLOCK
-    assert seen["camera"] == zenoh.CongestionControl.DROP
-    assert bus.qos_for(build_key(S, "camera"), reliable=True).reliable
+    assert seen["camera"] == zenoh.CongestionControl.BLOCK  # a participant decides on it
+    assert seen["face_aus"] == zenoh.CongestionControl.DROP
+    assert not bus.qos_for(build_key(S, "camera"), reliable=False).reliable
+    assert bus.TOPIC_QOS[Topic.CAMERA].priority == bus.TOPIC_QOS[Topic.STATE].priority
 
 
 def test_publishers_cache_sends_with_declared_publishers(peers):

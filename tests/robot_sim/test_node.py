@@ -86,7 +86,8 @@ def node(router: str, z: zenoh.Session, tmp_path_factory: pytest.TempPathFactory
     (labs / "tiny.yaml").write_text(LAB_SORTING)
     (labs / "grid.yaml").write_text(LAB_GRID)
     settings = Settings(zenoh=client_settings(router), instance="t-logic", protocol_dir=labs,
-                        robot_sim=RobotSimSettings(sim="logic", camera=True))
+                        robot_sim=RobotSimSettings(sim="logic", camera=True, camera_width=320,
+                                                   camera_height=240, camera_encoding="png"))
     stop = threading.Event()
     ready: queue.Queue[rn.RobotSimNode] = queue.Queue()
     t = threading.Thread(target=rn.main, args=(settings, stop, ready.put), daemon=True)
@@ -185,13 +186,18 @@ def test_episodes_rewards_and_camera(node: rn.RobotSimNode, z: zenoh.Session) ->
     ep1 = wait_until(lambda: s.of(Episode)[1:], what="episode 1")[0]
     assert ep1.return_ == -10.0 and ep1.success is False
     assert s.state().episode == 2 and s.state().object_id == plan[2].object_id
-    # One PNG picture of the flat schematic per executed action.
-    frames = wait_until(lambda: len(s.of(CameraFrame)) >= 8 and s.of(CameraFrame), what="frames")
-    assert len(frames) == 8
+    # A picture of every state entered, each received before its state: episode 0's five
+    # (home, object, lifted, at the box, dropped), episode 1's five, episode 2's first.
+    frames = s.of(CameraFrame)
+    assert [(f.episode, f.step) for f in frames] == [(0, k) for k in range(5)] + [
+        (1, k) for k in range(5)] + [(2, 0)]
+    order = [(type(m), m.episode, m.step) for m in s.msgs if isinstance(m, (CameraFrame, State))]
+    for st in s.of(State):
+        assert order.index((CameraFrame, st.episode, st.step)) < order.index(
+            (State, st.episode, st.step))
     png = base64.b64decode(frames[-1].data_b64)
-    assert png[:8] == b"\x89PNG\r\n\x1a\n"
-    assert struct.unpack(">II", png[16:24]) == (320, 240)
-    assert [(f.episode, f.step) for f in frames[:4]] == [(0, 0), (0, 1), (0, 2), (0, 3)]
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"  # the lab's node sends PNG, 320x240
+    assert struct.unpack(">II", png[16:24]) == (320, 240) and not frames[-1].motion
     s.control("stop")
     s.close()
 
@@ -308,8 +314,7 @@ def test_gridworld_protocol(node: rn.RobotSimNode, z: zenoh.Session) -> None:
     assert st.actions == [0, 1, 2, 3] and st.action_names == ["UP", "DOWN", "LEFT", "RIGHT"]
     t = s.act(0)
     assert t.reward in (-1.0, 100.0, -100.0)
-    time.sleep(0.2)
-    assert not s.of(CameraFrame)  # no picture of the gridworld
+    assert not s.of(CameraFrame)  # no picture of the gridworld (it would precede the states)
     s.control("stop")
     s.close()
 
@@ -332,10 +337,15 @@ def test_pybullet_service_subprocess(router: str, z: zenoh.Session, tmp_path: Pa
         ts = s.play(sort_into(EX1A.correct_box_for(obj.id)))
         assert ts[1].sensed_weight == obj.weight  # sensed from the constraint force
         assert ts[-1].reward == 10.0 and ts[-1].done
-        frames = wait_until(lambda: len(s.of(CameraFrame)) >= 4 and s.of(CameraFrame), 10,
-                            "camera frames")
-        png = base64.b64decode(frames[0].data_b64)
-        assert png[:8] == b"\x89PNG\r\n\x1a\n" and struct.unpack(">II", png[16:24]) == (320, 240)
+        # the module's logic node serves this session too (PNG): the physics frames are JPEG,
+        # the defaults, 640x480
+        def physics() -> list[CameraFrame]:
+            return [f for f in s.of(CameraFrame) if f.encoding == "jpeg"]
+
+        frames = wait_until(lambda: len(physics()) >= 6 and physics(), 10, "camera frames")
+        assert [(f.episode, f.step) for f in frames[:6]] == [(0, k) for k in range(5)] + [(1, 0)]
+        assert base64.b64decode(frames[0].data_b64)[:2] == b"\xff\xd8"
+        assert (frames[0].width, frames[0].height) == (640, 480)
         s.close()
     finally:
         proc.send_signal(signal.SIGTERM)

@@ -114,14 +114,31 @@ def test_pause_holds_one_action_until_resume() -> None:
     assert rs.resume() == []
 
 
-def test_camera_frames_of_the_logic_schematic() -> None:
-    rs = session(plan_from_protocol(EX1A), camera=LOGIC)
-    rs.begin()
-    frame = rs.camera_frame(rs.episode, rs.step)
+def test_a_frame_of_every_state_entered_before_the_state() -> None:
+    plan = plan_from_protocol(EX1A)
+    rs = session(plan, camera=LOGIC)
+    out = rs.begin()
+    assert [type(m) for m in out] == [CameraFrame, State]
+    first = out[0]
+    assert isinstance(first, CameraFrame) and (first.episode, first.step) == (0, 0)
+    assert first.encoding == "jpeg" and not first.motion
+    assert (first.width, first.height) == (LOGIC.camera_width, LOGIC.camera_height)
+    assert base64.b64decode(first.data_b64)[:2] == b"\xff\xd8"  # JPEG
+    out = rs.handle_action(act(rs, GO_TO_OBJECT))
+    assert [type(m) for m in out] == [Transition, CameraFrame, State]
+    assert (out[1].episode, out[1].step) == (out[2].episode, out[2].step) == (0, 1)  # type: ignore[union-attr]
+    for a in sort_into(EX1A.correct_box_for(plan.episodes[0].object_id))[1:]:
+        out = rs.handle_action(act(rs, a))
+    # the episode's last state (the object in its box), then the next episode's first
+    assert [type(m) for m in out] == [Transition, CameraFrame, Episode, CameraFrame, State]
+    assert [(m.episode, m.step) for m in out if isinstance(m, CameraFrame)] == [(0, 4), (1, 0)]
+    png = RobotSimSettings(sim="logic", camera_encoding="png", camera_width=64, camera_height=48)
+    rs2 = session(plan, camera=png)
+    frame = rs2.begin()[0]
     assert isinstance(frame, CameraFrame) and frame.encoding == "png"
-    assert (frame.width, frame.height) == (LOGIC.camera_width, LOGIC.camera_height)
     assert base64.b64decode(frame.data_b64)[:8] == b"\x89PNG\r\n\x1a\n"
-    assert session(plan_from_protocol(EX1A)).camera_frame(0, 0) is None  # camera off
+    assert (frame.width, frame.height) == (64, 48)
+    assert [type(m) for m in session(plan).begin()] == [State]  # camera off
     assert isinstance(rs.env, SortingEnv)
 
 
