@@ -128,7 +128,8 @@ class Stack:
         self.protocol_dir = proto_dir
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "LUNAA__LOG_LEVEL": "WARNING",
                "LUNAA__PROTOCOL_DIR": str(proto_dir), "LUNAA_PROTOCOL_DIR": str(proto_dir),
-               "LUNAA__ROBOT_SIM__CAMERA": "true" if camera else "false"}
+               "LUNAA__ROBOT_SIM__CAMERA": "true" if camera else "false",
+               "LUNAA__ROBOT_SIM__ACTION_PACE_S": "0"}  # robot_sim as fast as it can
         self.procs["router"] = self._spawn("router", [sys.executable, "-m", "services.cli",
                                                       "router", "--listen", self.endpoint], env)
         for name in SERVICES:

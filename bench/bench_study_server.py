@@ -123,7 +123,8 @@ def main() -> int:
     endpoint = bus.free_tcp_endpoint()
     router = bus.open_router(endpoint)
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "LUNAA__LOG_LEVEL": "WARNING",
-           "LUNAA_EXPERIMENTER_TOKEN": TOKEN}
+           "LUNAA_EXPERIMENTER_TOKEN": TOKEN,
+           "LUNAA__ROBOT_SIM__ACTION_PACE_S": "0"}  # robot_sim as fast as it can
     procs = {}
     try:
         for name in SERVICES:

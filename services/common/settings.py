@@ -99,6 +99,11 @@ class RobotSimSettings(BaseModel):
     """JPEG is about a sixth of the PNG at 640x480 (the logic schematic is small either way)."""
     jpeg_quality: int | None = Field(default=None, ge=1, le=95)
     """None: the renderer's default (``services/robot_sim/render.py``)."""
+    action_pace_s: float | None = Field(default=None, ge=0)
+    """Overrides the protocol's ``motion.action_pace_s`` when set (0: actions at once, e.g. for
+    tests and simulations; a pace only applies while the camera is on)."""
+    motion_frames: int | None = Field(default=None, ge=0, le=12)
+    """Overrides the protocol's ``motion.frames`` when set."""
 
 
 def _default_instance() -> str:

@@ -40,6 +40,9 @@ feedback_after_episode: false
 may_reject_advice: false
 max_steps_per_episode: 10
 weight_threshold_kg: 0.6
+# Each action shown as motion (4 pictures) over at least 1 s, so a person can follow the robot,
+# the robot-alone run above all.
+motion: {action_pace_s: 1.0, frames: 4}
 instructions: |
   Please help the robot sort the blue and orange objects into the boxes.
   At every step the tablet shows what the robot can do next. Tap the action you think the

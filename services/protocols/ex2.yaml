@@ -62,6 +62,9 @@ feedback_after_episode: true
 may_reject_advice: true
 max_steps_per_episode: 10
 weight_threshold_kg: 0.6
+# Each action shown as motion (4 pictures) over at least 1 s, so a person can follow the robot,
+# the robot-alone run above all.
+motion: {action_pace_s: 1.0, frames: 4}
 instructions: |
   Please help the robot sort the objects by weight into the boxes labelled light, medium and
   heavy. You can see what each object is filled with; the exact weight limits of the boxes are

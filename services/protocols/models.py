@@ -82,6 +82,18 @@ class AdvicePhase(_Strict):
     time. Unused without a timeout."""
 
 
+class Motion(_Strict):
+    """How robot_sim shows its actions while a camera is on, so that a person can follow them."""
+
+    action_pace_s: float = Field(default=0.0, ge=0, le=30)
+    """Shortest time one action takes to show: its motion pictures are spread over it and its
+    outcome (transition, the next state's picture, the state) follows at its end, e.g. 1 s so
+    the robot-alone run can be watched. 0: at once. Applies to every action, advised or not."""
+    frames: int = Field(default=0, ge=0, le=12)
+    """Pictures of each action's motion (``camera`` frames with ``motion: true``; the pybullet
+    scene draws them, the logic schematic has none)."""
+
+
 class GridworldTask(_Strict):
     """A gridworld session (Sec. IV-A) served like the sorting task."""
 
@@ -126,6 +138,8 @@ class Protocol(_Strict):
     max_steps_per_episode: int = Field(default=10, ge=1)
     weight_threshold_kg: float = Field(default=0.6, gt=0)
     """The arm senses HIGH above this mass."""
+    motion: Motion = Field(default_factory=Motion)
+    """The robot's actions as motion on the tablet (robot_sim settings may override the pace)."""
     instructions: str = Field(min_length=1)
     """Text shown to the participant before the session."""
 

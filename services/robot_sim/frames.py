@@ -1,19 +1,20 @@
-"""Camera pictures of a session's sorting env: the still of a state and a few frames of a motion
-(``render.encode_image`` encodes them for the wire).
+"""Camera pictures of a session's sorting env, encoded for the wire: the still of a state and a
+few pictures of an action's motion.
 
-The pybullet env gives its camera (``SortingScene.camera_rgb``), the logic env its flat
-schematic. Motion frames exist only with physics: the scene runs an action's motion at once,
-and :meth:`MotionFrames.step` takes pictures at evenly spaced points of it (spaced by the number
-of simulation steps the same action took last time), so a page can replay the motion.
+The scene module draws them (h-scene's ``render_frame`` / ``render_motion`` on the envs); until
+an env has those, this module takes the pictures itself: pybullet's camera or the logic env's
+schematic for a still, and for a motion pictures at evenly spaced points of the action's
+simulation steps (spaced by the steps the same action took last time). The logic env has no
+motion pictures.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
+from services.robot_sim.render import Encoding, encode_image
 from services.robot_sim.sorting import SortingEnv
 
 StepResult = tuple[int, float, bool, bool, dict[str, Any]]
@@ -21,44 +22,57 @@ FIRST_GUESS_STEPS = 150
 """Simulation steps an action is expected to take before it was seen once (1/240 s each)."""
 
 
-def picture(env: SortingEnv, width: int, height: int) -> np.ndarray:
-    """The scene now, ``(H, W, 3)`` uint8: pybullet's camera, or the logic env's schematic."""
+def _encode(rgb: np.ndarray, encoding: Encoding, quality: int | None) -> bytes:
+    return encode_image(rgb, encoding) if quality is None else encode_image(rgb, encoding,
+                                                                            quality)
+
+
+def _picture(env: SortingEnv) -> np.ndarray:
     scene = getattr(env, "scene", None)
     if scene is not None:
         return np.asarray(scene.camera_rgb())
-    return env.schematic(width, height)
+    size = getattr(env, "image_size", None)
+    return env.schematic(*size) if size else env.schematic()
 
 
-class MotionFrames:
-    """Takes up to ``n`` pictures during one action of a pybullet env (none in logic mode)."""
+def render_frame(env: SortingEnv, encoding: Encoding = "jpeg",
+                 quality: int | None = None) -> bytes:
+    """The scene now, encoded: pybullet's camera, or the logic env's schematic."""
+    own = getattr(env, "render_frame", None)
+    if own is not None:
+        return bytes(own(encoding) if quality is None else own(encoding, quality))
+    return _encode(_picture(env), encoding, quality)
 
-    def __init__(self) -> None:
-        self._steps: dict[int, int] = {}
-        """Simulation steps each action took the last time it ran."""
 
-    def step(self, env: SortingEnv, action: int, n: int,
-             take: Callable[[], np.ndarray]) -> tuple[StepResult, list[np.ndarray]]:
-        """``env.step(action)`` and the pictures ``take()`` gave at k / (n + 1) of the motion,
-        k = 1..n (fewer when the motion is shorter than last time)."""
-        scene = getattr(env, "scene", None)
-        if n <= 0 or scene is None:
-            return env.step(action), []
-        expected = self._steps.get(action, FIRST_GUESS_STEPS)
-        marks = [expected * k / (n + 1) for k in range(1, n + 1)]
-        shots: list[np.ndarray] = []
-        start = scene.steps
-        inner = scene._step
+def render_motion(env: SortingEnv, action: int, n: int, encoding: Encoding = "jpeg",
+                  quality: int | None = None) -> tuple[StepResult, list[bytes]]:
+    """``env.step(action)`` and up to ``n`` encoded pictures of the motion, in order (none in
+    logic mode, none for an impossible action)."""
+    own = getattr(env, "render_motion", None)
+    if own is not None:
+        r = own(action, n, encoding) if quality is None else own(action, n, encoding, quality)
+        return (r[0], r[1], r[2], r[3], r[4]), list(r[5])
+    scene = getattr(env, "scene", None)
+    if n <= 0 or scene is None:
+        return env.step(action), []
+    steps_of: dict[int, int] = env.__dict__.setdefault("_motion_steps", {})  # action -> steps
+    expected = steps_of.get(action, FIRST_GUESS_STEPS)
+    marks = [expected * k / (n + 1) for k in range(1, n + 1)]
+    shots: list[bytes] = []
+    start = scene.steps
+    inner = scene._step
 
-        def counted(k: int) -> None:
-            inner(k)
-            while marks and scene.steps - start >= marks[0]:
-                marks.pop(0)
-                shots.append(take())
+    def counted(k: int) -> None:
+        inner(k)
+        while marks and scene.steps - start >= marks[0]:
+            marks.pop(0)
+            shots.append(_encode(_picture(env), encoding, quality))
 
-        scene._step = counted
-        try:
-            result = env.step(action)
-        finally:
-            del scene._step  # the class's own method again
-        self._steps[action] = max(scene.steps - start, 1)
-        return result, shots
+    scene._step = counted
+    try:
+        result = env.step(action)
+    finally:
+        del scene._step  # the class's own method again
+    if scene.steps > start:
+        steps_of[action] = scene.steps - start
+    return result, shots

@@ -15,6 +15,11 @@ state). Every state the robot enters (an episode's first state after the reset, 
 state, an episode's last) gets a ``camera`` frame tagged with its (episode, step), sent before
 the ``state`` (JPEG by default; the pybullet camera with physics, a flat schematic in logic
 mode; none for the gridworld). After the protocol's last episode nothing more is sent.
+
+With the camera on, the protocol's ``motion`` shows each action as motion at a pace a person
+can follow: the action runs at once, its motion pictures and its outcome are sent at their
+times by the worker's deadline thread (:meth:`RobotSimNode.tick`), so a paced session never
+holds up the others.
 A real robot replaces this service by honouring the same topics (docs/PROTOCOL.md).
 """
 
@@ -28,7 +33,7 @@ import zenoh
 
 from services.common import bus
 from services.common.keys import SessionKey, Topic
-from services.common.messages import Action, Control, Message, Rejected, Transition
+from services.common.messages import Action, Control, Message, Rejected, Transition, now_ms
 from services.common.settings import Settings
 from services.common.worker import Worker
 from services.robot_sim.session import RobotSession, TaskPlan, is_reattach, plan_from_protocol
@@ -77,8 +82,11 @@ class RobotSimNode:
         if len(self.sessions) >= MAX_SESSIONS:
             raise Rejected("too_many_sessions", f"{len(self.sessions)} sessions running")
         env = plan.make_env(self.rs)
+        pace = plan.action_pace_s if self.rs.action_pace_s is None else self.rs.action_pace_s
+        n_motion = plan.motion_frames if self.rs.motion_frames is None else self.rs.motion_frames
         rs = self.sessions[sid] = RobotSession(sid, plan, env, seed=c.seed or 0,
-                                                camera=self.rs if self.rs.camera else None)
+                                                camera=self.rs if self.rs.camera else None,
+                                                pace_s=pace, motion_frames=n_motion)
         rs.index = index - 1  # begin() moves on to the episode at ``index``
         log.info("session %s %s: %s, %d episodes, %s sim", sid,
                  "started" if from_episode is None else f"re-attached at episode {from_episode}",
@@ -92,7 +100,8 @@ class RobotSimNode:
             old.close()
             self.pubs.forget(sid)
 
-    def handle(self, key: SessionKey, msg: Message) -> list[Message]:
+    def handle(self, key: SessionKey, msg: Message, now: float = 0.0) -> list[Message]:
+        """What to send now for ``msg`` (``now``: epoch ms; paced outcomes come by tick)."""
         sid = key.session_id
         if isinstance(msg, Control):
             if msg.command == "start":
@@ -113,8 +122,8 @@ class RobotSimNode:
             elif msg.command == "pause":
                 rs.pause()
             else:
-                out = rs.resume()
-                if is_reattach(msg) and not out and not rs.finished:
+                out = rs.resume(now)
+                if is_reattach(msg) and not out and not rs.finished and not rs.scheduled:
                     out = rs.announce()  # a restarted learner needs the state again
                 return out
             return []
@@ -122,28 +131,41 @@ class RobotSimNode:
             rs = self.sessions.get(sid)
             if rs is None:
                 raise Rejected("unknown_session", f"action for unknown session {sid!r}")
-            return rs.handle_action(msg)
+            return rs.handle_action(msg, now)
         return []
 
-    def process(self, key: SessionKey, msg: Message, more: bool = False) -> None:
-        """Handle one message and publish what follows from it, in order (a state's camera
-        frame before the state).
+    def process(self, key: SessionKey, msg: Message, more: bool = False) -> float | None:
+        """Handle one message and publish what follows from it now, in order (a state's camera
+        frame before the state); return when the rest of a paced action is due (epoch ms).
 
         All but the last message are batched; the last one flushes them (express) unless more
         input is queued (``more``)."""
-        out = self.handle(key, msg)
+        self._publish(key.session_id, self.handle(key, msg, now_ms()), more)
+        rs = self.sessions.get(key.session_id)
+        return rs.next_due_ms() if rs is not None else None
+
+    def _publish(self, sid: str, out: list[Message], more: bool = False) -> None:
         for i, m in enumerate(out):
             self.pubs.send(m, batch=more or i < len(out) - 1)
         if not any(isinstance(m, Transition) for m in out):
             return
         self.transitions += 1
-        rs = self.sessions.get(key.session_id)
-        if rs is not None and rs.finished:
+        rs = self.sessions.get(sid)
+        if rs is not None and rs.finished and not rs.scheduled:
             log.info("session %s: all %d episodes played", rs.session_id, len(rs.plan.episodes))
 
     def tick(self, now: float) -> float | None:
-        """robot_sim has no deadlines: an action is executed when it arrives."""
-        return None
+        """Send what paced actions have due (their motion frames, then their outcome); return
+        the next such time (epoch ms). Nothing here waits: the worker wakes for each."""
+        nxt: float | None = None
+        for sid, rs in list(self.sessions.items()):
+            if not rs.scheduled:
+                continue
+            self._publish(sid, rs.due(now))
+            d = rs.next_due_ms()
+            if d is not None:
+                nxt = d if nxt is None else min(nxt, d)
+        return nxt
 
     def close(self) -> None:
         for sid in list(self.sessions):

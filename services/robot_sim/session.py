@@ -9,6 +9,7 @@ client, freed by :meth:`RobotSession.close`).
 from __future__ import annotations
 
 import base64
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from importlib import resources
@@ -32,7 +33,6 @@ from services.robot_sim.factory import make_sorting_env
 from services.robot_sim.gridworld import MAX_STEPS as GRID_MAX_STEPS
 from services.robot_sim.gridworld import Action as GridAction
 from services.robot_sim.gridworld import GridWorldEnv, Layout
-from services.robot_sim.render import encode_image
 from services.robot_sim.sorting import GRASP, SortingEnv, SortObject, Weight
 
 if TYPE_CHECKING:
@@ -67,6 +67,10 @@ class TaskPlan:
     """Mass above which the physics arm senses HIGH."""
     first_episode: int = 0
     """Number of the first episode (a single run of a protocol keeps the protocol's numbers)."""
+    action_pace_s: float = 0.0
+    """Shortest time an action takes to show, camera on (the protocol's ``motion``)."""
+    motion_frames: int = 0
+    """Pictures of each action's motion, camera on (the protocol's ``motion``)."""
 
     def make_env(self, rs: RobotSimSettings) -> SortingEnv | GridWorldEnv:
         if self.kind == "gridworld":
@@ -128,15 +132,23 @@ def plan_from_protocol(protocol: Protocol, run: int | None = None) -> TaskPlan:
                     correct_box={Weight[w]: b for w, b in protocol.correct_box.items()},
                     box_labels=tuple(b.label for b in boxes),
                     max_steps=protocol.max_steps_per_episode,
-                    threshold_kg=protocol.weight_threshold_kg)
+                    threshold_kg=protocol.weight_threshold_kg,
+                    action_pace_s=protocol.motion.action_pace_s,
+                    motion_frames=protocol.motion.frames)
 
 
 # --- one session ----------------------------------------------------------------------------
 class RobotSession:
-    """One session's env and the step protocol around it; pure apart from the env's physics."""
+    """One session's env and the step protocol around it; pure apart from the env's physics.
+
+    Messages in, messages out, the clock passed in (epoch ms). With a camera and a pace
+    (``pace_s`` > 0) an action is shown over that time: it runs at once, but its motion frames
+    are due at k / (n + 1) of the pace and its outcome (transition, the next state's picture and
+    the state) at its end; :meth:`due` hands over what is due, :meth:`next_due_ms` says when."""
 
     def __init__(self, session_id: str, plan: TaskPlan, env: SortingEnv | GridWorldEnv,
-                 seed: int = 0, camera: RobotSimSettings | None = None) -> None:
+                 seed: int = 0, camera: RobotSimSettings | None = None, *,
+                 pace_s: float = 0.0, motion_frames: int = 0) -> None:
         if not plan.episodes:
             raise ValueError("the protocol has no episodes to play")
         self.session_id = session_id
@@ -154,6 +166,11 @@ class RobotSession:
         self.last_info: dict[str, Any] = {}
         self.camera = camera
         """Camera settings, or None for no camera frames."""
+        shows = camera is not None and isinstance(env, SortingEnv)
+        self.pace_ms = 1000.0 * pace_s if shows else 0.0
+        self.motion_frames = motion_frames if shows else 0
+        self.scheduled: deque[tuple[float, list[Message]]] = deque()
+        """Messages of the action being shown, with the time each batch is due (epoch ms)."""
         self._possible = [tuple(int(a) for a in np.flatnonzero(row)) for row in env.tables.valid]
         """Possible actions per state (the env's tables do not change)."""
 
@@ -234,16 +251,47 @@ class RobotSession:
         if self.held is not None:
             raise Rejected("duplicate_action", "an action for this step is already held")
 
-    def handle_action(self, a: Action) -> list[Message]:
+    def handle_action(self, a: Action, now_ms: float = 0.0) -> list[Message]:
+        """The messages due now for action ``a`` (the rest are scheduled, see the class)."""
         self.check(a)
         if self.paused:
             self.held = a
             return []
-        return self._execute(a)
+        return self._show(a, now_ms)
 
-    def _execute(self, a: Action) -> list[Message]:
+    def _show(self, a: Action, now_ms: float) -> list[Message]:
+        episode, step = self.episode, self.step
+        motion: list[bytes] = []
+        if self.motion_frames and isinstance(self.env, SortingEnv):
+            rs = self.camera
+            assert rs is not None
+            result, motion = frames.render_motion(self.env, a.action, self.motion_frames,
+                                                  rs.camera_encoding, rs.jpeg_quality)
+        else:
+            result = self.env.step(a.action)
+        pictures = [self._frame_message(data, episode, step, motion=True) for data in motion]
+        out = self._outcome(a, *result)
+        if not self.pace_ms:
+            return pictures + out
+        n = len(pictures)
+        for k, picture in enumerate(pictures, start=1):
+            self.scheduled.append((now_ms + self.pace_ms * k / (n + 1), [picture]))
+        self.scheduled.append((now_ms + self.pace_ms, out))
+        return self.due(now_ms)
+
+    def due(self, now_ms: float) -> list[Message]:
+        """Scheduled messages due at ``now_ms``, in order."""
+        out: list[Message] = []
+        while self.scheduled and self.scheduled[0][0] <= now_ms:
+            out += self.scheduled.popleft()[1]
+        return out
+
+    def next_due_ms(self) -> float | None:
+        return self.scheduled[0][0] if self.scheduled else None
+
+    def _outcome(self, a: Action, s2: int, reward: float, terminated: bool, truncated: bool,
+                 info: dict[str, Any]) -> list[Message]:
         s = self.state_id
-        s2, reward, terminated, truncated, info = self.env.step(a.action)
         self.last_info = info
         s2 = int(s2)
         sensed = info.get("sensed_weight")
@@ -279,29 +327,28 @@ class RobotSession:
     def pause(self) -> None:
         self.paused = True
 
-    def resume(self) -> list[Message]:
+    def resume(self, now_ms: float = 0.0) -> list[Message]:
         """Continue; an action that arrived while paused is executed now."""
         self.paused = False
         held, self.held = self.held, None
-        return self._execute(held) if held is not None else []
+        return self._show(held, now_ms) if held is not None else []
 
-    def camera_frame(self, motion: bool = False) -> CameraFrame | None:
+    def camera_frame(self) -> CameraFrame | None:
         """The scene now, tagged with the current (episode, step): pybullet's camera or the
         logic env's schematic; None without a camera or for the gridworld."""
         rs = self.camera
         if rs is None or not isinstance(self.env, SortingEnv):
             return None
-        return self.encode_frame(frames.picture(self.env, rs.camera_width, rs.camera_height),
-                                 motion)
+        data = frames.render_frame(self.env, rs.camera_encoding, rs.jpeg_quality)
+        return self._frame_message(data, self.episode, self.step)
 
-    def encode_frame(self, rgb: np.ndarray, motion: bool = False) -> CameraFrame:
+    def _frame_message(self, data: bytes, episode: int, step: int,
+                       motion: bool = False) -> CameraFrame:
         rs = self.camera
         assert rs is not None
-        h, w = rgb.shape[:2]
-        data = (encode_image(rgb, rs.camera_encoding) if rs.jpeg_quality is None
-                else encode_image(rgb, rs.camera_encoding, rs.jpeg_quality))
-        return CameraFrame(session_id=self.session_id, episode=self.episode, step=self.step,
-                           width=w, height=h, encoding=rs.camera_encoding, motion=motion,
+        return CameraFrame(session_id=self.session_id, episode=episode, step=step,
+                           width=rs.camera_width, height=rs.camera_height,
+                           encoding=rs.camera_encoding, motion=motion,
                            data_b64=base64.b64encode(data).decode())
 
     def close(self) -> None:

@@ -75,7 +75,9 @@ class OwnStack:
         self.port = free_port()
         self.token = new_token()
         self.router = bus.open_router(self.endpoint)
-        env = {TOKEN_ENV: self.token, "LUNAA__ROBOT_SIM__CAMERA": "true" if camera else "false"}
+        # simulated participants need no time to watch: robot_sim acts at once (no pace)
+        env = {TOKEN_ENV: self.token, "LUNAA__ROBOT_SIM__CAMERA": "true" if camera else "false",
+               "LUNAA__ROBOT_SIM__ACTION_PACE_S": "0"}
         children = [Child(name, service_argv(name, self.endpoint, sim=sim), env=env,
                           log_path=self.log_dir / f"{name}.log") for name in SERVICES]
         children.append(Child("serve", serve_argv(

@@ -167,7 +167,8 @@ class Stack:
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
         self.procs: list[Proc] = []
-        env = {"LUNAA_EXPERIMENTER_TOKEN": TOKEN}
+        # robot_sim acts at once (the protocols' 1 s pace would make whole sessions slow)
+        env = {"LUNAA_EXPERIMENTER_TOKEN": TOKEN, "LUNAA__ROBOT_SIM__ACTION_PACE_S": "0"}
         router = self._spawn("router", [sys.executable, "-m", "services.cli", "router",
                                         "--listen", self.endpoint], env)
         wait_until(lambda: "ready" in router.log() or not router.alive(), 20, what="router")

@@ -83,7 +83,8 @@ class BridgeTap:
 @pytest.fixture
 def tap(lab: Lab, tmp_path: Path) -> Iterator[tuple[zenoh.Session, BridgeTap]]:
     lab.env.update({"LUNAA__ROBOT_SIM__CAMERA": "true", "LUNAA__ROBOT_SIM__CAMERA_WIDTH": "320",
-                    "LUNAA__ROBOT_SIM__CAMERA_HEIGHT": "240"})
+                    "LUNAA__ROBOT_SIM__CAMERA_HEIGHT": "240",
+                    "LUNAA__ROBOT_SIM__ACTION_PACE_S": "0", "LUNAA__ROBOT_SIM__MOTION_FRAMES": "0"})
     lab.service("learner")
     lab.service("robot_sim", "--sim", "pybullet")
     z = lab.client()

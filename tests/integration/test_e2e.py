@@ -82,7 +82,8 @@ class Inconsistent:
 def _stack(lab: Lab, sim: str) -> zenoh.Session:
     lab.env["LUNAA__ROBOT_SIM__CAMERA"] = "false" if sim == "logic" else "true"
     lab.env.update({"LUNAA__ROBOT_SIM__CAMERA_WIDTH": "320",  # a quarter of the render cost
-                    "LUNAA__ROBOT_SIM__CAMERA_HEIGHT": "240"})
+                    "LUNAA__ROBOT_SIM__CAMERA_HEIGHT": "240",
+                    "LUNAA__ROBOT_SIM__ACTION_PACE_S": "0", "LUNAA__ROBOT_SIM__MOTION_FRAMES": "0"})
     procs = {name: lab.service(name, *(["--sim", sim] if name == "robot_sim" else []))
              for name in SERVICES}
     z = lab.client()

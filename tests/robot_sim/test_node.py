@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import contextlib
 import os
 import queue
 import signal
@@ -87,7 +88,15 @@ def node(router: str, z: zenoh.Session, tmp_path_factory: pytest.TempPathFactory
     (labs / "grid.yaml").write_text(LAB_GRID)
     settings = Settings(zenoh=client_settings(router), instance="t-logic", protocol_dir=labs,
                         robot_sim=RobotSimSettings(sim="logic", camera=True, camera_width=320,
-                                                   camera_height=240, camera_encoding="png"))
+                                                   camera_height=240, camera_encoding="png",
+                                                   action_pace_s=0))
+    with running(settings, z) as n:
+        yield n
+
+
+@contextlib.contextmanager
+def running(settings: Settings, z: zenoh.Session) -> Iterator[rn.RobotSimNode]:
+    """robot_sim's ``main`` on a thread, up (its token seen) until the block ends."""
     stop = threading.Event()
     ready: queue.Queue[rn.RobotSimNode] = queue.Queue()
     t = threading.Thread(target=rn.main, args=(settings, stop, ready.put), daemon=True)
@@ -325,7 +334,9 @@ def test_pybullet_service_subprocess(router: str, z: zenoh.Session, tmp_path: Pa
         proc = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "service", "robot_sim", "--mode", "client",
              "--connect", router, "--sim", "pybullet"], cwd=ROOT, stdout=log,
-            stderr=subprocess.STDOUT, env={**os.environ, "LUNAA__INSTANCE": "t-physics"})
+            stderr=subprocess.STDOUT, env={**os.environ, "LUNAA__INSTANCE": "t-physics",
+                                           "LUNAA__ROBOT_SIM__ACTION_PACE_S": "0",
+                                           "LUNAA__ROBOT_SIM__MOTION_FRAMES": "0"})
     token = "lunaa/v1/services/robot_sim/t-physics"
     try:
         wait_until(lambda: token in bus.alive(z, liveliness_wildcard("robot_sim"), 1.0)

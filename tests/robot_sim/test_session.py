@@ -146,3 +146,46 @@ def test_reattach_is_a_resume_with_the_protocol() -> None:
     assert is_reattach(Control(session_id="s", command="resume", protocol="ex1a", episode=2))
     assert not is_reattach(Control(session_id="s", command="resume"))
     assert not is_reattach(Control(session_id="s", command="start", protocol="ex1a"))
+
+
+def test_a_paced_action_shows_over_its_pace_time_passed_in() -> None:
+    plan = plan_from_protocol(EX1A)
+    rs = RobotSession("s", plan, plan.make_env(LOGIC), camera=LOGIC, pace_s=1.0, motion_frames=3)
+    rs.begin()
+    t0 = 1_000_000.0
+    assert rs.handle_action(act(rs, GO_TO_OBJECT), t0) == []  # the logic env has no motion
+    assert rs.next_due_ms() == t0 + 1000.0
+    assert rs.due(t0 + 999.0) == []
+    with pytest.raises(Rejected) as err:  # the same action again while it is shown
+        rs.handle_action(act(rs, GO_TO_OBJECT, step=0), t0 + 10)
+    assert err.value.reason == "stale_action"
+    out = rs.due(t0 + 1000.0)
+    assert [type(m) for m in out] == [Transition, CameraFrame, State]
+    assert rs.next_due_ms() is None and not rs.scheduled
+    # without a camera nothing is shown, so nothing is paced
+    quick = RobotSession("q", plan, plan.make_env(LOGIC), pace_s=1.0, motion_frames=3)
+    quick.begin()
+    assert [type(m) for m in quick.handle_action(act(quick, GO_TO_OBJECT), t0)] == [
+        Transition, State]
+
+
+def test_motion_pictures_of_the_pybullet_arm_come_before_the_outcome() -> None:
+    small = RobotSimSettings(sim="pybullet", camera_width=64, camera_height=48)
+    plan = plan_from_protocol(EX1A)
+    rs = RobotSession("p", plan, plan.make_env(small), camera=small, pace_s=2.0,
+                      motion_frames=3)
+    try:
+        rs.begin()
+        t0 = 5_000.0
+        rs.handle_action(act(rs, GO_TO_OBJECT), t0)
+        times = [t for t, _ in rs.scheduled]
+        assert times == sorted(times) and times[-1] == t0 + 2000.0
+        sent = [m for t in times for m in rs.due(t)]
+        motion = [m for m in sent if isinstance(m, CameraFrame) and m.motion]
+        assert 1 <= len(motion) <= 3
+        assert all((m.episode, m.step) == (0, 0) for m in motion)  # the action's state
+        assert all(base64.b64decode(m.data_b64)[:2] == b"\xff\xd8" for m in motion)
+        assert [type(m) for m in sent[len(motion):]] == [Transition, CameraFrame, State]
+        assert sent[:len(motion)] == motion  # the pictures first, then the outcome
+    finally:
+        rs.close()

@@ -25,7 +25,8 @@ def services(router: str, peer: zenoh.Session) -> Iterator[None]:
     from services.learner import node as learner
     from services.robot_sim import node as robot_sim
 
-    settings = load_settings(connect=[router], mode="peer", robot_sim={"sim": "logic"})
+    settings = load_settings(connect=[router], mode="peer",
+                             robot_sim={"sim": "logic", "action_pace_s": 0})
     stop = threading.Event()
     threads = [threading.Thread(target=m.main, args=(settings, stop), daemon=True)
                for m in (learner, robot_sim)]
