@@ -267,6 +267,11 @@ def latest_events(db: Session, *, session_id: str, n: int = 200) -> list[Event]:
     return list(reversed(list(db.scalars(query))))
 
 
+def get_event(db: Session, *, session_id: str, seq: int) -> Event | None:
+    """The session's event number ``seq``, if any."""
+    return db.scalar(select(Event).where(Event.session_id == session_id, Event.seq == seq))
+
+
 def last_event(db: Session, *, session_id: str, topic: str) -> Event | None:
     """The session's most recent event of ``topic``, if any."""
     query = (select(Event).where(Event.session_id == session_id, Event.topic == topic)
@@ -302,7 +307,8 @@ def _commit(db: Session, duplicate: str) -> None:
 
 __all__ = ["EXPORT_COLUMNS", "JOIN_CODE_ALPHABET", "NewEvent", "UnknownSession", "add_events",
            "append_events", "append_many", "create_participant", "create_session",
-           "create_study", "get_participant", "get_session", "get_session_by_join_code",
+           "create_study", "get_event", "get_participant", "get_session",
+           "get_session_by_join_code",
            "iter_export_rows", "latest_events", "list_events", "list_participants",
            "list_sessions", "new_join_code", "reserve_seqs", "set_status", "StatusConflict",
            "transition_status"]

@@ -255,9 +255,95 @@ async function exportSession(sessionId, format) {
   }
 }
 
+// --- recorded camera frames of the watched session (GET .../frames, kept with --record-camera)
+
+const FRAME_PAGE = 1000;
+const frames = { sessionId: null, list: [], index: 0, url: null, loading: 0 };
+
+function resetFrames(sessionId) {
+  frames.sessionId = sessionId;
+  frames.list = [];
+  frames.index = 0;
+  frames.loading += 1; // a load still under way for another session is dropped
+  if (frames.url) URL.revokeObjectURL(frames.url);
+  frames.url = null;
+  $("frames-image").hidden = true;
+  $("frames-image").removeAttribute("src");
+  $("frames-where").textContent = "";
+  $("frames").dataset.count = "";
+  for (const id of ["frames-prev", "frames-next", "frames-slider"]) $(id).disabled = true;
+}
+
+async function loadFrames() {
+  const sessionId = frames.sessionId;
+  if (!sessionId) return;
+  resetFrames(sessionId);
+  const ticket = frames.loading;
+  const list = [];
+  try {
+    for (let after = 0; ; ) {
+      const page = await api("GET", `/api/sessions/${encodeURIComponent(sessionId)}/frames` +
+        `?after_seq=${after}&limit=${FRAME_PAGE}`);
+      if (ticket !== frames.loading) return;
+      list.push(...page.filter((f) => f.stored));
+      if (page.length < FRAME_PAGE) break;
+      after = page[page.length - 1].seq;
+    }
+  } catch (err) {
+    $("frames-where").textContent = `Frames: ${err.message}`;
+    return;
+  }
+  frames.list = list;
+  $("frames").dataset.count = String(list.length);
+  if (!list.length) {
+    $("frames-where").textContent = "No camera frame was kept for this session " +
+      "(the server ran without --record-camera).";
+    return;
+  }
+  const slider = $("frames-slider");
+  slider.max = String(list.length - 1);
+  slider.disabled = false;
+  await showFrame(0);
+}
+
+async function showFrame(index) {
+  const list = frames.list;
+  if (!list.length) return;
+  frames.index = Math.max(0, Math.min(list.length - 1, index));
+  const f = list[frames.index];
+  const ticket = frames.loading;
+  $("frames-slider").value = String(frames.index);
+  $("frames-prev").disabled = frames.index === 0;
+  $("frames-next").disabled = frames.index === list.length - 1;
+  $("frames-where").textContent = `Frame ${frames.index + 1} of ${list.length}: episode ` +
+    `${f.episode + 1}, step ${f.step + 1}${f.motion ? " (arm moving)" : ""}`;
+  $("frames").dataset.seq = String(f.seq);
+  try {
+    const res = await fetch(`/api/sessions/${encodeURIComponent(frames.sessionId)}/frames/${f.seq}`,
+      { headers: { Authorization: `Bearer ${token}` } });
+    if (!res.ok) throw new Error(`${res.status} ${res.statusText}`);
+    const blob = await res.blob();
+    if (ticket !== frames.loading || frames.list[frames.index] !== f) return; // moved on
+    if (frames.url) URL.revokeObjectURL(frames.url);
+    frames.url = URL.createObjectURL(blob);
+    const img = $("frames-image");
+    img.src = frames.url;
+    img.hidden = false;
+    img.dataset.seq = String(f.seq);
+  } catch (err) {
+    $("frames-where").textContent = `Frame ${f.seq}: ${err.message}`;
+  }
+}
+
+$("frames-load").addEventListener("click", loadFrames);
+$("frames-prev").addEventListener("click", () => showFrame(frames.index - 1));
+$("frames-next").addEventListener("click", () => showFrame(frames.index + 1));
+$("frames-slider").addEventListener("input", (ev) => showFrame(Number(ev.target.value)));
+
 function watch(sessionId) {
   if (live?.sessionId === sessionId) return;
   live?.close();
+  resetFrames(sessionId);
   live = new LiveView(sessionId, token, {
     conn: (kind, text) => {
       $("conn").dataset.state = kind;

@@ -3,7 +3,7 @@
 Every ``lunaa/v1/<session>/*`` message is persisted by storage's :class:`Recorder`; only after
 its commit does the bridge hand it to the WebSocket clients of that session (the commit is the
 acknowledgement). Camera images are a best-effort stream, forwarded straight from Zenoh
-(the recorder keeps only their metadata).
+(the recorder keeps only their metadata, or the images too with ``record_camera``).
 """
 
 from __future__ import annotations
@@ -111,7 +111,8 @@ class Bridge:
     """Owns the recorder and fans committed events out to the event loop's listeners."""
 
     def __init__(self, z: zenoh.Session, session_factory: Any, *, client_queue: int = 2000,
-                 recorder: Any = None, protocol_dir: Any = None) -> None:
+                 recorder: Any = None, protocol_dir: Any = None,
+                 record_camera: bool = False) -> None:
         self.z = z
         self.session_factory = session_factory
         self.client_queue = client_queue
@@ -121,6 +122,7 @@ class Bridge:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._lock = threading.Lock()
         self._recorder = recorder
+        self.record_camera = record_camera
         self._camera_sub: Any = None
         self._request_sub: Any = None
         self._in_flight: set[tuple[str, str]] = set()
@@ -135,7 +137,8 @@ class Bridge:
         if self._recorder is None:
             from storage.recorder import Recorder
 
-            self._recorder = Recorder(self.z, self.session_factory)
+            self._recorder = Recorder(self.z, self.session_factory,
+                                      store_camera=self.record_camera)
         self._recorder.on_committed(self._on_committed)
         start = getattr(self._recorder, "start", None)
         if callable(start):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -11,6 +12,8 @@ from services.study_server.config import TOKEN_ENV
 
 #: uvicorn refuses frames this many times the app's own limit (the app answers in between).
 WS_HARD_LIMIT_FACTOR = 4
+#: ``1`` / ``true``: ``lunaa serve`` (and the server ``lunaa up`` starts) keeps camera images.
+RECORD_CAMERA_ENV = "LUNAA_RECORD_CAMERA"
 
 
 def register(sub: Any) -> None:
@@ -28,6 +31,10 @@ def register(sub: Any) -> None:
                    help="extra WebSocket origin, e.g. http://10.0.0.7:8000 (repeatable)")
     p.add_argument("--public-url", metavar="URL",
                    help="base of tablet URLs given to experimenters (default: request URL)")
+    p.add_argument("--record-camera", action="store_true",
+                   default=os.environ.get(RECORD_CAMERA_ENV, "").lower() in ("1", "true", "yes"),
+                   help="keep the camera frames (the robot's scene, never faces) in the database "
+                        f"for the dashboard's step-through (default: ${RECORD_CAMERA_ENV})")
     p.add_argument("--log-level", default="info",
                    choices=["critical", "error", "warning", "info", "debug"])
     p.set_defaults(func=run_serve)
@@ -53,7 +60,8 @@ def build_settings(args: argparse.Namespace, token: str) -> Any:
     db = args.db if "://" in args.db else str(Path(args.db).expanduser().resolve())
     return ServerSettings(db_url=normalise_url(db), token=token, zenoh=base.zenoh,
                           protocol_dir=base.protocol_dir, allowed_origins=args.allow_origin,
-                          public_url=args.public_url)
+                          public_url=args.public_url,
+                          record_camera=bool(getattr(args, "record_camera", False)))
 
 
 def run_serve(args: argparse.Namespace) -> int:
@@ -70,6 +78,9 @@ def run_serve(args: argparse.Namespace) -> int:
     print(f"[serve] dashboard: {dashboard_url(args.host, args.port)}", file=sys.stderr, flush=True)
     print(f"[serve] {describe(token, source, path)}", file=sys.stderr, flush=True)
     print(f"[serve] database: {settings.db_url}", file=sys.stderr, flush=True)
+    if settings.record_camera:
+        print("[serve] camera frames are kept in the database (--record-camera)",
+              file=sys.stderr, flush=True)
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level,
                 ws_max_size=settings.max_frame_bytes * WS_HARD_LIMIT_FACTOR,
                 ws_ping_interval=20.0, ws_ping_timeout=20.0)

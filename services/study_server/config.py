@@ -37,5 +37,9 @@ class ServerSettings(BaseModel):
     """Committed events replayed to a dashboard WebSocket when it connects."""
     ack_timeout_s: float = Field(default=5.0, gt=0)
     """How long a tablet waits for its advice to be committed before an error frame."""
+    record_camera: bool = False
+    """Keep the camera frames the participant saw (the robot's scene; no face image exists in
+    the system) in the database, so the dashboard can step through them afterwards
+    (``lunaa serve --record-camera``, or ``LUNAA_RECORD_CAMERA=1``). Off: metadata only."""
     client_queue: int = Field(default=2000, gt=0)
     """Frames buffered per WebSocket client; a client that falls this far behind is dropped."""

@@ -125,7 +125,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
         app.state.session_factory = session_factory(engine)
         z = bus.open_session(settings.zenoh)
         bridge = Bridge(z, app.state.session_factory, client_queue=settings.client_queue,
-                        protocol_dir=settings.protocol_dir)
+                        protocol_dir=settings.protocol_dir,
+                        record_camera=settings.record_camera)
         bridge.start(asyncio.get_running_loop())
         app.state.bridge = bridge
         try:

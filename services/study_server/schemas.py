@@ -74,6 +74,22 @@ class EventPublic(BaseModel):
     payload: dict[str, Any]
 
 
+class CameraFramePublic(BaseModel):
+    """One recorded camera frame of a session (the image: ``GET .../frames/{seq}``)."""
+
+    seq: int
+    wall_ms: float
+    episode: int
+    step: int
+    motion: bool = False
+    """One of the in-between frames of an arm motion (else: the state's frame)."""
+    width: int
+    height: int
+    encoding: str
+    stored: bool
+    """Whether the image is in the database (the server ran with ``--record-camera``)."""
+
+
 class ProtocolPublic(BaseModel):
     name: str
     title: str = ""

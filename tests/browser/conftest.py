@@ -180,7 +180,7 @@ class Stack:
         self.server = self._spawn("serve", [
             sys.executable, "-m", "services.cli", "serve", "--db", str(self.db_path),
             "--host", "127.0.0.1", "--port", str(self.port), "--mode", "client",
-            "--connect", self.endpoint, "--log-level", "warning"], env)
+            "--connect", self.endpoint, "--log-level", "warning", "--record-camera"], env)
         wait_until(self._healthy, 40, 0.2, "study server /healthz")
         self._wait_services()
 

@@ -143,6 +143,22 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
         screenshot(dash, "dashboard", size)
     dash.set_viewport_size(DESKTOP_SIZE)
 
+    # --record-camera kept what the participant saw: the session view steps through it.
+    cams = [(s, p) for s, t, p in rows if t == "camera"]
+    assert cams and all(p.get("data_b64") for _, p in cams)
+    dash.click("#frames-load")
+    dash.wait_for_selector(f"#frames[data-count='{len(cams)}']")
+    dash.wait_for_selector(f"#frames-image[data-seq='{cams[0][0]}']")
+    dash.click("#frames-next")
+    dash.wait_for_selector(f"#frames-image[data-seq='{cams[1][0]}']")
+    dash.wait_for_function("document.getElementById('frames-image').naturalWidth === "
+                           f"{int(cams[1][1]['width'])}")
+    episode, step = int(cams[1][1]["episode"]), int(cams[1][1]["step"])
+    assert f"episode {episode + 1}, step {step + 1}" in dash.inner_text("#frames-where")
+    dash.fill("#frames-slider", str(len(cams) - 1))
+    dash.wait_for_selector(f"#frames-image[data-seq='{cams[-1][0]}']")
+    assert dash.locator("#frames-next").is_disabled()
+
     # Export buttons: the whole log as CSV and as JSON lines.
     n_rows = len(stack.db_rows(sid))
     for fmt in ("csv", "jsonl"):

@@ -2,19 +2,31 @@
 
 from __future__ import annotations
 
+import base64
 import csv
 import io
 import json
 import threading
+from pathlib import Path
 
 import httpx
 import pytest
 import zenoh
 
+from services.common import bus
 from services.common.keys import session_wildcard
-from services.common.messages import AdviceRequest, Control, State
+from services.common.messages import AdviceRequest, CameraFrame, Control, State
+from services.study_server.config import ServerSettings
 
-from .conftest import TOKEN, Collector, ThreadServer, new_session, publish_when_recorded, wait_until
+from .conftest import (
+    TOKEN,
+    Collector,
+    ThreadServer,
+    new_session,
+    publish_when_recorded,
+    wait_until,
+    zsettings,
+)
 
 pytestmark = pytest.mark.integration
 
@@ -214,3 +226,51 @@ def test_concurrent_starts_give_one_200_and_one_control(api: httpx.Client,
 
     assert wait_until(controls, what="the stop recorded") == ["start", "stop"]
     assert api.get(f"/api/sessions/{s['id']}").json()["commands"] == []
+
+
+def _frame(sid: str, data: bytes, episode: int = 0, step: int = 0) -> CameraFrame:
+    return CameraFrame(session_id=sid, episode=episode, step=step, width=4, height=3,
+                       encoding="jpeg", data_b64=base64.b64encode(data).decode())
+
+
+def test_camera_frames_are_listed_but_not_kept_by_default(api: httpx.Client,
+                                                          peer: zenoh.Session) -> None:
+    sid = new_session(api, "P-cam-off")["id"]
+    publish_when_recorded(peer, _frame(sid, b"\xff\xd8 not kept"))
+    [f] = wait_until(lambda: api.get(f"/api/sessions/{sid}/frames").json(), what="a frame")
+    assert (f["episode"], f["step"], f["encoding"], f["stored"]) == (0, 0, "jpeg", False)
+    r = api.get(f"/api/sessions/{sid}/frames/{f['seq']}")
+    assert r.status_code == 404 and "--record-camera" in r.json()["detail"]
+    assert api.get(f"/api/sessions/{sid}/frames/999").status_code == 404
+    assert api.get("/api/sessions/s-nope/frames").status_code == 404
+
+
+def test_record_camera_keeps_the_frames_the_participant_saw(tmp_path: Path) -> None:
+    """With --record-camera the images are in the database and come back byte for byte."""
+    endpoint = bus.free_tcp_endpoint()  # a router of its own: no other recorder subscribes
+    router = bus.open_router(endpoint)
+    srv = ThreadServer(ServerSettings(db_url=f"sqlite:///{tmp_path / 'cam.db'}", token=TOKEN,
+                                      zenoh=zsettings(endpoint), record_camera=True))
+    try:
+        with bus.open_session(zsettings(endpoint)) as z, \
+                httpx.Client(base_url=srv.url, headers={"Authorization": f"Bearer {TOKEN}"},
+                             timeout=10) as c:
+            sid = new_session(c, "P-cam-on")["id"]
+            images = [bytes([0xFF, 0xD8, i]) * 50 for i in range(3)]
+            for i, image in enumerate(images):
+                publish_when_recorded(z, _frame(sid, image, episode=i // 2, step=i % 2))
+            frames = wait_until(lambda: (got := c.get(f"/api/sessions/{sid}/frames").json())
+                                and len(got) == 3 and got, what="3 frames recorded")
+            assert [(f["episode"], f["step"], f["stored"]) for f in frames] == \
+                [(0, 0, True), (0, 1, True), (1, 0, True)]
+            for f, image in zip(frames, images, strict=True):
+                r = c.get(f"/api/sessions/{sid}/frames/{f['seq']}")
+                assert r.status_code == 200 and r.content == image
+                assert r.headers["content-type"] == "image/jpeg"
+            after = c.get(f"/api/sessions/{sid}/frames",
+                          params={"after_seq": frames[0]["seq"], "limit": 1}).json()
+            assert [f["seq"] for f in after] == [frames[1]["seq"]]
+            assert httpx.get(f"{srv.url}/api/sessions/{sid}/frames/1").status_code == 401
+    finally:
+        srv.stop()
+        router.close()

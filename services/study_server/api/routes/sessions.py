@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import base64
+import binascii
 import csv
 import io
 import json
@@ -9,20 +11,21 @@ from collections.abc import Iterator
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Path, Query, Request, status
-from fastapi.responses import StreamingResponse
+from fastapi.responses import Response, StreamingResponse
 
 from services.common.messages import Control
 from services.study_server import protocols
 from services.study_server.deps import BridgeDep, DbDep, Experimenter, SettingsDep
 from services.study_server.schemas import (
     SESSION_ID_PATTERN,
+    CameraFramePublic,
     ControlRequest,
     EventPublic,
     SessionCreate,
     SessionPublic,
 )
 from storage import repo
-from storage.models import COMMANDS, StudySession
+from storage.models import COMMANDS, Event, StudySession
 
 router = APIRouter(prefix="/api/sessions", tags=["sessions"], dependencies=[Experimenter])
 SessionIdPath = Annotated[str, Path(pattern=SESSION_ID_PATTERN, description="Session id")]
@@ -167,3 +170,48 @@ def export(session_id: SessionIdPath, db: DbDep, request: Request,
     return StreamingResponse(
         _rows(request.app.state.session_factory, s.id, format), media_type=media,
         headers={"Content-Disposition": f'attachment; filename="lunaa-{s.id}.{format}"'})
+
+
+def _frame_public(e: Event) -> CameraFramePublic:
+    p = e.payload
+    return CameraFramePublic(seq=e.seq, wall_ms=e.wall_ms, episode=int(p.get("episode", 0)),
+                             step=int(p.get("step", 0)), motion=bool(p.get("motion", False)),
+                             width=int(p.get("width", 0)), height=int(p.get("height", 0)),
+                             encoding=str(p.get("encoding", "png")),
+                             stored=isinstance(p.get("data_b64"), str))
+
+
+@router.get("/{session_id}/frames", response_model=list[CameraFramePublic])
+def list_frames(session_id: SessionIdPath, db: DbDep,
+                after_seq: Annotated[int, Query(ge=0)] = 0,
+                limit: Annotated[int, Query(ge=1, le=10_000)] = 1000
+                ) -> list[CameraFramePublic]:
+    """The camera frames the session's participant saw, in order (images kept only with
+    ``--record-camera``: ``stored``)."""
+    _get(db, session_id)
+    return [_frame_public(e) for e in repo.list_events(db, session_id=session_id,
+                                                       after_seq=after_seq, limit=limit,
+                                                       topics=["camera"])]
+
+
+@router.get("/{session_id}/frames/{seq}", response_class=Response,
+            responses={200: {"content": {"image/jpeg": {}, "image/png": {}}}})
+def get_frame(session_id: SessionIdPath, seq: Annotated[int, Path(ge=1)], db: DbDep) -> Response:
+    """The image of camera event ``seq``; 404 when there is none or it was not kept."""
+    _get(db, session_id)
+    e = repo.get_event(db, session_id=session_id, seq=seq)
+    if e is None or e.topic != "camera":
+        raise HTTPException(status.HTTP_404_NOT_FOUND,
+                            f"event {seq} of session {session_id!r} is not a camera frame")
+    data = e.payload.get("data_b64")
+    if not isinstance(data, str):
+        raise HTTPException(status.HTTP_404_NOT_FOUND,
+                            f"camera frame {seq} was not kept (the server ran without "
+                            "--record-camera)")
+    try:
+        image = base64.b64decode(data, validate=True)
+    except (binascii.Error, ValueError):
+        raise HTTPException(status.HTTP_404_NOT_FOUND,
+                            f"camera frame {seq} holds no valid image") from None
+    media = "image/jpeg" if e.payload.get("encoding") == "jpeg" else "image/png"
+    return Response(image, media_type=media, headers={"Cache-Control": "private, max-age=3600"})
