@@ -11,6 +11,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 #: Modules that register subcommand groups; add one line per group.
 GROUPS: tuple[str, ...] = (
@@ -29,8 +30,19 @@ class UsageError(Exception):
     """A problem with the user's input, reported as one line on stderr with exit code 2."""
 
 
+class Parser(argparse.ArgumentParser):
+    """Bad arguments end in one line on stderr (exit 2), not argparse's usage block.
+
+    ``add_subparsers`` makes its sub-parsers of the parent's class, so every group and
+    subcommand under :func:`build_parser` answers the same way.
+    """
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lunaa", description=__doc__.splitlines()[0])
+    parser = Parser(prog="lunaa", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     for name in GROUPS:
         importlib.import_module(name).register(sub)

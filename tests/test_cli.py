@@ -44,3 +44,17 @@ def test_a_missing_database_is_one_line_naming_it_and_no_file_is_made(
     line = one_error_line(lunaa(*argv))
     assert f"--db {db}: no such database file" in line
     assert not db.exists() and not db.parent.exists()
+
+
+HEAVY = ("numpy", "scipy", "matplotlib", "pandas", "sqlalchemy", "fastapi", "uvicorn", "zenoh",
+         "pybullet", "tqdm", "pydantic_settings")
+
+
+def test_building_the_parser_imports_no_heavy_library() -> None:
+    """Every `lunaa service` child builds the whole parser at each start: the libraries load in
+    the commands that use them (timings: bench/bench_cli_start.py, docs/PERFORMANCE.md)."""
+    code = ("import sys\nfrom services.cli import build_parser\nbuild_parser()\n"
+            f"print(sorted(m for m in {HEAVY!r} if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=ROOT, check=True).stdout
+    assert out.strip() == "[]", out

@@ -8,16 +8,18 @@ import sys
 import time
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from tqdm import tqdm
+if TYPE_CHECKING:
+    from services.experiments.gridworld import Setting
 
-from services.experiments.gridworld import Setting, run_comparison, validate
-from services.experiments.tuning import E_STARTS, SLOPES, TUNE_SEED
+# numpy, the engine and tqdm load inside the commands, not when the `lunaa` parser is built.
 
 
 def _progress(desc: str) -> Any:
     def wrap(it: Iterable[Any], total: int) -> Iterable[Any]:
+        from tqdm import tqdm
+
         return tqdm(it, total=total, desc=desc, unit="run", file=sys.stderr, leave=False)
     return wrap
 
@@ -34,7 +36,7 @@ def _csv(kind: type) -> Any:
     return parse
 
 
-def _common(p: argparse.ArgumentParser, seed: int = 0) -> None:
+def _common(p: argparse.ArgumentParser, seed: int | None = 0) -> None:
     p.add_argument("--experiments", type=int, default=100, help="independent experiments")
     p.add_argument("--eval-runs", type=int, default=50, help="evaluation runs after each episode")
     p.add_argument("--episodes", type=int, default=100, help="training episodes per experiment")
@@ -54,6 +56,8 @@ def _common(p: argparse.ArgumentParser, seed: int = 0) -> None:
 
 
 def _setting(args: argparse.Namespace, advice: str = "inconsistent") -> Setting:
+    from services.experiments.gridworld import Setting
+
     return Setting(advice=advice, experiments=args.experiments, eval_runs=args.eval_runs,
                    episodes=args.episodes, advice_episodes=args.advice_episodes, seed=args.seed,
                    layout=args.layout, wrong_action=args.wrong_action,
@@ -68,6 +72,8 @@ def _write_json(doc: dict[str, Any], path: Path) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from services.experiments.gridworld import run_comparison
+
     setting = _setting(args, args.advice)
     t0 = time.perf_counter()
     doc = run_comparison(setting, args.variants, args.e_start, args.slope, args.workers,
@@ -102,8 +108,14 @@ def cmd_figures(args: argparse.Namespace) -> int:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    from services.experiments.tuning import tune
+    from services.experiments.tuning import E_STARTS, SLOPES, TUNE_SEED, tune
 
+    # The defaults live in tuning.py (numpy): filled in here, not at parser build.
+    for name, default in (("e_starts", E_STARTS), ("slopes", SLOPES)):
+        if getattr(args, name) is None:
+            setattr(args, name, list(default))
+    if args.seed is None:
+        args.seed = TUNE_SEED
     t0 = time.perf_counter()
     doc = tune(_setting(args), args.advice, args.variants, args.e_starts, args.slopes,
                args.workers, _progress("gridworld tune"))
@@ -120,6 +132,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
 
 def _check_variants(text: str) -> list[str]:
+    from services.experiments.gridworld import Setting, validate
+
     names = _csv(str)(text)
     validate(Setting(), names)  # unknown names -> ValueError naming the known ones
     return list(names)
@@ -141,20 +155,11 @@ def _advice_list(text: str) -> list[str]:
     return list(items)
 
 
-def _one_line_errors(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Bad arguments end in one line on stderr (exit 2), not argparse's usage block."""
-    def error(message: str) -> Any:
-        parser.exit(2, f"{parser.prog}: error: {message}\n")
-    parser.error = error  # type: ignore[method-assign]
-    return parser
-
-
 def register(subparsers: Any) -> None:
-    grid = _one_line_errors(subparsers.add_parser(
-        "gridworld", help="the paper's gridworld experiments (IV-A)"))
+    grid = subparsers.add_parser("gridworld", help="the paper's gridworld experiments (IV-A)")
     sub = grid.add_subparsers(dest="gridworld_command", required=True)
 
-    run = _one_line_errors(sub.add_parser("run", help="compare variants under one kind of advice"))
+    run = sub.add_parser("run", help="compare variants under one kind of advice")
     run.add_argument("--advice", required=True, choices=["correct", "inconsistent", "consistent"])
     run.add_argument("--variants", required=True, type=_variants,
                      help="comma-separated, e.g. policy,t-sc,lunaa-cr")
@@ -167,19 +172,20 @@ def register(subparsers: Any) -> None:
     _common(run)
     run.set_defaults(func=cmd_run)
 
-    fig = _one_line_errors(sub.add_parser("figures", help="Fig. 3b-d and 4a-c, report.md and JSON"))
+    fig = sub.add_parser("figures", help="Fig. 3b-d and 4a-c, report.md and JSON")
     fig.add_argument("--out", required=True, help="output directory")
     fig.add_argument("--json", default=None, help="also write the JSON here")
     _common(fig)
     fig.set_defaults(func=cmd_figures)
 
-    tn = _one_line_errors(sub.add_parser(
-        "tune", help="grid search of (e_start, slope) per variant"))
+    tn = sub.add_parser("tune", help="grid search of (e_start, slope) per variant")
     tn.add_argument("--advice", type=_advice_list, default=["inconsistent", "consistent"],
                     help="comma-separated advice kinds to tune on (objective averages them)")
     tn.add_argument("--variants", type=_variants, default=["t-sc", "lunaa-cr", "lunaa-bcr"])
-    tn.add_argument("--e-starts", type=_csv(float), default=list(E_STARTS))
-    tn.add_argument("--slopes", type=_csv(float), default=list(SLOPES))
+    tn.add_argument("--e-starts", type=_csv(float), default=None,
+                    help="comma-separated e_tq,start values (default: tuning.E_STARTS)")
+    tn.add_argument("--slopes", type=_csv(float), default=None,
+                    help="comma-separated slopes m_tq (default: tuning.SLOPES)")
     tn.add_argument("--json", default=None, help="write the whole grid here")
-    _common(tn, seed=TUNE_SEED)
+    _common(tn, seed=None)  # None: tuning.TUNE_SEED
     tn.set_defaults(func=cmd_tune)

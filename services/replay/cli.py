@@ -8,8 +8,6 @@ import sys
 from pathlib import Path
 
 from services.cli import UsageError
-from services.replay.jobs import ReplayArgs, default_workers, run_batch
-from services.replay.report import write_outputs
 
 
 def _ids(text: str) -> tuple[str, ...]:
@@ -43,8 +41,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p.add_argument("--slope", type=float, default=None,
                    help="self-confidence slope m_tq of Eq. (11) (default: tuned per variant)")
     p.add_argument("--workers", type=int, default=None,
-                   help=f"worker processes (default: {default_workers()}, the cores; one for a "
-                        "small batch)")
+                   help="worker processes (default: the cores, at most 2; one for a small "
+                        "batch)")
     p.add_argument("--protocol-dir", help="the lab's protocol directory")
     p.add_argument("--out", type=Path, default=Path("replay-out"),
                    help="directory for report.md, summary.json and the PNG figures")
@@ -54,6 +52,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 
 def _run(ns: argparse.Namespace) -> int:
+    # numpy, scipy, matplotlib and SQLAlchemy load here, not when the parser is built.
+    from services.replay.jobs import ReplayArgs, run_batch
+    from services.replay.report import write_outputs
+
     variants = tuple(v.strip() for v in ns.variants.split(",") if v.strip())
     args = ReplayArgs(db=ns.db, variants=variants, protocol=ns.protocol, sessions=ns.sessions,
                       seeds=ns.seeds, eval_runs=ns.eval_runs,

@@ -8,8 +8,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from services.study_server.config import TOKEN_ENV
-
 #: uvicorn refuses frames this many times the app's own limit (the app answers in between).
 WS_HARD_LIMIT_FACTOR = 4
 #: ``1`` / ``true``: ``lunaa serve`` (and the server ``lunaa up`` starts) keeps camera images.
@@ -49,7 +47,7 @@ def dashboard_url(host: str, port: int) -> str:
 
 def build_settings(args: argparse.Namespace, token: str) -> Any:
     from services.common.settings import load_settings
-    from services.study_server.config import ServerSettings
+    from services.study_server.config import TOKEN_ENV, ServerSettings
     from storage.db import normalise_url
 
     if not 0 < args.port < 65536:
