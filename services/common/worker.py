@@ -150,6 +150,11 @@ class Worker:
         if deadline is not None and deadline < self._planned_ms:
             self._wake.set()
 
+    def submit(self, key: SessionKey, msg: Message) -> None:
+        """Handle a message that did not come from Zenoh (e.g. the node's own sensor feed, which
+        it also publishes but does not hear back), as the channel's messages are handled."""
+        self._process(key, msg, more=False)
+
     def _on_side_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         try:

@@ -7,9 +7,11 @@ shared loop of ``services/common/worker.py``: one worker thread takes ``advice_r
 ``advice`` from one Zenoh FIFO channel (so a request is always handled before its advice),
 ``face_aus`` and ``control`` come by Zenoh callbacks under the same lock, and the worker's
 deadline thread answers the advice whose face frames did not come in time. An optional thread
-tails an OpenFace 2.0 CSV (``settings.cue_fusion.openface_csv``) and publishes its rows as
-``face_aus`` of the sessions that are advising, which this node then receives like any other
-frames.
+tails an OpenFace 2.0 CSV (``settings.cue_fusion.openface_csv``) and gives each row only to the
+sessions with an advice window around its capture time (:class:`session.FaceGate`: from the
+request until its advice or its timeout, and a moment after for late rows). Each such row is
+published as ``face_aus`` of that session (for the recorder) and handed to the node in-process:
+the node does not hear its own publications back. ``start`` and ``stop`` drop a session.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from services.common.settings import CueFusionSettings, Settings
 from services.common.worker import Worker
 from services.cue_fusion.fusion import AUFrame, CueThresholds
 from services.cue_fusion.openface import OpenFaceTail
-from services.cue_fusion.session import CueSession
+from services.cue_fusion.session import CueSession, FaceGate
 
 log = logging.getLogger("services.cue_fusion")
 SERVICE = "cue_fusion"
@@ -57,15 +59,23 @@ class CueFusionNode:
         self.rejects = bus.RejectCounter(SERVICE)
         self.pubs = bus.Publishers(z)
         self.sessions: OrderedDict[str, CueSession] = OrderedDict()
-        self._advising: dict[str, float] = {}
-        self._advising_lock = threading.Lock()  # guards _advising for the OpenFace thread
+        self._gates: dict[str, FaceGate] = {}
+        """Sessions with an advice window that takes face frames (see ``sessions_for_frame``)."""
+        self._gates_lock = threading.Lock()  # guards _gates for the OpenFace thread
         self.certainties = 0
         self.lock = threading.RLock()  # held by the worker around process() and tick()
 
-    def advising_sessions(self, now: float) -> list[str]:
-        """Sessions that are asking for advice now (or just were): OpenFace frames go there."""
-        with self._advising_lock:
-            return [sid for sid, until in self._advising.items() if until > now]
+    def sessions_for_frame(self, capture_ms: float, now: float) -> list[str]:
+        """Sessions with an advice window around ``capture_ms`` that still takes frames at
+        ``now``: an OpenFace frame goes to these only (none when nobody is being asked)."""
+        with self._gates_lock:
+            return [sid for sid, g in self._gates.items() if g.wants(capture_ms, now)]
+
+    def _forget(self, sid: str) -> None:
+        self.sessions.pop(sid, None)
+        self.pubs.forget(sid)
+        with self._gates_lock:
+            self._gates.pop(sid, None)
 
     def _session(self, sid: str, now: float) -> CueSession:
         cs = self.sessions.get(sid)
@@ -81,15 +91,14 @@ class CueFusionNode:
         sid = key.session_id
         if isinstance(msg, Control):
             if msg.command in ("start", "stop"):
-                self.sessions.pop(sid, None)
-                self.pubs.forget(sid)
-                with self._advising_lock:
-                    self._advising.pop(sid, None)
+                self._forget(sid)
             return []
         cs = self._session(sid, now)
         out = cs.handle(msg, now)
-        with self._advising_lock:
-            self._advising[sid] = cs.advising_until_ms
+        if not isinstance(msg, FaceAUs):
+            gate = cs.gate(now)
+            with self._gates_lock:
+                self._gates[sid] = gate
         return out
 
     def process(self, key: SessionKey, msg: Message, more: bool) -> float | None:
@@ -107,9 +116,10 @@ class CueFusionNode:
         idle = [sid for sid, cs in self.sessions.items()
                 if now - cs.last_seen_ms > SESSION_IDLE_MS and not cs.waiting]
         for sid in idle:
-            del self.sessions[sid]
-            with self._advising_lock:
-                self._advising.pop(sid, None)
+            self._forget(sid)
+        with self._gates_lock:
+            for sid in [sid for sid, g in self._gates.items() if not g.open_at(now)]:
+                del self._gates[sid]
         for cs in self.sessions.values():
             if not cs.waiting:
                 continue
@@ -159,16 +169,17 @@ class OpenFaceFeeder:
                        confidence=min(max(frame.confidence, 0.0), 1.0), success=frame.success,
                        intensities={n.split("_", 1)[0]: v for n, v in frame.aus.items()})
 
-    def run(self, stop: threading.Event, targets: Callable[[float], list[str]],
+    def run(self, stop: threading.Event, targets: Callable[[float, float], list[str]],
             publish: Callable[[FaceAUs], None]) -> None:
-        """Poll the file until ``stop``; every row goes to each of ``targets(now_ms)``."""
+        """Poll the file until ``stop``; every row goes to each of
+        ``targets(capture_ms, now_ms)``."""
         try:
             while not stop.is_set():
                 frames = self.tail.poll()
                 now = now_ms()
                 for fr in frames:
                     cap = self.capture_ms(fr, now)
-                    for sid in targets(now):
+                    for sid in targets(cap, now):
                         publish(self.message(sid, fr, cap))
                         self.published += 1
                 if not frames:
@@ -186,18 +197,26 @@ def main(settings: Settings, stop: threading.Event | None = None,
         # advice and its requests in the channel (one key expression matches just those two),
         # face frames and control by callbacks: subscribing to every topic would bring this
         # service every state, action and transition too
+        # REMOTE: the face frames this node publishes itself (from its OpenFace tail) are
+        # handed over in-process (feed below), not heard back from Zenoh a second time
         worker = Worker(z, node, (Topic.ADVICE_REQUEST, Topic.ADVICE),
-                        key_expr=ADVICE_TOPICS_WILDCARD, side_topics=_SIDE_TOPICS, name=SERVICE)
+                        key_expr=ADVICE_TOPICS_WILDCARD, side_topics=_SIDE_TOPICS, name=SERVICE,
+                        allowed_origin=zenoh.Locality.REMOTE)
         _token = bus.declare_token(z, SERVICE, settings.instance)
         feeder_thread = None
         csv = settings.cue_fusion.openface_csv
         if csv is not None:
             feeder = OpenFaceFeeder(csv)
+
+            def feed(msg: FaceAUs) -> None:
+                worker.submit(SessionKey(msg.session_id, Topic.FACE_AUS), msg)
+                node.pubs.send(msg)  # for the recorder
+
             feeder_thread = threading.Thread(
-                target=feeder.run, args=(stop, node.advising_sessions, node.pubs.send),
+                target=feeder.run, args=(stop, node.sessions_for_frame, feed),
                 name="openface-tail", daemon=True)
             feeder_thread.start()
-            log.info("tailing OpenFace CSV %s for advising sessions", csv)
+            log.info("tailing OpenFace CSV %s for the sessions being asked for advice", csv)
         log.info("cue_fusion %s up (pool %s, RT %.0f..%.0f ms, FB %.2f..%.2f)",
                  settings.instance, node.thresholds.pool, node.thresholds.rt_min_ms,
                  node.thresholds.rt_max_ms, node.thresholds.fb_min, node.thresholds.fb_max)

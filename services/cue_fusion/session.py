@@ -13,12 +13,18 @@ Face window of one advice (epoch ms; Eq. 5 uses the frames inside it):
 When the session's face stream is live (a frame arrived in the last ``FACE_LIVE_MS``) but no frame
 at or after the window's end has arrived yet, the certainty waits up to ``FACE_GRACE_MS`` for
 late frames, so it still reaches the learner well inside its ``certainty_wait_ms``.
+
+Which face frames a session takes from the OpenFace tail (:meth:`CueSession.gate`): those
+captured from its open request's timestamp (less ``FACE_SLACK_MS``) until the request's advice,
+or until its ``timeout_ms`` when none comes (the learner then acts alone; no timeout: until the
+advice or the next request), and for ``ADVISING_TAIL_MS`` after that for rows written late. So a
+timed-out request does not keep a session taking frames, and between requests it takes none.
 """
 
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 
 from services.common.messages import Advice, AdviceRequest, Certainty, FaceAUs, Message, Rejected
@@ -29,7 +35,12 @@ FACE_LIVE_MS = 2000.0
 FACE_GRACE_MS = 100.0
 """Longest wait for face frames up to the end of an advice window."""
 ADVISING_TAIL_MS = 2000.0
-"""The OpenFace tail keeps feeding a session this long after its last advice."""
+"""Face frames of an advice window are still taken this long after the window closed (by the
+advice or the request's timeout): OpenFace writes a frame a little after it was captured."""
+FACE_SLACK_MS = 250.0
+"""A window opens this much before its request's timestamp (clocks of two hosts differ)."""
+MAX_RECENT = 8
+"""Closed windows remembered per session for late frames."""
 FACE_RETENTION_S = 120.0
 """Face frames are kept this long behind a session's newest frame ..."""
 MAX_FACE_FRAMES = 10_000
@@ -43,6 +54,22 @@ def au_frame(msg: FaceAUs) -> AUFrame:
     return AUFrame(timestamp=msg.capture_ms / 1000.0, frame=msg.frame,
                    confidence=msg.confidence, success=msg.success,
                    aus={f"{name}_r": v for name, v in msg.intensities.items()})
+
+
+@dataclass(frozen=True)
+class FaceGate:
+    """Which face frames one session wants: those captured inside the window of one of its
+    advice requests (open, or closed a moment ago), while that window still takes frames."""
+
+    windows: tuple[tuple[float, float, float], ...] = ()
+    """(captured from ms, captured to ms, taken until ms): epoch ms each."""
+
+    def wants(self, capture_ms: float, now: float) -> bool:
+        return any(lo <= capture_ms <= hi and now < until for lo, hi, until in self.windows)
+
+    def open_at(self, now: float) -> bool:
+        """Some window still takes frames at ``now``."""
+        return any(now < until for _, _, until in self.windows)
 
 
 @dataclass
@@ -68,7 +95,10 @@ class CueSession:
         self.last_frame_rx_ms: float | None = None
         self.newest_capture_ms = -math.inf
         self.last_seen_ms = 0.0
-        self.advising_until_ms = 0.0
+        self.open: dict[str, tuple[float, float]] = {}
+        """Open request -> (window start, expiry) in epoch ms; expiry inf without a timeout."""
+        self.closed: deque[tuple[float, float, float]] = deque(maxlen=MAX_RECENT)
+        """Closed windows (start, end, frames taken until), for frames that come late."""
 
     # --- messages -------------------------------------------------------------------------
     def handle(self, msg: Message, now: float) -> list[Certainty]:
@@ -77,7 +107,12 @@ class CueSession:
             return self._on_frame(msg, now)
         if isinstance(msg, AdviceRequest):
             _remember(self.requests, msg.request_id, msg.timestamp_ms)
-            self.advising_until_ms = math.inf
+            # The learner asks for one state at a time: a new request ends any older one.
+            for start, expiry in self.open.values():
+                self.closed.append((start, min(expiry, now), min(expiry, now) + ADVISING_TAIL_MS))
+            expiry = (msg.timestamp_ms + msg.timeout_ms if msg.timeout_ms is not None
+                      else math.inf)
+            self.open = {msg.request_id: (msg.timestamp_ms - FACE_SLACK_MS, expiry)}
             return []
         if isinstance(msg, Advice):
             return self._on_advice(msg, now)
@@ -103,8 +138,9 @@ class CueSession:
             start, end = shown, max(shown, msg.timestamp_ms)
         else:
             start, end = msg.timestamp_ms - rt, msg.timestamp_ms
-        if not self.requests:
-            self.advising_until_ms = now + ADVISING_TAIL_MS
+        window = self.open.pop(rid, None)
+        if window is not None:
+            self.closed.append((window[0], max(end, msg.timestamp_ms), now + ADVISING_TAIL_MS))
         w = _Waiting(msg, start, end, now + FACE_GRACE_MS)
         live = (self.last_frame_rx_ms is not None
                 and now - self.last_frame_rx_ms <= FACE_LIVE_MS)
@@ -126,6 +162,18 @@ class CueSession:
                          n_face_frames=res.n_frames)
 
     # --- time -----------------------------------------------------------------------------
+    def gate(self, now: float) -> FaceGate:
+        """The face frames this session wants from ``now`` on (an expired request's window
+        closes at its timeout: it does not keep the session advising)."""
+        for rid, (start, expiry) in list(self.open.items()):
+            if expiry + ADVISING_TAIL_MS <= now:
+                del self.open[rid]
+                self.closed.append((start, expiry, expiry + ADVISING_TAIL_MS))
+        windows = [(start, expiry, expiry + ADVISING_TAIL_MS)
+                   for start, expiry in self.open.values()]
+        windows += [w for w in self.closed if w[2] > now]
+        return FaceGate(tuple(windows))
+
     def tick(self, now: float) -> list[Certainty]:
         due = [w for w in self.waiting.values() if w.deadline_ms <= now]
         return [self._finish(w) for w in due]

@@ -20,7 +20,7 @@ import zenoh
 
 from services.common import bus
 from services.common.keys import SessionKey, Topic, topic_wildcard
-from services.common.messages import CameraFrame, Message
+from services.common.messages import CameraFrame, Control, Message
 
 log = logging.getLogger("services.study_server")
 
@@ -242,7 +242,8 @@ class Bridge:
 
     # --- the end of a session -----------------------------------------------------------------
     def _finish_if_done(self, session_id: str, episode: int) -> None:
-        """Mark the session ``finished`` once its protocol's last episode is committed."""
+        """Mark the session ``finished`` once its protocol's last episode is committed, and put
+        a ``stop`` for it on the bus."""
         from storage import repo
 
         try:
@@ -260,6 +261,10 @@ class Bridge:
             log.exception("could not mark session %s finished", session_id)
             return
         log.info("session %s finished (episode %d was the protocol's last)", session_id, episode)
+        try:  # every service frees what it holds for the session, as after an experimenter's stop
+            self.publish(Control(session_id=session_id, command="stop"))
+        except Exception:  # noqa: BLE001 - the bus is down: the services evict it when idle
+            log.exception("could not publish stop for finished session %s", session_id)
         loop = self._loop
         if loop is not None:
             loop.call_soon_threadsafe(self._dispatch, session_id, StatusChange("finished"))

@@ -27,7 +27,9 @@ from services.common.messages import (
     Message,
     decode_sample,
     encode,
+    now_ms,
 )
+from services.common.polling import wait_until
 from services.common.settings import CueFusionSettings, Settings, ZenohSettings
 from services.cue_fusion import node as cf
 from services.cue_fusion import session as cs
@@ -282,6 +284,48 @@ def test_openface_tail_feeds_advising_sessions(router: str, z: zenoh.Session, sy
         with csv.open("a") as fh:
             fh.write(rec.line(rec.rows[-1]))
         assert faces.empty_for(0.5)
+    finally:
+        node.stop.set()
+        node.thread.join(WAIT)
+    assert not node.thread.is_alive()
+
+
+def test_face_rows_go_only_to_the_session_being_asked_and_are_consumed_once(
+        router: str, z: zenoh.Session, synth: Any, tmp_path: Path) -> None:
+    csv = tmp_path / "booth.csv"
+    node = start_node(router, z, "t-gate", openface_csv=csv)
+    try:
+        faces = Inbox(z, Topic.FACE_AUS)
+        certs = Inbox(z, Topic.CERTAINTY)
+        # s-asked has an open request; s-done's advice came long ago; s-idle never asked.
+        bus.send(z, AdviceRequest(session_id="s-done", request_id="d1", state_id=0,
+                                  options=[0, 1], timestamp_ms=now_ms() - 60_000))
+        bus.send(z, Advice(session_id="s-done", request_id="d1", action=0,
+                           response_time_ms=900.0, timestamp_ms=now_ms() - 59_000))
+        assert certs.get().session_id == "s-done"  # type: ignore[attr-defined]
+        bus.send(z, Control(session_id="s-idle", command="start", protocol="ex1a"))
+        bus.send(z, AdviceRequest(session_id="s-asked", request_id="a1", state_id=0,
+                                  options=[0, 1], timeout_ms=600_000.0))
+        wait_until(lambda: "s-asked" in node.node.sessions_for_frame(now_ms(), now_ms()),
+                   what="the request's window open")
+        rec = synth(seed=4).add(12, ramp=0.1)
+        csv.write_text(rec.text())
+        got = [faces.get() for _ in rec.rows]
+        assert {m.session_id for m in got} == {"s-asked"}  # type: ignore[attr-defined]
+        shown = min(m.capture_ms for m in got) - 1  # type: ignore[attr-defined]
+        last = max(m.capture_ms for m in got)  # type: ignore[attr-defined]
+        bus.send(z, Advice(session_id="s-asked", request_id="a1", action=1,
+                           response_time_ms=last - shown, options_shown_at_ms=shown))
+        c = certs.get()
+        assert isinstance(c, Certainty) and c.n_face_frames == len(rec.rows)
+        with node.node.lock:  # each row handled once: the node does not hear its own rows
+            assert node.node.sessions["s-asked"].frames_seen == len(rec.rows)
+        assert "s-done" not in node.node.sessions or not \
+            node.node.sessions["s-done"].frames_seen
+        # A stop drops the session and its window.
+        bus.send(z, Control(session_id="s-asked", command="stop"))
+        wait_until(lambda: "s-asked" not in node.node.sessions, what="session dropped")
+        assert node.node.sessions_for_frame(last, now_ms()) == []
     finally:
         node.stop.set()
         node.thread.join(WAIT)

@@ -10,6 +10,7 @@ from services.cue_fusion.session import (
     ADVISING_TAIL_MS,
     FACE_GRACE_MS,
     FACE_LIVE_MS,
+    FACE_SLACK_MS,
     CueSession,
     au_frame,
 )
@@ -92,10 +93,30 @@ def test_a_second_advice_for_a_request_is_rejected() -> None:
     assert err.value.reason == "duplicate_advice"
 
 
-def test_advising_from_a_request_until_the_tail_after_its_advice() -> None:
+def test_face_frames_are_wanted_inside_a_request_window_only() -> None:
     cs = CueSession("s", TH)
-    assert cs.advising_until_ms == 0.0
-    cs.handle(request("r1", T0), T0)
-    assert cs.advising_until_ms > T0 + 10 * ADVISING_TAIL_MS
+    assert not cs.gate(T0).open_at(T0)  # nobody asked: no frames
+    req = request("r1", T0).model_copy(update={"timeout_ms": 30_000.0})
+    cs.handle(req, T0)
+    g = cs.gate(T0 + 100)
+    assert g.wants(T0 + 50, T0 + 100) and not g.wants(T0 - FACE_SLACK_MS - 1, T0 + 100)
     cs.handle(advice("r1", 1000.0, T0 + 1000), T0 + 1000)
-    assert cs.advising_until_ms == T0 + 1000 + ADVISING_TAIL_MS
+    g = cs.gate(T0 + 1200)
+    assert g.wants(T0 + 900, T0 + 1200)  # a row of the window written late
+    assert not g.wants(T0 + 1500, T0 + 1200)  # captured after the advice
+    assert not cs.gate(T0 + 1000 + ADVISING_TAIL_MS).open_at(T0 + 1000 + ADVISING_TAIL_MS)
+
+
+def test_a_timed_out_request_closes_its_window() -> None:
+    cs = CueSession("s", TH)
+    cs.handle(request("r1", T0).model_copy(update={"timeout_ms": 5_000.0}), T0)
+    assert cs.gate(T0 + 4_000).wants(T0 + 3_000, T0 + 4_000)
+    later = T0 + 5_000 + ADVISING_TAIL_MS
+    g = cs.gate(later)
+    assert not g.open_at(later) and not cs.open  # not advising for good
+    assert not g.wants(later, later)
+    # without a timeout the request is open until its advice, or until the next request
+    cs.handle(request("r2", T0 + 60_000), T0 + 60_000)
+    assert cs.gate(T0 + 3_600_000).wants(T0 + 3_000_000, T0 + 3_600_000)
+    cs.handle(request("r3", T0 + 3_600_000), T0 + 3_600_000)
+    assert list(cs.open) == ["r3"]

@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 import json
+import queue
 import threading
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import httpx
 import pytest
 import zenoh
 
 from services.common import bus
-from services.common.keys import liveliness_wildcard
+from services.common.keys import build_tables_key, liveliness_wildcard
 from services.common.settings import load_settings
 
 from .conftest import TOKEN, ThreadServer, new_session, recv_json, tablet, wait_until
@@ -21,28 +23,31 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 
 @pytest.fixture()
-def services(router: str, peer: zenoh.Session) -> Iterator[None]:
+def services(router: str, peer: zenoh.Session) -> Iterator[Any]:
+    """The learner and robot_sim on threads; yields the robot_sim node."""
     from services.learner import node as learner
     from services.robot_sim import node as robot_sim
 
     settings = load_settings(connect=[router], mode="peer",
                              robot_sim={"sim": "logic", "action_pace_s": 0})
     stop = threading.Event()
-    threads = [threading.Thread(target=m.main, args=(settings, stop), daemon=True)
-               for m in (learner, robot_sim)]
+    robot: queue.Queue[Any] = queue.Queue()
+    threads = [threading.Thread(target=learner.main, args=(settings, stop), daemon=True),
+               threading.Thread(target=robot_sim.main, args=(settings, stop, robot.put),
+                                daemon=True)]
     for t in threads:
         t.start()
     for name in ("learner", "robot_sim"):
         wait_until(lambda n=name: bus.alive(peer, liveliness_wildcard(n), 0.5), 20,
                    f"{name} alive")
-    yield
+    yield robot.get(timeout=20)
     stop.set()
     for t in threads:
         t.join(10)
 
 
 def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
-        services: None, api: httpx.Client, server: ThreadServer) -> None:
+        services: Any, peer: zenoh.Session, api: httpx.Client, server: ThreadServer) -> None:
     seen = api.get("/api/system").json()
     assert {"learner", "robot_sim"} <= set(seen["services"]) and "committed" in seen["recorder"]
     assert httpx.get(f"{server.url}/api/system").status_code == 401
@@ -125,3 +130,14 @@ def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
     episodes = [e["payload"]["episode"] for e in events if e["topic"] == "episode"]
     assert episodes == list(range(20))  # Ex.1B: 20 objects, one episode each
     assert [e["seq"] for e in events] == list(range(1, len(events) + 1))
+    # The finished session got a stop on the bus, and the services let go of it.
+    wait_until(lambda: sid not in services.sessions, 20, "robot_sim dropped the session")
+    wait_until(lambda: not bus.query(peer, build_tables_key(sid), timeout_s=2.0), 20,
+               "the learner dropped the session")
+
+    def controls() -> list[str]:
+        got = api.get(f"/api/sessions/{sid}/events", params={"limit": 10000}).json()
+        return [e["payload"]["command"] for e in got if e["topic"] == "control"]
+
+    wait_until(lambda: len(controls()) > 1, 20, "the stop recorded")
+    assert controls() == ["start", "stop"]
