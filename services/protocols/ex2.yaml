@@ -24,25 +24,31 @@ boxes:
 correct_box: {LOW: 1, HIGH: 3}
 objects:
   - {id: feathers-1, colour: clear, filling: "feathers (full)", weight: LOW,
-     weight_class: light, mass_kg: 0.15, known_from_familiarisation: true}
+     weight_class: light, mass_kg: 0.15, known_from_familiarisation: true,
+     contents: [{material: feathers, level: 0.9}]}
   - {id: feathers-2, colour: clear, filling: "feathers (full)", weight: LOW,
-     weight_class: light, mass_kg: 0.15, known_from_familiarisation: true}
+     weight_class: light, mass_kg: 0.15, known_from_familiarisation: true,
+     contents: [{material: feathers, level: 0.9}]}
   - {id: stones-1, colour: clear, filling: "stones (full)", weight: HIGH,
-     weight_class: heavy, mass_kg: 1.2, known_from_familiarisation: true}
+     weight_class: heavy, mass_kg: 1.2, known_from_familiarisation: true,
+     contents: [{material: stones, level: 0.9}]}
   - {id: stones-2, colour: clear, filling: "stones (full)", weight: HIGH,
-     weight_class: heavy, mass_kg: 1.2, known_from_familiarisation: true}
+     weight_class: heavy, mass_kg: 1.2, known_from_familiarisation: true,
+     contents: [{material: stones, level: 0.9}]}
   - {id: mixed-half, colour: clear, filling: "half stones, half feathers", weight: HIGH,
-     weight_class: medium, mass_kg: 0.7}
+     weight_class: medium, mass_kg: 0.7,
+     contents: [{material: stones, level: 0.45}, {material: feathers, level: 0.45}]}
   - {id: screws-few, colour: clear, filling: "a few screws", weight: LOW,
-     weight_class: medium, mass_kg: 0.35}
+     weight_class: medium, mass_kg: 0.35, contents: [{material: screws, level: 0.2}]}
   - {id: stones-few, colour: clear, filling: "a few stones", weight: LOW,
-     weight_class: medium, mass_kg: 0.4}
+     weight_class: medium, mass_kg: 0.4, contents: [{material: stones, level: 0.2}]}
   - {id: screws-many, colour: clear, filling: "many screws", weight: HIGH,
-     weight_class: heavy, mass_kg: 0.9}
+     weight_class: heavy, mass_kg: 0.9, contents: [{material: screws, level: 0.85}]}
   - {id: mixed-feathers, colour: clear, filling: "mostly feathers, some stones", weight: LOW,
-     weight_class: light, mass_kg: 0.5}
+     weight_class: light, mass_kg: 0.5,
+     contents: [{material: stones, level: 0.15}, {material: feathers, level: 0.75}]}
   - {id: stones-half, colour: clear, filling: "stones (half full)", weight: HIGH,
-     weight_class: medium, mass_kg: 0.7}
+     weight_class: medium, mass_kg: 0.7, contents: [{material: stones, level: 0.5}]}
 runs:
   - name: familiarisation
     familiarisation: true

@@ -41,6 +41,18 @@ class Box(_Strict):
     """Colour of the label, if it has one (Ex.1's false colour prior)."""
 
 
+Material = Literal["feathers", "stones", "screws"]
+"""A filling the pybullet scene can draw (``services/robot_sim/textures.py``)."""
+
+
+class Layer(_Strict):
+    """One layer of what a clear container visibly holds (Ex.2's fillings)."""
+
+    material: Material
+    level: float = Field(gt=0, le=1)
+    """Share of the container's height the layer fills; layers stack from the bottom."""
+
+
 class SortObject(_Strict):
     """One object: what the participant sees (colour, filling) and the hidden weight."""
 
@@ -56,6 +68,18 @@ class SortObject(_Strict):
     """Hidden mass in the physics scene; must agree with ``weight`` and the threshold."""
     known_from_familiarisation: bool = False
     """True for objects the participant advised in a familiarisation run (Ex.2)."""
+    contents: list[Layer] = Field(default_factory=list)
+    """What the scene shows inside the object, bottom layer first, so ``filling`` can be seen:
+    e.g. ``[{material: stones, level: 0.45}, {material: feathers, level: 0.45}]`` for "half
+    stones, half feathers". Empty (the default): an opaque block in ``colour`` (Ex.1)."""
+
+    @field_validator("contents")
+    @classmethod
+    def _levels(cls, v: list[Layer]) -> list[Layer]:
+        total = sum(layer.level for layer in v)
+        if total > 1.0001:
+            raise ValueError(f"the layers' levels add up to {total:g}; at most 1 fits")
+        return v
 
 
 class Run(_Strict):

@@ -17,12 +17,11 @@ SIMS = ("logic", "pybullet")
 def make_sorting_env(sim: str = "logic", **kwargs: Any) -> SortingEnv:
     """The sorting env on ``sim="logic"`` (:class:`SortingEnv`) or ``sim="pybullet"``.
 
-    Keyword arguments are the constructor's; the physics-only ``threshold_kg`` and
-    ``image_size`` are ignored by the logic env, so one call site serves both.
+    Keyword arguments are the constructor's; the physics-only ``threshold_kg`` is ignored by
+    the logic env, so one call site serves both.
     """
     if sim == "logic":
         kwargs.pop("threshold_kg", None)
-        kwargs.pop("image_size", None)
         return SortingEnv(**kwargs)
     if sim == "pybullet":
         from services.robot_sim.scene import PhysicsSortingEnv

@@ -96,27 +96,34 @@ def encode_image(rgb: np.ndarray, encoding: Encoding = "jpeg",
 
 
 def draw_schematic(box_labels: Sequence[str], gripper_at: int, object_at: int, colour: str,
-                   filling: str, width: int = 320, height: int = 240) -> np.ndarray:
+                   filling: str, width: int = 320, height: int = 240,
+                   box_colours: Sequence[str | None] | None = None) -> np.ndarray:
     """A flat top view (boxes, object, gripper cross) for pages in logic mode, ``(H, W, 3)``.
 
-    Places are the sorting env's positions: 0 home, 1 the object's place, 1 + j box j.
+    Places are the sorting env's positions: 0 home, 1 the object's place, 1 + j box j. A box
+    is drawn in its colour if it has one, else in its label's (``rgb_for``). Drawn for 320x240
+    and scaled to the size asked for.
     """
     img = np.full((height, width, 3), 235, dtype=np.uint8)
+    k = min(width / 320, height / 240)
     n_boxes = len(box_labels)
+    colours = list(box_colours) if box_colours else [None] * n_boxes
     slot = width // (n_boxes + 1)
 
-    def rect(cx: int, cy: int, half: int, rgb: tuple[float, float, float]) -> None:
-        img[max(cy - half, 0):cy + half, max(cx - half, 0):cx + half] = \
-            np.round(np.array(rgb) * 255)
-    centres = {0: (width // 2, height - 30), 1: (width // 2, height // 2)}
+    def rect(cx: int, cy: int, half: float, rgb: tuple[float, float, float]) -> None:
+        r = max(round(half * k), 1)
+        img[max(cy - r, 0):cy + r, max(cx - r, 0):cx + r] = np.round(np.array(rgb) * 255)
+    top = round(40 * k)
+    centres = {0: (width // 2, height - round(30 * k)), 1: (width // 2, height // 2)}
     for j in range(1, n_boxes + 1):
-        centres[1 + j] = (slot * j, 40)
-        rect(slot * j, 40, 28, (0.45, 0.3, 0.15))
-        rect(slot * j, 40, 22, rgb_for(box_labels[j - 1]))
+        centres[1 + j] = (slot * j, top)
+        rect(slot * j, top, 28, (0.45, 0.3, 0.15))
+        rect(slot * j, top, 22, rgb_for(colours[j - 1] or box_labels[j - 1]))
     ox, oy = centres[object_at]
     rect(ox, oy, 14, rgb_for(colour))
     rect(ox, oy, 6, rgb_for(filling, colour))
     gx, gy = centres[gripper_at]
-    img[max(gy - 20, 0):gy + 20, gx - 1:gx + 2] = 20
-    img[gy - 1:gy + 2, max(gx - 20, 0):gx + 20] = 20
+    arm, t = round(20 * k), max(round(k), 1)
+    img[max(gy - arm, 0):gy + arm, gx - t:gx + t + 1] = 20
+    img[gy - t:gy + t + 1, max(gx - arm, 0):gx + arm] = 20
     return img

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -14,14 +14,18 @@ import pybullet
 import pybullet_data
 from pybullet_utils import bullet_client
 
-from services.robot_sim.render import encode_png, rgb_for
+from services.robot_sim import props
+from services.robot_sim.render import JPEG_QUALITY, Encoding, encode_image, encode_png
 from services.robot_sim.sorting import (
     DROP,
     GO_TO_OBJECT,
     GRASP,
+    IMAGE_SIZE,
     MAX_STEPS,
+    MOTION_FRAMES,
     REWARD_STEP,
     THRESHOLD_KG,
+    MotionStep,
     SortingEnv,
     SortObject,
     Weight,
@@ -34,9 +38,16 @@ ROBOT_BASE = (-0.6, 0.0, TABLE_TOP)
 OBJECT_PLACE = (-0.15, 0.0)
 BOX_ROW_X = 0.1
 BOX_HALF, WALL_HEIGHT, WALL_HALF_THICK = 0.09, 0.08, 0.005
-OBJECT_HALF = 0.03
+OBJECT_HALF = (0.045, 0.045, 0.065)
+"""Half extents of every object: a jar 9 cm wide and 13 cm tall, so its contents show."""
+SIGN_TILT = math.radians(40)
+"""The boxes' signs lean back by this much, towards the camera."""
+CAMERA_EYE, CAMERA_TARGET, CAMERA_FOV = (0.7, 0.0, 1.26), (-0.1, 0.0, 0.73), 46.0
+"""Camera in front of the boxes, above the table's edge, looking at the object's place."""
+LIGHT_DIRECTION = (1.0, 0.3, 2.0)
+"""Light from above and behind the camera, so the signs facing it are lit."""
 CARRY_Z = TABLE_TOP + 0.35
-HOME = (-0.2, 0.0, TABLE_TOP + 0.5)
+HOME = (-0.2, 0.0, TABLE_TOP + 0.42)
 GRASP_GAP = 0.05
 """Height of the end-effector frame above the object's top when it grasps."""
 GRASP_TOLERANCE = 0.04
@@ -57,25 +68,41 @@ class Outcome:
     landed_box: int | None = None
     wall_s: float = 0.0
     sim_steps: int = 0
+    frames: tuple[np.ndarray, ...] = field(default=(), repr=False)
+    """Pictures during the motion (``execute(..., frames=n)``), ``(H, W, 3)`` uint8 each."""
+
+
+@dataclass(frozen=True)
+class _Pose:
+    """Where the arm and the object were at one moment of a motion (enough to draw it)."""
+
+    joints: tuple[float, ...]
+    obj: tuple[Any, Any] | None
+    travel: float
+    """Path length of effector plus object so far in this motion (m)."""
 
 
 class SortingScene:
     """The sorting set-up in pybullet DIRECT mode (no window), one physics client per scene.
 
     A KUKA iiwa (``kuka_iiwa/model.urdf``) stands on ``table/table.urdf``; k open boxes stand
-    in a row in front of it, each with a coloured label plate facing the camera (text is not
-    rendered in DIRECT mode, so a label is its colour, :func:`sorting.rgb_for`); the object
-    waits at its place between arm and boxes, a cube in its ``colour`` with a band in its
-    ``filling`` colour, its mass hidden in the dynamics. Motions are inverse kinematics to
-    Cartesian waypoints under position control; a grasp is a fixed constraint between the
-    end effector and the object, made only when the effector is within ``GRASP_TOLERANCE`` of
-    the grasp point; the weight is sensed from that constraint's force while the lifted
-    object is held still (``|F| / g``), HIGH above ``threshold_kg``.
+    in a row in front of it, each with a sign leaning towards the camera that carries its
+    protocol label (on the box's colour when it has one: Ex.1's blue / orange; black on white
+    otherwise: Ex.2's light / medium / heavy). The object waits at its place between arm and
+    boxes: a solid cube in its ``colour`` (Ex.1), or, when it has ``contents``, a clear
+    container showing them (Ex.2: feathers, stones, screws, to their levels; ``props.py``). Its
+    mass is hidden in the dynamics. Motions are inverse kinematics to Cartesian waypoints under
+    position control; a grasp is a fixed constraint between the end effector and the object,
+    made only when the effector is within ``GRASP_TOLERANCE`` of the grasp point; the weight is
+    sensed from that constraint's force while the lifted object is held still (``|F| / g``),
+    HIGH above ``threshold_kg``. The camera (``image_size``, default 640x480) renders with
+    pybullet's software renderer, so it works headless.
     """
 
     def __init__(self, n_boxes: int = 2, box_labels: Sequence[str] | None = None,
-                 threshold_kg: float = THRESHOLD_KG, image_size: tuple[int, int] = (320, 240),
-                 time_step: float = 1 / 240) -> None:
+                 threshold_kg: float = THRESHOLD_KG, image_size: tuple[int, int] = IMAGE_SIZE,
+                 time_step: float = 1 / 240,
+                 box_colours: Sequence[str | None] | None = None) -> None:
         if n_boxes < 2 or n_boxes > 5:
             raise ValueError(f"the scene has room for 2..5 boxes, not {n_boxes}")
         self.n_boxes = n_boxes
@@ -83,6 +110,9 @@ class SortingScene:
             f"box {j}" for j in range(1, n_boxes + 1))
         if len(self.box_labels) != n_boxes:
             raise ValueError(f"{len(self.box_labels)} box labels for {n_boxes} boxes")
+        self.box_colours = tuple(box_colours) if box_colours else (None,) * n_boxes
+        if len(self.box_colours) != n_boxes:
+            raise ValueError(f"{len(self.box_colours)} box colours for {n_boxes} boxes")
         self.threshold_kg = threshold_kg
         self.image_size = image_size
         self.time_step = time_step
@@ -91,6 +121,7 @@ class SortingScene:
         self.object: SortObject | None = None
         self.object_id: int | None = None
         self._grasp: int | None = None
+        self._trace: list[_Pose] | None = None
         try:
             self._build()
         except Exception:
@@ -103,7 +134,11 @@ class SortingScene:
         p.setAdditionalSearchPath(pybullet_data.getDataPath())
         p.setGravity(0, 0, -GRAVITY)
         p.setTimeStep(self.time_step)
-        p.loadURDF("plane.urdf")
+        self.textures = props.Textures(p)
+        floor = p.loadURDF("plane.urdf")
+        # the floor is never drawn (alpha 0): the camera hardly sees it, yet its 100 m quad
+        # took half of every picture's render time
+        p.changeVisualShape(floor, -1, rgbaColor=[1.0, 1.0, 1.0, 0.0])
         p.loadURDF("table/table.urdf", [0, 0, 0])
         self.robot = p.loadURDF("kuka_iiwa/model.urdf", list(ROBOT_BASE), useFixedBase=True)
         self.n_joints = p.getNumJoints(self.robot)
@@ -112,17 +147,19 @@ class SortingScene:
         self._lower = [lo for lo, _ in limits]
         self._upper = [hi for _, hi in limits]
         self._ranges = [hi - lo for lo, hi in limits]
-        spacing = min(0.3, 0.8 / (self.n_boxes - 1))
+        spacing = min(0.24, 0.8 / (self.n_boxes - 1))
         self.box_centres = {
             j: (BOX_ROW_X, (j - (self.n_boxes + 1) / 2) * spacing) for j in
             range(1, self.n_boxes + 1)}
+        self.sign_half_width = min(BOX_HALF, spacing / 2 - 0.01)
+        self.sign_corners: list[tuple[tuple[float, float, float], ...]] = []
+        """The four corners of each box's sign (box j at index j - 1), world frame."""
         for j, (x, y) in self.box_centres.items():
-            self._box(x, y, rgb_for(self.box_labels[j - 1]))
+            self._box(x, y, self.box_labels[j - 1], self.box_colours[j - 1])
         self._home_joints = self._home()
-        v = self.p.computeViewMatrix([0.95, 0.0, 1.35], [-0.15, 0.0, 0.72], [0, 0, 1])
         w, h = self.image_size
-        self._view = v
-        self._proj = self.p.computeProjectionMatrixFOV(55, w / h, 0.05, 5.0)
+        self._view = p.computeViewMatrix(list(CAMERA_EYE), list(CAMERA_TARGET), [0, 0, 1])
+        self._proj = p.computeProjectionMatrixFOV(CAMERA_FOV, w / h, 0.05, 5.0)
 
     def _static_box(self, half: Sequence[float], pos: Sequence[float],
                     rgb: Sequence[float]) -> int:
@@ -132,34 +169,41 @@ class SortingScene:
                                   rgbaColor=[*rgb, 1.0])
         return int(p.createMultiBody(0, col, vis, list(pos)))
 
-    def _box(self, x: float, y: float, label_rgb: Sequence[float]) -> None:
+    def _box(self, x: float, y: float, label: str, colour: str | None) -> None:
         wood = (0.55, 0.38, 0.2)
         h, t, z = WALL_HEIGHT / 2, WALL_HALF_THICK, TABLE_TOP
         self._static_box([BOX_HALF, BOX_HALF, t], [x, y, z + t], wood)
         for dx, dy, hx, hy in ((BOX_HALF, 0, t, BOX_HALF), (-BOX_HALF, 0, t, BOX_HALF),
                                (0, BOX_HALF, BOX_HALF, t), (0, -BOX_HALF, BOX_HALF, t)):
             self._static_box([hx, hy, h], [x + dx, y + dy, z + h], wood)
-        # the label plate, on the camera side of the box
-        self._static_box([0.004, BOX_HALF * 0.8, 0.03], [x + BOX_HALF + 0.012, y, z + 0.04],
-                         label_rgb)
+        # the sign, on the camera side of the front wall (no collision shape: it is paint)
+        half = self.sign_half_width
+        lean = math.sin(SIGN_TILT) * half * 0.4
+        centre = (x + BOX_HALF + t + lean + 0.004, y, z + WALL_HEIGHT * 0.5)
+        props.add_sign(self.p, self.textures, label, colour, centre, half, SIGN_TILT)
+        up = np.array([-math.sin(SIGN_TILT), 0.0, math.cos(SIGN_TILT)]) * half * 0.4
+        side = np.array([0.0, half, 0.0])
+        self.sign_corners.append(tuple(tuple(float(c) for c in np.array(centre) + a * side + b * up)
+                                       for a in (-1, 1) for b in (-1, 1)))
 
     def _spawn(self, obj: SortObject) -> int:
         p = self.p
-        half = [OBJECT_HALF] * 3
+        half = list(OBJECT_HALF)
+        look = props.object_look(p, self.textures, obj, OBJECT_HALF)
         col = p.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half)
-        vis = p.createVisualShape(pybullet.GEOM_BOX, halfExtents=half,
-                                  rgbaColor=[*rgb_for(obj.colour), 1.0])
-        band = p.createVisualShape(
-            pybullet.GEOM_BOX, halfExtents=[OBJECT_HALF * 1.04, OBJECT_HALF * 1.04,
-                                            OBJECT_HALF * 0.4],
-            rgbaColor=[*rgb_for(obj.filling, obj.colour), 1.0])
+        n = len(look.parts)
         body = int(p.createMultiBody(
-            1.0, col, vis, [*OBJECT_PLACE, TABLE_TOP + OBJECT_HALF + 0.001],
-            linkMasses=[1e-6], linkCollisionShapeIndices=[-1], linkVisualShapeIndices=[band],
-            linkPositions=[[0, 0, 0]], linkOrientations=[[0, 0, 0, 1]],
-            linkInertialFramePositions=[[0, 0, 0]], linkInertialFrameOrientations=[[0, 0, 0, 1]],
-            linkParentIndices=[0], linkJointTypes=[pybullet.JOINT_FIXED],
-            linkJointAxis=[[0, 0, 1]]))
+            1.0, col, look.base_visual, [*OBJECT_PLACE, TABLE_TOP + OBJECT_HALF[2] + 0.001],
+            linkMasses=[1e-6] * n, linkCollisionShapeIndices=[-1] * n,
+            linkVisualShapeIndices=[v for v, _, _ in look.parts],
+            linkPositions=[list(pos) for _, pos, _ in look.parts],
+            linkOrientations=[[0, 0, 0, 1]] * n, linkInertialFramePositions=[[0, 0, 0]] * n,
+            linkInertialFrameOrientations=[[0, 0, 0, 1]] * n, linkParentIndices=[0] * n,
+            linkJointTypes=[pybullet.JOINT_FIXED] * n, linkJointAxis=[[0, 0, 1]] * n))
+        p.changeVisualShape(body, -1, rgbaColor=list(look.base_rgba))
+        for link, (_, _, tex) in enumerate(look.parts):
+            if tex >= 0:
+                p.changeVisualShape(body, link, textureUniqueId=tex)
         p.changeDynamics(body, -1, mass=obj.mass, lateralFriction=0.8)
         return body
 
@@ -187,6 +231,21 @@ class SortingScene:
         for _ in range(n):
             self.p.stepSimulation()
         self.steps += n
+        if self._trace is not None:
+            self._trace.append(self._pose())
+
+    def _pose(self) -> _Pose:
+        joints = tuple(float(s[0]) for s in self.p.getJointStates(
+            self.robot, list(range(self.n_joints))))
+        obj = None if self.object_id is None else self.p.getBasePositionAndOrientation(
+            self.object_id)
+        here = np.array(self.ee_position() + (obj[0] if obj else (0.0, 0.0, 0.0)))
+        travel = 0.0
+        if self._trace:
+            last = self._trace[-1]
+            travel = last.travel + float(np.linalg.norm(here - self._trace_at))
+        self._trace_at = here
+        return _Pose(joints, obj, travel)
 
     def move_to(self, target: Sequence[float], waypoints: int = 8, steps_each: int = 10,
                 settle_max: int = 120, tol: float = 0.006) -> bool:
@@ -252,9 +311,10 @@ class SortingScene:
         if self.object_id is None or self._grasp is not None:
             return False, None
         ox, oy, oz = self.object_position()
-        self.move_to((ox, oy, oz + OBJECT_HALF + GRASP_GAP), tol=0.004)
+        top = oz + OBJECT_HALF[2] + GRASP_GAP
+        self.move_to((ox, oy, top), tol=0.004)
         ee = np.array(self.ee_position())
-        if np.linalg.norm(ee - (ox, oy, oz + OBJECT_HALF + GRASP_GAP)) > GRASP_TOLERANCE:
+        if np.linalg.norm(ee - (ox, oy, top)) > GRASP_TOLERANCE:
             self.move_to(self._hover(OBJECT_PLACE))
             return False, None
         state = self.p.getLinkState(self.robot, EE_LINK, computeForwardKinematics=True)
@@ -289,7 +349,9 @@ class SortingScene:
             return None
         self.p.removeConstraint(self._grasp)
         self._grasp = None
-        self._step(settle)
+        for _ in range(settle // 10):
+            self._step(10)
+        self._step(settle % 10)
         return self.landed_box()
 
     def landed_box(self) -> int | None:
@@ -299,32 +361,96 @@ class SortingScene:
                 return j
         return None
 
-    def execute(self, action: int) -> Outcome:
-        """Carry out one SortingEnv action id as a motion (see SortingEnv for the ids)."""
+    def execute(self, action: int, frames: int = 0) -> Outcome:
+        """Carry out one SortingEnv action id as a motion (see SortingEnv for the ids).
+
+        ``frames`` > 0 also draws that many pictures of the motion in ``Outcome.frames``, spaced
+        evenly along the path of effector and object, neither the start nor the end pose
+        (those are the states' own pictures); fewer when the arm hardly moves.
+        """
+        if frames < 0:
+            raise ValueError(f"frames {frames!r} must be 0 or more")
         t0, s0 = time.perf_counter(), self.steps
         mass = weight = box = None
-        if action == GO_TO_OBJECT:
-            ok = self.go_to_object()
-        elif action == GRASP:
-            ok, mass = self.grasp()
-            weight = self.classify(mass) if mass else None
-        elif action == DROP:
-            box = self.drop()
-            ok = box is not None
-        elif 3 <= action < 3 + self.n_boxes:
-            ok = self.go_to_box(action - 2)
-        else:
-            raise ValueError(f"action {action!r} is not in 0..{2 + self.n_boxes}")
+        self._trace = [self._pose()] if frames else None
+        try:
+            if action == GO_TO_OBJECT:
+                ok = self.go_to_object()
+            elif action == GRASP:
+                ok, mass = self.grasp()
+                weight = self.classify(mass) if mass else None
+            elif action == DROP:
+                box = self.drop()
+                ok = box is not None
+            elif 3 <= action < 3 + self.n_boxes:
+                ok = self.go_to_box(action - 2)
+            else:
+                raise ValueError(f"action {action!r} is not in 0..{2 + self.n_boxes}")
+            trace, self._trace = self._trace, None
+        finally:
+            self._trace = None
+        pictures = self._draw_motion(trace, frames) if trace else ()
         return Outcome(action, ok, self.ee_position(), mass, weight, box,
-                       time.perf_counter() - t0, self.steps - s0)
+                       time.perf_counter() - t0, self.steps - s0, pictures)
+
+    def _draw_motion(self, trace: list[_Pose], n: int) -> tuple[np.ndarray, ...]:
+        """Pictures of ``n`` poses of ``trace`` evenly along its path; the scene is restored."""
+        total = trace[-1].travel
+        if total < 0.005:
+            return ()
+        travels = np.array([pose.travel for pose in trace])
+        picks = sorted({int(np.searchsorted(travels, total * (k + 1) / (n + 1)))
+                        for k in range(n)})
+        saved = self.p.saveState()
+        try:
+            out = []
+            for i in picks:
+                pose = trace[min(i, len(trace) - 2)]
+                for j, q in enumerate(pose.joints):
+                    self.p.resetJointState(self.robot, j, q)
+                if pose.obj is not None and self.object_id is not None:
+                    self.p.resetBasePositionAndOrientation(self.object_id, *pose.obj)
+                out.append(self.camera_rgb())
+        finally:
+            self.p.restoreState(saved)
+            self.p.removeState(saved)
+        return tuple(out)
 
     # --- camera and lifetime ----------------------------------------------------------------
     def camera_rgb(self) -> np.ndarray:
         """The camera picture, ``(H, W, 3)`` uint8, software renderer (works headless)."""
         w, h = self.image_size
-        _, _, rgba, _, _ = self.p.getCameraImage(w, h, self._view, self._proj,
-                                                 renderer=pybullet.ER_TINY_RENDERER)
+        _, _, rgba, _, _ = self.p.getCameraImage(
+            w, h, self._view, self._proj, renderer=pybullet.ER_TINY_RENDERER,
+            flags=pybullet.ER_NO_SEGMENTATION_MASK, lightDirection=list(LIGHT_DIRECTION),
+            lightAmbientCoeff=0.75, lightDiffuseCoeff=0.35, lightSpecularCoeff=0.02)
         return np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
+
+    def pixel_box(self, points: Sequence[Sequence[float]]) -> tuple[int, int, int, int]:
+        """The camera picture's rectangle (x0, y0, x1, y1), clipped, that holds ``points``."""
+        w, h = self.image_size
+        view = np.array(self._view, dtype=float).reshape(4, 4).T  # pybullet: column-major
+        proj = np.array(self._proj, dtype=float).reshape(4, 4).T
+        clip = proj @ view @ np.c_[np.asarray(points, dtype=float), np.ones(len(points))].T
+        ndc = clip[:2] / clip[3]
+        xs, ys = (ndc[0] + 1) / 2 * w, (1 - ndc[1]) / 2 * h
+        return (max(int(xs.min()), 0), max(int(ys.min()), 0), min(int(math.ceil(xs.max())), w),
+                min(int(math.ceil(ys.max())), h))
+
+    def object_box(self) -> tuple[int, int, int, int]:
+        """Where the object is in the camera picture (``pixel_box`` of its cube's corners)."""
+        x, y, z = self.object_position()
+        a, b, c = OBJECT_HALF
+        return self.pixel_box([(x + i * a, y + j * b, z + k * c)
+                               for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)])
+
+    def sign_box(self, j: int) -> tuple[int, int, int, int]:
+        """Where box ``j``'s sign is in the camera picture."""
+        return self.pixel_box(self.sign_corners[j - 1])
+
+    def render(self, encoding: Encoding = "jpeg", quality: int = JPEG_QUALITY) -> bytes:
+        """The camera picture encoded as ``encoding`` (``render.encode_image``)."""
+        return encode_image(self.camera_rgb(), encoding, quality)
 
     def render_png(self) -> bytes:
         return encode_png(self.camera_rgb())
@@ -354,7 +480,8 @@ class PhysicsSortingEnv(SortingEnv):
     class), DROP reports ``info["landed_box"]``. A grasp that fails physically leaves the state
     unchanged with ``info["grasp_failed"]``. The object's hidden mass must fall on the side of
     ``threshold_kg`` that its weight says, else ``reset`` raises ValueError. ``render()``
-    (render_mode "rgb_array") and ``render_png()`` give the camera picture. Call ``close()``:
+    (render_mode "rgb_array") gives the camera picture, ``render_frame()`` the same encoded,
+    ``render_motion()`` steps and returns pictures of the arm on its way. Call ``close()``:
     each env owns a pybullet client (about 50 MB and 0.2 s to build).
     """
 
@@ -363,11 +490,14 @@ class PhysicsSortingEnv(SortingEnv):
                  objects: Sequence[SortObject] | None = None, max_steps: int = MAX_STEPS,
                  step_reward: float = REWARD_STEP, render_mode: str | None = None,
                  threshold_kg: float = THRESHOLD_KG,
-                 image_size: tuple[int, int] = (320, 240)) -> None:
+                 image_size: tuple[int, int] = IMAGE_SIZE,
+                 box_colours: Sequence[str | None] | None = None) -> None:
         super().__init__(n_boxes, correct_box, box_labels, objects, max_steps, step_reward,
-                         render_mode)
-        self.scene = SortingScene(n_boxes, self.box_labels, threshold_kg, image_size)
+                         render_mode, image_size, box_colours)
+        self.scene = SortingScene(n_boxes, self.box_labels, threshold_kg, image_size,
+                                  box_colours=self.box_colours)
         self.last_outcome: Outcome | None = None
+        self._motion_frames = 0
 
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[int, dict[str, Any]]:
@@ -389,7 +519,7 @@ class PhysicsSortingEnv(SortingEnv):
         if not self.action_space.contains(a) or not self.possible(self.state, a):
             self.last_outcome = None
             return super().step(a)
-        out = self.last_outcome = self.scene.execute(a)
+        out = self.last_outcome = self.scene.execute(a, self._motion_frames)
         # wall time stays in last_outcome: info must be deterministic (check_env)
         extra: dict[str, Any] = {"motion_ok": out.ok, "sim_steps": out.sim_steps}
         if a == GRASP and not out.ok:
@@ -414,6 +544,28 @@ class PhysicsSortingEnv(SortingEnv):
 
     def render_png(self) -> bytes:
         return self.scene.render_png()
+
+    def render_frame(self, encoding: Encoding = "jpeg", quality: int = JPEG_QUALITY) -> bytes:
+        """The camera picture of the current state, encoded (``image_size``)."""
+        return self.scene.render(encoding, quality)
+
+    def render_motion(self, action: int, n_frames: int = MOTION_FRAMES,
+                      encoding: Encoding = "jpeg", quality: int = JPEG_QUALITY) -> MotionStep:
+        """``step(action)`` plus up to ``n_frames`` encoded pictures of the arm on its way.
+
+        The pictures lie evenly along the motion's path, in order, and show neither the state
+        before nor the state after (``render_frame()`` gives those). An impossible action, or
+        one that hardly moves anything, gives no pictures. The step's result is the same as
+        ``step(action)``'s: drawing only poses the bodies and restores the simulation after.
+        """
+        self._motion_frames = n_frames
+        try:
+            result = self.step(action)
+        finally:
+            self._motion_frames = 0
+        out = self.last_outcome
+        frames = [encode_image(rgb, encoding, quality) for rgb in out.frames] if out else []
+        return MotionStep(*result, frames)
 
     def close(self) -> None:
         self.scene.close()

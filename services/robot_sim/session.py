@@ -61,6 +61,8 @@ class TaskPlan:
     correct_box: dict[Weight, int] = field(default_factory=lambda: {Weight.HIGH: 1,
                                                                      Weight.LOW: 2})
     box_labels: tuple[str, ...] = ()
+    box_colours: tuple[str | None, ...] = ()
+    """Colour of each box's sign (the protocol's ``boxes[].colour``), None for a plain one."""
     max_steps: int | None = None
     layout: Layout | None = None
     threshold_kg: float | None = None
@@ -77,6 +79,7 @@ class TaskPlan:
             return GridWorldEnv(self.layout, max_steps=self.max_steps or GRID_MAX_STEPS)
         kwargs: dict[str, Any] = {"n_boxes": self.n_boxes, "correct_box": self.correct_box,
                                   "box_labels": self.box_labels or None,
+                                  "box_colours": self.box_colours or None,
                                   "image_size": (rs.camera_width, rs.camera_height)}
         if self.max_steps:
             kwargs["max_steps"] = self.max_steps
@@ -119,7 +122,8 @@ def plan_from_protocol(protocol: Protocol, run: int | None = None) -> TaskPlan:
             max_steps=protocol.max_steps_per_episode)
     objects = {o.id: SortObject(Weight[o.weight], colour=o.colour, filling=o.filling, name=o.id,
                                 mass_kg=o.mass_kg, weight_class=o.weight_class or "",
-                                known=o.known_from_familiarisation)
+                                known=o.known_from_familiarisation,
+                                contents=tuple((c.material, c.level) for c in o.contents))
                for o in protocol.objects}
     episodes = tuple(
         EpisodePlan(obj=objects[p.object_id or ""], object_id=p.object_id, run=p.run,
@@ -131,6 +135,7 @@ def plan_from_protocol(protocol: Protocol, run: int | None = None) -> TaskPlan:
                     n_boxes=len(boxes),
                     correct_box={Weight[w]: b for w, b in protocol.correct_box.items()},
                     box_labels=tuple(b.label for b in boxes),
+                    box_colours=tuple(b.colour for b in boxes),
                     max_steps=protocol.max_steps_per_episode,
                     threshold_kg=protocol.weight_threshold_kg,
                     action_pace_s=protocol.motion.action_pace_s,

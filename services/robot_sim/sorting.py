@@ -5,14 +5,20 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from services.robot_sim.gridworld import Tables
-from services.robot_sim.render import draw_schematic, encode_png
+from services.robot_sim.render import (
+    JPEG_QUALITY,
+    Encoding,
+    draw_schematic,
+    encode_image,
+    encode_png,
+)
 
 REWARD_CORRECT = 10.0
 REWARD_WRONG = -10.0
@@ -24,6 +30,10 @@ MASS_KG = {"HIGH": 1.0, "LOW": 0.2}
 """Default hidden masses of the physics scene per sensed weight class."""
 THRESHOLD_KG = 0.6
 """Default threshold of the arm's weight sensing: heavier is HIGH."""
+IMAGE_SIZE = (640, 480)
+"""Default camera picture (width, height): sharp on a 10-inch tablet."""
+MOTION_FRAMES = 4
+"""Default number of pictures of an arm motion (``render_motion``)."""
 
 
 class Weight(IntEnum):
@@ -60,7 +70,10 @@ class SortObject:
 
     ``weight`` is what the arm senses once it lifts the object (HIGH or LOW) and decides the
     correct box; ``mass_kg`` is the physics scene's hidden mass (default by ``weight``);
-    ``weight_class`` is the protocol's own class name (e.g. "medium"), for records only.
+    ``weight_class`` is the protocol's own class name (e.g. "medium"), for records only;
+    ``contents`` are the visible layers of a clear container, bottom first, as (material,
+    level) with levels in (0, 1] summing to at most 1 (the protocol's ``contents``; empty for
+    an opaque object).
     """
 
     weight: Weight
@@ -70,6 +83,7 @@ class SortObject:
     mass_kg: float | None = None
     weight_class: str = ""
     known: bool = True
+    contents: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
         w = self.weight
@@ -80,10 +94,25 @@ class SortObject:
             raise ValueError("an object's weight is HIGH or LOW, not EMPTY")
         if self.mass_kg is not None and not self.mass_kg > 0:
             raise ValueError(f"mass {self.mass_kg!r} kg must be positive")
+        layers = tuple((str(m), float(level)) for m, level in self.contents)
+        object.__setattr__(self, "contents", layers)
+        if any(not 0 < level <= 1 for _, level in layers) or sum(lv for _, lv in layers) > 1.0001:
+            raise ValueError(f"contents {layers!r}: levels must be in (0, 1] and sum to at most 1")
 
     @property
     def mass(self) -> float:
         return self.mass_kg if self.mass_kg is not None else MASS_KG[self.weight.name]
+
+
+class MotionStep(NamedTuple):
+    """``step``'s five results and the encoded pictures of the motion (``render_motion``)."""
+
+    observation: int
+    reward: float
+    terminated: bool
+    truncated: bool
+    info: dict[str, Any]
+    frames: list[bytes]
 
 
 @dataclass(frozen=True)
@@ -107,7 +136,7 @@ class SortingEnv(gym.Env[int, int]):
       ``"EMPTY/AT-HOME"`` = 0, ``"HIGH/AT-BOX-2"``. 12 states with 2 boxes, 15 with 3.
     - Actions: ``Discrete(k + 3)``: GO-TO-OBJECT = 0, GRASP = 1, DROP = 2, GO-TO-BOX-j = 2 + j.
       Boxes keep generic names; ``box_labels`` (e.g. "light", "medium", "heavy") are what the
-      participant reads on them.
+      participant reads on them, ``box_colours`` the colour of their signs (Ex.1), if any.
     - Possible actions (``tables.valid``; impossible ones get Q = -inf in the learner):
       GO-TO-OBJECT with an empty gripper anywhere but at the object; GRASP with an empty
       gripper at the object (lifts it: the weight HIGH / LOW is sensed and becomes part of the
@@ -120,6 +149,10 @@ class SortingEnv(gym.Env[int, int]):
     - Start: always ``EMPTY/AT-HOME``; the object comes from ``reset(options={"object":
       SortObject(...)})``, else the next of the constructor's ``objects`` (cycled), else a
       random HIGH or LOW object from ``np_random``.
+    - Pictures: ``render()`` (``render_mode`` "ansi" or "rgb_array"), ``render_frame()`` the
+      picture encoded (PNG or JPEG, ``image_size``), ``render_motion(a, n)`` a step plus
+      pictures of the arm on its way (none here; the pybullet env draws them). Logic mode
+      draws a flat schematic.
     - Correct box: ``correct_box`` maps the sensed weight (HIGH / LOW) to a box number 1..k
       (default HIGH -> 1, LOW -> 2). Ex.2's three boxes with three protocol weight classes keep
       the paper's 15 states: the arm senses only HIGH / LOW by its threshold (see
@@ -132,7 +165,9 @@ class SortingEnv(gym.Env[int, int]):
     def __init__(self, n_boxes: int = 2, correct_box: Mapping[Weight | str, int] | None = None,
                  box_labels: Sequence[str] | None = None,
                  objects: Sequence[SortObject] | None = None, max_steps: int = MAX_STEPS,
-                 step_reward: float = REWARD_STEP, render_mode: str | None = None) -> None:
+                 step_reward: float = REWARD_STEP, render_mode: str | None = None,
+                 image_size: tuple[int, int] = IMAGE_SIZE,
+                 box_colours: Sequence[str | None] | None = None) -> None:
         if n_boxes < 2:
             raise ValueError(f"n_boxes must be at least 2, got {n_boxes}")
         if max_steps < 1:
@@ -146,6 +181,14 @@ class SortingEnv(gym.Env[int, int]):
         if len(labels) != n_boxes:
             raise ValueError(f"{len(labels)} box labels for {n_boxes} boxes")
         self.box_labels = labels
+        colours = tuple(box_colours) if box_colours else (None,) * n_boxes
+        if len(colours) != n_boxes:
+            raise ValueError(f"{len(colours)} box colours for {n_boxes} boxes")
+        self.box_colours: tuple[str | None, ...] = colours
+        """Colour of each box's sign (Ex.1), None for a plain one (Ex.2)."""
+        if min(image_size) < 16:
+            raise ValueError(f"image_size {image_size!r} is smaller than 16 x 16")
+        self.image_size = image_size
         self.objects = tuple(objects or ())
         self.max_steps = max_steps
         self.step_reward = step_reward
@@ -349,18 +392,30 @@ class SortingEnv(gym.Env[int, int]):
             return self.schematic()
         return None
 
-    def schematic(self, width: int = 320, height: int = 240) -> np.ndarray:
+    def schematic(self, width: int | None = None, height: int | None = None) -> np.ndarray:
         """A flat top-view picture (boxes, object, gripper) for pages in logic mode."""
         w, pos = self.decode(self._state)
         held = w != Weight.EMPTY
         at = (1 + self.last_box if self.last_box is not None
               else pos if held else AT_OBJECT)
         return draw_schematic(self.box_labels, pos, at, self.object.colour,
-                              self.object.filling, width, height)
+                              self.object.filling, width or self.image_size[0],
+                              height or self.image_size[1], self.box_colours)
 
     def render_png(self) -> bytes:
         """The current picture as PNG bytes (schematic here; the camera in the physics env)."""
         return encode_png(self.schematic())
+
+    def render_frame(self, encoding: Encoding = "jpeg", quality: int = JPEG_QUALITY) -> bytes:
+        """The current picture (``image_size``) encoded as PNG or JPEG."""
+        return encode_image(self.schematic(), encoding, quality)
+
+    def render_motion(self, action: int, n_frames: int = MOTION_FRAMES,
+                      encoding: Encoding = "jpeg", quality: int = JPEG_QUALITY) -> MotionStep:
+        """``step(action)`` and the pictures of the arm on its way: none without physics."""
+        if n_frames < 0:
+            raise ValueError(f"n_frames {n_frames!r} must be 0 or more")
+        return MotionStep(*self.step(action), [])
 
 
 gym.register(id="lunaa/Sorting-v0", entry_point="services.robot_sim.sorting:SortingEnv")

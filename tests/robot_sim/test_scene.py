@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+from importlib import resources
 
 import gymnasium as gym
 import matplotlib.image
@@ -101,7 +102,7 @@ def test_mass_must_match_weight(env2: PhysicsSortingEnv) -> None:
 def test_camera_png(env2: PhysicsSortingEnv) -> None:
     env2.reset(options={"object": SortObject(Weight.LOW, colour="red")})
     home = read_png(env2.render_png())
-    assert home.shape == (240, 320, 3) and home.std() > 10
+    assert home.shape == (480, 640, 3) and home.std() > 10
     env2.step(GO_TO_OBJECT)
     env2.step(GRASP)
     lifted = read_png(env2.render_png())
@@ -119,7 +120,7 @@ def test_render_mode_and_check_env() -> None:
     check_env(env, skip_render_check=False)
     env.reset(options={"object": SortObject(Weight.HIGH)})
     frame = env.render()
-    assert isinstance(frame, np.ndarray) and frame.shape == (240, 320, 3)
+    assert isinstance(frame, np.ndarray) and frame.shape == (480, 640, 3)
     env.close()
 
 
@@ -133,3 +134,200 @@ def test_disconnects_cleanly() -> None:
     scene.close()  # twice is fine
     with pytest.raises(ValueError, match="2..5 boxes"):
         SortingScene(6)
+
+
+# --- what the participant sees: labels, fillings, frames, motion -------------------------------
+def decode(data: bytes) -> np.ndarray:
+    """JPEG or PNG bytes to ``(H, W, 3)`` ints (Pillow, independent of the encoders)."""
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB")).astype(int)
+
+
+def protocol_env(name: str) -> tuple[PhysicsSortingEnv, dict[str, SortObject]]:
+    """The pybullet env of a built-in protocol, with the protocol's objects by id."""
+    from services.protocols import load_protocol
+    from services.robot_sim.session import plan_from_protocol
+
+    plan = plan_from_protocol(load_protocol(name))
+    env = PhysicsSortingEnv(plan.n_boxes, correct_box=plan.correct_box,
+                            box_labels=plan.box_labels, box_colours=plan.box_colours)
+    return env, {ep.object_id: ep.obj for ep in plan.episodes if ep.obj and ep.object_id}
+
+
+@pytest.fixture(scope="module")
+def ex1():
+    env, objects = protocol_env("ex1a")
+    yield env, objects
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def ex2():
+    env, objects = protocol_env("ex2")
+    yield env, objects
+    env.close()
+
+
+def region(img: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+    x0, y0, x1, y1 = box
+    assert x1 - x0 > 20 and y1 - y0 > 20, f"region {box} too small to read"
+    return img[y0:y1, x0:x1]
+
+
+def object_region(env: PhysicsSortingEnv, obj: SortObject) -> np.ndarray:
+    """The object's rectangle in a real 640x480 render (JPEG, as the tablet gets it)."""
+    env.reset(options={"object": obj})
+    img = decode(env.render_frame("jpeg"))
+    assert img.shape == (480, 640, 3)
+    return region(img, env.scene.object_box())
+
+
+def grey(a: np.ndarray) -> float:
+    return float(a.mean())
+
+
+def test_frame_size_and_encodings(ex2) -> None:
+    env, objects = ex2
+    env.reset(options={"object": objects["feathers-1"]})
+    jpeg, png = env.render_frame(), env.render_frame("png")
+    assert jpeg[:3] == b"\xff\xd8\xff" and png[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(jpeg) < len(png) / 2, "JPEG is the small one"
+    a, b = decode(jpeg), decode(png)
+    assert a.shape == b.shape == (480, 640, 3)
+    assert np.abs(a - b).mean() < 4, "the same picture either way"
+    with pytest.raises(ValueError, match="not one of png, jpeg"):
+        env.render_frame("gif")  # type: ignore[arg-type]
+
+
+def test_fillings_render_differently(ex2) -> None:
+    env, objects = ex2
+    look = {oid: object_region(env, objects[oid]) for oid in
+            ("feathers-1", "stones-1", "screws-many", "stones-few", "mixed-half")}
+    # every pair of different fillings differs in the object's region
+    ids = list(look)
+    for i, a in enumerate(ids):
+        for b in ids[i + 1:]:
+            n = min(look[a].shape[0], look[b].shape[0]), min(look[a].shape[1], look[b].shape[1])
+            diff = np.abs(look[a][:n[0], :n[1]] - look[b][:n[0], :n[1]]).mean()
+            assert diff > 15, f"{a} and {b} look alike (mean difference {diff:.1f})"
+    # and in the way a person reads them: feathers are light, stones dark, screws steel-blue
+    assert grey(look["feathers-1"]) > grey(look["stones-1"]) + 50
+    blue = {k: float((v[..., 2] - v[..., 0]).mean()) for k, v in look.items()}
+    assert blue["screws-many"] > blue["stones-1"] + 10
+    # amounts: a few stones leave the container's upper part empty (the table shows through),
+    # a full one is stones to the top
+    def upper(a: np.ndarray) -> np.ndarray:
+        return a[a.shape[0] // 4: a.shape[0] // 2]
+    assert grey(upper(look["stones-few"])) > grey(upper(look["stones-1"])) + 40
+    # half stones, half feathers: dark below, light above
+    mixed = look["mixed-half"]
+    h = mixed.shape[0]
+    assert grey(mixed[h // 4: h // 2]) > grey(mixed[3 * h // 4:]) + 40
+
+
+def test_ex1_objects_keep_their_colour(ex1) -> None:
+    env, objects = ex1
+    blue, orange = object_region(env, objects["blue-1"]), object_region(env, objects["orange-1"])
+    assert (blue[..., 2] - blue[..., 0]).mean() > 60
+    assert (orange[..., 0] - orange[..., 2]).mean() > 60
+
+
+def sign(env: PhysicsSortingEnv, j: int) -> np.ndarray:
+    img = decode(env.render_frame("png"))
+    x0, y0, x1, y1 = env.scene.sign_box(j)
+    dx, dy = (x1 - x0) // 10, (y1 - y0) // 6  # inside the frame of the sign
+    return region(img, (x0 + dx, y0 + dy, x1 - dx, y1 - dy))
+
+
+def test_box_signs_carry_the_protocol_labels(ex1, ex2) -> None:
+    env1, objects1 = ex1
+    env1.reset(options={"object": objects1["blue-1"]})
+    blue, orange = sign(env1, 1), sign(env1, 2)
+    # Ex.1: each sign in its box's colour, with lettering on it
+    assert ((blue[..., 2] - blue[..., 0]) > 80).mean() > 0.4
+    assert ((orange[..., 0] - orange[..., 2]) > 80).mean() > 0.4
+    assert (blue.min(axis=2) > 170).mean() > 0.08, "white letters on the blue sign"
+    assert (orange.max(axis=2) < 90).mean() > 0.08, "dark letters on the orange sign"
+    env2, objects2 = ex2
+    env2.reset(options={"object": objects2["feathers-1"]})
+    signs = {label: sign(env2, j) for j, label in enumerate(env2.box_labels, start=1)}
+    assert list(signs) == ["light", "medium", "heavy"]
+    for label, px in signs.items():
+        dark = (px.max(axis=2) < 90).mean()
+        assert 0.08 < dark < 0.6, f"{label!r}: black letters on white ({dark:.0%} dark)"
+        assert (px.min(axis=2) > 170).mean() > 0.3, f"{label!r}: a white sign"
+        assert np.abs(px[..., 0] - px[..., 2]).mean() < 25, f"{label!r}: no colour prior"
+    # the words differ, so the letter pixels do
+    n = min(s.shape[0] for s in signs.values()), min(s.shape[1] for s in signs.values())
+    dark = {k: v[:n[0], :n[1]].max(axis=2) < 90 for k, v in signs.items()}
+    assert (dark["light"] != dark["heavy"]).mean() > 0.1
+    assert (dark["light"] != dark["medium"]).mean() > 0.1
+
+
+def test_render_motion(ex2) -> None:
+    env, objects = ex2
+    obj = objects["stones-1"]
+    env.reset(options={"object": obj})
+    before = decode(env.render_frame())
+    s, *_, frames = env.render_motion(GO_TO_OBJECT, 3)
+    s, r, term, trunc, info, frames = env.render_motion(GRASP, 4)
+    after = decode(env.render_frame())
+    assert env.state_names[s] == "HIGH/AT-OBJECT" and info["sensed_weight"] == "HIGH"
+    assert info["sensed_mass_kg"] == pytest.approx(obj.mass, rel=0.03)
+    assert len(frames) == 4 and all(f[:3] == b"\xff\xd8\xff" for f in frames)
+    pics = [decode(f) for f in frames]
+    assert all(p.shape == (480, 640, 3) for p in pics)
+    for i, p in enumerate(pics):  # the arm is on its way: no picture is the start or the end
+        assert np.abs(p - before).mean() > 0.3 and np.abs(p - after).mean() > 0.3, i
+    assert all(np.abs(a - b).mean() > 0.3 for a, b in zip(pics, pics[1:], strict=False))
+    # drawing restored the simulation: the step continues as without pictures
+    s, *_, frames = env.render_motion(env.go_to_box(3), 2, encoding="png")
+    assert env.state_names[s] == "HIGH/AT-BOX-3" and frames[0][:4] == b"\x89PNG"
+    s, r, *_ = env.step(DROP)
+    assert r == 10.0 and env.scene.landed_box() == 3
+    # an impossible action does not move: no pictures
+    *_, info, frames = env.render_motion(GRASP, 4)
+    assert info.get("invalid_action") and frames == []
+
+
+def test_motion_frames_do_not_change_the_physics() -> None:
+    obj = SortObject(Weight.LOW, colour="blue", mass_kg=0.2)
+    results = []
+    for n in (0, 3):
+        with PhysicsSortingEnv(2) as env:
+            env.reset(options={"object": obj})
+            env.render_motion(GO_TO_OBJECT, n)
+            *_, info, frames = env.render_motion(GRASP, n)
+            assert len(frames) == n
+            results.append((info["sensed_mass_kg"], env.scene.ee_position()))
+    assert results[0][0] == pytest.approx(results[1][0], rel=1e-3)
+    assert np.allclose(results[0][1], results[1][1], atol=1e-3)
+
+
+def test_logic_env_frames() -> None:
+    env = make_sorting_env("logic", n_boxes=3, box_labels=["light", "medium", "heavy"],
+                           image_size=(640, 480))
+    env.reset(options={"object": SortObject(Weight.LOW, colour="clear")})
+    assert decode(env.render_frame()).shape == (480, 640, 3)
+    *_, frames = env.render_motion(GO_TO_OBJECT, 4)
+    assert frames == [] and env.state_names[env.state] == "EMPTY/AT-OBJECT"
+
+
+def test_protocol_contents_reach_the_scene() -> None:
+    from services.protocols import load_protocol, parse_protocol
+
+    ex2 = load_protocol("ex2")
+    layers = {o.id: [(c.material, c.level) for c in o.contents] for o in ex2.objects}
+    assert all(layers.values()), "every Ex.2 object shows its filling"
+    assert layers["mixed-half"] == [("stones", 0.45), ("feathers", 0.45)]
+    assert not any(o.contents for o in load_protocol("ex1a").objects), "Ex.1 stays opaque"
+    text = (resources.files("services.protocols") / "ex2.yaml").read_text()
+    too_full = text.replace("contents: [{material: stones, level: 0.5}]",
+                            "contents: [{material: stones, level: 0.7}, "
+                            "{material: screws, level: 0.5}]")
+    with pytest.raises(ValueError, match="add up to 1.2"):
+        parse_protocol(too_full, "ex2.yaml", name="ex2")
+    with pytest.raises(ValueError, match="material"):
+        parse_protocol(text.replace("material: screws, level: 0.2", "material: sand, level: 0.2"),
+                       "ex2.yaml", name="ex2")

@@ -252,14 +252,14 @@ def test_schematic_png_shows_the_state() -> None:
     env = SortingEnv(2, box_labels=["blue", "orange"], render_mode="rgb_array")
     env.reset(options={"object": SortObject(Weight.LOW, colour="red")})
     before = read_png(env.render_png())
-    assert before.shape == (240, 320, 3)
+    assert before.shape == (480, 640, 3)
     env.step(GO_TO_OBJECT)
     env.step(GRASP)
     env.step(env.go_to_box(2))
     after = env.render()
-    assert isinstance(after, np.ndarray) and after.shape == (240, 320, 3)
+    assert isinstance(after, np.ndarray) and after.shape == (480, 640, 3)
     red = np.round(np.array(rgb_for("red")) * 255).astype(np.uint8)
     where_red = np.argwhere((after == red).all(axis=2))
-    assert where_red.size and where_red[:, 0].max() < 80, "the object is up at the boxes"
+    assert where_red.size and where_red[:, 0].max() < 160, "the object is up at the boxes"
     assert (before != after).any()
     assert SortingEnv(2, render_mode="ansi").render().startswith("EMPTY/AT-HOME")
