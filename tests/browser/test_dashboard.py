@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import csv
 import io
 import json
@@ -151,8 +152,10 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     dash.wait_for_selector(f"#frames-image[data-seq='{cams[0][0]}']")
     dash.click("#frames-next")
     dash.wait_for_selector(f"#frames-image[data-seq='{cams[1][0]}']")
-    dash.wait_for_function("document.getElementById('frames-image').naturalWidth === "
-                           f"{int(cams[1][1]['width'])}")
+    dash.wait_for_function("document.getElementById('frames-image').naturalWidth > 0")
+    shown_bytes = dash.evaluate("async () => (await (await fetch("
+                                "document.getElementById('frames-image').src)).blob()).size")
+    assert shown_bytes == len(base64.b64decode(cams[1][1]["data_b64"]))  # the stored image
     episode, step = int(cams[1][1]["episode"]), int(cams[1][1]["step"])
     assert f"episode {episode + 1}, step {step + 1}" in dash.inner_text("#frames-where")
     dash.fill("#frames-slider", str(len(cams) - 1))
