@@ -25,7 +25,7 @@ PALETTE = {
     "green": (0.15, 0.65, 0.25), "yellow": (0.95, 0.85, 0.15), "purple": (0.55, 0.25, 0.7),
     "grey": (0.55, 0.55, 0.55), "gray": (0.55, 0.55, 0.55), "white": (0.95, 0.95, 0.95),
     "black": (0.08, 0.08, 0.08), "brown": (0.5, 0.3, 0.12), "pink": (0.95, 0.55, 0.7),
-    "cyan": (0.1, 0.75, 0.85),
+    "cyan": (0.1, 0.75, 0.85), "clear": (0.86, 0.92, 0.95),
     # fillings (Ex.2) and box labels
     "feathers": (0.98, 0.97, 0.9), "stones": (0.4, 0.38, 0.36), "screws": (0.72, 0.74, 0.78),
     "mixed": (0.7, 0.65, 0.55), "light": (0.7, 0.9, 1.0), "medium": (0.4, 0.6, 0.9),
@@ -97,12 +97,15 @@ def encode_image(rgb: np.ndarray, encoding: Encoding = "jpeg",
 
 def draw_schematic(box_labels: Sequence[str], gripper_at: int, object_at: int, colour: str,
                    filling: str, width: int = 320, height: int = 240,
-                   box_colours: Sequence[str | None] | None = None) -> np.ndarray:
+                   box_colours: Sequence[str | None] | None = None,
+                   contents: Sequence[tuple[str, float]] = ()) -> np.ndarray:
     """A flat top view (boxes, object, gripper cross) for pages in logic mode, ``(H, W, 3)``.
 
     Places are the sorting env's positions: 0 home, 1 the object's place, 1 + j box j. A box
-    is drawn in its colour if it has one, else in its label's (``rgb_for``). Drawn for 320x240
-    and scaled to the size asked for.
+    is drawn in its colour if it has one, else in its label's (``rgb_for``). An object with
+    ``contents`` (material, level) shows them as coloured layers from the bottom of its square,
+    else a square of its filling's colour in the middle. Drawn for 320x240 and scaled to the
+    size asked for.
     """
     img = np.full((height, width, 3), 235, dtype=np.uint8)
     k = min(width / 320, height / 240)
@@ -121,7 +124,16 @@ def draw_schematic(box_labels: Sequence[str], gripper_at: int, object_at: int, c
         rect(slot * j, top, 22, rgb_for(colours[j - 1] or box_labels[j - 1]))
     ox, oy = centres[object_at]
     rect(ox, oy, 14, rgb_for(colour))
-    rect(ox, oy, 6, rgb_for(filling, colour))
+    if contents:
+        r = max(round(12 * k), 1)
+        bottom = oy + r
+        for material, level in contents:
+            top = bottom - max(round(2 * r * level), 1)
+            img[max(top, 0):bottom, max(ox - r, 0):ox + r] = np.round(
+                np.array(rgb_for(material)) * 255)
+            bottom = top
+    else:
+        rect(ox, oy, 6, rgb_for(filling, colour))
     gx, gy = centres[gripper_at]
     arm, t = round(20 * k), max(round(k), 1)
     img[max(gy - arm, 0):gy + arm, gx - t:gx + t + 1] = 20

@@ -400,7 +400,8 @@ class SortingEnv(gym.Env[int, int]):
               else pos if held else AT_OBJECT)
         return draw_schematic(self.box_labels, pos, at, self.object.colour,
                               self.object.filling, width or self.image_size[0],
-                              height or self.image_size[1], self.box_colours)
+                              height or self.image_size[1], self.box_colours,
+                              self.object.contents)
 
     def render_png(self) -> bytes:
         """The current picture as PNG bytes (schematic here; the camera in the physics env)."""

@@ -263,3 +263,16 @@ def test_schematic_png_shows_the_state() -> None:
     assert where_red.size and where_red[:, 0].max() < 160, "the object is up at the boxes"
     assert (before != after).any()
     assert SortingEnv(2, render_mode="ansi").render().startswith("EMPTY/AT-HOME")
+
+
+def test_schematic_shows_contents_as_layers() -> None:
+    env = SortingEnv(3, box_labels=["light", "medium", "heavy"])
+    env.reset(options={"object": SortObject(Weight.HIGH, colour="clear",
+                                            contents=(("stones", 0.5), ("feathers", 0.5)))})
+    img = env.schematic(320, 240)
+    x, y = 160, 120  # the object's place
+    stones = np.round(np.array(rgb_for("stones")) * 255)
+    feathers = np.round(np.array(rgb_for("feathers")) * 255)
+    assert (img[y + 6, x] == stones).all() and (img[y - 6, x] == feathers).all()
+    with pytest.raises(ValueError, match="sum to at most 1"):
+        SortObject(Weight.LOW, contents=(("stones", 0.7), ("screws", 0.5)))
