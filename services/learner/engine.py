@@ -1,13 +1,13 @@
-"""Vectorised LUNAA engine: every experiment of a comparison at once as numpy arrays, Q[exp, s, a].
+"""The LUNAA engine: every experiment of a comparison in compiled loops (numba), Q[exp, s, a].
 
-The fast path behind the gridworld figures. It replays the reference loop (reference.py) on the
-same random draws and gives the same curves: experiment k draws from the k-th child of
-``SeedSequence(seed)``; every training episode takes one block ``rng.random((M, N_UNIFORMS))``,
-the evaluation after it ``rng.random((eval_runs, M, N_UNIFORMS))`` (see agent.py for the
-columns). Training steps run all experiments in lockstep (one step of every unfinished episode
-per array operation); evaluation runs all ``experiments x eval_runs`` agents in lockstep, each
-reading its experiment's frozen tables through per-state policy tables built once per episode.
-The tables live in :class:`~services.learner.learners.Learners`, the advice comes from an
+The fast path behind the gridworld figures and services/replay. It replays the reference loop
+(reference.py) on the same random draws and gives the same curves, bitwise: experiment k draws
+from the k-th child of ``SeedSequence(seed)``; every training episode takes one block
+``rng.random((M, N_UNIFORMS))``, the evaluation after it ``rng.random((eval_runs, M,
+N_UNIFORMS))`` (see agent.py for the columns). The kernels (kernels.py) read those uniforms
+straight from each experiment's PCG64 stream (pcg64.py) and jump over the ones no decision
+needs. This module checks the inputs, lays the tables out as arrays, runs one kernel call per
+episode (all experiments) and gives the results back. The advice comes from an
 :class:`~services.learner.advice_source.AdviceSource`.
 
 :func:`run_replay` is the same loop for recorded sessions (services/replay): one MDP table per
@@ -15,37 +15,64 @@ episode (the sorting task's transitions depend on the episode's object), evaluat
 ``eval_tables[j % len(eval_tables)]``, advice from :class:`RecordedAdvice` instead of the
 simulated teacher (a state without recorded advice gets none: shared control), and one explicit
 ``SeedSequence`` per experiment.
+
+The kernels are compiled on first use and cached on disk (numba ``cache=True``, in
+``__pycache__``), so only the first run after an install or a change of the kernels pays the
+compilation (docs/PERFORMANCE.md gives the figures).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from services.learner import kernels
 from services.learner.advice_source import (
     AdviceSource,
     RecordedAdvice,
     ReplayedAdvice,
     SimulatedAdvice,
-    advise_many,
 )
-from services.learner.agent import N_UNIFORMS, U_ACTION, U_EPS, U_REJECT, U_SHARE, U_START
+from services.learner.agent import N_UNIFORMS
 from services.learner.config import LunaaConfig
-from services.learner.indicators import self_confidence
-from services.learner.learners import EngineTables, Learners
+from services.learner.indicators import ALPHA_B_CAP, self_confidence
+from services.learner.pcg64 import jump_table, stream_states
 from services.learner.reference import RunSpec
-from services.robot_sim.gridworld import REWARD_TRUNCATED, GridWorldEnv, Tables
+from services.robot_sim.gridworld import GridWorldEnv, Tables
 from services.robot_sim.teacher import SimulatedTeacher
 
-__all__ = ["EngineResult", "EngineTables", "RecordedAdvice", "advise_many", "run_engine",
-           "run_experiments", "run_replay"]
+__all__ = ["EngineResult", "EngineTables", "RecordedAdvice", "run_engine", "run_experiments",
+           "run_replay"]
 
 Floats = NDArray[np.float64]
 Ints = NDArray[np.int64]
 Bools = NDArray[np.bool_]
+
+@dataclass(frozen=True)
+class EngineTables:
+    """The tables of Algorithm 1 of every experiment at the end of training, ``[exp, s, a]``.
+
+    ``history`` is Phi(s) as a ring buffer ``[exp, s, N_Phi]``: its ``history_len[exp, s]``
+    stored entries start at ``history_pos`` minus ``history_len`` (mod N_Phi), oldest first;
+    ``history_count[exp, s, a]`` counts a in it. ``r_max`` is valid where ``r_max_seen``.
+    """
+
+    Q: Floats
+    H: Floats
+    v: Ints
+    b: Floats
+    n_advised: Ints
+    o: Floats
+    history: Ints
+    history_len: Ints
+    history_pos: Ints
+    history_count: Ints
+    r_max: Floats
+    r_max_seen: Bools
 
 
 @dataclass(frozen=True)
@@ -58,155 +85,6 @@ class EngineResult:
     eval_steps: int
 
 
-def _train_episode(lrn: Learners, tables: Tables, source: AdviceSource, block: Floats,
-                   advising: bool, t_q: float, module: tuple[Ints, Floats] | None,
-                   episode: int = 0) -> tuple[Floats, int]:
-    """One training episode of every experiment in lockstep (lines 5-25); returns R_xi, steps.
-
-    ``module`` is ``advice_module`` of every row with this episode's t_q: without advice, H and
-    the indicators do not change during the episode, so it is tabulated once.
-    """
-    if advising:
-        source.begin_episode(episode)
-    n, m = block.shape[0], block.shape[1]
-    n_a, n_s = lrn.n_a, lrn.n_s
-    starts = tables.start_states
-    s: Ints = starts[(block[:, 0, U_START] * len(starts)).astype(np.int64)]  # line 5
-    base: Ints = np.arange(n, dtype=np.int64) * n_s
-    r_xi: Floats = np.zeros(n)
-    e: Ints = np.arange(n, dtype=np.int64)  # experiments whose episode is still running
-    steps = 0
-    cfg = lrn.config
-    for i in range(m):  # line 6
-        u = block[e, i]
-        rows = base[e] + s
-        steps += len(e)
-        lrn.v[rows] += 1  # line 7
-        if advising:
-            a = _advising_step(lrn, source, episode, e, rows, s, u, t_q)
-        else:  # lines 13-20
-            a = lrn.epsilon_greedy(rows, s, u)
-            if module is not None:
-                a_mod, threshold = module
-                a = np.where(u[:, U_SHARE] < threshold[rows], a_mod[rows], a)
-        sa = s * n_a + a  # line 22
-        s2 = tables.next_state.ravel()[sa]
-        r = tables.reward.ravel()[sa]
-        terminal = tables.terminal.ravel()[sa]
-        if i == m - 1:
-            r = np.where(terminal, r, REWARD_TRUNCATED)
-        # line 23, Eq. (1): same expression order as LunaaAgent.update_q.
-        q_next = lrn.Q[base[e] + s2].max(axis=1)
-        target = np.where(terminal, r, r + cfg.gamma * q_next)
-        q = lrn.Q[rows, a]
-        lrn.Q[rows, a] = q + cfg.alpha * (target - q)
-        r_xi[e] += r  # line 24
-        keep = ~terminal
-        if not keep.all():
-            e, s = e[keep], s2[keep]
-            if len(e) == 0:
-                break
-        else:
-            s = s2
-    return r_xi, steps
-
-
-def _advising_step(lrn: Learners, source: AdviceSource, episode: int, e: Ints, rows: Ints,
-                   s: Ints, u: Floats, t_q: float) -> Ints:
-    """One step of an advising episode: lines 8-12 where there is advice, else 13-20."""
-    a_h, b_i, has = source.advise(episode, e, s, u)
-    if has.all():
-        return _take_advice(lrn, rows, s, a_h, b_i, u, t_q)
-    a: Ints = np.empty(len(e), dtype=np.int64)
-    if has.any():
-        a[has] = _take_advice(lrn, rows[has], s[has], a_h[has], b_i[has], u[has], t_q)
-    no = ~has
-    if no.any():  # the shared-control policy of the tables as they are at this step
-        r, un = rows[no], u[no]
-        act = lrn.epsilon_greedy(r, s[no], un)
-        a_mod, threshold = lrn.advice_module(r, t_q)
-        a[no] = np.where(un[:, U_SHARE] < threshold, a_mod, act)
-    return a
-
-
-def _take_advice(lrn: Learners, rows: Ints, s: Ints, a_h: Ints, b_i: Floats, u: Floats,
-                 t_q: float) -> Ints:
-    """Algorithm 1 lines 9-11: learn from the advice, then follow it or reject it, Eq. (14)."""
-    lrn.receive_advice(rows, s, a_h, b_i)
-    if not lrn.config.reject_advice:
-        return a_h
-    p_reject = np.maximum(1.0 - lrn.trust(rows, a_h), t_q)  # Eq. (14)
-    rejected = u[:, U_REJECT] < p_reject
-    if not rejected.any():
-        return a_h
-    # Rejected: the agent "instead follows its learned policy", the epsilon-greedy Q.
-    out: Ints = np.where(rejected, lrn.epsilon_greedy(rows, s, u), a_h)
-    return out
-
-
-def _evaluate(lrn: Learners, tables: Tables, block: Floats, explore: bool,
-              module: tuple[Ints, Floats] | None, integral: bool,
-              stacked: tuple[Ints, Floats, Bools, Ints] | None = None) -> tuple[Floats, int]:
-    """Mean return of every experiment's evaluation runs, all runs in lockstep; and steps.
-
-    ``block`` is (n, eval_runs, M, N_UNIFORMS). Tables are frozen, so the shared-control policy
-    (Eq. 13) is tabulated per (experiment, state) (``module`` from advice_module with the
-    next episode's t_q, greedy Q, epsilon) and the runs only look it up. ``integral`` says
-    that every return is a sum of small integers, so any order of summation gives the same mean.
-    ``stacked`` is (next_state, reward, terminal) of several tables flattened ``[t, s, a]`` and
-    the offset ``t * S * A`` of every evaluation run's table (run_replay); None uses ``tables``.
-    """
-    n, runs, m = block.shape[0], block.shape[1], block.shape[2]
-    n_s, n_a = lrn.n_s, lrn.n_a
-    every = np.arange(n * n_s, dtype=np.int64)
-    greedy = np.argmax(lrn.Q, axis=1)
-    eps = lrn.epsilon(every) if explore else None
-    g = n * runs
-    u = block.reshape(g, m, N_UNIFORMS)
-    base = np.repeat(np.arange(n, dtype=np.int64) * n_s, runs)
-    starts = tables.start_states
-    s: Ints = starts[(u[:, 0, U_START] * len(starts)).astype(np.int64)]
-    if stacked is None:
-        next_state, reward = tables.next_state.ravel(), tables.reward.ravel()
-        terminal = tables.terminal.ravel()
-        offset = None
-    else:
-        next_state, reward, terminal, run_offset = stacked
-        offset = np.tile(run_offset, n)
-    returns = np.zeros(g)
-    rewards = None if integral else np.zeros((g, m))
-    agents: Ints = np.arange(g, dtype=np.int64)  # runs still going
-    steps = 0
-    for i in range(m):
-        rows = base[agents] + s
-        a = greedy[rows]
-        if eps is not None:
-            a = np.where(u[agents, i, U_EPS] < eps[rows],
-                         lrn.random_action(s, u[agents, i, U_ACTION]), a)
-        if module is not None:
-            a = np.where(u[agents, i, U_SHARE] < module[1][rows], module[0][rows], a)
-        sa = s * n_a + a if offset is None else offset[agents] + s * n_a + a
-        r = reward[sa]
-        term = terminal[sa]
-        if i == m - 1:
-            r = np.where(term, r, REWARD_TRUNCATED)
-        returns[agents] += r
-        if rewards is not None:
-            rewards[agents, i] = r
-        steps += len(agents)
-        if i == m - 1:
-            break
-        keep = ~term
-        agents, s = agents[keep], next_state[sa[keep]]
-        if len(agents) == 0:
-            break
-    if rewards is None:  # integer rewards: every order of summation is exact
-        total = returns.reshape(n, runs).sum(axis=1)
-    else:  # the reference's order: run by run, step by step
-        total = np.cumsum(rewards.reshape(n, runs * m), axis=1)[:, -1]
-    return total / runs, steps
-
-
 def run_engine(config: LunaaConfig, env: GridWorldEnv, teacher: SimulatedTeacher,
                spec: RunSpec, seed: int, n_experiments: int,
                on_episode: Callable[[int], None] | None = None) -> EngineResult:
@@ -217,7 +95,7 @@ def run_engine(config: LunaaConfig, env: GridWorldEnv, teacher: SimulatedTeacher
     if n_experiments < 1:
         raise ValueError(f"n_experiments must be at least 1, got {n_experiments}")
     seeds = np.random.SeedSequence(seed).spawn(n_experiments)
-    return _run(config, [env.tables], None, SimulatedAdvice(teacher), spec, seeds,
+    return _run(config, [env.tables], [env.tables], SimulatedAdvice(teacher), spec, seeds,
                 env.max_steps, on_episode)
 
 
@@ -242,58 +120,86 @@ def run_replay(config: LunaaConfig, episode_tables: Sequence[Tables],
                                                                                first.valid):
             raise ValueError("run_replay: every table needs the same states, actions and valid")
     m = max(t.max_steps for t in (*episode_tables, *eval_tables))
-    source = ReplayedAdvice(advice, len(seeds), first.valid.shape[0])
-    return _run(config, episode_tables, eval_tables, source, spec, seeds, m, on_episode)
+    return _run(config, episode_tables, eval_tables, ReplayedAdvice(advice), spec, seeds, m,
+                on_episode)
 
 
-def _run(config: LunaaConfig, episode_tables: Sequence[Tables],
-         eval_tables: Sequence[Tables] | None, source: AdviceSource,
-         spec: RunSpec, seeds: Sequence[np.random.SeedSequence], m: int,
+def _run(config: LunaaConfig, episode_tables: Sequence[Tables], eval_tables: Sequence[Tables],
+         source: AdviceSource, spec: RunSpec, seeds: Sequence[np.random.SeedSequence], m: int,
          on_episode: Callable[[int], None] | None) -> EngineResult:
     if spec.eval_runs < 1:
         raise ValueError(f"eval_runs must be at least 1, got {spec.eval_runs}")
     if spec.episodes < 0:
         raise ValueError(f"episodes must not be negative, got {spec.episodes}")
-    tables = episode_tables[0]
-    runs, n = spec.eval_runs, len(seeds)
-    rngs = [np.random.default_rng(c) for c in seeds]
-    lrn = Learners(config, tables, n)
+    n = len(seeds)
+    mdp = _mdp(episode_tables, eval_tables)
+    n_s, n_a = mdp.valid.shape
+    t = _tables(mdp.valid, n, config.n_phi)
+    p = kernels.Params(
+        gamma=float(config.gamma), alpha=float(config.alpha), n_phi=int(config.n_phi),
+        h_increment_cap=float(config.h_increment_cap), alpha_b_cap=ALPHA_B_CAP,
+        uses_advice=config.uses_advice, uses_b=config.uses_b,
+        use_c="c" in config.indicators, use_r="r" in config.indicators,
+        use_b="b" in config.indicators, reject_advice=config.reject_advice,
+        eval_explore=spec.eval_explore, m=m, eval_runs=spec.eval_runs)
+    adv = source.arrays(n, n_s)
+    streams = stream_states(list(seeds))
+    jumps = jump_table((m + 2) * N_UNIFORMS)  # longer than any jump the kernels make
     curves: Floats = np.empty((n, spec.episodes))
-    train_block: Floats = np.empty((n, m, N_UNIFORMS))
-    eval_block: Floats = np.empty((n, runs, m, N_UNIFORMS))
-    every = np.arange(n * lrn.n_s, dtype=np.int64)
-    every_table = [*episode_tables, *(eval_tables or ())]
-    r_all = np.append(np.concatenate([t.reward.ravel() for t in every_table]), REWARD_TRUNCATED)
-    integral = bool(np.all(r_all == np.round(r_all))
-                    and np.abs(r_all).max() * m * runs < 2.0**52)
-    stacked = None
-    if eval_tables is not None:
-        size = lrn.n_s * lrn.n_a
-        stacked = (np.concatenate([t.next_state.ravel() for t in eval_tables]),
-                   np.concatenate([t.reward.ravel() for t in eval_tables]),
-                   np.concatenate([t.terminal.ravel() for t in eval_tables]),
-                   (np.arange(runs, dtype=np.int64) % len(eval_tables)) * size)
-    module = lrn.advice_module(every, _t_q(config, 0)) if config.uses_advice else None
+    err = np.zeros(2, dtype=np.int64)
     training_steps = eval_steps = 0
     for episode in range(spec.episodes):  # line 4
-        for k, rng in enumerate(rngs):
-            rng.random(out=train_block[k])
         advising = config.uses_advice and episode < spec.advice_episodes
-        r_xi, steps = _train_episode(lrn, episode_tables[episode % len(episode_tables)],
-                                     source, train_block, advising, _t_q(config, episode),
-                                     module, episode)
-        training_steps += steps
-        lrn.end_episode(r_xi)  # lines 26-30
-        if config.uses_advice:  # the tables the evaluation and the next episode act on
-            module = lrn.advice_module(every, _t_q(config, episode + 1))
-        for k, rng in enumerate(rngs):
-            rng.random(out=eval_block[k])
-        curves[:, episode], steps = _evaluate(lrn, tables, eval_block, spec.eval_explore, module,
-                                              integral, stacked)
-        eval_steps += steps
+        train, evaluation = kernels.run_episode(
+            t, p, mdp, adv, streams, jumps, episode, advising,
+            _t_q(config, episode), _t_q(config, episode + 1), curves, err)
+        if train == kernels.ERR_INVALID_ADVICE:
+            raise ValueError(f"advised action {err[1]} is not possible in state {err[0]}")
+        training_steps += train
+        eval_steps += evaluation
         if on_episode is not None:
             on_episode(episode)
-    return EngineResult(curves, lrn.result_tables(n), training_steps, eval_steps)
+    tables = EngineTables(t.Q, t.H, t.v, t.b, t.n_advised, t.o, t.ring, t.ring_len, t.ring_pos,
+                          t.phi_count, t.r_max, t.seen)
+    return EngineResult(curves, tables, training_steps, eval_steps)
+
+
+def _mdp(episode_tables: Sequence[Tables], eval_tables: Sequence[Tables]) -> kernels.MDP:
+    """The kernels' view of the MDP tables: stacks, padded start states, possible actions."""
+    valid = np.ascontiguousarray(episode_tables[0].valid, dtype=bool)
+    n_valid = valid.sum(axis=1).astype(np.int64)
+    # valid_list[s, j]: the j-th possible action of s (padding repeats the last one).
+    order = np.argsort(~valid, axis=1, kind="stable").astype(np.int64)
+    valid_list = np.take_along_axis(order, np.minimum(
+        np.arange(valid.shape[1])[None, :], np.maximum(n_valid - 1, 0)[:, None]), axis=1)
+    n_starts = np.array([len(t.start_states) for t in episode_tables], dtype=np.int64)
+    starts = np.zeros((len(episode_tables), max(int(n_starts.max()), 1)), dtype=np.int64)
+    for k, t in enumerate(episode_tables):
+        starts[k, :n_starts[k]] = t.start_states
+
+    def stack(tables: Sequence[Tables], name: str, dtype: type) -> NDArray[Any]:
+        return np.ascontiguousarray(np.stack([getattr(t, name) for t in tables]), dtype=dtype)
+
+    return kernels.MDP(
+        stack(episode_tables, "next_state", np.int64), stack(episode_tables, "reward",
+                                                             np.float64),
+        stack(episode_tables, "terminal", np.bool_), stack(eval_tables, "next_state", np.int64),
+        stack(eval_tables, "reward", np.float64), stack(eval_tables, "terminal", np.bool_),
+        starts, n_starts, valid, np.ascontiguousarray(valid_list), n_valid)
+
+
+def _tables(valid: Bools, n: int, n_phi: int) -> kernels.Tables:
+    """Algorithm 1 lines 1-2 for n experiments: Q = 0 where possible, else -inf; all else 0
+    (o = 1: no advice is retrospectively worse than another yet)."""
+    n_s, n_a = valid.shape
+    return kernels.Tables(
+        Q=np.tile(np.where(valid, 0.0, -np.inf), (n, 1, 1)), H=np.zeros((n, n_s, n_a)),
+        v=np.zeros((n, n_s), dtype=np.int64), b=np.zeros((n, n_s, n_a)),
+        n_advised=np.zeros((n, n_s, n_a), dtype=np.int64), o=np.ones((n, n_s, n_a)),
+        ring=np.zeros((n, n_s, max(n_phi, 1)), dtype=np.int64),
+        ring_pos=np.zeros((n, n_s), dtype=np.int64), ring_len=np.zeros((n, n_s), dtype=np.int64),
+        phi_count=np.zeros((n, n_s, n_a), dtype=np.int64), r_max=np.zeros((n, n_s, n_a)),
+        seen=np.zeros((n, n_s, n_a), dtype=bool), xi=np.zeros((n, n_s, n_a), dtype=bool))
 
 
 def _t_q(config: LunaaConfig, episode: int) -> float:

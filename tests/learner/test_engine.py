@@ -7,7 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from services.learner import engine, reference
+from services.learner import engine, kernels, reference
+from services.learner.advice_source import SimulatedAdvice
 from services.learner.agent import LunaaAgent
 from services.learner.config import variant_config
 from services.learner.reference import RunSpec
@@ -123,18 +124,20 @@ def test_final_tables_match_a_reference_agent(monkeypatch: pytest.MonkeyPatch) -
     assert result.training_steps > 0 and result.eval_steps > 0
 
 
-def test_advise_many_matches_teacher() -> None:
+def test_kernel_advice_matches_teacher() -> None:
+    """kernels.advice on a simulated source is SimulatedTeacher.advise, for every kind."""
     env, _ = _world("inconsistent")
     rng = np.random.default_rng(0)
+    n_s = env.layout.n_cells
     for kind in AdviceKind:
         teacher = SimulatedTeacher.for_tables(env.tables, env.layout.unreliable_state, kind)
-        s = rng.integers(0, env.layout.n_cells, 500)
-        s[::3] = env.layout.unreliable_state
-        u = rng.random((3, 500))
-        actions, b_i = engine.advise_many(teacher, s, u[0], u[1], u[2])
-        for j in range(500):
-            given = teacher.advise(int(s[j]), u[0, j], u[1, j], u[2, j])
-            assert (given.action, given.b_i) == (actions[j], b_i[j])
+        adv = SimulatedAdvice(teacher).arrays(1, n_s)
+        for j in range(300):
+            s = env.layout.unreliable_state if j % 3 == 0 else int(rng.integers(0, n_s))
+            u = rng.random(3)
+            has, action, b_i = kernels.advice(adv, 0, 0, s, u[0], u[1], u[2])
+            given = teacher.advise(s, u[0], u[1], u[2])
+            assert has and (given.action, given.b_i) == (action, b_i)
 
 
 def test_bad_budgets_are_rejected() -> None:
