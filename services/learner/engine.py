@@ -52,27 +52,8 @@ Floats = NDArray[np.float64]
 Ints = NDArray[np.int64]
 Bools = NDArray[np.bool_]
 
-@dataclass(frozen=True)
-class EngineTables:
-    """The tables of Algorithm 1 of every experiment at the end of training, ``[exp, s, a]``.
-
-    ``history`` is Phi(s) as a ring buffer ``[exp, s, N_Phi]``: its ``history_len[exp, s]``
-    stored entries start at ``history_pos`` minus ``history_len`` (mod N_Phi), oldest first;
-    ``history_count[exp, s, a]`` counts a in it. ``r_max`` is valid where ``r_max_seen``.
-    """
-
-    Q: Floats
-    H: Floats
-    v: Ints
-    b: Floats
-    n_advised: Ints
-    o: Floats
-    history: Ints
-    history_len: Ints
-    history_pos: Ints
-    history_count: Ints
-    r_max: Floats
-    r_max_seen: Bools
+EngineTables = kernels.Tables
+"""The tables of Algorithm 1 of every experiment at the end of training, ``[exp, s, a]``."""
 
 
 @dataclass(frozen=True)
@@ -159,9 +140,7 @@ def _run(config: LunaaConfig, episode_tables: Sequence[Tables], eval_tables: Seq
         eval_steps += evaluation
         if on_episode is not None:
             on_episode(episode)
-    tables = EngineTables(t.Q, t.H, t.v, t.b, t.n_advised, t.o, t.ring, t.ring_len, t.ring_pos,
-                          t.phi_count, t.r_max, t.seen)
-    return EngineResult(curves, tables, training_steps, eval_steps)
+    return EngineResult(curves, t, training_steps, eval_steps)
 
 
 def _mdp(episode_tables: Sequence[Tables], eval_tables: Sequence[Tables]) -> kernels.MDP:
@@ -196,10 +175,11 @@ def _tables(valid: Bools, n: int, n_phi: int) -> kernels.Tables:
         Q=np.tile(np.where(valid, 0.0, -np.inf), (n, 1, 1)), H=np.zeros((n, n_s, n_a)),
         v=np.zeros((n, n_s), dtype=np.int64), b=np.zeros((n, n_s, n_a)),
         n_advised=np.zeros((n, n_s, n_a), dtype=np.int64), o=np.ones((n, n_s, n_a)),
-        ring=np.zeros((n, n_s, max(n_phi, 1)), dtype=np.int64),
-        ring_pos=np.zeros((n, n_s), dtype=np.int64), ring_len=np.zeros((n, n_s), dtype=np.int64),
-        phi_count=np.zeros((n, n_s, n_a), dtype=np.int64), r_max=np.zeros((n, n_s, n_a)),
-        seen=np.zeros((n, n_s, n_a), dtype=bool), xi=np.zeros((n, n_s, n_a), dtype=bool))
+        history=np.zeros((n, n_s, max(n_phi, 1)), dtype=np.int64),
+        history_len=np.zeros((n, n_s), dtype=np.int64),
+        history_pos=np.zeros((n, n_s), dtype=np.int64),
+        history_count=np.zeros((n, n_s, n_a), dtype=np.int64), r_max=np.zeros((n, n_s, n_a)),
+        r_max_seen=np.zeros((n, n_s, n_a), dtype=bool), xi=np.zeros((n, n_s, n_a), dtype=bool))
 
 
 def _t_q(config: LunaaConfig, episode: int) -> float:

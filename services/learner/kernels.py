@@ -45,9 +45,13 @@ ERR_INVALID_ADVICE = -1
 
 
 class Tables(NamedTuple):
-    """Algorithm 1's tables of every experiment, ``[x, s, ...]``; Phi(s) is a ring buffer
-    (``ring``, ``ring_pos``, ``ring_len``, ``phi_count`` of each action in it), ``xi`` the pairs
-    advised in the running episode, ``r_max`` valid where ``seen``."""
+    """The tables of Algorithm 1 of every experiment, ``[exp, s, a]`` (engine.EngineTables).
+
+    ``history`` is Phi(s) as a ring buffer ``[exp, s, N_Phi]``: its ``history_len[exp, s]``
+    stored entries start at ``history_pos`` minus ``history_len`` (mod N_Phi), oldest first;
+    ``history_count[exp, s, a]`` counts a in it. ``r_max`` is valid where ``r_max_seen``.
+    ``xi`` marks the pairs advised in the running episode (all False between episodes).
+    """
 
     Q: Floats
     H: Floats
@@ -55,12 +59,12 @@ class Tables(NamedTuple):
     b: Floats
     n_advised: Ints
     o: Floats
-    ring: Ints
-    ring_pos: Ints
-    ring_len: Ints
-    phi_count: Ints
+    history: Ints
+    history_len: Ints
+    history_pos: Ints
+    history_count: Ints
     r_max: Floats
-    seen: Bools
+    r_max_seen: Bools
     xi: Bools
 
 
@@ -236,13 +240,13 @@ def receive_advice(t: Tables, p: Params, x: int, s: int, a_h: int, b_i: float) -
     alpha_b = 1.0 / min(t.n_advised[x, s, a_h], p.alpha_b_cap)
     t.b[x, s, a_h] = (1.0 - alpha_b) * t.b[x, s, a_h] + alpha_b * b_i
     if p.n_phi > 0:
-        pos = t.ring_pos[x, s]
-        if t.ring_len[x, s] == p.n_phi:
-            t.phi_count[x, s, t.ring[x, s, pos]] -= 1  # the oldest advice drops out
-        t.ring[x, s, pos] = a_h
-        t.phi_count[x, s, a_h] += 1
-        t.ring_pos[x, s] = (pos + 1) % p.n_phi
-        t.ring_len[x, s] = min(t.ring_len[x, s] + 1, p.n_phi)
+        pos = t.history_pos[x, s]
+        if t.history_len[x, s] == p.n_phi:
+            t.history_count[x, s, t.history[x, s, pos]] -= 1  # the oldest advice drops out
+        t.history[x, s, pos] = a_h
+        t.history_count[x, s, a_h] += 1
+        t.history_pos[x, s] = (pos + 1) % p.n_phi
+        t.history_len[x, s] = min(t.history_len[x, s] + 1, p.n_phi)
 
 
 @njit(cache=True)
@@ -326,15 +330,15 @@ def run_episode(t: Tables, p: Params, mdp: MDP, adv: AdviceArrays, st: U64, smal
                     receive_advice(t, p, x, s, a_h, b_i)  # lines 9-10
                     a = a_h
                     if p.reject_advice:  # line 11, Eq. (14)
-                        th = trust(t.phi_count[x, s, a_h], t.ring_len[x, s], t.o[x, s, a_h],
+                        th = trust(t.history_count[x, s, a_h], t.history_len[x, s], t.o[x, s, a_h],
                                    t.b[x, s, a_h], p)
                         if row[U_REJECT] < max(1.0 - th, t_q):
                             # Rejected: the agent "instead follows its learned policy".
                             a = epsilon_greedy(Q, v, valid_list, n_valid, x, s, row[U_EPS],
                                                row[U_ACTION])
             if a < 0 and p.uses_advice:  # lines 13-17, Eq. (12)
-                advice_module(t.H, t.phi_count, t.ring_len, t.o, t.b, p, x, s, s + 1, t_q, a_mod,
-                              threshold)
+                advice_module(t.H, t.history_count, t.history_len, t.o, t.b, p, x, s, s + 1,
+                              t_q, a_mod, threshold)
                 if row[U_SHARE] < threshold[s]:
                     a = a_mod[s]
             if a < 0:  # line 19, Eq. (13)
@@ -354,15 +358,15 @@ def run_episode(t: Tables, p: Params, mdp: MDP, adv: AdviceArrays, st: U64, smal
             s = s2
         hi, lo = jump(hi, lo, ih, il, (m - steps) * N_UNIFORMS, small)  # the unread rows
         train_steps += steps
-        end_episode(t.r_max, t.seen, t.o, t.xi, x, r_xi)  # lines 26-30
+        end_episode(t.r_max, t.r_max_seen, t.o, t.xi, x, r_xi)  # lines 26-30
         # --- evaluation on the frozen tables ---------------------------------------------
         for s in range(n_s):
             best[s] = greedy(Q, x, s)
             eps[s] = epsilon(v[x, s])
             a_mod[s], threshold[s] = -1, -np.inf
         if p.uses_advice:
-            advice_module(t.H, t.phi_count, t.ring_len, t.o, t.b, p, x, 0, n_s, t_q_next, a_mod,
-                          threshold)
+            advice_module(t.H, t.history_count, t.history_len, t.o, t.b, p, x, 0, n_s,
+                          t_q_next, a_mod, threshold)
         pos, total = 0, 0.0  # pos: the next unread position of this evaluation's uniforms
         for run in range(runs):
             et, base = run % n_tables, run * block

@@ -149,3 +149,17 @@ def test_bad_budgets_are_rejected() -> None:
         engine.run_experiments(config, env, teacher, replace(SPEC, eval_runs=0), 0, 2)
     empty = engine.run_experiments(config, env, teacher, replace(SPEC, episodes=0), 0, 2)
     assert empty.shape == (2, 0)
+
+
+def test_recorded_advice_of_an_impossible_action_is_an_error() -> None:
+    env, _ = _world("inconsistent")
+    valid = env.tables.valid.copy()
+    valid[:, 0] = False  # action 0 is possible nowhere, and every state is advised it
+    tables = replace(env.tables, valid=valid)
+    n_s = valid.shape[0]
+    advice = engine.RecordedAdvice(np.zeros((1, 1, n_s, 1), dtype=np.int64),
+                                   np.ones((1, 1, n_s, 1)), np.ones((1, 1, n_s), dtype=np.int64),
+                                   np.zeros(1, dtype=np.int64))
+    with pytest.raises(ValueError, match="advised action 0 is not possible in state"):
+        engine.run_replay(variant_config("lunaa-bcr", **SC), [tables], [tables], advice, SPEC,
+                          [np.random.SeedSequence(0)])
