@@ -6,6 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 from services.study_server.frames import STATUS_AFTER
+from storage.models import FINAL_STATUSES
 
 #: Advice requests remembered per socket to judge the advice that answers them.
 MAX_REQUESTS = 512
@@ -20,10 +21,16 @@ class DashboardView:
     judged (``None``).
     """
 
-    def __init__(self, protocol: Any = None) -> None:
+    def __init__(self, protocol: Any = None, status: str = "created") -> None:
         self.protocol = protocol
+        self.status = status
+        """The session's status as this socket last told it (a final one stays)."""
         self.env = _sorting_env(protocol)
         self._request_state: dict[str, int] = {}
+
+    def set_status(self, status: str) -> None:
+        """The row's status (after the replay) or one the server set itself (``finished``)."""
+        self.status = status
 
     def hello(self, *, session_id: str, status: str, last_seq: int) -> dict[str, Any]:
         """The first frame: status, state and action names, and the episodes the protocol plans
@@ -49,7 +56,9 @@ class DashboardView:
 
     def frames(self, seq: int, topic: str, payload: dict[str, Any]) -> list[dict[str, Any]]:
         """The frames of one committed event: the event (advice and action labelled with
-        ``advice_correct``), and after a control the status it led to."""
+        ``advice_correct``), and after a control the status it led to. A stopped or finished
+        session stays so: the ``stop`` the server puts on the bus after ``finished`` (so that
+        the services free the session) changes nothing on the page."""
         frame = event_frame(seq, topic, payload)
         if topic == "advice_request":
             rid, sid = payload.get("request_id"), payload.get("state_id")
@@ -66,7 +75,8 @@ class DashboardView:
                                        else self.correct(payload.get("state_id"), advised))
         elif topic == "control":
             status = STATUS_AFTER.get(str(payload.get("command")))
-            if status is not None:
+            if status is not None and self.status not in FINAL_STATUSES:
+                self.status = status
                 return [frame, {"type": "status", "status": status}]
         return [frame]
 

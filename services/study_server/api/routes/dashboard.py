@@ -47,6 +47,7 @@ def _replay(factory: Any, session_id: str, n: int,
         events = repo.latest_events(db, session_id=session_id, n=n) if n else []
         frames = [f for e in events for f in view.frames(e.seq, e.topic, e.payload)
                   if f["type"] == "event"]  # the replay ends in the row's status, sent first
+        view.set_status(s.status)
         last = events[-1].seq if events else 0
         status = {"type": "status", "status": s.status, "last_seq": s.last_seq}
         hello = view.hello(session_id=s.id, status=s.status, last_seq=s.last_seq)
@@ -77,7 +78,7 @@ async def session_socket(ws: WebSocket, session_id: str) -> None:
         await ws.accept()
         for frame in frames:
             await ws.send_json(frame)
-        sender = asyncio.create_task(pump(ws, lst, last_seq, view.frames))
+        sender = asyncio.create_task(pump(ws, lst, last_seq, view.frames, view.set_status))
         await read_frames(ws, lst, sender, settings.max_frame_bytes,
                           lambda _frame: lst.offer(Send({"type": "pong"})), dashboard=True)
     except WebSocketDisconnect:
