@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -565,6 +566,8 @@ class PhysicsSortingEnv(SortingEnv):
             self._motion_frames = 0
         out = self.last_outcome
         frames = [encode_image(rgb, encoding, quality) for rgb in out.frames] if out else []
+        if out is not None:  # the raw pictures are about 1 MB each at 640x480
+            self.last_outcome = dataclasses.replace(out, frames=())
         return MotionStep(*result, frames)
 
     def close(self) -> None:

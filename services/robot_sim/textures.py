@@ -123,7 +123,7 @@ def _screws(d: ImageDraw.ImageDraw, w: int, h: int, rng: np.random.Generator) ->
         d.line([x0 - uy * 5, y0 + ux * 5, x0 + uy * 5, y0 - ux * 5], fill=(60, 64, 74), width=2)
 
 
-_BACKGROUND = {"feathers": (222, 214, 192), "stones": (92, 84, 74), "screws": (48, 52, 60)}
+_BACKGROUND = {"feathers": (222, 214, 192), "stones": (92, 84, 74), "screws": (42, 50, 68)}
 _DRAW = {"feathers": _feathers, "stones": _stones, "screws": _screws}
 
 
