@@ -28,11 +28,11 @@ from services.common.messages import (
     Transition,
 )
 from services.common.settings import RobotSimSettings
-from services.robot_sim import frames
 from services.robot_sim.factory import make_sorting_env
 from services.robot_sim.gridworld import MAX_STEPS as GRID_MAX_STEPS
 from services.robot_sim.gridworld import Action as GridAction
 from services.robot_sim.gridworld import GridWorldEnv, Layout
+from services.robot_sim.render import JPEG_QUALITY
 from services.robot_sim.sorting import GRASP, SortingEnv, SortObject, Weight
 
 if TYPE_CHECKING:
@@ -270,8 +270,9 @@ class RobotSession:
         if self.motion_frames and isinstance(self.env, SortingEnv):
             rs = self.camera
             assert rs is not None
-            result, motion = frames.render_motion(self.env, a.action, self.motion_frames,
-                                                  rs.camera_encoding, rs.jpeg_quality)
+            moved = self.env.render_motion(a.action, self.motion_frames, rs.camera_encoding,
+                                           _quality(rs))
+            result, motion = (moved[0], moved[1], moved[2], moved[3], moved[4]), moved.frames
         else:
             result = self.env.step(a.action)
         pictures = [self._frame_message(data, episode, step, motion=True) for data in motion]
@@ -344,7 +345,7 @@ class RobotSession:
         rs = self.camera
         if rs is None or not isinstance(self.env, SortingEnv):
             return None
-        data = frames.render_frame(self.env, rs.camera_encoding, rs.jpeg_quality)
+        data = self.env.render_frame(rs.camera_encoding, _quality(rs))
         return self._frame_message(data, self.episode, self.step)
 
     def _frame_message(self, data: bytes, episode: int, step: int,
@@ -358,6 +359,10 @@ class RobotSession:
 
     def close(self) -> None:
         self.env.close()
+
+
+def _quality(rs: RobotSimSettings) -> int:
+    return JPEG_QUALITY if rs.jpeg_quality is None else rs.jpeg_quality
 
 
 def is_reattach(c: Control) -> bool:
