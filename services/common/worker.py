@@ -25,6 +25,7 @@ at once.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from collections.abc import Collection
 from typing import Protocol
@@ -103,9 +104,12 @@ class Worker:
     def __init__(self, session: zenoh.Session, node: Node, topics: Collection[str], *,
                  name: str, side_topics: Collection[str] = (), key_expr: str | None = None,
                  capacity: int = CHANNEL_CAPACITY,
-                 allowed_origin: zenoh.Locality = zenoh.Locality.ANY) -> None:
+                 allowed_origin: zenoh.Locality = zenoh.Locality.ANY,
+                 idle_wait_s: float = IDLE_WAIT_S) -> None:
         """``key_expr`` (default: the one topic's wildcard, else every session topic) is what
-        the channel subscribes to; of what it brings only ``topics`` are taken."""
+        the channel subscribes to; of what it brings only ``topics`` are taken.
+        ``idle_wait_s``: the longest the deadline thread sleeps with no deadline due (so also
+        how soon a ``stop`` is noticed); an earlier deadline wakes it."""
         self.node = node
         self.name = name
         self.topics = frozenset(str(t) for t in topics)
@@ -116,8 +120,9 @@ class Worker:
         self._side = [session.declare_subscriber(topic_wildcard(str(t)), self._on_side_sample,
                                                  allowed_origin=allowed_origin)
                       for t in side_topics]
+        self.idle_wait_s = idle_wait_s
         self._wake = threading.Event()
-        self._planned_ms = 0.0  # when the deadline thread will look next
+        self._planned_ms = math.inf  # when the deadline thread will look next
 
     # --- messages ------------------------------------------------------------------------
     def _take(self, wait: bool) -> tuple[SessionKey, Message] | None:
@@ -175,11 +180,15 @@ class Worker:
     # --- deadlines -----------------------------------------------------------------------
     def _deadlines(self, stop: threading.Event) -> None:
         """Fire due deadlines until ``stop``; then close the inbox, which ends :meth:`serve`."""
-        wait_s = IDLE_WAIT_S
+        idle = self.idle_wait_s
+        wait_s = idle
         while not stop.is_set():
             self._planned_ms = now_ms() + 1000.0 * wait_s
             self._wake.wait(wait_s)
             self._wake.clear()
+            # Looking now, until the next wait is planned: a deadline set in between must wake
+            # that wait (compared with the old plan it would not, and would wait a whole idle).
+            self._planned_ms = math.inf
             now = now_ms()
             try:
                 with self.node.lock:
@@ -188,8 +197,7 @@ class Worker:
                 self.node.rejects.log.exception("%s: deadline handling failed", self.name)
                 self.node.rejects.reject("handler_error", repr(exc), "deadlines")
                 nxt = None
-            wait_s = IDLE_WAIT_S if nxt is None else min(IDLE_WAIT_S,
-                                                         max(0.0, (nxt - now) / 1000.0))
+            wait_s = idle if nxt is None else min(idle, max(0.0, (nxt - now) / 1000.0))
         self.inbox.close()
 
     def run(self, stop: threading.Event) -> None:

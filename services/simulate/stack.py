@@ -8,7 +8,6 @@ import tempfile
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -25,10 +24,6 @@ START_TIMEOUT_S = 60.0
 
 class StackError(RuntimeError):
     """The stack did not come up (a child died or a timeout passed); the message says which."""
-
-
-def _wait(pred: Callable[[], Any], timeout: float, what: str, interval: float = 0.1) -> Any:
-    return wait_until(pred, timeout, what, interval=interval, error=StackError)
 
 
 class Api:
@@ -88,7 +83,8 @@ class OwnStack:
         self.api = Api(f"http://127.0.0.1:{self.port}", self.token)
         try:
             self.supervisor.start_all()
-            _wait(self._ready, START_TIMEOUT_S, "the study server and services")
+            wait_until(self._ready, START_TIMEOUT_S, "the study server and services",
+                       interval=0.1, error=StackError)
         except BaseException:
             self.close()
             raise

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-import time
 
 import pytest
 import zenoh
@@ -11,6 +10,7 @@ import zenoh
 from services.common import bus
 from services.common import messages as m
 from services.common.keys import Topic, build_key, liveliness_wildcard, topic_wildcard
+from services.common.polling import wait_until
 from services.common.settings import ZenohSettings
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
@@ -33,15 +33,6 @@ def peers():
     a.close()
 
 
-def _wait(predicate, timeout_s: float = 5.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
-
-
 class Inbox:
     def __init__(self) -> None:
         self.items: list[tuple] = []
@@ -54,7 +45,7 @@ class Inbox:
 
 def _publish_until_received(pub_session, key, msg, inbox, n=1):
     # A subscription needs a moment to propagate to the other peer: re-send until it arrives.
-    return _wait(lambda: (bus.publish(pub_session, key, msg), len(inbox.items) >= n)[1])
+    return wait_until(lambda: (bus.publish(pub_session, key, msg), len(inbox.items) >= n)[1])
 
 
 def test_publish_subscribe_between_two_peers(peers):
@@ -85,7 +76,7 @@ def test_qos_table_reaches_the_wire(peers):
             bus.send(a, msg)
         return {"action", "camera", "face_aus"} <= set(seen)
 
-    assert _wait(all_seen)
+    assert wait_until(all_seen)
     assert seen["action"] == zenoh.CongestionControl.BLOCK
     assert seen["camera"] == zenoh.CongestionControl.BLOCK  # a participant decides on it
     assert seen["face_aus"] == zenoh.CongestionControl.DROP
@@ -100,7 +91,7 @@ def test_publishers_cache_sends_with_declared_publishers(peers):
     pubs = bus.Publishers(a)
     t = m.Transition(session_id=S, episode=0, step=1, state_id=1, action=1, reward=10.0,
                      next_state_id=0, done=True)
-    assert _wait(lambda: (pubs.send(t), len(inbox.items) >= 1)[1])
+    assert wait_until(lambda: (pubs.send(t), len(inbox.items) >= 1)[1])
     assert inbox.items[0][1] == t
     pubs.forget(S)
     assert pubs._pubs == {}
@@ -135,7 +126,7 @@ def test_malformed_payloads_are_counted_not_raised(peers):
         return all(counts.get(r, 0) >= 1 for r in
                    ("not_json", "schema_version", "session_mismatch", "handler_error"))
 
-    assert _wait(all_rejected)
+    assert wait_until(all_rejected)
     assert inbox.items == []
     assert rejects["not_json"] >= 1 and rejects.total >= 4
 
@@ -147,10 +138,10 @@ def test_liveliness_token_appears_and_disappears(peers):
                                       lambda s: events.append((str(s.kind), str(s.key_expr))))
     token = bus.declare_token(a, "learner", "test-1")
     key = "lunaa/v1/services/learner/test-1"
-    assert _wait(lambda: bus.alive(b, liveliness_wildcard("learner")) == [key])
+    assert wait_until(lambda: bus.alive(b, liveliness_wildcard("learner")) == [key])
     token.undeclare()
-    assert _wait(lambda: bus.alive(b, liveliness_wildcard()) == [])
-    assert _wait(lambda: len(events) >= 2)
+    assert wait_until(lambda: bus.alive(b, liveliness_wildcard()) == [])
+    assert wait_until(lambda: len(events) >= 2)
     assert [k for _, k in events[:2]] == [key, key]
     assert "PUT" in events[0][0] and "DELETE" in events[1][0]
 
@@ -166,13 +157,13 @@ def test_tables_query_gets_a_reply(peers):
 
     bus.declare_queryable(a, topic_wildcard("tables"), tables, rejects)
     replies: list[m.Message] = []
-    assert _wait(lambda: bool(replies.extend(bus.query(b, build_key(S, "tables"),
+    assert wait_until(lambda: bool(replies.extend(bus.query(b, build_key(S, "tables"),
                                                        timeout_s=1.0)) or replies))
     reply = replies[0]
     assert isinstance(reply, m.TablesReply) and reply.session_id == S and reply.q == [[1.0, 2.0]]
     # A wildcard query cannot be answered for one session: counted, the queryable survives.
     assert bus.query(b, topic_wildcard("tables"), timeout_s=0.5) == []
-    assert _wait(lambda: rejects["handler_error"] >= 1)
+    assert wait_until(lambda: rejects["handler_error"] >= 1)
     assert bus.query(b, build_key(S, "tables"), timeout_s=1.0)
 
 
@@ -224,5 +215,5 @@ def test_query_error_replies_are_counted(peers):
     a.declare_queryable(topic_wildcard("tables"),
                         lambda q: q.reply_err(f"no learner session for {q.key_expr}".encode()))
     rejects = bus.RejectCounter("dashboard")
-    assert _wait(lambda: (bus.query(b, build_key(S, "tables"), timeout_s=0.5, rejects=rejects),
+    assert wait_until(lambda: (bus.query(b, build_key(S, "tables"), timeout_s=0.5, rejects=rejects),
                           rejects["reply_error"] >= 1)[1])

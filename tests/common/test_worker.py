@@ -85,7 +85,10 @@ def _wait_routed(pub: zenoh.Session, node: RecordingNode, sid: str) -> None:
     wait_until(lambda: (bus.send(pub, _advice(sid, action=7)),
                         any(k.session_id == sid for k, _, _ in node.seen))[1], 10,
                "the worker's subscription to be routed", interval=0.05)
-    time.sleep(0.2)
+    # one publisher's samples arrive in order: once a last marker is in, every probe is
+    bus.send(pub, _advice(sid, action=6))
+    wait_until(lambda: any(getattr(msg, "action", None) == 6 for _, msg, _ in node.seen), 10,
+               "the last probe")
     node.seen.clear()
 
 
@@ -94,9 +97,12 @@ def test_inbox_get_poll_and_close_ends_a_waiting_get(sessions) -> None:
     inbox = Inbox(b, "lunaa/v1/*/advice")
     wait_until(lambda: (bus.send(a, _advice("s-in")), inbox.poll() is not None)[1], 10,
                "a first sample", interval=0.05)
-    time.sleep(0.2)
-    while inbox.poll() is not None:
-        pass
+    bus.send(a, _advice("s-in", action=6))  # a marker: in order behind every probe
+    def marker_taken() -> bool:
+        sample = inbox.poll()
+        return sample is not None and getattr(
+            m.decode_sample(str(sample.key_expr), sample.payload)[1], "action", None) == 6
+    wait_until(marker_taken, 10, "the marker")
     assert inbox.poll() is None
     got: list[object] = []
     t = threading.Thread(target=lambda: got.append(inbox.get()))
@@ -152,19 +158,26 @@ def test_more_is_set_while_input_is_queued(sessions) -> None:
         assert node.seen[0][2] is False, "a message with nothing behind it goes express"
 
 
-def test_a_deadline_set_while_processing_fires_on_time(sessions) -> None:
+def test_a_deadline_set_while_processing_wakes_the_deadline_thread(sessions) -> None:
+    """With an hour-long idle sleep, only the worker waking the deadline thread can fire a
+    30 ms deadline before the test's timeout: no clock is read, only the order of events."""
     a, b = sessions
     node = RecordingNode()
-    with _running(b, node):
+    stop = threading.Event()
+    worker = Worker(b, node, (Topic.ADVICE,), name="test", idle_wait_s=3600.0)
+    t = threading.Thread(target=worker.run, args=(stop,), daemon=True)
+    t.start()
+    try:
         _wait_routed(a, node, "s-dl")
         for i in range(5):
             bus.send(a, _advice("s-dl", rt=777.0))  # sets a deadline 30 ms ahead
-            wait_until(lambda n=i: len(node.fired) > n, 5, "the deadline")
-            time.sleep(0.013 * i)  # vary the phase against the idle sleep
-        # Idle, the deadline thread sleeps up to 100 ms: unless the worker wakes it for an
-        # earlier deadline, a 30 ms deadline fires up to 70 ms late (all five under 40 ms late
-        # by chance: about 1 %). Woken, it fires within a millisecond or so.
-        assert max(node.fired) < 40.0, f"fired late by {node.fired} ms"
+            wait_until(lambda n=i: len(node.fired) > n, 60, "the deadline, woken by the worker")
+    finally:
+        stop.set()
+        bus.send(a, _advice("s-dl", rt=777.0))  # one more wake: the thread then sees stop
+        t.join(30)
+    assert not t.is_alive(), "stop is noticed at the next wake"
+    assert len(node.fired) >= 5
 
 
 def test_side_topics_arrive_by_callback_and_bad_ones_are_rejected(sessions) -> None:

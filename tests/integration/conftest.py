@@ -16,19 +16,14 @@ from typing import Any
 import pytest
 import zenoh
 
-from services.common import bus, polling
+from services.common import bus
 from services.common.keys import Topic, build_key, liveliness_wildcard, session_wildcard
 from services.common.messages import Advice, AdviceRequest, Control, Message, State
+from services.common.polling import wait_until
 from services.common.settings import ZenohSettings
 from services.stack import service_argv
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def wait_until(pred: Callable[[], Any], timeout: float = 10.0, interval: float = 0.02,
-               what: str = "condition") -> Any:
-    """`services.common.polling.wait_until` with the interval third, as these tests call it."""
-    return polling.wait_until(pred, timeout, what, interval=interval)
 
 
 class ServiceProc:
@@ -218,7 +213,8 @@ class Lab:
 
     def wait_alive(self, z: zenoh.Session, *services: str, timeout: float = 30.0) -> None:
         for s in services:
-            wait_until(lambda s=s: self.alive(z, s), timeout, 0.1, f"{s} liveliness token")
+            wait_until(lambda s=s: self.alive(z, s), timeout, f"{s} liveliness token",
+                       interval=0.1)
 
     def control(self, z: zenoh.Session, session_id: str, command: str, **fields: Any) -> None:
         bus.send(z, Control(session_id=session_id, command=command, **fields))

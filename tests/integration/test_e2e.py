@@ -19,9 +19,10 @@ from services.common.messages import (
     Transition,
     Trust,
 )
+from services.common.polling import wait_until
 from services.protocols import Protocol, load_protocol
 
-from .conftest import Advisor, Lab, Recorder, wait_until
+from .conftest import Advisor, Lab, Recorder
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 SERVICES = ("learner", "robot_sim", "cue_fusion")
@@ -90,8 +91,8 @@ def _stack(lab: Lab, sim: str) -> zenoh.Session:
     lab.wait_alive(z, *SERVICES)
     # the learner must know cue_fusion is there before the session starts
     learner = procs["learner"]
-    wait_until(lambda: "cue_fusion available" in learner.log(), 20, 0.05,
-               "the learner seeing cue_fusion")
+    wait_until(lambda: "cue_fusion available" in learner.log(), 20, interval=0.05,
+               what="the learner seeing cue_fusion")
     return z
 
 

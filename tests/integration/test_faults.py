@@ -12,8 +12,9 @@ import zenoh
 from services.common import bus
 from services.common.keys import Topic, build_key, build_tables_key, new_session_id
 from services.common.messages import Action, Advice, AdviceRequest, State
+from services.common.polling import wait_until
 
-from .conftest import Lab, Recorder, ServiceProc, wait_until
+from .conftest import Lab, Recorder, ServiceProc
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 SERVICES = ("learner", "robot_sim", "cue_fusion")
@@ -36,8 +37,8 @@ def start_stack(lab: Lab, services: tuple[str, ...] = SERVICES) -> tuple[zenoh.S
     z = lab.client()
     lab.wait_alive(z, *services)
     if "cue_fusion" in services:
-        wait_until(lambda: "cue_fusion available" in procs["learner"].log(), 20, 0.05,
-                   "the learner seeing cue_fusion")
+        wait_until(lambda: "cue_fusion available" in procs["learner"].log(), 20, interval=0.05,
+                   what="the learner seeing cue_fusion")
     return z, procs
 
 
@@ -128,7 +129,8 @@ def test_malformed_payloads_are_rejected_counted_and_survived(lab: Lab,
     for name, want in expected.items():
         wait_until(lambda name=name, want=want: all(rejects(procs[name]).get(r, 0) >= n
                                                     for r, n in want.items()),
-                   10, 0.1, f"{name} rejecting {want}; it logged {rejects(procs[name])}")
+                   10, f"{name} rejecting {want}; it logged {rejects(procs[name])}",
+                   interval=0.1)
     # the reason is in the log line, with what was wrong
     assert re.search(r"learner rejected a message on \S+/advice: schema_version: .*2",
                      procs["learner"].log())
@@ -150,9 +152,9 @@ def test_sigkill_cue_fusion_mid_session(lab: Lab, router: zenoh.Session) -> None
     assert tablet.answer().b_i_source == "cue_fusion"
 
     procs["cue_fusion"].kill()
-    wait_until(lambda: not lab.alive(z, "cue_fusion"), 10, 0.1, "cue_fusion token gone")
-    wait_until(lambda: "cue_fusion gone" in procs["learner"].log(), 10, 0.05,
-               "the learner noticing")
+    wait_until(lambda: not lab.alive(z, "cue_fusion"), 10, "cue_fusion token gone", interval=0.1)
+    wait_until(lambda: "cue_fusion gone" in procs["learner"].log(), 10, interval=0.05,
+               what="the learner noticing")
     for _ in range(2):
         a = tablet.answer()
         assert a.source == "advice" and a.b_i_source == "default" and a.b_i == 1.0
@@ -160,8 +162,8 @@ def test_sigkill_cue_fusion_mid_session(lab: Lab, router: zenoh.Session) -> None
 
     procs["cue_fusion"].start()
     lab.wait_alive(z, "cue_fusion")
-    wait_until(lambda: procs["learner"].log().count("cue_fusion available") >= 2, 10, 0.05,
-               "the learner seeing cue_fusion again")
+    wait_until(lambda: procs["learner"].log().count("cue_fusion available") >= 2, 10, interval=0.05,
+               what="the learner seeing cue_fusion again")
     a = tablet.answer()
     assert a.b_i_source == "cue_fusion"
     episodes = {t.episode for t in rec.of("transition")}
@@ -175,7 +177,7 @@ def test_sigkill_robot_sim_then_reattach_replays_the_episode(lab: Lab,
     tablet.answer()
     tablet.pending()  # the robot has published the next state and the learner asks
     procs["robot_sim"].kill()
-    wait_until(lambda: not lab.alive(z, "robot_sim"), 10, 0.1, "robot_sim token gone")
+    wait_until(lambda: not lab.alive(z, "robot_sim"), 10, interval=0.1, what="robot_sim token gone")
     assert lab.alive(z, "learner") and lab.alive(z, "cue_fusion")
     # the learner still answers: the pending request is decided, the tables are served
     a = tablet.answer()
@@ -186,8 +188,8 @@ def test_sigkill_robot_sim_then_reattach_replays_the_episode(lab: Lab,
     # the new robot_sim knows no session: a late action is rejected and counted, not a crash
     bus.send(z, Action(session_id=sid, episode=a.episode, step=a.step + 1,
                        state_id=a.state_id, action=0, source="policy"))
-    wait_until(lambda: rejects(procs["robot_sim"]).get("unknown_session", 0) >= 1, 10, 0.1,
-               "robot_sim rejecting the unknown session")
+    wait_until(lambda: rejects(procs["robot_sim"]).get("unknown_session", 0) >= 1, 10, interval=0.1,
+               what="robot_sim rejecting the unknown session")
     assert procs["robot_sim"].alive()
     # A resume with the protocol and the episode the session is in re-attaches it: the new
     # robot_sim plays that episode again from its start and the session goes on.
@@ -196,8 +198,8 @@ def test_sigkill_robot_sim_then_reattach_replays_the_episode(lab: Lab,
                 episode=a.episode)
     b = tablet.answer(15)
     assert (b.episode, b.step) == (a.episode, 0)
-    wait_until(lambda: any(t.request_id == b.request_id for t in rec.of("transition")), 10, 0.05,
-               "the re-attached robot_sim executing the decision")
+    wait_until(lambda: any(t.request_id == b.request_id for t in rec.of("transition")), 10,
+               "the re-attached robot_sim executing the decision", interval=0.05)
     c = tablet.answer()
     assert (c.episode, c.step) == (a.episode, 1)
     assert "re-attached at episode" in procs["robot_sim"].log()
@@ -216,13 +218,13 @@ def test_sigkill_learner_then_reattach_continues_the_session(lab: Lab,
     tablet.answer()
     before = tablet.answer()
     procs["learner"].kill()
-    wait_until(lambda: not lab.alive(z, "learner"), 10, 0.1, "learner token gone")
+    wait_until(lambda: not lab.alive(z, "learner"), 10, interval=0.1, what="learner token gone")
     assert procs["robot_sim"].alive() and procs["cue_fusion"].alive()
     assert lab.alive(z, "robot_sim") and lab.alive(z, "cue_fusion")
     procs["learner"].start()
     lab.wait_alive(z, "learner")
-    wait_until(lambda: procs["learner"].log().count("cue_fusion available") >= 2, 15, 0.05,
-               "the new learner seeing cue_fusion")
+    wait_until(lambda: procs["learner"].log().count("cue_fusion available") >= 2, 15, interval=0.05,
+               what="the new learner seeing cue_fusion")
     tablet.ignore_pending()
     lab.control(z, sid, "resume", protocol="ex1a", variant="lunaa-bcr", seed=0)
     a = tablet.answer(15)
@@ -230,7 +232,8 @@ def test_sigkill_learner_then_reattach_continues_the_session(lab: Lab,
     assert (a.episode, a.step) > (before.episode, before.step)
     assert a.source == "advice"
     wait_until(lambda: any(t.step == a.step and t.episode == a.episode
-                           for t in rec.of("transition")), 10, 0.05, "the robot executing it")
+                           for t in rec.of("transition")), 10, "the robot executing it",
+               interval=0.05)
 
 
 def test_router_restart_services_reconnect(lab: Lab) -> None:
@@ -241,15 +244,16 @@ def test_router_restart_services_reconnect(lab: Lab) -> None:
     state, req = tablet.pending()
 
     router.kill()
-    wait_until(lambda: not lab.alive(z, "learner"), 10, 0.2, "tokens gone with the router")
+    wait_until(lambda: not lab.alive(z, "learner"), 10, "tokens gone with the router",
+               interval=0.2)
     router.start()
-    wait_until(lambda: router.log().count("ready") >= 2, 20, 0.1, "router back")
+    wait_until(lambda: router.log().count("ready") >= 2, 20, interval=0.1, what="router back")
     # every service (and our client) reconnects by itself and re-declares its token
     lab.wait_alive(z, *SERVICES, timeout=30)
     for name, p in procs.items():
         assert p.alive(), f"{name} exited when the router went away:\n{p.log()[-2000:]}"
-    wait_until(lambda: procs["learner"].log().count("cue_fusion available") >= 2, 15, 0.05,
-               "the learner seeing cue_fusion again")
+    wait_until(lambda: procs["learner"].log().count("cue_fusion available") >= 2, 15, interval=0.05,
+               what="the learner seeing cue_fusion again")
     # the session continues: the request pending across the outage is answered and acted on
     a = tablet.answer(15)
     assert a.request_id == req.request_id and a.source == "advice"

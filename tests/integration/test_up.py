@@ -15,10 +15,10 @@ import pytest
 
 from services.cli import build_parser
 from services.common import bus
-from services.common.polling import free_port
+from services.common.polling import free_port, wait_until
 from services.service_cli import SERVICES
 
-from .conftest import ROOT, Lab, wait_until
+from .conftest import ROOT, Lab
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 STARTED = re.compile(r"\[up\] started (\w+) \(pid (\d+)\)")
@@ -72,7 +72,7 @@ def test_up_supervises_restarts_and_stops_cleanly(lab: Lab, tmp_path: Path) -> N
         victim = "cue_fusion"
         old_pid = dict(_started(log))[victim]
         os.kill(old_pid, signal.SIGKILL)
-        wait_until(lambda: not lab.alive(z, victim), 10, 0.1, f"{victim} token gone")
+        wait_until(lambda: not lab.alive(z, victim), 10, interval=0.1, what=f"{victim} token gone")
         wait_until(lambda: re.search(rf"\[up\] {victim} exited with code -9", log.read_text()),
                    10, what="the supervisor reporting the exit")
         wait_until(lambda: [p for n, p in _started(log) if n == victim and p != old_pid], 15,

@@ -9,15 +9,15 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 import zenoh
 
-from services.common import bus, polling
+from services.common import bus
 from services.common.keys import build_key
 from services.common.messages import Transition
+from services.common.polling import wait_until
 from services.common.settings import ZenohSettings
 from storage import repo
 from storage.db import init_db, session_factory
@@ -63,10 +63,6 @@ class Child:
         self._reader.join(WAIT)
 
 
-def wait_until(cond: Callable[[], bool], timeout: float = WAIT) -> None:
-    polling.wait_until(cond, timeout, interval=0.005)
-
-
 @pytest.mark.parametrize("synchronous", ["NORMAL", "FULL"])
 def test_sigkill_loses_no_acknowledged_event(tmp_path: Path, router: str,
                                              synchronous: str) -> None:
@@ -85,7 +81,7 @@ def test_sigkill_loses_no_acknowledged_event(tmp_path: Path, router: str,
         key = build_key(sid, "transition")
         assert child.ready.wait(WAIT), "recorder subprocess did not start"
         pub = bus.declare_publisher(z, key)
-        wait_until(lambda: pub.matching_status.matching)
+        wait_until(lambda: pub.matching_status.matching, WAIT)
         stop = threading.Event()
 
         def publish() -> None:
@@ -101,7 +97,7 @@ def test_sigkill_loses_no_acknowledged_event(tmp_path: Path, router: str,
         publisher = threading.Thread(target=publish, daemon=True)
         publisher.start()
         try:
-            wait_until(lambda: len(child.acks) >= 1500)
+            wait_until(lambda: len(child.acks) >= 1500, WAIT)
             os.kill(child.proc.pid, signal.SIGKILL)  # in the middle of the stream
             child.join()
         finally:
@@ -131,10 +127,10 @@ def test_sigkill_loses_no_acknowledged_event(tmp_path: Path, router: str,
     with client(router) as zr, client(router) as zp:
         rec = Recorder(zr, session_factory(engine))
         pub = bus.declare_publisher(zp, key)
-        wait_until(lambda: pub.matching_status.matching)
+        wait_until(lambda: pub.matching_status.matching, WAIT)
         pub.put(Transition(session_id=sid, episode=0, step=10**6, state_id=0, action=1,
                            reward=0.0, next_state_id=1, done=True).model_dump_json())
-        wait_until(lambda: rec.received >= 1)
+        wait_until(lambda: rec.received >= 1, WAIT)
         assert rec.flush(WAIT)
         rec.close()
     with session_factory(engine)() as db:

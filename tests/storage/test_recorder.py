@@ -14,7 +14,7 @@ import pytest
 import zenoh
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.common import bus, polling
+from services.common import bus
 from services.common.keys import build_key
 from services.common.messages import (
     Action,
@@ -27,6 +27,7 @@ from services.common.messages import (
     Transition,
     encode,
 )
+from services.common.polling import wait_until
 from services.common.settings import ZenohSettings
 from storage import repo
 from storage.models import StudySession
@@ -53,10 +54,6 @@ def rec(router: str, factory: sessionmaker[Session]) -> Iterator[Recorder]:
         r = Recorder(zs, factory)
         yield r
         r.close()
-
-
-def wait_until(cond: Callable[[], bool], timeout: float = WAIT) -> None:
-    polling.wait_until(cond, timeout, interval=0.01)
 
 
 def wait_matched(z: zenoh.Session, key: str) -> None:
