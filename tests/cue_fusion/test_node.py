@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import queue
 import signal
@@ -64,10 +65,18 @@ def start_node(router: str, z: zenoh.Session, instance: str, **cue: Any) -> Runn
     t.start()
     node = ready.get(timeout=WAIT)
     token = f"lunaa/v1/services/cue_fusion/{instance}"
-    deadline = time.monotonic() + WAIT
-    while token not in bus.alive(z, liveliness_wildcard("cue_fusion"), 1.0):
-        assert time.monotonic() < deadline, "cue_fusion token never appeared"
+    wait_until(lambda: token in bus.alive(z, liveliness_wildcard("cue_fusion"), 1.0), WAIT,
+               "the cue_fusion token")
     return Running(node, stop, t)
+
+
+def frames_in(run: Running, sid: str, n: int) -> None:
+    """Wait until ``run``'s node has taken ``n`` face frames of session ``sid``."""
+    def taken() -> bool:
+        with run.node.lock:
+            cue = run.node.sessions.get(sid)
+            return cue is not None and cue.frames_seen >= n
+    wait_until(taken, WAIT, f"{n} face frames of {sid} taken")
 
 
 @pytest.fixture
@@ -147,8 +156,9 @@ def test_lop_and_iop_with_face_frames(router: str, z: zenoh.Session, lop: Runnin
         inbox = Inbox(z, Topic.CERTAINTY)
         rt_ms = 2000.0
         shown = time.time() * 1000.0 - 10_000
-        _face_session(z, "s-face", shown, rt_ms)
-        time.sleep(0.3)  # frames are buffered before the advice arrives
+        sent = _face_session(z, "s-face", shown, rt_ms)
+        for run in (lop, iop):  # frames are buffered before the advice arrives
+            frames_in(run, "s-face", len(sent))
         bus.send(z, Advice(session_id="s-face", request_id="rf", action=0, response_time_ms=rt_ms,
                            options_shown_at_ms=shown))
         got = {}
@@ -181,7 +191,7 @@ def test_request_timestamp_starts_the_window(lop: Running, z: zenoh.Session) -> 
     bus.send(z, req)
     for i in range(4):  # two frames before the request, two inside the window
         bus.send(z, frame("s-req", i, now - 1600 + 400 * i, float(i)), reliable=True)
-    time.sleep(0.3)
+    frames_in(lop, "s-req", 4)
     bus.send(z, Advice(session_id="s-req", request_id="rq", action=2, response_time_ms=1000.0,
                        timestamp_ms=now))
     c = inbox.get()
@@ -194,7 +204,7 @@ def test_waits_for_late_frames_of_a_live_stream(lop: Running, z: zenoh.Session) 
     shown = time.time() * 1000.0 - 1500
     for i in range(3):
         bus.send(z, frame("s-late", i, shown + 100 * i, 0.2 * i), reliable=True)
-    time.sleep(0.2)
+    frames_in(lop, "s-late", 3)
     bus.send(z, Advice(session_id="s-late", request_id="rl", action=0, response_time_ms=1000.0,
                        options_shown_at_ms=shown))
     bus.send(z, frame("s-late", 3, shown + 900, 0.6), reliable=True)  # captured before the advice
@@ -221,9 +231,7 @@ def test_bad_input_is_rejected_and_node_lives_on(lop: Running, z: zenoh.Session)
                              response_time_ms=4000.0)))
     c = inbox.get()
     assert isinstance(c, Certainty) and c.request_id == "ok"
-    deadline = time.monotonic() + WAIT
-    while rejects["duplicate_advice"] < 1 and time.monotonic() < deadline:
-        time.sleep(0.02)
+    wait_until(lambda: rejects["duplicate_advice"] >= 1, WAIT, "the duplicate rejected")
     assert rejects["not_json"] == 1
     assert rejects["schema_version"] == 1
     assert rejects["invalid"] == 1
@@ -237,10 +245,7 @@ def test_stop_forgets_the_session(lop: Running, z: zenoh.Session) -> None:
     bus.send(z, Advice(session_id="s-stop", request_id="a1", action=0, response_time_ms=10.0))
     assert isinstance(inbox.get(), Certainty)
     bus.send(z, Control(session_id="s-stop", command="stop"))
-    deadline = time.monotonic() + WAIT
-    while "s-stop" in lop.node.sessions and time.monotonic() < deadline:
-        time.sleep(0.02)
-    assert "s-stop" not in lop.node.sessions
+    wait_until(lambda: "s-stop" not in lop.node.sessions, WAIT, "the session forgotten")
     # After a stop the same request id is a new request, not a duplicate.
     bus.send(z, Advice(session_id="s-stop", request_id="a1", action=0, response_time_ms=10.0))
     assert isinstance(inbox.get(), Certainty)
@@ -255,7 +260,12 @@ def test_openface_tail_feeds_advising_sessions(router: str, z: zenoh.Session, sy
         certs = Inbox(z, Topic.CERTAINTY)
         bus.send(z, AdviceRequest(session_id="s-of", request_id="of1", state_id=0,
                                   options=[0, 1]))
-        time.sleep(0.3)  # the request is open before OpenFace writes
+
+        def asking(sid: str) -> bool:  # the request is open before OpenFace writes
+            with node.node.lock:  # the window and its gate are set under it, together
+                cue = node.node.sessions.get(sid)
+                return cue is not None and bool(cue.open)
+        wait_until(lambda: asking("s-of"), WAIT, "the request open")
         rec = synth(seed=3).add(10, ramp=0.1).add(2, success=0).add(3, ramp=0.1)
         with csv.open("w") as fh:
             fh.write(rec.text())
@@ -280,10 +290,22 @@ def test_openface_tail_feeds_advising_sessions(router: str, z: zenoh.Session, sy
         assert c.n_face_frames == 13 == expected.n_frames  # the two failed frames are ignored
         assert c.pool == "lop" and c.b_i == pytest.approx(expected.b_i)
         # No session is advising any more after the tail's grace: new rows go nowhere.
-        time.sleep(cs.ADVISING_TAIL_MS / 1000 + 0.2)
+        wait_until(lambda: not node.node.sessions_for_frame(got[-1].capture_ms, time.time() * 1e3),
+                   cs.ADVISING_TAIL_MS / 1000 + WAIT, "the advice window closed")
         with csv.open("a") as fh:
             fh.write(rec.line(rec.rows[-1]))
-        assert faces.empty_for(0.5)
+        # Then a request of another session whose window starts 500 s later, and a row captured
+        # 1000 s later, which it wants (the row before it is outside that window). Rows are
+        # read and sent in order: once that row's frame is in, the row before went nowhere.
+        later = dataclasses.replace(rec.rows[-1], timestamp=rec.rows[-1].timestamp + 1000.0)
+        bus.send(z, AdviceRequest(session_id="s-of2", request_id="of2", state_id=0,
+                                  options=[0, 1], timestamp_ms=got[-1].capture_ms + 500_000))
+        wait_until(lambda: asking("s-of2"), WAIT, "the second request open")
+        with csv.open("a") as fh:
+            fh.write(rec.line(later))
+        m = faces.get()
+        assert isinstance(m, FaceAUs) and m.session_id == "s-of2", m
+        assert m.capture_ms == pytest.approx(got[-1].capture_ms + 1_000_000, abs=1)
     finally:
         node.stop.set()
         node.thread.join(WAIT)
