@@ -42,7 +42,7 @@ from services.learner.config import LunaaConfig, variant_config
 from services.learner.engine import RecordedAdvice, run_replay
 from services.learner.reference import RunSpec
 from services.protocols import Protocol, planned_episodes
-from services.robot_sim.factory import make_sorting_env
+from services.robot_sim.factory import protocol_sorting_env
 from services.robot_sim.gridworld import Tables
 from services.robot_sim.sorting import SortingEnv, SortObject, Weight
 
@@ -90,10 +90,7 @@ def sorting_env(protocol: Protocol) -> SortingEnv:
     if protocol.task != "sorting":
         raise CorruptSession(f"protocol {protocol.name!r} is a {protocol.task} task; "
                              "replay supports the sorting task")
-    return make_sorting_env(
-        "logic", n_boxes=protocol.n_boxes, correct_box=dict(protocol.correct_box),
-        box_labels=[b.label for b in sorted(protocol.boxes, key=lambda b: b.id)],
-        max_steps=protocol.max_steps_per_episode)
+    return protocol_sorting_env(protocol)
 
 
 def episode_objects(protocol: Protocol, episodes: int | None = None,

@@ -28,3 +28,12 @@ def make_sorting_env(sim: str = "logic", **kwargs: Any) -> SortingEnv:
 
         return PhysicsSortingEnv(**kwargs)
     raise ValueError(f"sim {sim!r} is not one of {', '.join(SIMS)}")
+
+
+def protocol_sorting_env(protocol: Any, sim: str = "logic") -> SortingEnv:
+    """The sorting env of a (sorting-task) protocol: its boxes in id order with their labels,
+    its correct box per weight and its step limit."""
+    return make_sorting_env(
+        sim, n_boxes=protocol.n_boxes, correct_box=dict(protocol.correct_box),
+        box_labels=[b.label for b in sorted(protocol.boxes, key=lambda b: b.id)],
+        max_steps=protocol.max_steps_per_episode)

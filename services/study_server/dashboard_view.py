@@ -90,6 +90,6 @@ def event_frame(seq: int, topic: str, payload: dict[str, Any]) -> dict[str, Any]
 def _sorting_env(protocol: Any) -> Any:
     if protocol is None or getattr(protocol, "task", None) != "sorting":
         return None
-    from services.replay.replay import sorting_env  # the one protocol -> env rule
+    from services.robot_sim.factory import protocol_sorting_env
 
-    return sorting_env(protocol)
+    return protocol_sorting_env(protocol)
