@@ -11,7 +11,6 @@ import struct
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -260,9 +259,9 @@ def test_pause_holds_the_action_until_resume_then_stop(node: rn.RobotSimNode,
     s = Session(z, "s-pause")
     st = s.start("ex1a")
     s.control("pause")
-    time.sleep(0.1)
+    wait_until(lambda: node.sessions["s-pause"].paused, what="paused")
     s.act(GO_TO_OBJECT, st, wait=False)
-    time.sleep(0.4)
+    wait_until(lambda: node.sessions["s-pause"].held is not None, what="the action held")
     assert not s.of(Transition)
     s.control("resume")
     t = wait_until(lambda: s.of(Transition), what="held action executed")[0]
@@ -288,11 +287,11 @@ def test_truncation_ends_the_episode(node: rn.RobotSimNode, z: zenoh.Session) ->
     ts = s.play(sort_into(1), final=True)
     assert ts[-1].reward == 10.0
     wait_until(lambda: len(s.of(Episode)) == 2, what="last episode")
-    time.sleep(0.2)
-    assert s.state().episode == 1  # no third episode
+    assert node.sessions["s-trunc"].finished  # no third episode (test_session checks no state)
     before = node.rejects["session_finished"]
     s.act(GO_TO_OBJECT, s.of(State)[0], wait=False)
     wait_until(lambda: node.rejects["session_finished"] > before, what="finished reject")
+    assert s.state().episode == 1
     s.control("stop")
     s.close()
 
