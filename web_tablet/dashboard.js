@@ -167,14 +167,21 @@ async function refresh() {
   watchRunning(); // also one started elsewhere (another tab, the CLI) while nothing is watched
 }
 
+/** A badge for participants of ``lunaa simulate`` (kind "simulated"); nothing for people. */
+function kindBadge(kind) {
+  return kind === "simulated" ? el("span", { class: "badge-simulated", title:
+    "written by lunaa simulate, not a person" }, "simulated") : null;
+}
+
 function renderParticipants() {
   $("participants").replaceChildren(...participants.map((p) =>
-    el("tr", { dataset: { participantId: String(p.id) } },
-      el("td", {}, p.id), el("td", { class: "mono" }, p.code),
+    el("tr", { dataset: { participantId: String(p.id), kind: p.kind ?? "real" } },
+      el("td", {}, p.id), el("td", { class: "mono" }, p.code, " ", kindBadge(p.kind)),
       el("td", { class: "muted" }, shortTime(p.created_at)))));
   const select = $("session-participant");
   const keep = select.value;
-  select.replaceChildren(...participants.map((p) => el("option", { value: p.id }, p.code)));
+  select.replaceChildren(...participants.map((p) => el("option", { value: p.id },
+    p.kind === "simulated" ? `${p.code} (simulated)` : p.code)));
   if (keep && participants.some((p) => String(p.id) === keep)) select.value = keep;
 }
 
@@ -191,11 +198,13 @@ function renderSessions() {
   $("sessions").replaceChildren(...sessions.map((s) => {
     const commands = s.commands ?? []; // the server says what the status allows
     const tablet = s.tablet_url || (s.join_code ? `/tablet/${s.join_code}` : "");
-    return el("tr", { class: live?.sessionId === s.id ? "selected" : "", dataset: { sessionId: s.id } },
+    return el("tr", { class: live?.sessionId === s.id ? "selected" : "",
+      dataset: { sessionId: s.id, participantKind: s.participant_kind ?? "real" } },
       el("td", { class: "mono" }, el("button", {
         type: "button", class: "watch", title: "Watch live", onclick: () => watch(s.id),
       }, s.id)),
-      el("td", {}, codes.get(s.participant_id) ?? s.participant_id),
+      el("td", {}, codes.get(s.participant_id) ?? s.participant_id, " ",
+        kindBadge(s.participant_kind)),
       el("td", {}, s.protocol),
       el("td", {}, `${s.variant ?? ""} / ${s.seed ?? ""}`),
       el("td", {}, el("span", { class: "status", dataset: { status: s.status } }, s.status)),
@@ -212,6 +221,7 @@ function renderSessions() {
   if (live) {
     const s = sessions.find((x) => x.id === live.sessionId);
     if (s) live.setStatus(s.status);
+    $("live-kind").replaceChildren(kindBadge(s?.participant_kind) ?? "");
   }
 }
 
