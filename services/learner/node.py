@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
@@ -166,8 +167,9 @@ class LearnerNode:
         return min(self.deadlines.values()) if self.deadlines else None
 
 
-def main(settings: Settings, stop: threading.Event | None = None) -> None:
-    """Run the learner service until ``stop`` is set."""
+def main(settings: Settings, stop: threading.Event | None = None,
+         on_ready: Callable[[LearnerNode], None] | None = None) -> None:
+    """Run the learner service until ``stop`` is set; ``on_ready(node)`` once it is up."""
     stop = stop or threading.Event()
     with bus.open_session(settings.zenoh) as z:
         node = LearnerNode(z, settings)
@@ -185,5 +187,7 @@ def main(settings: Settings, stop: threading.Event | None = None) -> None:
         _token = bus.declare_token(z, SERVICE, settings.instance)
         log.info("learner %s up (cue_fusion %s)", settings.instance,
                  "available" if node.cue_fusion_alive else "absent")
+        if on_ready is not None:
+            on_ready(node)
         worker.run(stop)
         del _subs, _token
