@@ -16,6 +16,7 @@ import pybullet_data
 from pybullet_utils import bullet_client
 
 from services.robot_sim import props
+from services.robot_sim.camera import Camera
 from services.robot_sim.render import JPEG_QUALITY, Encoding, encode_image, encode_png
 from services.robot_sim.sorting import (
     DROP,
@@ -43,10 +44,6 @@ OBJECT_HALF = (0.045, 0.045, 0.065)
 """Half extents of every object: a jar 9 cm wide and 13 cm tall, so its contents show."""
 SIGN_TILT = math.radians(40)
 """The boxes' signs lean back by this much, towards the camera."""
-CAMERA_EYE, CAMERA_TARGET, CAMERA_FOV = (0.7, 0.0, 1.26), (-0.1, 0.0, 0.73), 46.0
-"""Camera in front of the boxes, above the table's edge, looking at the object's place."""
-LIGHT_DIRECTION = (1.0, 0.3, 2.0)
-"""Light from above and behind the camera, so the signs facing it are lit."""
 CARRY_Z = TABLE_TOP + 0.35
 HOME = (-0.2, 0.0, TABLE_TOP + 0.42)
 GRASP_GAP = 0.05
@@ -97,13 +94,14 @@ class SortingScene:
     made only when the effector is within ``GRASP_TOLERANCE`` of the grasp point; the weight is
     sensed from that constraint's force while the lifted object is held still (``|F| / g``),
     HIGH above ``threshold_kg``. The camera (``image_size``, default 640x480) renders with
-    pybullet's software renderer, so it works headless.
+    pybullet's software renderer, so it works headless; an object with contents also shows in
+    a close-up in the picture's corner (``close_up``).
     """
 
     def __init__(self, n_boxes: int = 2, box_labels: Sequence[str] | None = None,
                  threshold_kg: float = THRESHOLD_KG, image_size: tuple[int, int] = IMAGE_SIZE,
                  time_step: float = 1 / 240,
-                 box_colours: Sequence[str | None] | None = None) -> None:
+                 box_colours: Sequence[str | None] | None = None, close_up: bool = True) -> None:
         if n_boxes < 2 or n_boxes > 5:
             raise ValueError(f"the scene has room for 2..5 boxes, not {n_boxes}")
         self.n_boxes = n_boxes
@@ -116,6 +114,8 @@ class SortingScene:
             raise ValueError(f"{len(self.box_colours)} box colours for {n_boxes} boxes")
         self.threshold_kg = threshold_kg
         self.image_size = image_size
+        self.close_up = close_up
+        """Whether pictures of an object with contents carry its close-up (``camera.py``)."""
         self.time_step = time_step
         self.p: Any = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
         self.steps = 0
@@ -158,9 +158,7 @@ class SortingScene:
         for j, (x, y) in self.box_centres.items():
             self._box(x, y, self.box_labels[j - 1], self.box_colours[j - 1])
         self._home_joints = self._home()
-        w, h = self.image_size
-        self._view = p.computeViewMatrix(list(CAMERA_EYE), list(CAMERA_TARGET), [0, 0, 1])
-        self._proj = p.computeProjectionMatrixFOV(CAMERA_FOV, w / h, 0.05, 5.0)
+        self.camera = Camera(p, self.image_size)
 
     def _static_box(self, half: Sequence[float], pos: Sequence[float],
                     rgb: Sequence[float]) -> int:
@@ -419,24 +417,19 @@ class SortingScene:
 
     # --- camera and lifetime ----------------------------------------------------------------
     def camera_rgb(self) -> np.ndarray:
-        """The camera picture, ``(H, W, 3)`` uint8, software renderer (works headless)."""
-        w, h = self.image_size
-        _, _, rgba, _, _ = self.p.getCameraImage(
-            w, h, self._view, self._proj, renderer=pybullet.ER_TINY_RENDERER,
-            flags=pybullet.ER_NO_SEGMENTATION_MASK, lightDirection=list(LIGHT_DIRECTION),
-            lightAmbientCoeff=0.75, lightDiffuseCoeff=0.35, lightSpecularCoeff=0.02)
-        return np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
+        """The camera picture, ``(H, W, 3)`` uint8, software renderer (works headless).
+
+        With ``close_up`` and an object that shows contents, a close-up of the object sits
+        in the top left corner (``camera.py``).
+        """
+        img = self.camera.rgb()
+        if self.close_up and self.object is not None and self.object.contents:
+            img = self.camera.with_close_up(img, self.object_position())
+        return img
 
     def pixel_box(self, points: Sequence[Sequence[float]]) -> tuple[int, int, int, int]:
         """The camera picture's rectangle (x0, y0, x1, y1), clipped, that holds ``points``."""
-        w, h = self.image_size
-        view = np.array(self._view, dtype=float).reshape(4, 4).T  # pybullet: column-major
-        proj = np.array(self._proj, dtype=float).reshape(4, 4).T
-        clip = proj @ view @ np.c_[np.asarray(points, dtype=float), np.ones(len(points))].T
-        ndc = clip[:2] / clip[3]
-        xs, ys = (ndc[0] + 1) / 2 * w, (1 - ndc[1]) / 2 * h
-        return (max(int(xs.min()), 0), max(int(ys.min()), 0), min(int(math.ceil(xs.max())), w),
-                min(int(math.ceil(ys.max())), h))
+        return self.camera.pixel_box(points)
 
     def object_box(self) -> tuple[int, int, int, int]:
         """Where the object is in the camera picture (``pixel_box`` of its cube's corners)."""

@@ -226,6 +226,29 @@ def test_fillings_render_differently(ex2) -> None:
     assert grey(mixed[h // 4: h // 2]) > grey(mixed[3 * h // 4:]) + 40
 
 
+def test_close_up_of_the_contents(ex1, ex2) -> None:
+    """Ex.2's pictures carry a close-up of the object in their corner; Ex.1's do not."""
+    env, objects = ex2
+    box = env.scene.camera.inset_box()
+    x0, y0, x1, y1 = box
+    dx, dy = (x1 - x0) // 3, (y1 - y0) // 4
+    middle = (x0 + dx, y0 + dy, x1 - dx, y1 - dy)  # inside the object's glass
+    close = {}
+    for oid in ("feathers-1", "stones-1", "screws-many"):
+        env.reset(options={"object": objects[oid]})
+        img = decode(env.render_frame("png"))
+        close[oid] = region(img, middle)
+        assert region(img, env.scene.object_box()).size * 4 < region(img, box).size, \
+            "the close-up is larger than the object in the view"
+    assert grey(close["feathers-1"]) > grey(close["stones-1"]) + 40
+    blue = {k: float((v[..., 2] - v[..., 0]).mean()) for k, v in close.items()}
+    assert blue["screws-many"] > blue["stones-1"] + 10
+    env1, objects1 = ex1
+    env1.reset(options={"object": objects1["blue-1"]})
+    corner = region(decode(env1.render_frame("png")), box)
+    assert (corner.min(axis=2) > 240).mean() > 0.5, "Ex.1: no close-up, the corner is empty"
+
+
 def test_ex1_objects_keep_their_colour(ex1) -> None:
     env, objects = ex1
     blue, orange = object_region(env, objects["blue-1"]), object_region(env, objects["orange-1"])

@@ -1,0 +1,86 @@
+"""The scene's camera: the participant's view of table, boxes and arm, and a close-up inset.
+
+Both render with pybullet's software renderer (TinyRenderer), the one that works headless
+without a GPU; its cost grows with the pixels covered (docs/PERFORMANCE.md, "Scene").
+
+The view sees the whole set-up from in front of the boxes. On a tablet it is shown at about
+480 px wide, where a 9 cm object is some 40 px: enough for Ex.1's colours, too little to tell
+Ex.2's fillings and amounts apart. So for an object with visible contents the picture carries a
+close-up of the object in its top left corner, where the view shows only the white beyond the
+table; the close-up follows the object while the arm carries it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import pybullet
+
+EYE, TARGET, FOV = (0.7, 0.0, 1.26), (-0.1, 0.0, 0.73), 46.0
+"""The view: in front of the boxes, above the table's edge, looking at the object's place."""
+LIGHT_DIRECTION = (1.0, 0.3, 2.0)
+"""Light from above and behind the camera, so the signs facing it are lit."""
+CLOSE_UP = (0.28, 0.38)
+"""Size of the close-up inset as shares of the picture's width and height."""
+CLOSE_UP_FROM = (0.32, 0.0, 0.1)
+"""Where the close-up camera sits relative to the object's centre (m)."""
+CLOSE_UP_FOV = 29.0
+BORDER = (60, 70, 80)
+
+
+def shoot(p: Any, view: Sequence[float], proj: Sequence[float],
+          size: tuple[int, int]) -> np.ndarray:
+    """One rendered picture, ``(H, W, 3)`` uint8."""
+    w, h = size
+    _, _, rgba, _, _ = p.getCameraImage(
+        w, h, view, proj, renderer=pybullet.ER_TINY_RENDERER,
+        flags=pybullet.ER_NO_SEGMENTATION_MASK, lightDirection=list(LIGHT_DIRECTION),
+        lightAmbientCoeff=0.75, lightDiffuseCoeff=0.35, lightSpecularCoeff=0.02)
+    return np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
+
+
+class Camera:
+    """The participant's view of one physics client, ``image_size`` (width, height)."""
+
+    def __init__(self, p: Any, image_size: tuple[int, int]) -> None:
+        self.p = p
+        self.image_size = image_size
+        w, h = image_size
+        self.view = p.computeViewMatrix(list(EYE), list(TARGET), [0, 0, 1])
+        self.proj = p.computeProjectionMatrixFOV(FOV, w / h, 0.05, 5.0)
+        self.inset_size = (max(round(w * CLOSE_UP[0]), 8), max(round(h * CLOSE_UP[1]), 8))
+        iw, ih = self.inset_size
+        self._inset_proj = p.computeProjectionMatrixFOV(CLOSE_UP_FOV, iw / ih, 0.02, 3.0)
+
+    def rgb(self) -> np.ndarray:
+        return shoot(self.p, self.view, self.proj, self.image_size)
+
+    def inset_box(self) -> tuple[int, int, int, int]:
+        """Where the close-up goes in the picture (x0, y0, x1, y1), inside its border."""
+        iw, ih = self.inset_size
+        m = max(self.image_size[0] // 80, 2)
+        return (m, m, m + iw, m + ih)
+
+    def with_close_up(self, img: np.ndarray, centre: Sequence[float]) -> np.ndarray:
+        """``img`` with a close-up of what is at ``centre`` (world frame) in its corner."""
+        eye = [float(c) + d for c, d in zip(centre, CLOSE_UP_FROM, strict=True)]
+        view = self.p.computeViewMatrix(eye, [float(c) for c in centre], [0, 0, 1])
+        x0, y0, x1, y1 = self.inset_box()
+        b = max(self.image_size[0] // 320, 1) + 1
+        img[max(y0 - b, 0):y1 + b, max(x0 - b, 0):x1 + b] = BORDER
+        img[y0:y1, x0:x1] = shoot(self.p, view, self._inset_proj, self.inset_size)
+        return img
+
+    def pixel_box(self, points: Sequence[Sequence[float]]) -> tuple[int, int, int, int]:
+        """The picture's rectangle (x0, y0, x1, y1), clipped, that holds ``points``."""
+        w, h = self.image_size
+        view = np.array(self.view, dtype=float).reshape(4, 4).T  # pybullet: column-major
+        proj = np.array(self.proj, dtype=float).reshape(4, 4).T
+        clip = proj @ view @ np.c_[np.asarray(points, dtype=float), np.ones(len(points))].T
+        ndc = clip[:2] / clip[3]
+        xs, ys = (ndc[0] + 1) / 2 * w, (1 - ndc[1]) / 2 * h
+        return (max(int(xs.min()), 0), max(int(ys.min()), 0), min(int(math.ceil(xs.max())), w),
+                min(int(math.ceil(ys.max())), h))
