@@ -260,10 +260,15 @@ def list_events(db: Session, *, session_id: str, after_seq: int = 0, limit: int 
     return list(db.scalars(query))
 
 
-def latest_events(db: Session, *, session_id: str, n: int = 200) -> list[Event]:
-    """The last ``n`` events of a session, in seq order (a dashboard's replay on connect)."""
-    query = (select(Event).where(Event.session_id == session_id)
-             .order_by(Event.seq.desc()).limit(max(0, int(n))))
+def latest_events(db: Session, *, session_id: str, n: int = 200,
+                  skip_topics: Iterable[str] = ()) -> list[Event]:
+    """The last ``n`` events of a session (none of ``skip_topics``), in seq order (a dashboard's
+    replay on connect)."""
+    query = select(Event).where(Event.session_id == session_id)
+    skip = list(skip_topics)
+    if skip:
+        query = query.where(Event.topic.not_in(skip))
+    query = query.order_by(Event.seq.desc()).limit(max(0, int(n)))
     return list(reversed(list(db.scalars(query))))
 
 

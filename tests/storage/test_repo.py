@@ -208,6 +208,8 @@ def test_list_events_filters(db: Session, make_session: Make) -> None:
     assert repo.list_events(db, session_id=s.id, limit=0) == []
     assert repo.list_events(db, session_id="s-missing") == []
     assert [e.seq for e in repo.latest_events(db, session_id=s.id, n=3)] == [18, 19, 20]
+    assert [e.seq for e in repo.latest_events(db, session_id=s.id, n=3,
+                                              skip_topics=["transition", "state"])] == [15, 18, 19]
 
 
 @pytest.mark.parametrize("chunk", [1, 7, 1000])

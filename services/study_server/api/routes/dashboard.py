@@ -44,7 +44,10 @@ def _replay(factory: Any, session_id: str, n: int,
         except Exception:  # noqa: BLE001 - a protocol file gone since: the events still show
             log.exception("protocol %r of session %s", s.protocol, s.id)
             view = DashboardView(None)
-        events = repo.latest_events(db, session_id=session_id, n=n) if n else []
+        # Camera frames (several per action) would crowd the decisions out of the window, and
+        # the page shows only live ones.
+        events = repo.latest_events(db, session_id=session_id, n=n,
+                                    skip_topics=("camera",)) if n else []
         frames = [f for e in events for f in view.frames(e.seq, e.topic, e.payload)
                   if f["type"] == "event"]  # the replay ends in the row's status, sent first
         view.set_status(s.status)
