@@ -20,7 +20,7 @@ from services.common.keys import (
     parse_key,
 )
 from services.common.messages import DecodeError, Message, decode, decode_sample, encode
-from services.common.polling import free_port
+from services.common.polling import free_port, wait_until
 from services.common.settings import ZenohSettings
 
 log = logging.getLogger(__name__)
@@ -281,6 +281,18 @@ def declare_token(session: zenoh.Session, service: str, instance: str) -> zenoh.
     return session.liveliness().declare_token(build_liveliness_key(service, instance))
 
 
+def wait_matched(session: zenoh.Session, key: str, timeout_s: float = 10.0) -> None:
+    """Wait until a subscriber matches ``key`` (through the router, for a client), so that a
+    put on ``key`` from ``session`` now reaches it. A subscriber of ``session`` itself matches
+    at once: to wait for one's own subscription to be routed, probe from another session."""
+    pub = session.declare_publisher(key)
+    try:
+        wait_until(lambda: pub.matching_status.matching, timeout_s, f"a subscriber of {key}",
+                   error=TimeoutError)
+    finally:
+        pub.undeclare()
+
+
 def alive(session: zenoh.Session, key_expr: str, timeout_s: float = 2.0) -> list[str]:
     """Keys of the liveliness tokens currently matching ``key_expr``."""
     out = []
@@ -343,5 +355,5 @@ __all__ = [
     "JSON", "QoS", "TOPIC_QOS", "Publishers", "RejectCounter", "alive", "answer",
     "declare_publisher", "declare_queryable", "declare_token", "decode", "decode_query_key",
     "free_tcp_endpoint", "open_router", "open_session", "publish", "qos_for", "query", "send",
-    "subscribe", "zenoh_config",
+    "subscribe", "wait_matched", "zenoh_config",
 ]

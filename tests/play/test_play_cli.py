@@ -12,8 +12,9 @@ from pathlib import Path
 import pytest
 
 from services.common import bus
-from services.common.keys import ALL_SESSIONS_WILDCARD
+from services.common.keys import ALL_SESSIONS_WILDCARD, build_key
 from services.common.messages import Episode, Message, State, Transition, encode
+from services.common.polling import wait_until
 from services.common.settings import ZenohSettings
 from storage import repo
 from storage.db import init_db, session_factory
@@ -69,14 +70,19 @@ def test_play_republishes_in_order_with_filter_seek_and_rename(tmp_path: Path) -
 
         rejects = bus.RejectCounter("test")
         _sub = bus.subscribe(z, ALL_SESSIONS_WILDCARD, on, rejects)
-        time.sleep(0.3)
+        with bus.open_session(ZenohSettings(mode="client", connect=[endpoint])) as probe:
+            bus.wait_matched(probe, build_key(SID, "state"))  # the router knows our subscriber
+
+        def got_all(n: int) -> bool:
+            with lock:
+                return len(got) >= n
         t0 = time.monotonic()
         done = _play(db, endpoint, "--speed", "2")
         elapsed = time.monotonic() - t0
         assert done.returncode == 0, done.stderr
         assert "published 9 events" in done.stderr
         assert "skipped 1 camera_metadata_only, 1 invalid_recorded" in done.stderr
-        time.sleep(0.3)
+        wait_until(lambda: got_all(9), 10, "the 9 published events")
         with lock:
             assert [type(m) for _, m in got] == [type(m) for m in recorded]
             assert [m.episode for _, m in got] == [m.episode for m in recorded]  # type: ignore[attr-defined]
@@ -86,7 +92,7 @@ def test_play_republishes_in_order_with_filter_seek_and_rename(tmp_path: Path) -
         done = _play(db, endpoint, "--speed", "0", "--topics", "state,episode",
                      "--start-episode", "1", "--as-session", "s-copy")
         assert done.returncode == 0, done.stderr
-        time.sleep(0.3)
+        wait_until(lambda: got_all(4), 10, "the 4 published events")
         with lock:
             # Zenoh keeps order per priority; state (interactive) may overtake episode (data).
             seen = [(sid, type(m).__name__, m.episode) for sid, m in got]  # type: ignore[attr-defined]

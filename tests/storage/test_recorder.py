@@ -56,15 +56,6 @@ def rec(router: str, factory: sessionmaker[Session]) -> Iterator[Recorder]:
         r.close()
 
 
-def wait_matched(z: zenoh.Session, key: str) -> None:
-    """Wait until the router knows the recorder's subscription for ``key``."""
-    pub = z.declare_publisher(key)
-    try:
-        wait_until(lambda: pub.matching_status.matching)
-    finally:
-        pub.undeclare()
-
-
 def messages(sid: str, n: int) -> list[Message]:
     """A plausible stream of one session: control, then state/request/advice/action/transition."""
     out: list[Message] = [Control(session_id=sid, command="start", protocol="ex1a")]
@@ -100,7 +91,7 @@ def test_every_message_persisted_in_order_and_acknowledged_after_commit(
                     not_visible.append(seq)
         acks[sid].extend(events)
 
-    wait_matched(pub_z, build_key(a.id, "state"))
+    bus.wait_matched(pub_z, build_key(a.id, "state"))
     sent = {a.id: messages(a.id, 60), b.id: messages(b.id, 40)}
     for pair in zip(sent[a.id], sent[b.id] + [None] * 100, strict=False):
         for m in pair:
@@ -131,7 +122,7 @@ def test_no_acknowledgement_while_the_database_is_locked(
     sid = make_session().id
     acked: list[int] = []
     rec.on_committed(lambda _sid, events: acked.extend(s for s, _, _ in events))
-    wait_matched(pub_z, build_key(sid, "advice"))
+    bus.wait_matched(pub_z, build_key(sid, "advice"))
     blocker = sqlite3.connect(db_path, isolation_level=None, timeout=30)
     blocker.execute("BEGIN IMMEDIATE")  # holds the write lock: the recorder cannot commit
     try:
@@ -155,7 +146,7 @@ def test_malformed_and_unknown_session_messages_counted_not_stored(
     sid = make_session().id
     other = make_session("P02").id
     key = build_key(sid, "advice")
-    wait_matched(pub_z, key)
+    bus.wait_matched(pub_z, key)
     good = Advice(session_id=sid, request_id="r1", action=2, response_time_ms=5.0)
     pub_z.put(key, b"not json {")
     pub_z.put(key, b"[1, 2]")
@@ -193,7 +184,7 @@ def test_camera_frames_stored_as_metadata_and_a_failing_listener_is_survived(
 
     rec.on_committed(lambda _sid, events: seen.extend(s for s, _, _ in events))
     key = build_key(sid, "camera")
-    wait_matched(pub_z, key)
+    bus.wait_matched(pub_z, key)
     frame = CameraFrame(session_id=sid, episode=1, step=2, width=4, height=3,
                         data_b64="iVBORw0KGgo=" * 10)
     bus.publish(pub_z, key, frame, reliable=True)
@@ -217,7 +208,7 @@ def test_store_camera_keeps_images_and_close_commits_the_queue(
     key = build_key(sid, "camera")
     with client(router) as zs:
         r = Recorder(zs, factory, store_camera=True, max_batch=3)
-        wait_matched(pub_z, key)
+        bus.wait_matched(pub_z, key)
         for step in range(10):
             bus.publish(pub_z, key, CameraFrame(session_id=sid, episode=0, step=step, width=1,
                                                 height=1, data_b64="QUJD"), reliable=True)
@@ -234,7 +225,7 @@ def test_sessions_created_while_recording_are_recorded(
         rec: Recorder, pub_z: zenoh.Session, make_session: Make,
         factory: sessionmaker[Session]) -> None:
     first = make_session().id
-    wait_matched(pub_z, build_key(first, "state"))
+    bus.wait_matched(pub_z, build_key(first, "state"))
     bus.send(pub_z, Control(session_id=first, command="stop"))
     wait_until(lambda: rec.received >= 1)
     late = make_session("P09").id  # created after the recorder started
@@ -249,7 +240,7 @@ def test_sessions_created_while_recording_are_recorded(
 def test_flush_times_out_while_blocked(rec: Recorder, pub_z: zenoh.Session, make_session: Make,
                                        db_path: Path) -> None:
     sid = make_session().id
-    wait_matched(pub_z, build_key(sid, "advice"))
+    bus.wait_matched(pub_z, build_key(sid, "advice"))
     blocker = sqlite3.connect(db_path, isolation_level=None, timeout=30)
     blocker.execute("BEGIN IMMEDIATE")
     try:
@@ -268,7 +259,7 @@ def test_callbacks_run_on_the_writer_thread_not_zenoh(
     sid = make_session().id
     names: list[str] = []
     rec.on_committed(lambda _s, _e: names.append(threading.current_thread().name))
-    wait_matched(pub_z, build_key(sid, "control"))
+    bus.wait_matched(pub_z, build_key(sid, "control"))
     bus.send(pub_z, Control(session_id=sid, command="resume"))
     wait_until(lambda: rec.received >= 1)
     assert rec.flush(WAIT)
@@ -279,7 +270,7 @@ def test_a_session_deleted_meanwhile_does_not_hold_back_the_others(
         rec: Recorder, pub_z: zenoh.Session, make_session: Make,
         factory: sessionmaker[Session], db_path: Path) -> None:
     gone, kept = make_session("P01").id, make_session("P02").id
-    wait_matched(pub_z, build_key(gone, "control"))
+    bus.wait_matched(pub_z, build_key(gone, "control"))
     bus.send(pub_z, Control(session_id=gone, command="pause"))
     wait_until(lambda: rec.received >= 1)
     assert rec.flush(WAIT)  # the recorder now knows the session

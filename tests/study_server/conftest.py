@@ -86,11 +86,11 @@ def peer(router: str) -> Iterator[zenoh.Session]:
 class Collector:
     """Every valid message on a key expression, decoded."""
 
-    def __init__(self, z: zenoh.Session, key_expr: str) -> None:
+    def __init__(self, z: zenoh.Session, key_expr: str, router: str) -> None:
         self.items: queue.Queue[Message] = queue.Queue()
         self.rejects = bus.RejectCounter("test")
         self.sub = bus.subscribe(z, key_expr, lambda _k, m: self.items.put(m), self.rejects)
-        time.sleep(0.3)  # let the subscription reach the router and the server
+        routed(router, key_expr)
 
     def get(self, pred: Callable[[Message], bool] = lambda m: True,
             timeout: float = 10.0) -> Message:
@@ -110,16 +110,18 @@ class Collector:
         self.sub.undeclare()
 
 
+def routed(router: str, key_expr: str) -> None:
+    """Wait until the router at ``router`` knows a subscription on ``key_expr``: a publisher of
+    a probe session on a key it covers matches it (one of the subscriber's own session would
+    match at once, before the router knows)."""
+    with bus.open_session(zsettings(router)) as probe:
+        bus.wait_matched(probe, key_expr.replace("**", "probe").replace("*", "probe"))
+
+
 def publish_when_recorded(z: zenoh.Session, message: Message, timeout: float = 10.0) -> None:
     """Publish once a subscriber (the server's recorder) matches the message's key."""
-    pub = bus.declare_publisher(z, build_key(message.session_id, message.topic))
-    try:
-        wait_until(lambda: pub.matching_status.matching, timeout, "a recorder subscribed")
-        from services.common.messages import encode
-
-        pub.put(encode(message))
-    finally:
-        pub.undeclare()
+    bus.wait_matched(z, build_key(message.session_id, message.topic), timeout)
+    bus.send(z, message)
 
 
 def new_session(api: httpx.Client, code: str, protocol: str = "ex1a",

@@ -124,9 +124,10 @@ def test_create_participant_and_session(api: httpx.Client, server: ThreadServer)
 
 
 def test_control_is_published_on_zenoh_and_follows_the_status(api: httpx.Client,
-                                                              peer: zenoh.Session) -> None:
+                                                              peer: zenoh.Session,
+                                                              router: str) -> None:
     s = new_session(api, "P-control", protocol="ex2")
-    seen = Collector(peer, session_wildcard(s["id"]).replace("/**", "/control"))
+    seen = Collector(peer, session_wildcard(s["id"]).replace("/**", "/control"), router)
     try:
         assert api.post(f"/api/sessions/{s['id']}/pause").status_code == 409
         r = api.post(f"/api/sessions/{s['id']}/start")

@@ -112,7 +112,9 @@ def test_sigkill_mid_session_loses_nothing_acknowledged(router: str, tmp_path: P
     srv = ServerProc(db, router, log)
     text = log.read_text()
     assert re.search(rf"dashboard: http://127\.0\.0\.1:{srv.port}/", text), text
-    assert TOKEN in text
+    # a token from the environment is never printed (nor written beside the database)
+    assert TOKEN not in text and "from $LUNAA_EXPERIMENTER_TOKEN" in text
+    assert not (tmp_path / "study.db.token").exists()
     acked: list[tuple[int, str, dict[str, Any]]] = []  # what the dashboard saw (committed)
     acked_advice: list[str] = []
     with bus.open_session(ZenohSettings(mode="peer", connect=[router])) as z, srv.api() as api, \
@@ -194,7 +196,7 @@ def test_sigkill_mid_session_loses_nothing_acknowledged(router: str, tmp_path: P
         try:
             with srv2.api() as api2:
                 assert api2.get(f"/api/sessions/{sid}").json()["status"] == "running"
-                seen = Collector(z, build_key(sid, "advice"))
+                seen = Collector(z, build_key(sid, "advice"), router)
                 with tablet(srv2.url, s["join_code"]) as ws:
                     hello = recv_json(ws, "hello")
                     assert hello["status"] == "running"

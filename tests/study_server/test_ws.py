@@ -52,10 +52,10 @@ def _advice(rid: str, action: int, **kw: object) -> str:
 
 
 def test_tablet_gets_request_advice_goes_to_zenoh_and_is_acked(
-        api: httpx.Client, server: ThreadServer, peer: zenoh.Session) -> None:
+        api: httpx.Client, server: ThreadServer, peer: zenoh.Session, router: str) -> None:
     s = _started(api, "T-flow", protocol="ex1b")  # Ex.1B: feedback after each episode
     sid = s["id"]
-    advice_seen = Collector(peer, build_key(sid, "advice"))
+    advice_seen = Collector(peer, build_key(sid, "advice"), router)
     try:
         with tablet(server.url, s["join_code"]) as ws:
             hello = recv_json(ws)
