@@ -29,6 +29,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from services.protocols import load_protocol  # noqa: E402
+from services.robot_sim.factory import protocol_sorting_env  # noqa: E402
 from services.robot_sim.render import encode_jpeg, encode_png  # noqa: E402
 from services.robot_sim.scene import PhysicsSortingEnv  # noqa: E402
 from services.robot_sim.session import plan_from_protocol  # noqa: E402
@@ -37,10 +38,10 @@ from services.robot_sim.sorting import SortObject  # noqa: E402
 
 def env_for(protocol: str,
             size: tuple[int, int]) -> tuple[PhysicsSortingEnv, dict[str, SortObject]]:
-    plan = plan_from_protocol(load_protocol(protocol))
-    env = PhysicsSortingEnv(plan.n_boxes, correct_box=plan.correct_box,
-                            box_labels=plan.box_labels, box_colours=plan.box_colours,
-                            image_size=size)
+    p = load_protocol(protocol)
+    env = protocol_sorting_env(p, "pybullet", image_size=size)
+    assert isinstance(env, PhysicsSortingEnv)
+    plan = plan_from_protocol(p)
     return env, {ep.object_id: ep.obj for ep in plan.episodes if ep.obj and ep.object_id}
 
 

@@ -30,10 +30,15 @@ def make_sorting_env(sim: str = "logic", **kwargs: Any) -> SortingEnv:
     raise ValueError(f"sim {sim!r} is not one of {', '.join(SIMS)}")
 
 
-def protocol_sorting_env(protocol: Any, sim: str = "logic") -> SortingEnv:
-    """The sorting env of a (sorting-task) protocol: its boxes in id order with their labels,
-    its correct box per weight and its step limit."""
+def protocol_sorting_env(protocol: Any, sim: str = "logic", **kwargs: Any) -> SortingEnv:
+    """The sorting env of a (sorting-task) protocol: its boxes in id order with their labels
+    and sign colours, its correct box per weight, its step limit and weight threshold.
+
+    Further keyword arguments go to the constructor (e.g. ``image_size``).
+    """
+    boxes = sorted(protocol.boxes, key=lambda b: b.id)
     return make_sorting_env(
         sim, n_boxes=protocol.n_boxes, correct_box=dict(protocol.correct_box),
-        box_labels=[b.label for b in sorted(protocol.boxes, key=lambda b: b.id)],
-        max_steps=protocol.max_steps_per_episode)
+        box_labels=[b.label for b in boxes], box_colours=[b.colour for b in boxes],
+        max_steps=protocol.max_steps_per_episode, threshold_kg=protocol.weight_threshold_kg,
+        **kwargs)

@@ -147,11 +147,13 @@ def decode(data: bytes) -> np.ndarray:
 def protocol_env(name: str) -> tuple[PhysicsSortingEnv, dict[str, SortObject]]:
     """The pybullet env of a built-in protocol, with the protocol's objects by id."""
     from services.protocols import load_protocol
+    from services.robot_sim.factory import protocol_sorting_env
     from services.robot_sim.session import plan_from_protocol
 
-    plan = plan_from_protocol(load_protocol(name))
-    env = PhysicsSortingEnv(plan.n_boxes, correct_box=plan.correct_box,
-                            box_labels=plan.box_labels, box_colours=plan.box_colours)
+    protocol = load_protocol(name)
+    env = protocol_sorting_env(protocol, "pybullet")
+    assert isinstance(env, PhysicsSortingEnv)
+    plan = plan_from_protocol(protocol)
     return env, {ep.object_id: ep.obj for ep in plan.episodes if ep.obj and ep.object_id}
 
 
