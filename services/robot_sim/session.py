@@ -1,9 +1,12 @@
 """robot_sim's pure core: what a session plays (:class:`TaskPlan`) and one session's step
-protocol around its env (:class:`RobotSession`: messages in, messages out).
+protocol around its env (:class:`RobotSession`: messages and the clock in, messages out).
 
-No Zenoh here: ``services/robot_sim/node.py`` routes decoded messages to sessions and publishes
-what they answer. The only side effect is the env's own (a pybullet session owns a physics
-client, freed by :meth:`RobotSession.close`).
+With a camera, every state the session enters comes as its ``camera`` frame followed by its
+``state``; an action can be shown as motion pictures at the protocol's pace (the messages of
+a paced action are scheduled, the node sends them when due). No Zenoh here:
+``services/robot_sim/node.py`` routes decoded messages to sessions and publishes what they
+answer. The only side effect is the env's own (a pybullet session owns a physics client, freed
+by :meth:`RobotSession.close`).
 """
 
 from __future__ import annotations
