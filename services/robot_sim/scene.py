@@ -123,6 +123,7 @@ class SortingScene:
         self.object_id: int | None = None
         self._grasp: int | None = None
         self._trace: list[_Pose] | None = None
+        self._looks: dict[SortObject, props.Look] = {}
         try:
             self._build()
         except Exception:
@@ -188,7 +189,9 @@ class SortingScene:
     def _spawn(self, obj: SortObject) -> int:
         p = self.p
         half = list(OBJECT_HALF)
-        look = props.object_look(p, self.textures, obj, OBJECT_HALF)
+        look = self._looks.get(obj)
+        if look is None:  # pybullet frees no shapes: build each object's once per scene
+            look = self._looks[obj] = props.object_look(p, self.textures, obj, OBJECT_HALF)
         col = p.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half)
         n = len(look.parts)
         body = int(p.createMultiBody(
