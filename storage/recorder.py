@@ -88,6 +88,8 @@ class Recorder:
         self.committed = 0
         self.batches = 0
         self.callback_errors = 0
+        self.commit_attempts = 0
+        """Transactions begun (retries of a locked or failing database included)."""
         self._closed = False
         self._writer = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._writer.start()
@@ -111,7 +113,8 @@ class Recorder:
         with self._cond:
             return {"received": self._received, "committed": self.committed,
                     "pending": self._received - self._done, "batches": self.batches,
-                    "rejected": self.rejects.counts, "callback_errors": self.callback_errors}
+                    "rejected": self.rejects.counts, "callback_errors": self.callback_errors,
+                    "commit_attempts": self.commit_attempts}
 
     def flush(self, timeout: float | None = 10.0) -> bool:
         """Wait until everything received before this call is committed and its callbacks have
@@ -225,6 +228,8 @@ class Recorder:
         """Commit, retrying with back-off while the database is unavailable (locked, I/O)."""
         delay = 0.05
         while True:
+            with self._cond:
+                self.commit_attempts += 1
             try:
                 return self._commit(items)
             except OperationalError as exc:

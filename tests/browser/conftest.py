@@ -13,14 +13,13 @@ import sys
 import threading
 import urllib.error
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from services.common import polling
-from services.common.polling import free_port
+from services.common.polling import free_port, wait_until
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking"]
@@ -42,12 +41,6 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if here in Path(str(item.path)).resolve().parents:
             item.add_marker(skip)
-
-
-def wait_until(pred: Callable[[], Any], timeout: float = 10.0, interval: float = 0.05,
-               what: str = "condition") -> Any:
-    """`services.common.polling.wait_until` with the interval third, as these tests call it."""
-    return polling.wait_until(pred, timeout, what, interval=interval)
 
 
 class Proc:
@@ -181,7 +174,7 @@ class Stack:
             sys.executable, "-m", "services.cli", "serve", "--db", str(self.db_path),
             "--host", "127.0.0.1", "--port", str(self.port), "--mode", "client",
             "--connect", self.endpoint, "--log-level", "warning", "--record-camera"], env)
-        wait_until(self._healthy, 40, 0.2, "study server /healthz")
+        wait_until(self._healthy, 40, interval=0.2, what="study server /healthz")
         self._wait_services()
 
     def restart_server(self) -> None:
@@ -190,7 +183,7 @@ class Stack:
         self.server.proc.kill()
         self.server.proc.wait(10)
         self.server.start()
-        wait_until(self._healthy, 40, 0.2, "restarted study server /healthz")
+        wait_until(self._healthy, 40, interval=0.2, what="restarted study server /healthz")
 
     def _spawn(self, name: str, argv: list[str], env: dict[str, str]) -> Proc:
         p = Proc(name, argv, self.tmp / f"{name}.log", env)
@@ -216,8 +209,8 @@ class Stack:
         z = bus.open_session(ZenohSettings(mode="client", connect=[self.endpoint]))
         try:
             for service in ("learner", "robot_sim", "cue_fusion"):
-                wait_until(lambda s=service: bus.alive(z, liveliness_wildcard(s), 1.0), 40, 0.2,
-                           f"{service} liveliness")
+                wait_until(lambda s=service: bus.alive(z, liveliness_wildcard(s), 1.0), 40,
+                           f"{service} liveliness", interval=0.2)
         finally:
             z.close()
 

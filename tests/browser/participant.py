@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from .conftest import Stack, wait_until
+from services.common.polling import wait_until
+
+from .conftest import Stack
 
 PHASE = "document.body.dataset.phase"
 
@@ -82,7 +84,7 @@ class Tablet:
                       and e["seq"] < req["seq"]
                       and e["payload"]["state_id"] == req["payload"]["state_id"]]
             return states[-1] if states else {"state_name": None, "episode": None}
-        return dict(wait_until(find, 10, 0.05, f"state of request {request_id}"))
+        return dict(wait_until(find, 10, interval=0.05, what=f"state of request {request_id}"))
 
     def tap(self, request_id: str, name: str) -> None:
         button = self.page.locator(f"#options button[data-action='{name}']")

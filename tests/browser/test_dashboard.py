@@ -13,7 +13,9 @@ from typing import Any
 
 import pytest
 
-from .conftest import DESKTOP_SIZE, TABLET_SIZE, TOKEN, Stack, page_errors, screenshot, wait_until
+from services.common.polling import wait_until
+
+from .conftest import DESKTOP_SIZE, TABLET_SIZE, TOKEN, Stack, page_errors, screenshot
 from .participant import PHASE, Tablet, colour_prior, human, protocol_detail
 
 pytestmark = [pytest.mark.browser, pytest.mark.integration, pytest.mark.slow]
@@ -84,8 +86,8 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
         tablet.where[rid] = st.get("state_name")
         tablet.tap(rid, human(st.get("state_name"), names, prior_box=prior.get(st["episode"])))
         if len(tablet.taps) == 3:  # live, not afterwards: decisions appear while playing
-            wait_until(lambda: dash.locator("#decisions tr").count() >= 2, 10, 0.05,
-                       "decisions on the dashboard during the session")
+            wait_until(lambda: dash.locator("#decisions tr").count() >= 2, 10, interval=0.05,
+                       what="decisions on the dashboard during the session")
             pause_and_resume(dash, row, tab)
 
     assert tab.locator("#camera").is_visible(), "the robot's camera image is on the tablet"
@@ -102,7 +104,7 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     def caught_up() -> bool:
         last = max(s for s, t, _ in stack.db_rows(sid) if t != "camera")
         return int(dash.get_attribute("#live", "data-last-seq") or 0) >= last
-    wait_until(caught_up, 15, 0.1, "dashboard caught up with the database")
+    wait_until(caught_up, 15, interval=0.1, what="dashboard caught up with the database")
     rows = stack.db_rows(sid)
     actions = [p for _, t, p in rows if t == "action"]
     episode_rows = [p for _, t, p in rows if t == "episode"]

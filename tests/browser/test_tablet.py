@@ -8,6 +8,8 @@ from typing import Any
 
 import pytest
 
+from services.common.polling import wait_until
+
 from .conftest import (
     DESKTOP_SIZE,
     TABLET_SIZE,
@@ -15,7 +17,6 @@ from .conftest import (
     Stack,
     page_errors,
     screenshot,
-    wait_until,
 )
 from .participant import PHASE, Tablet, human
 
@@ -47,7 +48,8 @@ def test_ex2_rejected_advice_is_shown_on_the_tablet(stack: Stack, browser: Any) 
         raise AssertionError(f"no rejection shown after {len(tablet.taps)} taps")
     text = notice.inner_text()
     rejected = wait_until(lambda: [p for _, t, p in stack.db_rows(sid)
-                                   if t == "action" and p["rejected"]], 10, 0.1, "rejection row")
+                                   if t == "action" and p["rejected"]], 10, "rejection row",
+                          interval=0.1)
     last = rejected[-1]
     rid, action, name = tablet.taps[-1]
     assert last["request_id"] == rid and last["advised_action"] == action
@@ -115,15 +117,15 @@ def test_tablet_keeps_pending_advice_across_a_network_drop(
     proxy.restore()
     tab.wait_for_selector("#conn[data-state='online']", timeout=20_000)
     given = wait_until(lambda: [p for _, t, p in stack.db_rows(sid)
-                                if t == "advice" and p["request_id"] == rid2], 15, 0.1,
-                       "the advice tapped offline recorded")
+                                if t == "advice" and p["request_id"] == rid2], 15, interval=0.1,
+                       what="the advice tapped offline recorded")
     assert len(given) == 1, "sent exactly once"
     assert given[0]["action"] == tablet.taps[-1][1]
     # Response time is the participant's (options shown -> tap), not the time spent offline.
     assert given[0]["response_time_ms"] < given[0]["client_sent_at_ms"] - \
         given[0]["options_shown_at_ms"] - offline_ms * 0.5
-    wait_until(lambda: tablet.phase() in {"acked", "waiting", "choosing"}, 10, 0.05,
-               "the page settled after resending")
+    wait_until(lambda: tablet.phase() in {"acked", "waiting", "choosing"}, 10, interval=0.05,
+               what="the page settled after resending")
     stack.api("POST", f"/api/sessions/{sid}/stop")
     tab.wait_for_function(f"{PHASE} === 'over'", timeout=15_000)
     # Chromium logs each reconnect attempt refused while the link was down; nothing else.
@@ -172,8 +174,8 @@ def test_tablet_reconnects_to_a_restarted_server(stack: Stack, browser: Any) -> 
     assert tablet.wait_choosing() == rid, "the restarted server re-sends the pending request"
     tablet.tap(rid, human(tablet.state_name(rid), tablet.names()))
     wait_until(lambda: [p for _, t, p in stack.db_rows(sid)
-                        if t == "action" and p.get("request_id") == rid], 15, 0.1,
-               "the learner acting on advice given after the restart")
+                        if t == "action" and p.get("request_id") == rid], 15, interval=0.1,
+               what="the learner acting on advice given after the restart")
     assert tab.locator("#notice[data-kind='error']").count() == 0
     stack.api("POST", f"/api/sessions/{sid}/stop")
     tab.wait_for_function(f"{PHASE} === 'over'", timeout=15_000)

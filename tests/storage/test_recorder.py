@@ -130,7 +130,8 @@ def test_no_acknowledgement_while_the_database_is_locked(
             bus.send(pub_z, Advice(session_id=sid, request_id=f"r{k}", action=1,
                                    response_time_ms=1.0))
         wait_until(lambda: rec.received >= 20)
-        time.sleep(0.5)
+        # the recorder is inside a transaction it cannot commit: nothing may be acked yet
+        wait_until(lambda: rec.stats["commit_attempts"] >= 1)
         assert acked == []
         assert blocker.execute("SELECT count(*) FROM events").fetchone()[0] == 0
     finally:
