@@ -31,19 +31,33 @@ CLOSE_UP_FOV = 29.0
 BORDER = (60, 70, 80)
 
 
-def shoot(p: Any, view: Sequence[float], proj: Sequence[float],
-          size: tuple[int, int]) -> np.ndarray:
-    """One rendered picture, ``(H, W, 3)`` uint8."""
+def shoot_depth(p: Any, view: Sequence[float], proj: Sequence[float],
+                size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """One rendered picture, ``(H, W, 3)`` uint8, and its depth buffer ``(H, W)``."""
     w, h = size
-    _, _, rgba, _, _ = p.getCameraImage(
+    _, _, rgba, depth, _ = p.getCameraImage(
         w, h, view, proj, renderer=pybullet.ER_TINY_RENDERER,
         flags=pybullet.ER_NO_SEGMENTATION_MASK, lightDirection=list(LIGHT_DIRECTION),
         lightAmbientCoeff=0.75, lightDiffuseCoeff=0.35, lightSpecularCoeff=0.02)
-    return np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
+    rgb = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
+    return rgb, np.asarray(depth, dtype=np.float32).reshape(h, w)
+
+
+def shoot(p: Any, view: Sequence[float], proj: Sequence[float],
+          size: tuple[int, int]) -> np.ndarray:
+    """One rendered picture, ``(H, W, 3)`` uint8."""
+    return shoot_depth(p, view, proj, size)[0]
 
 
 class Camera:
-    """The participant's view of one physics client, ``image_size`` (width, height)."""
+    """The participant's view of one physics client, ``image_size`` (width, height).
+
+    After :meth:`freeze_background` the view draws the bodies that never move (table, boxes,
+    signs) once, and each picture renders only what moves (arm, object) and lays it over that
+    background by depth: the same pixels as a full render (tested) for about a third of the
+    time. The renderer draws no body with alpha 0, so the still bodies are hidden for the
+    moving render and shown again right after.
+    """
 
     def __init__(self, p: Any, image_size: tuple[int, int]) -> None:
         self.p = p
@@ -54,8 +68,50 @@ class Camera:
         self.inset_size = (max(round(w * CLOSE_UP[0]), 8), max(round(h * CLOSE_UP[1]), 8))
         iw, ih = self.inset_size
         self._inset_proj = p.computeProjectionMatrixFOV(CLOSE_UP_FOV, iw / ih, 0.02, 3.0)
+        self._still: list[tuple[int, int, list[float]]] = []
+        """(body, link, its colour) of every visual shape of the still bodies."""
+        self._background: tuple[np.ndarray, np.ndarray] | None = None
+
+    def _colours(self, bodies: Sequence[int]) -> list[tuple[int, int, list[float]]]:
+        return [(int(b), int(d[1]), list(d[7])) for b in bodies
+                for d in self.p.getVisualShapeData(b)]
+
+    def _hide(self, shapes: Sequence[tuple[int, int, list[float]]]) -> None:
+        for body, link, rgba in shapes:
+            self.p.changeVisualShape(body, link, rgbaColor=[*rgba[:3], 0.0])
+
+    def _show(self, shapes: Sequence[tuple[int, int, list[float]]]) -> None:
+        for body, link, rgba in shapes:
+            self.p.changeVisualShape(body, link, rgbaColor=rgba)
+
+    def freeze_background(self, still: Sequence[int], moving: Sequence[int]) -> None:
+        """Draw the ``still`` bodies once, without the ``moving`` ones, for every later view.
+
+        Bodies created later (the objects) count as moving. The still bodies' looks must not
+        change afterwards.
+        """
+        self._still = self._colours(still)
+        hidden = self._colours(moving)
+        self._hide(hidden)
+        try:
+            self._background = shoot_depth(self.p, self.view, self.proj, self.image_size)
+        finally:
+            self._show(hidden)
 
     def rgb(self) -> np.ndarray:
+        """The view now: over the frozen background if there is one, else a full render."""
+        if self._background is None:
+            return self.rgb_full()
+        self._hide(self._still)
+        try:
+            rgb, depth = shoot_depth(self.p, self.view, self.proj, self.image_size)
+        finally:
+            self._show(self._still)
+        bg_rgb, bg_depth = self._background
+        return np.where((depth < bg_depth)[..., None], rgb, bg_rgb)
+
+    def rgb_full(self) -> np.ndarray:
+        """The view now, every body rendered."""
         return shoot(self.p, self.view, self.proj, self.image_size)
 
     def inset_box(self) -> tuple[int, int, int, int]:

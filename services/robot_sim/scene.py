@@ -160,6 +160,8 @@ class SortingScene:
             self._box(x, y, self.box_labels[j - 1], self.box_colours[j - 1])
         self._home_joints = self._home()
         self.camera = Camera(p, self.image_size)
+        bodies = [int(p.getBodyUniqueId(i)) for i in range(p.getNumBodies())]
+        self.camera.freeze_background([b for b in bodies if b != self.robot], [self.robot])
 
     def _static_box(self, half: Sequence[float], pos: Sequence[float],
                     rgb: Sequence[float]) -> int:

@@ -251,6 +251,17 @@ def test_close_up_of_the_contents(ex1, ex2) -> None:
     assert (corner.min(axis=2) > 240).mean() > 0.5, "Ex.1: no close-up, the corner is empty"
 
 
+def test_frozen_background_gives_the_full_render(ex2) -> None:
+    """Rendering only arm and object over the still background changes no pixel."""
+    env, objects = ex2
+    cam = env.scene.camera
+    s, _ = env.reset(options={"object": objects["stones-half"]})
+    for _ in range(4):
+        assert (cam.rgb() == cam.rgb_full()).all(), env.state_names[s]
+        s, *_ = env.step(env.optimal_action(s))
+    assert (cam.rgb() == cam.rgb_full()).all(), "the object in its box"
+
+
 def test_ex1_objects_keep_their_colour(ex1) -> None:
     env, objects = ex1
     blue, orange = object_region(env, objects["blue-1"]), object_region(env, objects["orange-1"])
