@@ -35,8 +35,9 @@ Ints = NDArray[np.int64]
 Bools = NDArray[np.bool_]
 U64 = NDArray[np.uint64]
 
-if not U_SHARE < U_EPS < U_ACTION < U_START == N_UNIFORMS - 1:  # evaluate() reads row 0 so
-    raise ImportError("kernels.evaluate needs the uniforms' columns in the order of agent.py")
+# The evaluation reads row 0 of a run from U_SHARE to U_START in one go, then only forwards.
+if not U_SHARE < U_EPS < U_ACTION < U_START == N_UNIFORMS - 1:
+    raise ImportError("kernels.run_episode needs agent.py's uniform columns in this order")
 
 SIMULATED, RECORDED = 0, 1
 """AdviceArrays.kind: the simulated teacher, or recorded sessions."""
