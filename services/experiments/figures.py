@@ -24,6 +24,7 @@ from services.experiments.gridworld import (  # noqa: E402
     run_jobs,
     validate,
 )
+from services.experiments.tuning import first_tq_episode  # noqa: E402
 from services.learner.config import variant_config  # noqa: E402
 
 P_FALSE = (0.05, 0.1, 0.2, 0.3, 0.5)
@@ -41,13 +42,30 @@ class Panel:
     jobs: dict[str, Job]
 
 
-def variations(variant: str, setting: Setting) -> dict[str, Job]:
+MIN_ACTING = 0.25
+"""Share of the budget in which a variation's t_q must be > 0: variations centre on e_start at
+most (1 - MIN_ACTING) x episodes, so self-confidence acts in every one of them."""
+
+
+def variation_centre(e_start: float, episodes: int) -> float:
+    """The e_start the variations are taken around: the tuned one, or the latest start that
+    still leaves t_q acting in MIN_ACTING of the budget when the tuned one starts later (an
+    optimum on the plateau where t_q never acts: variations there would be identical runs)."""
+    return min(e_start, float(int((1.0 - MIN_ACTING) * episodes)))
+
+
+def variations(variant: str, setting: Setting,
+               tuned: tuple[float, float] | None = None) -> dict[str, Job]:
     """The tuned (e_start, slope) of a variant and one-at-a-time variations around it:
-    e_start x 1/4, 1/2, 2 and slope x 1/2, 2, 4 (the same relative steps for every method)."""
+    e_start x 1/4, 1/2, 2 and slope x 1/2, 2, 4 (the same relative steps for every method),
+    taken around :func:`variation_centre` and with e_start capped there, so t_q > 0 within the
+    budget in every variation (the first such episode is in the report)."""
     cfg = variant_config(variant)
     e0, m0 = cfg.e_start, cfg.slope
-    pairs = [(e0, m0)] + [(e0 * f, m0) for f in E_FACTORS] + [
-        (e0, min(1.0, m0 * f)) for f in SLOPE_FACTORS]
+    c = variation_centre(e0, setting.episodes)
+    cap = float(int((1.0 - MIN_ACTING) * setting.episodes))
+    pairs = [(e0, m0), (c, m0)] + [(min(cap, c * f), m0) for f in E_FACTORS] + [
+        (c, min(1.0, m0 * f)) for f in SLOPE_FACTORS]
     out = {}
     for e, m in dict.fromkeys(pairs):
         tag = " (tuned)" if (e, m) == (e0, m0) else ""
@@ -167,14 +185,16 @@ def report(doc: dict[str, Any]) -> str:
     ]
     for panel in doc["panels"]:
         lines += [f"## {panel['figure']}: {panel['title']}", "",
-                  "| variant | e_start | slope | median | mean | censored | strict median | "
-                  "strict censored | mean return | final return |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+                  "| variant | e_start | slope | first episode t_q > 0 | median | mean | censored "
+                  "| strict median | strict censored | mean return | final return |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for label, v in panel["variants"].items():
             es = "-" if v["e_start"] is None else f"{v['e_start']:g}"
             sl = "-" if v["slope"] is None else f"{v['slope']:g}"
+            tq = "-" if v["e_start"] is None else str(
+                first_tq_episode(v["e_start"], v["slope"], cfg["episodes"]) or "never")
             lines.append(
-                f"| {label} | {es} | {sl} | {v['median']:g} | {v['mean']:.1f} | "
+                f"| {label} | {es} | {sl} | {tq} | {v['median']:g} | {v['mean']:.1f} | "
                 f"{v['censored']} | {v['strict']['median']:g} | {v['strict']['censored']} | "
                 f"{v['auc_mean']:.1f} | {v['final_return_mean']:.1f} |")
         if "without_policy" in panel and panel["without_policy"]["kruskal"]:

@@ -42,7 +42,9 @@ class Setting:
     wrong_action: str = "up"
     p_uncertain_correct: float = 0.05
     p_certain_incorrect: float = 0.05
-    reject_advice: bool = False
+    reject_advice: bool = True
+    """Algorithm 1 line 11: given advice is rejected with p_reject of Eq. (14) (the paper's
+    algorithm; only its human Ex.1 follows all advice). False: ``--no-reject-advice``."""
     eval_explore: bool = False
 
     def spec(self) -> RunSpec:

@@ -49,7 +49,9 @@ def _common(p: argparse.ArgumentParser, seed: int | None = 0) -> None:
                    help="P(uncertain | advice correct), false negatives of b")
     p.add_argument("--p-certain-incorrect", type=float, default=0.05,
                    help="P(certain | advice incorrect), false positives of b")
-    p.add_argument("--reject-advice", action="store_true", help="allow rejection, Eq. (14)")
+    p.add_argument("--reject-advice", action=argparse.BooleanOptionalAction, default=True,
+                   help="reject given advice with p_reject of Eq. (14), Algorithm 1 line 11 "
+                        "(default; --no-reject-advice: follow every advice, as before)")
     p.add_argument("--eval-explore", action="store_true",
                    help="keep epsilon-greedy in the Q part of evaluation runs")
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
@@ -125,6 +127,11 @@ def cmd_tune(args: argparse.Namespace) -> int:
             meds = ", ".join(f"{k} {m:g}" for k, m in r["median"].items())
             print(f"{v:>10}: e_start={r['e_start']:g} slope={r['slope']:g} objective "
                   f"{r['objective']:g} ({meds}), mean return {r['auc']:.1f}")
+    for v, flags in doc["edges"].items():
+        where = [n for n, k in (("e_start", "e_start_edge"), ("slope", "slope_edge")) if flags[k]]
+        note = f"ON THE GRID'S EDGE ({', '.join(where)})" if where else "interior"
+        print(f"{v:>10}: optimum {note}; {flags['ties']} grid point(s) tie on the objective; "
+              f"t_q > 0 from training episode {flags['first_tq_episode'] or 'never (budget)'}")
     print("best:", json.dumps(doc["best"]), f"({doc['timing_s']:.1f} s)")
     if args.json:
         _write_json(doc, Path(args.json))

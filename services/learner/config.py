@@ -7,17 +7,32 @@ from dataclasses import dataclass, field, replace
 
 INDICATORS = ("c", "r", "b")
 
-#: Per-variant self-confidence (e_start, slope) found by ``lunaa gridworld tune`` (see
-#: docs/REPRODUCTION.md for the grid and the command); used when the caller does not set them.
+#: Per-variant self-confidence (e_start, slope) of the gridworld, found by ``lunaa gridworld
+#: tune`` (docs/REPRODUCTION.md has the grid and the command); used when the caller does not
+#: set them.
 TUNED_SELF_CONFIDENCE: dict[str, tuple[float, float]] = {
+    # tuned with rejection (Algorithm 1 line 11), 100 episodes, seed 2026
     "t-sc": (10.0, 0.02),
+    "lunaa-cr": (60.0, 0.1),
+    "lunaa-bcr": (40.0, 0.02),
+    # tuned without rejection (the earlier default); retuning them: docs/REPRODUCTION.md
     "lunaa-c": (40.0, 0.2),
     "lunaa-r": (20.0, 0.01),
     "lunaa-b": (80.0, 0.01),
-    "lunaa-cr": (80.0, 0.01),
     "lunaa-bc": (80.0, 0.01),
     "lunaa-br": (80.0, 0.01),
-    "lunaa-bcr": (80.0, 0.01),
+}
+
+#: Per-variant self-confidence of the sorting task (Ex.1/Ex.2), found by ``lunaa replay
+#: --tune`` on simulated participants (docs/REPLAY.md: the participant model, the seeds, the
+#: grid); the gridworld's values were tuned for a 100-episode gridworld and never act within
+#: Ex.1's 20 episodes. Variants missing here fall back to the gridworld's.
+TUNED_SELF_CONFIDENCE_SORTING: dict[str, tuple[float, float]] = {
+}
+
+TUNED_BY_TASK: dict[str, dict[str, tuple[float, float]]] = {
+    "gridworld": TUNED_SELF_CONFIDENCE,
+    "sorting": {**TUNED_SELF_CONFIDENCE, **TUNED_SELF_CONFIDENCE_SORTING},
 }
 
 
@@ -56,23 +71,33 @@ class LunaaConfig:
 _LUNAA = re.compile(r"^lunaa-([bcr]{1,3})$")
 
 
+def tuned_self_confidence(task: str = "gridworld") -> dict[str, tuple[float, float]]:
+    """The per-variant (e_start, slope) defaults of a task (:data:`TUNED_BY_TASK`)."""
+    try:
+        return TUNED_BY_TASK[task]
+    except KeyError:
+        raise ValueError(f"unknown task {task!r}; known: {', '.join(TUNED_BY_TASK)}") from None
+
+
 def variant_config(
     name: str,
     *,
     e_start: float | None = None,
     slope: float | None = None,
     reject_advice: bool = False,
+    task: str = "gridworld",
     **overrides: object,
 ) -> LunaaConfig:
     """Build the configuration of a named variant.
 
-    Without ``e_start``/``slope`` the variant's tuned self-confidence is used
-    (:data:`TUNED_SELF_CONFIDENCE`). Raises ``ValueError`` naming the accepted variants.
+    Without ``e_start``/``slope`` the variant's self-confidence tuned for ``task`` is used
+    (:data:`TUNED_BY_TASK`: the gridworld's or the sorting task's). Raises ``ValueError``
+    naming the accepted variants.
     """
     m = _LUNAA.match(name)
     # Look the tuned values up under the canonical name, so "lunaa-rc" gets lunaa-cr's.
     key = "lunaa-" + "".join(sorted(m.group(1))) if m else name
-    tuned = TUNED_SELF_CONFIDENCE.get(key, (20.0, 0.05))
+    tuned = tuned_self_confidence(task).get(key, (20.0, 0.05))
     es = tuned[0] if e_start is None else e_start
     sl = tuned[1] if slope is None else slope
     if name == "policy":

@@ -88,7 +88,7 @@ class LearnerNode:
         protocol = load_protocol_cached(c.protocol or "", self.settings.protocol_dir)
         rules, may_reject, default = session_rules(protocol, self.settings)
         variant = c.variant or default or self.settings.learner.default_variant or "lunaa-bcr"
-        config = variant_config(variant, reject_advice=may_reject)
+        config = variant_config(variant, reject_advice=may_reject, task=protocol.task)
         full = len(self.sessions) >= self.settings.learner.max_sessions
         if full and sid not in self.sessions:
             raise Rejected("too_many_sessions", f"{len(self.sessions)} sessions running")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import shlex
 import sys
 from pathlib import Path
@@ -15,6 +16,16 @@ def _ids(text: str) -> tuple[str, ...]:
     if not ids:
         raise argparse.ArgumentTypeError("expected comma-separated session ids")
     return ids
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(p) for p in text.split(",") if p.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a list of numbers: {text!r}") from None
+    if not vals:
+        raise argparse.ArgumentTypeError("expected comma-separated numbers")
+    return vals
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -48,6 +59,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                    help="directory for report.md, summary.json and the PNG figures")
     p.add_argument("--json", type=Path, default=None, help="also write the JSON summary here")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--tune", action="store_true",
+                   help="grid-search (e_start, slope) per variant with self-confidence instead "
+                        "(objective: median episodes to convergence); writes --json")
+    p.add_argument("--e-starts", type=_floats, default=None,
+                   help="--tune: e_start grid (default: services/replay/tuning.py E_STARTS)")
+    p.add_argument("--slopes", type=_floats, default=None,
+                   help="--tune: slope grid (default: services/replay/tuning.py SLOPES)")
     p.set_defaults(func=_run)
 
 
@@ -63,6 +81,8 @@ def _run(ns: argparse.Namespace) -> int:
                       base_seed=ns.seed, e_start=ns.e_start, slope=ns.slope,
                       workers=ns.workers, progress=not ns.no_progress,
                       protocol_dir=ns.protocol_dir)
+    if ns.tune:
+        return _tune(ns, args)
     result = run_batch(args)
     if not result.loaded.records:
         for s in result.loaded.skipped:
@@ -83,6 +103,30 @@ def _run(ns: argparse.Namespace) -> int:
         print(f"  [{t['metric']}] {t['test']} {t['a']} vs {t['b']}: statistic {t['statistic']}, "
               f"p {t['p']}")
     print(f"report: {ns.out / 'report.md'}")
+    return 0
+
+
+def _tune(ns: argparse.Namespace, args: ReplayArgs) -> int:
+    from services.replay import tuning
+
+    try:
+        doc = tuning.tune_replay(args, ns.e_starts or tuning.E_STARTS, ns.slopes or tuning.SLOPES)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    for v, rows in doc["grid"].items():
+        for r in rows[:3]:
+            print(f"{v:>10}: e_start={r['e_start']:g} slope={r['slope']:g} objective "
+                  f"{r['objective']:g} (mean {r['tie_break']:.2f}, median mean return "
+                  f"{r['median_mean_return']:.2f})")
+        flags = doc["edges"][v]
+        where = [n for n, k in (("e_start", "e_start_edge"), ("slope", "slope_edge")) if flags[k]]
+        note = f"ON THE GRID'S EDGE ({', '.join(where)})" if where else "interior"
+        print(f"{v:>10}: optimum {note}; {flags['ties']} grid point(s) tie; t_q > 0 from "
+              f"episode {flags['first_tq_episode'] or 'never (budget)'}")
+    print("best:", json.dumps(doc["best"]))
+    if ns.json:
+        ns.json.parent.mkdir(parents=True, exist_ok=True)
+        ns.json.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
     return 0
 
 

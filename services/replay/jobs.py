@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from tqdm import tqdm
 
 from services.analysis.load import CorruptSession, SessionData, load_recorded
-from services.learner.config import variant_config
+from services.learner.config import tuned_self_confidence, variant_config
 from services.learner.reference import RunSpec
 from services.protocols import Protocol, planned_episodes
 from services.replay.replay import (
@@ -123,6 +123,9 @@ def params_of(args: ReplayArgs, protocol: Protocol) -> tuple[str, dict[str, Any]
               "advice_episodes": spec.advice_episodes, "eval_runs": spec.eval_runs,
               "base_seed": args.base_seed, "e_start": args.e_start, "slope": args.slope,
               "version": REPLAY_VERSION}
+    if args.e_start is None or args.slope is None:  # the defaults decide: a change is a new job
+        params["defaults"] = {v: list(es) for v, es in
+                              sorted(tuned_self_confidence(protocol.task).items())}
     text = json.dumps(params, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:32], params
 
@@ -214,14 +217,17 @@ def _pool_map(units: list[ReplayUnit], workers: int
         yield from pool.imap_unordered(run_unit, units)
 
 
-def run_batch(args: ReplayArgs) -> BatchResult:
+def run_batch(args: ReplayArgs, loaded: Loaded | None = None) -> BatchResult:
     """Replay the selected sessions; results are stored as they come (an interrupted run keeps
-    every finished unit) and a re-run with the same arguments reuses them."""
+    every finished unit) and a re-run with the same arguments reuses them. ``loaded``: the
+    sessions as :func:`load_sessions` gave them for the same selection (a grid search loads
+    them once)."""
     engine = open_existing(args.db)
     try:
         upgrade(engine)  # the replay_results table of a database from before its migration
         factory = session_factory(engine)
-        loaded = load_sessions(factory, args)
+        if loaded is None:
+            loaded = load_sessions(factory, args)
         protos = {p.name: p for _, p in loaded.records}
         episodes = {spec_for(args, p).episodes for p in protos.values()}
         if len(episodes) > 1:

@@ -115,7 +115,7 @@ def replay_config(variant: str, protocol: Protocol, *, e_start: float | None = N
                   slope: float | None = None) -> LunaaConfig:
     """The learner of a variant as the protocol runs it (rejection only where it may reject)."""
     return variant_config(variant, e_start=e_start, slope=slope,
-                          reject_advice=protocol.may_reject_advice)
+                          reject_advice=protocol.may_reject_advice, task=protocol.task)
 
 
 def seed_sequence(base_seed: int, session_id: str, seed: int) -> np.random.SeedSequence:

@@ -128,3 +128,32 @@ def test_inconsistent_wrong_advice_breaks_the_advice_module_but_not_lunaa_cr() -
     assert am["censored"] >= 20 > 5 >= cr["censored"]
     assert cr["median"] + 20 < am["median"]
     assert res["kruskal"]["p"] < 0.01
+
+
+def test_first_tq_episode_and_edge_flags() -> None:
+    from services.experiments.tuning import edge_flags, first_tq_episode
+
+    # Training episode k (1-based) has e = k - 1; t_q = (e - e_start) * slope > 0 once e > e_start.
+    assert first_tq_episode(0.0, 0.1, 100) == 2
+    assert first_tq_episode(10.0, 0.02, 100) == 12
+    assert first_tq_episode(98.0, 0.5, 100) == 100
+    assert first_tq_episode(99.0, 0.5, 100) is None  # t_q never acts within the budget
+    rows = [{"objective": 40.0}, {"objective": 40.0}, {"objective": 41.0}]
+    flags = edge_flags(100.0, 0.05, [0.0, 50.0, 100.0], [0.01, 0.05, 0.1], 100, rows)
+    assert flags == {"e_start_edge": True, "slope_edge": False, "first_tq_episode": None,
+                     "ties": 2}
+
+
+def test_fig4_variations_all_act_within_the_budget() -> None:
+    from services.experiments.figures import variations
+    from services.experiments.tuning import first_tq_episode
+
+    for variant in ("t-sc", "lunaa-bcr"):
+        for e_start in (10.0, 100.0):
+            jobs = variations(variant, Setting(advice="consistent", episodes=100),
+                              (e_start, 0.01))
+            # the tuned point itself may not act; every variation around the centre does
+            acting = [j for label, j in jobs.items() if "(tuned)" not in label]
+            assert len(acting) >= 5 and any("(tuned)" in label for label in jobs)
+            for j in acting:
+                assert first_tq_episode(j.e_start, j.slope, 100) is not None, (variant, j)

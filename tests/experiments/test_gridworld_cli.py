@@ -52,14 +52,25 @@ def test_run_writes_consistent_json(tmp_path: Path) -> None:
 
 def test_explicit_self_confidence_is_recorded(tmp_path: Path) -> None:
     proc = lunaa("run", "--advice", "consistent", "--variants", "t-sc", "--e-start", "3",
-                 "--slope", "0.5", "--wrong-action", "down", "--reject-advice",
-                 "--out", str(tmp_path), *TINY)
+                 "--slope", "0.5", "--wrong-action", "down", "--out", str(tmp_path), *TINY)
     assert proc.returncode == 0, proc.stderr
     doc = json.loads((tmp_path / "gridworld_run.json").read_text())
-    assert doc["config"]["reject_advice"] is True
+    assert doc["config"]["reject_advice"] is True  # Algorithm 1 line 11 is the default
     assert (doc["variants"]["t-sc"]["e_start"], doc["variants"]["t-sc"]["slope"]) == (3.0, 0.5)
     assert doc["kruskal"] is None  # a single group has no test
     assert doc["config"]["wrong_action"] == "down"
+
+
+def test_no_reject_advice_follows_every_advice(tmp_path: Path) -> None:
+    on, off = tmp_path / "on.json", tmp_path / "off.json"
+    for path, flag in ((on, "--reject-advice"), (off, "--no-reject-advice")):
+        proc = lunaa("run", "--advice", "consistent", "--variants", "policy,lunaa-cr",
+                     "--json", str(path), flag, *TINY)
+        assert proc.returncode == 0, proc.stderr
+    a, b = json.loads(on.read_text()), json.loads(off.read_text())
+    assert a["config"]["reject_advice"] is True and b["config"]["reject_advice"] is False
+    assert a["variants"]["policy"]["curve_mean"] == b["variants"]["policy"]["curve_mean"]
+    assert a["variants"]["lunaa-cr"]["curve_mean"] != b["variants"]["lunaa-cr"]["curve_mean"]
 
 
 def test_figures_write_every_panel(tmp_path: Path) -> None:

@@ -183,3 +183,26 @@ def test_sessions_with_other_object_orders_get_their_own_units(engine: Engine,
     assert sorted(len(u.records) for u in units) == [1, 2]
     result = run_batch(args)
     assert len(result.curves["lunaa-cr"]) == 3 and result.computed == 6
+
+
+def test_tune_scores_every_grid_point_and_flags_edges(engine: Engine, db_url: str) -> None:
+    from services.replay.tuning import tune_replay
+
+    make_study(engine, "ex1a", 3, p_prior=0.9, seed=5)
+    args = ReplayArgs(db=db_url, variants=("t-sc", "policy"), seeds=2, eval_runs=4,
+                      workers=1, progress=False)
+    doc = tune_replay(args, e_starts=(0.0, 20.0), slopes=(0.1,))
+    assert list(doc["grid"]) == ["t-sc"]  # policy has no self-confidence
+    rows = doc["grid"]["t-sc"]
+    assert {(r["e_start"], r["slope"]) for r in rows} == {(0.0, 0.1), (20.0, 0.1)}
+    assert rows[0]["objective"] <= rows[1]["objective"]
+    assert all(1.0 <= r["objective"] <= 21.0 for r in rows)
+    assert doc["best"]["t-sc"] == [rows[0]["e_start"], rows[0]["slope"]]
+    flags = doc["edges"]["t-sc"]
+    assert flags["e_start_edge"] and flags["slope_edge"]  # a 2 x 1 grid has no interior
+    assert flags["first_tq_episode"] == (2 if rows[0]["e_start"] == 0.0 else None)
+    # Every grid point is an ordinary replay job: stored, so a second tune computes nothing.
+    before = _count(engine)
+    assert before == 2 * 3 * 2
+    tune_replay(args, e_starts=(0.0, 20.0), slopes=(0.1,))
+    assert _count(engine) == before
