@@ -7,8 +7,12 @@ import json
 import shlex
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from services.cli import UsageError
+
+if TYPE_CHECKING:
+    from services.replay.jobs import ReplayArgs
 
 
 def _ids(text: str) -> tuple[str, ...]:
