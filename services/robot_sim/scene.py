@@ -78,6 +78,8 @@ class _Pose:
     obj: tuple[Any, Any] | None
     travel: float
     """Path length of effector plus object so far in this motion (m)."""
+    here: tuple[float, ...] = ()
+    """Effector and object positions, concatenated."""
 
 
 class SortingScene:
@@ -243,13 +245,12 @@ class SortingScene:
             self.robot, list(range(self.n_joints))))
         obj = None if self.object_id is None else self.p.getBasePositionAndOrientation(
             self.object_id)
-        here = np.array(self.ee_position() + (obj[0] if obj else (0.0, 0.0, 0.0)))
+        here = self.ee_position() + (tuple(obj[0]) if obj else (0.0, 0.0, 0.0))
         travel = 0.0
         if self._trace:
             last = self._trace[-1]
-            travel = last.travel + float(np.linalg.norm(here - self._trace_at))
-        self._trace_at = here
-        return _Pose(joints, obj, travel)
+            travel = last.travel + float(np.linalg.norm(np.subtract(here, last.here)))
+        return _Pose(joints, obj, travel, here)
 
     def move_to(self, target: Sequence[float], waypoints: int = 8, steps_each: int = 10,
                 settle_max: int = 120, tol: float = 0.006) -> bool:
