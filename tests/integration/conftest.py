@@ -127,7 +127,7 @@ class Advisor:
         self.states: dict[tuple[int, int], State] = {}
         self.given: list[tuple[State, AdviceRequest, Advice]] = []
         self.rejects = bus.RejectCounter("test-advisor")
-        self._lock = threading.Lock()
+        self._lock = threading.Condition()
         self._subs = [
             bus.subscribe(z, build_key(session_id, Topic.STATE), self._on_state, self.rejects),
             bus.subscribe(z, build_key(session_id, Topic.ADVICE_REQUEST), self._on_request,
@@ -138,17 +138,14 @@ class Advisor:
         assert isinstance(msg, State)
         with self._lock:
             self.states[(msg.episode, msg.step)] = msg
+            self._lock.notify_all()
 
     def _on_request(self, _key: Any, req: Message) -> None:
         assert isinstance(req, AdviceRequest)
         # The state message normally arrives first (robot_sim -> learner -> request).
-        state = None
-        deadline = time.monotonic() + 2.0
-        while state is None and time.monotonic() < deadline:
-            with self._lock:
-                state = self.states.get((req.episode, req.step))
-            if state is None:
-                time.sleep(0.005)
+        with self._lock:
+            self._lock.wait_for(lambda: (req.episode, req.step) in self.states, 2.0)
+            state = self.states.get((req.episode, req.step))
         assert state is not None, f"no state for request {req.request_id}"
         choice = self.policy(state, req)
         if choice is None:

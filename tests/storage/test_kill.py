@@ -61,6 +61,8 @@ class Child:
     def join(self) -> None:
         self.proc.wait(WAIT)
         self._reader.join(WAIT)
+        assert self.proc.stdout is not None
+        self.proc.stdout.close()
 
 
 @pytest.mark.parametrize("synchronous", ["NORMAL", "FULL"])
