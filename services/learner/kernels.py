@@ -10,12 +10,15 @@ needs is skipped, not generated.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import hashlib
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from services.learner import pcg64
 from services.learner.agent import (
     N_UNIFORMS,
     U_ACTION,
@@ -278,136 +281,156 @@ def end_episode(r_max: Floats, seen: Bools, o: Floats, xi: Bools, x: int, r_xi: 
 
 
 # --- one episode of every experiment --------------------------------------------------------
-@njit(cache=True)
-def run_episode(t: Tables, p: Params, mdp: MDP, adv: AdviceArrays, st: U64, small: U64,
-                episode: int, advising: bool, t_q: float, t_q_next: float, curves: Floats,
-                err: Ints) -> tuple[int, int]:
-    """Episode ``episode`` of every experiment: train (lines 5-25), end it (26-30), evaluate
-    with the next episode's t_q into ``curves[:, episode]``. Training and evaluation steps,
-    or (ERR_INVALID_ADVICE, 0) with ``err`` = (s, a_h).
+def _keyed_on(dependencies: str) -> Any:
+    """run_episode, compiled and cached (numba ``cache=True``) under a key that includes
+    ``dependencies``. Numba's cache notices changes of this file only, while run_episode also
+    bakes in pcg64.py (inlined) and the constants it imports; a closure variable is part of the
+    cache key, so a change there compiles anew instead of running stale code."""
 
-    Training reads every row of its block it reaches; evaluation tabulates the shared-control
-    policy (Eq. 13) per state once (the tables are frozen) and reads only the uniforms its
-    decisions need: U_SHARE where there is an advice-module action, U_EPS and U_ACTION when
-    exploring. Returns are summed in the reference's order, step by step, run by run. Every
-    jump over unread uniforms is shorter than ``len(small)`` = (M + 2) * N_UNIFORMS."""
-    Q, v, valid, valid_list, n_valid = t.Q, t.v, mdp.valid, mdp.valid_list, mdp.n_valid
-    starts, n_starts = mdp.starts, mdp.n_starts
-    tab = episode % mdp.train_next.shape[0]
-    next_state, reward, terminal = (mdp.train_next[tab], mdp.train_reward[tab],
-                                    mdp.train_terminal[tab])
-    ev_next, ev_reward, ev_terminal = mdp.eval_next, mdp.eval_reward, mdp.eval_terminal
-    n_x, n_s = v.shape[0], v.shape[1]
-    m, runs, n_tables = p.m, p.eval_runs, ev_next.shape[0]
-    block = m * N_UNIFORMS
-    row = np.empty(N_UNIFORMS)
-    a_mod = np.empty(n_s, dtype=np.int64)
-    threshold = np.empty(n_s)
-    best = np.empty(n_s, dtype=np.int64)
-    eps = np.empty(n_s)
-    train_steps, eval_steps = 0, 0
-    for x in range(n_x):
-        hi, lo, ih, il = st[x, 0], st[x, 1], st[x, 2], st[x, 3]  # x's stream
-        # --- training, lines 5-25 ---------------------------------------------------------
-        if advising and adv.kind == RECORDED:
-            adv.visits[x, :] = 0
-        s, r_xi, steps = -1, 0.0, 0
-        for i in range(m):  # line 6
-            for j in range(N_UNIFORMS):
-                hi, lo = step(hi, lo, ih, il)
-                row[j] = output(hi, lo)
-            if i == 0:
-                s = starts[tab, int(row[U_START] * n_starts[tab])]  # line 5
-            steps += 1
-            v[x, s] += 1  # line 7
-            a = -1
-            if advising:
-                has, a_h, b_i = advice(adv, x, episode, s, row[U_TEACHER], row[U_FLIP],
-                                       row[U_B])  # line 8
-                if has:
-                    if not valid[s, a_h]:
-                        err[0], err[1] = s, a_h
-                        return ERR_INVALID_ADVICE, 0
-                    receive_advice(t, p, x, s, a_h, b_i)  # lines 9-10
-                    a = a_h
-                    if p.reject_advice:  # line 11, Eq. (14)
-                        th = trust(t.history_count[x, s, a_h], t.history_len[x, s], t.o[x, s, a_h],
-                                   t.b[x, s, a_h], p)
-                        if row[U_REJECT] < max(1.0 - th, t_q):
-                            # Rejected: the agent "instead follows its learned policy".
-                            a = epsilon_greedy(Q, v, valid_list, n_valid, x, s, row[U_EPS],
-                                               row[U_ACTION])
-            if a < 0 and p.uses_advice:  # lines 13-17, Eq. (12)
-                advice_module(t.H, t.history_count, t.history_len, t.o, t.b, p, x, s, s + 1,
-                              t_q, a_mod, threshold)
-                if row[U_SHARE] < threshold[s]:
-                    a = a_mod[s]
-            if a < 0:  # line 19, Eq. (13)
-                a = epsilon_greedy(Q, v, valid_list, n_valid, x, s, row[U_EPS], row[U_ACTION])
-            s2 = next_state[s, a]  # line 22
-            r = reward[s, a]
-            term = terminal[s, a]
-            if i == m - 1 and not term:
-                r = REWARD_TRUNCATED
-            # line 23, Eq. (1): same expression order as LunaaAgent.update_q.
-            target = r if term else r + p.gamma * q_max(Q, x, s2)
-            q = Q[x, s, a]
-            Q[x, s, a] = q + p.alpha * (target - q)
-            r_xi += r  # line 24
-            if term:
-                break
-            s = s2
-        hi, lo = jump(hi, lo, ih, il, (m - steps) * N_UNIFORMS, small)  # the unread rows
-        train_steps += steps
-        end_episode(t.r_max, t.r_max_seen, t.o, t.xi, x, r_xi)  # lines 26-30
-        # --- evaluation on the frozen tables ---------------------------------------------
-        for s in range(n_s):
-            best[s] = greedy(Q, x, s)
-            eps[s] = epsilon(v[x, s])
-            a_mod[s], threshold[s] = -1, -np.inf
-        if p.uses_advice:
-            advice_module(t.H, t.history_count, t.history_len, t.o, t.b, p, x, 0, n_s,
-                          t_q_next, a_mod, threshold)
-        pos, total = 0, 0.0  # pos: the next unread position of this evaluation's uniforms
-        for run in range(runs):
-            et, base = run % n_tables, run * block
-            hi, lo = jump(hi, lo, ih, il, base + U_SHARE - pos, small)
-            for j in range(U_SHARE, N_UNIFORMS):  # row 0 from U_SHARE to U_START
-                hi, lo = step(hi, lo, ih, il)
-                row[j] = output(hi, lo)
-            pos = base + N_UNIFORMS
-            s = starts[0, int(row[U_START] * n_starts[0])]
-            for i in range(m):
-                at = base + i * N_UNIFORMS
+    def run_episode(t: Tables, p: Params, mdp: MDP, adv: AdviceArrays, st: U64, small: U64,
+                    episode: int, advising: bool, t_q: float, t_q_next: float, curves: Floats,
+                    err: Ints) -> tuple[int, int]:
+        """Episode ``episode`` of every experiment: train (lines 5-25), end it (26-30), evaluate
+        with the next episode's t_q into ``curves[:, episode]``. Training and evaluation steps,
+        or (ERR_INVALID_ADVICE, 0) with ``err`` = (s, a_h).
+
+        Training reads every row of its block it reaches; evaluation tabulates the shared-control
+        policy (Eq. 13) per state once (the tables are frozen) and reads only the uniforms its
+        decisions need: U_SHARE where there is an advice-module action, U_EPS and U_ACTION when
+        exploring. Returns are summed in the reference's order, step by step, run by run. Every
+        jump over unread uniforms is shorter than ``len(small)`` = (M + 2) * N_UNIFORMS."""
+        if not dependencies:  # the closure variable that keys the cache (always true)
+            return 0, 0
+        Q, v, valid, valid_list, n_valid = t.Q, t.v, mdp.valid, mdp.valid_list, mdp.n_valid
+        starts, n_starts = mdp.starts, mdp.n_starts
+        tab = episode % mdp.train_next.shape[0]
+        next_state, reward, terminal = (mdp.train_next[tab], mdp.train_reward[tab],
+                                        mdp.train_terminal[tab])
+        ev_next, ev_reward, ev_terminal = mdp.eval_next, mdp.eval_reward, mdp.eval_terminal
+        n_x, n_s = v.shape[0], v.shape[1]
+        m, runs, n_tables = p.m, p.eval_runs, ev_next.shape[0]
+        block = m * N_UNIFORMS
+        row = np.empty(N_UNIFORMS)
+        a_mod = np.empty(n_s, dtype=np.int64)
+        threshold = np.empty(n_s)
+        best = np.empty(n_s, dtype=np.int64)
+        eps = np.empty(n_s)
+        train_steps, eval_steps = 0, 0
+        for x in range(n_x):
+            hi, lo, ih, il = st[x, 0], st[x, 1], st[x, 2], st[x, 3]  # x's stream
+            # --- training, lines 5-25 ---------------------------------------------------------
+            if advising and adv.kind == RECORDED:
+                adv.visits[x, :] = 0
+            s, r_xi, steps = -1, 0.0, 0
+            for i in range(m):  # line 6
+                for j in range(N_UNIFORMS):
+                    hi, lo = step(hi, lo, ih, il)
+                    row[j] = output(hi, lo)
+                if i == 0:
+                    s = starts[tab, int(row[U_START] * n_starts[tab])]  # line 5
+                steps += 1
+                v[x, s] += 1  # line 7
                 a = -1
-                if threshold[s] > -np.inf:
-                    if i > 0:
-                        hi, lo, row[U_SHARE] = read(hi, lo, ih, il, at + U_SHARE - pos, small)
-                        pos = at + U_SHARE + 1
+                if advising:
+                    has, a_h, b_i = advice(adv, x, episode, s, row[U_TEACHER], row[U_FLIP],
+                                           row[U_B])  # line 8
+                    if has:
+                        if not valid[s, a_h]:
+                            err[0], err[1] = s, a_h
+                            return ERR_INVALID_ADVICE, 0
+                        receive_advice(t, p, x, s, a_h, b_i)  # lines 9-10
+                        a = a_h
+                        if p.reject_advice:  # line 11, Eq. (14)
+                            th = trust(t.history_count[x, s, a_h], t.history_len[x, s],
+                                       t.o[x, s, a_h], t.b[x, s, a_h], p)
+                            if row[U_REJECT] < max(1.0 - th, t_q):
+                                # Rejected: the agent "instead follows its learned policy".
+                                a = epsilon_greedy(Q, v, valid_list, n_valid, x, s, row[U_EPS],
+                                                   row[U_ACTION])
+                if a < 0 and p.uses_advice:  # lines 13-17, Eq. (12)
+                    advice_module(t.H, t.history_count, t.history_len, t.o, t.b, p, x, s, s + 1,
+                                  t_q, a_mod, threshold)
                     if row[U_SHARE] < threshold[s]:
                         a = a_mod[s]
-                if a < 0:
-                    a = best[s]
-                    if p.eval_explore:
-                        if i > 0:
-                            hi, lo, row[U_EPS] = read(hi, lo, ih, il, at + U_EPS - pos, small)
-                            pos = at + U_EPS + 1
-                        if row[U_EPS] < eps[s]:
-                            if i > 0:
-                                hi, lo, row[U_ACTION] = read(hi, lo, ih, il,
-                                                             at + U_ACTION - pos, small)
-                                pos = at + U_ACTION + 1
-                            a = valid_list[s, int(row[U_ACTION] * n_valid[s])]
-                r = ev_reward[et, s, a]
-                term = ev_terminal[et, s, a]
+                if a < 0:  # line 19, Eq. (13)
+                    a = epsilon_greedy(Q, v, valid_list, n_valid, x, s, row[U_EPS], row[U_ACTION])
+                s2 = next_state[s, a]  # line 22
+                r = reward[s, a]
+                term = terminal[s, a]
                 if i == m - 1 and not term:
                     r = REWARD_TRUNCATED
-                total += r
-                eval_steps += 1
+                # line 23, Eq. (1): same expression order as LunaaAgent.update_q.
+                target = r if term else r + p.gamma * q_max(Q, x, s2)
+                q = Q[x, s, a]
+                Q[x, s, a] = q + p.alpha * (target - q)
+                r_xi += r  # line 24
                 if term:
                     break
-                s = ev_next[et, s, a]
-        hi, lo = jump(hi, lo, ih, il, runs * block - pos, small)
-        st[x, 0], st[x, 1] = hi, lo
-        curves[x, episode] = total / runs
-    return train_steps, eval_steps
+                s = s2
+            hi, lo = jump(hi, lo, ih, il, (m - steps) * N_UNIFORMS, small)  # the unread rows
+            train_steps += steps
+            end_episode(t.r_max, t.r_max_seen, t.o, t.xi, x, r_xi)  # lines 26-30
+            # --- evaluation on the frozen tables ---------------------------------------------
+            for s in range(n_s):
+                best[s] = greedy(Q, x, s)
+                eps[s] = epsilon(v[x, s])
+                a_mod[s], threshold[s] = -1, -np.inf
+            if p.uses_advice:
+                advice_module(t.H, t.history_count, t.history_len, t.o, t.b, p, x, 0, n_s,
+                              t_q_next, a_mod, threshold)
+            pos, total = 0, 0.0  # pos: the next unread position of this evaluation's uniforms
+            for run in range(runs):
+                et, base = run % n_tables, run * block
+                hi, lo = jump(hi, lo, ih, il, base + U_SHARE - pos, small)
+                for j in range(U_SHARE, N_UNIFORMS):  # row 0 from U_SHARE to U_START
+                    hi, lo = step(hi, lo, ih, il)
+                    row[j] = output(hi, lo)
+                pos = base + N_UNIFORMS
+                s = starts[0, int(row[U_START] * n_starts[0])]
+                for i in range(m):
+                    at = base + i * N_UNIFORMS
+                    a = -1
+                    if threshold[s] > -np.inf:
+                        if i > 0:
+                            hi, lo, row[U_SHARE] = read(hi, lo, ih, il, at + U_SHARE - pos, small)
+                            pos = at + U_SHARE + 1
+                        if row[U_SHARE] < threshold[s]:
+                            a = a_mod[s]
+                    if a < 0:
+                        a = best[s]
+                        if p.eval_explore:
+                            if i > 0:
+                                hi, lo, row[U_EPS] = read(hi, lo, ih, il, at + U_EPS - pos, small)
+                                pos = at + U_EPS + 1
+                            if row[U_EPS] < eps[s]:
+                                if i > 0:
+                                    hi, lo, row[U_ACTION] = read(hi, lo, ih, il,
+                                                                 at + U_ACTION - pos, small)
+                                    pos = at + U_ACTION + 1
+                                a = valid_list[s, int(row[U_ACTION] * n_valid[s])]
+                    r = ev_reward[et, s, a]
+                    term = ev_terminal[et, s, a]
+                    if i == m - 1 and not term:
+                        r = REWARD_TRUNCATED
+                    total += r
+                    eval_steps += 1
+                    if term:
+                        break
+                    s = ev_next[et, s, a]
+            hi, lo = jump(hi, lo, ih, il, runs * block - pos, small)
+            st[x, 0], st[x, 1] = hi, lo
+            curves[x, episode] = total / runs
+        return train_steps, eval_steps
+
+    return njit(cache=True)(run_episode)
+
+
+def _dependencies() -> str:
+    """Fingerprint of what run_episode depends on outside this file."""
+    constants = (N_UNIFORMS, U_ACTION, U_B, U_EPS, U_FLIP, U_REJECT, U_SHARE, U_START, U_TEACHER,
+                 REWARD_TRUNCATED)
+    text = Path(pcg64.__file__).read_bytes() + repr(constants).encode()
+    return hashlib.sha256(text).hexdigest()
+
+
+run_episode = _keyed_on(_dependencies())
