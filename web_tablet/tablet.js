@@ -1,32 +1,57 @@
-// Participant tablet: shows the robot's options as large buttons and sends the tapped advice.
+// Participant tablet: shows the robot's camera picture and its options as large buttons, and
+// sends the tapped advice.
 //
-// Response time (Eq. 4) runs from the moment every option is on screen (first animation frame
-// after the buttons are inserted) to the tap, both read from performance.now(); the wall clock
-// of the first moment goes along as options_shown_at_ms (start of the face window, Eq. 5).
+// The options of an advice request appear only once the camera frame of the same (episode,
+// step) is decoded and on screen (the participant advises on what they see): response time
+// (Eq. 4) runs from the first animation frame after the buttons are inserted to the tap, both
+// read from performance.now(); the wall clock of that moment goes along as options_shown_at_ms
+// (start of the face window, Eq. 5). A robot without a camera sends no frame: after
+// hello.picture_wait_ms the options are shown without it, and the advice says which picture
+// (if any) was on screen.
 // A tap made while the connection is down is kept and sent again after reconnecting, until
 // the server acknowledges it. The page never learns the experimenter token and has no control
 // of the session: its only frame to the server is "advice".
+//
+// One `phase` says where the page is (document.body.dataset.phase mirrors it):
+//   connecting -> waiting (no request: before the start, the robot moving or alone)
+//   -> picture (a request waits for its picture) -> rendering -> choosing (options on screen)
+//   -> sent | queued (tap sent / kept while offline) -> acked -> waiting ... -> over.
 import { ReconnectingSocket, actionLabel as plainLabel, el, imageSrc, wsUrl } from "/static/common.js";
 
 const $ = (id) => document.getElementById(id);
 const joinCode = decodeURIComponent(location.pathname.replace(/\/+$/, "").split("/").pop() || "");
 
 const state = {
+  phase: "connecting",
   hello: null,
   status: null,
-  /** The advice request on screen: {request_id, options:[{id,name}], shownPerf, shownWall, tapped} */
+  /** The advice request: {request_id, options:[{id,name}], episode, step, timeoutMs,
+   *  shownPerf, shownWall, tapped, picture} */
   request: null,
+  /** The camera frame on screen once decoded: {episode, step, motion}. */
+  picture: null,
+  pictureSeq: 0,
+  /** The latest camera frame received, shown or held back. */
+  latestFrame: null,
   /** The advice frame not yet acknowledged by the server (survives reconnects). */
   unacked: null,
   names: new Map(),
-  over: false,
+  /** The latest episode heard of (requests, actions, camera frames), and its run's index. */
+  episode: null,
+  run: null,
   /** Number of the current connection (an advice is sent at most once per connection). */
   connId: 0,
   settling: false,
   settleTimer: null,
+  pictureTimer: null,
+  countdownTimer: null,
 };
 
+const isOver = () => state.phase === "over";
+const SHOWN = new Set(["rendering", "choosing", "sent", "queued", "acked"]);
+
 function setPhase(phase) {
+  state.phase = phase;
   document.body.dataset.phase = phase;
 }
 
@@ -41,17 +66,17 @@ function showNotice(text, kind) {
   box.hidden = false;
 }
 
-function clearNotice(kind) {
+function clearNotice(...kinds) {
   const box = $("notice");
-  if (!kind || box.dataset.kind === kind) {
+  if (!kinds.length || kinds.includes(box.dataset.kind)) {
     box.hidden = true;
     box.textContent = "";
     delete box.dataset.kind;
   }
 }
 
-/** Button text of an action; a box is named by its label when the server sends the boxes
- *  (hello.boxes = [{id, label}]): "GO-TO-BOX-1" -> "Go to the blue box". */
+/** Button text of an action; a box is named by its protocol label (hello.boxes):
+ *  "GO-TO-BOX-1" -> "Go to the blue box". */
 function actionLabel(name) {
   const m = /^GO-TO-BOX-(\d+)$/.exec(String(name));
   const box = m && (state.hello?.boxes || []).find((b) => String(b.id) === m[1]);
@@ -62,29 +87,97 @@ function nameOf(action) {
   return state.names.get(action) ?? `action ${action}`;
 }
 
-// --- rendering -------------------------------------------------------------------------------
+// --- where the session is: object, run, instructions -----------------------------------------
 
-function renderInstructions(text) {
-  const box = $("instructions");
+function renderParagraphs(box, text) {
   box.replaceChildren();
   for (const para of String(text || "").split(/\n\s*\n/)) {
     if (para.trim()) box.append(el("p", {}, para.trim()));
   }
+  box.hidden = !box.childElementCount;
+}
+
+/** The object being sorted and, at a run's start, that run's instructions. */
+function atEpisode(episode) {
+  if (typeof episode !== "number" || episode < 0) return;
+  state.episode = episode;
+  const shows = state.hello?.episodes?.[episode];
+  const total = state.hello?.episodes?.length;
+  let text = total ? `Object ${episode + 1} of ${total}` : `Object ${episode + 1}`;
+  if (shows) text += `: ${shows}`;
+  $("where").textContent = text;
+  const runs = state.hello?.runs || [];
+  const r = runs.findIndex((run) => episode >= run.first_episode &&
+    episode < run.first_episode + run.episodes);
+  if (r >= 0 && r !== state.run) {
+    state.run = r;
+    renderParagraphs($("run-note"), runs[r].instructions);
+  }
+}
+
+// --- the picture ---------------------------------------------------------------------------
+
+function pictureOf(request) {
+  const p = state.picture;
+  return p && !p.motion && p.episode === request.episode && p.step === request.step;
+}
+
+function showPicture(f) {
+  state.latestFrame = f;
+  const req = state.request;
+  // The options on screen keep their own picture; a later frame waits for the next request
+  // (the next state's frame can come before the committed action that ends this request).
+  if (req && SHOWN.has(state.phase) && req.picture &&
+      (f.episode !== req.episode || f.step !== req.step)) return;
+  const seq = ++state.pictureSeq;
+  const img = $("camera");
+  img.src = imageSrc(f);
+  img.decode().then(() => {
+    if (seq !== state.pictureSeq) return; // a newer frame came meanwhile
+    img.hidden = false;
+    $("camera-placeholder").hidden = true;
+    state.picture = { episode: f.episode, step: f.step, motion: !!f.motion };
+    img.dataset.episode = String(f.episode);
+    img.dataset.step = String(f.step);
+    if (!isOver()) atEpisode(f.episode);
+    if (state.phase === "picture" && state.request && pictureOf(state.request)) {
+      renderOptions(state.request);
+    }
+  }, () => { /* a frame replaced before it decoded, or a broken one: wait for the next */ });
+}
+
+// --- options -------------------------------------------------------------------------------
+
+function awaitPicture(request) {
+  clearTimeout(state.pictureTimer);
+  if (pictureOf(request)) {
+    renderOptions(request);
+    return;
+  }
+  setPhase("picture");
+  setPrompt("The robot is looking\u2026");
+  const f = state.latestFrame; // held back while the previous options were on screen
+  if (f && !f.motion && f.episode === request.episode && f.step === request.step) showPicture(f);
+  state.pictureTimer = setTimeout(() => {
+    if (state.request === request && state.phase === "picture") renderOptions(request);
+  }, Number(state.hello?.picture_wait_ms ?? 3000));
 }
 
 function renderOptions(request) {
+  clearTimeout(state.pictureTimer);
   const box = $("options");
   box.dataset.requestId = request.request_id;
-  const paused = state.status === "paused";
   const buttons = request.options.map((opt) =>
     el("button", {
       type: "button",
       class: "option",
+      "aria-pressed": "false",
       dataset: { action: opt.name, actionId: String(opt.id) },
       disabled: true,
       onclick: () => tap(request, opt.id),
     }, actionLabel(opt.name)));
   box.replaceChildren(...buttons);
+  const paused = state.status === "paused";
   setPrompt(paused ? "Paused. Please wait." : "What should the robot do?");
   setPhase("rendering");
   // The options count as shown once the browser is about to paint the frame holding them.
@@ -92,9 +185,13 @@ function renderOptions(request) {
     if (state.request !== request) return;
     request.shownPerf = performance.now();
     request.shownWall = Date.now();
+    request.picture = pictureOf(request) ? { ...state.picture } : state.picture;
+    box.dataset.pictureEpisode = String(request.picture?.episode ?? "");
+    box.dataset.pictureStep = String(request.picture?.step ?? "");
     if (state.status === "paused") request.pausedAt = Date.now();
     for (const b of buttons) b.disabled = state.status === "paused";
     setPhase("choosing");
+    startCountdown(request);
   });
 }
 
@@ -102,25 +199,57 @@ function clearOptions(message) {
   const box = $("options");
   box.replaceChildren();
   delete box.dataset.requestId;
+  stopCountdown();
   if (message) setPrompt(message);
 }
 
 function markTapped(action) {
   for (const b of $("options").querySelectorAll("button.option")) {
     b.disabled = true;
-    if (Number(b.dataset.actionId) === action) b.classList.add("chosen");
+    const chosen = Number(b.dataset.actionId) === action;
+    b.classList.toggle("chosen", chosen);
+    b.setAttribute("aria-pressed", String(chosen));
   }
 }
 
-// --- advice ----------------------------------------------------------------------------------
+// --- time pressure: the protocol's timeout, counted down over its last countdown_ms ----------
+
+function startCountdown(request) {
+  stopCountdown();
+  const timeout = Number(request.timeoutMs);
+  if (!(timeout > 0)) return; // advice is awaited: no countdown, no pressure
+  const from = state.hello?.countdown_ms ?? timeout;
+  const tick = () => {
+    if (state.request !== request || request.tapped !== undefined ||
+        state.status !== "running" || state.phase !== "choosing") {
+      $("countdown").hidden = true;
+      return;
+    }
+    const left = timeout - (performance.now() - request.shownPerf);
+    const box = $("countdown");
+    box.hidden = left > from;
+    box.textContent = `The robot goes on by itself in ${Math.max(0, Math.ceil(left / 1000))} s.`;
+  };
+  tick();
+  state.countdownTimer = setInterval(tick, 250);
+}
+
+function stopCountdown() {
+  clearInterval(state.countdownTimer);
+  state.countdownTimer = null;
+  $("countdown").hidden = true;
+}
+
+// --- advice --------------------------------------------------------------------------------
 
 function tap(request, action) {
   if (state.request !== request || request.tapped !== undefined) return;
-  if (request.shownPerf === undefined || state.status === "paused" || state.over) return;
+  if (request.shownPerf === undefined || state.status === "paused" || isOver()) return;
   const responseTime = performance.now() - request.shownPerf;
   request.tapped = action;
   markTapped(action);
-  clearNotice("rejected");
+  stopCountdown();
+  clearNotice("rejected", "timeout", "error");
   clearFeedback();
   state.unacked = {
     type: "advice",
@@ -129,6 +258,10 @@ function tap(request, action) {
     response_time_ms: Math.max(0, responseTime),
     options_shown_at_ms: request.shownWall,
   };
+  if (request.picture) {
+    state.unacked.picture_episode = request.picture.episode;
+    state.unacked.picture_step = request.picture.step;
+  }
   sendUnacked();
 }
 
@@ -149,6 +282,11 @@ function sendUnacked() {
   }
 }
 
+function acked(action) {
+  setPrompt(`You said: ${actionLabel(nameOf(action))}. The robot is deciding\u2026`);
+  setPhase("acked");
+}
+
 /** After a reconnect the server repeats the pending request, if any, right after "hello".
  *  Our unacknowledged advice is sent again only if its request is still the pending one;
  *  otherwise the server already recorded it (or the robot went ahead without it). */
@@ -160,8 +298,7 @@ function settleAfterHello(frame) {
   if (!u) return;
   if (frame && frame.type === "advice_request" && frame.request_id === u.request_id) return;
   state.unacked = null;
-  setPrompt(`You said: ${actionLabel(nameOf(u.action))}. The robot is deciding\u2026`);
-  setPhase("acked");
+  acked(u.action);
 }
 
 // --- frames from the server ------------------------------------------------------------------
@@ -178,7 +315,7 @@ const PLAIN_ERRORS = {
 const handlers = {
   hello(f) {
     state.hello = f;
-    renderInstructions(f.instructions);
+    renderParagraphs($("instructions"), f.instructions);
     setStatus(f.status);
     if (state.unacked) {
       state.settling = true;
@@ -199,43 +336,44 @@ const handlers = {
       return;
     }
     if (state.unacked && state.unacked.request_id !== f.request_id) state.unacked = null;
-    state.request = { request_id: f.request_id, options, episode: f.episode, step: f.step };
-    $("where").textContent = f.episode !== undefined ? `Object ${Number(f.episode) + 1}` : "";
-    renderOptions(state.request);
+    state.request = {
+      request_id: f.request_id, options, episode: Number(f.episode ?? 0),
+      step: Number(f.step ?? 0), timeoutMs: f.timeout_ms,
+    };
+    atEpisode(state.request.episode);
+    awaitPicture(state.request);
   },
 
   ack(f) {
     if (state.unacked && state.unacked.request_id === f.request_id) {
       const action = state.unacked.action;
       state.unacked = null;
-      setPrompt(`You said: ${actionLabel(nameOf(action))}. The robot is deciding\u2026`);
-      setPhase("acked");
+      acked(action);
     }
   },
 
   action(f) {
     const forPending = state.request && f.request_id && state.request.request_id === f.request_id;
-    if (f.rejected) {
-      const advised = f.advised_action ?? state.request?.tapped;
+    const advised = f.advised_action ?? (forPending ? state.request.tapped : undefined);
+    if (f.rejected && advised !== undefined && advised !== f.action) {
       const said = `\u201c${actionLabel(nameOf(advised))}\u201d`;
       const did = `\u201c${actionLabel(nameOf(f.action))}\u201d`;
-      showNotice(advised === f.action
-        ? `The robot did not follow your advice this time (you said ${said}): it decided on ` +
-          `its own, and its own choice was also ${did}.`
-        : `The robot did not follow your advice. You said ${said}, but it decided to ${did} ` +
-          "instead.", "rejected");
+      showNotice(`The robot did not follow your advice. You said ${said}; it chose ${did} ` +
+        "instead.", "rejected");
     } else if (forPending && f.advice_timed_out && state.request.tapped === undefined) {
-      showNotice("The robot went ahead on its own this time.", "timeout");
+      // Shown with the next request, cleared when that one is answered (or the session ends).
+      showNotice("You had not answered yet, so the robot went ahead on its own.", "timeout");
     }
     if (forPending) {
       if (state.unacked && state.unacked.request_id === f.request_id) state.unacked = null;
       state.request = null;
       clearOptions("The robot is moving\u2026");
       setPhase("waiting");
-    } else if (!f.request_id && !state.request && !state.over) {
+    } else if (!f.request_id && !state.request && !isOver()) {
       setPrompt("The robot carries on by itself now. Please watch.");
+      setPhase("waiting");
     }
-    if (typeof f.episode === "number") $("where").textContent = `Object ${f.episode + 1}`;
+    atEpisode(f.episode);
   },
 
   episode(f) {
@@ -255,10 +393,7 @@ const handlers = {
   },
 
   camera(f) {
-    const img = $("camera");
-    img.src = imageSrc(f);
-    img.hidden = false;
-    $("camera-placeholder").hidden = true;
+    showPicture(f);
   },
 
   status(f) {
@@ -298,16 +433,20 @@ function setStatus(status) {
   if (status === "paused") {
     if (state.request && state.request.tapped === undefined) state.request.pausedAt = Date.now();
     for (const b of $("options").querySelectorAll("button.option")) b.disabled = true;
+    $("countdown").hidden = true;
     setPrompt("Paused. Please wait.");
   } else if (status === "stopped" || status === "finished") {
-    state.over = true;
     state.request = null;
     state.unacked = null;
+    clearTimeout(state.pictureTimer);
+    clearNotice("rejected", "timeout");
     clearOptions("The session is over. Thank you for your help!");
     setPhase("over");
-  } else if (status === "running" && state.request) {
+  } else if (status === "running") {
+    if (state.run === null) atEpisode(state.episode ?? 0); // the first run's instructions
     const req = state.request;
-    if (req.tapped === undefined && req.shownPerf !== undefined && req.pausedAt !== undefined) {
+    if (req && req.tapped === undefined && req.shownPerf !== undefined &&
+        req.pausedAt !== undefined) {
       // Options given back after a pause: the response time starts again from here.
       delete req.pausedAt;
       setPrompt("What should the robot do?");
@@ -316,10 +455,15 @@ function setStatus(status) {
         req.shownPerf = performance.now();
         req.shownWall = Date.now();
         for (const b of $("options").querySelectorAll("button.option")) b.disabled = false;
+        startCountdown(req);
       });
+    } else if (!req && state.phase === "connecting") {
+      setPrompt("Waiting for the robot\u2026");
+      setPhase("waiting");
     }
   } else if (status === "created") {
     setPrompt("Waiting for the experimenter to start\u2026");
+    if (state.phase === "connecting") setPhase("waiting");
   }
 }
 
@@ -338,14 +482,15 @@ const socket = new ReconnectingSocket(() => wsUrl(`/ws/tablet/${encodeURICompone
     setConn("online", "Connected");
   },
   onmessage(frame) {
-    if (frame?.type !== "hello") settleAfterHello(frame);
+    // The pending request, if any, follows hello (after the latest picture).
+    if (!["hello", "camera", "pong"].includes(frame?.type)) settleAfterHello(frame);
     const handler = handlers[frame?.type];
     if (handler) handler(frame);
     else if (frame?.type !== "pong") console.warn("unknown frame", frame);
   },
   onclose(ev, retryMs) {
     if (retryMs === null) {
-      if (!state.over) {
+      if (!isOver()) {
         setConn("dead", "Disconnected");
         showNotice("This tablet link is not valid (any more). Please ask the experimenter.",
           "error");
@@ -355,7 +500,7 @@ const socket = new ReconnectingSocket(() => wsUrl(`/ws/tablet/${encodeURICompone
     setConn("offline", `Connection lost, retrying in ${Math.ceil(retryMs / 1000)} s\u2026`);
   },
   // Application close codes (4000-4999) and policy violations mean: do not try again.
-  giveUp: (ev) => state.over || ev.code === 1008 || (ev.code >= 4000 && ev.code < 4999),
+  giveUp: (ev) => isOver() || ev.code === 1008 || (ev.code >= 4000 && ev.code < 4999),
 }, { pingMs: 10000 });
 
 window.addEventListener("online", () => socket.kick());

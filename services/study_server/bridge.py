@@ -128,6 +128,8 @@ class Bridge:
         self._in_flight: set[tuple[str, str]] = set()
         self.protocol_dir = protocol_dir
         self._last_episode: dict[str, int | None] = {}
+        self._latest_camera: dict[str, dict[str, Any]] = {}
+        """Session -> its latest camera frame, for a page that connects (or reconnects) later."""
         self._db_worker = ThreadPoolExecutor(1, thread_name_prefix="study-server-status")
 
     # --- lifecycle --------------------------------------------------------------------------
@@ -207,6 +209,11 @@ class Bridge:
         with self._lock:
             return list(self._listeners.get(session_id, ()))
 
+    def latest_camera(self, session_id: str) -> dict[str, Any] | None:
+        """The session's latest camera frame as sent to pages, if one came since its start."""
+        with self._lock:
+            return self._latest_camera.get(session_id)
+
     def _on_committed(self, session_id: str, events: list[tuple[int, str, Any]]) -> None:
         # Recorder's writer thread, after the commit: hop onto the event loop.
         episodes = []
@@ -215,6 +222,9 @@ class Bridge:
                 self.release_advice(session_id, str(p.get("request_id")))
             elif topic == Topic.EPISODE and isinstance(p, dict):
                 episodes.append(int(p.get("episode", -1)))
+            elif topic == Topic.CONTROL and isinstance(p, dict) and p.get("command") == "stop":
+                with self._lock:
+                    self._latest_camera.pop(session_id, None)
         if episodes:
             self._db_worker.submit(self._finish_if_done, session_id, max(episodes))
         loop = self._loop
@@ -225,11 +235,15 @@ class Bridge:
 
     def _on_camera(self, key: SessionKey, msg: Message) -> None:
         loop = self._loop
-        if loop is None or not isinstance(msg, CameraFrame) or not self._targets(key.session_id):
+        if loop is None or not isinstance(msg, CameraFrame):
             return
         frame = {"type": "camera", "data_b64": msg.data_b64, "encoding": msg.encoding,
                  "width": msg.width, "height": msg.height, "episode": msg.episode,
-                 "step": msg.step}
+                 "step": msg.step, "motion": bool(getattr(msg, "motion", False))}
+        with self._lock:
+            self._latest_camera[key.session_id] = frame
+            if key.session_id not in self._listeners:
+                return
         loop.call_soon_threadsafe(self._dispatch, key.session_id, Camera(frame))
 
     def _on_request(self, key: SessionKey, msg: Message) -> None:
@@ -257,6 +271,8 @@ class Bridge:
                         s.status not in ("running", "paused"):
                     return
                 repo.set_status(db, session_id=session_id, status="finished")
+            with self._lock:
+                self._latest_camera.pop(session_id, None)
         except Exception:  # noqa: BLE001 - the session goes on; the experimenter can stop it
             log.exception("could not mark session %s finished", session_id)
             return

@@ -41,5 +41,8 @@ class ServerSettings(BaseModel):
     """Keep the camera frames the participant saw (the robot's scene; no face image exists in
     the system) in the database, so the dashboard can step through them afterwards
     (``lunaa serve --record-camera``, or ``LUNAA_RECORD_CAMERA=1``). Off: metadata only."""
+    picture_wait_ms: float = Field(default=3000.0, ge=0)
+    """How long a tablet waits for the camera frame of an advice request before it shows the
+    options without it (a robot without camera); the advice records which picture was shown."""
     client_queue: int = Field(default=2000, gt=0)
     """Frames buffered per WebSocket client; a client that falls this far behind is dropped."""

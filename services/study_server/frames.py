@@ -35,6 +35,10 @@ class AdviceFrame(_Frame):
     options_shown_at_ms: float | None = Field(default=None, ge=0)
     """Page's wall clock (epoch ms) when every option was visible."""
     client_sent_at_ms: float | None = Field(default=None, ge=0)
+    picture_episode: int | None = Field(default=None, ge=0)
+    picture_step: int | None = Field(default=None, ge=0)
+    """(episode, step) of the camera frame on screen when the options appeared (the request's
+    own, unless the tablet gave up waiting for it); None: no picture."""
 
 
 class PingFrame(_Frame):

@@ -149,9 +149,10 @@ class LinkProxy:
 
 
 class Stack:
-    """Zenoh router, learner, robot_sim (logic), cue_fusion and the study server, for real."""
+    """Zenoh router, learner, robot_sim (logic, or ``sim="pybullet"``), cue_fusion and the
+    study server, for real."""
 
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, sim: str = "logic") -> None:
         from services.common import bus
 
         self.tmp = tmp
@@ -167,7 +168,7 @@ class Stack:
         wait_until(lambda: "ready" in router.log() or not router.alive(), 20, what="router")
         assert router.alive(), router.log()
         for name in ("learner", "robot_sim", "cue_fusion"):
-            extra = ["--sim", "logic"] if name == "robot_sim" else []
+            extra = ["--sim", sim] if name == "robot_sim" else []
             self._spawn(name, [sys.executable, "-m", "services.cli", "service", name, "--mode",
                                "client", "--connect", self.endpoint, *extra], env)
         self.server = self._spawn("serve", [

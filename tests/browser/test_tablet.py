@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import re
 import time
+from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -18,7 +20,7 @@ from .conftest import (
     page_errors,
     screenshot,
 )
-from .participant import PHASE, Tablet, human
+from .participant import PHASE, Tablet, colour_prior, human, protocol_detail
 
 pytestmark = [pytest.mark.browser, pytest.mark.integration, pytest.mark.slow]
 
@@ -181,3 +183,128 @@ def test_tablet_reconnects_to_a_restarted_server(stack: Stack, browser: Any) -> 
     tab.wait_for_function(f"{PHASE} === 'over'", timeout=15_000)
     assert [e for e in errors if "WebSocket connection to" not in e] == [], errors
     ctx.close()
+
+
+# --- whole sessions on the pybullet stack: the picture of the moment, labelled boxes ----------
+AXE = Path(__file__).resolve().parent / "vendor" / "axe.min.js"
+
+
+@pytest.fixture(scope="module")
+def pybullet_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    s = Stack(tmp_path_factory.mktemp("pybullet"), sim="pybullet")
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+def axe_violations(page: Any) -> list[str]:
+    """WCAG 2 A/AA rules of the vendored axe-core (tests/browser/vendor) on the page as it is."""
+    page.add_script_tag(path=str(AXE))
+    found = page.evaluate("axe.run(document, {runOnly: {type: 'tag', values: "
+                          "['wcag2a', 'wcag2aa', 'wcag21a', 'wcag21aa']}})"
+                          ".then(r => r.violations.map(v => v.id + ': ' + v.nodes.map("
+                          "n => n.target.join(' ')).join(', ')))")
+    return [str(v) for v in found]
+
+
+#: Collects every text #where and #run-note showed (the robot-alone run passes without a tap).
+SEEN_TEXTS = """() => {
+  window.seenTexts = {where: new Set(), note: new Set()};
+  for (const [id, key] of [['where', 'where'], ['run-note', 'note']]) {
+    const node = document.getElementById(id);
+    new MutationObserver(() => {
+      const text = node.innerText.split(/\\s+/).join(' ').trim();
+      if (text) window.seenTexts[key].add(text);
+    }).observe(node, {childList: true, subtree: true, characterData: true, attributes: true});
+  }
+}"""
+
+
+def play_whole_session(stack: Stack, browser: Any, protocol: str, seed: int) -> dict[str, Any]:
+    """Tap every decision of a whole session until the tablet says it is over; for each one
+    assert that the request's own picture was on screen before its options, and that every
+    box button names its box by the protocol's label."""
+    detail = protocol_detail(stack, protocol)
+    labels = [b["label"] for b in detail["boxes"]]
+    prior = colour_prior(detail)
+    session = stack.new_session(f"P-whole-{protocol}", protocol, seed=seed)
+    sid = session["id"]
+    ctx = browser.new_context(viewport=TABLET_SIZE, has_touch=True)
+    tab = ctx.new_page()
+    errors = page_errors(tab)
+    tab.goto(session["tablet_url"])
+    tab.wait_for_selector("#conn[data-state='online']")
+    tab.evaluate(SEEN_TEXTS)
+    stack.api("POST", f"/api/sessions/{sid}/start")
+    tablet = Tablet(tab, stack, sid)
+    first_run = detail["runs"][0].get("instructions")
+    if first_run:  # the familiarisation run's instructions, at its start
+        tab.wait_for_selector(f"#run-note:has-text('{first_run[:30]}')")
+    seen_words: set[str] = set()
+    shot = False
+    visits: dict[str, int] = {}
+    while rid := tablet.wait_choosing(120_000):
+        req = wait_until(lambda: next((p for _, t, p in stack.db_rows(sid)
+                                       if t == "advice_request" and p["request_id"] == rid),
+                                      None), 10, 0.05, f"request {rid} recorded")
+        here = (str(req["episode"]), str(req["step"]))
+        shown = (tab.get_attribute("#options", "data-picture-episode"),
+                 tab.get_attribute("#options", "data-picture-step"))
+        assert shown == here, f"options of {here} appeared with the picture of {shown}"
+        assert tab.locator("#camera").is_visible()
+        assert (tab.get_attribute("#camera", "data-episode"),
+                tab.get_attribute("#camera", "data-step")) == here
+        names = tablet.names()
+        for b in tab.locator("#options button[data-action^='GO-TO-BOX-']").all():
+            text = " ".join(b.inner_text().split())
+            label = labels[int(str(b.get_attribute("data-action")).rsplit("-", 1)[1]) - 1]
+            assert text == f"Go to the {label} box", text
+            seen_words.add(label)
+        if not shot and any(n.startswith("GO-TO-BOX-") for n in names):
+            screenshot(tab, f"tablet-{protocol}-decision", TABLET_SIZE)
+            assert axe_violations(tab) == []
+            shot = True
+        st = {"state_name": req.get("state_name"), "episode": req["episode"]}
+        tablet.where[rid] = st["state_name"]
+        if protocol == "ex2":
+            choice = human(st["state_name"], names, visits)
+        else:
+            choice = human(st["state_name"], names, prior_box=prior.get(req["episode"]))
+        tablet.tap(rid, choice)
+        assert tab.get_attribute(f"#options button[data-action='{choice}']",
+                                 "aria-pressed") in ("true", None)  # None: already replaced
+    assert tab.locator("#notice[data-kind='timeout']").count() == 0
+    assert "over" in tab.inner_text("#prompt").lower()
+    rows = stack.db_rows(sid)
+    advice = [p for _, t, p in rows if t == "advice"]
+    asked = {p["request_id"]: (p["episode"], p["step"]) for _, t, p in rows
+             if t == "advice_request"}
+    assert len(advice) == len(tablet.taps) > 0
+    for a in advice:  # the record says which picture was on screen: the request's own
+        assert (a["picture_episode"], a["picture_step"]) == asked[a["request_id"]]
+    assert seen_words == set(labels)
+    seen = tab.evaluate("({where: [...window.seenTexts.where], note: [...window.seenTexts.note]})")
+    n = sum(len(r["episodes"]) for r in detail["runs"])
+    for run in detail["runs"]:  # every run's instructions appeared at its start
+        if run.get("instructions"):
+            assert " ".join(run["instructions"].split()) in seen["note"], seen["note"]
+    # The object being sorted is shown in every episode, the robot-alone run's included.
+    assert {f"Object {i + 1} of {n}" for i in range(n)} <= {w.split(":")[0] for w in seen["where"]}
+    assert [e for e in errors if "WebSocket connection to" not in e] == [], errors
+    ctx.close()
+    return {"sid": sid, "taps": len(tablet.taps), "rows": rows}
+
+
+def test_whole_ex1a_session_every_decision_with_its_picture_and_box_colours(
+        pybullet_stack: Stack, browser: Any) -> None:
+    out = play_whole_session(pybullet_stack, browser, "ex1a", seed=2)
+    episodes = {p["episode"] for _, t, p in out["rows"] if t == "episode"}
+    assert len(episodes) == 20  # the advice run and the robot-alone run
+
+
+def test_whole_ex2_session_every_decision_with_its_picture_and_box_labels(
+        pybullet_stack: Stack, browser: Any) -> None:
+    out = play_whole_session(pybullet_stack, browser, "ex2", seed=4)
+    episodes = {p["episode"] for _, t, p in out["rows"] if t == "episode"}
+    assert len(episodes) == 22

@@ -150,6 +150,40 @@ def test_tablet_reconnect_gets_the_pending_request(api: httpx.Client, server: Th
             ws.recv(timeout=0.5)
 
 
+def test_hello_names_boxes_runs_and_time_pressure_and_the_latest_picture_follows(
+        api: httpx.Client, server: ThreadServer, peer: zenoh.Session) -> None:
+    s = _started(api, "T-hello", protocol="ex2")
+    with tablet(server.url, s["join_code"]) as ws:
+        hello = recv_json(ws, "hello")
+        assert [b["label"] for b in hello["boxes"]] == ["light", "medium", "heavy"]
+        first = hello["runs"][0]
+        assert first["familiarisation"] and first["first_episode"] == 0
+        assert "four objects to get to know" in first["instructions"]
+        assert [r["first_episode"] for r in hello["runs"]] == [0, 4, 10, 16]
+        assert hello["episodes"][0] == "filled with feathers (full)"
+        assert len(hello["episodes"]) == 22 and not any("HIGH" in e for e in hello["episodes"])
+        assert (hello["timeout_ms"], hello["countdown_ms"]) == (30_000, 10_000)
+        assert hello["picture_wait_ms"] == server.settings.picture_wait_ms
+    # The server keeps each session's latest frame: a tablet that (re)connects sees it at once.
+    for step in (0, 1):
+        publish_when_recorded(peer, CameraFrame(session_id=s["id"], episode=2, step=step,
+                                                width=2, height=2, data_b64=f"frame-{step}"))
+    wait_until(lambda: (server.app.state.bridge.latest_camera(s["id"]) or {}).get("step") == 1,
+               what="the latest frame kept")
+    with tablet(server.url, s["join_code"]) as ws:
+        recv_json(ws, "hello")
+        frame = recv_json(ws)
+        assert frame["type"] == "camera" and (frame["episode"], frame["step"]) == (2, 1)
+        assert frame["data_b64"] == "frame-1" and frame["motion"] is False
+    ex1a = new_session(api, "T-hello-1a")
+    with tablet(server.url, ex1a["join_code"]) as ws:
+        hello = recv_json(ws, "hello")
+        assert [b["label"] for b in hello["boxes"]] == ["blue", "orange"]
+        assert hello["timeout_ms"] is None  # Ex.1 awaits advice, as in the paper
+        assert hello["runs"][1]["instructions"] and not hello["runs"][1]["advice"]
+        assert hello["episodes"][0] == "the blue object"
+
+
 def test_no_episode_feedback_where_the_protocol_hides_it(
         api: httpx.Client, server: ThreadServer, peer: zenoh.Session) -> None:
     s = _started(api, "T-nofeedback", protocol="ex1a")

@@ -12,6 +12,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
 from services.common.messages import Advice, now_ms
+from services.protocols import load_protocol_cached
 from services.study_server import protocols
 from services.study_server.api.routes._ws import (
     pump,
@@ -38,6 +39,9 @@ class TabletAdvice(Advice):
     """Page's wall clock when it sent the advice."""
     server_received_at_ms: float
     """Server's wall clock when the advice frame arrived (``timestamp_ms`` is when published)."""
+    picture_episode: int | None = None
+    picture_step: int | None = None
+    """(episode, step) of the camera frame on screen when the options appeared; None: none."""
 
 
 @router.get("/tablet/{join_code}", include_in_schema=False)
@@ -48,20 +52,51 @@ def tablet_page(join_code: str, db: DbDep, settings: SettingsDep) -> FileRespons
     return FileResponse(settings.web_dir / "tablet.html", media_type="text/html")
 
 
-def _open(factory: Any, join_code: str, protocol_dir: Any) -> tuple[dict[str, Any], TabletView,
-                                                                   int] | None:
+def shows(obj: Any) -> str:
+    """What the participant can see of an object, in words (never its weight)."""
+    if obj.filling and obj.filling != "opaque":
+        return f"filled with {obj.filling}"
+    return f"the {obj.colour} object"
+
+
+def tablet_rules(name: str, protocol_dir: Any) -> dict[str, Any]:
+    """The protocol's share of the tablet's ``hello``: texts, box labels, runs, time pressure."""
+    public = protocols.load(name, protocol_dir)
+    proto = load_protocol_cached(name, protocol_dir)
+    plan = proto.plan()
+    runs = []
+    for r, run in enumerate(proto.runs):
+        indices = [p.index for p in plan if p.run == r]
+        runs.append({"name": run.name, "first_episode": min(indices), "episodes": len(indices),
+                     "familiarisation": run.familiarisation,
+                     "advice": any(plan[i].advice for i in indices),
+                     "instructions": run.instructions or ""})
+    return {"instructions": public.instructions, "feedback": public.feedback,
+            "may_reject": public.may_reject,
+            "boxes": [{"id": b.id, "label": b.label} for b in proto.boxes],
+            "runs": runs,
+            "episodes": [shows(proto.object(p.object_id)) if p.object_id else "" for p in plan],
+            "timeout_ms": proto.advice.timeout_ms, "countdown_ms": proto.advice.countdown_ms}
+
+
+#: The hello of a session whose protocol file is gone or broken: the tablet still works.
+NO_RULES: dict[str, Any] = {"instructions": "", "feedback": False, "may_reject": False,
+                            "boxes": [], "runs": [], "episodes": [], "timeout_ms": None,
+                            "countdown_ms": None}
+
+
+def _open(factory: Any, join_code: str, settings: Any) -> tuple[dict[str, Any], TabletView,
+                                                                 int] | None:
     """The session behind ``join_code``, its protocol's rules and the view its log leads to."""
     with factory() as db:
         s = repo.get_session_by_join_code(db, join_code=join_code)
         if s is None:
             return None
         try:
-            proto = protocols.load(s.protocol, protocol_dir)
-            info = {"instructions": proto.instructions, "feedback": proto.feedback,
-                    "may_reject": proto.may_reject}
+            info = tablet_rules(s.protocol, settings.protocol_dir)
         except Exception:  # noqa: BLE001 - a protocol file gone since: the tablet still works
             log.exception("protocol %r of session %s", s.protocol, s.id)
-            info = {"instructions": "", "feedback": False, "may_reject": False}
+            info = dict(NO_RULES)
         view = TabletView(s.status, feedback=bool(info["feedback"]))
         last, after = 0, 0
         while True:
@@ -75,7 +110,7 @@ def _open(factory: Any, join_code: str, protocol_dir: Any) -> tuple[dict[str, An
         db.refresh(s)  # the row's status is the truth (controls are committed after it)
         view.set_status(s.status)
         hello = {"type": "hello", "session_id": s.id, "protocol": s.protocol, **info,
-                 "status": view.status}
+                 "picture_wait_ms": settings.picture_wait_ms, "status": view.status}
         return hello, view, last
 
 
@@ -106,7 +141,7 @@ def _session_id(factory: Any, join_code: str) -> str | None:
 
 async def _serve(ws: WebSocket, lst: Any, factory: Any, join_code: str, settings: Any,
                  bridge: Any) -> None:
-    opened = await run_in_threadpool(_open, factory, join_code, settings.protocol_dir)
+    opened = await run_in_threadpool(_open, factory, join_code, settings)
     if opened is None:
         await refuse(ws, "unknown join code")
         return
@@ -114,6 +149,9 @@ async def _serve(ws: WebSocket, lst: Any, factory: Any, join_code: str, settings
     sid = hello["session_id"]
     await ws.accept()
     await ws.send_json(hello)
+    picture = bridge.latest_camera(sid)  # a page that (re)connects sees the scene at once
+    if picture is not None:
+        await ws.send_json(picture)
     if view.pending is not None:
         await ws.send_json(view.pending)
     sender = asyncio.create_task(pump(ws, lst, last_seq, lambda _s, t, p: view.apply(t, p),
@@ -137,6 +175,7 @@ def _publish_advice(bridge: Any, sid: str, frame: AdviceFrame, view: TabletView,
                        response_time_ms=frame.response_time_ms,
                        options_shown_at_ms=frame.options_shown_at_ms, advisor="tablet",
                        client_sent_at_ms=frame.client_sent_at_ms,
+                       picture_episode=frame.picture_episode, picture_step=frame.picture_step,
                        server_received_at_ms=received)
     view.awaiting_ack.add(frame.request_id)
     if bridge.claim_advice(sid, frame.request_id):
