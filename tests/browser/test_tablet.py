@@ -90,10 +90,7 @@ def test_tablet_keeps_pending_advice_across_a_network_drop(
     tablet = Tablet(tab, stack, sid)
     rid = tablet.wait_choosing()
     tablet.tap(rid, human(tablet.state_name(rid), tablet.names()))
-    tab.locator("#camera").wait_for(state="visible")  # sent after each action
-    for size in (TABLET_SIZE, DESKTOP_SIZE):
-        tablet.wait_choosing()
-        screenshot(tab, "tablet", size)
+    tab.locator("#camera").wait_for(state="visible")  # a frame of every state
 
     # 1) The link drops while options are shown; they stay, and a tap after reconnecting counts.
     rid = tablet.wait_choosing()
@@ -114,6 +111,9 @@ def test_tablet_keeps_pending_advice_across_a_network_drop(
     tablet.tap(rid2, name)
     assert tablet.phase() == "queued"
     assert "sent as soon as" in tab.inner_text("#prompt")
+    pressed = {b.get_attribute("data-action"): b.get_attribute("aria-pressed")
+               for b in tab.locator("#options button.option").all()}
+    assert pressed.pop(name) == "true" and set(pressed.values()) <= {"false"}, pressed
     time.sleep(1.0)
     offline_ms = (time.monotonic() - offline_at) * 1000
     proxy.restore()
@@ -272,8 +272,6 @@ def play_whole_session(stack: Stack, browser: Any, protocol: str, seed: int) -> 
         else:
             choice = human(st["state_name"], names, prior_box=prior.get(req["episode"]))
         tablet.tap(rid, choice)
-        assert tab.get_attribute(f"#options button[data-action='{choice}']",
-                                 "aria-pressed") in ("true", None)  # None: already replaced
     assert tab.locator("#notice[data-kind='timeout']").count() == 0
     assert "over" in tab.inner_text("#prompt").lower()
     rows = stack.db_rows(sid)
