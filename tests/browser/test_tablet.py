@@ -261,6 +261,12 @@ def play_whole_session(stack: Stack, browser: Any, protocol: str, seed: int) -> 
             label = labels[int(str(b.get_attribute("data-action")).rsplit("-", 1)[1]) - 1]
             assert text == f"Go to the {label} box", text
             seen_words.add(label)
+        if detail["advice"].get("timeout_ms") is None:
+            assert tab.locator("#countdown").is_hidden(), "advice is awaited: no countdown"
+        elif not tablet.taps:  # once: the countdown appears for the last countdown_ms
+            tab.wait_for_selector("#countdown:visible", timeout=60_000)
+            left = int(re.findall(r"\d+", tab.inner_text("#countdown"))[0])
+            assert left <= detail["advice"]["countdown_ms"] / 1000
         if not shot and any(n.startswith("GO-TO-BOX-") for n in names):
             screenshot(tab, f"tablet-{protocol}-decision", TABLET_SIZE)
             assert axe_violations(tab) == []
