@@ -443,7 +443,11 @@ function setStatus(status) {
     clearOptions("The session is over. Thank you for your help!");
     setPhase("over");
   } else if (status === "running") {
-    if (state.run === null) atEpisode(state.episode ?? 0); // the first run's instructions
+    if (state.run === null) {
+      // Read before the start; folded away (one tap opens them) so the options stay in view.
+      $("instructions-box").open = false;
+      atEpisode(state.episode ?? 0); // the first run's instructions
+    }
     const req = state.request;
     if (req && req.tapped === undefined && req.shownPerf !== undefined &&
         req.pausedAt !== undefined) {
