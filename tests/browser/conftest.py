@@ -163,6 +163,8 @@ class Stack:
         self.procs: list[Proc] = []
         # robot_sim acts at once (the protocols' 1 s pace would make whole sessions slow)
         env = {"LUNAA_EXPERIMENTER_TOKEN": TOKEN, "LUNAA__ROBOT_SIM__ACTION_PACE_S": "0"}
+        if sim == "pybullet":  # one motion picture per action keeps whole sessions lean
+            env["LUNAA__ROBOT_SIM__MOTION_FRAMES"] = "1"
         router = self._spawn("router", [sys.executable, "-m", "services.cli", "router",
                                         "--listen", self.endpoint], env)
         wait_until(lambda: "ready" in router.log() or not router.alive(), 20, what="router")

@@ -244,10 +244,10 @@ def play_whole_session(stack: Stack, browser: Any, protocol: str, seed: int) -> 
     seen_words: set[str] = set()
     shot = False
     visits: dict[str, int] = {}
-    while rid := tablet.wait_choosing(120_000):
+    while rid := tablet.wait_choosing(240_000):  # the robot-alone run has no decision
         req = wait_until(lambda: next((p for _, t, p in stack.db_rows(sid)
                                        if t == "advice_request" and p["request_id"] == rid),
-                                      None), 10, 0.05, f"request {rid} recorded")
+                                      None), 10, f"request {rid} recorded", interval=0.05)
         here = (str(req["episode"]), str(req["step"]))
         shown = (tab.get_attribute("#options", "data-picture-episode"),
                  tab.get_attribute("#options", "data-picture-step"))
