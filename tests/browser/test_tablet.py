@@ -25,14 +25,20 @@ from .participant import PHASE, Tablet, colour_prior, human, protocol_detail
 pytestmark = [pytest.mark.browser, pytest.mark.integration, pytest.mark.slow]
 
 
-def test_ex2_rejected_advice_is_shown_on_the_tablet(stack: Stack, browser: Any) -> None:
-    session = stack.new_session("P-ex2", "ex2", seed=1)
-    sid = session["id"]
+def open_tablet(browser: Any, url: str) -> tuple[Any, Any, list[str]]:
+    """A touch tablet's browser context and page at ``url``, connected; its page errors."""
     ctx = browser.new_context(viewport=TABLET_SIZE, has_touch=True)
     tab = ctx.new_page()
     errors = page_errors(tab)
-    tab.goto(session["tablet_url"])
+    tab.goto(url)
     tab.wait_for_selector("#conn[data-state='online']")
+    return ctx, tab, errors
+
+
+def test_ex2_rejected_advice_is_shown_on_the_tablet(stack: Stack, browser: Any) -> None:
+    session = stack.new_session("P-ex2", "ex2", seed=1)
+    sid = session["id"]
+    ctx, tab, errors = open_tablet(browser, session["tablet_url"])
     instructions = tab.inner_text("#instructions").strip()
     assert instructions, "the protocol's instructions are shown"
     stack.api("POST", f"/api/sessions/{sid}/start")
@@ -81,11 +87,7 @@ def test_tablet_keeps_pending_advice_across_a_network_drop(
         stack: Stack, browser: Any, proxy: LinkProxy) -> None:
     session = stack.new_session("P-drop", "ex1a", seed=5)
     sid = session["id"]
-    ctx = browser.new_context(viewport=TABLET_SIZE, has_touch=True)
-    tab = ctx.new_page()
-    errors = page_errors(tab)
-    tab.goto(f"http://127.0.0.1:{proxy.port}/tablet/{session['join_code']}")
-    tab.wait_for_selector("#conn[data-state='online']")
+    ctx, tab, errors = open_tablet(browser, f"http://127.0.0.1:{proxy.port}/tablet/{session['join_code']}")
     stack.api("POST", f"/api/sessions/{sid}/start")
     tablet = Tablet(tab, stack, sid)
     rid = tablet.wait_choosing()
@@ -160,11 +162,7 @@ def test_tablet_reconnects_to_a_restarted_server(stack: Stack, browser: Any) -> 
     """SIGKILL the study server with options on screen: the page comes back by itself."""
     session = stack.new_session("P-kill", "ex1a", seed=7)
     sid = session["id"]
-    ctx = browser.new_context(viewport=TABLET_SIZE, has_touch=True)
-    tab = ctx.new_page()
-    errors = page_errors(tab)
-    tab.goto(session["tablet_url"])
-    tab.wait_for_selector("#conn[data-state='online']")
+    ctx, tab, errors = open_tablet(browser, session["tablet_url"])
     stack.api("POST", f"/api/sessions/{sid}/start")
     tablet = Tablet(tab, stack, sid)
     rid = tablet.wait_choosing()
@@ -230,11 +228,7 @@ def play_whole_session(stack: Stack, browser: Any, protocol: str, seed: int) -> 
     prior = colour_prior(detail)
     session = stack.new_session(f"P-whole-{protocol}", protocol, seed=seed)
     sid = session["id"]
-    ctx = browser.new_context(viewport=TABLET_SIZE, has_touch=True)
-    tab = ctx.new_page()
-    errors = page_errors(tab)
-    tab.goto(session["tablet_url"])
-    tab.wait_for_selector("#conn[data-state='online']")
+    ctx, tab, errors = open_tablet(browser, session["tablet_url"])
     tab.evaluate(SEEN_TEXTS)
     stack.api("POST", f"/api/sessions/{sid}/start")
     tablet = Tablet(tab, stack, sid)
