@@ -340,6 +340,7 @@ const handlers = {
       request_id: f.request_id, options, episode: Number(f.episode ?? 0),
       step: Number(f.step ?? 0), timeoutMs: f.timeout_ms,
     };
+    clearNotice("timeout", "error"); // about an earlier question
     atEpisode(state.request.episode);
     awaitPicture(state.request);
   },
@@ -361,7 +362,7 @@ const handlers = {
       showNotice(`The robot did not follow your advice. You said ${said}; it chose ${did} ` +
         "instead.", "rejected");
     } else if (forPending && f.advice_timed_out && state.request.tapped === undefined) {
-      // Shown with the next request, cleared when that one is answered (or the session ends).
+      // Shown while the robot moves; cleared at the next request (and at the session's end).
       showNotice("You had not answered yet, so the robot went ahead on its own.", "timeout");
     }
     if (forPending) {

@@ -175,6 +175,9 @@ def test_hello_names_boxes_runs_and_time_pressure_and_the_latest_picture_follows
         frame = recv_json(ws)
         assert frame["type"] == "camera" and (frame["episode"], frame["step"]) == (2, 1)
         assert frame["data_b64"] == "frame-1" and frame["motion"] is False
+    assert api.post(f"/api/sessions/{s['id']}/stop").status_code == 200
+    wait_until(lambda: server.app.state.bridge.latest_camera(s["id"]) is None,
+               what="the stopped session's frame freed")
     ex1a = new_session(api, "T-hello-1a")
     with tablet(server.url, ex1a["join_code"]) as ws:
         hello = recv_json(ws, "hello")
