@@ -41,6 +41,23 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def add_participants_option(parser: argparse.ArgumentParser) -> None:
+    """``--participants real|simulated|all`` of the jobs over recorded sessions (default all)."""
+    parser.add_argument("--participants", choices=("real", "simulated", "all"), default="all",
+                        help="whose sessions: real people, lunaa simulate's simulated "
+                             "participants, or all (default; a mix is warned about)")
+
+
+def print_participants(counts: dict[str, int]) -> None:
+    """The first report line (participants used, by kind) and the mixing warning."""
+    from services.analysis.load import participants_report
+
+    line, warning = participants_report(counts)
+    print(line)
+    if warning:
+        print(warning, file=sys.stderr)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="lunaa", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)

@@ -88,14 +88,21 @@ def make_engine(url: str | os.PathLike[str] = DEFAULT_URL, *, synchronous: str |
 def open_existing(url: str | os.PathLike[str], **kwargs: Any) -> Engine:
     """The engine of a database that must already exist, for the jobs that read one (replay,
     analyze, export, play, import): a missing SQLite file is a ValueError naming it, where
-    :func:`make_engine` would create an empty file (and its directory)."""
+    :func:`make_engine` would create an empty file (and its directory). A database from an
+    older version is upgraded (the migrations only add), as the study server does at start."""
     text = normalise_url(url)
     if is_sqlite(text):
         database = make_url(text).database
         if database and database != ":memory:" and not database.startswith("file:") \
                 and not Path(database).is_file():
             raise ValueError(f"--db {os.fspath(url)}: no such database file")
-    return make_engine(text, **kwargs)
+    engine = make_engine(text, **kwargs)
+    try:
+        upgrade(engine)
+    except Exception:
+        engine.dispose()
+        raise
+    return engine
 
 
 def session_factory(engine: Engine) -> sessionmaker[Session]:

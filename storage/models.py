@@ -34,6 +34,8 @@ COMMANDS: dict[str, tuple[tuple[str, ...], str]] = {
     "resume": (("paused",), "running"),
     "stop": (("created", "running", "paused"), "stopped"),
 }
+#: Who a participant is: a person (``real``) or one of ``lunaa simulate``'s (``simulated``).
+PARTICIPANT_KINDS = ("real", "simulated")
 #: A participant's pseudonymous code (no names needed, none wanted).
 CODE_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 JOIN_CODE_LENGTH = 8
@@ -85,11 +87,17 @@ class Study(Base):
 
 class Participant(Base):
     __tablename__ = "participants"
+    __table_args__ = (
+        CheckConstraint("kind IN (" + ", ".join(f"'{k}'" for k in PARTICIPANT_KINDS) + ")",
+                        name="kind"),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     study_id: Mapped[int | None] = mapped_column(ForeignKey("studies.id"), default=None)
     code: Mapped[str] = mapped_column(String(32), unique=True)
     """Pseudonymous code, 1-32 characters of ``[A-Za-z0-9_-]``."""
+    kind: Mapped[str] = mapped_column(String(16), default="real", server_default="real")
+    """``real`` (a person) or ``simulated`` (``lunaa simulate``); offline jobs filter on it."""
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
     sessions: Mapped[list[StudySession]] = relationship(back_populates="participant",
@@ -121,6 +129,11 @@ class StudySession(Base):
     """Sequence number of the session's last committed event (0: none yet)."""
 
     participant: Mapped[Participant] = relationship(back_populates="sessions")
+
+    @property
+    def participant_kind(self) -> str:
+        """The participant's ``kind`` (``real`` or ``simulated``), for the session's pages."""
+        return self.participant.kind
 
 
 class Event(Base):
@@ -173,5 +186,5 @@ class ReplayResult(Base):
 
 
 __all__ = ["COMMANDS", "Base", "CODE_PATTERN", "Event", "FINAL_STATUSES", "JOIN_CODE_LENGTH",
-           "Participant", "ReplayResult", "STATUSES", "Study", "StudySession", "UTCDateTime",
-           "utcnow"]
+           "PARTICIPANT_KINDS", "Participant", "ReplayResult", "STATUSES", "Study", "StudySession",
+           "UTCDateTime", "utcnow"]

@@ -16,6 +16,7 @@ from storage.models import (
     CODE_PATTERN,
     FINAL_STATUSES,
     JOIN_CODE_LENGTH,
+    PARTICIPANT_KINDS,
     STATUSES,
     Event,
     Participant,
@@ -68,16 +69,20 @@ def create_study(db: Session, *, name: str) -> Study:
     return study
 
 
-def create_participant(db: Session, *, code: str, study_id: int | None = None) -> Participant:
-    """A participant with a pseudonymous ``code``; ValueError if it is malformed or taken."""
+def create_participant(db: Session, *, code: str, study_id: int | None = None,
+                       kind: str = "real") -> Participant:
+    """A participant with a pseudonymous ``code``, ``kind`` real or simulated; ValueError if
+    the code is malformed or taken, or the kind unknown."""
     if not isinstance(code, str) or not CODE_PATTERN.match(code):
         raise ValueError(f"participant code {code!r}: 1-32 characters of letters, digits, "
                          "'_' and '-'")
+    if kind not in PARTICIPANT_KINDS:
+        raise ValueError(f"participant kind {kind!r}: one of {', '.join(PARTICIPANT_KINDS)}")
     if study_id is not None and db.get(Study, study_id) is None:
         raise ValueError(f"no study with id {study_id}")
     if db.scalar(select(Participant.id).where(Participant.code == code)) is not None:
         raise ValueError(f"participant code {code!r} exists already")
-    participant = Participant(code=code, study_id=study_id)
+    participant = Participant(code=code, study_id=study_id, kind=kind)
     db.add(participant)
     _commit(db, f"participant code {code!r} exists already")
     return participant

@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from services.cli import UsageError
+from services.cli import UsageError, add_participants_option, print_participants
 
 
 def register(sub: Any) -> None:
@@ -23,6 +23,7 @@ def register(sub: Any) -> None:
                       help="also analyse sessions that did not play the whole protocol")
     cues.add_argument("--exclude-face", metavar="CODES",
                       help="comma-separated participant codes whose face data is left out")
+    add_participants_option(cues)
     cues.set_defaults(func=run_cues)
 
     imp = sub.add_parser("import", help="attach external recordings to recorded sessions")
@@ -53,12 +54,16 @@ def run_cues(args: argparse.Namespace) -> int:
     doc = analyze_cues(args.db, protocols=protocols, out=args.out, json_path=args.json,
                        include_partial=args.include_partial,
                        exclude_face={c.strip() for c in (args.exclude_face or "").split(",")
-                                     if c.strip()})
+                                     if c.strip()},
+                       participants=args.participants)
     for k in doc["skipped"]:
         print(f"skipped {k['session_id']} ({k['protocol']}): {k['reason']}", file=sys.stderr)
     if not doc["protocols"]:
         raise UsageError(f"--db {args.db}: no usable sessions"
-                         + (f" of {', '.join(protocols)}" if protocols else ""))
+                         + (f" of {', '.join(protocols)}" if protocols else "")
+                         + ("" if args.participants == "all" else
+                            f" of {args.participants} participants"))
+    print_participants(doc["participants"])
     for name, s in doc["protocols"].items():
         g = s["groups"]
         parts = [f"{k} {v['n_advice']} advice, {v['incorrect_share']:.0%} incorrect, RT Mdn "

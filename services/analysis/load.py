@@ -13,6 +13,8 @@ from typing import Any, Generic, TypeVar
 
 FINAL = ("finished", "stopped")
 PAGE = 10_000
+#: ``--participants`` of replay, analyze cues and export: which participants' sessions are used.
+PARTICIPANT_CHOICES = ("real", "simulated", "all")
 
 Event = tuple[int, str, dict[str, Any], float]
 """(seq, topic, payload, wall_ms) of one recorded event."""
@@ -32,6 +34,8 @@ class SessionData:
     protocol: str
     variant: str
     status: str
+    participant_kind: str = "real"
+    """``real`` or ``simulated`` (``lunaa simulate``)."""
     events: list[Event] = field(default_factory=list)
 
 
@@ -51,6 +55,32 @@ class Recorded(Generic[T]):
 
     items: list[tuple[T, Any]] = field(default_factory=list)
     skipped: list[Skipped] = field(default_factory=list)
+    participants: dict[str, set[str]] = field(default_factory=dict)
+    """Participant codes of the sessions in ``items``, by kind (``real``, ``simulated``)."""
+
+
+def participant_counts(used: dict[str, set[str]]) -> dict[str, int]:
+    """How many participants of each kind: ``{"real": n, "simulated": m}``."""
+    return {k: len(used.get(k, ())) for k in ("real", "simulated")}
+
+
+def participants_report(counts: dict[str, int]) -> tuple[str, str | None]:
+    """The first report line of a job (how many participants of each kind it used) and, when
+    they mix both kinds, a warning for stderr."""
+    line = f"participants: {counts['real']} real, {counts['simulated']} simulated"
+    warning = None
+    if counts["real"] and counts["simulated"]:
+        warning = ("warning: real and simulated participants are mixed in these results; "
+                   "--participants real (or simulated) keeps one kind")
+    return line, warning
+
+
+def kind_matches(kind: str, participants: str) -> bool:
+    """Whether a participant of ``kind`` is selected by ``--participants``."""
+    if participants not in PARTICIPANT_CHOICES:
+        raise ValueError(f"--participants {participants!r}: one of "
+                         f"{', '.join(PARTICIPANT_CHOICES)}")
+    return participants == "all" or kind == participants
 
 
 def open_db(db: str) -> Any:
@@ -88,6 +118,7 @@ def load_recorded(factory: Any, build: Callable[[SessionData, Any], T], *,
                   protocols: Collection[str] | None = None,
                   session_ids: Collection[str] | None = None,
                   topics: Iterable[str] | None = None,
+                  participants: str = "all",
                   protocol_dir: Any = None) -> Recorded[T]:
     """``build(session, protocol)`` of every selected session, with its protocol; skipped:
 
@@ -96,23 +127,26 @@ def load_recorded(factory: Any, build: Callable[[SessionData, Any], T], *,
     - events that cannot be read (a payload column that is not JSON, e.g.);
     - whatever ``build`` refuses with :class:`CorruptSession` (its message is the reason).
 
-    ``topics``: read only these events (default all). Sessions come in creation order.
+    ``topics``: read only these events (default all); ``participants``: ``real``,
+    ``simulated`` or ``all`` (:data:`PARTICIPANT_CHOICES`). Sessions come in creation order.
     """
     from services.protocols import load_protocol
     from storage import repo
 
     out: Recorded[T] = Recorded()
     with factory() as db:
-        sessions = [(s.id, s.participant.code, s.protocol, s.variant, s.status)
-                    for s in repo.list_sessions(db)]
+        sessions = [(s.id, s.participant.code, s.protocol, s.variant, s.status,
+                     s.participant.kind) for s in repo.list_sessions(db)]
     if session_ids is not None:
         known = {s[0] for s in sessions}
         out.skipped += [Skipped(sid, "", "not in the database")
                         for sid in sorted(set(session_ids) - known)]
         sessions = [s for s in sessions if s[0] in set(session_ids)]
     cache: dict[str, Any] = {}
-    for sid, code, proto_name, variant, status in sessions:
+    for sid, code, proto_name, variant, status, kind in sessions:
         if protocols is not None and proto_name not in protocols:
+            continue
+        if not kind_matches(kind, participants):
             continue
         if proto_name not in cache:
             try:
@@ -126,9 +160,10 @@ def load_recorded(factory: Any, build: Callable[[SessionData, Any], T], *,
             continue
         try:
             with factory() as db:
-                data = SessionData(sid, code, proto_name, variant, status,
+                data = SessionData(sid, code, proto_name, variant, status, kind,
                                    read_events(db, sid, topics))
             out.items.append((build(data, proto), proto))
+            out.participants.setdefault(kind, set()).add(code)
         except CorruptSession as err:
             out.skipped.append(Skipped(sid, proto_name, str(err)))
         except Exception as err:  # noqa: BLE001 - e.g. a payload column that is not JSON
@@ -143,7 +178,8 @@ def _first_line(err: BaseException) -> str:
 
 
 def load_sessions(factory: Any, *, protocols: Iterable[str] | None = None,
-                  include_partial: bool = False, protocol_dir: Any = None
+                  include_partial: bool = False, protocol_dir: Any = None,
+                  participants: str = "all"
                   ) -> tuple[list[tuple[SessionData, Any]], list[Skipped]]:
     """Sessions ``analyze cues`` can use, with their protocol, and the skipped ones.
 
@@ -167,5 +203,5 @@ def load_sessions(factory: Any, *, protocols: Iterable[str] | None = None,
         return s
 
     found = load_recorded(factory, build, protocols=set(protocols) if protocols else None,
-                          protocol_dir=protocol_dir)
+                          protocol_dir=protocol_dir, participants=participants)
     return found.items, found.skipped

@@ -27,19 +27,22 @@ PAPER: dict[tuple[str, str, str, str], str] = {
 
 def analyze_cues(db: str, *, protocols: list[str] | None = None, out: str | None = None,
                  json_path: str | None = None, include_partial: bool = False,
-                 exclude_face: set[str] | None = None) -> dict[str, Any]:
+                 exclude_face: set[str] | None = None,
+                 participants: str = "all") -> dict[str, Any]:
     """The whole analysis; returns the JSON document (also written to ``json_path``).
 
     ``exclude_face``: participant codes whose face data is left out (the paper excluded
-    subjects whose beards spoiled the AUs); their RTs still count.
+    subjects whose beards spoiled the AUs); their RTs still count. ``participants``: real,
+    simulated or all (``doc["participants"]`` counts the ones used, by kind).
     """
-    from services.analysis.load import load_sessions, open_db
+    from services.analysis.load import load_sessions, open_db, participant_counts
     from services.analysis.plots import fig6
 
     factory = open_db(db)
     sessions, skipped = load_sessions(factory, protocols=protocols,
-                                      include_partial=include_partial)
+                                      include_partial=include_partial, participants=participants)
     by_protocol: dict[str, list[AdviceRecord]] = {}
+    used: dict[str, set[str]] = {}
     for s, proto in sessions:
         try:
             recs = extract(s.events, proto, session_id=s.session_id, participant=s.participant)
@@ -53,7 +56,10 @@ def analyze_cues(db: str, *, protocols: list[str] | None = None, out: str | None
                 r.fb, r.n_frames = None, 0
         if recs:
             by_protocol.setdefault(s.protocol, []).extend(recs)
+            used.setdefault(s.participant_kind, set()).add(s.participant)
     doc: dict[str, Any] = {"db": db, "protocols": {},
+                           "participants": participant_counts(used),
+                           "participants_selected": participants,
                            "face_excluded": sorted(exclude_face or ()),
                            "skipped": [k.as_dict() for k in skipped],
                            "sessions": sorted({r.session_id for rs in by_protocol.values()

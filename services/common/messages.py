@@ -150,6 +150,8 @@ class Advice(Message):
     options_shown_at_ms: float | None = None
     """Wall clock (epoch ms) when the options appeared: start of the face window of Eq. (5)."""
     advisor: str | None = None
+    """Who advised: ``tablet`` (a person on the tablet page), ``simulated`` (a simulated
+    participant of ``lunaa simulate`` on the tablet socket), or another source's name."""
 
 
 class FaceAUs(Message):

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from services.cli import UsageError
+from services.cli import UsageError, add_participants_option, print_participants
 from services.export.tables import COLUMNS, event_rows, replay_rows
 
 
@@ -16,6 +16,7 @@ def register(sub: Any) -> None:
     p.add_argument("--sessions", default=None, help="comma-separated session ids (default: all)")
     p.add_argument("--format", choices=["csv", "parquet"], default="csv")
     p.add_argument("--out", required=True, help="directory for <table>.<format> files")
+    add_participants_option(p)
     p.set_defaults(func=run_export)
 
 
@@ -34,11 +35,13 @@ def _replay_results(db: Any, session_ids: list[str]) -> list[Any]:
 def run_export(args: argparse.Namespace) -> int:
     import pandas as pd
 
+    from services.analysis.load import participant_counts
     from storage import repo
     from storage.db import open_existing, session_factory
 
     engine = open_existing(args.db)
     tables: dict[str, list[dict[str, Any]]] = {t: [] for t in COLUMNS}
+    used: dict[str, set[str]] = {}
     try:
         with session_factory(engine)() as db:
             sessions = repo.list_sessions(db)
@@ -49,12 +52,16 @@ def run_export(args: argparse.Namespace) -> int:
                 if missing:
                     raise UsageError(f"no session(s) {', '.join(missing)} in {args.db}")
                 sessions = [s for s in sessions if s.id in wanted]
+            sessions = [s for s in sessions
+                        if args.participants in ("all", s.participant.kind)]
             for s in sessions:
+                used.setdefault(s.participant.kind, set()).add(s.participant.code)
                 rows = event_rows(s.id, repo.iter_export_rows(db, session_id=s.id))
                 for name, values in rows.items():
                     tables[name] += values
                 tables["sessions"].append({
                     "session_id": s.id, "participant_code": s.participant.code,
+                    "participant_kind": s.participant.kind,
                     "protocol": s.protocol, "variant": s.variant, "seed": s.seed,
                     "status": s.status,
                     "started_at": s.started_at.isoformat() if s.started_at else None,
@@ -65,6 +72,7 @@ def run_export(args: argparse.Namespace) -> int:
                     tables[name] += values
     finally:
         engine.dispose()
+    print_participants(participant_counts(used))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for name, rows in tables.items():

@@ -15,6 +15,7 @@ COLUMNS: dict[str, dict[str, str]] = {
     "sessions": {
         "session_id": "study session id (key chunk of lunaa/v1/<session_id>/...)",
         "participant_code": "pseudonymous participant code",
+        "participant_kind": "real (a person) or simulated (lunaa simulate)",
         "protocol": "protocol name (ex1a, ex1b, ex2 or a lab's own)",
         "variant": "learner variant (policy, t-sc, lunaa-bcr, ...)",
         "seed": "seed of the learner's and simulator's random draws",
@@ -37,7 +38,9 @@ COLUMNS: dict[str, dict[str, str]] = {
         "episode": "episode (0-based)",
         "step": "step within the episode (0-based)",
         "state_id": "state index of the task",
+        "state_name": "name of the state (e.g. EMPTY-HOME), empty if the log has none",
         "action": "action index the learner took",
+        "action_name": "name of the action (e.g. GO-TO-BOX-1), empty if the log has none",
         "source": "advice (followed) / advice_module (learned H) / policy (own Q)",
         "advised_action": "action the human advised, empty if none",
         "rejected": "true if the advice was rejected (Eq. 14)",
@@ -54,7 +57,9 @@ COLUMNS: dict[str, dict[str, str]] = {
         "session_id": "study session id",
         "seq": "event number of the advice message",
         "request_id": "advice request answered",
+        "state_name": "name of the state the advice was asked in, empty if unknown",
         "action": "advised action index",
+        "action_name": "name of the advised action, empty if unknown",
         "response_time_ms": "RT of Eq. (4): options shown -> tap, ms (measured in the page)",
         "wall_ms": "recorder wall clock at receipt, ms since the Unix epoch",
     },
@@ -96,19 +101,59 @@ def _row(table: str, values: Mapping[str, Any]) -> dict[str, Any]:
     return {col: values.get(col) for col in COLUMNS[table]}
 
 
+class _Names:
+    """State and action names as the log gives them: each ``state`` names its state and its
+    actions (``action_names``), each ``advice_request`` its state and options."""
+
+    def __init__(self) -> None:
+        self.states: dict[int, str] = {}
+        self.actions: dict[int, str] = {}
+        self.requests: dict[str, tuple[str | None, dict[int, str]]] = {}
+
+    def learn(self, topic: str, p: Mapping[str, Any]) -> None:
+        ids, names = {"state": ("actions", "action_names"),
+                      "advice_request": ("options", "option_names")}.get(topic, (None, None))
+        if ids is None:
+            return
+        pairs = dict(zip(p.get(ids) or [], p.get(names) or [], strict=False))
+        if isinstance(p.get("state_id"), int) and p.get("state_name"):
+            self.states[p["state_id"]] = str(p["state_name"])
+        self.actions.update({a: str(n) for a, n in pairs.items() if isinstance(a, int)})
+        if topic == "advice_request" and isinstance(p.get("request_id"), str):
+            self.requests[p["request_id"]] = (p.get("state_name"), pairs)
+
+    def of(self, table: str, p: Mapping[str, Any]) -> dict[str, Any]:
+        action = p.get("action")
+        if table == "decisions":
+            return {"state_name": self.states.get(p.get("state_id", -1)),
+                    "action_name": self.actions.get(action, None) if isinstance(action, int)
+                    else None}
+        if table == "advice":
+            state, options = self.requests.get(str(p.get("request_id")), (None, {}))
+            if not isinstance(action, int):
+                return {"state_name": state, "action_name": None}
+            return {"state_name": state,
+                    "action_name": options.get(action) or self.actions.get(action)}
+        return {}
+
+
 def event_rows(session_id: str,
                events: Iterable[Mapping[str, Any]]) -> dict[str, list[dict[str, Any]]]:
-    """Rows of the per-event tables (events, decisions, advice, episodes) of one session."""
+    """Rows of the per-event tables (events, decisions, advice, episodes) of one session;
+    ``state_name`` / ``action_name`` come from the names the log's states and requests carry."""
     out: dict[str, list[dict[str, Any]]] = {t: [] for t in ("events", *_FIELDS)}
+    names = _Names()
     for ev in events:
         payload = ev["payload"] if isinstance(ev["payload"], dict) else {}
+        names.learn(ev["topic"], payload)
         base = {"session_id": session_id, "seq": ev["seq"]}
         out["events"].append(_row("events", {**base, "mono_ns": ev["mono_ns"],
                                              "wall_ms": ev["wall_ms"], "topic": ev["topic"],
                                              "payload_json": json.dumps(ev["payload"])}))
         for table, topic in _FIELDS.items():
             if ev["topic"] == topic:
-                out[table].append(_row(table, {**payload, **base, "wall_ms": ev["wall_ms"]}))
+                out[table].append(_row(table, {**payload, **names.of(table, payload), **base,
+                                               "wall_ms": ev["wall_ms"]}))
     return out
 
 

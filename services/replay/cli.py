@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from services.cli import UsageError
+from services.cli import UsageError, add_participants_option, print_participants
 
 if TYPE_CHECKING:
     from services.replay.jobs import ReplayArgs
@@ -70,6 +70,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                    help="--tune: e_start grid (default: services/replay/tuning.py E_STARTS)")
     p.add_argument("--slopes", type=_floats, default=None,
                    help="--tune: slope grid (default: services/replay/tuning.py SLOPES)")
+    add_participants_option(p)
     p.set_defaults(func=_run)
 
 
@@ -84,14 +85,17 @@ def _run(ns: argparse.Namespace) -> int:
                       advice_episodes=ns.advice_episodes, episodes=ns.episodes,
                       base_seed=ns.seed, e_start=ns.e_start, slope=ns.slope,
                       workers=ns.workers, progress=not ns.no_progress,
-                      protocol_dir=ns.protocol_dir)
+                      protocol_dir=ns.protocol_dir, participants=ns.participants)
     if ns.tune:
         return _tune(ns, args)
     result = run_batch(args)
     if not result.loaded.records:
         for s in result.loaded.skipped:
             print(f"skipped {s['session']}: {s['reason']}", file=sys.stderr)
-        raise UsageError("no session to replay (see the skipped sessions above)")
+        which = "" if ns.participants == "all" else f" of {ns.participants} participants"
+        raise UsageError(f"no session{which} to replay"
+                         + (" (see the skipped sessions above)" if result.loaded.skipped else ""))
+    print_participants(result.loaded.participants)
     summary = write_outputs(result, ns.out, ns.json, _command(ns))
     for s in summary["skipped"]:
         print(f"skipped {s['session']}: {s['reason']}", file=sys.stderr)
@@ -146,4 +150,6 @@ def _command(ns: argparse.Namespace) -> str:
             parts += [flag, str(value)]
     if ns.sessions:
         parts += ["--sessions", ",".join(ns.sessions)]
+    if ns.participants != "all":
+        parts += ["--participants", ns.participants]
     return " ".join(shlex.quote(p) for p in parts)

@@ -16,7 +16,12 @@ from sqlalchemy import insert, select
 from sqlalchemy.orm import Session, sessionmaker
 from tqdm import tqdm
 
-from services.analysis.load import CorruptSession, SessionData, load_recorded
+from services.analysis.load import (
+    CorruptSession,
+    SessionData,
+    load_recorded,
+    participant_counts,
+)
 from services.learner.config import tuned_self_confidence, variant_config
 from services.learner.reference import RunSpec
 from services.protocols import Protocol, planned_episodes
@@ -30,7 +35,7 @@ from services.replay.replay import (
     replay_config,
     run_unit,
 )
-from storage.db import open_existing, session_factory, upgrade
+from storage.db import open_existing, session_factory
 from storage.models import ReplayResult, utcnow
 
 log = logging.getLogger(__name__)
@@ -67,6 +72,8 @@ class ReplayArgs:
     """None: every core, but one process for a small batch (see :data:`PARALLEL_MIN_WORK`)."""
     progress: bool = True
     protocol_dir: str | None = None
+    participants: str = "all"
+    """Whose sessions: ``real``, ``simulated`` (``lunaa simulate``) or ``all``."""
 
     def __post_init__(self) -> None:
         if not self.variants:
@@ -90,6 +97,8 @@ class Loaded:
 
     records: list[tuple[SessionRecord, Protocol]] = field(default_factory=list)
     skipped: list[dict[str, str]] = field(default_factory=list)
+    participants: dict[str, int] = field(default_factory=dict)
+    """How many participants of each kind the records come from (``real``, ``simulated``)."""
 
 
 @dataclass
@@ -148,8 +157,8 @@ def load_sessions(factory: sessionmaker[Session], args: ReplayArgs) -> Loaded:
     found = load_recorded(factory, build,
                           protocols=None if args.protocol is None else {args.protocol},
                           session_ids=args.sessions, topics=TOPICS,
-                          protocol_dir=args.protocol_dir)
-    out = Loaded(records=found.items)
+                          participants=args.participants, protocol_dir=args.protocol_dir)
+    out = Loaded(records=found.items, participants=participant_counts(found.participants))
     for k in found.skipped:
         log.warning("session %s skipped: %s", k.session_id, k.reason)
         out.skipped.append({"session": k.session_id, "reason": k.reason})
@@ -224,7 +233,6 @@ def run_batch(args: ReplayArgs, loaded: Loaded | None = None) -> BatchResult:
     them once)."""
     engine = open_existing(args.db)
     try:
-        upgrade(engine)  # the replay_results table of a database from before its migration
         factory = session_factory(engine)
         if loaded is None:
             loaded = load_sessions(factory, args)

@@ -223,8 +223,12 @@ def _participant_id(api: Any, code: str, lock: threading.Lock) -> int:
     with lock:
         for p in api.call("GET", "/api/participants"):
             if p["code"] == code:
+                if p.get("kind", "simulated") != "simulated":
+                    raise ValueError(f"participant {code} is a real participant in this study: "
+                                     "pick another --prefix")
                 return int(p["id"])
-        return int(api.call("POST", "/api/participants", {"code": code})["id"])
+        return int(api.call("POST", "/api/participants",
+                            {"code": code, "kind": "simulated"})["id"])
 
 
 def run_one(api: Any, cfg: SimConfig, index: int, zenoh_session: Any,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -22,6 +22,8 @@ class _In(BaseModel):
 class ParticipantCreate(_In):
     code: ParticipantCode
     study_id: int | None = Field(default=None, ge=1)
+    kind: Literal["real", "simulated"] = "real"
+    """``simulated`` for ``lunaa simulate``'s participants (replay, analyze and export filter)."""
 
 
 class ParticipantPublic(BaseModel):
@@ -29,6 +31,7 @@ class ParticipantPublic(BaseModel):
     id: int
     code: str
     study_id: int | None
+    kind: str
     created_at: datetime
 
 
@@ -54,6 +57,8 @@ class SessionPublic(BaseModel):
     started_at: datetime | None
     ended_at: datetime | None
     last_seq: int
+    participant_kind: str = "real"
+    """The participant's kind, ``real`` or ``simulated`` (the dashboard marks simulated ones)."""
     tablet_url: str = ""
     commands: list[str] = Field(default_factory=list)
     """The control commands the session accepts in its status now (``POST .../{command}``)."""

@@ -281,3 +281,24 @@ def test_simulated_ex1a_replayed_lunaa_cr_beats_t_sc(study: dict[str, Any]) -> N
     cr, tsc = v["lunaa-cr"]["per_session_mean_return"], v["t-sc"]["per_session_mean_return"]
     assert set(cr) == set(tsc) and len(cr) == N
     assert all(cr[s] > tsc[s] for s in cr), (cr, tsc)
+
+
+def test_participants_real_simulated_all(study: dict[str, Any], tmp_path: Path) -> None:
+    """lunaa simulate's participants are labelled simulated, the broken sessions' real: the
+    default uses all and warns about the mix; --participants picks one kind."""
+    doc = study["doc"]
+    assert doc["participants"] == {"real": 0, "simulated": N}  # broken sessions are skipped
+    js = tmp_path / "sim.json"
+    r = lunaa("analyze", "cues", "--db", str(study["db"]), "--participants", "simulated",
+              "--json", str(js))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.splitlines()[0] == f"participants: 0 real, {N} simulated"
+    assert "mixed" not in r.stderr
+    sim = json.loads(js.read_text())
+    assert sim["protocols"] == doc["protocols"] and sim["participants_selected"] == "simulated"
+    assert not any(k["session_id"] in study["broken"].values() for k in sim["skipped"])
+    r = lunaa("analyze", "cues", "--db", str(study["db"]), "--participants", "real")
+    assert r.returncode == 2 and "no usable sessions of real participants" in r.stderr
+    r = lunaa("analyze", "cues", "--db", str(study["db"]), "--participants", "robots")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert "invalid choice: 'robots'" in r.stderr

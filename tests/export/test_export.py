@@ -27,7 +27,8 @@ def _db(path: Path) -> str:
                                 seed=4)
         sid = s.id
         msgs = [
-            State(session_id=sid, episode=0, step=0, state_id=0, actions=[0, 3]),
+            State(session_id=sid, episode=0, step=0, state_id=0, actions=[0, 3],
+                  action_names=["GO-TO-OBJECT", "GO-TO-BOX-1"], state_name="EMPTY-HOME"),
             Advice(session_id=sid, request_id="r1", action=3, response_time_ms=2560.0),
             Action(session_id=sid, request_id="r1", state_id=0, action=0, source="policy",
                    advised_action=3, rejected=True, t_h=0.2, t_q=0.1, p_reject=0.8, b_i=0.4,
@@ -58,10 +59,16 @@ def test_export_tables(tmp_path: Path, fmt: str) -> None:
         assert list(frame.columns) == list(COLUMNS[name]), name
     assert frames["sessions"].loc[0, "participant_code"] == "P07"
     assert frames["sessions"].loc[0, "n_events"] == 4
+    assert frames["sessions"].loc[0, "participant_kind"] == "real"
+    assert done.stdout.splitlines()[0] == "participants: 1 real, 0 simulated"
     assert list(frames["events"]["seq"]) == [1, 2, 3, 4]
     d = frames["decisions"].iloc[0]
     assert (d["session_id"], d["action"], d["advised_action"]) == (sid, 0, 3)
     assert bool(d["rejected"])
+    # names as the recorded state gave them: the learner's action and the advised one
+    assert (d["state_name"], d["action_name"]) == ("EMPTY-HOME", "GO-TO-OBJECT")
+    a = frames["advice"].iloc[0]
+    assert a["action_name"] == "GO-TO-BOX-1"
     assert d["p_reject"] == pytest.approx(0.8)
     assert frames["advice"].loc[0, "response_time_ms"] == pytest.approx(2560.0)
     e = frames["episodes"].iloc[0]
@@ -88,3 +95,14 @@ def test_column_dictionary_is_documented() -> None:
         assert f"## {table}" in doc
         for col, desc in columns.items():
             assert f"| `{col}` | {desc} |" in doc, (table, col)
+
+
+def test_participants_filter(tmp_path: Path) -> None:
+    _db(tmp_path / "s.db")
+    out = tmp_path / "o"
+    done = subprocess.run([sys.executable, "-m", "services.cli", "export", "--db",
+                           str(tmp_path / "s.db"), "--participants", "simulated", "--out",
+                           str(out)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines()[0] == "participants: 0 real, 0 simulated"
+    assert pd.read_csv(out / "sessions.csv").empty and pd.read_csv(out / "events.csv").empty

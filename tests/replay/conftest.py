@@ -161,14 +161,15 @@ def engine(db_url: str) -> Iterator[Engine]:
 
 
 def make_study(engine: Engine, protocol_name: str, n: int, *, p_prior: float = 1.0,
-               seed: int = 0, **play: Any) -> list[str]:
-    """n recorded sessions of one protocol, one participant each (P01, P02, ...)."""
+               seed: int = 0, kind: str = "real", **play: Any) -> list[str]:
+    """n recorded sessions of one protocol, one participant each (P01, P02, ...), of ``kind``
+    real or simulated."""
     protocol = load_protocol(protocol_name)
     ids = []
     with session_factory(engine)() as db:
         for i in range(n):
             code = f"P{len(repo.list_participants(db)) + 1:02d}"
-            p = repo.create_participant(db, code=code)
+            p = repo.create_participant(db, code=code, kind=kind)
             sess = repo.create_session(db, participant_id=p.id, protocol=protocol_name,
                                        variant=protocol.default_variant, seed=seed + i)
             msgs = play_session(protocol, sess.id, colour_prior(protocol, p_prior),

@@ -206,3 +206,29 @@ def test_tune_scores_every_grid_point_and_flags_edges(engine: Engine, db_url: st
     assert before == 2 * 3 * 2
     tune_replay(args, e_starts=(0.0, 20.0), slopes=(0.1,))
     assert _count(engine) == before
+
+
+def test_cli_participants_real_simulated_all(engine: Engine, db_url: str,
+                                             tmp_path: Path) -> None:
+    real = make_study(engine, "ex1a", 2, seed=7)
+    simulated = make_study(engine, "ex1a", 1, seed=9, kind="simulated")
+    small = ["--variants", "policy", "--seeds", "2", "--eval-runs", "2", "--episodes", "10",
+             "--workers", "1", "--no-progress"]
+    res = _cli("--db", db_url, *small, "--out", str(tmp_path / "all"), "--json",
+               str(tmp_path / "all.json"))
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.splitlines()[0] == "participants: 2 real, 1 simulated"
+    assert "real and simulated participants are mixed" in res.stderr
+    assert set(json.loads((tmp_path / "all.json").read_text())["variants"]["policy"]
+               ["per_session"]) == set(real + simulated)
+    res = _cli("--db", db_url, *small, "--participants", "real", "--out", str(tmp_path / "r"),
+               "--json", str(tmp_path / "r.json"))
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.splitlines()[0] == "participants: 2 real, 0 simulated"
+    assert "mixed" not in res.stderr
+    assert set(json.loads((tmp_path / "r.json").read_text())["variants"]["policy"]
+               ["per_session"]) == set(real)
+    res = _cli("--db", db_url, *small, "--participants", "simulated", "--protocol", "ex2",
+               "--out", str(tmp_path / "s"))
+    assert res.returncode == 2
+    assert "no session of simulated participants to replay" in res.stderr

@@ -68,10 +68,11 @@ def test_services_rejected_nothing(logs: dict[str, str]) -> None:
 def test_sessions_recorded_whole_through_the_tablet(ex1b: tuple[Path, dict[str, Any]]) -> None:
     db, summary = ex1b
     proto = load_protocol("ex1b")
-    sessions = rows(db, "SELECT s.id, s.status, s.variant, s.protocol, p.code FROM sessions s "
-                        "JOIN participants p ON p.id = s.participant_id ORDER BY p.code")
-    assert [(st, v, pr, c) for _, st, v, pr, c in sessions] == [
-        ("finished", "lunaa-bcr", "ex1b", f"sim-0{i}") for i in (1, 2, 3)]
+    sessions = rows(db, "SELECT s.id, s.status, s.variant, s.protocol, p.code, p.kind FROM "
+                        "sessions s JOIN participants p ON p.id = s.participant_id ORDER BY p.code")
+    # simulated participants are labelled as such (the offline jobs can leave them out)
+    assert [(st, v, pr, c, k) for _, st, v, pr, c, k in sessions] == [
+        ("finished", "lunaa-bcr", "ex1b", f"sim-0{i}", "simulated") for i in (1, 2, 3)]
     by_id = {s["session_id"]: s for s in summary["sessions"]}
     for sid, *_ in sessions:
         s = by_id[sid]
@@ -82,8 +83,10 @@ def test_sessions_recorded_whole_through_the_tablet(ex1b: tuple[Path, dict[str, 
         advice = payloads(db, sid, "advice")
         assert len(advice) == len(requests) == s["advice"] > 0
         assert {a["request_id"] for a in advice} == {r["request_id"] for r in requests}
-        # every advice came through the study server's tablet socket with its timestamps
-        assert all(a["advisor"] == "tablet" and a["server_received_at_ms"] > 0 for a in advice)
+        # every advice came through the study server's tablet socket with its timestamps, as
+        # a simulated participant's
+        assert all(a["advisor"] == "simulated" and a["server_received_at_ms"] > 0
+                   for a in advice)
         # advice only in the protocol's advice phase (8 episodes), then the robot alone
         assert {r["episode"] for r in requests} == set(range(proto.advice.episodes or 0))
 

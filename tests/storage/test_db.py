@@ -144,3 +144,23 @@ def test_open_existing_refuses_a_missing_file_and_creates_nothing(tmp_path: Path
         assert "sessions" in inspect(engine).get_table_names()
     finally:
         engine.dispose()
+
+
+def test_participants_from_before_the_kind_migration_are_real(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'old.db'}"
+    engine = storage_db.make_engine(url)
+    storage_db.upgrade(engine, "0002_replay")
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO participants (code, created_at) VALUES ('P1', "
+                          "'2026-01-01 00:00:00')"))
+    engine.dispose()
+    engine = storage_db.open_existing(url)  # upgrades to head
+    try:
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT code, kind FROM participants")).all() == [
+                ("P1", "real")]
+            with pytest.raises(IntegrityError):
+                conn.execute(text("INSERT INTO participants (code, created_at, kind) VALUES "
+                                  "('P2', '2026-01-01 00:00:00', 'robot')"))
+    finally:
+        engine.dispose()

@@ -123,6 +123,22 @@ def test_create_participant_and_session(api: httpx.Client, server: ThreadServer)
     assert s["commands"] == ["start", "stop"]  # what the status allows, from the server
 
 
+def test_participant_kind_in_participants_and_sessions(api: httpx.Client) -> None:
+    real = new_session(api, "P-kind-real")
+    p = api.post("/api/participants", json={"code": "P-kind-sim", "kind": "simulated"})
+    assert p.status_code == 201 and p.json()["kind"] == "simulated"
+    sim = api.post("/api/sessions", json={"participant_id": p.json()["id"],
+                                          "protocol": "ex1a"}).json()
+    kinds = {x["code"]: x["kind"] for x in api.get("/api/participants").json()}
+    assert kinds["P-kind-real"] == "real" and kinds["P-kind-sim"] == "simulated"
+    listed = {x["id"]: x["participant_kind"] for x in api.get("/api/sessions").json()}
+    assert listed[real["id"]] == "real" and listed[sim["id"]] == "simulated"
+    assert real["participant_kind"] == "real" and sim["participant_kind"] == "simulated"
+    assert api.get(f"/api/sessions/{sim['id']}").json()["participant_kind"] == "simulated"
+    r = api.post("/api/participants", json={"code": "P-kind-x", "kind": "robot"})
+    assert r.status_code == 422 and "kind" in r.text
+
+
 def test_control_is_published_on_zenoh_and_follows_the_status(api: httpx.Client,
                                                               peer: zenoh.Session,
                                                               router: str) -> None:

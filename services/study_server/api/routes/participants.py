@@ -14,7 +14,8 @@ router = APIRouter(prefix="/api/participants", tags=["participants"], dependenci
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=ParticipantPublic)
 def create_participant(body: ParticipantCreate, db: DbDep) -> ParticipantPublic:
     try:
-        p = repo.create_participant(db, code=body.code, study_id=body.study_id)
+        p = repo.create_participant(db, code=body.code, study_id=body.study_id,
+                                   kind=body.kind)
     except ValueError as err:
         raise HTTPException(status.HTTP_409_CONFLICT, str(err)) from None
     return ParticipantPublic.model_validate(p)

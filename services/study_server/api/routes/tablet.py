@@ -85,9 +85,11 @@ NO_RULES: dict[str, Any] = {"instructions": "", "feedback": False, "may_reject":
                             "countdown_ms": None}
 
 
-def _open(factory: Any, join_code: str, settings: Any) -> tuple[dict[str, Any], TabletView,
-                                                                 int] | None:
-    """The session behind ``join_code``, its protocol's rules and the view its log leads to."""
+def _open(factory: Any, join_code: str, settings: Any
+          ) -> tuple[dict[str, Any], TabletView, int, str] | None:
+    """The session behind ``join_code``, its protocol's rules, the view its log leads to and
+    the advisor its advice is published as (``tablet``; ``simulated`` for a simulated
+    participant, so offline jobs can tell them apart)."""
     with factory() as db:
         s = repo.get_session_by_join_code(db, join_code=join_code)
         if s is None:
@@ -111,7 +113,8 @@ def _open(factory: Any, join_code: str, settings: Any) -> tuple[dict[str, Any], 
         view.set_status(s.status)
         hello = {"type": "hello", "session_id": s.id, "protocol": s.protocol, **info,
                  "picture_wait_ms": settings.picture_wait_ms, "status": view.status}
-        return hello, view, last
+        advisor = "simulated" if s.participant.kind == "simulated" else "tablet"
+        return hello, view, last, advisor
 
 
 @router.websocket("/ws/tablet/{join_code}")
@@ -145,7 +148,7 @@ async def _serve(ws: WebSocket, lst: Any, factory: Any, join_code: str, settings
     if opened is None:
         await refuse(ws, "unknown join code")
         return
-    hello, view, last_seq = opened
+    hello, view, last_seq, advisor = opened
     sid = hello["session_id"]
     await ws.accept()
     await ws.send_json(hello)
@@ -163,17 +166,18 @@ async def _serve(ws: WebSocket, lst: Any, factory: Any, join_code: str, settings
             lst.offer(Send({"type": "pong"}))
             return
         view.check_advice(frame)  # FrameError: not the pending request, not an option, ...
-        _publish_advice(bridge, sid, frame, view, lst, loop, settings.ack_timeout_s)
+        _publish_advice(bridge, sid, frame, view, lst, loop, settings.ack_timeout_s, advisor)
 
     await read_frames(ws, lst, sender, settings.max_frame_bytes, handle)
 
 
 def _publish_advice(bridge: Any, sid: str, frame: AdviceFrame, view: TabletView, lst: Any,
-                    loop: asyncio.AbstractEventLoop, timeout_s: float) -> None:
+                    loop: asyncio.AbstractEventLoop, timeout_s: float,
+                    advisor: str = "tablet") -> None:
     received = now_ms()
     msg = TabletAdvice(session_id=sid, request_id=frame.request_id, action=frame.action,
                        response_time_ms=frame.response_time_ms,
-                       options_shown_at_ms=frame.options_shown_at_ms, advisor="tablet",
+                       options_shown_at_ms=frame.options_shown_at_ms, advisor=advisor,
                        client_sent_at_ms=frame.client_sent_at_ms,
                        picture_episode=frame.picture_episode, picture_step=frame.picture_step,
                        server_received_at_ms=received)
