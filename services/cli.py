@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import NoReturn
 
 #: Modules that register subcommand groups; add one line per group.
@@ -39,6 +40,21 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def check_protocols(names: Iterable[str], directory: str | None = None) -> None:
+    """The one check of every ``--protocol``: UsageError ``unknown protocol 'exa1'; known: ex1a,
+    ex1b, ex2`` for a name that is neither a built-in protocol nor one of the lab's
+    (``directory``, ``$LUNAA_PROTOCOL_DIR``). A file path is left to the protocol loader."""
+    from services.protocols import list_protocols
+    from services.protocols.models import SUFFIXES
+
+    known = list_protocols(directory)
+    for name in names:
+        if "/" in name or os.sep in name or name.endswith(SUFFIXES):
+            continue
+        if name not in known:
+            raise UsageError(f"unknown protocol {name!r}; known: {', '.join(known)}")
 
 
 def add_participants_option(parser: argparse.ArgumentParser) -> None:

@@ -58,3 +58,59 @@ def test_building_the_parser_imports_no_heavy_library() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=ROOT, check=True).stdout
     assert out.strip() == "[]", out
+
+
+PROTOCOL_TAKERS = {
+    "replay": ["replay", "--db", "{db}", "--no-progress", "--out", "{tmp}/out", "--protocol"],
+    "analyze": ["analyze", "cues", "--db", "{db}", "--protocol"],
+    "simulate": ["simulate", "--db", "{db}", "--participants", "1", "--protocol"],
+}
+
+
+@pytest.mark.parametrize("name", sorted(PROTOCOL_TAKERS))
+def test_an_unknown_protocol_names_the_known_ones(name: str, tmp_path: Path) -> None:
+    from storage.db import init_db
+
+    db = tmp_path / "study.db"
+    init_db(str(db)).dispose()
+    env_free = {k: v for k, v in os.environ.items() if k != "LUNAA_PROTOCOL_DIR"}
+    argv = [a.format(db=db, tmp=tmp_path) for a in PROTOCOL_TAKERS[name]] + ["exa1"]
+    res = subprocess.run([sys.executable, "-m", "services.cli", *argv], capture_output=True,
+                         text=True, cwd=ROOT, timeout=120,
+                         env={**env_free, "PYTHONPATH": str(ROOT)})
+    line = one_error_line(res)
+    assert line == "lunaa: error: unknown protocol 'exa1'; known: ex1a, ex1b, ex2"
+
+
+BAD_ARGUMENTS = {
+    "gridworld": ["gridworld", "run", "--advice", "sometimes", "--variants", "policy"],
+    "replay": ["replay", "--db", "x.db", "--seeds", "many"],
+    "service": ["service", "nope"],
+    "up": ["up", "--no-such-flag"],
+    "router": ["router", "--no-such-flag"],
+    "play": ["play", "--db", "x.db"],
+    "export": ["export", "--db", "x.db", "--out", "o", "--format", "xml"],
+    "serve": ["serve", "--port", "eighty"],
+    "simulate": ["simulate", "--protocol", "ex1a", "--participants", "two"],
+    "analyze": ["analyze", "nope"],
+    "import": ["import", "openface", "--db", "x.db"],
+    "": ["nope"],
+}
+
+
+def test_every_group_is_covered() -> None:
+    import argparse
+
+    from services.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) | {""} == set(BAD_ARGUMENTS)
+
+
+@pytest.mark.parametrize("group", sorted(BAD_ARGUMENTS))
+def test_a_bad_argument_is_a_one_line_error(group: str, tmp_path: Path) -> None:
+    res = lunaa(*BAD_ARGUMENTS[group], cwd=tmp_path)
+    assert res.returncode == 2 and res.stdout == ""
+    assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert res.stderr.startswith("lunaa") and ": error: " in res.stderr
+    assert not (tmp_path / "x.db").exists()

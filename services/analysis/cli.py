@@ -6,7 +6,12 @@ import argparse
 import sys
 from typing import Any
 
-from services.cli import UsageError, add_participants_option, print_participants
+from services.cli import (
+    UsageError,
+    add_participants_option,
+    check_protocols,
+    print_participants,
+)
 
 
 def register(sub: Any) -> None:
@@ -48,6 +53,8 @@ def run_cues(args: argparse.Namespace) -> int:
     protocols = None
     if args.protocol:
         protocols = [p.strip() for arg in args.protocol for p in arg.split(",") if p.strip()]
+    if protocols:
+        check_protocols(protocols)
     if not (args.out or args.json):
         print("lunaa analyze cues: no --out or --json; printing the summary only",
               file=sys.stderr)

@@ -241,7 +241,7 @@ class Transition(Message):
 
 
 class Episode(Message):
-    """learner -> tablet, recorder: end of an episode."""
+    """robot_sim -> tablet, dashboard, recorder: end of an episode (its return and outcome)."""
 
     topic: ClassVar[Topic] = Topic.EPISODE
     episode: int = Field(ge=0)

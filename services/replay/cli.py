@@ -9,7 +9,12 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from services.cli import UsageError, add_participants_option, print_participants
+from services.cli import (
+    UsageError,
+    add_participants_option,
+    check_protocols,
+    print_participants,
+)
 
 if TYPE_CHECKING:
     from services.replay.jobs import ReplayArgs
@@ -79,6 +84,8 @@ def _run(ns: argparse.Namespace) -> int:
     from services.replay.jobs import ReplayArgs, run_batch
     from services.replay.report import write_outputs
 
+    if ns.protocol is not None:
+        check_protocols([ns.protocol], ns.protocol_dir)
     variants = tuple(v.strip() for v in ns.variants.split(",") if v.strip())
     args = ReplayArgs(db=ns.db, variants=variants, protocol=ns.protocol, sessions=ns.sessions,
                       seeds=ns.seeds, eval_runs=ns.eval_runs,

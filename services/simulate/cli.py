@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from services.cli import UsageError
+from services.cli import UsageError, check_protocols
 
 
 def register(sub: Any) -> None:
@@ -59,6 +59,7 @@ def run_simulate(args: argparse.Namespace) -> int:
         raise UsageError(f"--participants {args.participants}: must be at least 1")
     if args.concurrency < 1:
         raise UsageError(f"--concurrency {args.concurrency}: must be at least 1")
+    check_protocols([args.protocol])
     try:
         load_protocol(args.protocol)
     except (LookupError, ValueError) as err:

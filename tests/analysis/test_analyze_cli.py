@@ -235,7 +235,8 @@ def test_bad_input_one_line_errors(study: dict[str, Any], tmp_path: Path,
     db = study["db"]
     for args, msg in (
             (["analyze", "cues", "--db", str(tmp_path / "none.db")], "no such database file"),
-            (["analyze", "cues", "--db", str(db), "--protocol", "nope"], "no usable sessions"),
+            (["analyze", "cues", "--db", str(db), "--protocol", "EX1A"],
+             "unknown protocol 'EX1A'; known: ex1a, ex1b, ex2"),
             (["import", "openface", "--session", "s-nope", "--csv", str(tmp_path / "x.csv"),
               "--db", str(db)], "no such file"),
             (["import", "openface", "--session", "s-nope", "--csv", __file__, "--db", str(db)],
@@ -295,7 +296,11 @@ def test_participants_real_simulated_all(study: dict[str, Any], tmp_path: Path) 
     assert r.stdout.splitlines()[0] == f"participants: 0 real, {N} simulated"
     assert "mixed" not in r.stderr
     sim = json.loads(js.read_text())
-    assert sim["protocols"] == doc["protocols"] and sim["participants_selected"] == "simulated"
+    every = tmp_path / "all.json"  # now: other tests of this module import face frames
+    r = lunaa("analyze", "cues", "--db", str(study["db"]), "--json", str(every))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert sim["protocols"] == json.loads(every.read_text())["protocols"]
+    assert sim["participants_selected"] == "simulated"
     assert not any(k["session_id"] in study["broken"].values() for k in sim["skipped"])
     r = lunaa("analyze", "cues", "--db", str(study["db"]), "--participants", "real")
     assert r.returncode == 2 and "no usable sessions of real participants" in r.stderr

@@ -158,7 +158,8 @@ def test_participants_follow_the_colour_prior(ex1b: tuple[Path, dict[str, Any]])
 
 
 @pytest.mark.parametrize(("args", "message"), [
-    (["--protocol", "nope", "--participants", "1", "--db", "x.db"], "--protocol nope"),
+    (["--protocol", "nope", "--participants", "1", "--db", "x.db"],
+     "unknown protocol 'nope'; known: ex1a"),
     (["--protocol", "ex1a", "--participants", "0", "--db", "x.db"], "--participants 0"),
     (["--protocol", "ex1a", "--participants", "1"], "--db PATH is required"),
     (["--protocol", "ex1a", "--participants", "1", "--server", "http://127.0.0.1:9",
