@@ -105,14 +105,12 @@ def plan_from_protocol(protocol: Protocol, run: int | None = None) -> TaskPlan:
 
     Episodes are numbered as in ``protocol.plan()`` (0, 1, ... over all runs, familiarisation
     included). ``run`` (the Control's) plays only the episodes of ``protocol.runs[run]``; they
-    keep their numbers, so the protocol's advice phase means the same either way.
+    keep their numbers, so the protocol's advice phase means the same either way
+    (:func:`services.protocols.planned_episodes`, the one rule).
     """
-    planned = protocol.plan()
-    if run is not None:
-        n_runs = len(protocol.runs) if protocol.task == "sorting" else 1
-        if not 0 <= run < n_runs:
-            raise ValueError(f"run {run}: protocol {protocol.name!r} has runs 0..{n_runs - 1}")
-        planned = [p for p in planned if p.run == run]
+    from services.protocols import planned_episodes
+
+    planned = planned_episodes(protocol, run)
     names = [r.name for r in protocol.runs]
     if protocol.task == "gridworld":
         assert protocol.gridworld is not None

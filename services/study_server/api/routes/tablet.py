@@ -12,7 +12,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
 from services.common.messages import Advice, now_ms
-from services.protocols import load_protocol_cached
+from services.protocols import load_protocol_cached, planned_episodes
 from services.study_server import protocols
 from services.study_server.api.routes._ws import (
     pump,
@@ -66,7 +66,7 @@ def tablet_rules(name: str, protocol_dir: Any) -> dict[str, Any]:
     plan = proto.plan()
     runs = []
     for r, run in enumerate(proto.runs):
-        indices = [p.index for p in plan if p.run == r]
+        indices = [p.index for p in planned_episodes(proto, r)]
         runs.append({"name": run.name, "first_episode": min(indices), "episodes": len(indices),
                      "familiarisation": run.familiarisation,
                      "advice": any(plan[i].advice for i in indices),
