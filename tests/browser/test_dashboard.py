@@ -251,6 +251,8 @@ def test_stop_asks_first_and_a_new_tab_watches_the_running_session(stack: Stack,
     # The learner waits for advice (Ex.1A has no timeout): the server's state names label the
     # whole heat map's rows once a trust table comes; here at least the state shown is named.
     tab.wait_for_function("document.getElementById('live-state').textContent.includes('/')")
+    # The robot's picture of that state was sent before the tab opened: it is shown at once.
+    tab.wait_for_selector("#live-camera:not([hidden])")
     assert tab.inner_text("#live-where").startswith("Episode 1, step 1")
     stack.api("POST", f"/api/sessions/{other['id']}/stop")
     tab.wait_for_selector("#live-status[data-status='stopped']")
@@ -262,4 +264,31 @@ def test_stop_asks_first_and_a_new_tab_watches_the_running_session(stack: Stack,
     dash.click("#participant-form button[type=submit]")
     dash.wait_for_function("document.getElementById('participant-error').textContent === ''")
     assert not [e for e in errors if "409" not in e], errors  # the taken code's 409 is logged
+    ctx.close()
+
+
+def test_simulated_participants_are_marked(stack: Stack, browser: Any) -> None:
+    """`lunaa simulate`'s participants (kind simulated) carry a badge; people do not."""
+    sim = stack.api("POST", "/api/participants", {"code": "P-sim-mark", "kind": "simulated"})
+    sim_session = stack.api("POST", "/api/sessions", {"participant_id": sim["id"],
+                                                      "protocol": "ex1a"})
+    real_session = stack.new_session("P-real-mark", "ex1a")
+    ctx = browser.new_context(viewport=DESKTOP_SIZE)
+    dash = ctx.new_page()
+    errors = page_errors(dash)
+    dash.goto(f"{stack.base}/#token={TOKEN}")
+    sim_row = dash.locator(f"#sessions tr[data-session-id='{sim_session['id']}']")
+    real_row = dash.locator(f"#sessions tr[data-session-id='{real_session['id']}']")
+    sim_row.wait_for()
+    real_row.wait_for()
+    assert sim_row.get_attribute("data-participant-kind") == "simulated"
+    assert sim_row.locator(".badge-simulated").inner_text() == "simulated"
+    assert real_row.locator(".badge-simulated").count() == 0
+    people = dash.locator(f"#participants tr[data-participant-id='{sim['id']}']")
+    assert people.locator(".badge-simulated").count() == 1
+    sim_row.locator("button.watch").click()
+    dash.wait_for_selector("#live-kind .badge-simulated")
+    real_row.locator("button.watch").click()
+    dash.wait_for_function("!document.querySelector('#live-kind .badge-simulated')")
+    assert not errors, errors
     ctx.close()
