@@ -104,7 +104,9 @@ def _p(p: Any) -> str:
 def report_md(doc: dict[str, Any]) -> str:
     lines = ["# Behavioural-cue analysis (Sec. IV-B.2, Fig. 6)", "",
              f"Database `{doc['db']}`: {len(doc['sessions'])} sessions analysed, "
-             f"{len(doc['skipped'])} skipped.", "",
+             f"{len(doc['skipped'])} skipped; participants: {doc['participants']['real']} real, "
+             f"{doc['participants']['simulated']} simulated (`--participants "
+             f"{doc['participants_selected']}`).", "",
              "Sorting advice answers states where the arm holds the object; non-sorting advice "
              "answers EMPTY states (GO-TO-OBJECT, GRASP). Incorrect: the advice differs from "
              "the optimal action of the state. RT_min / RT_max = mean / maximum RT of all "

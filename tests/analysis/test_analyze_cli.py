@@ -115,7 +115,9 @@ def test_broken_sessions_reported_and_skipped(study: dict[str, Any]) -> None:
     assert doc["protocols"]["ex1a"]["n_sessions"] == doc["protocols"]["ex2"]["n_sessions"] == N
     (n_camera,), = query(study["db"], "SELECT count(*) FROM events WHERE topic = 'camera'")
     assert n_camera > 0
-    assert "## Skipped sessions" in (study["out"] / "report.md").read_text()
+    md = (study["out"] / "report.md").read_text()
+    assert "## Skipped sessions" in md
+    assert f"participants: 0 real, {N} simulated (`--participants all`)" in md
 
 
 def test_ex1a_incorrect_advice_in_sorting_states(study: dict[str, Any]) -> None:
