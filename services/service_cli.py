@@ -40,6 +40,9 @@ def register(sub: Any) -> None:
     svc.add_argument("--openface-csv", metavar="FILE",
                      help="cue_fusion: tail this OpenFace 2.0 CSV for AU frames")
     svc.add_argument("--pool", choices=["lop", "iop"], help="cue_fusion: opinion pool")
+    svc.add_argument("--station", metavar="NAME",
+                     help="robot_sim, cue_fusion: the station (booth) served, e.g. booth-a; "
+                          "only sessions started there (default: none, the single-booth stack)")
     svc.set_defaults(func=run_service)
 
     up = sub.add_parser("up", help="embedded Zenoh router + every service, supervised")
@@ -77,6 +80,16 @@ def _settings(args: argparse.Namespace) -> Any:
         groups["cue_fusion"] = cue
     if getattr(args, "zenoh_config", None):
         groups["zenoh"] = {"config_file": args.zenoh_config}
+    if getattr(args, "station", None):
+        if args.name == "learner":
+            raise UsageError("--station: a learner serves any station (the study server "
+                             "assigns it sessions); give --station to robot_sim and cue_fusion")
+        from services.common.keys import InvalidKey, validate_name
+
+        try:
+            groups["station"] = validate_name(args.station, "station")
+        except InvalidKey as err:
+            raise UsageError(f"--station {args.station!r}: {err}") from None
     return load_settings(connect=args.connect, listen=args.listen, mode=args.mode, **groups)
 
 

@@ -167,16 +167,17 @@ def http_ok(url: str, timeout_s: float = 1.0) -> bool:
 
 class LiveServices:
     """Which services have a liveliness token right now, kept by a liveliness subscriber with
-    history (the tokens already there, then each PUT and DELETE)."""
+    history (the tokens already there, then each PUT and DELETE). ``key_expr``: another token
+    family (e.g. ``station_wildcard()``; :meth:`tokens` then lists them)."""
 
-    def __init__(self, z: Any) -> None:
+    def __init__(self, z: Any, key_expr: str | None = None) -> None:
         from services.common.keys import liveliness_wildcard
 
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self._keys: set[str] = set()
-        self._sub = z.liveliness().declare_subscriber(liveliness_wildcard(), self._on,
-                                                      history=True)
+        self._sub = z.liveliness().declare_subscriber(key_expr or liveliness_wildcard(),
+                                                      self._on, history=True)
 
     def _on(self, sample: Any) -> None:
         import zenoh
@@ -199,6 +200,11 @@ class LiveServices:
             except InvalidKey:
                 continue
         return out
+
+    def tokens(self) -> set[str]:
+        """The live token keys."""
+        with self._lock:
+            return set(self._keys)
 
     def services(self) -> set[str]:
         """Names of the services with at least one live token."""

@@ -14,11 +14,13 @@ from sqlalchemy import (
     DateTime,
     Float,
     ForeignKey,
+    Index,
     Integer,
     MetaData,
     String,
     TypeDecorator,
     UniqueConstraint,
+    text,
 )
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
@@ -36,6 +38,8 @@ COMMANDS: dict[str, tuple[tuple[str, ...], str]] = {
 }
 #: Who a participant is: a person (``real``) or one of ``lunaa simulate``'s (``simulated``).
 PARTICIPANT_KINDS = ("real", "simulated")
+#: Statuses in which a session holds its station (one such session per station).
+ACTIVE_STATUSES = ("running", "paused")
 #: A participant's pseudonymous code (no names needed, none wanted).
 CODE_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
 JOIN_CODE_LENGTH = 8
@@ -48,6 +52,9 @@ NAMING = {
     "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
     "pk": "pk_%(table_name)s",
 }
+
+
+_ACTIVE_WHERE = "station IS NOT NULL AND status IN ('running', 'paused')"
 
 
 def utcnow() -> datetime:
@@ -111,6 +118,10 @@ class StudySession(Base):
     __table_args__ = (
         CheckConstraint("status IN (" + ", ".join(f"'{s}'" for s in STATUSES) + ")",
                         name="status"),
+        # one running or paused session per station, decided by the database (two starts at
+        # once on one station: the second UPDATE violates it)
+        Index("uq_sessions_station_active", "station", unique=True,
+              sqlite_where=text(_ACTIVE_WHERE), postgresql_where=text(_ACTIVE_WHERE)),
     )
 
     id: Mapped[str] = mapped_column(String(128), primary_key=True)
@@ -127,6 +138,10 @@ class StudySession(Base):
     ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), default=None)
     last_seq: Mapped[int] = mapped_column(BigInteger, default=0)
     """Sequence number of the session's last committed event (0: none yet)."""
+    station: Mapped[str | None] = mapped_column(String(64), default=None)
+    """The station (booth) it runs at; None: the default single-booth stack."""
+    learner: Mapped[str | None] = mapped_column(String(128), default=None)
+    """The learner instance serving it (named in its controls); None: any (none was live)."""
 
     participant: Mapped[Participant] = relationship(back_populates="sessions")
 
@@ -185,6 +200,6 @@ class ReplayResult(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
 
-__all__ = ["COMMANDS", "Base", "CODE_PATTERN", "Event", "FINAL_STATUSES", "JOIN_CODE_LENGTH",
-           "PARTICIPANT_KINDS", "Participant", "ReplayResult", "STATUSES", "Study", "StudySession",
-           "UTCDateTime", "utcnow"]
+__all__ = ["ACTIVE_STATUSES", "COMMANDS", "Base", "CODE_PATTERN", "Event", "FINAL_STATUSES",
+           "JOIN_CODE_LENGTH", "PARTICIPANT_KINDS", "Participant", "ReplayResult", "STATUSES",
+           "Study", "StudySession", "UTCDateTime", "utcnow"]

@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session
 
 from services.common.keys import new_session_id
 from storage.models import (
+    ACTIVE_STATUSES,
     CODE_PATTERN,
     FINAL_STATUSES,
     JOIN_CODE_LENGTH,
@@ -55,6 +56,15 @@ class StatusConflict(ValueError):
                          f"(needs {' or '.join(expected)})")
         self.session_id, self.status, self.expected, self.wanted = (session_id, status,
                                                                     tuple(expected), wanted)
+
+
+class StationBusy(ValueError):
+    """Another session is running or paused at the station (one per station)."""
+
+    def __init__(self, station: str, session_id: str | None = None) -> None:
+        by = f" with session {session_id!r}" if session_id else ""
+        super().__init__(f"station {station!r} is busy{by}")
+        self.station, self.session_id = station, session_id
 
 
 # --- studies and participants ------------------------------------------------------------------
@@ -101,8 +111,10 @@ def list_participants(db: Session, *, study_id: int | None = None) -> list[Parti
 
 # --- sessions ----------------------------------------------------------------------------------
 def create_session(db: Session, *, participant_id: int, protocol: str, variant: str,
-                   seed: int = 0, session_id: str | None = None) -> StudySession:
-    """A new session (status ``created``) with a fresh id and an unguessable join code."""
+                   seed: int = 0, session_id: str | None = None,
+                   station: str | None = None) -> StudySession:
+    """A new session (status ``created``) with a fresh id and an unguessable join code, to run
+    at ``station`` (None: the default single-booth stack)."""
     if db.get(Participant, participant_id) is None:
         raise ValueError(f"no participant with id {participant_id}")
     for what, value in (("protocol", protocol), ("variant", variant)):
@@ -115,7 +127,7 @@ def create_session(db: Session, *, participant_id: int, protocol: str, variant: 
     for _ in range(10):  # a join-code collision is astronomically rare; retry a few times
         session = StudySession(id=session_id or new_session_id(), participant_id=participant_id,
                                protocol=protocol, variant=variant, seed=seed, status="created",
-                               join_code=new_join_code(), last_seq=0)
+                               join_code=new_join_code(), last_seq=0, station=station)
         db.add(session)
         try:
             db.commit()
@@ -169,7 +181,8 @@ def set_status(db: Session, *, session_id: str, status: str,
 
 
 def transition_status(db: Session, *, session_id: str, expected: Sequence[str], status: str,
-                      at: datetime | None = None) -> StudySession:
+                      at: datetime | None = None,
+                      assign: Mapping[str, Any] | None = None) -> StudySession:
     """Move a session from one of ``expected`` to ``status`` and commit, atomically.
 
     One conditional ``UPDATE ... WHERE id = :id AND status IN (:expected)``: the database decides,
@@ -177,11 +190,19 @@ def transition_status(db: Session, *, session_id: str, expected: Sequence[str], 
     rowcount 1 and wins; the others get :class:`StatusConflict` naming the status they found.
     SQLite serialises writers on its write lock; PostgreSQL's row lock makes a waiting UPDATE
     re-check the WHERE on the committed row. Stamps the times as :func:`set_status` says.
+
+    ``assign`` sets ``station`` / ``learner`` in the same UPDATE; a station that another
+    running or paused session holds raises :class:`StationBusy` (the database's partial unique
+    index decides, so two starts on one station never both win).
     """
     if status not in STATUSES:
         raise ValueError(f"status {status!r}: use one of {', '.join(STATUSES)}")
     when = literal(at or utcnow(), UTCDateTime())
     values: dict[str, Any] = {"status": status}
+    for name, value in (assign or {}).items():
+        if name not in ("station", "learner"):
+            raise ValueError(f"assign: {name!r} is not station or learner")
+        values[name] = value
     if status == "running":
         values["started_at"] = func.coalesce(StudySession.started_at, when)
     if status in FINAL_STATUSES:
@@ -193,6 +214,12 @@ def transition_status(db: Session, *, session_id: str, expected: Sequence[str], 
                             .values(**values).execution_options(synchronize_session=False))
         won = result.rowcount == 1  # type: ignore[attr-defined]
         db.commit()
+    except IntegrityError:
+        db.rollback()
+        station = values.get("station")
+        if station is None:
+            raise
+        raise StationBusy(station, station_session(db, station=station)) from None
     except BaseException:
         db.rollback()
         raise
@@ -202,6 +229,24 @@ def transition_status(db: Session, *, session_id: str, expected: Sequence[str], 
     if not won:
         raise StatusConflict(session_id, session.status, expected, status)
     return session
+
+
+def station_session(db: Session, *, station: str) -> str | None:
+    """The session running or paused at ``station``, if any."""
+    return db.scalar(select(StudySession.id).where(StudySession.station == station,
+                                                   StudySession.status.in_(ACTIVE_STATUSES)))
+
+
+def busy_stations(db: Session) -> dict[str, str]:
+    """Station -> the session running or paused there."""
+    return {s.station: s.id for s in active_sessions(db) if s.station is not None}
+
+
+def active_sessions(db: Session) -> list[StudySession]:
+    """Sessions running or paused (holding a station and a learner)."""
+    return list(db.scalars(select(StudySession)
+                           .where(StudySession.status.in_(ACTIVE_STATUSES))
+                           .order_by(StudySession.created_at, StudySession.id)))
 
 
 # --- events ------------------------------------------------------------------------------------

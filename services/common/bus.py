@@ -17,6 +17,7 @@ from services.common.keys import (
     Topic,
     build_key,
     build_liveliness_key,
+    build_station_key,
     parse_key,
 )
 from services.common.messages import DecodeError, Message, decode, decode_sample, encode
@@ -279,6 +280,17 @@ def subscribe(session: zenoh.Session, key_expr: str, handler: Handler,
 def declare_token(session: zenoh.Session, service: str, instance: str) -> zenoh.LivelinessToken:
     """Announce ``lunaa/v1/services/<service>/<instance>`` while the session lives."""
     return session.liveliness().declare_token(build_liveliness_key(service, instance))
+
+
+def declare_tokens(session: zenoh.Session, service: str, instance: str,
+                   station: str | None = None) -> list[zenoh.LivelinessToken]:
+    """The service token, and with a ``station`` also
+    ``lunaa/v1/stations/<station>/<service>/<instance>`` (which booth the instance serves)."""
+    tokens = [declare_token(session, service, instance)]
+    if station is not None:
+        tokens.append(session.liveliness().declare_token(
+            build_station_key(station, service, instance)))
+    return tokens
 
 
 def wait_matched(session: zenoh.Session, key: str, timeout_s: float = 10.0) -> None:

@@ -17,12 +17,16 @@ SESSION_KEY_FORMAT = ROOT + "/{session_id}/{topic}"
 #: Liveliness tokens: ``lunaa/v1/services/<service>/<instance>``.
 SERVICES_CHUNK = "services"
 LIVELINESS_KEY_FORMAT = ROOT + "/" + SERVICES_CHUNK + "/{service}/{instance}"
+#: Station tokens: ``lunaa/v1/stations/<station>/<service>/<instance>`` (the booth an instance
+#: serves; declared beside its service token).
+STATIONS_CHUNK = "stations"
+STATION_KEY_FORMAT = ROOT + "/" + STATIONS_CHUNK + "/{station}/{service}/{instance}"
 
 #: One key chunk we produce: unreserved URL characters and %XX escapes (never / * $ # ? @ ~).
 _CHUNK = re.compile(r"^(?:[A-Za-z0-9_.\-]|%[0-9A-F]{2})+$")
 MAX_ID_LENGTH = 128
 #: Chunks that may not be session ids because they would collide with other key families.
-RESERVED_SESSION_IDS = frozenset({SERVICES_CHUNK})
+RESERVED_SESSION_IDS = frozenset({SERVICES_CHUNK, STATIONS_CHUNK})
 
 
 class Topic(StrEnum):
@@ -62,6 +66,12 @@ class SessionKey(NamedTuple):
 
 
 class ServiceToken(NamedTuple):
+    service: str
+    instance: str
+
+
+class StationToken(NamedTuple):
+    station: str
     service: str
     instance: str
 
@@ -172,6 +182,27 @@ def parse_liveliness_key(key: str) -> ServiceToken:
     if len(parts) != 5 or parts[:3] != [PREFIX, VERSION, SERVICES_CHUNK]:
         raise InvalidKey(f"key {key!r} is not of the form {LIVELINESS_KEY_FORMAT}")
     return ServiceToken(validate_name(parts[3], "service"), validate_name(parts[4], "instance"))
+
+
+def build_station_key(station: str, service: str, instance: str) -> str:
+    """``lunaa/v1/stations/<station>/<service>/<instance>``."""
+    return STATION_KEY_FORMAT.format(station=validate_name(station, "station"),
+                                     service=validate_name(service, "service"),
+                                     instance=validate_name(instance, "instance"))
+
+
+def parse_station_key(key: str) -> StationToken:
+    parts = str(key).split("/")
+    if len(parts) != 6 or parts[:3] != [PREFIX, VERSION, STATIONS_CHUNK]:
+        raise InvalidKey(f"key {key!r} is not of the form {STATION_KEY_FORMAT}")
+    return StationToken(validate_name(parts[3], "station"), validate_name(parts[4], "service"),
+                        validate_name(parts[5], "instance"))
+
+
+def station_wildcard(station: str | None = None) -> str:
+    """The station tokens of every station, or of one."""
+    st = "*" if station is None else validate_name(station, "station")
+    return f"{ROOT}/{STATIONS_CHUNK}/{st}/*/*"
 
 
 def liveliness_wildcard(service: str | None = None) -> str:

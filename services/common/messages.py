@@ -84,6 +84,18 @@ class Control(Message):
     """With ``resume``: the episode the session is in (from the recorded states). A restarted
     robot_sim that has lost the session re-attaches there: it plays that episode again from its
     start. Ignored by a robot_sim that still holds the session."""
+    station: str | None = Field(default=None, min_length=1, max_length=64,
+                                pattern=r"^[A-Za-z0-9_.\-]+$")
+    """The station (booth) the session runs at: only that station's robot and face feed serve
+    it (``lunaa service robot_sim --station NAME``); None: the instances without a station (the
+    default single-booth stack)."""
+    learner: str | None = Field(default=None, min_length=1, max_length=128,
+                                pattern=r"^[A-Za-z0-9_.\-]+$")
+    """The learner instance (its liveliness token's ``<instance>``) that serves the session;
+    the others ignore it. None: every learner serves it (one learner, or none was live)."""
+    replaces_learner: str | None = Field(default=None, max_length=128)
+    """With ``resume``: the learner that served the session before and is gone. ``learner``
+    takes the session over with empty tables (Q, H and trust start anew): analysis must know."""
 
     @model_validator(mode="after")
     def _start_needs_protocol(self) -> Control:

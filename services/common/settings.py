@@ -123,6 +123,11 @@ class Settings(BaseSettings):
     robot_sim: RobotSimSettings = Field(default_factory=RobotSimSettings)
     instance: str = Field(default_factory=_default_instance)
     """Instance chunk of the liveliness token ``lunaa/v1/services/<service>/<instance>``."""
+    station: str | None = Field(default=None, min_length=1, max_length=64,
+                                pattern=r"^[A-Za-z0-9_.\-]+$")
+    """robot_sim, cue_fusion: the station (booth) this instance serves (``--station``,
+    ``LUNAA__STATION``); it serves only sessions started there. None: the default single-booth
+    stack (sessions started without a station)."""
     protocol_dir: Path | None = None
     """A lab's own protocol directory (also ``LUNAA_PROTOCOL_DIR``)."""
     log_level: str = "INFO"

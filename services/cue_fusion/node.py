@@ -12,6 +12,8 @@ sessions with an advice window around its capture time (:class:`session.FaceGate
 request until its advice or its timeout, and a moment after for late rows). Each such row is
 published as ``face_aus`` of that session (for the recorder) and handed to the node in-process:
 the node does not hear its own publications back. ``start`` and ``stop`` drop a session.
+With ``--station NAME`` the node serves only sessions a control gave to that station (a
+restarted one takes a session back at its next control); others are ignored silently.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import zenoh
 from services.common import bus
 from services.common.keys import ADVICE_TOPICS_WILDCARD, SessionKey, Topic
 from services.common.messages import Certainty, Control, FaceAUs, Message, now_ms
+from services.common.ownership import Ownership
 from services.common.settings import CueFusionSettings, Settings
 from services.common.worker import Worker
 from services.cue_fusion.fusion import AUFrame, CueThresholds
@@ -63,6 +66,9 @@ class CueFusionNode:
         """Sessions with an advice window that takes face frames (see ``sessions_for_frame``)."""
         self._gates_lock = threading.Lock()  # guards _gates for the OpenFace thread
         self.certainties = 0
+        self.owners = Ownership("station", settings.station)
+        """Sessions of this station (with a station, only those a control named it for: the
+        face of this booth's participant must never reach another session)."""
         self.lock = threading.RLock()  # held by the worker around process() and tick()
 
     def sessions_for_frame(self, capture_ms: float, now: float) -> list[str]:
@@ -90,9 +96,14 @@ class CueFusionNode:
     def handle(self, key: SessionKey, msg: Message, now: float) -> list[Certainty]:
         sid = key.session_id
         if isinstance(msg, Control):
-            if msg.command in ("start", "stop"):
+            mine = self.owners.control(sid, msg)
+            if msg.command in ("start", "stop") or not mine:
                 self._forget(sid)
             return []
+        if self.owners.is_foreign(sid):
+            return []  # another station's session
+        if self.owners.me is not None and sid not in self.owners.mine:
+            return []  # no control gave it to this station: not ours (silently)
         cs = self._session(sid, now)
         out = cs.handle(msg, now)
         if not isinstance(msg, FaceAUs):
@@ -202,7 +213,7 @@ def main(settings: Settings, stop: threading.Event | None = None,
         worker = Worker(z, node, (Topic.ADVICE_REQUEST, Topic.ADVICE),
                         key_expr=ADVICE_TOPICS_WILDCARD, side_topics=_SIDE_TOPICS, name=SERVICE,
                         allowed_origin=zenoh.Locality.REMOTE)
-        _token = bus.declare_token(z, SERVICE, settings.instance)
+        _tokens = bus.declare_tokens(z, SERVICE, settings.instance, settings.station)
         feeder_thread = None
         csv = settings.cue_fusion.openface_csv
         if csv is not None:
@@ -217,9 +228,10 @@ def main(settings: Settings, stop: threading.Event | None = None,
                 name="openface-tail", daemon=True)
             feeder_thread.start()
             log.info("tailing OpenFace CSV %s for the sessions being asked for advice", csv)
-        log.info("cue_fusion %s up (pool %s, RT %.0f..%.0f ms, FB %.2f..%.2f)",
-                 settings.instance, node.thresholds.pool, node.thresholds.rt_min_ms,
-                 node.thresholds.rt_max_ms, node.thresholds.fb_min, node.thresholds.fb_max)
+        log.info("cue_fusion %s up (station %s, pool %s, RT %.0f..%.0f ms, FB %.2f..%.2f)",
+                 settings.instance, settings.station or "none", node.thresholds.pool,
+                 node.thresholds.rt_min_ms, node.thresholds.rt_max_ms, node.thresholds.fb_min,
+                 node.thresholds.fb_max)
         if on_ready is not None:
             on_ready(node)
         try:
@@ -228,4 +240,4 @@ def main(settings: Settings, stop: threading.Event | None = None,
             stop.set()
             if feeder_thread is not None:
                 feeder_thread.join(timeout=2.0)
-            del _token
+            del _tokens

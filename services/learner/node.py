@@ -1,5 +1,8 @@
 """Zenoh adapter of the learner: many LearnerSessions in one process.
 
+Several learner processes form a pool: the study server names each session's learner in its
+controls (``Control.learner``, docs/ARCHITECTURE.md), and the others ignore that session.
+
 A :class:`~services.common.worker.Worker` takes the input topics straight from Zenoh on one
 thread and fires the advice / certainty deadlines on another, both under the node's lock, so
 the algorithm itself needs no locks.
@@ -22,6 +25,7 @@ from services.common.keys import (
     liveliness_wildcard,
 )
 from services.common.messages import Control, Message, Rejected, now_ms
+from services.common.ownership import Ownership
 from services.common.settings import Settings
 from services.common.worker import Worker
 from services.learner.config import variant_config
@@ -53,6 +57,8 @@ class LearnerNode:
         self.cue_fusion_tokens: set[str] = set()
         self.deadlines: dict[str, float] = {}
         """Session -> its next advice / certainty deadline (ms)."""
+        self.owners = Ownership("learner", settings.instance)
+        """Sessions whose controls name another learner of the pool: ignored silently."""
         self.lock = threading.RLock()
         """Held by the worker while it handles a message or fires deadlines, and by the tables
         queryable and the liveliness callback."""
@@ -96,7 +102,17 @@ class LearnerNode:
                                             expect_certainty=self.cue_fusion_alive)
         log.info("session %s started: %s, variant %s", sid, c.protocol, config.variant)
 
+    def _drop(self, sid: str) -> None:
+        if self.sessions.pop(sid, None) is not None:
+            self.pubs.forget(sid)
+        self.deadlines.pop(sid, None)
+
     def _control(self, sid: str, c: Control, now: float) -> list[Message]:
+        if not self.owners.control(sid, c):
+            if sid in self.sessions:  # the study server gave the session to another learner
+                log.info("session %s now served by learner %s: freed here", sid, c.learner)
+            self._drop(sid)
+            return []
         if c.command == "start":
             self._start(sid, c)
             return []
@@ -105,7 +121,9 @@ class LearnerNode:
             # Re-attach after a learner restart: the session is made afresh (empty tables);
             # robot_sim answers the same resume by publishing its current state again.
             self._start(sid, c)
-            log.warning("session %s re-attached by resume: its tables start empty", sid)
+            log.warning("session %s re-attached by resume%s: its tables start empty", sid,
+                        f" (taken over from learner {c.replaces_learner})"
+                        if c.replaces_learner else "")
             return []
         if ls is None:
             raise Rejected("unknown_session", f"{c.command} for unknown session {sid!r}")
@@ -114,15 +132,15 @@ class LearnerNode:
         elif c.command == "resume":
             return ls.resume(now)
         else:
-            del self.sessions[sid]
-            self.deadlines.pop(sid, None)
-            self.pubs.forget(sid)
+            self._drop(sid)
         return []
 
     def handle(self, key: SessionKey, msg: Message, now: float) -> list[Message]:
         if isinstance(msg, Control):
             return self._control(key.session_id, msg, now)
         ls = self.sessions.get(key.session_id)
+        if ls is None and self.owners.is_foreign(key.session_id):
+            return []  # another learner's session
         if ls is None:
             raise Rejected("unknown_session", f"{key.topic} for unknown session "
                            f"{key.session_id!r}")

@@ -20,6 +20,8 @@ With the camera on, the protocol's ``motion`` shows each action as motion at a p
 can follow: the action runs at once, its motion pictures and its outcome are sent at their
 times by the worker's deadline thread (:meth:`RobotSimNode.tick`), so a paced session never
 holds up the others.
+With ``--station NAME`` the node serves only sessions whose controls name that station (and
+without one, only sessions started without a station): :class:`Ownership`.
 A real robot replaces this service by honouring the same topics (docs/PROTOCOL.md).
 """
 
@@ -34,6 +36,7 @@ import zenoh
 from services.common import bus
 from services.common.keys import SessionKey, Topic
 from services.common.messages import Action, Control, Message, Rejected, Transition, now_ms
+from services.common.ownership import Ownership
 from services.common.settings import Settings
 from services.common.worker import Worker
 from services.robot_sim.session import RobotSession, TaskPlan, is_reattach, plan_from_protocol
@@ -60,6 +63,8 @@ class RobotSimNode:
         self.sessions: dict[str, RobotSession] = {}
         self.plan_loader = plan_loader or self.load_plan
         self.transitions = 0
+        self.owners = Ownership("station", settings.station)
+        """Sessions of other stations (their controls name another): ignored silently."""
         self.lock = threading.RLock()  # held by the worker around process()
 
     def load_plan(self, c: Control) -> TaskPlan:
@@ -103,6 +108,11 @@ class RobotSimNode:
     def handle(self, key: SessionKey, msg: Message, now: float = 0.0) -> list[Message]:
         """What to send now for ``msg`` (``now``: epoch ms; paced outcomes come by tick)."""
         sid = key.session_id
+        if isinstance(msg, Control) and not self.owners.control(sid, msg):
+            self._stop(sid)  # another station's session: held by mistake before, freed
+            return []
+        if self.owners.is_foreign(sid):
+            return []
         if isinstance(msg, Control):
             if msg.command == "start":
                 return self._start(sid, msg)
@@ -181,13 +191,14 @@ def main(settings: Settings, stop: threading.Event | None = None,
         # REMOTE: robot_sim's own states and transitions do not come back to it
         worker = Worker(z, node, (Topic.ACTION,), side_topics=(Topic.CONTROL,), name=SERVICE,
                         allowed_origin=zenoh.Locality.REMOTE)
-        _token = bus.declare_token(z, SERVICE, settings.instance)
-        log.info("robot_sim %s up (%s sim, camera %s)", settings.instance, settings.robot_sim.sim,
-                 "on" if settings.robot_sim.camera else "off")
+        _tokens = bus.declare_tokens(z, SERVICE, settings.instance, settings.station)
+        log.info("robot_sim %s up (%s sim, camera %s, station %s)", settings.instance,
+                 settings.robot_sim.sim, "on" if settings.robot_sim.camera else "off",
+                 settings.station or "none: the default stack")
         if on_ready is not None:
             on_ready(node)
         try:
             worker.run(stop)
         finally:
             node.close()
-        del _token
+        del _tokens

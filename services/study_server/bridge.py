@@ -131,11 +131,16 @@ class Bridge:
         self._latest_camera: dict[str, dict[str, Any]] = {}
         """Session -> its latest camera frame, for a page that connects (or reconnects) later."""
         self._db_worker = ThreadPoolExecutor(1, thread_name_prefix="study-server-status")
+        self.roster: Any = None
+        """The live stations and learners (:class:`stations.Roster`), from :meth:`start` on."""
 
     # --- lifecycle --------------------------------------------------------------------------
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
         """Start recording (storage's Recorder) and the camera stream; call from the loop."""
         self._loop = loop
+        from services.study_server.stations import Roster
+
+        self.roster = Roster(self.z)
         if self._recorder is None:
             from storage.recorder import Recorder
 
@@ -162,6 +167,9 @@ class Bridge:
             if sub is not None:
                 sub.undeclare()
         self._camera_sub = self._request_sub = None
+        if self.roster is not None:
+            self.roster.close()
+            self.roster = None
         if self._recorder is not None:
             self._recorder.close()
         self._db_worker.shutdown(wait=True)
@@ -270,7 +278,8 @@ class Bridge:
                 if last is None or episode < last or s is None or \
                         s.status not in ("running", "paused"):
                     return
-                repo.set_status(db, session_id=session_id, status="finished")
+                s = repo.set_status(db, session_id=session_id, status="finished")
+                station, learner = s.station, s.learner
             with self._lock:
                 self._latest_camera.pop(session_id, None)
         except Exception:  # noqa: BLE001 - the session goes on; the experimenter can stop it
@@ -278,7 +287,8 @@ class Bridge:
             return
         log.info("session %s finished (episode %d was the protocol's last)", session_id, episode)
         try:  # every service frees what it holds for the session, as after an experimenter's stop
-            self.publish(Control(session_id=session_id, command="stop"))
+            self.publish(Control(session_id=session_id, command="stop", station=station,
+                                 learner=learner))
         except Exception:  # noqa: BLE001 - the bus is down: the services evict it when idle
             log.exception("could not publish stop for finished session %s", session_id)
         loop = self._loop

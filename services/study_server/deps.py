@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 
 from services.study_server.bridge import Bridge
 from services.study_server.config import ServerSettings
+from services.study_server.stations import Roster
 
 _bearer = HTTPBearer(auto_error=False, description="The experimenter token")
 
@@ -29,6 +30,14 @@ def get_db(request: Request) -> Iterator[Session]:
 def get_bridge(request: Request) -> Bridge:
     bridge: Bridge = request.app.state.bridge
     return bridge
+
+
+def get_roster(request: Request) -> Roster:
+    """The live stations and learners (503 before the bus is open)."""
+    roster: Roster | None = request.app.state.bridge.roster
+    if roster is None:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, "the bus is not open yet")
+    return roster
 
 
 def token_ok(settings: ServerSettings, given: str | None) -> bool:
@@ -68,4 +77,5 @@ def ws_state(ws: WebSocket) -> tuple[ServerSettings, Any, Bridge]:
 SettingsDep = Annotated[ServerSettings, Depends(get_settings)]
 DbDep = Annotated[Session, Depends(get_db)]
 BridgeDep = Annotated[Bridge, Depends(get_bridge)]
+RosterDep = Annotated[Roster, Depends(get_roster)]
 Experimenter = Depends(require_experimenter)

@@ -17,6 +17,7 @@ from services.study_server.api.routes import (
     participants,
     protocols,
     sessions,
+    stations,
     system,
     tablet,
     variants,
@@ -140,8 +141,10 @@ def create_app(settings: ServerSettings) -> FastAPI:
                   description="Experimenter REST (Bearer token), tablet and dashboard "
                               "WebSockets, bridged to the LUNAA Zenoh services.")
     app.state.settings = settings
-    for module in (participants, sessions, protocols, variants, system, tablet, dashboard):
+    for module in (participants, sessions, stations, protocols, variants, system, tablet,
+                   dashboard):
         app.include_router(module.router)
+    app.include_router(stations.learners_router)
 
     @app.get("/healthz", tags=["health"])
     def healthz() -> dict[str, bool]:

@@ -13,6 +13,8 @@ Name = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.
 #: Path parameter of a session id (the Zenoh key chunk; used in the export file name).
 SESSION_ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,128}$"
 JOIN_CODE_PATTERN = r"^[A-Za-z0-9]{8}$"
+StationName = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$",
+                                   description="A station (booth), e.g. booth-a")]
 
 
 class _In(BaseModel):
@@ -42,6 +44,9 @@ class SessionCreate(_In):
     variant: Name | None = None
     """None: the protocol's default variant."""
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    station: StationName | None = None
+    """The station (booth) the session runs at (GET /api/stations); None: the default
+    single-booth stack, or named at start."""
 
 
 class SessionPublic(BaseModel):
@@ -59,6 +64,10 @@ class SessionPublic(BaseModel):
     last_seq: int
     participant_kind: str = "real"
     """The participant's kind, ``real`` or ``simulated`` (the dashboard marks simulated ones)."""
+    station: str | None = None
+    learner: str | None = None
+    """The learner instance serving the session (assigned at start, again at a resume when it
+    is gone)."""
     tablet_url: str = ""
     commands: list[str] = Field(default_factory=list)
     """The control commands the session accepts in its status now (``POST .../{command}``)."""
@@ -68,6 +77,8 @@ class ControlRequest(_In):
     """Optional body of start/pause/resume/stop."""
 
     run: int | None = Field(default=None, ge=0)
+    station: StationName | None = None
+    """With ``start``: the station to run at, when the session was created without one."""
 
 
 class EventPublic(BaseModel):
@@ -105,3 +116,23 @@ class ProtocolPublic(BaseModel):
     default_variant: str | None = None
     detail: dict[str, Any] = Field(default_factory=dict)
     """The whole protocol file, validated."""
+
+
+class StationPublic(BaseModel):
+    """One station: its live services and whether a session holds it."""
+
+    name: str
+    services: dict[str, list[str]] = Field(default_factory=dict)
+    """Service (``robot_sim``, ``cue_fusion``) -> its live instances at the station."""
+    busy: bool = False
+    session_id: str | None = None
+    """The session running or paused there."""
+    ready: bool = False
+    """A session may start here now: free, with one live robot."""
+
+
+class LearnerPublic(BaseModel):
+    """One live learner of the pool and the sessions it serves."""
+
+    instance: str
+    sessions: list[str] = Field(default_factory=list)

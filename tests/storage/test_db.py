@@ -29,7 +29,7 @@ def test_upgrade_head_on_an_empty_file_creates_the_schema(tmp_path: Path) -> Non
         "id", "session_id", "seq", "mono_ns", "wall_ms", "topic", "payload"}
     assert {c["name"] for c in insp.get_columns("sessions")} == {
         "id", "participant_id", "protocol", "variant", "seed", "status", "join_code",
-        "created_at", "started_at", "ended_at", "last_seq"}
+        "created_at", "started_at", "ended_at", "last_seq", "station", "learner"}
     uniques = {tuple(u["column_names"]) for u in insp.get_unique_constraints("events")}
     assert ("session_id", "seq") in uniques
     head = ScriptDirectory.from_config(storage_db.alembic_config(path)).get_current_head()

@@ -7,6 +7,8 @@ import binascii
 import csv
 import io
 import json
+import logging
+from collections import Counter
 from collections.abc import Iterator
 from typing import Annotated, Literal
 
@@ -15,7 +17,7 @@ from fastapi.responses import Response, StreamingResponse
 
 from services.common.messages import Control
 from services.study_server import protocols
-from services.study_server.deps import BridgeDep, DbDep, Experimenter, SettingsDep
+from services.study_server.deps import BridgeDep, DbDep, Experimenter, RosterDep, SettingsDep
 from services.study_server.schemas import (
     SESSION_ID_PATTERN,
     CameraFramePublic,
@@ -24,9 +26,11 @@ from services.study_server.schemas import (
     SessionCreate,
     SessionPublic,
 )
+from services.study_server.stations import Roster, StationRefused
 from storage import repo
 from storage.models import COMMANDS, Event, StudySession
 
+log = logging.getLogger("services.study_server")
 router = APIRouter(prefix="/api/sessions", tags=["sessions"], dependencies=[Experimenter])
 SessionIdPath = Annotated[str, Path(pattern=SESSION_ID_PATTERN, description="Session id")]
 Command = Literal["start", "pause", "resume", "stop"]
@@ -53,7 +57,7 @@ def _get(db: DbDep, session_id: str) -> StudySession:
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=SessionPublic)
 def create_session(body: SessionCreate, db: DbDep, request: Request,
-                   settings: SettingsDep) -> SessionPublic:
+                   settings: SettingsDep, roster: RosterDep) -> SessionPublic:
     from services.learner.config import variant_config
 
     if repo.get_participant(db, participant_id=body.participant_id) is None:
@@ -67,9 +71,37 @@ def create_session(body: SessionCreate, db: DbDep, request: Request,
         variant_config(variant)
     except ValueError as err:
         raise _unprocessable("variant", str(err)) from None
+    if body.station is not None:
+        _check_station(roster, db, body.station)
     s = repo.create_session(db, participant_id=body.participant_id, protocol=body.protocol,
-                            variant=variant, seed=body.seed)
+                            variant=variant, seed=body.seed, station=body.station)
     return public(s, request, settings.public_url)
+
+
+def _check_station(roster: Roster, db: DbDep, station: str | None) -> None:
+    try:
+        roster.check_start(station, repo.busy_stations(db))
+    except StationRefused as err:
+        if err.code == status.HTTP_422_UNPROCESSABLE_CONTENT:
+            raise _unprocessable("station", str(err)) from None
+        raise HTTPException(err.code, str(err)) from None
+
+
+def _learner_for(roster: Roster, db: DbDep, s: StudySession,
+                 command: str) -> tuple[str | None, str | None]:
+    """(learner, the gone learner it replaces) for a control of ``s``: a start takes the live
+    learner with the fewest sessions; a resume keeps the session's unless it is gone."""
+    if command not in ("start", "resume"):
+        return s.learner, None
+    if command == "resume" and s.learner is not None and s.learner in roster.learners():
+        return s.learner, None
+    load = Counter(a.learner for a in repo.active_sessions(db)
+                   if a.learner is not None and a.id != s.id)
+    learner = roster.pick_learner(load)
+    if command == "resume" and learner is None:
+        return s.learner, None  # no learner live: the session keeps waiting for its own
+    gone = s.learner if command == "resume" and s.learner != learner else None
+    return learner, gone
 
 
 @router.get("", response_model=list[SessionPublic])
@@ -98,24 +130,45 @@ def _episode_in(db: DbDep, s: StudySession, command: str) -> int | None:
 
 @router.post("/{session_id}/{command}", response_model=SessionPublic)
 def control(session_id: SessionIdPath, command: Command, db: DbDep, bridge: BridgeDep,
-            request: Request, settings: SettingsDep,
+            roster: RosterDep, request: Request, settings: SettingsDep,
             body: ControlRequest | None = None) -> SessionPublic:
     """Change the session's status and publish the Control message on Zenoh.
 
     The change is one conditional UPDATE (:func:`storage.repo.transition_status`): of concurrent
     requests (a double click, two dashboards) exactly one gets 200 and publishes its Control,
-    the others get 409."""
+    the others get 409.
+
+    Stations and learners (docs/ARCHITECTURE.md): a start needs a known, free station with
+    one robot when the lab has stations (422 / 409 otherwise) and takes the least loaded live
+    learner; a resume whose learner is gone gives the session to another one, and its Control
+    says so (``replaces_learner``: that learner's tables start empty). The station is held in
+    the same conditional UPDATE (a partial unique index), so it is never served twice."""
     s = _get(db, session_id)
     allowed, after = COMMANDS[command]
     if s.status not in allowed:
         raise _conflict(session_id, s.status, command)
+    station = s.station
+    if command == "start":
+        if body is not None and body.station is not None:
+            station = body.station
+        _check_station(roster, db, station)
+    learner, gone = _learner_for(roster, db, s, command)
     msg = Control(session_id=s.id, command=command, protocol=s.protocol, variant=s.variant,
                   seed=s.seed, run=body.run if body else None,
-                  participant_id=s.participant.code, episode=_episode_in(db, s, command))
+                  participant_id=s.participant.code, episode=_episode_in(db, s, command),
+                  station=station, learner=learner, replaces_learner=gone)
+    assign = {"station": station, "learner": learner} if command == "start" else \
+        {"learner": learner} if learner != s.learner else None
     try:
-        s = repo.transition_status(db, session_id=s.id, expected=allowed, status=after)
+        s = repo.transition_status(db, session_id=s.id, expected=allowed, status=after,
+                                   assign=assign)
     except repo.StatusConflict as err:  # another request changed it first
         raise _conflict(session_id, err.status, command) from None
+    except repo.StationBusy as err:  # another session took the station first
+        raise HTTPException(status.HTTP_409_CONFLICT, str(err)) from None
+    if gone is not None:
+        log.warning("session %s: learner %s is gone; learner %s takes it over with empty "
+                    "tables", s.id, gone, learner)
     try:
         bridge.publish(msg)
     except Exception as err:  # noqa: BLE001 - the bus is down: say so, the status is kept

@@ -112,7 +112,8 @@ def _open(factory: Any, join_code: str, settings: Any
         db.refresh(s)  # the row's status is the truth (controls are committed after it)
         view.set_status(s.status)
         hello = {"type": "hello", "session_id": s.id, "protocol": s.protocol, **info,
-                 "picture_wait_ms": settings.picture_wait_ms, "status": view.status}
+                 "picture_wait_ms": settings.picture_wait_ms, "status": view.status,
+                 "station": s.station}
         advisor = "simulated" if s.participant.kind == "simulated" else "tablet"
         return hello, view, last, advisor
 
