@@ -48,8 +48,10 @@ def services(router: str, peer: zenoh.Session) -> Iterator[Any]:
 
 def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
         services: Any, peer: zenoh.Session, api: httpx.Client, server: ThreadServer) -> None:
-    seen = api.get("/api/system").json()
-    assert {"learner", "robot_sim"} <= set(seen["services"]) and "committed" in seen["recorder"]
+    # The server's own Zenoh session sees the tokens a moment after the test's peer does.
+    wait_until(lambda: {"learner", "robot_sim"} <= set(api.get("/api/system").json()["services"]),
+               20, "the study server sees learner and robot_sim")
+    assert "committed" in api.get("/api/system").json()["recorder"]
     assert httpx.get(f"{server.url}/api/system").status_code == 401
     s = new_session(api, "L-1", protocol="ex1b")
     sid = s["id"]
