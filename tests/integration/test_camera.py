@@ -77,6 +77,7 @@ class BridgeTap:
         self._call(self.bridge.close)
         self.loop.call_soon_threadsafe(self.loop.stop)
         self.thread.join(10)
+        self.loop.close()
         self.engine.dispose()
 
 
