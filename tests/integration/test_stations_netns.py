@@ -1,0 +1,364 @@
+"""Two booths, a compute host and the lab host, as Linux network namespaces: the stations and the
+learner pool across real hosts (issue 10, item 5).
+
+Namespaces (unique per run, removed in the fixture's teardown): ``lab`` holds a bridge, the
+Zenoh router and the study server; ``booth-a`` and ``booth-b`` each a robot_sim and a cue_fusion
+tailing its own OpenFace CSV (written live by the test: booth-a's frames are numbered from
+1,000,000, booth-b's from 1); ``compute`` two learners. Each namespace is joined to the bridge
+by a veth pair, with a 10.77.0.x address only inside these namespaces. Two tablets (WebSocket
+clients, from a thread inside ``lab``) run two Ex.1A sessions at once, one per booth.
+Shown: one ``state`` per (episode, step) and one ``action`` per request; no face frame of
+booth-a in session B; after a SIGKILL of session A's learner and a resume, A finishes on the
+other learner; after a SIGKILL of booth-a's robot, session B is untouched.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from services.common.polling import wait_until
+from tests.cue_fusion.conftest import AU_R, header, header_line
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+ROOT = Path(__file__).resolve().parents[2]
+TOKEN = "netns-token-0123456789abcdef"
+NET = "10.77.0"
+ROUTER = f"tcp/{NET}.1:7447"
+SERVER = f"http://{NET}.1:8000"
+CLONE_NEWNET = 0x40000000
+A_FRAMES = 1_000_000
+"""booth-a's OpenFace frame numbers start here (booth-b's at 1)."""
+
+
+def _cannot() -> str | None:
+    if os.geteuid() != 0:
+        return "network namespaces need root (CI runs as root)"
+    if shutil.which("ip") is None:
+        return "no `ip` command (iproute2)"
+    probe = f"lunaa-probe-{os.getpid()}"
+    made = subprocess.run(["ip", "netns", "add", probe], capture_output=True, text=True)
+    if made.returncode != 0:
+        return f"cannot create a network namespace: {made.stderr.strip()}"
+    subprocess.run(["ip", "netns", "del", probe], capture_output=True)
+    return None
+
+
+def ip(*args: str, ns: str | None = None) -> None:
+    cmd = (["ip", "netns", "exec", ns, "ip"] if ns else ["ip"]) + list(args)
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    assert done.returncode == 0, f"{' '.join(cmd)}: {done.stderr}"
+
+
+class Hosts:
+    """The four namespaces, their links and the processes started in them."""
+
+    def __init__(self, tmp: Path) -> None:
+        tag = str(os.getpid() % 100000)
+        self.ns = {h: f"lunaa-{h}-{tag}" for h in ("lab", "booth-a", "booth-b", "compute")}
+        self.tag = tag
+        self.tmp = tmp
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.made: list[str] = []
+
+    def build(self) -> None:
+        for ns in self.ns.values():
+            ip("netns", "add", ns)
+            self.made.append(ns)
+            ip("link", "set", "lo", "up", ns=ns)
+        lab = self.ns["lab"]
+        ip("link", "add", "br0", "type", "bridge", ns=lab)
+        ip("addr", "add", f"{NET}.1/24", "dev", "br0", ns=lab)
+        ip("link", "set", "br0", "up", ns=lab)
+        for i, host in enumerate(("booth-a", "booth-b", "compute"), start=1):
+            near, far = f"lb{i}x{self.tag}", f"lh{i}x{self.tag}"  # at most 15 characters
+            ip("link", "add", near, "type", "veth", "peer", "name", far)
+            ip("link", "set", near, "netns", lab)
+            ip("link", "set", far, "netns", self.ns[host])
+            ip("link", "set", near, "master", "br0", ns=lab)
+            ip("link", "set", near, "up", ns=lab)
+            ip("addr", "add", f"{NET}.{i + 1}/24", "dev", far, ns=self.ns[host])
+            ip("link", "set", far, "up", ns=self.ns[host])
+
+    def start(self, name: str, host: str, *args: str) -> subprocess.Popen[bytes]:
+        lunaa = Path(sys.executable).parent / "lunaa"
+        cli = [str(lunaa)] if lunaa.exists() else [sys.executable, "-m", "services.cli"]
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "LUNAA_EXPERIMENTER_TOKEN": TOKEN,
+               "LUNAA__ROBOT_SIM__ACTION_PACE_S": "0", "LUNAA__ROBOT_SIM__CAMERA": "false"}
+        with open(self.tmp / f"{name}.log", "wb") as log:
+            p = subprocess.Popen(["ip", "netns", "exec", self.ns[host], *cli, *args],
+                                 stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
+        self.procs[name] = p
+        return p
+
+    def service(self, name: str, host: str, service: str, *args: str) -> None:
+        self.start(name, host, "service", service, "--mode", "client", "--connect", ROUTER,
+                   *args)
+
+    def kill(self, name: str) -> None:
+        p = self.procs[name]
+        p.send_signal(signal.SIGKILL)
+        p.wait(10)
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}"
+                         for p in sorted(self.tmp.glob("*.log")))
+
+    def close(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.terminate()
+        for p in self.procs.values():
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+        for ns in reversed(self.made):  # deleting a namespace removes its ends of the links
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+def in_netns(ns: str) -> ThreadPoolExecutor:
+    """Worker threads inside namespace ``ns`` (a socket belongs to its creator's namespace, and
+    threads they start inherit it): the test's HTTP and WebSocket clients stand in the lab."""
+    libc = ctypes.CDLL(None, use_errno=True)
+
+    def enter() -> None:
+        fd = os.open(f"/var/run/netns/{ns}", os.O_RDONLY)
+        try:
+            if libc.setns(fd, CLONE_NEWNET) != 0:
+                raise OSError(ctypes.get_errno(), f"setns {ns}")
+        finally:
+            os.close(fd)
+
+    return ThreadPoolExecutor(8, thread_name_prefix=f"in-{ns}", initializer=enter)
+
+
+class FaceCsv:
+    """A live OpenFace CSV: 30 rows per second while the test runs."""
+
+    def __init__(self, path: Path, first_frame: int) -> None:
+        self.path, self.frame = path, first_frame
+        self.cols = header()
+        path.write_text(header_line(self.cols))
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        t0 = time.monotonic()
+        while not self.stop.wait(1 / 30):
+            values = {c: 0.0 for c in self.cols}
+            values.update({"frame": self.frame, "timestamp": round(time.monotonic() - t0, 3),
+                           "confidence": 0.98, "success": 1, "face_id": 0})
+            values.update({f"{a}_r": 1.0 + (self.frame % 7) / 7 for a in AU_R})
+            with open(self.path, "a") as f:
+                f.write(", ".join(str(values[c]) for c in self.cols) + "\n")
+            self.frame += 1
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(5)
+
+
+def choose(frame: dict[str, Any]) -> int:
+    """The right advice for Ex.1A's sorting (HIGH -> box 1, LOW -> box 2) by state name."""
+    weight, _, where = str(frame.get("state_name") or "").partition("/")
+    names = {o["name"]: o["id"] for o in frame["options"]}
+    if weight == "EMPTY":
+        return names["GRASP"] if where == "AT-OBJECT" else names["GO-TO-OBJECT"]
+    box = "1" if weight == "HIGH" else "2"
+    return names["DROP"] if where == f"AT-BOX-{box}" else names[f"GO-TO-BOX-{box}"]
+
+
+class Tablet:
+    """A participant's tablet (WebSocket client) answering every advice request at once,
+    except the one ``hold`` picks: that one waits for ``release`` (None: never answered)."""
+
+    def __init__(self, lab: ThreadPoolExecutor, join_code: str,
+                 hold: Callable[[dict[str, Any]], bool]) -> None:
+        from tests.study_server.conftest import tablet
+
+        self.ws = lab.submit(lambda: tablet(SERVER, join_code).__enter__()).result()
+        self.hold = hold
+        self.held = threading.Event()
+        self.release: threading.Event | None = None
+        self.held_request: str | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        with contextlib.suppress(Exception):  # the socket closes at the end
+            while True:
+                f = json.loads(self.ws.recv())
+                if f.get("type") != "advice_request" or f["request_id"] == self.held_request:
+                    continue
+                if not self.held.is_set() and self.hold(f):
+                    self.held_request = f["request_id"]
+                    self.held.set()
+                    if self.release is None:
+                        continue  # never answered (its learner dies)
+                    self.release.wait()
+                now = time.time() * 1e3
+                self.ws.send(json.dumps({"type": "advice", "request_id": f["request_id"],
+                                         "action": choose(f), "response_time_ms": 800.0,
+                                         "options_shown_at_ms": now - 800.0,
+                                         "client_sent_at_ms": now}))
+
+    def close(self) -> None:
+        self.ws.close()
+        self.thread.join(5)
+
+
+@pytest.fixture()
+def hosts(tmp_path: Path) -> Iterator[Hosts]:
+    reason = _cannot()
+    if reason is not None:
+        pytest.skip(reason)
+    h = Hosts(tmp_path)
+    try:
+        h.build()
+        yield h
+    finally:
+        h.close()
+
+
+def events(api: Callable[..., Any], sid: str, topic: str) -> list[dict[str, Any]]:
+    r = api("GET", f"/api/sessions/{sid}/events", params={"topic": topic, "limit": 10000})
+    return [e["payload"] for e in r.json()]
+
+
+def test_two_booths_two_learners_across_hosts(hosts: Hosts, tmp_path: Path) -> None:
+    face_a = FaceCsv(tmp_path / "booth-a.csv", A_FRAMES)
+    face_b = FaceCsv(tmp_path / "booth-b.csv", 1)
+    lab = in_netns(hosts.ns["lab"])
+    client = lab.submit(httpx.Client, base_url=SERVER, timeout=10,
+                        headers={"Authorization": f"Bearer {TOKEN}"}).result()
+
+    def api(method: str, path: str, **kw: Any) -> httpx.Response:
+        return lab.submit(client.request, method, path, **kw).result()
+
+    tablets: list[Tablet] = []
+    try:
+        hosts.start("router", "lab", "router", "--listen", ROUTER)
+        hosts.start("study_server", "lab", "serve", "--mode", "client", "--connect", ROUTER,
+                    "--db", str(tmp_path / "lab.db"), "--host", f"{NET}.1", "--port", "8000")
+        for booth in ("a", "b"):
+            hosts.service(f"robot-{booth}", f"booth-{booth}", "robot_sim", "--sim", "logic",
+                          "--station", f"booth-{booth}")
+            hosts.service(f"face-{booth}", f"booth-{booth}", "cue_fusion", "--station",
+                          f"booth-{booth}", "--openface-csv", str(tmp_path / f"booth-{booth}.csv"))
+        hosts.service("learner-1", "compute", "learner")
+        hosts.service("learner-2", "compute", "learner")
+
+        def up() -> bool:
+            try:
+                st = {s["name"]: s for s in api("GET", "/api/stations").json()}
+                n = len(api("GET", "/api/learners").json())
+            except httpx.HTTPError:
+                return False
+            return n == 2 and all(st.get(b, {}).get("services", {}).keys() >=
+                                  {"robot_sim", "cue_fusion"} for b in ("booth-a", "booth-b"))
+        wait_until(up, 60, "both booths and both learners on the lab's study server")
+
+        sids = {}
+        for booth in ("a", "b"):
+            p = api("POST", "/api/participants", json={"code": f"netns-{booth}"}).json()
+            s = api("POST", "/api/sessions", json={"participant_id": p["id"], "protocol": "ex1a",
+                                                   "station": f"booth-{booth}"})
+            assert s.status_code == 201, s.text
+            sids[booth] = s.json()
+        a, b = sids["a"]["id"], sids["b"]["id"]
+        # a second session on a busy booth is refused
+        tab_a = Tablet(lab, sids["a"]["join_code"], lambda f: f["episode"] >= 2)
+        tab_b = Tablet(lab, sids["b"]["join_code"], lambda f: f["episode"] >= 5)
+        tab_b.release = threading.Event()
+        tablets += [tab_a, tab_b]
+        for sid in (a, b):
+            r = api("POST", f"/api/sessions/{sid}/start")
+            assert r.status_code == 200, r.text
+        late = api("POST", "/api/sessions", json={"participant_id": sids["a"]["participant_id"],
+                                                  "protocol": "ex1a", "station": "booth-a"})
+        assert late.status_code == 409, late.text
+        learner_a = api("GET", f"/api/sessions/{a}").json()["learner"]
+        learner_b = api("GET", f"/api/sessions/{b}").json()["learner"]
+        assert learner_a and learner_b and learner_a != learner_b  # one session each
+
+        # session A's learner dies while A waits for advice; pause, resume: the other takes it
+        wait_until(tab_a.held.is_set, 60, "session A to reach episode 2")
+        name_a = next(n for n in ("learner-1", "learner-2")
+                      if str(hosts.procs[n].pid) in learner_a)
+        hosts.kill(name_a)
+        assert api("POST", f"/api/sessions/{a}/pause").status_code == 200
+        wait_until(lambda: [x["instance"] for x in api("GET", "/api/learners").json()]
+                   == [learner_b], 30, "the dead learner's token to go")
+        r = api("POST", f"/api/sessions/{a}/resume")
+        assert r.status_code == 200 and r.json()["learner"] == learner_b, r.text
+        wait_until(lambda: api("GET", f"/api/sessions/{a}").json()["status"] == "finished", 120,
+                   "session A to finish on the other learner")
+
+        # booth-a's robot dies; session B (held at episode 5 meanwhile) goes on untouched
+        wait_until(tab_b.held.is_set, 60, "session B to reach episode 5")
+        hosts.kill("robot-a")
+        tab_b.release.set()
+        wait_until(lambda: api("GET", f"/api/sessions/{b}").json()["status"] == "finished", 120,
+                   "session B to finish")
+
+        # --- the record ---------------------------------------------------------------------
+        for sid, resumed in ((a, True), (b, False)):
+            states = Counter((s["episode"], s["step"]) for s in events(api, sid, "state"))
+            twice = {k: n for k, n in states.items() if n > 1}
+            if resumed:  # the robot sends its current state again for the new learner, once
+                assert len(twice) == 1 and set(twice.values()) == {2}, twice
+            else:
+                assert not twice, twice
+            assert max(e for e, _ in states) == 19  # all 20 episodes of Ex.1A
+            requests = [r["request_id"] for r in events(api, sid, "advice_request")]
+            acted = Counter(x["request_id"] for x in events(api, sid, "action")
+                            if x["request_id"] is not None)
+            assert all(n == 1 for n in acted.values()), acted
+            unanswered = [r for r in requests if r not in acted]
+            # only the request pending when its learner was killed got no action
+            assert unanswered == ([tab_a.held_request] if resumed else []), unanswered
+            assert set(acted) <= set(requests)
+        frames_a = [f["frame"] for f in events(api, a, "face_aus")]
+        frames_b = [f["frame"] for f in events(api, b, "face_aus")]
+        assert frames_a and frames_b, "each session's advice windows took its booth's frames"
+        assert all(f >= A_FRAMES for f in frames_a)
+        assert all(f < A_FRAMES for f in frames_b), "a face frame of booth-a in session B"
+        handed = [c for c in events(api, a, "control") if c.get("replaces_learner")]
+        assert [(c["command"], c["learner"], c["replaces_learner"]) for c in handed] == [
+            ("resume", learner_b, learner_a)]
+        controls_b = events(api, b, "control")
+        assert {c["learner"] for c in controls_b} == {learner_b}
+        assert {c["station"] for c in controls_b} == {"booth-b"}
+        stations = {s["name"]: s for s in api("GET", "/api/stations").json()}
+        assert "robot_sim" not in stations["booth-a"]["services"]  # its robot is gone
+        assert not stations["booth-b"]["busy"]
+    except BaseException:
+        print(hosts.logs())
+        raise
+    finally:
+        for t in tablets:
+            t.close()
+        lab.submit(client.close).result()
+        lab.shutdown()
+        face_a.close()
+        face_b.close()
