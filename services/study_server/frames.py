@@ -14,7 +14,7 @@ from typing import Annotated, Any, ClassVar, Literal
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from services.common.messages import RequestId, summarise
-from storage.models import COMMANDS
+from storage.models import COMMANDS, FINAL_STATUSES
 
 #: Command -> the status it leads to (from storage's one table of transitions).
 STATUS_AFTER = {command: after for command, (_from, after) in COMMANDS.items()}
@@ -190,8 +190,10 @@ class TabletView:
             return [{"type": "episode", "episode": p.get("episode"), "return": p.get("return"),
                      "feedback_shown": True, "success": p.get("success")}]
         if topic == "control":
+            # A stopped or finished session stays so: the ``stop`` the server puts on the bus
+            # after marking it ``finished`` (so the services free it) leaves the end screen be.
             status = STATUS_AFTER.get(str(p.get("command")))
-            if status is None:
+            if status is None or self.status in FINAL_STATUSES:
                 return []
             self.status = status
             if status == "stopped":
@@ -203,7 +205,7 @@ class TabletView:
         """A message straight from Zenoh, not yet committed: an advice request is shown now when
         it names its state (the learner copies it from the robot's), else its committed copy,
         which follows the robot's committed state, is waited for."""
-        if topic != "advice_request" or self.status in ("stopped", "finished"):
+        if topic != "advice_request" or self.status in FINAL_STATUSES:
             return []
         known = self._state.get("state_id") == p.get("state_id") and self._state.get("state_name")
         if not (p.get("state_name") or known):
@@ -218,7 +220,7 @@ class TabletView:
 
     def set_status(self, status: str) -> None:
         self.status = status
-        if status in ("stopped", "finished"):
+        if status in FINAL_STATUSES:
             self.pending = None
 
     def _answered(self, request_id: Any) -> None:

@@ -83,3 +83,16 @@ def test_refused_advice_raises_a_typed_error_whose_frame_carries_its_code() -> N
         assert err.frame()["code"] == ErrorCode.TOO_BIG == "too_big"
     else:
         raise AssertionError("FrameTooBig not raised")
+
+
+def test_a_finished_session_stays_finished_after_the_servers_stop() -> None:
+    view = TabletView("running", feedback=False)
+    view.apply("advice_request", _request("r8"))
+    view.set_status("finished")  # the server marked it finished, then put a stop on the bus
+    assert view.apply("control", {"session_id": "s", "command": "stop"}) == []
+    assert view.status == "finished" and view.pending is None
+    running = TabletView("running", feedback=False)  # an experimenter's stop still stops
+    assert running.apply("control", {"session_id": "s", "command": "stop"}) == [
+        {"type": "status", "status": "stopped"}]
+    assert running.apply("control", {"session_id": "s", "command": "resume"}) == []
+    assert running.status == "stopped"
