@@ -28,6 +28,10 @@ TUNED_SELF_CONFIDENCE: dict[str, tuple[float, float]] = {
 #: grid); the gridworld's values were tuned for a 100-episode gridworld and never act within
 #: Ex.1's 20 episodes. Variants missing here fall back to the gridworld's.
 TUNED_SELF_CONFIDENCE_SORTING: dict[str, tuple[float, float]] = {
+    # lunaa replay --tune, 24 simulated Ex.1A/B sessions (participant seed 1000), replay seed
+    # 1000, 20 seeds x 20 evaluation runs; see docs/REPLAY.md
+    "t-sc": (3.0, 1.0),
+    "lunaa-cr": (3.0, 0.02),
 }
 
 TUNED_BY_TASK: dict[str, dict[str, tuple[float, float]]] = {

@@ -80,23 +80,24 @@ def test_replay_cli_statistics_skips_and_resume(engine: Engine, db_url: str,
     assert "partial" in reasons[broken["partial"]]
     assert "gone" in reasons[broken["unknown"]]
     assert f"skipped {broken['corrupt']}" in res.stderr
-    # The false colour prior: consistency and retro-optimality beat time-dependent
-    # self-confidence on every participant, and LUNAA-CR beats policy-only, on the primary
-    # score (episodes to convergence, lower is better) and the secondary (mean return, higher).
+    # The false colour prior: with the sorting task's tuned self-confidence (T-SC switches to
+    # its Q after 3 episodes) LUNAA-CR is never slower than T-SC and both beat policy-only, on
+    # the primary score (episodes to convergence, lower is better) and the secondary (mean
+    # return, higher); docs/REPLAY.md reports the same tie on simulated participants.
     assert all(t["metric"] in ("episodes_to_convergence", "mean_return") for t in summary["tests"])
     tests = {(t["metric"], t["test"], t["a"], t["b"]): t for t in summary["tests"]}
+    assert len(tests) == len(summary["tests"]) == 6
     w = tests[("episodes_to_convergence", "wilcoxon", "lunaa-cr", "t-sc")]
-    assert w["n"] == N_SESSIONS and w["p"] < 0.05 and w["median_a"] < w["median_b"]
+    assert w["n"] == N_SESSIONS and w["median_a"] <= w["median_b"]
     cr, tsc = (summary["variants"][v]["per_session"] for v in ("lunaa-cr", "t-sc"))
     assert all(cr[s] <= tsc[s] for s in good)
-    m = tests[("episodes_to_convergence", "mann-whitney-u", "lunaa-cr", "policy")]
-    assert m["p"] < 0.05 and m["median_a"] < m["median_b"]
-    w = tests[("mean_return", "wilcoxon", "lunaa-cr", "t-sc")]
-    assert w["n"] == N_SESSIONS and w["p"] < 0.05 and w["median_a"] > w["median_b"]
+    for a in ("lunaa-cr", "t-sc"):
+        m = tests[("episodes_to_convergence", "mann-whitney-u", a, "policy")]
+        assert m["p"] < 0.05 and m["median_a"] < m["median_b"], m
+        m = tests[("mean_return", "mann-whitney-u", a, "policy")]
+        assert m["p"] < 0.05 and m["median_a"] > m["median_b"], m
     cr, tsc = (summary["variants"][v]["per_session_mean_return"] for v in ("lunaa-cr", "t-sc"))
     assert all(cr[s] >= tsc[s] for s in good)
-    m = tests[("mean_return", "mann-whitney-u", "lunaa-cr", "policy")]
-    assert m["p"] < 0.05 and m["median_a"] > m["median_b"]
     assert summary["participants"][0]["share_incorrect"] > 0.1
     for png in ("curves.png", "sessions.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
