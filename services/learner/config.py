@@ -15,12 +15,11 @@ TUNED_SELF_CONFIDENCE: dict[str, tuple[float, float]] = {
     "t-sc": (10.0, 0.02),
     "lunaa-cr": (60.0, 0.1),
     "lunaa-bcr": (40.0, 0.02),
-    # tuned without rejection (the earlier default); retuning them: docs/REPRODUCTION.md
-    "lunaa-c": (40.0, 0.2),
-    "lunaa-r": (20.0, 0.01),
-    "lunaa-b": (80.0, 0.01),
-    "lunaa-bc": (80.0, 0.01),
-    "lunaa-br": (80.0, 0.01),
+    "lunaa-c": (40.0, 0.5),
+    "lunaa-r": (20.0, 0.02),
+    "lunaa-b": (40.0, 0.02),
+    "lunaa-bc": (40.0, 0.02),
+    "lunaa-br": (40.0, 0.02),
 }
 
 #: Per-variant self-confidence of the sorting task (Ex.1/Ex.2), found by ``lunaa replay
