@@ -352,9 +352,10 @@ class RobotSession:
     def _frame_message(self, data: bytes, episode: int, step: int,
                        motion: bool = False) -> CameraFrame:
         rs = self.camera
-        assert rs is not None
+        assert rs is not None and isinstance(self.env, SortingEnv)
+        width, height = self.env.image_size  # the picture's own size, whatever the settings say
         return CameraFrame(session_id=self.session_id, episode=episode, step=step,
-                           width=rs.camera_width, height=rs.camera_height,
+                           width=width, height=height,
                            encoding=rs.camera_encoding, motion=motion,
                            data_b64=base64.b64encode(data).decode())
 

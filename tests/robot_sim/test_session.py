@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import io
 
 import pytest
 
@@ -27,7 +28,14 @@ LOGIC = RobotSimSettings(sim="logic", camera=True)
 
 def session(plan: TaskPlan, sid: str = "s", camera: RobotSimSettings | None = None,
             ) -> RobotSession:
-    return RobotSession(sid, plan, plan.make_env(LOGIC), seed=1, camera=camera)
+    return RobotSession(sid, plan, plan.make_env(camera or LOGIC), seed=1, camera=camera)
+
+
+def image_size(frame: CameraFrame) -> tuple[int, int]:
+    """The decoded picture's (width, height)."""
+    from PIL import Image
+
+    return Image.open(io.BytesIO(base64.b64decode(frame.data_b64))).size
 
 
 def act(rs: RobotSession, action: int, **kw: object) -> Action:
@@ -123,6 +131,7 @@ def test_a_frame_of_every_state_entered_before_the_state() -> None:
     assert isinstance(first, CameraFrame) and (first.episode, first.step) == (0, 0)
     assert first.encoding == "jpeg" and not first.motion
     assert (first.width, first.height) == (LOGIC.camera_width, LOGIC.camera_height)
+    assert image_size(first) == (first.width, first.height)  # the schematic is drawn that size
     assert base64.b64decode(first.data_b64)[:2] == b"\xff\xd8"  # JPEG
     out = rs.handle_action(act(rs, GO_TO_OBJECT))
     assert [type(m) for m in out] == [Transition, CameraFrame, State]
@@ -137,7 +146,11 @@ def test_a_frame_of_every_state_entered_before_the_state() -> None:
     frame = rs2.begin()[0]
     assert isinstance(frame, CameraFrame) and frame.encoding == "png"
     assert base64.b64decode(frame.data_b64)[:8] == b"\x89PNG\r\n\x1a\n"
-    assert (frame.width, frame.height) == (64, 48)
+    assert (frame.width, frame.height) == image_size(frame) == (64, 48)
+    # A frame's size is its picture's, even where the env was made at another size
+    other = RobotSession("s", plan, plan.make_env(LOGIC), seed=1, camera=png).begin()[0]
+    assert isinstance(other, CameraFrame)
+    assert (other.width, other.height) == image_size(other) == (640, 480)
     assert [type(m) for m in session(plan).begin()] == [State]  # camera off
     assert isinstance(rs.env, SortingEnv)
 
