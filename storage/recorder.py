@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import queue
 import signal
@@ -155,9 +154,10 @@ class Recorder:
         mono_ns, wall_ms = time.monotonic_ns(), time.time() * 1000.0
         key = str(sample.key_expr)
         try:
-            raw = sample.payload.to_bytes()
-            sk, _msg = decode_sample(key, raw)
-            payload = json.loads(raw)
+            sk, msg = decode_sample(key, sample.payload.to_bytes())
+            # The validated message is stored, not the raw JSON: unknown fields are dropped
+            # and defaults filled in, so what the log holds is what the services read.
+            payload = msg.model_dump(mode="json", by_alias=True)
         except DecodeError as err:
             self.rejects.reject_error(err, key)
             return

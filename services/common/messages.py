@@ -29,6 +29,11 @@ StateId = Annotated[int, Field(ge=0, description="Index of a state in the env's 
 RequestId = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
 Unit = Annotated[float, Field(ge=0.0, le=1.0)]
 Source = Literal["advice", "advice_module", "policy"]
+#: Names of protocols (files in the protocol directory, without suffix): never a path.
+PROTOCOL_NAME_PATTERN = r"^[a-z0-9][a-z0-9_\-]*$"
+ProtocolName = Annotated[str, Field(min_length=1, max_length=64, pattern=PROTOCOL_NAME_PATTERN)]
+#: Integers on the wire fit a signed 64-bit column (SQLite, PostgreSQL ``BIGINT``).
+INT64_MAX = 2**63 - 1
 
 
 def now_ms() -> float:
@@ -41,9 +46,13 @@ def new_request_id() -> str:
 
 
 class Message(BaseModel):
-    """Fields every payload carries. Unknown fields are ignored (see docs/PROTOCOL.md)."""
+    """Fields every payload carries. Unknown fields are ignored (see docs/PROTOCOL.md).
 
-    model_config = ConfigDict(extra="ignore", frozen=True, populate_by_name=True)
+    NaN and Infinity are refused in every float, and every integer (nested ones included)
+    must fit 64 bits: such values cannot be stored or sent to pages as JSON."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True, populate_by_name=True,
+                              allow_inf_nan=False)
     topic: ClassVar[Topic]
 
     schema_version: Literal[1] = SCHEMA_VERSION
@@ -63,7 +72,19 @@ class Message(BaseModel):
             raise PydanticCustomError("bad_schema_version", "schema_version is missing")
         if isinstance(data.get("schema_version"), bool):
             raise PydanticCustomError("bad_schema_version", "schema_version must be an integer")
+        if _has_huge_int(data):
+            raise PydanticCustomError("int_too_big", "an integer does not fit 64 bits")
         return data
+
+
+def _has_huge_int(value: Any) -> bool:
+    if isinstance(value, int):
+        return not -INT64_MAX - 1 <= value <= INT64_MAX
+    if isinstance(value, dict):
+        return any(_has_huge_int(v) for v in value.values())
+    if isinstance(value, list):
+        return any(_has_huge_int(v) for v in value)
+    return False
 
 
 class Control(Message):
@@ -71,8 +92,9 @@ class Control(Message):
 
     topic: ClassVar[Topic] = Topic.CONTROL
     command: Literal["start", "pause", "resume", "stop"]
-    protocol: str | None = None
-    """Protocol name (``ex1a``, ``ex1b``, ``ex2`` or a lab's own); required for ``start``."""
+    protocol: ProtocolName | None = None
+    """Protocol name (``ex1a``, ``ex1b``, ``ex2`` or a lab's own file in the protocol
+    directory); required for ``start``. A name, never a path: services look it up by name."""
     variant: str | None = None
     """Learner variant (``lunaa-bcr``, ``t-sc``, ...); None means the protocol's default."""
     seed: int | None = None

@@ -39,8 +39,10 @@ _INPUT_TOPICS = (Topic.CONTROL, Topic.STATE, Topic.ADVICE, Topic.CERTAINTY, Topi
 def session_rules(protocol: Any, settings: Settings) -> tuple[SessionRules, bool, str | None]:
     """The learner's share of a protocol: advice phase, timeouts, rejection, default variant."""
     timeout = settings.learner.advice_timeout_ms or protocol.advice.timeout_ms
+    n_states, n_actions = protocol.task_size()
     rules = SessionRules(advice_episodes=protocol.advice.episodes, advice_timeout_ms=timeout,
-                         certainty_wait_ms=settings.learner.certainty_wait_ms)
+                         certainty_wait_ms=settings.learner.certainty_wait_ms,
+                         n_states=n_states, n_actions=n_actions)
     return rules, bool(protocol.may_reject_advice), protocol.default_variant
 
 
@@ -91,7 +93,10 @@ class LearnerNode:
     def _start(self, sid: str, c: Control) -> None:
         from services.protocols import load_protocol_cached  # the protocol files, validated
 
-        protocol = load_protocol_cached(c.protocol or "", self.settings.protocol_dir)
+        try:
+            protocol = load_protocol_cached(c.protocol or "", self.settings.protocol_dir)
+        except Exception as exc:  # noqa: BLE001 - a bad protocol rejects this start only
+            raise Rejected("bad_protocol", f"{c.protocol!r}: {exc}") from None
         rules, may_reject, default = session_rules(protocol, self.settings)
         variant = c.variant or default or self.settings.learner.default_variant or "lunaa-bcr"
         config = variant_config(variant, reject_advice=may_reject, task=protocol.task)

@@ -42,6 +42,11 @@ class SessionRules:
     certainty_wait_ms: float = LearnerSettings.model_fields["certainty_wait_ms"].default
     """How long to wait for cue_fusion's b_i after the advice before using b_i = 1 (default:
     the learner settings', 250 ms, the one in effect; declared once there)."""
+    n_states: int | None = None
+    """States of the protocol's task: a state id at or above is refused (the tables grow
+    with the ids they see, so an unbounded id would exhaust memory). None: no bound."""
+    n_actions: int | None = None
+    """Actions of the protocol's task: an action id at or above is refused. None: no bound."""
 
 
 @dataclass
@@ -79,9 +84,19 @@ class LearnerSession:
         self.rng = np.random.default_rng(self.seed)
 
     # --- table capacity: states and actions are learnt from the robot's messages ------------
+    def _check_ids(self, states: tuple[int, ...], actions: list[int] | tuple[int, ...]) -> None:
+        n_s, n_a = self.rules.n_states, self.rules.n_actions
+        if n_s is not None and max(states) >= n_s:
+            raise Rejected("state_out_of_range",
+                           f"state {max(states)} is not in the task (0..{n_s - 1})")
+        if n_a is not None and actions and max(actions) >= n_a:
+            raise Rejected("action_out_of_range",
+                           f"action {max(actions)} is not in the task (0..{n_a - 1})")
+
     def _ensure(self, state: int, actions: list[int]) -> None:
         if self._actions_of.get(state) == actions:
             return  # the usual case: a state seen before offers the same actions
+        self._check_ids((state,), actions)
         self._actions_of[state] = list(actions)
         a = self.agent
         n_s = max(a.valid.shape[0], state + 1)
@@ -221,6 +236,7 @@ class LearnerSession:
                            f"transition for state {msg.state_id} action {msg.action} does not "
                            "follow the learner's last action")
         s2 = msg.next_state_id
+        self._check_ids((s2,), ())
         if s2 >= self.agent.valid.shape[0]:
             self.agent.grow(s2 + 1, self.agent.valid.shape[1])
         # A next state never seen has Q = 0 for all its actions (Algorithm 1, line 1): value 0.

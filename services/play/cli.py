@@ -21,16 +21,22 @@ def register(sub: Any) -> None:
                    help="time factor: 2 = twice as fast, 0 = as fast as possible")
     p.add_argument("--start-episode", type=int, default=None, help="seek to this episode first")
     p.add_argument("--topics", default=None,
-                   help="comma-separated topics to play (default: all but tables)")
+                   help="comma-separated topics to play (default: all but tables and control)")
     p.add_argument("--as-session", default=None,
-                   help="publish under this session id instead (the payloads are rewritten)")
+                   help="publish under this session id (default: a fresh play-... id); an id "
+                        "the study database holds is refused, so a live record is never "
+                        "appended to")
+    p.add_argument("--with-control", action="store_true",
+                   help="republish the recorded control messages too (they start, pause and "
+                        "stop a running learner and robot_sim in the target session)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint (default: the lunaa up router)")
     p.add_argument("--mode", choices=["peer", "client"], default="client")
     p.set_defaults(func=run_play)
 
 
-def _load(db_url: str, session_id: str) -> list[tuple[int, int, str, dict[str, Any]]]:
+def _load(db_url: str, session_id: str,
+          target: str) -> list[tuple[int, int, str, dict[str, Any]]]:
     from storage import repo
     from storage.db import open_existing, session_factory
 
@@ -39,6 +45,10 @@ def _load(db_url: str, session_id: str) -> list[tuple[int, int, str, dict[str, A
         with session_factory(engine)() as db:
             if repo.get_session(db, session_id=session_id) is None:
                 raise UsageError(f"no session {session_id!r} in {db_url}")
+            if repo.get_session(db, session_id=target) is not None:
+                # The recorder would append the replay to that session's record.
+                raise UsageError(f"session {target!r} exists in {db_url}: play publishes into "
+                                 "a new session id (leave out --as-session for a fresh one)")
             return [(r["seq"], r["mono_ns"], r["topic"], r["payload"])
                     for r in repo.iter_export_rows(db, session_id=session_id)]
     finally:
@@ -52,7 +62,7 @@ def _commands(out: queue.Queue[str]) -> None:
 
 def run_play(args: argparse.Namespace) -> int:
     from services.common import bus
-    from services.common.keys import TOPICS, Topic, validate_session_id
+    from services.common.keys import TOPICS, Topic, new_session_id, validate_session_id
     from services.common.messages import model_for
     from services.common.settings import load_settings
 
@@ -62,10 +72,17 @@ def run_play(args: argparse.Namespace) -> int:
         unknown = sorted(topics - set(TOPICS))
         if unknown:
             raise UsageError(f"unknown topic(s) {', '.join(unknown)}; known: {', '.join(TOPICS)}")
+        if Topic.CONTROL.value in topics and not args.with_control:
+            raise UsageError("--topics control needs --with-control")
     else:
-        topics = frozenset(TOPICS) - {Topic.TABLES.value}
-    target = validate_session_id(args.as_session or args.session)
-    player = Player(with_episodes(_load(args.db, args.session)), args.speed, topics)
+        topics = frozenset(TOPICS) - {Topic.TABLES.value, Topic.CONTROL.value}
+        if args.with_control:
+            topics |= {Topic.CONTROL.value}
+    try:
+        target = validate_session_id(args.as_session or new_session_id("play"))
+    except ValueError as exc:
+        raise UsageError(f"--as-session: {exc}") from None
+    player = Player(with_episodes(_load(args.db, args.session, target)), args.speed, topics)
     if not player.events:
         raise UsageError(f"session {args.session!r} has no events to play")
     now = time.monotonic()

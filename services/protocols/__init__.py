@@ -14,6 +14,7 @@ from services.protocols.models import (
     load_protocol,
     load_protocol_cached,
     load_protocol_file,
+    load_protocol_named,
     parse_protocol,
     planned_episodes,
     protocol_dirs,
@@ -22,6 +23,6 @@ from services.protocols.models import (
 __all__ = [
     "AdvicePhase", "Box", "GridworldTask", "PlannedEpisode", "Protocol", "ProtocolError", "Run",
     "SortObject", "UnknownProtocol", "list_protocols", "load_protocol", "load_protocol_cached",
-    "load_protocol_file",
-    "parse_protocol", "planned_episodes", "protocol_dirs",
+    "load_protocol_file", "load_protocol_named", "parse_protocol", "planned_episodes",
+    "protocol_dirs",
 ]

@@ -13,12 +13,13 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from services.common.messages import PROTOCOL_NAME_PATTERN
 from services.learner.config import variant_config
 
 PACKAGE = "services.protocols"
 ENV_DIR = "LUNAA_PROTOCOL_DIR"
 SUFFIXES = (".yaml", ".yml", ".json")
-NAME = re.compile(r"^[a-z0-9][a-z0-9_\-]*$")
+NAME = re.compile(PROTOCOL_NAME_PATTERN)
 
 Weight = Literal["HIGH", "LOW"]
 """What the arm senses once it lifts an object: the sorting criterion (Sec. IV-B)."""
@@ -258,6 +259,21 @@ class Protocol(_Strict):
         return 3 * (self.n_boxes + 2) if self.task == "sorting" else 0
 
     @property
+    def n_actions(self) -> int:
+        """Sorting: GO-TO-OBJECT, GRASP, DROP and one GO-TO-BOX per box; 0 for a gridworld."""
+        return 3 + self.n_boxes if self.task == "sorting" else 0
+
+    def task_size(self) -> tuple[int, int]:
+        """(states, actions) of the task's Discrete spaces: ids at or above are not its own."""
+        if self.task == "gridworld":
+            from services.robot_sim.gridworld import Action
+            from services.robot_sim.session import load_layout
+
+            assert self.gridworld is not None
+            return load_layout(self.gridworld.layout).n_cells, len(Action)
+        return self.n_states, self.n_actions
+
+    @property
     def n_episodes(self) -> int:
         if self.task == "gridworld":
             return self.gridworld.episodes if self.gridworld else 0
@@ -386,6 +402,18 @@ def load_protocol(name_or_path: str | os.PathLike[str],
     text = os.fspath(name_or_path)
     if "/" in text or os.sep in text or text.endswith(SUFFIXES):
         return load_protocol_file(text)
+    return load_protocol_named(text, directory)
+
+
+def load_protocol_named(name: str, directory: str | os.PathLike[str] | None = None) -> Protocol:
+    """A protocol by name only: a lab directory's file, else a built-in one, never a path.
+
+    What the services use for a name that came over the bus or HTTP: a name that does not
+    match :data:`NAME` (``/dev/zero``, ``../x``) is unknown, so no other file is ever read."""
+    text = str(name)
+    if not NAME.match(text):
+        raise UnknownProtocol(text[:64] or "<empty>",
+                              [("", "not a protocol name (lower-case letters, digits, '_', '-')")])
     lab = _lab_files(directory)
     if text in lab:
         return load_protocol_file(lab[text])
@@ -401,19 +429,18 @@ PROTOCOL_CACHE_S = 10.0
 """How long :func:`load_protocol_cached` reuses a parsed protocol (a lab's edit shows up after)."""
 
 
-def load_protocol_cached(name_or_path: str | os.PathLike[str],
-                         directory: str | os.PathLike[str] | None = None) -> Protocol:
-    """:func:`load_protocol`, parsed at most once per ``PROTOCOL_CACHE_S`` seconds per name.
+def load_protocol_cached(name: str, directory: str | os.PathLike[str] | None = None) -> Protocol:
+    """:func:`load_protocol_named` (a name, never a path), parsed at most once per
+    ``PROTOCOL_CACHE_S`` seconds per name.
 
     For the services' session starts: parsing and validating a YAML file takes tens of ms,
     which would stall every other session of a node's single worker thread. Errors are not
     cached. The returned object is shared: treat it as read-only.
     """
-    return _cached_protocol(os.fspath(name_or_path),
-                            None if directory is None else os.fspath(directory),
+    return _cached_protocol(str(name), None if directory is None else os.fspath(directory),
                             int(time.monotonic() // PROTOCOL_CACHE_S))
 
 
 @functools.lru_cache(maxsize=128)
 def _cached_protocol(name: str, directory: str | None, _epoch: int) -> Protocol:
-    return load_protocol(name, directory)
+    return load_protocol_named(name, directory)

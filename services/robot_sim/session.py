@@ -91,7 +91,8 @@ class TaskPlan:
         return make_sorting_env(rs.sim, **kwargs)
 
 
-def _layout(name: str) -> Layout:
+def load_layout(name: str) -> Layout:
+    """A gridworld layout by name (a file of services/robot_sim/layouts, without .txt)."""
     if name == "default":
         return Layout.load()
     path = resources.files("services.robot_sim").joinpath(f"layouts/{name}.txt")
@@ -119,7 +120,7 @@ def plan_from_protocol(protocol: Protocol, run: int | None = None) -> TaskPlan:
                                        feedback_shown=protocol.feedback_after_episode)
                            for p in planned),
             first_episode=planned[0].index if planned else 0, kind="gridworld",
-            layout=_layout(protocol.gridworld.layout),
+            layout=load_layout(protocol.gridworld.layout),
             max_steps=protocol.max_steps_per_episode)
     objects = {o.id: SortObject(Weight[o.weight], colour=o.colour, filling=o.filling, name=o.id,
                                 mass_kg=o.mass_kg, weight_class=o.weight_class or "",

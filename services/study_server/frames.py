@@ -13,7 +13,7 @@ from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
-from services.common.messages import RequestId, summarise
+from services.common.messages import INT64_MAX, RequestId, summarise
 from storage.models import COMMANDS, FINAL_STATUSES
 
 #: Command -> the status it leads to (from storage's one table of transitions).
@@ -21,7 +21,7 @@ STATUS_AFTER = {command: after for command, (_from, after) in COMMANDS.items()}
 
 
 class _Frame(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class AdviceFrame(_Frame):
@@ -29,14 +29,14 @@ class AdviceFrame(_Frame):
 
     type: Literal["advice"]
     request_id: RequestId
-    action: int = Field(ge=0)
+    action: int = Field(ge=0, le=INT64_MAX)
     response_time_ms: float = Field(ge=0, le=3_600_000)
     """Options shown -> tap, measured in the page with ``performance.now()``."""
     options_shown_at_ms: float | None = Field(default=None, ge=0)
     """Page's wall clock (epoch ms) when every option was visible."""
     client_sent_at_ms: float | None = Field(default=None, ge=0)
-    picture_episode: int | None = Field(default=None, ge=0)
-    picture_step: int | None = Field(default=None, ge=0)
+    picture_episode: int | None = Field(default=None, ge=0, le=INT64_MAX)
+    picture_step: int | None = Field(default=None, ge=0, le=INT64_MAX)
     """(episode, step) of the camera frame on screen when the options appeared (the request's
     own, unless the tablet gave up waiting for it); None: no picture."""
 
@@ -137,6 +137,11 @@ def error(code: ErrorCode, detail: str, *, request_id: str | None = None) -> dic
     return frame
 
 
+#: The fields of an ``action`` the tablet shows (the notice of a rejection or a timeout).
+TABLET_ACTION_FIELDS = ("request_id", "episode", "step", "action", "advised_action", "rejected",
+                        "advice_timed_out")
+
+
 class TabletView:
     """What one tablet knows of its session: status, pending advice request, latest state.
 
@@ -183,7 +188,9 @@ class TabletView:
             return []
         if topic == "action":
             self._answered(p.get("request_id"))
-            return [{"type": "action", **p}]
+            # Only what the page shows: never the learner's internals (t_h, p_reject, beta),
+            # and the frame's own type is set last, so no payload field can override it.
+            return [{**{k: p.get(k) for k in TABLET_ACTION_FIELDS}, "type": "action"}]
         if topic == "episode":
             if not (self.feedback and p.get("feedback_shown")):
                 return []

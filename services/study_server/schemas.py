@@ -7,6 +7,10 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+#: Largest integer a request may carry: ids and sequence numbers are 64-bit columns, so a
+#: bigger one is a 422 (not a 500 from the database driver).
+from services.common.messages import INT64_MAX, PROTOCOL_NAME_PATTERN
+
 ParticipantCode = Annotated[str, Field(min_length=1, max_length=32, pattern=r"^[A-Za-z0-9_-]+$",
                                        description="Pseudonymous code, no names")]
 Name = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
@@ -18,12 +22,12 @@ StationName = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za
 
 
 class _In(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class ParticipantCreate(_In):
     code: ParticipantCode
-    study_id: int | None = Field(default=None, ge=1)
+    study_id: int | None = Field(default=None, ge=1, le=INT64_MAX)
     kind: Literal["real", "simulated"] = "real"
     """``simulated`` for ``lunaa simulate``'s participants (replay, analyze and export filter)."""
 
@@ -38,8 +42,8 @@ class ParticipantPublic(BaseModel):
 
 
 class SessionCreate(_In):
-    participant_id: int = Field(ge=1)
-    protocol: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[a-z0-9][a-z0-9_\-]*$",
+    participant_id: int = Field(ge=1, le=INT64_MAX)
+    protocol: Annotated[str, Field(min_length=1, max_length=64, pattern=PROTOCOL_NAME_PATTERN,
                                    description="Name of a protocol file (GET /api/protocols)")]
     variant: Name | None = None
     """None: the protocol's default variant."""
@@ -76,7 +80,7 @@ class SessionPublic(BaseModel):
 class ControlRequest(_In):
     """Optional body of start/pause/resume/stop."""
 
-    run: int | None = Field(default=None, ge=0)
+    run: int | None = Field(default=None, ge=0, le=INT64_MAX)
     station: StationName | None = None
     """With ``start``: the station to run at, when the session was created without one."""
 

@@ -1,6 +1,8 @@
 """Every payload model encodes and decodes; bad payloads raise DecodeError with a reason."""
 
 import json
+import math
+import typing
 
 import pytest
 from pydantic import ValidationError
@@ -136,3 +138,59 @@ def test_models_are_frozen_and_validate_in_code():
         msg.action = 1  # type: ignore[misc]
     with pytest.raises(ValidationError):
         m.Advice(session_id="x*", request_id="r", action=0, response_time_ms=1)
+
+
+def _has_float(tp: object) -> bool:
+    return tp is float or any(_has_float(a) for a in typing.get_args(tp))
+
+
+def _first_leaf(value: object, new: float) -> object:
+    """``value`` with its first number (in a list or dict, however nested) replaced by ``new``."""
+    if isinstance(value, list) and value:
+        return [_first_leaf(value[0], new), *value[1:]]
+    if isinstance(value, dict) and value:
+        k = next(iter(value))
+        return {**value, k: _first_leaf(value[k], new)}
+    return new
+
+
+FLOAT_FIELDS = [(topic, name) for topic, model in m.TOPIC_MODELS.items()
+                for name, f in model.model_fields.items() if _has_float(f.annotation)]
+
+
+@pytest.mark.parametrize(("topic", "field"), FLOAT_FIELDS)
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_nan_and_infinity_are_refused_in_every_float(topic, field, bad):
+    data = json.loads(m.encode(EXAMPLES[topic]))
+    key = m.TOPIC_MODELS[topic].model_fields[field].alias or field
+    good = dict(data, **{key: _first_leaf(data.get(key), 0.5)})
+    m.decode(topic, json.dumps(good))  # the field takes a finite number here
+    data[key] = _first_leaf(data.get(key), bad)
+    with pytest.raises(DecodeError) as info:
+        m.decode(topic, json.dumps(data))  # json writes NaN / Infinity literals
+    assert info.value.reason == DecodeReason.INVALID and "finite" in str(info.value)
+
+
+def test_every_model_has_float_fields_checked():
+    # t_h, p_reject, beta, capture_ms, q, h, trust, intensities ...: none escapes the check.
+    assert {(Topic.ACTION, "beta"), (Topic.TABLES, "q"), (Topic.FACE_AUS, "intensities"),
+            (Topic.TRUST, "trust")} <= set(FLOAT_FIELDS)
+
+
+@pytest.mark.parametrize(("topic", "bad", "largest"), [
+    (Topic.STATE, {"state_id": 2**63}, {"state_id": 2**63 - 1}),
+    (Topic.STATE, {"actions": [0, 1, 2**64]}, {"actions": [0, 1, 2**63 - 1]}),
+    (Topic.CONTROL, {"seed": -(2**63) - 1}, {"seed": -(2**63)}),
+])
+def test_integers_beyond_64_bits_are_refused(topic, bad, largest):
+    with pytest.raises(DecodeError, match="does not fit 64 bits") as info:
+        m.decode(topic, _payload(topic, **bad))
+    assert info.value.reason == DecodeReason.INVALID
+    m.decode(topic, _payload(topic, **largest))
+
+
+@pytest.mark.parametrize("protocol", ["/dev/zero", "../ex1a", "ex1a.yaml", "Ex1A", "", "a" * 65])
+def test_control_protocol_is_a_name_never_a_path(protocol):
+    with pytest.raises(DecodeError) as info:
+        m.decode("control", _payload(Topic.CONTROL, protocol=protocol))
+    assert info.value.reason == DecodeReason.INVALID and "protocol" in str(info.value)

@@ -171,3 +171,21 @@ def test_an_episode_played_again_from_its_start_drops_the_interrupted_run() -> N
     assert len(ls.agent.xi) == 1
     ls.handle(state(step=0, s=0, actions=[0, 1]), 7.0)
     assert len(ls.agent.xi) == 1
+
+
+def test_ids_beyond_the_task_are_refused_and_tables_do_not_grow() -> None:
+    ls = LearnerSession(SID, variant_config("lunaa-bcr"),
+                        SessionRules(advice_episodes=0, n_states=12, n_actions=5), seed=3)
+    with pytest.raises(Rejected) as info:
+        ls.handle(state(s=10**8), 0.0)
+    assert info.value.reason == "state_out_of_range"
+    with pytest.raises(Rejected) as info:
+        ls.handle(state(s=0, actions=[0, 10**8]), 0.0)
+    assert info.value.reason == "action_out_of_range"
+    assert ls.agent.Q.size == 0  # nothing grown
+    (act,) = ls.handle(state(s=11, actions=[0, 4]), 0.0)  # the task's last ids are fine
+    assert ls.agent.Q.shape == (12, 5)
+    with pytest.raises(Rejected) as info:
+        ls.handle(Transition(session_id=SID, episode=0, step=0, state_id=11, action=act.action,
+                             reward=0, next_state_id=12, done=False), 1.0)
+    assert info.value.reason == "state_out_of_range" and ls.agent.Q.shape == (12, 5)

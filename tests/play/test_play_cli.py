@@ -13,7 +13,7 @@ import pytest
 
 from services.common import bus
 from services.common.keys import ALL_SESSIONS_WILDCARD, build_key
-from services.common.messages import Episode, Message, State, Transition, encode
+from services.common.messages import Control, Episode, Message, State, Transition, encode
 from services.common.polling import wait_until
 from services.common.settings import ZenohSettings
 from storage import repo
@@ -38,8 +38,9 @@ def _record(db_path: Path) -> list[Message]:
         s = repo.create_session(db, participant_id=p.id, protocol="ex1a", variant="t-sc", seed=0)
         s.id = SID  # a stable id for the test
         db.commit()
+        start = Control(session_id=SID, command="start", protocol="ex1a")
         events = [(m.topic.value, json.loads(encode(m)), i * 50_000_000,
-                   1000.0 + i) for i, m in enumerate(messages)]
+                   1000.0 + i) for i, m in enumerate([start, *messages])]
         events.append(("state", {"schema_version": 1, "session_id": SID, "bad": 1}, 10**9, 0.0))
         events.append(("camera", {"schema_version": 1, "session_id": SID, "episode": 2, "step": 0,
                                   "width": 8, "height": 8, "data_len": 99}, 10**9, 0.0))
@@ -80,10 +81,13 @@ def test_play_republishes_in_order_with_filter_seek_and_rename(tmp_path: Path) -
         done = _play(db, endpoint, "--speed", "2")
         elapsed = time.monotonic() - t0
         assert done.returncode == 0, done.stderr
-        assert "published 9 events" in done.stderr
+        assert "published 9 events" in done.stderr  # the control message is left out
         assert "skipped 1 camera_metadata_only, 1 invalid_recorded" in done.stderr
         wait_until(lambda: got_all(9), 10, "the 9 published events")
         with lock:
+            fresh = {sid for sid, _ in got}
+            assert len(fresh) == 1 and fresh != {SID}  # a fresh session id, not the recorded
+            assert fresh.pop().startswith("play-")
             assert [type(m) for _, m in got] == [type(m) for m in recorded]
             assert [m.episode for _, m in got] == [m.episode for m in recorded]  # type: ignore[attr-defined]
             got.clear()
@@ -100,6 +104,13 @@ def test_play_republishes_in_order_with_filter_seek_and_rename(tmp_path: Path) -
                                     ("s-copy", "State", 1), ("s-copy", "State", 2)]
             assert [e for e in seen if e[1] == "State"] == [("s-copy", "State", 1),
                                                            ("s-copy", "State", 2)]
+        with lock:
+            got.clear()
+        done = _play(db, endpoint, "--speed", "0", "--with-control", "--as-session", "s-ctl")
+        assert done.returncode == 0 and "published 10 events" in done.stderr, done.stderr
+        wait_until(lambda: got_all(10), 10, "the 10 published events")
+        with lock:
+            assert [type(m) for _, m in got if isinstance(m, Control)] == [Control]
         assert rejects.total == 0
 
 
@@ -107,7 +118,10 @@ def test_play_bad_arguments_are_one_line(tmp_path: Path) -> None:
     db = tmp_path / "study.db"
     _record(db)
     for extra, expected in ((["--topics", "nope"], "unknown topic(s) nope"),
-                            (["--start-episode", "9"], "no events at or after episode 9")):
+                            (["--start-episode", "9"], "no events at or after episode 9"),
+                            (["--as-session", SID], f"session {SID!r} exists"),
+                            (["--topics", "control"], "needs --with-control"),
+                            (["--as-session", "a/b"], "--as-session: session id")):
         done = _play(db, "tcp/127.0.0.1:1", *extra)
         assert done.returncode == 2
         lines = done.stderr.strip().splitlines()

@@ -1,5 +1,6 @@
 """Protocol files: the built-in ones load and match Sec. IV-B; broken files name the field."""
 
+import os
 from pathlib import Path
 
 import pytest
@@ -10,6 +11,8 @@ from services.protocols import (
     UnknownProtocol,
     list_protocols,
     load_protocol,
+    load_protocol_cached,
+    load_protocol_named,
     parse_protocol,
 )
 from services.protocols.models import PACKAGE
@@ -173,3 +176,29 @@ def test_planned_episodes_of_a_run_keep_their_numbers():
         planned_episodes(p, 4)
     with pytest.raises(ValueError, match="has runs 0..3"):
         planned_episodes(p, -1)
+
+
+def test_services_look_protocols_up_by_name_only(tmp_path):
+    # A FIFO would block the reader and /dev/zero would fill memory: neither is ever opened.
+    fifo = tmp_path / "fifo.yaml"
+    os.mkfifo(fifo)
+    for name in (str(fifo), "/dev/zero", "../ex1a", "ex1a.yaml"):
+        with pytest.raises(UnknownProtocol, match="not a protocol name"):
+            load_protocol_named(name, tmp_path)
+        with pytest.raises(UnknownProtocol, match="not a protocol name"):
+            load_protocol_cached(name, tmp_path)
+    assert load_protocol_named("ex1a").name == "ex1a"
+
+
+@pytest.mark.parametrize(("name", "size"), [("ex1a", (12, 5)), ("ex2", (15, 6))])
+def test_task_size_bounds_the_ids(name, size):
+    assert load_protocol(name).task_size() == size
+
+
+def test_gridworld_task_size_is_its_layout():
+    text = ("name: grid\ntitle: g\ntask: gridworld\ngridworld: {layout: default}\n"
+            "advice: {episodes: 2}\nfeedback_after_episode: false\nmay_reject_advice: false\n"
+            "instructions: Watch.\n")
+    from services.robot_sim.session import load_layout
+
+    assert parse_protocol(text, "grid.yaml").task_size() == (load_layout("default").n_cells, 4)

@@ -173,6 +173,27 @@ def test_malformed_and_unknown_session_messages_counted_not_stored(
         assert repo.list_events(db, session_id="s-notindb") == []
 
 
+def test_the_validated_message_is_stored_not_the_raw_json(
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make,
+        factory: sessionmaker[Session]) -> None:
+    sid = make_session().id
+    key = build_key(sid, "advice")
+    bus.wait_matched(pub_z, key)
+    raw = json.loads(encode(Advice(session_id=sid, request_id="r1", action=2,
+                                   response_time_ms=5.0)))
+    raw.update({"type": "status", "huge": "x" * 1000, "response_time_ms": 5})
+    del raw["timestamp_ms"]  # the model's default fills it in
+    pub_z.put(key, json.dumps(raw).encode())
+    wait_until(lambda: rec.received >= 1)
+    assert rec.flush(WAIT)
+    with factory() as db:
+        (row,) = repo.list_events(db, session_id=sid)
+    assert "type" not in row.payload and "huge" not in row.payload
+    assert row.payload["response_time_ms"] == 5.0 and isinstance(row.payload["timestamp_ms"],
+                                                                  float)
+    assert Advice.model_validate(row.payload).action == 2
+
+
 def test_camera_frames_stored_as_metadata_and_a_failing_listener_is_survived(
         rec: Recorder, pub_z: zenoh.Session, make_session: Make,
         factory: sessionmaker[Session]) -> None:

@@ -96,3 +96,16 @@ def test_a_finished_session_stays_finished_after_the_servers_stop() -> None:
         {"type": "status", "status": "stopped"}]
     assert running.apply("control", {"session_id": "s", "command": "resume"}) == []
     assert running.status == "stopped"
+
+
+def test_action_frame_keeps_its_type_and_carries_only_what_the_tablet_shows() -> None:
+    view = TabletView("running", feedback=False)
+    view.apply("advice_request", _request("r4"))
+    (frame,) = view.apply("action", {"type": "status", "status": "stopped", "request_id": "r4",
+                                     "episode": 0, "step": 0, "state_id": 0, "action": 3,
+                                     "advised_action": 0, "rejected": True, "t_h": 0.1,
+                                     "p_reject": 0.9, "beta": 0.5, "t_q": 0.7,
+                                     "advice_timed_out": False})
+    assert frame["type"] == "action" and "status" not in frame
+    assert not {"t_h", "p_reject", "beta", "t_q"} & set(frame)
+    assert (frame["action"], frame["advised_action"], frame["rejected"]) == (3, 0, True)

@@ -88,6 +88,24 @@ def test_validation_errors_name_the_field(api: httpx.Client) -> None:
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "format"]
 
 
+def test_huge_integers_and_non_finite_numbers_give_422(api: httpx.Client) -> None:
+    s = new_session(api, "P-huge")
+    big = 2**64
+    for path, params in ((f"/api/sessions/{s['id']}/events", {"after_seq": big}),
+                         (f"/api/sessions/{s['id']}/frames", {"after_seq": big}),
+                         ("/api/sessions", {"participant_id": big})):
+        r = api.get(path, params=params)
+        assert r.status_code == 422, (path, r.text)
+        assert r.json()["detail"][0]["loc"][0] == "query"
+    assert api.get(f"/api/sessions/{s['id']}/frames/{big}").status_code == 422
+    r = api.post("/api/sessions", json={"participant_id": big, "protocol": "ex1a"})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "participant_id"]
+    r = api.post("/api/participants", json={"code": "P-huge-2", "study_id": big})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "study_id"]
+    r = api.post(f"/api/sessions/{s['id']}/start", json={"run": big})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "run"]
+
+
 def test_oversized_body_is_refused(api: httpx.Client) -> None:
     r = api.post("/api/participants", json={"code": "x" * 20_000})
     assert r.status_code == 413 and "limit" in r.json()["detail"]

@@ -19,6 +19,7 @@ from services.common.messages import Control
 from services.study_server import protocols
 from services.study_server.deps import BridgeDep, DbDep, Experimenter, RosterDep, SettingsDep
 from services.study_server.schemas import (
+    INT64_MAX,
     SESSION_ID_PATTERN,
     CameraFramePublic,
     ControlRequest,
@@ -106,7 +107,7 @@ def _learner_for(roster: Roster, db: DbDep, s: StudySession,
 
 @router.get("", response_model=list[SessionPublic])
 def list_sessions(db: DbDep, request: Request, settings: SettingsDep,
-                  participant_id: Annotated[int | None, Query(ge=1)] = None
+                  participant_id: Annotated[int | None, Query(ge=1, le=INT64_MAX)] = None
                   ) -> list[SessionPublic]:
     return [public(s, request, settings.public_url)
             for s in repo.list_sessions(db, participant_id=participant_id)]
@@ -185,7 +186,7 @@ def _conflict(session_id: str, current: str, command: str) -> HTTPException:
 
 @router.get("/{session_id}/events", response_model=list[EventPublic])
 def list_events(session_id: SessionIdPath, db: DbDep,
-                after_seq: Annotated[int, Query(ge=0)] = 0,
+                after_seq: Annotated[int, Query(ge=0, le=INT64_MAX)] = 0,
                 limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
                 topic: Annotated[list[str] | None, Query(max_length=16)] = None
                 ) -> list[EventPublic]:
@@ -236,7 +237,7 @@ def _frame_public(e: Event) -> CameraFramePublic:
 
 @router.get("/{session_id}/frames", response_model=list[CameraFramePublic])
 def list_frames(session_id: SessionIdPath, db: DbDep,
-                after_seq: Annotated[int, Query(ge=0)] = 0,
+                after_seq: Annotated[int, Query(ge=0, le=INT64_MAX)] = 0,
                 limit: Annotated[int, Query(ge=1, le=10_000)] = 1000
                 ) -> list[CameraFramePublic]:
     """The camera frames the session's participant saw, in order (images kept only with
@@ -249,7 +250,8 @@ def list_frames(session_id: SessionIdPath, db: DbDep,
 
 @router.get("/{session_id}/frames/{seq}", response_class=Response,
             responses={200: {"content": {"image/jpeg": {}, "image/png": {}}}})
-def get_frame(session_id: SessionIdPath, seq: Annotated[int, Path(ge=1)], db: DbDep) -> Response:
+def get_frame(session_id: SessionIdPath, seq: Annotated[int, Path(ge=1, le=INT64_MAX)],
+              db: DbDep) -> Response:
     """The image of camera event ``seq``; 404 when there is none or it was not kept."""
     _get(db, session_id)
     e = repo.get_event(db, session_id=session_id, seq=seq)
