@@ -11,6 +11,7 @@ const ERROR_SHOWN_MS = 10000;
 let token = sessionStorage.getItem(TOKEN_KEY);
 let participants = [];
 let sessions = [];
+let stations = [];
 let protocols = [];
 let live = null;
 let refreshTimer = null;
@@ -155,14 +156,17 @@ function showProtocolInstructions() {
 
 async function refresh() {
   try {
-    const [ps, ss] = await Promise.all([api("GET", "/api/participants"), api("GET", "/api/sessions")]);
+    const [ps, ss, st] = await Promise.all([api("GET", "/api/participants"),
+      api("GET", "/api/sessions"), api("GET", "/api/stations")]);
     participants = listOf(ps, "participants");
     sessions = listOf(ss, "sessions");
+    stations = listOf(st, "stations");
   } catch (err) {
     if (token) flash("sessions-error", `Refresh failed: ${err.message}`);
     return;
   }
   renderParticipants();
+  renderStations();
   renderSessions();
   watchRunning(); // also one started elsewhere (another tab, the CLI) while nothing is watched
 }
@@ -183,6 +187,30 @@ function renderParticipants() {
   select.replaceChildren(...participants.map((p) => el("option", { value: p.id },
     p.kind === "simulated" ? `${p.code} (simulated)` : p.code)));
   if (keep && participants.some((p) => String(p.id) === keep)) select.value = keep;
+}
+
+/** The stations (booths) with their live robot and face feed, free or busy; the new-session
+ * form offers the free ones only (the server refuses a busy one too). */
+function renderStations() {
+  const none = stations.length === 0;
+  $("stations-none").hidden = !none;
+  $("stations-table").hidden = none;
+  const live = (s, service) => (s.services?.[service] ?? []).join(", ") ||
+    el("span", { class: "error" }, "none");
+  $("stations").replaceChildren(...stations.map((s) => el("tr", {
+    dataset: { station: s.name, busy: String(Boolean(s.busy)) } },
+    el("td", { class: "mono" }, s.name), el("td", { class: "mono" }, live(s, "robot_sim")),
+    el("td", { class: "mono" }, (s.services?.cue_fusion ?? []).join(", ") || "none"),
+    el("td", { class: "mono" }, s.busy ? `busy: ${s.session_id}` : "free"))));
+  $("session-station-label").hidden = none;
+  const select = $("session-station");
+  const keep = select.value;
+  select.required = !none;
+  select.replaceChildren(...stations.map((s) => el("option", {
+    value: s.name, disabled: !s.ready },
+    s.ready ? s.name : `${s.name} (${s.busy ? "busy" : "no robot"})`)));
+  const free = stations.filter((s) => s.ready).map((s) => s.name);
+  select.value = free.includes(keep) ? keep : (free[0] ?? "");
 }
 
 function shortTime(value) {
@@ -207,6 +235,7 @@ function renderSessions() {
         kindBadge(s.participant_kind)),
       el("td", {}, s.protocol),
       el("td", {}, `${s.variant ?? ""} / ${s.seed ?? ""}`),
+      el("td", { class: "mono" }, s.station ?? ""),
       el("td", {}, el("span", { class: "status", dataset: { status: s.status } }, s.status)),
       el("td", {}, tablet ? el("a", { href: tablet, target: "_blank", rel: "noopener", class: "mono" },
         s.join_code ?? "tablet") : ""),
@@ -396,6 +425,7 @@ $("session-form").addEventListener("submit", async (ev) => {
     variant: $("session-variant").value.trim() || null,
     seed: Number($("session-seed").value || 0),
   };
+  if (stations.length) body.station = $("session-station").value || null;
   try {
     const s = await api("POST", "/api/sessions", body);
     flash("session-error", "");

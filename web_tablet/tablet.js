@@ -315,6 +315,8 @@ const PLAIN_ERRORS = {
 const handlers = {
   hello(f) {
     state.hello = f;
+    $("station").hidden = !f.station; // the booth this tablet belongs to, in a lab with several
+    $("station").textContent = f.station ? `Station ${f.station}` : "";
     renderParagraphs($("instructions"), f.instructions);
     setStatus(f.status);
     if (state.unacked) {

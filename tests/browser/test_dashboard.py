@@ -292,3 +292,54 @@ def test_simulated_participants_are_marked(stack: Stack, browser: Any) -> None:
     dash.wait_for_function("!document.querySelector('#live-kind .badge-simulated')")
     assert not errors, errors
     ctx.close()
+
+
+def test_stations_listed_picked_and_named_on_the_tablet(stack: Stack, browser: Any) -> None:
+    """Two booths (real robot_sim processes with --station): the dashboard lists them, the new
+    session takes a free one, a busy one cannot be picked, and the tablet names its station."""
+    import sys
+
+    booths = [stack._spawn(f"robot-{b}", [
+        sys.executable, "-m", "services.cli", "service", "robot_sim", "--mode", "client",
+        "--connect", stack.endpoint, "--sim", "logic", "--station", b],
+        {"LUNAA__ROBOT_SIM__ACTION_PACE_S": "0"}) for b in ("booth-a", "booth-b")]
+    ctx = browser.new_context(viewport=DESKTOP_SIZE)
+    session: dict[str, Any] = {}
+    try:
+        wait_until(lambda: sum(s["ready"] for s in stack.api("GET", "/api/stations")) == 2, 40,
+                   "both booths")
+        stack.api("POST", "/api/participants", {"code": "P-booth"})
+        dash = ctx.new_page()
+        errors = page_errors(dash)
+        dash.goto(f"{stack.base}/#token={TOKEN}")
+        dash.locator("#stations tr[data-station='booth-b']").wait_for()
+        assert dash.locator("#session-station-label").is_visible()
+        dash.select_option("#session-participant", label="P-booth")
+        dash.select_option("#session-protocol", "ex1a")
+        dash.select_option("#session-station", "booth-a")
+        dash.click("#session-form button[type='submit']")
+        row = dash.locator("#sessions tr", has_text="booth-a")
+        row.wait_for()
+        session = next(s for s in stack.api("GET", "/api/sessions") if s["station"] == "booth-a")
+        row.locator("button[data-command='start']").click()
+        dash.locator("#stations tr[data-station='booth-a'][data-busy='true']").wait_for()
+        busy = dash.locator("#session-station option[value='booth-a']")
+        assert busy.is_disabled() and "busy" in busy.inner_text()
+        assert dash.locator("#session-station").input_value() == "booth-b"  # the free one
+        screenshot(dash, "dashboard-stations", DESKTOP_SIZE)
+        tab = ctx.new_page()
+        tab.set_viewport_size(TABLET_SIZE)
+        tab.goto(session["tablet_url"])
+        tab.wait_for_function("document.getElementById('station').textContent === "
+                              "'Station booth-a'")
+        assert tab.locator("#station").is_visible()
+        screenshot(tab, "tablet-station", TABLET_SIZE)
+        assert not errors, errors
+    finally:
+        ctx.close()
+        if session:
+            stack.api("POST", f"/api/sessions/{session['id']}/stop")
+        for p in booths:
+            p.stop()
+            stack.procs.remove(p)
+        wait_until(lambda: stack.api("GET", "/api/stations") == [], 20, "the booths to go")
