@@ -25,14 +25,17 @@ function flash(id, text) {
   if (text) errorTimers.set(id, setTimeout(() => flash(id, ""), ERROR_SHOWN_MS));
 }
 
+/** A REST error: ``code`` is the server's machine-readable reason (services/study_server/
+ * errors.py ApiErrorCode), which the page decides on; the message is for the experimenter. */
 class ApiError extends Error {
-  constructor(status, detail) {
+  constructor(status, code, detail) {
     super(detail);
     this.status = status;
+    this.code = code;
   }
 }
 
-/** Text of a FastAPI error body: {"detail": "..."} or {"detail": [{loc, msg}, ...]}. */
+/** Text of a FastAPI error body: {"detail": "...", "code"} or {"detail": [{loc, msg}, ...]}. */
 function detailOf(body, fallback) {
   const d = body?.detail;
   if (typeof d === "string") return d;
@@ -57,8 +60,9 @@ async function api(method, path, body) {
     data = text;
   }
   if (!res.ok) {
-    if (res.status === 401 || res.status === 403) showLogin("The token was not accepted.");
-    throw new ApiError(res.status, detailOf(data, `${res.status} ${res.statusText}`));
+    const code = data?.code ?? "error";
+    if (code === "unauthorized") showLogin("The token was not accepted.");
+    throw new ApiError(res.status, code, detailOf(data, `${res.status} ${res.statusText}`));
   }
   return data;
 }
@@ -93,7 +97,7 @@ async function enter(candidate) {
   try {
     await api("GET", "/api/participants");
   } catch (err) {
-    showLogin(err.status === 401 || err.status === 403 ? "The token was not accepted."
+    showLogin(err.code === "unauthorized" ? "The token was not accepted."
       : `Cannot reach the server: ${err.message}`);
     return;
   }

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import re
 from collections.abc import AsyncIterator
@@ -12,6 +13,7 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
+from services.study_server import errors
 from services.study_server.api.routes import (
     dashboard,
     participants,
@@ -63,8 +65,8 @@ class BodyLimit:
         await self.app(scope, limited, guarded)
 
     async def _reject(self, send: Any) -> None:
-        body = (b'{"detail":"request body larger than the limit of %d bytes"}'
-                % self.max_bytes)
+        body = json.dumps(errors.body(f"request body larger than the limit of {self.max_bytes} "
+                                      "bytes", errors.ApiErrorCode.TOO_LARGE)).encode()
         await send({"type": "http.response.start", "status": 413,
                     "headers": [(b"content-type", b"application/json"),
                                 (b"content-length", str(len(body)).encode())]})
@@ -141,6 +143,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
                   description="Experimenter REST (Bearer token), tablet and dashboard "
                               "WebSockets, bridged to the LUNAA Zenoh services.")
     app.state.settings = settings
+    errors.install(app)  # every error body carries a machine-readable code
     for module in (participants, sessions, stations, protocols, variants, system, tablet,
                    dashboard):
         app.include_router(module.router)

@@ -44,7 +44,7 @@ def test_every_experimenter_endpoint_needs_the_token(server: ThreadServer, metho
         r = httpx.request(method, server.url + path, headers=headers, json={})
         assert r.status_code == 401, (headers, r.text)
         assert r.headers["www-authenticate"] == "Bearer"
-        assert "token" in r.json()["detail"]
+        assert "token" in r.json()["detail"] and r.json()["code"] == "unauthorized"
 
 
 def test_pages_openapi_and_health_are_public(server: ThreadServer) -> None:
@@ -62,7 +62,7 @@ def test_pages_openapi_and_health_are_public(server: ThreadServer) -> None:
 
 def test_validation_errors_name_the_field(api: httpx.Client) -> None:
     r = api.post("/api/participants", json={"code": "has space"})
-    assert r.status_code == 422
+    assert r.status_code == 422 and r.json()["code"] == "invalid"  # FastAPI's shape + code
     assert r.json()["detail"][0]["loc"] == ["body", "code"]
     r = api.post("/api/participants", json={"code": "P1", "name": "Alice"})
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "name"]
@@ -80,7 +80,7 @@ def test_validation_errors_name_the_field(api: httpx.Client) -> None:
                                      "variant": "no-such-variant"}),
                         ("seed", {"participant_id": p["id"], "protocol": "ex1a", "seed": -1})):
         r = api.post("/api/sessions", json=body)
-        assert r.status_code == 422, (field, r.text)
+        assert r.status_code == 422 and r.json()["code"] == "invalid", (field, r.text)
         assert r.json()["detail"][0]["loc"] == ["body", field], r.text
     r = api.get("/api/sessions/bad*id")
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["path", "session_id"]
@@ -109,6 +109,7 @@ def test_huge_integers_and_non_finite_numbers_give_422(api: httpx.Client) -> Non
 def test_oversized_body_is_refused(api: httpx.Client) -> None:
     r = api.post("/api/participants", json={"code": "x" * 20_000})
     assert r.status_code == 413 and "limit" in r.json()["detail"]
+    assert r.json()["code"] == "too_large"
 
     def chunks():  # no Content-Length: the streamed body is counted
         for _ in range(20):
@@ -127,10 +128,14 @@ def test_create_participant_and_session(api: httpx.Client, server: ThreadServer)
     assert s["variant"]  # the protocol's default or lunaa-bcr
     r = api.post("/api/participants", json={"code": "P-create"})
     assert r.status_code == 409 and "exists" in r.json()["detail"]
+    assert r.json()["code"] == "duplicate"
     assert "P-create" in [p["code"] for p in api.get("/api/participants").json()]
     assert api.get(f"/api/sessions/{s['id']}").json()["join_code"] == s["join_code"]
     assert s["id"] in [x["id"] for x in api.get("/api/sessions").json()]
-    assert api.get("/api/sessions/s-doesnotexist").status_code == 404
+    r = api.get("/api/sessions/s-doesnotexist")
+    assert r.status_code == 404 and r.json()["code"] == "not_found"
+    r = api.delete("/api/sessions")  # FastAPI's own errors carry a code too
+    assert r.status_code == 405 and r.json() == {"detail": "Method Not Allowed", "code": "error"}
     assert httpx.get(s["tablet_url"]).status_code == 200
     protocols = api.get("/api/protocols").json()
     assert {"ex1a", "ex1b", "ex2"} <= {p["name"] for p in protocols}
@@ -184,6 +189,7 @@ def test_control_is_published_on_zenoh_and_follows_the_status(api: httpx.Client,
             assert c.episode == (2 if cmd == "resume" else None)  # type: ignore[attr-defined]
         r = api.post(f"/api/sessions/{s['id']}/resume")
         assert r.status_code == 409 and "stopped" in r.json()["detail"]
+        assert r.json()["code"] == "status_conflict"
         assert api.post(f"/api/sessions/{s['id']}/jump").status_code == 422
         # the recorder kept the controls as events
         def controls() -> list[dict] | None:
@@ -276,7 +282,9 @@ def test_camera_frames_are_listed_but_not_kept_by_default(api: httpx.Client,
     assert (f["episode"], f["step"], f["encoding"], f["stored"]) == (0, 0, "jpeg", False)
     r = api.get(f"/api/sessions/{sid}/frames/{f['seq']}")
     assert r.status_code == 404 and "--record-camera" in r.json()["detail"]
-    assert api.get(f"/api/sessions/{sid}/frames/999").status_code == 404
+    assert r.json()["code"] == "not_kept"
+    r = api.get(f"/api/sessions/{sid}/frames/999")
+    assert r.status_code == 404 and r.json()["code"] == "not_found"
     assert api.get("/api/sessions/s-nope/frames").status_code == 404
 
 

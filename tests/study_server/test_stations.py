@@ -106,6 +106,7 @@ def test_station_rules(api: httpx.Client, tokens: Tokens, peer: zenoh.Session,
     assert r.status_code == 409 and a["id"] in r.text, r.text
     r = api.post(f"/api/sessions/{plain['id']}/start", json={"station": "booth-a"})
     assert r.status_code == 409 and "busy" in r.text, r.text
+    assert r.json()["code"] == "station_refused"
     r = api.post(f"/api/sessions/{plain['id']}/start", json={"station": "booth-b"})
     assert r.status_code == 200 and r.json()["station"] == "booth-b", r.text
 

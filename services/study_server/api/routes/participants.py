@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, status
+from fastapi import APIRouter, status
 
 from services.study_server.deps import DbDep, Experimenter
+from services.study_server.errors import ApiError, ApiErrorCode
 from services.study_server.schemas import ParticipantCreate, ParticipantPublic
 from storage import repo
 
@@ -17,7 +18,7 @@ def create_participant(body: ParticipantCreate, db: DbDep) -> ParticipantPublic:
         p = repo.create_participant(db, code=body.code, study_id=body.study_id,
                                    kind=body.kind)
     except ValueError as err:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(err)) from None
+        raise ApiError(status.HTTP_409_CONFLICT, str(err), ApiErrorCode.DUPLICATE) from None
     return ParticipantPublic.model_validate(p)
 
 

@@ -12,12 +12,13 @@ from collections import Counter
 from collections.abc import Iterator
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, HTTPException, Path, Query, Request, status
+from fastapi import APIRouter, Path, Query, Request, status
 from fastapi.responses import Response, StreamingResponse
 
 from services.common.messages import Control
 from services.study_server import protocols
 from services.study_server.deps import BridgeDep, DbDep, Experimenter, RosterDep, SettingsDep
+from services.study_server.errors import ApiError, ApiErrorCode, unprocessable
 from services.study_server.schemas import (
     INT64_MAX,
     SESSION_ID_PATTERN,
@@ -37,11 +38,6 @@ SessionIdPath = Annotated[str, Path(pattern=SESSION_ID_PATTERN, description="Ses
 Command = Literal["start", "pause", "resume", "stop"]
 
 
-def _unprocessable(field: str, msg: str) -> HTTPException:
-    return HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
-                         [{"loc": ["body", field], "msg": msg, "type": "value_error"}])
-
-
 def public(s: StudySession, request: Request, base: str | None) -> SessionPublic:
     root = (base or str(request.base_url)).rstrip("/")
     commands = [c for c, (allowed, _after) in COMMANDS.items() if s.status in allowed]
@@ -52,7 +48,7 @@ def public(s: StudySession, request: Request, base: str | None) -> SessionPublic
 def _get(db: DbDep, session_id: str) -> StudySession:
     s = repo.get_session(db, session_id=session_id)
     if s is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no session {session_id!r}")
+        raise ApiError(status.HTTP_404_NOT_FOUND, f"no session {session_id!r}")
     return s
 
 
@@ -62,16 +58,16 @@ def create_session(body: SessionCreate, db: DbDep, request: Request,
     from services.learner.config import variant_config
 
     if repo.get_participant(db, participant_id=body.participant_id) is None:
-        raise _unprocessable("participant_id", f"no participant with id {body.participant_id}")
+        raise unprocessable("participant_id", f"no participant with id {body.participant_id}")
     try:
         proto = protocols.load(body.protocol, settings.protocol_dir)
     except (LookupError, ValueError, OSError) as err:
-        raise _unprocessable("protocol", str(err)) from None
+        raise unprocessable("protocol", str(err)) from None
     variant = body.variant or proto.default_variant or "lunaa-bcr"
     try:
         variant_config(variant)
     except ValueError as err:
-        raise _unprocessable("variant", str(err)) from None
+        raise unprocessable("variant", str(err)) from None
     if body.station is not None:
         _check_station(roster, db, body.station)
     s = repo.create_session(db, participant_id=body.participant_id, protocol=body.protocol,
@@ -84,8 +80,8 @@ def _check_station(roster: Roster, db: DbDep, station: str | None) -> None:
         roster.check_start(station, repo.busy_stations(db))
     except StationRefused as err:
         if err.code == status.HTTP_422_UNPROCESSABLE_CONTENT:
-            raise _unprocessable("station", str(err)) from None
-        raise HTTPException(err.code, str(err)) from None
+            raise unprocessable("station", str(err)) from None
+        raise ApiError(err.code, str(err), ApiErrorCode.STATION_REFUSED) from None
 
 
 def _learner_for(roster: Roster, db: DbDep, s: StudySession,
@@ -166,22 +162,22 @@ def control(session_id: SessionIdPath, command: Command, db: DbDep, bridge: Brid
     except repo.StatusConflict as err:  # another request changed it first
         raise _conflict(session_id, err.status, command) from None
     except repo.StationBusy as err:  # another session took the station first
-        raise HTTPException(status.HTTP_409_CONFLICT, str(err)) from None
+        raise ApiError(status.HTTP_409_CONFLICT, str(err), ApiErrorCode.STATION_REFUSED) from None
     if gone is not None:
         log.warning("session %s: learner %s is gone; learner %s takes it over with empty "
                     "tables", s.id, gone, learner)
     try:
         bridge.publish(msg)
     except Exception as err:  # noqa: BLE001 - the bus is down: say so, the status is kept
-        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE,
+        raise ApiError(status.HTTP_503_SERVICE_UNAVAILABLE,
                             f"status set to {s.status} but Control not published: {err}") from None
     return public(s, request, settings.public_url)
 
 
-def _conflict(session_id: str, current: str, command: str) -> HTTPException:
-    return HTTPException(status.HTTP_409_CONFLICT,
-                         f"session {session_id!r} is {current}; {command} needs "
-                         f"{' or '.join(COMMANDS[command][0])}")
+def _conflict(session_id: str, current: str, command: str) -> ApiError:
+    return ApiError(status.HTTP_409_CONFLICT,
+                    f"session {session_id!r} is {current}; {command} needs "
+                    f"{' or '.join(COMMANDS[command][0])}", ApiErrorCode.STATUS_CONFLICT)
 
 
 @router.get("/{session_id}/events", response_model=list[EventPublic])
@@ -256,17 +252,17 @@ def get_frame(session_id: SessionIdPath, seq: Annotated[int, Path(ge=1, le=INT64
     _get(db, session_id)
     e = repo.get_event(db, session_id=session_id, seq=seq)
     if e is None or e.topic != "camera":
-        raise HTTPException(status.HTTP_404_NOT_FOUND,
+        raise ApiError(status.HTTP_404_NOT_FOUND,
                             f"event {seq} of session {session_id!r} is not a camera frame")
     data = e.payload.get("data_b64")
     if not isinstance(data, str):
-        raise HTTPException(status.HTTP_404_NOT_FOUND,
-                            f"camera frame {seq} was not kept (the server ran without "
-                            "--record-camera)")
+        raise ApiError(status.HTTP_404_NOT_FOUND,
+                       f"camera frame {seq} was not kept (the server ran without "
+                       "--record-camera)", ApiErrorCode.NOT_KEPT)
     try:
         image = base64.b64decode(data, validate=True)
     except (binascii.Error, ValueError):
-        raise HTTPException(status.HTTP_404_NOT_FOUND,
+        raise ApiError(status.HTTP_404_NOT_FOUND,
                             f"camera frame {seq} holds no valid image") from None
     media = "image/jpeg" if e.payload.get("encoding") == "jpeg" else "image/png"
     return Response(image, media_type=media, headers={"Cache-Control": "private, max-age=3600"})
