@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from services.experiments.tuning import first_tq_episode
+from services.experiments.tuning import edge_flags
 from services.learner.config import variant_config
 from services.replay import stats
 from services.replay.jobs import ReplayArgs, load_sessions, run_batch
@@ -65,13 +65,8 @@ def tune_replay(args: ReplayArgs, e_starts: Sequence[float] = E_STARTS,
         rows.sort(key=lambda r: (r["objective"], r["tie_break"], -r["median_mean_return"]))
         table[v] = rows
     best = {v: [rows[0]["e_start"], rows[0]["slope"]] for v, rows in table.items()}
-    edges = {}
-    for v, (e, m) in best.items():
-        top = table[v][0]["objective"]
-        edges[v] = {"e_start_edge": e in (min(e_starts), max(e_starts)),
-                    "slope_edge": m in (min(slopes), max(slopes)),
-                    "first_tq_episode": first_tq_episode(e, m, episodes),
-                    "ties": sum(1 for r in table[v] if r["objective"] == top)}
+    edges = {v: edge_flags(e, m, e_starts, slopes, episodes, table[v])
+             for v, (e, m) in best.items()}
     return {
         "objective": "median over sessions of episodes to convergence (mean over seeds); "
                      "ties: mean over sessions, then the larger median mean return",
