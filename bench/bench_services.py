@@ -46,6 +46,7 @@ from services.common import bus  # noqa: E402
 from services.common.keys import Topic, liveliness_wildcard, topic_wildcard  # noqa: E402
 from services.common.messages import Advice, Control, encode  # noqa: E402
 from services.common.settings import ZenohSettings  # noqa: E402
+from services.supervisor import stop_processes  # noqa: E402
 
 ECHO_CODE = """
 import sys, threading, zenoh
@@ -170,13 +171,7 @@ class Stack:
 
     def close(self) -> None:
         self.z.close()
-        for p in self.procs.values():
-            p.terminate()
-        for p in self.procs.values():
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(self.procs.values())
 
 
 # --- 1. bare zenoh round trip ----------------------------------------------------------------

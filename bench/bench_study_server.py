@@ -41,6 +41,7 @@ from services.common import bus  # noqa: E402
 from services.common.keys import liveliness_wildcard  # noqa: E402
 from services.common.polling import free_port  # noqa: E402
 from services.common.settings import ZenohSettings  # noqa: E402
+from services.supervisor import stop_processes  # noqa: E402
 
 SERVICES = ("learner", "robot_sim", "cue_fusion")
 TOKEN = "bench-token-" + "0" * 16
@@ -186,13 +187,7 @@ def main() -> int:
               + (f" (first: {errors[0]})" if errors else ""))
         return 0
     finally:
-        for p in procs.values():
-            p.terminate()
-        for p in procs.values():
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(procs.values())
         router.close()
 
 

@@ -16,7 +16,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import IO
 
@@ -38,6 +38,23 @@ _ORPHAN_GUARD = (
     "if os.getppid() == int(sys.argv[1]):\n"
     "    os.execv(sys.argv[2], sys.argv[2:])\n"
 )
+
+
+def stop_processes(procs: Iterable[subprocess.Popen[bytes]], timeout_s: float = 10.0) -> None:
+    """SIGTERM every process still running, then SIGKILL whichever has not exited after
+    ``timeout_s`` (for plain ``Popen`` children: tests and benches; the stack uses
+    :meth:`Supervisor.stop_all`)."""
+    procs = list(procs)
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    deadline = time.monotonic() + timeout_s
+    for p in procs:
+        try:
+            p.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
 
 
 class ChildFailed(RuntimeError):

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import signal
+import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
 from services.common.polling import wait_until
-from services.supervisor import USAGE_EXIT, Child, ChildFailed, Supervisor
+from services.supervisor import USAGE_EXIT, Child, ChildFailed, Supervisor, stop_processes
 
 SLEEPER = "import sys, time\nprint('up', flush=True)\nwhile True: time.sleep(60)\n"
 
@@ -66,3 +68,19 @@ def test_error_message_falls_back_to_the_last_line() -> None:
     assert child.process is not None
     child.process.wait(30)
     assert child.error_message() == "boom at the end"
+
+
+def test_stop_processes_terms_then_kills_the_one_that_ignores_sigterm() -> None:
+    stubborn = ("import signal, time\nsignal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+                "print('up', flush=True)\nwhile True: time.sleep(60)\n")
+    procs = [subprocess.Popen(_py(code), stdout=subprocess.PIPE) for code in (SLEEPER, stubborn)]
+    done = subprocess.Popen(_py("pass"))
+    done.wait()
+    for p in procs:  # each is up (the stubborn one ignores SIGTERM from now on)
+        assert p.stdout is not None and p.stdout.readline() == b"up\n"
+    stop_processes([*procs, done], timeout_s=0.5)
+    assert [p.returncode for p in procs] == [-signal.SIGTERM, -signal.SIGKILL]
+    assert done.returncode == 0
+    for p in procs:
+        assert p.stdout is not None
+        p.stdout.close()

@@ -34,6 +34,7 @@ import httpx
 import pytest
 
 from services.common.polling import wait_until
+from services.supervisor import stop_processes
 from tests.cue_fusion.conftest import AU_R, header, header_line
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -122,15 +123,7 @@ class Hosts:
                          for p in sorted(self.tmp.glob("*.log")))
 
     def close(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.terminate()
-        for p in self.procs.values():
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+        stop_processes(self.procs.values())
         for ns in reversed(self.made):  # deleting a namespace removes its ends of the links
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
