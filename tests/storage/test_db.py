@@ -153,12 +153,23 @@ def test_participants_from_before_the_kind_migration_are_real(tmp_path: Path) ->
     with engine.begin() as conn:
         conn.execute(text("INSERT INTO participants (code, created_at) VALUES ('P1', "
                           "'2026-01-01 00:00:00')"))
+        # A recorded session and its event refer to the participant and the session: the
+        # batch migrations copy those tables and drop the old ones, which foreign keys refuse.
+        conn.execute(text("INSERT INTO sessions (id, participant_id, protocol, variant, seed, "
+                          "status, join_code, created_at, last_seq) VALUES ('S1', 1, 'ex1a', "
+                          "'lunaa-cr', 0, 'finished', 'ABCD2345', '2026-01-01 00:00:00', 1)"))
+        conn.execute(text("INSERT INTO events (session_id, seq, mono_ns, wall_ms, topic, "
+                          "payload) VALUES ('S1', 1, 0, 0.0, 'control', '{}')"))
     engine.dispose()
     engine = storage_db.open_existing(url)  # upgrades to head
     try:
         with engine.connect() as conn:
             assert conn.execute(text("SELECT code, kind FROM participants")).all() == [
                 ("P1", "real")]
+            assert conn.execute(text("SELECT id, participant_id FROM sessions")).all() == [
+                ("S1", 1)]
+            assert conn.execute(text("SELECT count(*) FROM events")).scalar() == 1
+            assert conn.execute(text("PRAGMA foreign_keys")).scalar() == 1
             with pytest.raises(IntegrityError):
                 conn.execute(text("INSERT INTO participants (code, created_at, kind) VALUES "
                                   "('P2', '2026-01-01 00:00:00', 'robot')"))
