@@ -24,6 +24,7 @@ GROUPS: tuple[str, ...] = (
     "services.study_server.cli",
     "services.simulate.cli",
     "services.analysis.cli",
+    "services.secure",
 )
 
 

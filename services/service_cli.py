@@ -9,6 +9,7 @@ import signal
 import sys
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 from services.cli import UsageError
@@ -29,6 +30,9 @@ def _zenoh_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=["peer", "client", "router"], help="Zenoh mode")
     p.add_argument("--zenoh-config", metavar="FILE",
                    help="Zenoh JSON5 config loaded first (TLS, auth, access control)")
+    p.add_argument("--secure", metavar="DIR",
+                   help="the directory of `lunaa secure init`: this service's <name>.json5 "
+                        "(TLS against the lab CA, its credentials)")
 
 
 def register(sub: Any) -> None:
@@ -56,12 +60,24 @@ def register(sub: Any) -> None:
     up.add_argument("--host", default="127.0.0.1", help="study server address (default 127.0.0.1)")
     up.add_argument("--port", type=int, default=8000, help="study server port (default 8000)")
     up.add_argument("--no-server", action="store_true", help="do not start the study server")
+    up.add_argument("--secure", metavar="DIR",
+                    help="the directory of `lunaa secure init`: the router with TLS, "
+                         "credentials and access control, each service with its own config, "
+                         "the study server over HTTPS (docs/SECURITY.md)")
+    up.add_argument("--zenoh-config", metavar="FILE",
+                    help="the embedded router's Zenoh JSON5 config, loaded first")
     up.set_defaults(func=run_up)
 
     router = sub.add_parser("router", help="a Zenoh router alone (the Python binding in router "
                                            "mode), until Ctrl-C / SIGTERM")
     router.add_argument("--listen", default=None, metavar="ENDPOINT",
-                        help="router endpoint (default tcp/127.0.0.1:7447)")
+                        help="router endpoint (default: the config file's, else "
+                             "tcp/127.0.0.1:7447)")
+    router.add_argument("--secure", metavar="DIR",
+                        help="the directory of `lunaa secure init`: its router.json5 (TLS, "
+                             "credentials, access control)")
+    router.add_argument("--zenoh-config", metavar="FILE",
+                        help="the router's Zenoh JSON5 config, loaded first")
     router.set_defaults(func=run_router)
 
 
@@ -78,8 +94,9 @@ def _settings(args: argparse.Namespace) -> Any:
         cue["pool"] = args.pool
     if cue:
         groups["cue_fusion"] = cue
-    if getattr(args, "zenoh_config", None):
-        groups["zenoh"] = {"config_file": args.zenoh_config}
+    config = zenoh_config_file(args, getattr(args, "name", None))
+    if config is not None:
+        groups["zenoh"] = {"config_file": str(config)}
     if getattr(args, "station", None):
         if args.name == "learner":
             raise UsageError("--station: a learner serves any station (the study server "
@@ -91,6 +108,48 @@ def _settings(args: argparse.Namespace) -> Any:
         except InvalidKey as err:
             raise UsageError(f"--station {args.station!r}: {err}") from None
     return load_settings(connect=args.connect, listen=args.listen, mode=args.mode, **groups)
+
+
+def zenoh_config_file(args: argparse.Namespace, role: str | None) -> Path | None:
+    """The Zenoh config a command loads: ``--zenoh-config FILE``, or ``role``'s file in
+    ``--secure DIR`` (``router.json5`` for a router); not both."""
+    from services.secure import role_config
+
+    secure, file = getattr(args, "secure", None), getattr(args, "zenoh_config", None)
+    if secure and file:
+        raise UsageError("--secure and --zenoh-config: give one (--secure DIR picks "
+                         "DIR/<service>.json5)")
+    if file:
+        path = Path(file).expanduser()
+        if not path.is_file():
+            raise UsageError(f"--zenoh-config {file}: no such file")
+        return path.resolve()
+    if secure and role is not None:
+        return role_config(secure, role)
+    return None
+
+
+def _router_listen(args: argparse.Namespace, config: Path | None) -> str:
+    """``--listen``, else the config file's first listen endpoint, else the default."""
+    from services.common.settings import DEFAULT_ROUTER_ENDPOINT
+
+    if args.listen:
+        return str(args.listen)
+    if config is not None:
+        import json
+
+        import zenoh
+
+        try:
+            endpoints = json.loads(zenoh.Config.from_file(str(config)).get_json(
+                "listen/endpoints"))
+        except zenoh.ZError as err:
+            raise UsageError(f"{config}: not a Zenoh config: {str(err).splitlines()[0]}") from None
+        if isinstance(endpoints, dict):
+            endpoints = endpoints.get("router", [])
+        if endpoints:
+            return str(endpoints[0])
+    return DEFAULT_ROUTER_ENDPOINT
 
 
 def _stop_on_signals() -> threading.Event:
@@ -109,11 +168,11 @@ def run_service(args: argparse.Namespace) -> int:
     return 0
 
 
-def _open_router(listen: str) -> Any:
+def _open_router(listen: str, config: Path | None = None) -> Any:
     from services.common import bus
 
     try:
-        return bus.open_router(listen)
+        return bus.open_router(listen, config_file=config)
     except Exception as exc:  # zenoh raises a plain ZError when the port is taken
         reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise UsageError(f"cannot start the Zenoh router on {listen}: {reason[:200]}") from None
@@ -121,13 +180,13 @@ def _open_router(listen: str) -> Any:
 
 def run_router(args: argparse.Namespace) -> int:
     """``lunaa router``: what ``lunaa up`` embeds, alone (tests, benches, a lab's own router)."""
-    from services.common.settings import DEFAULT_ROUTER_ENDPOINT
     from services.stack import check_endpoint
 
-    listen = args.listen or DEFAULT_ROUTER_ENDPOINT
+    config = zenoh_config_file(args, "router")
+    listen = _router_listen(args, config)
     check_endpoint(listen, f"--listen {listen}")
     stop = _stop_on_signals()
-    router = _open_router(listen)
+    router = _open_router(listen, config)
     print(f"Zenoh router ready, listening on {listen}", flush=True)
     try:
         while not stop.wait(0.5):
@@ -154,7 +213,6 @@ def run_up(args: argparse.Namespace) -> int:
     """Check the ports and the database, open the router, then supervise the children; stop
     with the child's own message when one exits with a usage or configuration error."""
     from services import stack
-    from services.common.settings import DEFAULT_ROUTER_ENDPOINT
     from services.study_server.cli import dashboard_url
     from services.supervisor import Child, ChildFailed, Supervisor
 
@@ -163,7 +221,14 @@ def run_up(args: argparse.Namespace) -> int:
     if unknown:
         raise UsageError(f"unknown service(s) {', '.join(unknown)}; known: "
                          f"{', '.join(SERVICES)}")
-    listen = args.listen or DEFAULT_ROUTER_ENDPOINT
+    router_config = zenoh_config_file(args, "router")
+    listen = _router_listen(args, router_config)
+    secure = args.secure
+    if secure:
+        if not listen.startswith("tls/"):
+            raise UsageError(f"--secure with --listen {listen}: the secured router listens on "
+                             "tls/<host>:<port>")
+        configs = {name: zenoh_config_file(args, name) for name in [*names, "study_server"]}
     connect = stack.client_endpoint(listen)
     # every check before the first line is printed: a busy port is one line, not a half start
     stack.check_endpoint(listen, f"--listen {listen}")
@@ -172,22 +237,28 @@ def run_up(args: argparse.Namespace) -> int:
             raise UsageError(f"--port {args.port}: must be 1-65535")
         stack.check_port(args.host, args.port, f"--port {args.port}")
         stack.check_database(args.db)
-    router = _open_router(listen)
-    print(f"[up] Zenoh router listening on {listen}", file=sys.stderr, flush=True)
-    children = [Child(name, stack.service_argv(name, connect, sim=args.sim)) for name in names]
+    router = _open_router(listen, router_config)
+    print(f"[up] Zenoh router listening on {listen}"
+          f"{' (TLS, credentials, access control)' if secure else ''}", file=sys.stderr,
+          flush=True)
+    children = [Child(name, stack.service_argv(
+        name, connect, sim=args.sim, zenoh_config=configs[name] if secure else None))
+        for name in names]
+    url = dashboard_url(args.host, args.port, https=bool(secure))
     if not args.no_server:
         _announce_token(args.db)
-        print(f"[up] dashboard: {dashboard_url(args.host, args.port)}", file=sys.stderr,
-              flush=True)
+        print(f"[up] dashboard: {url}", file=sys.stderr, flush=True)
         children.append(Child("study_server", stack.serve_argv(
-            connect, db=args.db, host=args.host, port=args.port)))
+            connect, db=args.db, host=args.host, port=args.port, secure=secure)))
     live = stack.LiveServices(router)
-    health = None if args.no_server else f"{dashboard_url(args.host, args.port)}healthz"
+    health = None if args.no_server else f"{url}healthz"
+    cafile = None if not secure else str(Path(secure).expanduser().resolve() / "ca.pem")
     alive = ", ".join(names) + (" on the bus" if names else "")
     server = "" if health is None else (" and " if names else "") + "the study server answering"
     try:
         Supervisor(children).run(
-            ready=lambda: not live.missing(names) and (health is None or stack.http_ok(health)),
+            ready=lambda: not live.missing(names) and (health is None
+                                                        or stack.http_ok(health, cafile=cafile)),
             on_ready=lambda: print(f"[up] ready: {alive}{server}", file=sys.stderr, flush=True))
     except ChildFailed as failed:
         raise UsageError(str(failed)) from None

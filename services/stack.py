@@ -29,21 +29,28 @@ def cli_argv() -> list[str]:
     return [sys.executable, "-m", "services.cli"]
 
 
-def service_argv(name: str, connect: str, *, sim: str | None = None) -> list[str]:
-    """``lunaa service <name>`` as a client of the router at ``connect``."""
+def service_argv(name: str, connect: str, *, sim: str | None = None,
+                 zenoh_config: str | Path | None = None) -> list[str]:
+    """``lunaa service <name>`` as a client of the router at ``connect`` (with
+    ``zenoh_config`` loaded first: TLS, credentials)."""
     argv = [*cli_argv(), "service", name, "--mode", "client", "--connect", connect]
     if sim is not None and name == "robot_sim":
         argv += ["--sim", sim]
+    if zenoh_config is not None:
+        argv += ["--zenoh-config", str(zenoh_config)]
     return argv
 
 
 def serve_argv(connect: str, *, db: str, host: str, port: int,
-               log_level: str | None = None) -> list[str]:
-    """``lunaa serve`` (the study server) as a client of the router at ``connect``."""
+               log_level: str | None = None, secure: str | Path | None = None) -> list[str]:
+    """``lunaa serve`` (the study server) as a client of the router at ``connect``;
+    ``secure``: the ``lunaa secure init`` directory (its Zenoh config, HTTPS)."""
     argv = [*cli_argv(), "serve", "--mode", "client", "--connect", connect, "--db", db,
             "--host", host, "--port", str(port)]
     if log_level is not None:
         argv += ["--log-level", log_level]
+    if secure is not None:
+        argv += ["--secure", str(secure)]
     return argv
 
 
@@ -110,12 +117,13 @@ def check_port(host: str, port: int, what: str) -> None:
 
 
 def check_endpoint(listen: str, what: str) -> None:
-    """:func:`check_port` for a Zenoh ``tcp/<host>:<port>`` endpoint (other kinds: unchecked)."""
-    if not listen.startswith("tcp/"):
+    """:func:`check_port` for a Zenoh ``tcp/`` or ``tls/<host>:<port>`` endpoint (other kinds:
+    unchecked)."""
+    if not listen.startswith(("tcp/", "tls/")):
         return
     host, _, port = listen[4:].rpartition(":")
     if not host or not port.isdigit():
-        raise UsageError(f"{what}: expected tcp/<host>:<port>, got {listen!r}")
+        raise UsageError(f"{what}: expected {listen[:3]}/<host>:<port>, got {listen!r}")
     check_port(host, int(port), what)
 
 
@@ -154,12 +162,15 @@ def check_database(db: str) -> None:
 
 
 # --- readiness --------------------------------------------------------------------------------
-def http_ok(url: str, timeout_s: float = 1.0) -> bool:
-    """Whether ``GET url`` answers 200 (e.g. a study server's ``/healthz``)."""
+def http_ok(url: str, timeout_s: float = 1.0, *, cafile: str | None = None) -> bool:
+    """Whether ``GET url`` answers 200 (e.g. a study server's ``/healthz``); an https URL is
+    verified against ``cafile`` (the lab CA) when given."""
+    import ssl
     import urllib.request
 
+    context = ssl.create_default_context(cafile=cafile) if cafile else None
     try:
-        with urllib.request.urlopen(url, timeout=timeout_s) as r:
+        with urllib.request.urlopen(url, timeout=timeout_s, context=context) as r:
             return bool(r.status == 200)
     except OSError:
         return False

@@ -41,7 +41,9 @@ export function imageSrc(frame) {
 /**
  * A WebSocket that reconnects by itself with exponential backoff (0.5 s doubling to 10 s,
  * +-20 % jitter so many tablets do not reconnect in lockstep after a server restart).
- * handlers: onopen(), onmessage(obj), onclose(event, retryInMs | null), giveUp(event) -> bool.
+ * handlers: onopen(), onmessage(obj), onclose(event, retryInMs | null), giveUp(event) -> bool,
+ * firstFrame() -> obj (sent before anything else on every new socket, e.g. the dashboard's
+ * {"type":"auth","token":...}: a token in the URL would land in access logs).
  * With pingMs a {"type":"ping"} goes out that often, and a socket silent for 3 pings is
  * dropped and reopened (a dead link is not always reported by the browser at once).
  */
@@ -94,6 +96,8 @@ export class ReconnectingSocket {
     }
     this.ws = ws;
     ws.addEventListener("open", () => {
+      const first = this.handlers.firstFrame?.();
+      if (first) ws.send(JSON.stringify(first));
       this.attempt = 0;
       this.lastHeard = performance.now();
       this.handlers.onopen?.();

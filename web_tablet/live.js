@@ -58,8 +58,9 @@ export class LiveView {
     $("live-title").textContent = sessionId;
     this.resetView();
     this.socket = new ReconnectingSocket(
-      () => wsUrl(`/ws/sessions/${encodeURIComponent(sessionId)}?token=${encodeURIComponent(token)}`),
+      () => wsUrl(`/ws/sessions/${encodeURIComponent(sessionId)}`),
       {
+        firstFrame: () => ({ type: "auth", token }),
         onopen: () => conn("online", "Live"),
         onmessage: (f) => this.onFrame(f),
         onclose: (ev, retry) => conn(retry === null ? "dead" : "offline",

@@ -8,6 +8,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import zenoh
@@ -22,7 +23,7 @@ from services.common.keys import (
 )
 from services.common.messages import DecodeError, Message, decode, decode_sample, encode
 from services.common.polling import free_port, wait_until
-from services.common.settings import ZenohSettings
+from services.common.settings import DEFAULT_ROUTER_ENDPOINT, ZenohSettings
 
 log = logging.getLogger(__name__)
 
@@ -72,11 +73,19 @@ assert set(TOPIC_QOS) == set(Topic)
 
 # --- sessions ---------------------------------------------------------------------------------
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
-    """A ``zenoh.Config`` from settings (``config_file`` first, then the fields on top)."""
+    """A ``zenoh.Config`` from settings (``config_file`` first, then the fields on top).
+
+    The file's own connect endpoints win over the *default* one (``lunaa up``'s router on
+    loopback), so ``--zenoh-config learner.json5`` alone reaches the router that file names;
+    an explicit ``--connect`` (or ``LUNAA__ZENOH__CONNECT``) other than that default wins
+    over the file."""
     conf = (zenoh.Config.from_file(str(settings.config_file)) if settings.config_file
             else zenoh.Config())
     conf.insert_json5("mode", json.dumps(settings.mode))
-    if settings.connect:
+    file_connects = bool(settings.config_file) and bool(json.loads(
+        conf.get_json("connect/endpoints")))
+    if settings.connect and not (file_connects
+                                 and settings.connect == [DEFAULT_ROUTER_ENDPOINT]):
         conf.insert_json5("connect/endpoints", json.dumps(settings.connect))
     if settings.listen:
         conf.insert_json5("listen/endpoints", json.dumps(settings.listen))
@@ -112,11 +121,15 @@ def open_session(settings: ZenohSettings | None = None) -> zenoh.Session:
 
 
 def open_router(listen: str | Iterable[str] = "tcp/127.0.0.1:7447", *,
-                multicast_scouting: bool = False) -> zenoh.Session:
-    """An embedded Zenoh router (the Python binding in router mode) listening on ``listen``."""
+                multicast_scouting: bool = False,
+                config_file: str | Path | None = None) -> zenoh.Session:
+    """An embedded Zenoh router (the Python binding in router mode) listening on ``listen``;
+    ``config_file`` (e.g. ``router.json5`` of ``lunaa secure init``: TLS, usrpwd, access
+    control) is loaded first."""
     endpoints = [listen] if isinstance(listen, str) else list(listen)
     return open_session(ZenohSettings(mode="router", connect=[], listen=endpoints,
-                                      multicast_scouting=multicast_scouting, open_timeout_s=0))
+                                      multicast_scouting=multicast_scouting, open_timeout_s=0,
+                                      config_file=config_file))
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:

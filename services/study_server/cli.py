@@ -25,6 +25,11 @@ def register(sub: Any) -> None:
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on (repeatable)")
     p.add_argument("--mode", choices=["peer", "client", "router"], help="Zenoh mode")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="Zenoh JSON5 config loaded first (TLS, auth, access control)")
+    p.add_argument("--secure", metavar="DIR",
+                   help="the directory of `lunaa secure init`: Zenoh with its "
+                        "study_server.json5, and HTTPS with its https-cert.pem / https-key.pem")
     p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
                    help="extra WebSocket origin, e.g. http://10.0.0.7:8000 (repeatable)")
     p.add_argument("--public-url", metavar="URL",
@@ -38,15 +43,16 @@ def register(sub: Any) -> None:
     p.set_defaults(func=run_serve)
 
 
-def dashboard_url(host: str, port: int) -> str:
+def dashboard_url(host: str, port: int, *, https: bool = False) -> str:
     shown = {"0.0.0.0": "127.0.0.1", "::": "[::1]"}.get(host, host)
     if ":" in shown and not shown.startswith("["):
         shown = f"[{shown}]"
-    return f"http://{shown}:{port}/"
+    return f"{'https' if https else 'http'}://{shown}:{port}/"
 
 
 def build_settings(args: argparse.Namespace, token: str) -> Any:
     from services.common.settings import load_settings
+    from services.service_cli import zenoh_config_file
     from services.study_server.config import TOKEN_ENV, ServerSettings
     from storage.db import normalise_url
 
@@ -54,7 +60,9 @@ def build_settings(args: argparse.Namespace, token: str) -> Any:
         raise ValueError(f"--port {args.port}: must be 1-65535")
     if len(token) < 16:
         raise ValueError(f"{TOKEN_ENV} must be at least 16 characters")
-    base = load_settings(connect=args.connect, listen=args.listen, mode=args.mode)
+    config = zenoh_config_file(args, "study_server")
+    groups = {} if config is None else {"zenoh": {"config_file": str(config)}}
+    base = load_settings(connect=args.connect, listen=args.listen, mode=args.mode, **groups)
     db = args.db if "://" in args.db else str(Path(args.db).expanduser().resolve())
     return ServerSettings(db_url=normalise_url(db), token=token, zenoh=base.zenoh,
                           protocol_dir=base.protocol_dir, allowed_origins=args.allow_origin,
@@ -70,10 +78,17 @@ def run_serve(args: argparse.Namespace) -> int:
 
     if not 0 < args.port < 65536:  # before the token: a refused start leaves no token file
         raise ValueError(f"--port {args.port}: must be 1-65535")
+    tls: dict[str, str] = {}
+    if getattr(args, "secure", None):
+        from services.secure import https_files
+
+        cert, key = https_files(args.secure)
+        tls = {"ssl_certfile": str(cert), "ssl_keyfile": str(key)}
     token, source, path = resolve_token(args.db)
     settings = build_settings(args, token)
     app = create_app(settings)
-    print(f"[serve] dashboard: {dashboard_url(args.host, args.port)}", file=sys.stderr, flush=True)
+    print(f"[serve] dashboard: {dashboard_url(args.host, args.port, https=bool(tls))}",
+          file=sys.stderr, flush=True)
     print(f"[serve] {describe(token, source, path)}", file=sys.stderr, flush=True)
     print(f"[serve] database: {settings.db_url}", file=sys.stderr, flush=True)
     if settings.record_camera:
@@ -81,5 +96,5 @@ def run_serve(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level,
                 ws_max_size=settings.max_frame_bytes * WS_HARD_LIMIT_FACTOR,
-                ws_ping_interval=20.0, ws_ping_timeout=20.0)
+                ws_ping_interval=20.0, ws_ping_timeout=20.0, **tls)
     return 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import threading
 
 import pytest
@@ -217,3 +218,20 @@ def test_query_error_replies_are_counted(peers):
     rejects = bus.RejectCounter("dashboard")
     assert wait_until(lambda: (bus.query(b, build_key(S, "tables"), timeout_s=0.5, rejects=rejects),
                           rejects["reply_error"] >= 1)[1])
+
+
+def test_a_config_files_connect_wins_over_the_default_but_not_over_an_explicit_one(tmp_path):
+    """``--zenoh-config learner.json5`` alone reaches the router the file names (the default
+    loopback endpoint does not replace it); an explicit ``--connect`` still does."""
+    from services.common.settings import DEFAULT_ROUTER_ENDPOINT
+
+    conf_file = tmp_path / "z.json5"
+    conf_file.write_text('{ mode: "client", connect: { endpoints: ["tls/lab-router:7447"] } }')
+    default = bus.zenoh_config(ZenohSettings(config_file=conf_file))
+    assert ZenohSettings().connect == [DEFAULT_ROUTER_ENDPOINT]
+    assert json.loads(default.get_json("connect/endpoints")) == ["tls/lab-router:7447"]
+    explicit = bus.zenoh_config(ZenohSettings(connect=["tls/10.0.0.9:7447"],
+                                              config_file=conf_file))
+    assert json.loads(explicit.get_json("connect/endpoints")) == ["tls/10.0.0.9:7447"]
+    no_file = bus.zenoh_config(ZenohSettings())
+    assert json.loads(no_file.get_json("connect/endpoints")) == [DEFAULT_ROUTER_ENDPOINT]

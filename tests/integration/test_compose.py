@@ -126,3 +126,49 @@ def test_one_build_context_with_a_lunaa_entrypoint(compose: dict) -> None:
             assert (ROOT / context / part).exists(), f"Dockerfile copies missing {part}"
     assert re.search(r"^COPY\s+services\b", text, flags=re.M)
     assert re.search(r"^COPY\s+web_tablet\b", text, flags=re.M), "the pages are not copied"
+
+
+# --- docker-compose.secure.yml: the same topology, secured (docs/SECURITY.md) -----------------
+SECURE_DIR = "${LUNAA_SECURE_DIR}"
+
+
+@pytest.fixture(scope="module")
+def secure_compose() -> dict:
+    return yaml.safe_load((ROOT / "docker-compose.secure.yml").read_text())
+
+
+def _mounts_the_secure_dir(name: str, svc: dict) -> None:
+    vols = [str(v) for v in svc.get("volumes", [])]
+    mine = [v for v in vols if v.split(":")[0].startswith("${LUNAA_SECURE_DIR")]
+    assert mine, f"{name} does not mount the secure directory: {vols}"
+    # at the same absolute path (the configs name their files by it), read-only
+    src, dst, mode = mine[0].rsplit(":", 2)
+    assert src.startswith("${LUNAA_SECURE_DIR") and dst == SECURE_DIR and mode == "ro", mine[0]
+
+
+def test_secure_variant_overrides_every_service_of_the_base(compose: dict,
+                                                            secure_compose: dict) -> None:
+    assert set(secure_compose["services"]) == set(compose["services"])
+    router_name, _ = _router(compose)
+    router = secure_compose["services"][router_name]
+    assert router["command"] == ["-c", f"{SECURE_DIR}/router.json5"]
+    _mounts_the_secure_dir(router_name, router)
+
+
+@pytest.mark.parametrize("name", [*sorted(SERVICES), SERVER])
+def test_secure_variant_runs_each_lunaa_command_with_secure(compose: dict, secure_compose: dict,
+                                                            name: str) -> None:
+    router_name, _ = _router(compose)
+    svc = secure_compose["services"][name]
+    args = build_parser().parse_args(svc["command"])
+    assert args.secure == SECURE_DIR
+    assert args.connect == [f"tls/{router_name}:7447"]
+    if name == SERVER:
+        base = build_parser().parse_args(compose["services"][SERVER]["command"])
+        assert (args.host, args.port, args.db) == (base.host, base.port, base.db)
+        assert "https://" in " ".join(svc["healthcheck"]["test"])
+        # the database volume is kept (compose merges volumes by target; listed for clarity)
+        assert any(str(v).startswith("lunaa-data:") for v in svc["volumes"])
+    else:
+        assert args.name == name
+    _mounts_the_secure_dir(name, svc)

@@ -140,6 +140,17 @@ def tablet(base_url: str, join_code: str, origin: str | None = None,
     return connect(ws_url, origin=origin or base_url, open_timeout=10, **kw)  # type: ignore[arg-type]
 
 
+def dashboard(base_url: str, session_id: str, token: str = TOKEN, origin: str | None = None,
+              **kw: Any) -> ClientConnection:
+    """The dashboard's live socket of one session, authenticated as the page does it: the
+    token in the first frame (never in the URL)."""
+    ws_url = base_url.replace("http://", "ws://").replace("https://", "wss://")
+    ws = connect(f"{ws_url}/ws/sessions/{session_id}", origin=origin or base_url,
+                 open_timeout=10, **kw).__enter__()  # type: ignore[arg-type]
+    ws.send(json.dumps({"type": "auth", "token": token}))
+    return ws
+
+
 def recv_json(ws: ClientConnection, want: str | None = None,
               timeout: float = 10.0) -> dict[str, Any]:
     """The next frame (of type ``want``, skipping others)."""

@@ -17,7 +17,7 @@ from services.common import bus
 from services.common.keys import build_tables_key, liveliness_wildcard
 from services.common.settings import load_settings
 
-from .conftest import TOKEN, ThreadServer, new_session, recv_json, tablet, wait_until
+from .conftest import ThreadServer, dashboard, new_session, recv_json, tablet, wait_until
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -55,11 +55,7 @@ def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
     assert httpx.get(f"{server.url}/api/system").status_code == 401
     s = new_session(api, "L-1", protocol="ex1b")
     sid = s["id"]
-    dash_url = server.url.replace("http", "ws") + f"/ws/sessions/{sid}?token={TOKEN}"
-    from websockets.sync.client import connect
-
-    with tablet(server.url, s["join_code"]) as ws, \
-            connect(dash_url, origin=server.url, open_timeout=10) as dash:
+    with tablet(server.url, s["join_code"]) as ws, dashboard(server.url, sid) as dash:
         assert recv_json(ws, "hello")["feedback"] is True
         assert api.post(f"/api/sessions/{sid}/start").status_code == 200
         answered: list[tuple[str, int]] = []

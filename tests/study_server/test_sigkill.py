@@ -17,7 +17,6 @@ from typing import Any
 
 import httpx
 import pytest
-from websockets.sync.client import connect
 
 from services.common import bus
 from services.common.keys import build_key
@@ -27,6 +26,7 @@ from services.common.settings import ZenohSettings
 from .conftest import (
     TOKEN,
     Collector,
+    dashboard,
     free_port,
     new_session,
     publish_when_recorded,
@@ -122,9 +122,7 @@ def test_sigkill_mid_session_loses_nothing_acknowledged(router: str, tmp_path: P
         s = new_session(api, "K-1")
         sid = s["id"]
         assert api.post(f"/api/sessions/{sid}/start").status_code == 200
-        dash = stack.enter_context(connect(srv.url.replace("http", "ws")
-                                           + f"/ws/sessions/{sid}?token={TOKEN}",
-                                           origin=srv.url, open_timeout=10))
+        dash = stack.enter_context(dashboard(srv.url, sid))
         stop_dash = threading.Event()
 
         def watch() -> None:

@@ -18,6 +18,7 @@ from .conftest import (
     TOKEN,
     Collector,
     ThreadServer,
+    dashboard,
     new_session,
     publish_when_recorded,
     recv_json,
@@ -249,16 +250,24 @@ def test_dashboard_needs_token_replays_and_streams(api: httpx.Client, server: Th
     s = _started(api, "D-live")
     sid = s["id"]
     base = server.url.replace("http", "ws") + f"/ws/sessions/{sid}"
-    for url in (base, base + "?token=wrong-token-0123456789"):
-        with pytest.raises(InvalidStatus) as exc:
-            connect(url, origin=server.url, open_timeout=5)
-        assert exc.value.response.status_code == 403
+    # a wrong token, no auth frame, or another frame first: closed with 1008, nothing sent
+    for first in (json.dumps({"type": "auth", "token": "wrong-token-0123456789"}),
+                  json.dumps({"type": "ping"}), "not json"):
+        with connect(base, origin=server.url, open_timeout=5) as ws:
+            ws.send(first)
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=5)
+            assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008
+    # the token in the URL is refused outright, even the right one (it would land in logs)
+    with pytest.raises(InvalidStatus) as exc:
+        connect(f"{base}?token={TOKEN}", origin=server.url, open_timeout=5)
+    assert exc.value.response.status_code == 403
     with pytest.raises(InvalidStatus):
-        connect(f"{base}?token={TOKEN}", origin="http://evil.example", open_timeout=5)
-    with pytest.raises(InvalidStatus):
-        connect(server.url.replace("http", "ws") + f"/ws/sessions/s-none?token={TOKEN}",
-                origin=server.url, open_timeout=5)
-    with connect(f"{base}?token={TOKEN}", origin=server.url, open_timeout=5) as ws:
+        dashboard(server.url, sid, origin="http://evil.example")
+    with dashboard(server.url, "s-none") as ws, pytest.raises(ConnectionClosed) as closed:
+        ws.recv(timeout=5)
+    assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008
+    with dashboard(server.url, sid) as ws:
         assert recv_json(ws)["type"] == "status"
         first = recv_json(ws, "event")  # the replay: the start control
         assert (first["seq"], first["topic"]) == (1, "control")
@@ -269,7 +278,7 @@ def test_dashboard_needs_token_replays_and_streams(api: httpx.Client, server: Th
         ws.send(json.dumps({"type": "advice", "request_id": "x", "action": 1,
                             "response_time_ms": 1}))
         assert "type" in recv_json(ws, "error")["detail"]
-    with connect(f"{base}?token={TOKEN}", origin=server.url, open_timeout=5) as ws:
+    with dashboard(server.url, sid) as ws:
         recv_json(ws, "status")
         assert [recv_json(ws, "event")["seq"] for _ in range(3)] == [1, 2, 3]
 
@@ -293,8 +302,13 @@ def test_the_token_never_reaches_uvicorns_log(server: ThreadServer) -> None:
             pass
     except InvalidStatus:
         pass
+    try:  # the way the page authenticates: the token in the first frame, not in any line
+        with dashboard(server.url, "s-none") as ws:
+            with pytest.raises(ConnectionClosed):
+                ws.recv(timeout=5)
     finally:
         logger.removeHandler(handler)
         logger.setLevel(level)
     assert any("/ws/sessions/s-none?token=<redacted>" in line for line in lines), lines
+    assert any("/ws/sessions/s-none\" [accepted]" in line for line in lines), lines
     assert not any(TOKEN in line for line in lines)

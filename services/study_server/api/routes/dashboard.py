@@ -1,8 +1,16 @@
-"""Experimenter dashboard: the page at / and the live WebSocket of one session (token needed)."""
+"""Experimenter dashboard: the page at / and the live WebSocket of one session (token needed).
+
+The socket authenticates in its first frame, ``{"type": "auth", "token": "..."}``, never in
+its URL: a URL lands in access logs, proxies' logs and the browser's history. A socket whose
+first frame is not that within :data:`AUTH_TIMEOUT_S`, or carries a wrong token, is closed
+with 1008 (policy) and gets nothing else; a URL with ``?token=`` is refused outright, so no
+client keeps putting the token there.
+"""
 
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import re
 from typing import Any
@@ -12,6 +20,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
 from services.study_server.api.routes._ws import (
+    POLICY,
     pump,
     read_frames,
     refuse,
@@ -24,6 +33,10 @@ from storage import repo
 
 log = logging.getLogger("services.study_server")
 router = APIRouter(tags=["dashboard"])
+#: How long an accepted dashboard socket may take to send its auth frame.
+AUTH_TIMEOUT_S = 10.0
+#: Largest auth frame read (a token is far shorter).
+AUTH_FRAME_BYTES = 4096
 
 
 @router.get("/", include_in_schema=False)
@@ -57,6 +70,26 @@ def _replay(factory: Any, session_id: str, n: int,
         return [status, hello, *frames], last, view
 
 
+async def _auth_token(ws: WebSocket) -> str | None:
+    """The token of the socket's first frame ``{"type": "auth", "token": ...}``; None when
+    the frame is late, not that, or the client left."""
+    try:
+        msg = await asyncio.wait_for(ws.receive(), AUTH_TIMEOUT_S)
+    except TimeoutError:
+        return None
+    text = msg.get("text") if msg.get("type") == "websocket.receive" else None
+    if not isinstance(text, str) or len(text) > AUTH_FRAME_BYTES:
+        return None
+    try:
+        frame = json.loads(text)
+    except ValueError:
+        return None
+    if not isinstance(frame, dict) or frame.get("type") != "auth":
+        return None
+    token = frame.get("token")
+    return token if isinstance(token, str) else None
+
+
 @router.websocket("/ws/sessions/{session_id}")
 async def session_socket(ws: WebSocket, session_id: str) -> None:
     """Live committed events of one session, after a replay of the latest ones."""
@@ -64,21 +97,24 @@ async def session_socket(ws: WebSocket, session_id: str) -> None:
     if not origin_ok(ws, settings):
         await refuse(ws, "origin not allowed")
         return
-    if not token_ok(settings, ws.query_params.get("token")):
-        await refuse(ws, "missing or wrong experimenter token")
+    if "token" in ws.query_params:
+        await refuse(ws, "the token goes in the first frame, not in the URL")
         return
     if not re.match(SESSION_ID_PATTERN, session_id):
         await refuse(ws, "malformed session id")
+        return
+    await ws.accept()
+    if not token_ok(settings, await _auth_token(ws)):
+        await ws.close(code=POLICY, reason="missing or wrong experimenter token")
         return
     lst = bridge.listen(session_id)
     try:
         replay = await run_in_threadpool(_replay, factory, session_id, settings.replay_events,
                                          settings.protocol_dir)
         if replay is None:
-            await refuse(ws, "unknown session")
+            await ws.close(code=POLICY, reason="unknown session")
             return
         frames, last_seq, view = replay
-        await ws.accept()
         for frame in frames:
             await ws.send_json(frame)
         picture = bridge.latest_camera(session_id)  # a new tab sees the scene at once

@@ -1,0 +1,277 @@
+"""``lunaa secure init`` and what it switches on, against the real router and the real server.
+
+- the directory: modes, certificates (SANs, chain), refusal to overwrite;
+- ``lunaa router --secure``: plain TCP, TLS without credentials and a wrong password are each
+  refused, while the role's own config is served (the positive control);
+- the access-control list: a role's forbidden put, subscription or liveliness token never
+  reaches anyone, while its allowed ones do (each negative is sent *before* a positive on the
+  same session and link, and asserted once the positive arrived: Zenoh keeps one link's order);
+- ``lunaa serve --secure``: HTTPS verified against the lab CA; plain HTTP gets no HTTP answer.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import ssl
+import stat
+import subprocess
+import sys
+import threading
+import urllib.error
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from services import secure
+from services.common import bus
+from services.common.polling import free_port, wait_until
+from services.common.settings import ZenohSettings
+
+pytestmark = pytest.mark.integration
+ROOT = Path(__file__).resolve().parents[2]
+TOKEN = "secure-test-token-0123456789"
+
+
+# --- the directory ----------------------------------------------------------------------------
+def test_init_writes_owner_only_files_and_refuses_a_second_run(tmp_path: Path) -> None:
+    d = tmp_path / "lab"
+    out = subprocess.run([sys.executable, "-m", "services.cli", "secure", "init", str(d),
+                          "--hosts", "labpc.local,10.0.0.5"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert stat.S_IMODE(d.stat().st_mode) == 0o700
+    written = sorted(p.name for p in d.iterdir())
+    assert written == sorted(p.name for p in secure.files(d))
+    assert {"learner.json5", "robot_sim.json5", "cue_fusion.json5", "study_server.json5",
+            "router.json5", "ca.pem"} <= set(written)
+    for p in d.iterdir():
+        assert stat.S_IMODE(p.stat().st_mode) == 0o600, p.name
+    before = (d / "credentials.txt").read_text()
+    again = subprocess.run([sys.executable, "-m", "services.cli", "secure", "init", str(d)],
+                           cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert again.returncode == 2 and "--force" in again.stderr
+    assert (d / "credentials.txt").read_text() == before  # untouched
+    secure.init(d, force=True)
+    assert (d / "credentials.txt").read_text() != before  # rotated
+
+
+def test_certificates_name_the_hosts_and_chain_to_the_ca(tmp_path: Path) -> None:
+    from cryptography import x509
+
+    d = secure.init(tmp_path / "lab", ["labpc.local", "10.0.0.5"])
+    ca = x509.load_pem_x509_certificate((d / "ca.pem").read_bytes())
+    for name in ("router-cert.pem", "https-cert.pem"):
+        cert = x509.load_pem_x509_certificate((d / name).read_bytes())
+        cert.verify_directly_issued_by(ca)
+        san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        assert set(san.get_values_for_type(x509.DNSName)) == {"labpc.local", "localhost"}
+        assert {str(ip) for ip in san.get_values_for_type(x509.IPAddress)} == \
+            {"10.0.0.5", "127.0.0.1"}
+    creds = dict(line.split(":", 1) for line in (d / "credentials.txt").read_text().split())
+    assert sorted(creds) == sorted(secure.ROLES) and len(set(creds.values())) == 4
+    learner = json.loads((d / "learner.json5").read_text())
+    assert learner["connect"]["endpoints"] == ["tls/labpc.local:7447"]
+    assert learner["transport"]["auth"]["usrpwd"] == {"user": "learner",
+                                                      "password": creds["learner"]}
+    router = json.loads((d / "router.json5").read_text())
+    assert router["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
+    assert router["access_control"]["default_permission"] == "deny"
+
+
+# --- the secured router -----------------------------------------------------------------------
+class Lab:
+    """A ``lunaa secure init`` directory and ``lunaa router --secure`` on a free TLS port."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.dir = secure.init(tmp / "lab")
+        self.endpoint = f"tls/127.0.0.1:{free_port()}"
+        self.log = tmp / "router.log"
+        with open(self.log, "wb") as out:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "services.cli", "router", "--secure", str(self.dir),
+                 "--listen", self.endpoint], cwd=ROOT, stdout=out, stderr=subprocess.STDOUT,
+                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        wait_until(lambda: "ready" in self.log.read_text() or self.proc.poll() is not None, 30,
+                   "the secured router")
+        assert self.proc.poll() is None, self.log.read_text()
+
+    def settings(self, role: str, config: Path | None = None) -> ZenohSettings:
+        return ZenohSettings(mode="client", connect=[self.endpoint], open_timeout_s=0,
+                             config_file=config or self.dir / f"{role}.json5")
+
+    def session(self, role: str) -> zenoh.Session:
+        return bus.open_session(self.settings(role))
+
+    def variant(self, role: str, tmp: Path, edit: Any) -> Path:
+        """``role``'s config with ``edit(config_dict)`` applied, as a new file."""
+        conf = json.loads((self.dir / f"{role}.json5").read_text())
+        edit(conf)
+        path = tmp / f"{role}-variant.json5"
+        path.write_text(json.dumps(conf))
+        return path
+
+    def close(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
+    lab = Lab(tmp_path_factory.mktemp("secure"))
+    try:
+        yield lab
+    finally:
+        lab.close()
+
+
+def _refused(settings: ZenohSettings) -> str:
+    with pytest.raises(ConnectionError) as err:
+        bus.open_session(settings).close()
+    return str(err.value)
+
+
+def test_plain_tcp_missing_and_wrong_credentials_are_refused(lab: Lab, tmp_path: Path) -> None:
+    lab.session("learner").close()  # the positive control: the role's own file is served
+    port = lab.endpoint.rsplit(":", 1)[1]
+    assert "tcp/127.0.0.1" in _refused(ZenohSettings(
+        mode="client", connect=[f"tcp/127.0.0.1:{port}"], open_timeout_s=0))
+
+    def no_auth(c: dict[str, Any]) -> None:
+        del c["transport"]["auth"]
+
+    def wrong_password(c: dict[str, Any]) -> None:
+        c["transport"]["auth"]["usrpwd"]["password"] += "x"
+
+    def other_users_name(c: dict[str, Any]) -> None:  # learner's password, robot_sim's name
+        c["transport"]["auth"]["usrpwd"]["user"] = "robot_sim"
+
+    def no_ca(c: dict[str, Any]) -> None:  # TLS that does not trust the lab CA
+        del c["transport"]["link"]["tls"]["root_ca_certificate"]
+
+    for edit in (no_auth, wrong_password, other_users_name, no_ca):
+        assert "tls/127.0.0.1" in _refused(lab.settings(
+            "learner", lab.variant("learner", tmp_path, edit))), edit.__name__
+
+
+class Seen:
+    """Samples of one subscriber, with a condition to wait on."""
+
+    def __init__(self) -> None:
+        self.keys: list[str] = []
+        self.cond = threading.Condition()
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        with self.cond:
+            self.keys.append(f"{sample.kind}:{sample.key_expr}")
+            self.cond.notify_all()
+
+    def wait_for(self, key: str, kind: str = "SampleKind.PUT") -> list[str]:
+        with self.cond:
+            assert self.cond.wait_for(lambda: f"{kind}:{key}" in self.keys, 20), self.keys
+            return list(self.keys)
+
+
+@pytest.mark.parametrize(("role", "forbidden", "allowed"), [
+    ("cue_fusion", "action", "certainty"),
+    ("learner", "advice", "action"),
+    ("robot_sim", "control", "state"),
+    ("study_server", "state", "advice"),
+])
+def test_a_roles_forbidden_put_never_arrives_its_allowed_put_does(
+        lab: Lab, role: str, forbidden: str, allowed: str) -> None:
+    seen = Seen()
+    with lab.session("study_server") as recorder, lab.session(role) as z:
+        sub = recorder.declare_subscriber("lunaa/v1/**", seen)
+        bus.wait_matched(z, f"lunaa/v1/s-acl/{allowed}")
+        z.put(f"lunaa/v1/s-acl/{forbidden}", b"{}")
+        z.put(f"lunaa/v1/s-acl/{allowed}", b"{}")
+        keys = seen.wait_for(f"lunaa/v1/s-acl/{allowed}")
+        sub.undeclare()
+    assert f"SampleKind.PUT:lunaa/v1/s-acl/{forbidden}" not in keys
+
+
+def test_only_the_recorder_subscribes_to_everything(lab: Lab) -> None:
+    """robot_sim's subscription to every topic is refused, its own topic's works: the study
+    server sends `advice` (only the wide subscription matches it), then `control`."""
+    wide, narrow = Seen(), Seen()
+    with lab.session("robot_sim") as robot, lab.session("study_server") as server:
+        subs = [robot.declare_subscriber("lunaa/v1/**", wide),
+                robot.declare_subscriber("lunaa/v1/*/control", narrow)]
+        bus.wait_matched(server, "lunaa/v1/s-sub/control")
+        server.put("lunaa/v1/s-sub/advice", b"{}")
+        server.put("lunaa/v1/s-sub/control", b"{}")
+        narrow.wait_for("lunaa/v1/s-sub/control")
+        # the wide subscription never reached the router, so the advice was never routed to
+        # robot_sim (a sample that does arrive is handed to every matching local subscriber)
+        assert "SampleKind.PUT:lunaa/v1/s-sub/advice" not in wide.keys + narrow.keys
+        for s in subs:
+            s.undeclare()
+
+
+def test_a_role_cannot_hold_another_roles_liveliness_token(lab: Lab) -> None:
+    seen = Seen()
+    with lab.session("study_server") as watcher, lab.session("learner") as z:
+        sub = watcher.liveliness().declare_subscriber("lunaa/v1/services/**", seen)
+        fake = z.liveliness().declare_token("lunaa/v1/services/robot_sim/fake")
+        own = z.liveliness().declare_token("lunaa/v1/services/learner/real")
+        keys = seen.wait_for("lunaa/v1/services/learner/real")
+        assert "SampleKind.PUT:lunaa/v1/services/robot_sim/fake" not in keys
+        for x in (own, fake, sub):
+            x.undeclare()
+
+
+def test_the_study_server_queries_the_learners_tables(lab: Lab) -> None:
+    with lab.session("learner") as learner, lab.session("study_server") as server:
+        q = learner.declare_queryable("lunaa/v1/*/tables",
+                                      lambda query: query.reply(str(query.key_expr), b"tables"))
+        got = wait_until(lambda: [r.ok.payload.to_bytes() for r in
+                                  server.get("lunaa/v1/s-q/tables", timeout=2) if r.ok], 20,
+                         "a reply to the tables query")
+        assert got == [b"tables"]
+        q.undeclare()
+
+
+# --- HTTPS ------------------------------------------------------------------------------------
+def test_serve_secure_speaks_https_only(lab: Lab, tmp_path: Path) -> None:
+    port = free_port()
+    log = tmp_path / "serve.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "serve", "--secure", str(lab.dir),
+             "--connect", lab.endpoint, "--db", str(tmp_path / "s.db"), "--port", str(port),
+             "--log-level", "warning"], cwd=ROOT, stdout=out, stderr=subprocess.STDOUT,
+            env={**os.environ, "PYTHONUNBUFFERED": "1", "LUNAA_EXPERIMENTER_TOKEN": TOKEN})
+    try:
+        ca = ssl.create_default_context(cafile=str(lab.dir / "ca.pem"))
+
+        def healthy() -> bool:
+            assert proc.poll() is None, log.read_text()
+            try:
+                with urllib.request.urlopen(f"https://localhost:{port}/healthz", timeout=2,
+                                            context=ca) as r:
+                    return bool(r.status == 200)
+            except OSError:
+                return False
+
+        wait_until(healthy, 40, "the HTTPS study server", interval=0.2)
+        assert "https://127.0.0.1" in log.read_text()
+        # the certificate is the lab's: a client trusting only the system CAs refuses it
+        with pytest.raises(urllib.error.URLError, match="CERTIFICATE_VERIFY_FAILED"):
+            urllib.request.urlopen(f"https://127.0.0.1:{port}/healthz", timeout=5,
+                                   context=ssl.create_default_context())
+        # plain HTTP to the HTTPS port: the connection ends without an HTTP answer
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as s:
+            s.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+            answer = b""
+            while chunk := s.recv(4096):
+                answer += chunk
+        assert not answer.startswith(b"HTTP/") and b"ok" not in answer, answer[:200]
+    finally:
+        proc.terminate()
+        proc.wait(15)
