@@ -252,31 +252,35 @@ def _write(path: Path, data: bytes | str) -> None:
     os.chmod(path, 0o600)  # an existing file (--force) keeps its old mode otherwise
 
 
-def _client_config(d: Path, user: str, password: str, router_host: str) -> dict[str, Any]:
+def _client_config(user: str, password: str, router_host: str) -> dict[str, Any]:
+    """A role's client config; file names are relative to the config's own directory
+    (``bus.zenoh_config`` resolves them), so the files work wherever DIR is copied."""
     return {
         "mode": "client",
         "connect": {"endpoints": [f"tls/{router_host}:{ROUTER_PORT}"]},
         "scouting": {"multicast": {"enabled": False}},
         "transport": {
             "link": {"protocols": ["tls"],
-                     "tls": {"root_ca_certificate": str(d / CA_CERT),
+                     "tls": {"root_ca_certificate": CA_CERT,
                              "verify_name_on_connect": True}},
             "auth": {"usrpwd": {"user": user, "password": password}},
         },
     }
 
 
-def _router_config(d: Path, listen_host: str, usernames: dict[str, str]) -> dict[str, Any]:
+def _router_config(listen_host: str, usernames: dict[str, str]) -> dict[str, Any]:
+    """The router's config (file names relative to DIR, as in :func:`_client_config`; the
+    official ``zenohd`` resolves them from its working directory: run it in DIR)."""
     return {
         "mode": "router",
         "listen": {"endpoints": [f"tls/{listen_host}:{ROUTER_PORT}"]},
         "scouting": {"multicast": {"enabled": False}},
         "transport": {
             "link": {"protocols": ["tls"],
-                     "tls": {"root_ca_certificate": str(d / CA_CERT),
-                             "listen_certificate": str(d / ROUTER_CERT),
-                             "listen_private_key": str(d / ROUTER_KEY)}},
-            "auth": {"usrpwd": {"dictionary_file": str(d / CREDENTIALS)}},
+                     "tls": {"root_ca_certificate": CA_CERT,
+                             "listen_certificate": ROUTER_CERT,
+                             "listen_private_key": ROUTER_KEY}},
+            "auth": {"usrpwd": {"dictionary_file": CREDENTIALS}},
         },
         "access_control": acl(usernames),
     }
@@ -319,10 +323,10 @@ def init(directory: str | Path, hosts: Sequence[str] = (), *, force: bool = Fals
     if ":" in router_host:
         router_host = f"[{router_host}]"
     listen_host = "0.0.0.0" if hosts else "127.0.0.1"
-    _write(d / ROUTER_CONFIG, json.dumps(_router_config(d, listen_host, usernames), indent=2))
+    _write(d / ROUTER_CONFIG, json.dumps(_router_config(listen_host, usernames), indent=2))
     for role in ROLES:
         _write(d / f"{role}.json5", json.dumps(
-            _client_config(d, usernames[role], passwords[role], router_host), indent=2))
+            _client_config(usernames[role], passwords[role], router_host), indent=2))
     return d
 
 

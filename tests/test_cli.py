@@ -94,6 +94,7 @@ BAD_ARGUMENTS = {
     "simulate": ["simulate", "--protocol", "ex1a", "--participants", "two"],
     "analyze": ["analyze", "nope"],
     "import": ["import", "openface", "--db", "x.db"],
+    "secure": ["secure", "init"],
     "": ["nope"],
 }
 

@@ -72,6 +72,22 @@ assert set(TOPIC_QOS) == set(Topic)
 
 
 # --- sessions ---------------------------------------------------------------------------------
+#: Config keys naming files; relative paths in a config file are relative to that file.
+_FILE_KEYS = tuple(f"transport/link/tls/{k}" for k in (
+    "root_ca_certificate", "listen_certificate", "listen_private_key", "connect_certificate",
+    "connect_private_key")) + ("transport/auth/usrpwd/dictionary_file",)
+
+
+def _resolve_files(conf: zenoh.Config, base: Path) -> None:
+    """Make the file names of ``_FILE_KEYS`` absolute against ``base`` (Zenoh itself would
+    take them from the working directory), so a ``lunaa secure init`` directory works from
+    wherever it is copied."""
+    for key in _FILE_KEYS:
+        value = json.loads(conf.get_json(key))
+        if isinstance(value, str) and value and not Path(value).is_absolute():
+            conf.insert_json5(key, json.dumps(str(base / value)))
+
+
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     """A ``zenoh.Config`` from settings (``config_file`` first, then the fields on top).
 
@@ -81,6 +97,8 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     over the file."""
     conf = (zenoh.Config.from_file(str(settings.config_file)) if settings.config_file
             else zenoh.Config())
+    if settings.config_file:
+        _resolve_files(conf, Path(settings.config_file).resolve().parent)
     conf.insert_json5("mode", json.dumps(settings.mode))
     file_connects = bool(settings.config_file) and bool(json.loads(
         conf.get_json("connect/endpoints")))
@@ -129,7 +147,8 @@ def open_router(listen: str | Iterable[str] = "tcp/127.0.0.1:7447", *,
     endpoints = [listen] if isinstance(listen, str) else list(listen)
     return open_session(ZenohSettings(mode="router", connect=[], listen=endpoints,
                                       multicast_scouting=multicast_scouting, open_timeout_s=0,
-                                      config_file=config_file))
+                                      config_file=None if config_file is None
+                                      else Path(config_file)))
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:

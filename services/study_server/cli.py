@@ -78,16 +78,15 @@ def run_serve(args: argparse.Namespace) -> int:
 
     if not 0 < args.port < 65536:  # before the token: a refused start leaves no token file
         raise ValueError(f"--port {args.port}: must be 1-65535")
-    tls: dict[str, str] = {}
+    cert = key = None
     if getattr(args, "secure", None):
         from services.secure import https_files
 
-        cert, key = https_files(args.secure)
-        tls = {"ssl_certfile": str(cert), "ssl_keyfile": str(key)}
+        cert, key = (str(p) for p in https_files(args.secure))
     token, source, path = resolve_token(args.db)
     settings = build_settings(args, token)
     app = create_app(settings)
-    print(f"[serve] dashboard: {dashboard_url(args.host, args.port, https=bool(tls))}",
+    print(f"[serve] dashboard: {dashboard_url(args.host, args.port, https=cert is not None)}",
           file=sys.stderr, flush=True)
     print(f"[serve] {describe(token, source, path)}", file=sys.stderr, flush=True)
     print(f"[serve] database: {settings.db_url}", file=sys.stderr, flush=True)
@@ -96,5 +95,5 @@ def run_serve(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)
     uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level,
                 ws_max_size=settings.max_frame_bytes * WS_HARD_LIMIT_FACTOR,
-                ws_ping_interval=20.0, ws_ping_timeout=20.0, **tls)
+                ws_ping_interval=20.0, ws_ping_timeout=20.0, ssl_certfile=cert, ssl_keyfile=key)
     return 0

@@ -8,6 +8,7 @@ import os
 import signal
 import socket
 import sqlite3
+import ssl
 import subprocess
 import sys
 import threading
@@ -152,6 +153,9 @@ class Stack:
     """Zenoh router, learner, robot_sim (logic, or ``sim="pybullet"``), cue_fusion and the
     study server, for real."""
 
+    #: How the tests' own HTTP calls verify the server (an HTTPS stack: its lab CA).
+    ssl_context: ssl.SSLContext | None = None
+
     def __init__(self, tmp: Path, sim: str = "logic") -> None:
         from services.common import bus
 
@@ -197,7 +201,8 @@ class Stack:
         for p in self.procs:
             assert p.alive(), f"{p.name} died:\n{p.log()[-3000:]}"
         try:
-            with urllib.request.urlopen(f"{self.base}/healthz", timeout=1) as r:
+            with urllib.request.urlopen(f"{self.base}/healthz", timeout=1,
+                                        context=self.ssl_context) as r:
                 return bool(r.status == 200)
         except OSError:
             return False
@@ -222,7 +227,7 @@ class Stack:
         req = urllib.request.Request(f"{self.base}{path}", data=data, method=method, headers={
             "Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json"})
         try:
-            with urllib.request.urlopen(req, timeout=10) as r:
+            with urllib.request.urlopen(req, timeout=10, context=self.ssl_context) as r:
                 text = r.read().decode()
         except urllib.error.HTTPError as err:
             raise AssertionError(f"{method} {path}: {err.code} {err.read().decode()}") from None

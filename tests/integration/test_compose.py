@@ -129,7 +129,7 @@ def test_one_build_context_with_a_lunaa_entrypoint(compose: dict) -> None:
 
 
 # --- docker-compose.secure.yml: the same topology, secured (docs/SECURITY.md) -----------------
-SECURE_DIR = "${LUNAA_SECURE_DIR}"
+SECURE_DIR = "/secure"
 
 
 @pytest.fixture(scope="module")
@@ -141,9 +141,8 @@ def _mounts_the_secure_dir(name: str, svc: dict) -> None:
     vols = [str(v) for v in svc.get("volumes", [])]
     mine = [v for v in vols if v.split(":")[0].startswith("${LUNAA_SECURE_DIR")]
     assert mine, f"{name} does not mount the secure directory: {vols}"
-    # at the same absolute path (the configs name their files by it), read-only
     src, dst, mode = mine[0].rsplit(":", 2)
-    assert src.startswith("${LUNAA_SECURE_DIR") and dst == SECURE_DIR and mode == "ro", mine[0]
+    assert dst == SECURE_DIR and mode == "ro", mine[0]
 
 
 def test_secure_variant_overrides_every_service_of_the_base(compose: dict,
@@ -152,6 +151,8 @@ def test_secure_variant_overrides_every_service_of_the_base(compose: dict,
     router_name, _ = _router(compose)
     router = secure_compose["services"][router_name]
     assert router["command"] == ["-c", f"{SECURE_DIR}/router.json5"]
+    # the router config names its files relative to itself: zenohd must run beside them
+    assert router["working_dir"] == SECURE_DIR
     _mounts_the_secure_dir(router_name, router)
 
 

@@ -159,6 +159,21 @@ def test_plain_tcp_missing_and_wrong_credentials_are_refused(lab: Lab, tmp_path:
             "learner", lab.variant("learner", tmp_path, edit))), edit.__name__
 
 
+def test_a_roles_two_files_work_from_another_directory(lab: Lab, tmp_path: Path) -> None:
+    """What a second host gets: ca.pem and its role's config, copied anywhere (the config
+    names the CA relative to itself)."""
+    import shutil
+
+    host_b = tmp_path / "host-b"
+    host_b.mkdir()
+    for name in ("ca.pem", "robot_sim.json5"):
+        shutil.copy(lab.dir / name, host_b / name)
+    with bus.open_session(lab.settings("robot_sim", host_b / "robot_sim.json5")):
+        pass
+    (host_b / "ca.pem").unlink()  # and it is that copy of the CA that the client trusts
+    assert "tls/127.0.0.1" in _refused(lab.settings("robot_sim", host_b / "robot_sim.json5"))
+
+
 class Seen:
     """Samples of one subscriber, with a condition to wait on."""
 

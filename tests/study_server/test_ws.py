@@ -303,9 +303,8 @@ def test_the_token_never_reaches_uvicorns_log(server: ThreadServer) -> None:
     except InvalidStatus:
         pass
     try:  # the way the page authenticates: the token in the first frame, not in any line
-        with dashboard(server.url, "s-none") as ws:
-            with pytest.raises(ConnectionClosed):
-                ws.recv(timeout=5)
+        with dashboard(server.url, "s-none") as ws, pytest.raises(ConnectionClosed):
+            ws.recv(timeout=5)
     finally:
         logger.removeHandler(handler)
         logger.setLevel(level)
