@@ -84,6 +84,22 @@ def test_certificates_name_the_hosts_and_chain_to_the_ca(tmp_path: Path) -> None
     assert router["access_control"]["default_permission"] == "deny"
 
 
+def test_secure_flags_refuse_what_would_not_be_secured(tmp_path: Path) -> None:
+    d = secure.init(tmp_path / "lab")
+
+    def lunaa(*argv: str) -> str:
+        out = subprocess.run([sys.executable, "-m", "services.cli", *argv], cwd=tmp_path,
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2, out
+        return out.stderr
+
+    assert "tls/<host>:<port>" in lunaa("up", "--secure", str(d), "--listen",
+                                         f"tcp/127.0.0.1:{free_port()}", "--no-server")
+    assert "give one" in lunaa("service", "learner", "--secure", str(d), "--zenoh-config",
+                               str(d / "learner.json5"))
+    assert "lunaa secure init" in lunaa("serve", "--secure", str(tmp_path / "nowhere"))
+
+
 # --- the secured router -----------------------------------------------------------------------
 class Lab:
     """A ``lunaa secure init`` directory and ``lunaa router --secure`` on a free TLS port."""
