@@ -52,7 +52,10 @@ SUBSCRIBES: dict[str, tuple[str, ...]] = {
     "cue_fusion": ("lunaa/v1/*/advice$*", "lunaa/v1/*/control", "lunaa/v1/*/face_aus"),
     "study_server": ("lunaa/v1/**",),
 }
-LIVELINESS = "lunaa/v1/services/**"
+#: Liveliness families: service tokens and station tokens (docs/PROTOCOL.md §5).
+LIVELINESS = ("lunaa/v1/services/**", "lunaa/v1/stations/**")
+#: The roles that serve a station (``--station``) and so declare a station token.
+STATION_ROLES = ("robot_sim", "cue_fusion")
 TABLES = "lunaa/v1/*/tables"
 #: File names inside DIR.
 CA_CERT, CA_KEY = "ca.pem", "ca-key.pem"
@@ -93,8 +96,9 @@ def router_listen(config: Path) -> list[str]:
 
 def acl(usernames: dict[str, str]) -> dict[str, Any]:
     """The access-control section: deny by default; each role its puts, its subscriptions,
-    its own liveliness token; every role sees liveliness and receives what it subscribed to;
-    the learner answers the tables query, the study server asks it."""
+    its own liveliness tokens (robot_sim and cue_fusion also their station's); every role
+    sees liveliness and receives what it subscribed to; the learner answers the tables
+    query, the study server asks it."""
     rules: list[dict[str, Any]] = [
         {"id": "deliver", "permission": "allow", "flows": ["egress"],
          "messages": ["put", "delete", "query", "reply", "declare_subscriber",
@@ -102,9 +106,9 @@ def acl(usernames: dict[str, str]) -> dict[str, Any]:
          "key_exprs": ["lunaa/v1/**"]},
         {"id": "presence", "permission": "allow", "flows": ["ingress", "egress"],
          "messages": ["declare_liveliness_subscriber", "liveliness_query"],
-         "key_exprs": [LIVELINESS]},
+         "key_exprs": list(LIVELINESS)},
         {"id": "presence-out", "permission": "allow", "flows": ["egress"],
-         "messages": ["liveliness_token"], "key_exprs": [LIVELINESS]},
+         "messages": ["liveliness_token"], "key_exprs": list(LIVELINESS)},
         {"id": "tables-answer", "permission": "allow", "flows": ["ingress"],
          "messages": ["declare_queryable", "reply"], "key_exprs": [TABLES]},
         {"id": "tables-ask", "permission": "allow", "flows": ["ingress"],
@@ -121,7 +125,10 @@ def acl(usernames: dict[str, str]) -> dict[str, Any]:
             {"id": f"{role}-sub", "permission": "allow", "flows": ["ingress"],
              "messages": ["declare_subscriber"], "key_exprs": list(SUBSCRIBES[role])},
             {"id": f"{role}-token", "permission": "allow", "flows": ["ingress"],
-             "messages": ["liveliness_token"], "key_exprs": [f"lunaa/v1/services/{role}/*"]},
+             "messages": ["liveliness_token"],
+             "key_exprs": [f"lunaa/v1/services/{role}/*",
+                           *([f"lunaa/v1/stations/*/{role}/*"] if role in STATION_ROLES
+                             else [])]},
         ]
         subjects.append({"id": role, "usernames": [usernames[role]]})
         own = [f"{role}-put", f"{role}-sub", f"{role}-token"]

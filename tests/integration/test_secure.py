@@ -255,6 +255,24 @@ def test_a_role_cannot_hold_another_roles_liveliness_token(lab: Lab) -> None:
         assert "SampleKind.PUT:lunaa/v1/services/robot_sim/fake" not in keys
         for x in (own, fake, sub):
             x.undeclare()
+    # station tokens likewise: robot_sim may say it serves booth-1, the learner may not say
+    # so in robot_sim's name (nor in its own: a learner serves no station). The
+    # learner's own service token, declared after the fake on the same link, shows the router
+    # has dealt with the fake; the router's answer then lists the station tokens it holds.
+    with lab.session("study_server") as watcher, lab.session("learner") as z, \
+            lab.session("robot_sim") as robot:
+        own = robot.liveliness().declare_token("lunaa/v1/stations/booth-1/robot_sim/real")
+        fake = z.liveliness().declare_token("lunaa/v1/stations/booth-1/robot_sim/fake")
+        fake2 = z.liveliness().declare_token("lunaa/v1/stations/booth-1/learner/fake")
+        marker = z.liveliness().declare_token("lunaa/v1/services/learner/marker")
+        wait_until(lambda: bus.alive(watcher, "lunaa/v1/services/learner/marker", 1.0), 20,
+                   "the learner's marker token")
+        wait_until(lambda: bus.alive(watcher, "lunaa/v1/stations/**", 1.0), 20,
+                   "robot_sim's station token")
+        assert bus.alive(watcher, "lunaa/v1/stations/**", 1.0) == [
+            "lunaa/v1/stations/booth-1/robot_sim/real"]
+        for x in (own, marker, fake, fake2):
+            x.undeclare()
 
 
 def test_the_study_server_queries_the_learners_tables(lab: Lab) -> None:
