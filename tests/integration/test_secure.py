@@ -100,6 +100,23 @@ def test_secure_flags_refuse_what_would_not_be_secured(tmp_path: Path) -> None:
     assert "lunaa secure init" in lunaa("serve", "--secure", str(tmp_path / "nowhere"))
 
 
+def test_the_acl_puts_are_protocol_md_who_speaks_table() -> None:
+    """Each role's puts are the topics docs/PROTOCOL.md §2 says it publishes (the tablet's
+    advice and the experimenter's control go out through the study server, the OpenFace
+    adapter runs inside cue_fusion; `tables` is a query, not a put)."""
+    import re
+
+    speaker = {"study server / experimenter": "study_server", "tablet": "study_server",
+               "robot": "robot_sim", "learner": "learner", "cue_fusion": "cue_fusion",
+               "OpenFace adapter": "cue_fusion"}
+    table: dict[str, set[str]] = {}
+    text = (ROOT / "docs" / "PROTOCOL.md").read_text()
+    for topic, by in re.findall(r"^\| `(\w+)` \| ([^|]+?) \| `\w+` \|", text, flags=re.M):
+        if topic != "tables":
+            table.setdefault(speaker[by.strip()], set()).add(topic)
+    assert table == {role: set(puts) for role, puts in secure.PUTS.items()}
+
+
 # --- the secured router -----------------------------------------------------------------------
 class Lab:
     """A ``lunaa secure init`` directory and ``lunaa router --secure`` on a free TLS port."""
