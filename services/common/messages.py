@@ -186,6 +186,15 @@ class Advice(Message):
     advisor: str | None = None
     """Who advised: ``tablet`` (a person on the tablet page), ``simulated`` (a simulated
     participant of ``lunaa simulate`` on the tablet socket), or another source's name."""
+    # Set by the study server for the record (the recorder keeps only declared fields);
+    # the services ignore them.
+    client_sent_at_ms: float | None = None
+    """Page's wall clock (epoch ms) when it sent the advice."""
+    server_received_at_ms: float | None = None
+    """Server's wall clock when the advice frame arrived (``timestamp_ms`` is when published)."""
+    picture_episode: int | None = Field(default=None, ge=0)
+    picture_step: int | None = Field(default=None, ge=0)
+    """(episode, step) of the camera frame on screen when the options appeared; None: none."""
 
 
 class FaceAUs(Message):

@@ -94,7 +94,7 @@ def test_tablet_gets_request_advice_goes_to_zenoh_and_is_acked(
             ws.send(json.dumps({"type": "ping"}))
             assert recv_json(ws)["type"] == "pong"
 
-            ws.send(_advice("req-1", 5))
+            ws.send(_advice("req-1", 5, picture_episode=0, picture_step=2))
             ack = recv_json(ws, "ack")
             assert ack == {"type": "ack", "request_id": "req-1"}
             adv = advice_seen.get()
@@ -107,6 +107,7 @@ def test_tablet_gets_request_advice_goes_to_zenoh_and_is_acked(
             p = events[0]["payload"]
             assert p["client_sent_at_ms"] <= p["server_received_at_ms"] + 60_000
             assert p["server_received_at_ms"] <= p["timestamp_ms"]
+            assert (p["picture_episode"], p["picture_step"]) == (0, 2)  # the record keeps them
             ws.send(_advice("req-1", 5))  # answered: not pending any more
             assert recv_json(ws, "error")["code"] == "not_pending"
 

@@ -32,18 +32,6 @@ router = APIRouter(tags=["tablet"])
 VIEW_TOPICS = ("control", "state", "advice_request", "advice", "action")
 
 
-class TabletAdvice(Advice):
-    """Advice as the server publishes it: the page's timestamps beside the server's own."""
-
-    client_sent_at_ms: float | None = None
-    """Page's wall clock when it sent the advice."""
-    server_received_at_ms: float
-    """Server's wall clock when the advice frame arrived (``timestamp_ms`` is when published)."""
-    picture_episode: int | None = None
-    picture_step: int | None = None
-    """(episode, step) of the camera frame on screen when the options appeared; None: none."""
-
-
 @router.get("/tablet/{join_code}", include_in_schema=False)
 def tablet_page(join_code: str, db: DbDep, settings: SettingsDep) -> FileResponse:
     if not re.match(JOIN_CODE_PATTERN, join_code) or \
@@ -176,12 +164,12 @@ def _publish_advice(bridge: Any, sid: str, frame: AdviceFrame, view: TabletView,
                     loop: asyncio.AbstractEventLoop, timeout_s: float,
                     advisor: str = "tablet") -> None:
     received = now_ms()
-    msg = TabletAdvice(session_id=sid, request_id=frame.request_id, action=frame.action,
-                       response_time_ms=frame.response_time_ms,
-                       options_shown_at_ms=frame.options_shown_at_ms, advisor=advisor,
-                       client_sent_at_ms=frame.client_sent_at_ms,
-                       picture_episode=frame.picture_episode, picture_step=frame.picture_step,
-                       server_received_at_ms=received)
+    msg = Advice(session_id=sid, request_id=frame.request_id, action=frame.action,
+                 response_time_ms=frame.response_time_ms,
+                 options_shown_at_ms=frame.options_shown_at_ms, advisor=advisor,
+                 client_sent_at_ms=frame.client_sent_at_ms,
+                 picture_episode=frame.picture_episode, picture_step=frame.picture_step,
+                 server_received_at_ms=received)
     view.awaiting_ack.add(frame.request_id)
     if bridge.claim_advice(sid, frame.request_id):
         try:
