@@ -1,0 +1,186 @@
+"""K stations at human pace, with a pool of 1 and of 2 learners: learner CPU and advice -> action.
+
+    .venv/bin/python bench/bench_stations.py                      # K = 4, learners 1 then 2
+    .venv/bin/python bench/bench_stations.py --stations 8 --think-s 0.8 --learners 1,2,3
+
+Each run starts a Zenoh router (``lunaa router``), per station a robot_sim (``--sim logic``,
+camera off, pace 0) and a cue_fusion, both with ``--station st-<i>``, and the learners, all as
+``lunaa service`` subprocesses (client mode, as in a lab). The bench plays the study server's
+part: it starts one Ex.1A session per station, naming the station and a learner in the
+``Control`` (round robin over the live learners, as the server's least-loaded pick does with
+sessions started together), and the participants: each ``advice_request`` is answered after a
+think time drawn from ``think-s * U[0.5, 1.5]`` s. Measured until every session has played its
+20 episodes: decisions (``action`` messages) per learner CPU-second (``/proc/<pid>/stat``, all
+learners summed, from the first start to the last episode) and advice -> action latency
+(just before the ``advice`` put until the ``action`` with its ``request_id`` arrives; cue_fusion's
+RT-only certainty is on that path). docs/PERFORMANCE.md ("Stations") records the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import random
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from bench_services import cpu_seconds, percentiles  # noqa: E402
+
+from services.common import bus  # noqa: E402
+from services.common.keys import Topic, liveliness_wildcard, station_wildcard  # noqa: E402
+from services.common.keys import topic_wildcard as tw  # noqa: E402
+from services.common.messages import (  # noqa: E402
+    Action,
+    Advice,
+    AdviceRequest,
+    Control,
+    Episode,
+    decode_sample,  # noqa: E402
+)
+from services.common.polling import wait_until  # noqa: E402
+from services.common.settings import ZenohSettings  # noqa: E402
+from services.stack import cli_argv, service_argv  # noqa: E402
+
+LAST_EPISODE = 19  # Ex.1A: 20 episodes
+
+
+class Run:
+    """One stack: router, K stations, L learners; the bench's participants and clock."""
+
+    def __init__(self, stations: int, learners: int, think_s: float, log_dir: Path) -> None:
+        self.endpoint = bus.free_tcp_endpoint()
+        self.think_s = think_s
+        self.rng = random.Random(7)
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "LUNAA__ROBOT_SIM__CAMERA": "false",
+               "LUNAA__ROBOT_SIM__ACTION_PACE_S": "0"}
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+
+        def spawn(name: str, argv: list[str]) -> None:
+            with open(log_dir / f"{name}.log", "wb") as log:
+                self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT,
+                                                    cwd=ROOT, env=env)
+
+        spawn("router", [*cli_argv(), "router", "--listen", self.endpoint])
+        self.z = bus.open_session(ZenohSettings(mode="client", connect=[self.endpoint],
+                                                connect_timeout_ms=-1))
+        for i in range(stations):
+            for svc in ("robot_sim", "cue_fusion"):
+                extra = ["--sim", "logic"] if svc == "robot_sim" else []
+                spawn(f"{svc}-{i}", [*service_argv(svc, self.endpoint), *extra,
+                                     "--station", f"st-{i}"])
+        for j in range(learners):
+            spawn(f"learner-{j}", service_argv("learner", self.endpoint))
+        self.stations = [f"st-{i}" for i in range(stations)]
+        wait_until(lambda: len(bus.alive(self.z, station_wildcard(), 1.0)) == 2 * stations and
+                   len(bus.alive(self.z, liveliness_wildcard("learner"), 1.0)) == learners,
+                   120, "every station and learner")
+        self.learners = sorted(k.rsplit("/", 1)[1]
+                               for k in bus.alive(self.z, liveliness_wildcard("learner"), 1.0))
+        self.learner_pids = [p.pid for n, p in self.procs.items() if n.startswith("learner")]
+        self.lock = threading.Lock()
+        self.sent: dict[str, float] = {}
+        self.latencies: list[float] = []
+        self.decisions = 0
+        self.done: set[str] = set()
+        self.finished = threading.Event()
+        self.timers: list[threading.Timer] = []
+        self.subs = [self.z.declare_subscriber(tw(t), self._on)
+                     for t in (Topic.ADVICE_REQUEST, Topic.ACTION, Topic.EPISODE)]
+
+    def _on(self, sample: object) -> None:
+        key, msg = decode_sample(str(sample.key_expr), sample.payload)  # type: ignore[attr-defined]
+        if isinstance(msg, AdviceRequest):
+            think = self.think_s * self.rng.uniform(0.5, 1.5)
+            t = threading.Timer(think, self._advise, args=(msg,))
+            t.daemon = True
+            t.start()
+        elif isinstance(msg, Action):
+            now = time.perf_counter()
+            with self.lock:
+                self.decisions += 1
+                sent = self.sent.pop(msg.request_id or "", None)
+                if sent is not None:
+                    self.latencies.append(1e3 * (now - sent))
+        elif isinstance(msg, Episode) and msg.episode == LAST_EPISODE:
+            with self.lock:
+                self.done.add(msg.session_id)
+                if len(self.done) == len(self.stations):
+                    self.finished.set()
+
+    def _advise(self, req: AdviceRequest) -> None:
+        options = req.options
+        advice = Advice(session_id=req.session_id, request_id=req.request_id,
+                        action=options[self.rng.randrange(len(options))],
+                        response_time_ms=1000.0 * self.think_s, advisor="bench")
+        with self.lock:
+            self.sent[req.request_id] = time.perf_counter()
+        bus.send(self.z, advice)
+
+    def play(self) -> dict[str, float]:
+        cpu0 = sum(cpu_seconds(p) for p in self.learner_pids)
+        t0 = time.perf_counter()
+        for i, st in enumerate(self.stations):
+            bus.send(self.z, Control(session_id=f"bench-{st}", command="start", protocol="ex1a",
+                                     seed=i, station=st,
+                                     learner=self.learners[i % len(self.learners)]))
+        deadline = t0 + 600
+        while not self.finished.wait(1.0):  # in slices: Ctrl-C stops the bench
+            dead = [n for n, p in self.procs.items() if p.poll() is not None]
+            if dead or time.perf_counter() > deadline:
+                raise RuntimeError(f"{len(self.done)} of {len(self.stations)} sessions ended; "
+                                   f"exited: {dead or 'none'}")
+        wall = time.perf_counter() - t0
+        cpu = sum(cpu_seconds(p) for p in self.learner_pids) - cpu0
+        lat = percentiles(self.latencies)
+        return {"decisions": self.decisions, "learner_cpu_s": cpu, "wall_s": wall,
+                "per_cpu_s": self.decisions / max(cpu, 1e-9), "p50": lat["p50"],
+                "p99": lat["p99"], "n": lat["n"]}
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.z.close()
+        for p in self.procs.values():
+            p.terminate()
+        for p in self.procs.values():
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--stations", type=int, default=4, help="K stations, one session each")
+    ap.add_argument("--learners", default="1,2", help="pool sizes to run, e.g. 1,2")
+    ap.add_argument("--think-s", type=float, default=0.8,
+                    help="mean think time of a participant (s)")
+    ap.add_argument("--log-dir", type=Path, default=Path("/tmp/bench-stations"))
+    args = ap.parse_args(argv)
+    args.log_dir.mkdir(parents=True, exist_ok=True)
+    print(f"K = {args.stations} stations (robot_sim logic + cue_fusion each), one Ex.1A session "
+          f"each, think time {args.think_s} s x U[0.5, 1.5]; {os.cpu_count()} CPUs")
+    print("| learners | decisions | learner CPU s | decisions / learner CPU-s | "
+          "advice->action p50 ms | p99 ms | wall s |")
+    print("|---|---|---|---|---|---|---|")
+    for n in [int(x) for x in args.learners.split(",")]:
+        run = Run(args.stations, n, args.think_s, args.log_dir)
+        try:
+            r = run.play()
+        finally:
+            run.close()
+        print(f"| {n} | {r['decisions']:.0f} | {r['learner_cpu_s']:.2f} | "
+              f"{r['per_cpu_s']:,.0f} | {r['p50']:.1f} | {r['p99']:.1f} | {r['wall_s']:.1f} |",
+              flush=True)
+    print(f"load average {os.getloadavg()[0]:.1f}")
+
+
+if __name__ == "__main__":
+    main()
