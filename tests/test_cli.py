@@ -115,3 +115,13 @@ def test_a_bad_argument_is_a_one_line_error(group: str, tmp_path: Path) -> None:
     assert len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert res.stderr.startswith("lunaa") and ": error: " in res.stderr
     assert not (tmp_path / "x.db").exists()
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["service", "learner", "--station", "booth-a"], "a learner serves any station"),
+    (["service", "robot_sim", "--station", "booth a/1"], "--station 'booth a/1'"),
+])
+def test_a_bad_station_is_a_one_line_error(argv: list[str], says: str, tmp_path: Path) -> None:
+    res = lunaa(*argv, cwd=tmp_path)
+    assert res.returncode == 2 and says in res.stderr, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1, res.stderr

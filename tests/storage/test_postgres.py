@@ -110,3 +110,45 @@ def test_concurrent_starts_on_postgresql_one_wins(pg_url: str) -> None:
                 repo.transition_status(db, session_id=sid, expected=("paused",), status="running")
     finally:
         engine.dispose()
+
+
+def test_one_active_session_per_station_on_postgresql(pg_url: str) -> None:
+    """The partial unique index of migration 0004: of 4 sessions started at once on one station
+    exactly one holds it; a stopped one frees it."""
+    from storage import repo
+    from storage.db import init_db, session_factory
+
+    engine = init_db(pg_url)
+    factory = session_factory(engine)
+    try:
+        with factory() as db:
+            p = repo.create_participant(db, code="PG-st")
+            sids = [repo.create_session(db, participant_id=p.id, protocol="ex1a",
+                                        variant="lunaa-cr", station="booth-a").id
+                    for _ in range(4)]
+        barrier = threading.Barrier(len(sids))
+        won: list[str] = []
+        busy: list[str] = []
+
+        def start(sid: str) -> None:
+            with factory() as db:
+                barrier.wait()
+                try:
+                    repo.transition_status(db, session_id=sid, expected=("created",),
+                                           status="running", assign={"station": "booth-a"})
+                    won.append(sid)
+                except repo.StationBusy as err:
+                    busy.append(str(err))
+
+        threads = [threading.Thread(target=start, args=(sid,)) for sid in sids]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(30)
+        assert len(won) == 1 and len(busy) == 3, (won, busy)
+        with factory() as db:
+            assert repo.busy_stations(db) == {"booth-a": won[0]}
+            repo.set_status(db, session_id=won[0], status="stopped")
+            assert repo.busy_stations(db) == {}
+    finally:
+        engine.dispose()
