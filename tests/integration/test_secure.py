@@ -141,9 +141,14 @@ class Lab:
     def session(self, role: str) -> zenoh.Session:
         return bus.open_session(self.settings(role))
 
+    def session_with(self, config: Path) -> zenoh.Session:
+        return bus.open_session(self.settings("", config))
+
     def variant(self, role: str, tmp: Path, edit: Any) -> Path:
-        """``role``'s config with ``edit(config_dict)`` applied, as a new file."""
+        """``role``'s config with ``edit(config_dict)`` applied, as a new file in ``tmp``
+        (naming the lab's CA by its absolute path, so only the edit differs)."""
         conf = json.loads((self.dir / f"{role}.json5").read_text())
+        conf["transport"]["link"]["tls"]["root_ca_certificate"] = str(self.dir / "ca.pem")
         edit(conf)
         path = tmp / f"{role}-variant.json5"
         path.write_text(json.dumps(conf))
@@ -187,6 +192,11 @@ def test_plain_tcp_missing_and_wrong_credentials_are_refused(lab: Lab, tmp_path:
     def no_ca(c: dict[str, Any]) -> None:  # TLS that does not trust the lab CA
         del c["transport"]["link"]["tls"]["root_ca_certificate"]
 
+    def unchanged(c: dict[str, Any]) -> None:
+        pass
+
+    # the control of the controls: a variant with nothing edited is served
+    lab.session_with(lab.variant("learner", tmp_path, unchanged)).close()
     for edit in (no_auth, wrong_password, other_users_name, no_ca):
         assert "tls/127.0.0.1" in _refused(lab.settings(
             "learner", lab.variant("learner", tmp_path, edit))), edit.__name__
@@ -205,6 +215,28 @@ def test_a_roles_two_files_work_from_another_directory(lab: Lab, tmp_path: Path)
         pass
     (host_b / "ca.pem").unlink()  # and it is that copy of the CA that the client trusts
     assert "tls/127.0.0.1" in _refused(lab.settings("robot_sim", host_b / "robot_sim.json5"))
+
+
+def test_a_router_at_an_address_its_certificate_does_not_name_is_refused(
+        lab: Lab, tmp_path: Path) -> None:
+    """The same router (certificate for localhost and 127.0.0.1) listening on 127.0.0.2: the
+    client refuses it by name, and is served once name checking is off (so the name is why)."""
+    endpoint = f"tls/127.0.0.2:{free_port('127.0.0.2')}"
+    router = bus.open_router(endpoint, config_file=lab.dir / "router.json5")
+    try:
+        def at(config: Path) -> ZenohSettings:
+            return ZenohSettings(mode="client", connect=[endpoint], open_timeout_s=0,
+                                 config_file=config)
+
+        assert "tls/127.0.0.2" in _refused(at(lab.dir / "learner.json5"))
+
+        def no_name_check(c: dict[str, Any]) -> None:
+            c["transport"]["link"]["tls"]["verify_name_on_connect"] = False
+
+        with bus.open_session(at(lab.variant("learner", tmp_path, no_name_check))):
+            pass
+    finally:
+        router.close()
 
 
 class Seen:
