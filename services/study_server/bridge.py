@@ -286,14 +286,14 @@ class Bridge:
             log.exception("could not mark session %s finished", session_id)
             return
         log.info("session %s finished (episode %d was the protocol's last)", session_id, episode)
+        loop = self._loop
+        if loop is not None:  # before the stop: the pages hear of finished first, and keep it
+            loop.call_soon_threadsafe(self._dispatch, session_id, StatusChange("finished"))
         try:  # every service frees what it holds for the session, as after an experimenter's stop
             self.publish(Control(session_id=session_id, command="stop", station=station,
                                  learner=learner))
         except Exception:  # noqa: BLE001 - the bus is down: the services evict it when idle
             log.exception("could not publish stop for finished session %s", session_id)
-        loop = self._loop
-        if loop is not None:
-            loop.call_soon_threadsafe(self._dispatch, session_id, StatusChange("finished"))
 
     def _dispatch(self, session_id: str, item: Item) -> None:
         for lst in self._targets(session_id):

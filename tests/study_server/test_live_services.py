@@ -55,6 +55,11 @@ def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
     assert httpx.get(f"{server.url}/api/system").status_code == 401
     s = new_session(api, "L-1", protocol="ex1b")
     sid = s["id"]
+
+    def controls() -> list[str]:
+        got = api.get(f"/api/sessions/{sid}/events", params={"limit": 10000}).json()
+        return [e["payload"]["command"] for e in got if e["topic"] == "control"]
+
     with tablet(server.url, s["join_code"]) as ws, dashboard(server.url, sid) as dash:
         assert recv_json(ws, "hello")["feedback"] is True
         assert api.post(f"/api/sessions/{sid}/start").status_code == 200
@@ -95,7 +100,7 @@ def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
             if request_episode[rid] != episode["episode"]:
                 continue
             assert decided[rid]["advised_action"] == choice
-            assert decided[rid]["source"] in ("advice", "advice_module", "policy")
+            assert "source" not in decided[rid]  # the page gets only what it shows
         # the dashboard saw the whole exchange live, from the committed log
         topics: set[str] = set()
         while "episode" not in topics:
@@ -115,6 +120,12 @@ def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
                 break
         else:
             raise AssertionError("the session never finished")
+        # The stop the server then puts on the bus leaves the tablet finished: once it is
+        # recorded (and so on its way to this socket), no status frame comes before a pong.
+        wait_until(lambda: "stop" in controls(), 20, "the stop recorded")
+        ws.send(json.dumps({"type": "ping"}))
+        while (f := recv_json(ws, timeout=10))["type"] != "pong":
+            assert f["type"] != "status", f
     assert api.get(f"/api/sessions/{sid}").json()["status"] == "finished"
     with tablet(server.url, s["join_code"]) as ws:
         assert recv_json(ws, "hello")["status"] == "finished"
@@ -124,6 +135,8 @@ def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
     decisions = {e["payload"]["request_id"]: e["payload"] for e in events
                  if e["topic"] == "action" and e["payload"].get("request_id")}
     assert all(decisions[rid]["advised_action"] == choice for rid, choice in answered)
+    assert all(decisions[rid]["source"] in ("advice", "advice_module", "policy")
+               for rid, _ in answered)
     assert all(a["advisor"] == "tablet" for a in advice)
     episodes = [e["payload"]["episode"] for e in events if e["topic"] == "episode"]
     assert episodes == list(range(20))  # Ex.1B: 20 objects, one episode each
@@ -132,10 +145,6 @@ def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
     wait_until(lambda: sid not in services.sessions, 20, "robot_sim dropped the session")
     wait_until(lambda: not bus.query(peer, build_tables_key(sid), timeout_s=2.0), 20,
                "the learner dropped the session")
-
-    def controls() -> list[str]:
-        got = api.get(f"/api/sessions/{sid}/events", params={"limit": 10000}).json()
-        return [e["payload"]["command"] for e in got if e["topic"] == "control"]
 
     wait_until(lambda: len(controls()) > 1, 20, "the stop recorded")
     assert controls() == ["start", "stop"]
