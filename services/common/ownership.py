@@ -14,7 +14,8 @@ from typing import Literal
 from services.common.messages import Control
 
 MAX_FOREIGN = 10_000
-"""Sessions of other owners remembered (a stop forgets one; the oldest go first)."""
+"""Sessions of other owners (and of this one) remembered: a stop forgets one, and beyond this
+many the oldest go first."""
 
 Role = Literal["station", "learner"]
 
@@ -28,7 +29,7 @@ class Ownership:
         self.me = me
         """This instance's station (None: the default, station-less stack) or learner instance."""
         self.foreign: OrderedDict[str, None] = OrderedDict()
-        self.mine: set[str] = set()
+        self.mine: OrderedDict[str, None] = OrderedDict()
         """Sessions a control named this instance for (and not stopped since)."""
 
     def names_me(self, c: Control) -> bool:
@@ -42,19 +43,20 @@ class Ownership:
         the session is another's (ignore it silently; free it if it was held)."""
         if c.command == "stop":
             self.foreign.pop(session_id, None)
-            self.mine.discard(session_id)
+            self.mine.pop(session_id, None)
             return self.names_me(c)
-        if self.names_me(c):
-            self.foreign.pop(session_id, None)
-            self.mine.add(session_id)
-            return True
-        self.mine.discard(session_id)
-        self.foreign[session_id] = None
-        self.foreign.move_to_end(session_id)
-        while len(self.foreign) > MAX_FOREIGN:
-            self.foreign.popitem(last=False)
-        return False
+        mine = self.names_me(c)
+        _remember(self.mine if mine else self.foreign, session_id)
+        (self.foreign if mine else self.mine).pop(session_id, None)
+        return mine
 
     def is_foreign(self, session_id: str) -> bool:
         """A control gave this session to another instance: ignore its messages silently."""
         return session_id in self.foreign
+
+
+def _remember(d: OrderedDict[str, None], session_id: str) -> None:
+    d[session_id] = None
+    d.move_to_end(session_id)
+    while len(d) > MAX_FOREIGN:
+        d.popitem(last=False)
