@@ -28,7 +28,8 @@ def register(sub: Any) -> None:
                         "appended to")
     p.add_argument("--with-control", action="store_true",
                    help="republish the recorded control messages too (they start, pause and "
-                        "stop a running learner and robot_sim in the target session)")
+                        "stop a running learner and robot_sim in the target session; their "
+                        "station and learner are dropped: any station-less instance serves)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint (default: the lunaa up router)")
     p.add_argument("--mode", choices=["peer", "client"], default="client")
@@ -121,6 +122,11 @@ def run_play(args: argparse.Namespace) -> int:
                     rejects.reject("camera_metadata_only", "", event.topic)
                     continue
                 payload = {**event.payload, "session_id": target}
+                if event.topic == Topic.CONTROL.value:
+                    # the recorded run's owners (its booth, its learner) are not this stack's:
+                    # the replayed controls go to the instances of the default stack
+                    for owner in ("station", "learner", "replaces_learner"):
+                        payload.pop(owner, None)
                 try:
                     message = model_for(event.topic).model_validate(payload)
                 except ValueError as exc:

@@ -126,6 +126,9 @@ class Hosts:
         stop_processes(self.procs.values())
         for ns in reversed(self.made):  # deleting a namespace removes its ends of the links
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        for i in (1, 2, 3):  # a link made but not yet moved (a failure half-way) is in ours
+            for end in (f"lb{i}x{self.tag}", f"lh{i}x{self.tag}"):
+                subprocess.run(["ip", "link", "del", end], capture_output=True)
 
 
 def in_netns(ns: str) -> ThreadPoolExecutor:

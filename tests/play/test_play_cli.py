@@ -38,7 +38,8 @@ def _record(db_path: Path) -> list[Message]:
         s = repo.create_session(db, participant_id=p.id, protocol="ex1a", variant="t-sc", seed=0)
         s.id = SID  # a stable id for the test
         db.commit()
-        start = Control(session_id=SID, command="start", protocol="ex1a")
+        start = Control(session_id=SID, command="start", protocol="ex1a", station="booth-a",
+                        learner="host-1234")
         events = [(m.topic.value, json.loads(encode(m)), i * 50_000_000,
                    1000.0 + i) for i, m in enumerate([start, *messages])]
         events.append(("state", {"schema_version": 1, "session_id": SID, "bad": 1}, 10**9, 0.0))
@@ -110,7 +111,10 @@ def test_play_republishes_in_order_with_filter_seek_and_rename(tmp_path: Path) -
         assert done.returncode == 0 and "published 10 events" in done.stderr, done.stderr
         wait_until(lambda: got_all(10), 10, "the 10 published events")
         with lock:
-            assert [type(m) for _, m in got if isinstance(m, Control)] == [Control]
+            controls = [m for _, m in got if isinstance(m, Control)]
+            assert len(controls) == 1
+            # the recorded run's booth and learner are not this stack's: dropped
+            assert (controls[0].station, controls[0].learner) == (None, None)
         assert rejects.total == 0
 
 
