@@ -14,6 +14,7 @@ from typing import Any, NamedTuple
 import zenoh
 
 from services.common.keys import (
+    InvalidKey,
     SessionKey,
     Topic,
     build_key,
@@ -378,11 +379,17 @@ def query(session: zenoh.Session, selector: str, *, timeout_s: float = 2.0,
 def declare_queryable(session: zenoh.Session, key_expr: str,
                       handler: Callable[[zenoh.Query], None],
                       rejects: RejectCounter) -> zenoh.Queryable[None]:
-    """A queryable whose handler errors are logged and counted, not raised into Zenoh."""
+    """A queryable whose handler errors are logged and counted, not raised into Zenoh.
+
+    A query on a key that is no session key (``lunaa/v1/services/tables``, a bad session id)
+    is refused as ``bad_key``: counted, logged, answered with an error reply."""
 
     def on_query(q: zenoh.Query) -> None:
         try:
             handler(q)
+        except InvalidKey as err:
+            rejects.reject("bad_key", str(err), str(q.key_expr))
+            q.reply_err(f"bad_key: {err}".encode())
         except Exception as exc:  # noqa: BLE001 - a service must survive a bad query
             rejects.log.exception("query handler failed on %s", q.key_expr)
             rejects.reject("handler_error", repr(exc), str(q.key_expr))

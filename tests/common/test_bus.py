@@ -162,9 +162,12 @@ def test_tables_query_gets_a_reply(peers):
                                                        timeout_s=1.0)) or replies))
     reply = replies[0]
     assert isinstance(reply, m.TablesReply) and reply.session_id == S and reply.q == [[1.0, 2.0]]
-    # A wildcard query cannot be answered for one session: counted, the queryable survives.
+    # A wildcard query, or one on a key that is no session key, cannot be answered for one
+    # session: refused as bad_key (an error reply, counted), the queryable survives.
     assert bus.query(b, topic_wildcard("tables"), timeout_s=0.5) == []
-    assert wait_until(lambda: rejects["handler_error"] >= 1)
+    assert bus.query(b, "lunaa/v1/services/tables", timeout_s=0.5) == []
+    assert wait_until(lambda: rejects["bad_key"] >= 2)
+    assert rejects["handler_error"] == 0
     assert bus.query(b, build_key(S, "tables"), timeout_s=1.0)
 
 
