@@ -78,10 +78,12 @@ class CueFusionNode:
             return [sid for sid, g in self._gates.items() if g.wants(capture_ms, now)]
 
     def _forget(self, sid: str) -> None:
-        self.sessions.pop(sid, None)
-        self.pubs.forget(sid)
+        # The gate first: the feeder thread reads the gates without the node's lock, so once
+        # the session is gone from ``sessions`` no frame can still be routed to it.
         with self._gates_lock:
             self._gates.pop(sid, None)
+        self.sessions.pop(sid, None)
+        self.pubs.forget(sid)
 
     def _session(self, sid: str, now: float) -> CueSession:
         cs = self.sessions.get(sid)
