@@ -23,6 +23,16 @@ RECORDED_TOPICS = {"control", "state", "advice_request", "advice", "action", "tr
                    "episode", "trust"}
 
 
+def open_dashboard(browser: Any, stack: Stack) -> tuple[Any, Any, list[str]]:
+    """A desktop browser context and the dashboard page, logged in by the URL's token; its
+    page errors."""
+    ctx = browser.new_context(viewport=DESKTOP_SIZE)
+    dash = ctx.new_page()
+    errors = page_errors(dash)
+    dash.goto(f"{stack.base}/#token={TOKEN}")
+    return ctx, dash, errors
+
+
 def pause_and_resume(dash: Any, row: Any, tab: Any) -> None:
     """Experimenter pauses: the tablet says so and takes no tap; resume gives the options back."""
     row.locator("button[data-command='pause']").click()
@@ -225,10 +235,7 @@ def test_decision_reasons_and_numbering_in_the_page(stack: Stack, browser: Any) 
 def test_stop_asks_first_and_a_new_tab_watches_the_running_session(stack: Stack,
                                                                     browser: Any) -> None:
     s = stack.new_session("P-stop", "ex1a")
-    ctx = browser.new_context(viewport=DESKTOP_SIZE)
-    dash = ctx.new_page()
-    errors = page_errors(dash)
-    dash.goto(f"{stack.base}/#token={TOKEN}")
+    ctx, dash, errors = open_dashboard(browser, stack)
     row = dash.locator(f"#sessions tr[data-session-id='{s['id']}']")
     stop = row.locator("button[data-command='stop']")
     dash.once("dialog", lambda d: d.dismiss())
@@ -273,10 +280,7 @@ def test_simulated_participants_are_marked(stack: Stack, browser: Any) -> None:
     sim_session = stack.api("POST", "/api/sessions", {"participant_id": sim["id"],
                                                       "protocol": "ex1a"})
     real_session = stack.new_session("P-real-mark", "ex1a")
-    ctx = browser.new_context(viewport=DESKTOP_SIZE)
-    dash = ctx.new_page()
-    errors = page_errors(dash)
-    dash.goto(f"{stack.base}/#token={TOKEN}")
+    ctx, dash, errors = open_dashboard(browser, stack)
     sim_row = dash.locator(f"#sessions tr[data-session-id='{sim_session['id']}']")
     real_row = dash.locator(f"#sessions tr[data-session-id='{real_session['id']}']")
     sim_row.wait_for()
