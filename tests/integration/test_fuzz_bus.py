@@ -1,18 +1,21 @@
-"""Fuzz every topic's payload on the bus against the real learner, robot_sim and cue_fusion.
+"""Fuzz every topic's payload on the bus against the real learner, robot_sim, cue_fusion and
+the study server's recorder.
 
-The three nodes run on threads of this process (their ``main``), on a real Zenoh router on
-loopback. Hypothesis (derandomized) makes payloads from a valid example of each topic's model
-(``services.common.messages.TOPIC_MODELS``): a field given another value of its own kind (any
-size of int, NaN and Infinity, long and huge strings), a field of another type, a field
-missing, deep nesting, a wrong ``schema_version``, another session's id, a bad key, and bytes
-that are not JSON at all. Each payload is followed on the same publisher by a sentinel (bytes
-that are not JSON), so a node has handled the payload once it has counted the sentinel's
-reject (``not_json``, or ``bad_key`` on a bad key): no sleeps.
+The three nodes run on threads of this process (their ``main``), the recorder
+(``storage.recorder.Recorder``, which takes every topic) on a real SQLite file that holds the
+fuzzed session, all on a real Zenoh router on loopback. Hypothesis (derandomized) makes payloads
+from a valid example of each topic's model (``services.common.messages.TOPIC_MODELS``): a field
+given another value of its own kind (any size of int, NaN and Infinity, long and huge strings),
+a field of another type, a field missing, deep nesting, a wrong ``schema_version``, another
+session's id, a bad key, and bytes that are not JSON at all. Each payload is followed on the
+same publisher by a sentinel (bytes that are not JSON), so a service has handled the payload
+once it has counted the sentinel's reject (``not_json``, or ``bad_key`` on a bad key): no sleeps.
 
-Pass means, for every payload and every node that takes its topic: the node's thread is alive,
-it counted no ``handler_error`` (an exception in a handler: the safety net caught a bug), and a
+Pass means, for every payload and every service that takes its topic: its thread is alive, it
+counted no ``handler_error`` (an exception in a handler: the safety net caught a bug), and a
 payload that ``decode`` refuses grew its reject counter by the reason ``decode`` gives. After
-the fuzzing a valid Ex.1A session (start, a few advised steps) still runs on the same nodes.
+the fuzzing a valid Ex.1A session (start, a few advised steps) still runs on the same nodes,
+and every event the recorder stored of the fuzzed session is a valid message (no NaN).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import threading
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -40,6 +44,9 @@ from services.common.messages import (
 )
 from services.common.polling import wait_until
 from services.common.settings import load_settings
+from storage import repo
+from storage.db import init_db, session_factory
+from storage.recorder import Recorder
 
 from .conftest import Lab
 
@@ -78,8 +85,8 @@ BASES: dict[Topic, list[dict[str, Any]]] = {
     Topic.TABLES: [{"episode": 0, "q": [[0.0, 1.0]], "h": [[0.0, 0.0]], "trust": [None]}],
 }
 
-#: Which of the three nodes takes which topic (the others skip it, or never get it).
-TAKERS: dict[Topic, tuple[str, ...]] = {
+#: Which of the services takes which topic (the others skip it, or never get it).
+_TAKERS: dict[Topic, tuple[str, ...]] = {
     Topic.CONTROL: ("learner", "robot_sim", "cue_fusion"),
     Topic.STATE: ("learner",),
     Topic.ADVICE: ("learner", "cue_fusion"),
@@ -89,6 +96,7 @@ TAKERS: dict[Topic, tuple[str, ...]] = {
     Topic.ADVICE_REQUEST: ("cue_fusion",),
     Topic.FACE_AUS: ("cue_fusion",),
 }
+TAKERS = {t: (*_TAKERS.get(t, ()), "recorder") for t in Topic}
 
 
 def message(topic: Topic, base: dict[str, Any], session_id: str = FUZZ_SESSION) -> dict[str, Any]:
@@ -195,6 +203,7 @@ class Nodes:
     nodes: dict[str, Any] = field(default_factory=dict)
     threads: dict[str, threading.Thread] = field(default_factory=dict)
     ready: threading.Condition = field(default_factory=threading.Condition)
+    factory: Any = None
 
     def on_ready(self, name: str) -> Callable[[Any], None]:
         def ready(node: Any) -> None:
@@ -209,12 +218,12 @@ class Nodes:
     def check_alive(self, what: str) -> None:
         for name, t in self.threads.items():
             assert t.is_alive(), f"{name} died after {what}"
-            errors = self.nodes[name].rejects["handler_error"]
+            errors = self.nodes[name].rejects["handler_error"]  # the recorder: "invalid"
             assert errors == 0, f"{name} raised in a handler ({errors}x) after {what}"
 
 
 @pytest.fixture
-def nodes(lab: Lab, router: zenoh.Session) -> Iterator[Nodes]:
+def nodes(lab: Lab, router: zenoh.Session, tmp_path: Path) -> Iterator[Nodes]:
     from services.cue_fusion import node as cue_fusion
     from services.learner import node as learner
     from services.robot_sim import node as robot_sim
@@ -231,10 +240,24 @@ def nodes(lab: Lab, router: zenoh.Session) -> Iterator[Nodes]:
         out.threads[name].start()
     with out.ready:
         assert out.ready.wait_for(lambda: len(out.nodes) == 3, 30), "nodes did not start"
+    engine = init_db(f"sqlite:///{tmp_path / 'fuzz.db'}")
+    factory = session_factory(engine)
+    with factory() as db:
+        p = repo.create_participant(db, code="FUZZ")
+        repo.create_session(db, participant_id=p.id, protocol="ex1a", variant="lunaa-bcr",
+                            session_id=FUZZ_SESSION)
+    rz = bus.open_session(settings.zenoh)
+    recorder = Recorder(rz, factory)
+    out.nodes["recorder"] = recorder
+    out.threads["recorder"] = recorder._writer
+    out.factory = factory
     yield out
+    recorder.close()
+    rz.close()
     stop.set()
     for t in out.threads.values():
         t.join(10)
+    engine.dispose()
 
 
 def _expected(case: Case) -> Counter[str]:
@@ -285,6 +308,19 @@ def test_every_topic_payload_fuzzed_on_the_bus(lab: Lab, router: zenoh.Session,
     assert set(kinds) == set(KINDS) and sum(kinds.values()) >= len(Topic) * MAX_EXAMPLES // 2, \
         kinds
     assert refused[DecodeReason.INVALID.value] > 50, refused
+    # the recorder refused exactly what decode refuses: no exception behind its "invalid"
+    recorder = nodes.nodes["recorder"]
+    assert recorder.flush(20)
+    assert recorder.rejects[DecodeReason.INVALID.value] == refused[DecodeReason.INVALID.value]
+    with nodes.factory() as db:
+        stored = repo.list_events(db, session_id=FUZZ_SESSION, limit=10_000)
+    assert len(stored) > 20, len(stored)  # the valid-shaped payloads were recorded ...
+    for e in stored:  # ... as the validated message
+        payload = dict(e.payload)
+        if e.topic == Topic.CAMERA.value:  # kept as metadata (storage.recorder)
+            payload["data_b64"] = "x" * payload.pop("data_len")
+        json.dumps(payload, allow_nan=False)
+        TOPIC_MODELS[Topic(e.topic)].model_validate(payload)
     assert {r.value for r in DecodeReason} - {"unknown_topic"} <= set(refused), refused
     for p in pubs.values():
         p.undeclare()
