@@ -74,7 +74,8 @@ async def tablet(url: str, origin: str, join_code: str, think_s: float, until: f
                  ack_ms: list[float], rtt_ms: list[float], errors: list[str]) -> None:
     rng = random.Random(join_code)
     sent_at: float | None = None
-    async with connect(f"{url}/ws/tablet/{join_code}", origin=origin) as ws:  # type: ignore[arg-type]
+    async with connect(f"{url}/ws/tablet/{join_code}?device=bench-{join_code}",
+                       origin=origin) as ws:  # type: ignore[arg-type]
         async for raw in ws:
             f = json.loads(raw)
             now = time.perf_counter()

@@ -25,6 +25,7 @@ GROUPS: tuple[str, ...] = (
     "services.simulate.cli",
     "services.analysis.cli",
     "services.secure",
+    "services.participant_cli",
 )
 
 

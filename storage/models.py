@@ -200,6 +200,24 @@ class ReplayResult(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
 
-__all__ = ["ACTIVE_STATUSES", "COMMANDS", "Base", "CODE_PATTERN", "Event", "FINAL_STATUSES",
+class AuditEntry(Base):
+    """Something done to the records that must stay visible afterwards, e.g. a participant's
+    withdrawal: when, by whom and what, never the data itself (no code, no payload)."""
+
+    __tablename__ = "audit_log"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    actor: Mapped[str] = mapped_column(String(128))
+    """Who did it: ``api <client address>`` (the experimenter token's holder) or ``cli <user>``."""
+    action: Mapped[str] = mapped_column(String(64))
+    """E.g. ``participant_deleted``."""
+    detail: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    """Counts of what went (sessions, events, replay results) and the participant's numeric
+    id; nothing that was recorded about the person."""
+
+
+__all__ = ["ACTIVE_STATUSES", "AuditEntry", "COMMANDS", "Base", "CODE_PATTERN", "Event",
+           "FINAL_STATUSES",
            "JOIN_CODE_LENGTH", "PARTICIPANT_KINDS", "Participant", "ReplayResult", "STATUSES",
            "Study", "StudySession", "UTCDateTime", "utcnow"]

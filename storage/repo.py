@@ -7,7 +7,7 @@ from collections.abc import Iterable, Iterator, Mapping, Sequence
 from datetime import datetime
 from typing import Any, NamedTuple
 
-from sqlalchemy import func, insert, literal, select, update
+from sqlalchemy import delete, func, insert, literal, select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -19,8 +19,10 @@ from storage.models import (
     JOIN_CODE_LENGTH,
     PARTICIPANT_KINDS,
     STATUSES,
+    AuditEntry,
     Event,
     Participant,
+    ReplayResult,
     Study,
     StudySession,
     UTCDateTime,
@@ -107,6 +109,51 @@ def list_participants(db: Session, *, study_id: int | None = None) -> list[Parti
     if study_id is not None:
         query = query.where(Participant.study_id == study_id)
     return list(db.scalars(query))
+
+
+class ParticipantBusy(ValueError):
+    """The participant has a running or paused session: stop it before deleting."""
+
+
+def get_participant_by_code(db: Session, *, code: str) -> Participant | None:
+    return db.scalar(select(Participant).where(Participant.code == code))
+
+
+def delete_participant(db: Session, *, participant_id: int, actor: str) -> dict[str, int] | None:
+    """Withdraw a participant: delete their sessions with every event (camera frames and face
+    data included) and replay result, then the participant, and leave an audit row saying
+    when, by whom and how much went (never what). One transaction. None if there is no such
+    participant; :class:`ParticipantBusy` while one of their sessions runs or is paused."""
+    sqlite = db.get_bind().dialect.name == "sqlite"
+    if sqlite:  # overwrite the freed pages, so the data is gone from the file, not just unlinked
+        db.execute(text("PRAGMA secure_delete = ON"))
+    participant = db.get(Participant, participant_id)
+    if participant is None:
+        return None
+    ids = [s.id for s in participant.sessions]
+    busy = [s.id for s in participant.sessions if s.status in ACTIVE_STATUSES]
+    if busy:
+        raise ParticipantBusy(f"participant {participant_id} has session(s) {', '.join(busy)} "
+                              "running or paused: stop them first")
+    counts = {"participant_id": participant_id, "sessions": len(ids), "events": 0,
+              "replay_results": 0}
+    if ids:
+        counts["events"] = db.execute(delete(Event).where(Event.session_id.in_(ids))).rowcount
+        counts["replay_results"] = db.execute(
+            delete(ReplayResult).where(ReplayResult.session_id.in_(ids))).rowcount
+        db.execute(delete(StudySession).where(StudySession.id.in_(ids)))
+    db.execute(delete(Participant).where(Participant.id == participant_id))
+    db.add(AuditEntry(actor=actor[:128], action="participant_deleted", detail=counts))
+    db.commit()
+    db.expire_all()
+    if sqlite:  # the WAL still holds the old pages until a checkpoint resets it
+        db.execute(text("PRAGMA wal_checkpoint(TRUNCATE)"))
+        db.commit()
+    return counts
+
+
+def list_audit(db: Session) -> list[AuditEntry]:
+    return list(db.scalars(select(AuditEntry).order_by(AuditEntry.id)))
 
 
 # --- sessions ----------------------------------------------------------------------------------
@@ -334,6 +381,17 @@ def last_event(db: Session, *, session_id: str, topic: str) -> Event | None:
     return db.scalars(query).first()
 
 
+#: Topics of data about a participant's face: exports leave them out unless asked for.
+FACE_TOPICS = frozenset({"face_aus"})
+
+
+def topics_without_face() -> list[str]:
+    """Every topic but the face ones (the ``topics`` of an export without face data)."""
+    from services.common.keys import TOPICS
+
+    return [t for t in TOPICS if t not in FACE_TOPICS]
+
+
 def iter_export_rows(db: Session, *, session_id: str, chunk: int = 1000,
                      topics: Iterable[str] | None = None) -> Iterator[dict[str, Any]]:
     """Every event (of ``topics``) of a session as ``{seq, mono_ns, wall_ms, topic, payload}``
@@ -360,9 +418,11 @@ def _commit(db: Session, duplicate: str) -> None:
         raise ValueError(duplicate) from None
 
 
-__all__ = ["EXPORT_COLUMNS", "JOIN_CODE_ALPHABET", "NewEvent", "UnknownSession", "add_events",
-           "append_events", "append_many", "create_participant", "create_session",
-           "create_study", "get_event", "get_participant", "get_session",
+__all__ = ["EXPORT_COLUMNS", "JOIN_CODE_ALPHABET", "NewEvent", "ParticipantBusy", "UnknownSession",
+           "add_events", "append_events", "append_many", "create_participant", "create_session",
+           "create_study", "delete_participant", "FACE_TOPICS", "topics_without_face",
+           "get_event", "get_participant",
+           "get_participant_by_code", "get_session", "list_audit",
            "get_session_by_join_code",
            "iter_export_rows", "latest_events", "list_events", "list_participants",
            "list_sessions", "new_join_code", "reserve_seqs", "set_status", "StatusConflict",

@@ -33,6 +33,7 @@ READERS = {
     "export": ["export", "--db", "{db}", "--out", "{tmp}/out"],
     "play": ["play", "--db", "{db}", "--session", "s-1"],
     "import": ["import", "openface", "--db", "{db}", "--session", "s-1", "--csv", __file__],
+    "participant": ["participant", "delete", "P01", "--db", "{db}"],
 }
 
 
@@ -95,6 +96,7 @@ BAD_ARGUMENTS = {
     "analyze": ["analyze", "nope"],
     "import": ["import", "openface", "--db", "x.db"],
     "secure": ["secure", "init"],
+    "participant": ["participant", "remove", "P01"],
     "": ["nope"],
 }
 

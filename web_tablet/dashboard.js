@@ -242,7 +242,11 @@ function renderSessions() {
       el("td", { class: "mono" }, s.station ?? ""),
       el("td", {}, el("span", { class: "status", dataset: { status: s.status } }, s.status)),
       el("td", {}, tablet ? el("a", { href: tablet, target: "_blank", rel: "noopener", class: "mono" },
-        s.join_code ?? "tablet") : ""),
+        s.join_code ?? "tablet") : "", " ", ["stopped", "finished"].includes(s.status) ? "" :
+        el("button", {
+          type: "button", dataset: { moveTablet: s.id }, onclick: () => moveTablet(s.id),
+          title: "Let the next device that opens the tablet link take over this session",
+        }, "Move tablet")),
       el("td", {}, el("div", { class: "actions-cell" }, commands.map((c) => el("button", {
         type: "button", class: c === "stop" ? "danger" : "", dataset: { command: c },
         disabled: inFlight.has(`${s.id}/${c}`), onclick: (ev) => control(s.id, c, ev.currentTarget),
@@ -282,9 +286,20 @@ async function control(sessionId, command, button) {
   }
 }
 
+async function moveTablet(sessionId) {
+  try {
+    await api("POST", `/api/sessions/${encodeURIComponent(sessionId)}/tablet/move`);
+    flash("sessions-error", "");
+  } catch (err) {
+    flash("sessions-error", `Move tablet failed: ${err.message}`);
+  }
+}
+
 async function exportSession(sessionId, format) {
   try {
-    const res = await fetch(`/api/sessions/${encodeURIComponent(sessionId)}/export?format=${format}`,
+    const face = $("export-with-face").checked ? "&with_face=true" : ""; // face data: opt in
+    const res = await fetch(
+      `/api/sessions/${encodeURIComponent(sessionId)}/export?format=${format}${face}`,
       { headers: { Authorization: `Bearer ${token}` } });
     if (!res.ok) throw new Error(`${res.status} ${res.statusText}`);
     const url = URL.createObjectURL(await res.blob());

@@ -41,6 +41,8 @@ const state = {
   run: null,
   /** Number of the current connection (an advice is sent at most once per connection). */
   connId: 0,
+  /** "tablet_in_use" / "tablet_moved" while another device holds this session's tablet. */
+  seat: null,
   settling: false,
   settleTimer: null,
   pictureTimer: null,
@@ -310,13 +312,31 @@ const PLAIN_ERRORS = {
   not_running: "The robot is not waiting for advice right now.",
   not_an_option: "That choice is not possible right now. Please choose one of the buttons.",
   default: "Something went wrong on this tablet. Please tell the experimenter.",
+  tablet_in_use: "This session is open on another tablet. If this tablet should be used " +
+    "instead, please ask the experimenter to press \u201cMove tablet\u201d.",
+  tablet_moved: "This session has been moved to another tablet. You can put this one away.",
 };
+
+/** This device's id (random, kept): the server gives each session's tablet to one device. */
+function deviceId() {
+  let id = null;
+  try { id = localStorage.getItem("lunaa-device"); } catch { /* storage blocked */ }
+  if (!id || !/^[A-Za-z0-9_-]{8,64}$/.test(id)) {
+    const bytes = crypto.getRandomValues(new Uint8Array(12));
+    id = Array.from(bytes, (b) => b.toString(16).padStart(2, "0")).join("");
+    try { localStorage.setItem("lunaa-device", id); } catch { /* one id per page load */ }
+  }
+  return id;
+}
+const DEVICE = deviceId();
 
 const handlers = {
   hello(f) {
     state.hello = f;
     $("station").hidden = !f.station; // the booth this tablet belongs to, in a lab with several
     $("station").textContent = f.station ? `Station ${f.station}` : "";
+    if (state.seat) clearNotice("error");
+    state.seat = null; // this device holds the tablet (again)
     renderParagraphs($("instructions"), f.instructions);
     setStatus(f.status);
     if (state.unacked) {
@@ -407,6 +427,12 @@ const handlers = {
     // Decided on f.code (services/study_server/frames.py ErrorCode), never on the text; the
     // detail goes to the console and the server's log, the participant reads a plain sentence.
     console.warn("server refused a frame:", f.code, f.detail);
+    if (f.code === "tablet_in_use" || f.code === "tablet_moved") {
+      state.seat = f.code; // the close that follows says so instead of "not valid"
+      clearOptions(PLAIN_ERRORS[f.code]);
+      setPhase("waiting");
+      return;
+    }
     const u = state.unacked;
     const mine = u && f.request_id === u.request_id;
     if (mine && f.code === "not_recorded") {
@@ -482,7 +508,8 @@ function setConn(kind, text) {
   c.textContent = text;
 }
 
-const socket = new ReconnectingSocket(() => wsUrl(`/ws/tablet/${encodeURIComponent(joinCode)}`), {
+const socket = new ReconnectingSocket(
+  () => wsUrl(`/ws/tablet/${encodeURIComponent(joinCode)}?device=${DEVICE}`), {
   onopen() {
     state.connId += 1;
     $("conn").dataset.connections = String(state.connId);
@@ -496,6 +523,14 @@ const socket = new ReconnectingSocket(() => wsUrl(`/ws/tablet/${encodeURICompone
     else if (frame?.type !== "pong") console.warn("unknown frame", frame);
   },
   onclose(ev, retryMs) {
+    if (state.seat === "tablet_in_use" && retryMs !== null) {
+      setConn("offline", "Open on another tablet");
+      return; // tries again: the experimenter may move the tablet here
+    }
+    if (state.seat === "tablet_moved") {
+      setConn("dead", "Moved to another tablet");
+      return;
+    }
     if (retryMs === null) {
       if (!isOver()) {
         setConn("dead", "Disconnected");
@@ -507,7 +542,9 @@ const socket = new ReconnectingSocket(() => wsUrl(`/ws/tablet/${encodeURICompone
     setConn("offline", `Connection lost, retrying in ${Math.ceil(retryMs / 1000)} s\u2026`);
   },
   // Application close codes (4000-4999) and policy violations mean: do not try again.
-  giveUp: (ev) => isOver() || ev.code === 1008 || (ev.code >= 4000 && ev.code < 4999),
+  // 4009: another device holds the session (try again later, it may be moved here).
+  giveUp: (ev) => isOver() || ev.code === 1008 ||
+    (ev.code >= 4000 && ev.code < 4999 && ev.code !== 4009),
 }, { pingMs: 10000 });
 
 window.addEventListener("online", () => socket.kick());

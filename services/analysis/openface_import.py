@@ -82,7 +82,8 @@ def import_openface(factory: Any, *, session_id: str, csv_path: str,
         msg = FaceAUs(session_id=session_id, frame=fr.frame, capture_ms=capture,
                       confidence=fr.confidence, success=fr.success, timestamp_ms=capture,
                       intensities={k[:4]: v for k, v in fr.aus.items()})
-        payload = {**msg.model_dump(mode="json", by_alias=True), "source": path.name}
+        # The message alone: the CSV's file name (often the participant's) is not stored.
+        payload = msg.model_dump(mode="json", by_alias=True)
         events.append((Topic.FACE_AUS.value, payload, time.monotonic_ns(), capture))
     with factory() as db:
         for i in range(0, len(events), BATCH):

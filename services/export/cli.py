@@ -16,6 +16,9 @@ def register(sub: Any) -> None:
     p.add_argument("--sessions", default=None, help="comma-separated session ids (default: all)")
     p.add_argument("--format", choices=["csv", "parquet"], default="csv")
     p.add_argument("--out", required=True, help="directory for <table>.<format> files")
+    p.add_argument("--with-face", action="store_true",
+                   help="include face data (OpenFace action units, face_aus events); left out "
+                        "by default")
     add_participants_option(p)
     p.set_defaults(func=run_export)
 
@@ -56,7 +59,9 @@ def run_export(args: argparse.Namespace) -> int:
                         if args.participants in ("all", s.participant.kind)]
             for s in sessions:
                 used.setdefault(s.participant.kind, set()).add(s.participant.code)
-                rows = event_rows(s.id, repo.iter_export_rows(db, session_id=s.id))
+                topics = None if args.with_face else repo.topics_without_face()
+                rows = event_rows(s.id, repo.iter_export_rows(db, session_id=s.id,
+                                                              topics=topics))
                 for name, values in rows.items():
                     tables[name] += values
                 tables["sessions"].append({

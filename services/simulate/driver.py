@@ -92,7 +92,7 @@ class Tablet:
                  face: SyntheticFace, zenoh_session: Any, scale: float,
                  optimal: Callable[[int, str | None], str | None]) -> None:
         self.url = base_url.replace("http://", "ws://").replace("https://", "wss://") + \
-            f"/ws/tablet/{join_code}"
+            f"/ws/tablet/{join_code}?device=sim-{join_code}"
         self.origin = base_url.rstrip("/")
         self.session_id = session_id
         self.participant = participant

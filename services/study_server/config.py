@@ -46,3 +46,7 @@ class ServerSettings(BaseModel):
     options without it (a robot without camera); the advice records which picture was shown."""
     client_queue: int = Field(default=2000, gt=0)
     """Frames buffered per WebSocket client; a client that falls this far behind is dropped."""
+    failure_limit: int = Field(default=20, gt=0)
+    """Failed join codes, and failed experimenter tokens, allowed per client address in
+    ``failure_window_s``; above, that address gets 429 with Retry-After (valid tries too)."""
+    failure_window_s: float = Field(default=60.0, gt=0)

@@ -47,11 +47,31 @@ def token_ok(settings: ServerSettings, given: str | None) -> bool:
     return secrets.compare_digest(given.encode(), settings.token.encode())
 
 
+def client_address(conn: Request | WebSocket) -> str:
+    return conn.client.host if conn.client else "unknown"
+
+
+def too_many_failures(limiter: Any, addr: str) -> HTTPException | None:
+    """429 with Retry-After while ``addr`` is over the failure limit, else None."""
+    wait = limiter.retry_after(addr)
+    if wait is None:
+        return None
+    return HTTPException(status.HTTP_429_TOO_MANY_REQUESTS,
+                         f"too many failed attempts from this address; retry in {wait} s",
+                         headers={"Retry-After": str(wait)})
+
+
 def require_experimenter(
     request: Request,
     creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:
+    limiter, addr = request.app.state.token_limiter, client_address(request)
+    blocked = too_many_failures(limiter, addr)
+    if blocked is not None:
+        raise blocked
     if creds is None or not token_ok(get_settings(request), creds.credentials):
+        if creds is not None:  # a wrong token, not a page that has none yet
+            limiter.fail(addr)
         raise HTTPException(status.HTTP_401_UNAUTHORIZED,
                             "missing or wrong experimenter token (Authorization: Bearer ...)",
                             headers={"WWW-Authenticate": "Bearer"})

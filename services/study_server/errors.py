@@ -37,6 +37,8 @@ class ApiErrorCode(StrEnum):
     """404: the camera frame exists but its image was not kept (no ``--record-camera``)."""
     TOO_LARGE = "too_large"
     """413: the request body is larger than the server's limit."""
+    TOO_MANY_FAILURES = "too_many_failures"
+    """429: too many failed join codes or tokens from this address; wait ``Retry-After``."""
     UNAVAILABLE = "unavailable"
     """503: the bus is not open, or a Control could not be published (the status is kept)."""
     ERROR = "error"
@@ -46,6 +48,7 @@ class ApiErrorCode(StrEnum):
 _BY_STATUS = {status.HTTP_401_UNAUTHORIZED: ApiErrorCode.UNAUTHORIZED,
               status.HTTP_404_NOT_FOUND: ApiErrorCode.NOT_FOUND,
               status.HTTP_413_CONTENT_TOO_LARGE: ApiErrorCode.TOO_LARGE,
+              status.HTTP_429_TOO_MANY_REQUESTS: ApiErrorCode.TOO_MANY_FAILURES,
               status.HTTP_422_UNPROCESSABLE_CONTENT: ApiErrorCode.INVALID,
               status.HTTP_503_SERVICE_UNAVAILABLE: ApiErrorCode.UNAVAILABLE}
 

@@ -72,6 +72,11 @@ class ErrorCode(StrEnum):
     """The server could not publish the advice (bus down); the page may send it again."""
     NOT_RECORDED = "not_recorded"
     """The advice was not committed in time; the page sends it again."""
+    TABLET_IN_USE = "tablet_in_use"
+    """Another device holds the session's tablet; this page waits until the experimenter
+    moves the tablet (close code 4009, the page tries again now and then)."""
+    TABLET_MOVED = "tablet_moved"
+    """The experimenter moved the tablet to another device (close code 4010, for good)."""
 
 
 class FrameError(ValueError):

@@ -25,6 +25,7 @@ from services.study_server.api.routes import (
     variants,
 )
 from services.study_server.config import ServerSettings
+from services.study_server.guards import FailureLimiter, TabletSeats
 
 
 class BodyLimit:
@@ -144,6 +145,9 @@ def create_app(settings: ServerSettings) -> FastAPI:
                               "WebSockets, bridged to the LUNAA Zenoh services.")
     app.state.settings = settings
     errors.install(app)  # every error body carries a machine-readable code
+    app.state.join_limiter = FailureLimiter(settings.failure_limit, settings.failure_window_s)
+    app.state.token_limiter = FailureLimiter(settings.failure_limit, settings.failure_window_s)
+    app.state.tablet_seats = TabletSeats()
     for module in (participants, sessions, stations, protocols, variants, system, tablet,
                    dashboard):
         app.include_router(module.router)

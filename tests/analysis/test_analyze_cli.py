@@ -210,7 +210,7 @@ def test_import_openface_aligns_frames_by_timestamps(study: dict[str, Any],
         assert row["capture_ms"] == pytest.approx(src.capture_ms, abs=1.0)
         assert first <= row["capture_ms"] <= last
         assert row["intensities"]["AU04"] == pytest.approx(src.intensities["AU04"], abs=1e-4)
-        assert row["source"] == "openface.csv"
+        assert "source" not in row and "openface.csv" not in json.dumps(row)  # no file name
     # a second stream for the same session is refused, one line
     code, _, err = run_main(capsys, "import", "openface", "--session", sid, "--csv", str(csv),
                             "--db", str(db), "--start-wall-ms", str(video_start))

@@ -174,9 +174,13 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     dash.wait_for_selector(f"#frames-image[data-seq='{cams[-1][0]}']")
     assert dash.locator("#frames-next").is_disabled()
 
-    # Export buttons: the whole log as CSV and as JSON lines.
-    n_rows = len(stack.db_rows(sid))
+    # Export buttons: the log as CSV without face data (the default), and as JSON lines with
+    # it once the "Exports include face data" box is ticked.
+    logged = stack.db_rows(sid)
+    n_rows, no_face = len(logged), [s for s, t, _ in logged if t != "face_aus"]
     for fmt in ("csv", "jsonl"):
+        if fmt == "jsonl":
+            dash.check("#export-with-face")
         with dash.expect_download() as info:
             row.locator(f"button[data-export='{fmt}']").click()
         download = info.value
@@ -186,7 +190,8 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
         if fmt == "jsonl":
             assert [json.loads(line)["seq"] for line in lines] == list(range(1, n_rows + 1))
         else:
-            assert len(list(csv.DictReader(io.StringIO(text)))) == n_rows
+            table = list(csv.DictReader(io.StringIO(text)))
+            assert [int(t["seq"]) for t in table] == no_face
 
     # The database holds every event: consecutive seqs, each tap as an advice with both clocks.
     assert [s for s, _, _ in rows] == list(range(1, len(rows) + 1))

@@ -10,7 +10,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from services.common.messages import Action, Advice, Episode, State, encode
+from services.common.messages import Action, Advice, Episode, FaceAUs, State, encode
 from services.export.tables import COLUMNS
 from storage import repo
 from storage.db import init_db, session_factory
@@ -35,6 +35,8 @@ def _db(path: Path) -> str:
                    b_i_source="cue_fusion"),
             Episode(session_id=sid, episode=0, return_=-10.0, steps=4, feedback_shown=True,
                     success=False, object_id="o3", run=1),
+            FaceAUs(session_id=sid, frame=1, capture_ms=9.0, confidence=0.9, success=True,
+                    intensities={"AU04": 1.5}),  # face data: exported only with --with-face
         ]
         repo.append_events(db, session_id=sid, events=[
             (m.topic.value, json.loads(encode(m)), 1000 * i, 5.0 + i) for i, m in enumerate(msgs)])
@@ -106,3 +108,51 @@ def test_participants_filter(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines()[0] == "participants: 0 real, 0 simulated"
     assert pd.read_csv(out / "sessions.csv").empty and pd.read_csv(out / "events.csv").empty
+
+
+def _export(db: Path, out: Path, *extra: str) -> pd.DataFrame:
+    done = subprocess.run([sys.executable, "-m", "services.cli", "export", "--db", str(db),
+                           "--out", str(out), *extra], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    return pd.read_csv(out / "events.csv")
+
+
+def test_face_data_is_exported_only_when_asked(tmp_path: Path) -> None:
+    _db(tmp_path / "s.db")
+    assert "face_aus" not in set(_export(tmp_path / "s.db", tmp_path / "a")["topic"])
+    with_face = _export(tmp_path / "s.db", tmp_path / "b", "--with-face")
+    assert list(with_face["topic"]).count("face_aus") == 1
+
+
+def test_participant_delete_removes_every_record_and_leaves_an_audit_row(tmp_path: Path) -> None:
+    db = tmp_path / "s.db"
+    sid = _db(db)
+    engine = init_db(f"sqlite:///{db}")
+    with session_factory(engine)() as s:  # a second participant whose records stay
+        other = repo.create_participant(s, code="P08")
+        kept = repo.create_session(s, participant_id=other.id, protocol="ex1a", variant="t-sc")
+        repo.append_events(s, session_id=kept.id, events=[
+            ("state", json.loads(encode(State(session_id=kept.id, episode=0, step=0,
+                                               state_id=0, actions=[0]))), 1, 1.0)])
+    done = subprocess.run([sys.executable, "-m", "services.cli", "participant", "delete", "P07",
+                           "--db", str(db)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "1 session(s), 5 event(s), 1 replay result(s)" in done.stdout
+    with session_factory(engine)() as s:
+        assert repo.get_participant_by_code(s, code="P07") is None
+        assert repo.get_session(s, session_id=sid) is None
+        assert repo.list_events(s, session_id=sid) == []
+        assert s.query(ReplayResult).count() == 0
+        assert len(repo.list_events(s, session_id=kept.id)) == 1  # the other one's stay
+        (audit,) = repo.list_audit(s)
+        assert audit.action == "participant_deleted" and audit.actor.startswith("cli ")
+        assert audit.detail == {"participant_id": 1, "sessions": 1, "events": 5,
+                                "replay_results": 1}
+        assert "P07" not in json.dumps(audit.detail) and audit.at is not None
+    engine.dispose()
+    # secure_delete and a WAL checkpoint: the recorded text is gone from the files too
+    raw = b"".join(p.read_bytes() for p in tmp_path.glob("s.db*"))
+    assert b"EMPTY-HOME" not in raw and b"AU04" not in raw
+    again = subprocess.run([sys.executable, "-m", "services.cli", "participant", "delete", "P07",
+                            "--db", str(db)], capture_output=True, text=True, timeout=120)
+    assert again.returncode == 2 and "no participant 'P07'" in again.stderr

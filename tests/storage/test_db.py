@@ -16,7 +16,8 @@ from sqlalchemy.exc import IntegrityError
 from storage import db as storage_db
 from storage.models import Base
 
-TABLES = {"studies", "participants", "sessions", "events", "replay_results", "alembic_version"}
+TABLES = {"studies", "participants", "sessions", "events", "replay_results", "audit_log",
+          "alembic_version"}
 
 
 def test_upgrade_head_on_an_empty_file_creates_the_schema(tmp_path: Path) -> None:

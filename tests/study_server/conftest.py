@@ -63,7 +63,8 @@ class ThreadServer:
 def server(router: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[ThreadServer]:
     db = tmp_path_factory.mktemp("db") / "study.db"
     settings = ServerSettings(db_url=f"sqlite:///{db}", token=TOKEN, zenoh=zsettings(router),
-                              max_frame_bytes=4096, max_body_bytes=8192, ack_timeout_s=5.0)
+                              max_frame_bytes=4096, max_body_bytes=8192, ack_timeout_s=5.0,
+                              failure_limit=1000)  # the auth tests fail on purpose, often
     srv = ThreadServer(settings)
     yield srv
     srv.stop()
@@ -135,8 +136,9 @@ def new_session(api: httpx.Client, code: str, protocol: str = "ex1a",
 
 
 def tablet(base_url: str, join_code: str, origin: str | None = None,
-           **kw: Any) -> ClientConnection:
-    ws_url = base_url.replace("http://", "ws://") + f"/ws/tablet/{join_code}"
+           device: str = "test-tablet", **kw: Any) -> ClientConnection:
+    """The tablet WebSocket of ``join_code`` as device ``device`` (one device per session)."""
+    ws_url = base_url.replace("http://", "ws://") + f"/ws/tablet/{join_code}?device={device}"
     return connect(ws_url, origin=origin or base_url, open_timeout=10, **kw)  # type: ignore[arg-type]
 
 

@@ -6,6 +6,7 @@ import base64
 import csv
 import io
 import json
+import sqlite3
 import threading
 from pathlib import Path
 
@@ -15,7 +16,7 @@ import zenoh
 
 from services.common import bus
 from services.common.keys import session_wildcard
-from services.common.messages import AdviceRequest, CameraFrame, Control, State
+from services.common.messages import AdviceRequest, CameraFrame, Control, FaceAUs, State
 from services.study_server.config import ServerSettings
 
 from .conftest import (
@@ -35,7 +36,7 @@ pytestmark = pytest.mark.integration
     ("GET", "/api/participants"), ("POST", "/api/participants"), ("GET", "/api/sessions"),
     ("POST", "/api/sessions"), ("GET", "/api/sessions/s-x"), ("POST", "/api/sessions/s-x/start"),
     ("GET", "/api/sessions/s-x/events"), ("GET", "/api/sessions/s-x/export?format=csv"),
-    ("GET", "/api/protocols"), ("GET", "/api/variants"),
+    ("GET", "/api/protocols"), ("GET", "/api/variants"), ("DELETE", "/api/participants/1"),
 ])
 def test_every_experimenter_endpoint_needs_the_token(server: ThreadServer, method: str,
                                                      path: str) -> None:
@@ -233,6 +234,43 @@ def test_events_and_exports(api: httpx.Client, peer: zenoh.Session) -> None:
     assert json.loads(table[0]["payload"])["state_name"] == 'EMPTY,"quoted"'
     for bad in ("..%2F..%2Fetc%2Fpasswd", "a%22b", "s-nope"):
         assert api.get(f"/api/sessions/{bad}/export").status_code in (404, 422)
+
+
+def test_withdrawal_deletes_the_participants_records_and_exports_leave_out_face_data(
+        api: httpx.Client, peer: zenoh.Session, db_path: Path) -> None:
+    s = new_session(api, "P-withdraw")
+    sid, pid = s["id"], s["participant_id"]
+    publish_when_recorded(peer, State(session_id=sid, episode=0, step=0, state_id=2,
+                                      actions=[0, 1]))
+    publish_when_recorded(peer, FaceAUs(session_id=sid, frame=1, capture_ms=1.0,
+                                        confidence=0.9, success=True,
+                                        intensities={"AU04": 2.0}))
+    wait_until(lambda: len(api.get(f"/api/sessions/{sid}/events").json()) == 2, what="2 events")
+    rows = api.get(f"/api/sessions/{sid}/export").text.splitlines()
+    assert [json.loads(r)["topic"] for r in rows] == ["state"]  # no face data by default
+    rows = api.get(f"/api/sessions/{sid}/export", params={"with_face": "true"}).text.splitlines()
+    assert [json.loads(r)["topic"] for r in rows] == ["state", "face_aus"]
+    assert api.post(f"/api/sessions/{sid}/start").status_code == 200
+    r = api.delete(f"/api/participants/{pid}")
+    assert r.status_code == 409 and "stop" in r.json()["detail"]  # not while it runs
+    assert api.post(f"/api/sessions/{sid}/stop").status_code == 200
+    wait_until(lambda: len(api.get(f"/api/sessions/{sid}/events").json()) >= 4,
+               what="start and stop recorded")
+    r = api.delete(f"/api/participants/{pid}")
+    assert r.status_code == 200, r.text
+    deleted = r.json()["deleted"]
+    assert (deleted["sessions"], deleted["participant_id"]) == (1, pid)
+    assert deleted["events"] >= 4
+    assert api.get(f"/api/sessions/{sid}").status_code == 404
+    assert "P-withdraw" not in [p["code"] for p in api.get("/api/participants").json()]
+    assert api.delete(f"/api/participants/{pid}").status_code == 404
+    assert api.delete(f"/api/participants/{2**64}").status_code == 422
+    with sqlite3.connect(db_path) as c:
+        assert c.execute("SELECT count(*) FROM events WHERE session_id = ?",
+                         (sid,)).fetchone() == (0,)
+        (actor, action, detail), = c.execute("SELECT actor, action, detail FROM audit_log "
+                                             "WHERE action = 'participant_deleted'").fetchall()
+    assert actor.startswith("api ") and "P-withdraw" not in detail
 
 
 def test_concurrent_starts_give_one_200_and_one_control(api: httpx.Client,

@@ -312,3 +312,64 @@ def test_the_token_never_reaches_uvicorns_log(server: ThreadServer) -> None:
     assert any("/ws/sessions/s-none?token=<redacted>" in line for line in lines), lines
     assert any("/ws/sessions/s-none\" [accepted]" in line for line in lines), lines
     assert not any(TOKEN in line for line in lines)
+
+
+def test_one_live_tablet_per_session_until_the_experimenter_moves_it(
+        api: httpx.Client, server: ThreadServer) -> None:
+    s = _started(api, "T-seat")
+    with tablet(server.url, s["join_code"], device="device-a") as first:
+        assert recv_json(first, "hello")["session_id"] == s["id"]
+        with tablet(server.url, s["join_code"], device="device-b") as second:
+            err = recv_json(second)
+            assert (err["type"], err["code"]) == ("error", "tablet_in_use")
+            with pytest.raises(ConnectionClosed) as closed:
+                second.recv(timeout=5)
+            assert closed.value.rcvd is not None and closed.value.rcvd.code == 4009
+        with tablet(server.url, s["join_code"], device="device-a") as again:  # reconnect
+            recv_json(again, "hello")
+        r = api.post(f"/api/sessions/{s['id']}/tablet/move")
+        assert r.status_code == 200 and r.json()["released"] is True
+        err = recv_json(first, "error")
+        assert err["code"] == "tablet_moved"
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                first.recv(timeout=5)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 4010
+    with tablet(server.url, s["join_code"], device="device-b") as moved:
+        recv_json(moved, "hello")  # the next device took the seat
+    assert httpx.post(f"{server.url}/api/sessions/{s['id']}/tablet/move").status_code == 401
+
+
+def test_a_join_code_stops_working_when_its_session_ends(api: httpx.Client,
+                                                         server: ThreadServer) -> None:
+    s = _started(api, "T-ended")
+    assert httpx.get(f"{server.url}/tablet/{s['join_code']}").status_code == 200
+    assert api.post(f"/api/sessions/{s['id']}/stop").status_code == 200
+    assert httpx.get(f"{server.url}/tablet/{s['join_code']}").status_code == 404
+    with pytest.raises(InvalidStatus) as exc:
+        tablet(server.url, s["join_code"])
+    assert exc.value.response.status_code == 403
+
+
+def test_failed_join_codes_and_tokens_are_rate_limited_per_address(
+        api: httpx.Client, server: ThreadServer) -> None:
+    s = new_session(api, "T-limit")
+    settings = server.settings.model_copy(update={"failure_limit": 3,
+                                                  "failure_window_s": 600.0})
+    limited = ThreadServer(settings)
+    try:
+        for _ in range(3):
+            assert httpx.get(f"{limited.url}/tablet/ZZZZZZZZ").status_code == 404
+        for code in ("ZZZZZZZZ", s["join_code"]):  # a right code is refused too, for a while
+            r = httpx.get(f"{limited.url}/tablet/{code}")
+            assert r.status_code == 429 and 0 < int(r.headers["retry-after"]) <= 600
+        with pytest.raises(InvalidStatus):
+            tablet(limited.url, s["join_code"])
+        wrong = {"Authorization": "Bearer wrong-token-0123456789"}
+        for _ in range(3):
+            assert httpx.get(f"{limited.url}/api/sessions", headers=wrong).status_code == 401
+        for headers in (wrong, {"Authorization": f"Bearer {TOKEN}"}):
+            r = httpx.get(f"{limited.url}/api/sessions", headers=headers)
+            assert r.status_code == 429 and int(r.headers["retry-after"]) > 0
+    finally:
+        limited.stop()

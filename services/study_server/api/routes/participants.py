@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, status
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Path, Request, status
 
 from services.study_server.deps import DbDep, Experimenter
 from services.study_server.errors import ApiError, ApiErrorCode
-from services.study_server.schemas import ParticipantCreate, ParticipantPublic
+from services.study_server.schemas import INT64_MAX, ParticipantCreate, ParticipantPublic
 from storage import repo
 
 router = APIRouter(prefix="/api/participants", tags=["participants"], dependencies=[Experimenter])
@@ -25,3 +27,18 @@ def create_participant(body: ParticipantCreate, db: DbDep) -> ParticipantPublic:
 @router.get("", response_model=list[ParticipantPublic])
 def list_participants(db: DbDep) -> list[ParticipantPublic]:
     return [ParticipantPublic.model_validate(p) for p in repo.list_participants(db)]
+
+
+@router.delete("/{participant_id}")
+def delete_participant(participant_id: Annotated[int, Path(ge=1, le=INT64_MAX)], db: DbDep,
+                       request: Request) -> dict[str, Any]:
+    """Withdrawal: every session, event (camera frames and face data too) and replay result
+    of the participant goes; an audit row keeps when, by whom and how much, no data."""
+    who = f"api {request.client.host if request.client else 'unknown'}"
+    try:
+        counts = repo.delete_participant(db, participant_id=participant_id, actor=who)
+    except repo.ParticipantBusy as err:
+        raise ApiError(status.HTTP_409_CONFLICT, str(err), ApiErrorCode.STATUS_CONFLICT) from None
+    if counts is None:
+        raise ApiError(status.HTTP_404_NOT_FOUND, f"no participant {participant_id}")
+    return {"deleted": counts}

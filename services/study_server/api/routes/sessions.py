@@ -192,16 +192,17 @@ def list_events(session_id: SessionIdPath, db: DbDep,
                              topics=topic)]
 
 
-def _rows(factory: object, session_id: str, fmt: str) -> Iterator[str]:
+def _rows(factory: object, session_id: str, fmt: str, with_face: bool) -> Iterator[str]:
+    topics = None if with_face else repo.topics_without_face()
     with factory() as db:  # type: ignore[operator]
         if fmt == "jsonl":
-            for row in repo.iter_export_rows(db, session_id=session_id):
+            for row in repo.iter_export_rows(db, session_id=session_id, topics=topics):
                 yield json.dumps(row, separators=(",", ":")) + "\n"
             return
         buf = io.StringIO()
         writer = csv.writer(buf)
         writer.writerow(repo.EXPORT_COLUMNS)
-        for row in repo.iter_export_rows(db, session_id=session_id):
+        for row in repo.iter_export_rows(db, session_id=session_id, topics=topics):
             writer.writerow([json.dumps(row[c], separators=(",", ":")) if c == "payload"
                              else row[c] for c in repo.EXPORT_COLUMNS])
             if buf.tell() > 64 * 1024:
@@ -213,12 +214,14 @@ def _rows(factory: object, session_id: str, fmt: str) -> Iterator[str]:
 
 @router.get("/{session_id}/export")
 def export(session_id: SessionIdPath, db: DbDep, request: Request,
-           format: Annotated[Literal["csv", "jsonl"], Query()] = "jsonl") -> StreamingResponse:
-    """Every event of the session; the file name is made from the validated session id only."""
+           format: Annotated[Literal["csv", "jsonl"], Query()] = "jsonl",
+           with_face: bool = False) -> StreamingResponse:
+    """Every event of the session, face data (``face_aus``) only with ``with_face=true``; the
+    file name is made from the validated session id only."""
     s = _get(db, session_id)
     media = "text/csv" if format == "csv" else "application/x-ndjson"
     return StreamingResponse(
-        _rows(request.app.state.session_factory, s.id, format), media_type=media,
+        _rows(request.app.state.session_factory, s.id, format, with_face), media_type=media,
         headers={"Content-Disposition": f'attachment; filename="lunaa-{s.id}.{format}"'})
 
 

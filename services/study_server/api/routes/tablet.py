@@ -5,9 +5,17 @@ from __future__ import annotations
 import asyncio
 import logging
 import re
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect, status
+from fastapi import (
+    APIRouter,
+    HTTPException,
+    Path,
+    Request,
+    WebSocket,
+    WebSocketDisconnect,
+    status,
+)
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
@@ -21,10 +29,20 @@ from services.study_server.api.routes._ws import (
     refuse,
 )
 from services.study_server.bridge import Send
-from services.study_server.deps import DbDep, SettingsDep, origin_ok, ws_state
-from services.study_server.frames import AdviceFrame, ErrorCode, PingFrame, TabletView
-from services.study_server.schemas import JOIN_CODE_PATTERN
+from services.study_server.deps import (
+    DbDep,
+    Experimenter,
+    SettingsDep,
+    client_address,
+    origin_ok,
+    too_many_failures,
+    ws_state,
+)
+from services.study_server.frames import AdviceFrame, ErrorCode, PingFrame, TabletView, error
+from services.study_server.guards import CLOSE_IN_USE, CLOSE_MOVED, DEVICE
+from services.study_server.schemas import JOIN_CODE_PATTERN, SESSION_ID_PATTERN
 from storage import repo
+from storage.models import FINAL_STATUSES
 
 log = logging.getLogger("services.study_server")
 router = APIRouter(tags=["tablet"])
@@ -32,10 +50,23 @@ router = APIRouter(tags=["tablet"])
 VIEW_TOPICS = ("control", "state", "advice_request", "advice", "action")
 
 
+def _live_session(db: Any, join_code: str) -> Any:
+    """The session of a join code while it has not ended (a code stops working then)."""
+    if not re.match(JOIN_CODE_PATTERN, join_code):
+        return None
+    s = repo.get_session_by_join_code(db, join_code=join_code)
+    return None if s is None or s.status in FINAL_STATUSES else s
+
+
 @router.get("/tablet/{join_code}", include_in_schema=False)
-def tablet_page(join_code: str, db: DbDep, settings: SettingsDep) -> FileResponse:
-    if not re.match(JOIN_CODE_PATTERN, join_code) or \
-            repo.get_session_by_join_code(db, join_code=join_code) is None:
+def tablet_page(join_code: str, db: DbDep, settings: SettingsDep,
+                request: Request) -> FileResponse:
+    limiter, addr = request.app.state.join_limiter, client_address(request)
+    blocked = too_many_failures(limiter, addr)  # before the lookup: no answer tells more
+    if blocked is not None:
+        raise blocked
+    if _live_session(db, join_code) is None:
+        limiter.fail(addr)
         raise HTTPException(status.HTTP_404_NOT_FOUND, "no session with this join code")
     return FileResponse(settings.web_dir / "tablet.html", media_type="text/html")
 
@@ -106,28 +137,63 @@ def _open(factory: Any, join_code: str, settings: Any
         return hello, view, last, advisor
 
 
+@router.post("/api/sessions/{session_id}/tablet/move", dependencies=[Experimenter],
+             tags=["sessions"])
+async def move_tablet(session_id: Annotated[str, Path(pattern=SESSION_ID_PATTERN)],
+                      request: Request) -> dict[str, Any]:
+    """"Move tablet": free the session's tablet seat, so the next device that opens the join
+    code takes it; the device that held it is told (code ``tablet_moved``) and stops."""
+    seats = request.app.state.tablet_seats
+    held = seats.release(session_id) is not None
+    for ws in seats.sockets(session_id):
+        try:
+            await ws.send_json(error(ErrorCode.TABLET_MOVED, "the experimenter moved this "
+                                     "session to another tablet"))
+            await ws.close(code=CLOSE_MOVED, reason="tablet moved")
+        except Exception:  # noqa: BLE001 - a socket closing by itself meanwhile
+            log.debug("closing a moved tablet of %s", session_id, exc_info=True)
+    return {"session_id": session_id, "released": held}
+
+
 @router.websocket("/ws/tablet/{join_code}")
 async def tablet_socket(ws: WebSocket, join_code: str) -> None:
     settings, factory, bridge = ws_state(ws)
     if not origin_ok(ws, settings):
         await refuse(ws, "origin not allowed")
         return
+    limiter, addr = ws.app.state.join_limiter, client_address(ws)
+    if limiter.retry_after(addr) is not None:
+        await refuse(ws, "too many failed join codes")
+        return
     sid = await run_in_threadpool(_session_id, factory, join_code)
     if sid is None:
-        await refuse(ws, "unknown join code")
+        limiter.fail(addr)
+        await refuse(ws, "unknown or ended join code")
         return
+    seats = ws.app.state.tablet_seats
+    device = ws.query_params.get("device") or ""
+    if not DEVICE.match(device) or not seats.take(sid, device):
+        # Another device holds the session: a clear page (code tablet_in_use) until the
+        # experimenter moves the tablet; the page retries now and then.
+        await ws.accept()
+        await ws.send_json(error(ErrorCode.TABLET_IN_USE, "this session is open on another "
+                                 "tablet; the experimenter can move it here"))
+        await ws.close(code=CLOSE_IN_USE, reason="tablet in use")
+        return
+    seats.connected(sid, ws)
     lst = bridge.listen(sid)  # before reading the log: nothing committed from now on is missed
     try:
         await _serve(ws, lst, factory, join_code, settings, bridge)
     except WebSocketDisconnect:
         pass
     finally:
+        seats.disconnected(sid, ws)
         bridge.unlisten(lst)
 
 
 def _session_id(factory: Any, join_code: str) -> str | None:
     with factory() as db:
-        s = repo.get_session_by_join_code(db, join_code=join_code)
+        s = _live_session(db, join_code)
         return None if s is None else s.id
 
 
