@@ -27,7 +27,7 @@ from services.study_server.api.routes._ws import (
 )
 from services.study_server.bridge import Send
 from services.study_server.dashboard_view import DashboardView
-from services.study_server.deps import SettingsDep, origin_ok, token_ok, ws_state
+from services.study_server.deps import SettingsDep, client_address, origin_ok, token_ok, ws_state
 from services.study_server.schemas import SESSION_ID_PATTERN
 from storage import repo
 
@@ -103,8 +103,13 @@ async def session_socket(ws: WebSocket, session_id: str) -> None:
     if not re.match(SESSION_ID_PATTERN, session_id):
         await refuse(ws, "malformed session id")
         return
+    limiter, addr = ws.app.state.token_limiter, client_address(ws)
+    if limiter.retry_after(addr) is not None:  # too many wrong tokens from there: wait
+        await refuse(ws, "too many failed tokens")
+        return
     await ws.accept()
     if not token_ok(settings, await _auth_token(ws)):
+        limiter.fail(addr)
         await ws.close(code=POLICY, reason="missing or wrong experimenter token")
         return
     lst = bridge.listen(session_id)
