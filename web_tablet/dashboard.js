@@ -12,6 +12,7 @@ let token = sessionStorage.getItem(TOKEN_KEY);
 let participants = [];
 let sessions = [];
 let stations = [];
+let learners = null; // instances of the live learners (null: not known yet)
 let protocols = [];
 let live = null;
 let refreshTimer = null;
@@ -160,11 +161,12 @@ function showProtocolInstructions() {
 
 async function refresh() {
   try {
-    const [ps, ss, st] = await Promise.all([api("GET", "/api/participants"),
-      api("GET", "/api/sessions"), api("GET", "/api/stations")]);
+    const [ps, ss, st, ls] = await Promise.all([api("GET", "/api/participants"),
+      api("GET", "/api/sessions"), api("GET", "/api/stations"), api("GET", "/api/learners")]);
     participants = listOf(ps, "participants");
     sessions = listOf(ss, "sessions");
     stations = listOf(st, "stations");
+    learners = new Set(listOf(ls, "learners").map((l) => l.instance));
   } catch (err) {
     if (token) flash("sessions-error", `Refresh failed: ${err.message}`);
     return;
@@ -223,6 +225,12 @@ function shortTime(value) {
   return Number.isNaN(d.getTime()) ? String(value) : d.toLocaleString();
 }
 
+/** The session's learner died: it stalls until the experimenter pauses and resumes it. */
+function learnerGone(s) {
+  return learners !== null && s.learner && (s.status === "running" || s.status === "paused") &&
+    !learners.has(s.learner);
+}
+
 /** Commands whose request is in flight, "sessionId/command": their buttons stay disabled. */
 const inFlight = new Set();
 function renderSessions() {
@@ -239,8 +247,12 @@ function renderSessions() {
         kindBadge(s.participant_kind)),
       el("td", {}, s.protocol),
       el("td", {}, `${s.variant ?? ""} / ${s.seed ?? ""}`),
-      el("td", { class: "mono" }, s.station ?? ""),
-      el("td", {}, el("span", { class: "status", dataset: { status: s.status } }, s.status)),
+      el("td", { class: "mono nowrap" }, s.station ?? ""),
+      el("td", {}, el("span", { class: "status", dataset: { status: s.status } }, s.status),
+        learnerGone(s) ? el("span", { class: "learner-gone", title: `learner ${s.learner} is ` +
+          "gone; a resume gives the session to another learner (its tables start empty)" },
+        s.status === "paused" ? "learner gone: resume" : "learner gone: pause, then resume")
+          : null),
       el("td", {}, tablet ? el("a", { href: tablet, target: "_blank", rel: "noopener", class: "mono" },
         s.join_code ?? "tablet") : "", " ", ["stopped", "finished"].includes(s.status) ? "" :
         el("button", {

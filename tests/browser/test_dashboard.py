@@ -352,3 +352,54 @@ def test_stations_listed_picked_and_named_on_the_tablet(stack: Stack, browser: A
             p.stop()
             stack.procs.remove(p)
         wait_until(lambda: stack.api("GET", "/api/stations") == [], 20, "the booths to go")
+
+
+def test_a_dead_learner_is_shown_and_a_resume_hands_the_session_over(stack: Stack,
+                                                                     browser: Any) -> None:
+    """A second learner (named to sort first, so the start picks it) serves a session at a
+    booth and is SIGKILLed: the dashboard says so, and pause + resume give the session to the
+    stack's learner."""
+    import sys
+
+    mine = "-learner-under-test"  # '-' sorts before any host name: the least-loaded tie-break
+    robot = stack._spawn("robot-booth-c", [
+        sys.executable, "-m", "services.cli", "service", "robot_sim", "--mode", "client",
+        "--connect", stack.endpoint, "--sim", "logic", "--station", "booth-c"],
+        {"LUNAA__ROBOT_SIM__ACTION_PACE_S": "0"})
+    learner = stack._spawn("learner-under-test", [
+        sys.executable, "-m", "services.cli", "service", "learner", "--mode", "client",
+        "--connect", stack.endpoint], {"LUNAA__INSTANCE": mine})
+    ctx, dash, errors = open_dashboard(browser, stack)
+    sid = ""
+    try:
+        wait_until(lambda: mine in [x["instance"] for x in stack.api("GET", "/api/learners")]
+                   and any(s["ready"] for s in stack.api("GET", "/api/stations")), 40,
+                   "the booth and the second learner")
+        p = stack.api("POST", "/api/participants", {"code": "P-learner-gone"})
+        sid = stack.api("POST", "/api/sessions", {"participant_id": p["id"], "protocol": "ex1a",
+                                                  "station": "booth-c"})["id"]
+        assert stack.api("POST", f"/api/sessions/{sid}/start")["learner"] == mine
+        row = dash.locator(f"#sessions tr[data-session-id='{sid}']")
+        row.wait_for()
+        assert row.locator(".learner-gone").count() == 0
+        assert learner.proc is not None
+        learner.proc.kill()
+        learner.proc.wait(10)
+        row.locator(".learner-gone", has_text="pause, then resume").wait_for()
+        screenshot(dash, "dashboard-learner-gone", DESKTOP_SIZE)
+        row.locator("button[data-command='pause']").click()
+        row.locator(".learner-gone", has_text="learner gone: resume").wait_for()
+        row.locator("button[data-command='resume']").click()
+        dash.wait_for_function(f"!document.querySelector(\"tr[data-session-id='{sid}'] "
+                               ".learner-gone\")")
+        after = stack.api("GET", f"/api/sessions/{sid}")
+        assert after["status"] == "running" and after["learner"] not in (mine, None)
+        assert not errors, errors
+    finally:
+        ctx.close()
+        if sid:
+            stack.api("POST", f"/api/sessions/{sid}/stop")
+        for p in (robot, learner):
+            p.stop()
+            stack.procs.remove(p)
+        wait_until(lambda: stack.api("GET", "/api/stations") == [], 20, "the booth to go")
