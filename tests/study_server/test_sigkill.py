@@ -228,9 +228,15 @@ def test_up_starts_the_study_server_with_the_token(router: str, tmp_path: Path) 
                                str(tmp_path / "up.db")], stdout=out, stderr=out, cwd=ROOT,
                               env={**env, "PYTHONUNBUFFERED": "1"})
     try:
-        token = wait_until(lambda: re.search(r"experimenter token \(generated\): (\S+)",
-                                             log.read_text()), 20, "the token").group(1)
-        assert f"dashboard: http://127.0.0.1:{port}/" in log.read_text()
+        # The dashboard line comes after the token's: once it is there, the token line is whole.
+        def announced() -> str:
+            text = log.read_text()
+            return text if f"dashboard: http://127.0.0.1:{port}/" in text else ""
+
+        text = wait_until(announced, 60, "the dashboard line")
+        found = re.search(r"experimenter token \(generated\): (\S+)", text)
+        assert found, text
+        token = found.group(1)
 
         def ready() -> bool:
             try:
