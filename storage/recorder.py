@@ -9,6 +9,7 @@ import signal
 import sys
 import threading
 import time
+import uuid
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -20,6 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from services.common import bus
 from services.common.keys import ALL_SESSIONS_WILDCARD, Topic
 from services.common.messages import DecodeError, decode_sample
+from services.common.recorder_watch import RECORDER
 from storage import repo
 from storage.models import StudySession
 
@@ -93,6 +95,9 @@ class Recorder:
         self._writer = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._writer.start()
         self._sub = zenoh_session.declare_subscriber(key_expr, self._on_sample)
+        # Announced once it subscribes: the learner and robot_sim pause the sessions started
+        # under a recorder while none is alive (services/common/recorder_watch.py).
+        self._token = bus.declare_token(zenoh_session, RECORDER, f"rec-{uuid.uuid4().hex[:12]}")
 
     # --- public API ----------------------------------------------------------------------------
     def on_committed(self, callback: CommittedCallback) -> CommittedCallback:
@@ -135,6 +140,10 @@ class Recorder:
         if self._closed:
             return
         self._closed = True
+        try:
+            self._token.undeclare()  # first: the services pause, then nothing more is missed
+        except Exception:  # noqa: BLE001 - the Zenoh session may already be closed
+            log.debug("token undeclare failed", exc_info=True)
         try:
             self._sub.undeclare()
         except Exception:  # noqa: BLE001 - the Zenoh session may already be closed

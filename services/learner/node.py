@@ -26,6 +26,7 @@ from services.common.keys import (
 )
 from services.common.messages import Control, Message, Rejected, now_ms
 from services.common.ownership import Ownership
+from services.common.recorder_watch import RecorderWatch
 from services.common.settings import Settings
 from services.common.worker import Worker
 from services.learner.config import variant_config
@@ -57,6 +58,12 @@ class LearnerNode:
         self.sessions: dict[str, LearnerSession] = {}
         self.cue_fusion_alive = False
         self.cue_fusion_tokens: set[str] = set()
+        self.recorder: RecorderWatch | None = None
+        """Set by :func:`main`: sessions started under a recorder pause while none is alive."""
+        self.recorded: set[str] = set()
+        self.held_for_recorder: dict[str, bool] = {}
+        """Sessions paused because no recorder is alive -> whether the experimenter had paused
+        them already."""
         self.deadlines: dict[str, float] = {}
         """Session -> its next advice / certainty deadline (ms)."""
         self.owners = Ownership("learner", settings.instance)
@@ -89,6 +96,23 @@ class LearnerNode:
         log.info("cue_fusion %s", "available" if self.cue_fusion_alive
                  else "gone: advice gets b_i = 1 (decisions say b_i_source=default)")
 
+    def on_recorder(self, alive: bool) -> None:
+        """No recorder: pause every recorded session (no decision, no request goes out). Back:
+        go on quietly; robot_sim shows the waiting state again, which the learner answers."""
+        with self.lock:
+            if not alive:
+                for sid in self.recorded & set(self.sessions):
+                    ls = self.sessions[sid]
+                    self.held_for_recorder.setdefault(sid, ls.paused)
+                    ls.pause()
+                return
+            held, self.held_for_recorder = self.held_for_recorder, {}
+            for sid, was_paused in held.items():
+                back = self.sessions.get(sid)
+                if back is not None and not was_paused:
+                    back.paused = False
+                    self._track(sid)  # its advice / certainty deadline runs again
+
     # --- worker side --------------------------------------------------------------------
     def _start(self, sid: str, c: Control) -> None:
         from services.protocols import load_protocol_cached  # the protocol files, validated
@@ -105,9 +129,13 @@ class LearnerNode:
             raise Rejected("too_many_sessions", f"{len(self.sessions)} sessions running")
         self.sessions[sid] = LearnerSession(sid, config, rules, seed=c.seed or 0,
                                             expect_certainty=self.cue_fusion_alive)
+        if self.recorder is not None and self.recorder.seen:
+            self.recorded.add(sid)
         log.info("session %s started: %s, variant %s", sid, c.protocol, config.variant)
 
     def _drop(self, sid: str) -> None:
+        self.recorded.discard(sid)
+        self.held_for_recorder.pop(sid, None)
         if self.sessions.pop(sid, None) is not None:
             self.pubs.forget(sid)
         self.deadlines.pop(sid, None)
@@ -132,6 +160,9 @@ class LearnerNode:
             return []
         if ls is None:
             raise Rejected("unknown_session", f"{c.command} for unknown session {sid!r}")
+        if sid in self.held_for_recorder and c.command in ("pause", "resume"):
+            self.held_for_recorder[sid] = c.command == "pause"  # done once a recorder is back
+            return []
         if c.command == "pause":
             ls.pause()
         elif c.command == "resume":
@@ -207,6 +238,7 @@ def main(settings: Settings, stop: threading.Event | None = None,
         ]
         node.cue_fusion_tokens.update(bus.alive(z, liveliness_wildcard("cue_fusion"), 1.0))
         node.cue_fusion_alive = bool(node.cue_fusion_tokens)
+        node.recorder = RecorderWatch(z, node.on_recorder)
         _token = bus.declare_token(z, SERVICE, settings.instance)
         log.info("learner %s up (cue_fusion %s)", settings.instance,
                  "available" if node.cue_fusion_alive else "absent")

@@ -37,6 +37,7 @@ from services.common import bus
 from services.common.keys import SessionKey, Topic
 from services.common.messages import Action, Control, Message, Rejected, Transition, now_ms
 from services.common.ownership import Ownership
+from services.common.recorder_watch import RecorderWatch
 from services.common.settings import Settings
 from services.common.worker import Worker
 from services.robot_sim.session import RobotSession, TaskPlan, is_reattach, plan_from_protocol
@@ -66,6 +67,34 @@ class RobotSimNode:
         self.owners = Ownership("station", settings.station)
         """Sessions of other stations (their controls name another): ignored silently."""
         self.lock = threading.RLock()  # held by the worker around process()
+        self.recorder: RecorderWatch | None = None
+        """Set by :func:`main`: sessions started under a recorder pause while none is alive."""
+        self.recorded: set[str] = set()
+        """Sessions started while a recorder was alive."""
+        self.held_for_recorder: dict[str, bool] = {}
+        """Sessions paused because no recorder is alive -> whether the experimenter had paused
+        them already (then they stay paused when the recorder is back)."""
+
+    def on_recorder(self, alive: bool) -> None:
+        """No recorder: hold every recorded session (actions wait, paced outcomes wait). Back:
+        resume them; one waiting for an action shows its state again, so the step is recorded."""
+        with self.lock:
+            if not alive:
+                for sid in self.recorded & set(self.sessions):
+                    rs = self.sessions[sid]
+                    self.held_for_recorder.setdefault(sid, rs.paused)
+                    rs.pause()
+                return
+            held, self.held_for_recorder = self.held_for_recorder, {}
+            now = now_ms()
+            for sid, was_paused in held.items():
+                back = self.sessions.get(sid)
+                if back is None or was_paused:
+                    continue
+                out = back.resume(now)
+                if not out and not back.finished and not back.scheduled:
+                    out = back.announce()
+                self._publish(sid, out + back.due(now))
 
     def load_plan(self, c: Control) -> TaskPlan:
         from services.protocols import load_protocol_cached
@@ -93,6 +122,8 @@ class RobotSimNode:
                                                 camera=self.rs if self.rs.camera else None,
                                                 pace_s=pace, motion_frames=n_motion)
         rs.index = index - 1  # begin() moves on to the episode at ``index``
+        if self.recorder is not None and self.recorder.seen:
+            self.recorded.add(sid)
         log.info("session %s %s: %s, %d episodes, %s sim", sid,
                  "started" if from_episode is None else f"re-attached at episode {from_episode}",
                  c.protocol, len(plan.episodes),
@@ -100,6 +131,8 @@ class RobotSimNode:
         return rs.begin()
 
     def _stop(self, sid: str) -> None:
+        self.recorded.discard(sid)
+        self.held_for_recorder.pop(sid, None)
         old = self.sessions.pop(sid, None)
         if old is not None:
             old.close()
@@ -129,6 +162,8 @@ class RobotSimNode:
             if msg.command == "stop":
                 self._stop(sid)
                 log.info("session %s stopped", sid)
+            elif sid in self.held_for_recorder:  # no recorder: what to do once one is back
+                self.held_for_recorder[sid] = msg.command == "pause"
             elif msg.command == "pause":
                 rs.pause()
             else:
@@ -169,8 +204,8 @@ class RobotSimNode:
         the next such time (epoch ms). Nothing here waits: the worker wakes for each."""
         nxt: float | None = None
         for sid, rs in list(self.sessions.items()):
-            if not rs.scheduled:
-                continue
+            if not rs.scheduled or sid in self.held_for_recorder:
+                continue  # held: its outcome is sent once a recorder is back
             self._publish(sid, rs.due(now))
             d = rs.next_due_ms()
             if d is not None:
@@ -191,6 +226,7 @@ def main(settings: Settings, stop: threading.Event | None = None,
         # REMOTE: robot_sim's own states and transitions do not come back to it
         worker = Worker(z, node, (Topic.ACTION,), side_topics=(Topic.CONTROL,), name=SERVICE,
                         allowed_origin=zenoh.Locality.REMOTE)
+        node.recorder = RecorderWatch(z, node.on_recorder)
         _tokens = bus.declare_tokens(z, SERVICE, settings.instance, settings.station)
         log.info("robot_sim %s up (%s sim, camera %s, station %s)", settings.instance,
                  settings.robot_sim.sim, "on" if settings.robot_sim.camera else "off",

@@ -12,6 +12,7 @@ from typing import Any
 import httpx
 import pytest
 import zenoh
+from websockets.exceptions import InvalidStatus
 
 from services.common import bus
 from services.common.keys import build_tables_key, liveliness_wildcard
@@ -127,8 +128,12 @@ def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
         while (f := recv_json(ws, timeout=10))["type"] != "pong":
             assert f["type"] != "status", f
     assert api.get(f"/api/sessions/{sid}").json()["status"] == "finished"
-    with tablet(server.url, s["join_code"]) as ws:
-        assert recv_json(ws, "hello")["status"] == "finished"
+    # The join code stopped working when the session ended (issue 11.4): a tablet that comes
+    # back is refused, and the page is a 404 like an unknown code.
+    with pytest.raises(InvalidStatus) as refused:
+        tablet(server.url, s["join_code"])
+    assert refused.value.response.status_code == 403
+    assert httpx.get(f"{server.url}/tablet/{s['join_code']}").status_code == 404
     events = api.get(f"/api/sessions/{sid}/events", params={"limit": 10000}).json()
     advice = [e["payload"] for e in events if e["topic"] == "advice"]
     assert [(a["request_id"], a["action"]) for a in advice] == answered

@@ -1,0 +1,111 @@
+"""No unrecorded steps: learner and robot_sim pause a session while no recorder is alive."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from services.common import bus
+from services.common.messages import Control
+from services.common.polling import wait_until
+from services.common.settings import load_settings
+from storage import repo
+from storage.db import init_db, session_factory
+from storage.recorder import Recorder
+
+pytestmark = pytest.mark.integration
+SID = "s-gap"
+EPISODES = 40
+GRID = """
+name: grid
+title: gridworld
+task: gridworld
+gridworld: {layout: default, episodes: 40}
+advice: {episodes: 0}
+feedback_after_episode: false
+may_reject_advice: false
+instructions: reach the goal
+"""
+
+
+@pytest.fixture
+def stack(router: zenoh.Session, endpoint: str, tmp_path: Path) -> Iterator[dict[str, Any]]:
+    from services.learner import node as learner
+    from services.robot_sim import node as robot_sim
+
+    (tmp_path / "grid.yaml").write_text(GRID)
+    settings = load_settings(connect=[endpoint], mode="client", protocol_dir=tmp_path,
+                             robot_sim={"sim": "logic", "action_pace_s": 0})
+    stop, nodes, ready = threading.Event(), {}, threading.Condition()
+
+    def on_ready(name: str) -> Any:
+        def done(node: Any) -> None:
+            with ready:
+                nodes[name] = node
+                ready.notify_all()
+        return done
+
+    threads = [threading.Thread(target=mod.main, args=(settings, stop, on_ready(name)),
+                                daemon=True) for name, mod in (("learner", learner),
+                                                               ("robot_sim", robot_sim))]
+    for t in threads:
+        t.start()
+    with ready:
+        assert ready.wait_for(lambda: len(nodes) == 2, 30), "nodes did not start"
+    engine = init_db(f"sqlite:///{tmp_path / 'gap.db'}")
+    factory = session_factory(engine)
+    with factory() as db:
+        p = repo.create_participant(db, code="GAP")
+        repo.create_session(db, participant_id=p.id, protocol="grid", variant="t-sc",
+                            session_id=SID)
+    yield {"nodes": nodes, "factory": factory, "settings": settings}
+    stop.set()
+    for t in threads:
+        t.join(10)
+    engine.dispose()
+
+
+def test_sessions_pause_without_a_recorder_and_every_step_is_recorded(
+        stack: dict[str, Any]) -> None:
+    nodes, factory, settings = stack["nodes"], stack["factory"], stack["settings"]
+    learner, robot = nodes["learner"], nodes["robot_sim"]
+    z1 = bus.open_session(settings.zenoh)
+    first = Recorder(z1, factory)
+    wait_until(lambda: robot.recorder.alive and learner.recorder.alive, 10, "the recorder seen")
+    with bus.open_session(settings.zenoh) as control:
+        bus.wait_matched(control, f"lunaa/v1/{SID}/control")
+        bus.send(control, Control(session_id=SID, command="start", protocol="grid"))
+        wait_until(lambda: first.committed >= 20, 30, "the first steps recorded")
+        first._token.undeclare()  # the recorder goes: its token first, as close() does
+        wait_until(lambda: SID in robot.held_for_recorder and SID in learner.held_for_recorder,
+                   10, "the session held by both services")
+        with robot.lock:
+            rs = robot.sessions[SID]
+            assert rs.paused and not rs.finished
+            held_at = (rs.episode, rs.step)
+        first.close()
+        z1.close()
+        with robot.lock:  # nothing is played while no recorder is alive
+            assert (robot.sessions[SID].episode, robot.sessions[SID].step) == held_at
+        with bus.open_session(settings.zenoh) as z2:
+            second = Recorder(z2, factory)
+            wait_until(lambda: SID not in robot.held_for_recorder, 10, "the session resumed")
+            wait_until(lambda: robot.sessions[SID].finished, 60, "the session to finish")
+            assert second.flush(10)
+            second.close()
+    with factory() as db:
+        events = [(e.topic, e.payload) for e in repo.list_events(db, session_id=SID)]
+    transitions = [(p["episode"], p["step"]) for t, p in events if t == "transition"]
+    actions = {(p["episode"], p["step"]) for t, p in events if t == "action"}
+    states = {(p["episode"], p["step"]) for t, p in events if t == "state"}
+    assert [e for e, _ in transitions].count(0) > 0 and transitions[-1][0] == EPISODES - 1
+    for episode in range(EPISODES):  # every step of every episode: no gap where the recorder was gone
+        steps = [s for e, s in transitions if e == episode]
+        assert steps == list(range(len(steps))), (episode, steps)
+    assert set(transitions) <= actions and set(transitions) <= states
+    assert held_at in states  # the step the recorder missed is in the record after all
