@@ -104,7 +104,7 @@ def test_sessions_pause_without_a_recorder_and_every_step_is_recorded(
     actions = {(p["episode"], p["step"]) for t, p in events if t == "action"}
     states = {(p["episode"], p["step"]) for t, p in events if t == "state"}
     assert [e for e, _ in transitions].count(0) > 0 and transitions[-1][0] == EPISODES - 1
-    for episode in range(EPISODES):  # every step of every episode: no gap where the recorder was gone
+    for episode in range(EPISODES):  # every step of every episode: no gap while it was gone
         steps = [s for e, s in transitions if e == episode]
         assert steps == list(range(len(steps))), (episode, steps)
     assert set(transitions) <= actions and set(transitions) <= states
