@@ -1,12 +1,11 @@
 """Recorded sessions for the replay tests: the learner's state machine and the sorting env play a
-protocol with a scripted participant, and every message goes into a real SQLite file as the
-recorder stores it (topic + JSON payload)."""
+protocol with a scripted participant, and every message goes into a real database (``db_url``:
+a SQLite file, a PostgreSQL database) as the recorder stores it (topic + JSON payload)."""
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -146,11 +145,6 @@ def record(db: Session, messages: list[tuple[str, dict[str, Any]]], session_id: 
     repo.append_events(db, session_id=session_id, events=[
         (topic, payload, time.monotonic_ns(), now + i) for i, (topic, payload) in
         enumerate(messages)])
-
-
-@pytest.fixture
-def db_url(tmp_path: Path) -> str:
-    return f"sqlite:///{tmp_path / 'study.db'}"
 
 
 @pytest.fixture

@@ -153,6 +153,7 @@ def test_ex2_with_rejection_and_advice_in_every_episode(engine: Engine, db_url: 
     assert all(c.shape == (3, 22) for c in result.curves["lunaa-bcr"].values())
 
 
+@pytest.mark.parametrize("db_backend", ["sqlite"], indirect=True)  # refused before any query
 @pytest.mark.parametrize(("argv", "message"), [
     (["--variants", "lunaa-xyz"], "unknown variant"),
     (["--seeds", "0"], "--seeds must be at least 1"),

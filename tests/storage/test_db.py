@@ -1,4 +1,5 @@
-"""Engines and migrations on real SQLite files: schema from alembic, WAL, synchronous, FKs."""
+"""Engines and migrations on real SQLite files and PostgreSQL databases: schema from alembic (the
+same on both), WAL and synchronous (SQLite), foreign keys."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from sqlalchemy import Engine, inspect, text
+from sqlalchemy import Engine, inspect, make_url, text
 from sqlalchemy.exc import IntegrityError
 
 from storage import db as storage_db
@@ -20,10 +21,11 @@ TABLES = {"studies", "participants", "sessions", "events", "replay_results", "au
           "alembic_version"}
 
 
-def test_upgrade_head_on_an_empty_file_creates_the_schema(tmp_path: Path) -> None:
-    path = tmp_path / "empty.db"
-    path.touch()
-    engine = storage_db.init_db(f"sqlite:///{path}")
+def test_upgrade_head_on_an_empty_database_creates_the_schema(db_url: str) -> None:
+    sqlite = storage_db.is_sqlite(db_url)
+    if sqlite:  # an empty file, as a lab may create it
+        Path(str(make_url(db_url).database)).touch()
+    engine = storage_db.init_db(db_url)
     insp = inspect(engine)
     assert set(insp.get_table_names()) == TABLES
     assert {c["name"] for c in insp.get_columns("events")} == {
@@ -33,22 +35,24 @@ def test_upgrade_head_on_an_empty_file_creates_the_schema(tmp_path: Path) -> Non
         "created_at", "started_at", "ended_at", "last_seq", "station", "learner"}
     uniques = {tuple(u["column_names"]) for u in insp.get_unique_constraints("events")}
     assert ("session_id", "seq") in uniques
-    head = ScriptDirectory.from_config(storage_db.alembic_config(path)).get_current_head()
+    head = ScriptDirectory.from_config(storage_db.alembic_config(db_url)).get_current_head()
     assert head is not None
     assert storage_db.current_revision(engine) == head
     # The migrations and the models describe the same schema.
     with engine.connect() as conn:
         assert compare_metadata(MigrationContext.configure(conn), Base.metadata) == []
     engine.dispose()
+    if not sqlite:
+        return
     # The same file, checked by plain sqlite3 (no SQLAlchemy involved).
-    with sqlite3.connect(path) as raw:
+    with sqlite3.connect(str(make_url(db_url).database)) as raw:
         names = {r[0] for r in raw.execute("SELECT name FROM sqlite_master WHERE type='table'")}
         assert names >= TABLES
         assert raw.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
 
 
-def test_init_db_twice_and_downgrade_upgrade(tmp_path: Path) -> None:
-    url = f"sqlite:///{tmp_path / 'x.db'}"
+def test_init_db_twice_and_downgrade_upgrade(db_url: str) -> None:
+    url = db_url
     storage_db.init_db(url).dispose()
     engine = storage_db.init_db(url)  # already at head: a no-op, not an error
     command.downgrade(storage_db.alembic_config(url), "base")
@@ -110,8 +114,8 @@ def test_bare_paths_and_nested_directories(tmp_path: Path) -> None:
     assert target.is_file()
 
 
-def test_foreign_keys_are_enforced(tmp_path: Path) -> None:
-    engine = storage_db.init_db(tmp_path / "fk.db")
+def test_foreign_keys_are_enforced(db_url: str) -> None:
+    engine = storage_db.init_db(db_url)
     with pytest.raises(IntegrityError), engine.begin() as conn:
         conn.execute(text("INSERT INTO events (session_id, seq, mono_ns, wall_ms, topic, "
                           "payload) VALUES ('s-nope', 1, 0, 0, 'state', '{}')"))
@@ -147,8 +151,8 @@ def test_open_existing_refuses_a_missing_file_and_creates_nothing(tmp_path: Path
         engine.dispose()
 
 
-def test_participants_from_before_the_kind_migration_are_real(tmp_path: Path) -> None:
-    url = f"sqlite:///{tmp_path / 'old.db'}"
+def test_participants_from_before_the_kind_migration_are_real(db_url: str) -> None:
+    url = db_url
     engine = storage_db.make_engine(url)
     storage_db.upgrade(engine, "0002_replay")
     with engine.begin() as conn:

@@ -1,4 +1,5 @@
-"""SIGKILL a recording process mid-stream: no acknowledged event is lost, the file is intact."""
+"""SIGKILL a recording process mid-stream: no acknowledged event is lost, the database is intact
+(a SQLite file at both synchronous levels, a PostgreSQL database)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from sqlalchemy import select
 
 from services.common import bus
 from services.common.keys import build_key
@@ -20,7 +22,8 @@ from services.common.messages import Transition
 from services.common.polling import wait_until
 from services.common.settings import ZenohSettings
 from storage import repo
-from storage.db import init_db, session_factory
+from storage.db import init_db, make_engine, session_factory
+from storage.models import Event, StudySession
 from storage.recorder import Recorder
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -65,11 +68,12 @@ class Child:
         self.proc.stdout.close()
 
 
-@pytest.mark.parametrize("synchronous", ["NORMAL", "FULL"])
-def test_sigkill_loses_no_acknowledged_event(tmp_path: Path, router: str,
-                                             synchronous: str) -> None:
-    path = tmp_path / "killed.db"
-    url = f"sqlite:///{path}"
+@pytest.mark.parametrize(("db_backend", "synchronous"), [
+    ("sqlite", "NORMAL"), ("sqlite", "FULL"),
+    ("postgresql", "FULL"),  # synchronous is SQLite's; PostgreSQL keeps its own settings
+], indirect=["db_backend"])
+def test_sigkill_loses_no_acknowledged_event(db_url: str, router: str, synchronous: str) -> None:
+    url = db_url
     engine = init_db(url)
     factory = session_factory(engine)
     with factory() as db:
@@ -111,12 +115,16 @@ def test_sigkill_loses_no_acknowledged_event(tmp_path: Path, router: str,
     assert acked == list(range(1, len(acked) + 1))  # acks are printed in seq order
     assert sent > len(acked)  # the kill came while events were still arriving
 
-    # The file as a fresh process finds it (sqlite3 alone, recovering from the WAL).
-    with sqlite3.connect(path) as raw:
-        assert raw.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
-        rows = raw.execute("SELECT seq, topic, json_extract(payload, '$.step') FROM events "
-                           "WHERE session_id = ? ORDER BY seq", (sid,)).fetchall()
-        last_seq = raw.execute("SELECT last_seq FROM sessions WHERE id = ?", (sid,)).fetchone()[0]
+    if url.startswith("sqlite"):  # the file as a fresh process finds it (sqlite3 alone,
+        # recovering from the WAL)
+        with sqlite3.connect(url.removeprefix("sqlite:///")) as raw:
+            assert raw.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
+    fresh = make_engine(url)  # a new connection sees what the killed process committed
+    with session_factory(fresh)() as db:
+        rows = [(e.seq, e.topic, e.payload["step"]) for e in
+                db.scalars(select(Event).where(Event.session_id == sid).order_by(Event.seq))]
+        last_seq = db.get(StudySession, sid).last_seq  # type: ignore[union-attr]
+    fresh.dispose()
     stored = [r[0] for r in rows]
     assert set(acked) <= set(stored)  # every acknowledged event survived
     assert stored == list(range(1, len(stored) + 1)) and last_seq == len(stored)

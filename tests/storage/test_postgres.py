@@ -3,80 +3,19 @@ exactly one wins (the row lock makes the waiting UPDATEs re-check their WHERE)."
 
 from __future__ import annotations
 
-import os
-import shutil
-import subprocess
-import tempfile
 import threading
-from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
-from services.common.polling import free_port, wait_until
-
 pytestmark = pytest.mark.integration
-PG_BIN = Path("/usr/lib/postgresql/15/bin")
 
 
-def _tool(name: str) -> str | None:
-    found = shutil.which(name)
-    return found or (str(PG_BIN / name) if (PG_BIN / name).exists() else None)
-
-
-@pytest.fixture(scope="module")
-def pg_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """A throwaway PostgreSQL cluster on a free loopback port (run as ``postgres`` under root)."""
-    pytest.importorskip("psycopg", reason="psycopg is not installed (pip install psycopg)")
-    initdb, postgres = _tool("initdb"), _tool("postgres")
-    if initdb is None or postgres is None:
-        pytest.skip("PostgreSQL's initdb / postgres are absent (apt-get install postgresql)")
-    as_user: list[str] = []
-    root = tmp_path_factory.mktemp("pg")
-    if os.geteuid() == 0:  # postgres refuses to run as root; pytest's folders are 0700 root
-        if shutil.which("runuser") is None:
-            pytest.skip("running as root without runuser to become the postgres user")
-        as_user = ["runuser", "-u", "postgres", "--"]
-        root = Path(tempfile.mkdtemp(prefix="lunaa-pg-"))
-        root.chmod(0o777)
-    data = root / "data"
-    done = subprocess.run([*as_user, initdb, "-D", str(data), "-U", "postgres", "-A", "trust",
-                           "--no-sync"], capture_output=True, text=True, cwd=root)
-    assert done.returncode == 0, done.stdout + done.stderr
-    port = free_port()
-    log = (root / "pg.log").open("wb")
-    proc = subprocess.Popen([*as_user, postgres, "-D", str(data), "-p", str(port),
-                             "-h", "127.0.0.1", "-k", str(root), "-F"],
-                            stdout=log, stderr=subprocess.STDOUT, cwd=root)
-    url = f"postgresql+psycopg://postgres@127.0.0.1:{port}/postgres"
-
-    def ready() -> bool:
-        import psycopg
-
-        assert proc.poll() is None, (root / "pg.log").read_text()
-        try:
-            psycopg.connect(f"host=127.0.0.1 port={port} user=postgres dbname=postgres",
-                            connect_timeout=1).close()
-        except psycopg.OperationalError:
-            return False
-        return True
-
-    try:
-        wait_until(ready, 30, "PostgreSQL to accept connections", interval=0.1)
-        yield url
-    finally:
-        proc.terminate()
-        proc.wait(20)
-        log.close()
-        if as_user:
-            shutil.rmtree(root, ignore_errors=True)
-
-
-def test_concurrent_starts_on_postgresql_one_wins(pg_url: str) -> None:
+@pytest.mark.parametrize("db_backend", ["postgresql"], indirect=True)
+def test_concurrent_starts_on_postgresql_one_wins(db_url: str) -> None:
     from storage import repo
     from storage.db import init_db, session_factory
 
-    engine = init_db(pg_url)  # the migrations, on PostgreSQL
+    engine = init_db(db_url)  # the migrations, on PostgreSQL
     factory = session_factory(engine)
     try:
         with factory() as db:

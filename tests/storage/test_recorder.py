@@ -1,13 +1,12 @@
-"""Recorder over real Zenoh on loopback: every message stored, acked after commit, rejects."""
+"""Recorder over real Zenoh on loopback, on SQLite and PostgreSQL: every message stored, acked
+after commit, rejects."""
 
 from __future__ import annotations
 
 import json
-import sqlite3
 import threading
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -32,6 +31,8 @@ from services.common.settings import ZenohSettings
 from storage import repo
 from storage.models import StudySession
 from storage.recorder import UNKNOWN_SESSION, Recorder
+
+from .conftest import raw_connection, write_lock
 
 pytestmark = pytest.mark.integration
 WAIT = 10.0
@@ -75,20 +76,21 @@ def messages(sid: str, n: int) -> list[Message]:
 
 def test_every_message_persisted_in_order_and_acknowledged_after_commit(
         rec: Recorder, pub_z: zenoh.Session, make_session: Make,
-        factory: sessionmaker[Session], db_path: Path) -> None:
+        factory: sessionmaker[Session], db_url: str) -> None:
     a, b = make_session("P01"), make_session("P02")
     acks: dict[str, list[tuple[int, str, dict[str, Any]]]] = {a.id: [], b.id: []}
     not_visible: list[int] = []
 
     @rec.on_committed
     def check(sid: str, events: list[tuple[int, str, dict[str, Any]]]) -> None:
-        # Another connection (plain sqlite3, no SQLAlchemy) must already see the events.
-        with sqlite3.connect(db_path) as raw:
-            for seq, _topic, _payload in events:
-                row = raw.execute("SELECT 1 FROM events WHERE session_id=? AND seq=?",
-                                  (sid, seq)).fetchone()
-                if row is None:
-                    not_visible.append(seq)
+        # Another connection (plain sqlite3 / psycopg, no SQLAlchemy) must already see them.
+        raw = raw_connection(db_url)
+        try:
+            seen = {r[0] for r in raw.execute(
+                f"SELECT seq FROM events WHERE session_id = '{sid}'").fetchall()}
+        finally:
+            raw.close()
+        not_visible.extend(seq for seq, _topic, _payload in events if seq not in seen)
         acks[sid].extend(events)
 
     bus.wait_matched(pub_z, build_key(a.id, "state"))
@@ -118,14 +120,12 @@ def test_every_message_persisted_in_order_and_acknowledged_after_commit(
 
 
 def test_no_acknowledgement_while_the_database_is_locked(
-        rec: Recorder, pub_z: zenoh.Session, make_session: Make, db_path: Path) -> None:
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make, db_url: str) -> None:
     sid = make_session().id
     acked: list[int] = []
     rec.on_committed(lambda _sid, events: acked.extend(s for s, _, _ in events))
     bus.wait_matched(pub_z, build_key(sid, "advice"))
-    blocker = sqlite3.connect(db_path, isolation_level=None, timeout=30)
-    blocker.execute("BEGIN IMMEDIATE")  # holds the write lock: the recorder cannot commit
-    try:
+    with write_lock(db_url) as blocker:  # the recorder cannot commit
         for k in range(20):
             bus.send(pub_z, Advice(session_id=sid, request_id=f"r{k}", action=1,
                                    response_time_ms=1.0))
@@ -133,10 +133,7 @@ def test_no_acknowledgement_while_the_database_is_locked(
         # the recorder is inside a transaction it cannot commit: nothing may be acked yet
         wait_until(lambda: rec.stats["commit_attempts"] >= 1)
         assert acked == []
-        assert blocker.execute("SELECT count(*) FROM events").fetchone()[0] == 0
-    finally:
-        blocker.execute("COMMIT")
-        blocker.close()
+        assert blocker("SELECT count(*) FROM events")[0] == 0
     assert rec.flush(WAIT)
     assert acked == list(range(1, 21))
 
@@ -260,19 +257,14 @@ def test_sessions_created_while_recording_are_recorded(
 
 
 def test_flush_times_out_while_blocked(rec: Recorder, pub_z: zenoh.Session, make_session: Make,
-                                       db_path: Path) -> None:
+                                       db_url: str) -> None:
     sid = make_session().id
     bus.wait_matched(pub_z, build_key(sid, "advice"))
-    blocker = sqlite3.connect(db_path, isolation_level=None, timeout=30)
-    blocker.execute("BEGIN IMMEDIATE")
-    try:
+    with write_lock(db_url):
         bus.send(pub_z, Advice(session_id=sid, request_id="r", action=0, response_time_ms=1.0))
         wait_until(lambda: rec.received >= 1)
         assert rec.flush(0.3) is False
         assert rec.stats["pending"] == 1
-    finally:
-        blocker.execute("COMMIT")
-        blocker.close()
     assert rec.flush(WAIT) and rec.stats["pending"] == 0
 
 
@@ -290,24 +282,22 @@ def test_callbacks_run_on_the_writer_thread_not_zenoh(
 
 def test_a_session_deleted_meanwhile_does_not_hold_back_the_others(
         rec: Recorder, pub_z: zenoh.Session, make_session: Make,
-        factory: sessionmaker[Session], db_path: Path) -> None:
+        factory: sessionmaker[Session], db_url: str) -> None:
     gone, kept = make_session("P01").id, make_session("P02").id
     bus.wait_matched(pub_z, build_key(gone, "control"))
     bus.send(pub_z, Control(session_id=gone, command="pause"))
     wait_until(lambda: rec.received >= 1)
     assert rec.flush(WAIT)  # the recorder now knows the session
-    with sqlite3.connect(db_path) as raw:  # plain sqlite3: foreign keys off, delete behind its back
-        raw.execute("DELETE FROM events WHERE session_id = ?", (gone,))
-        raw.execute("DELETE FROM sessions WHERE id = ?", (gone,))
-    blocker = sqlite3.connect(db_path, isolation_level=None, timeout=30)
-    blocker.execute("BEGIN IMMEDIATE")  # so both messages land in one batch
+    raw = raw_connection(db_url)  # delete it behind the recorder's back
     try:
+        raw.execute(f"DELETE FROM events WHERE session_id = '{gone}'")
+        raw.execute(f"DELETE FROM sessions WHERE id = '{gone}'")
+    finally:
+        raw.close()
+    with write_lock(db_url):  # so both messages land in one batch
         bus.send(pub_z, Control(session_id=gone, command="resume"))
         bus.send(pub_z, Control(session_id=kept, command="resume"))
         wait_until(lambda: rec.received >= 3)
-    finally:
-        blocker.execute("COMMIT")
-        blocker.close()
     assert rec.flush(WAIT)
     assert rec.rejects.counts == {UNKNOWN_SESSION: 1}
     with factory() as db:

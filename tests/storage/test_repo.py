@@ -1,4 +1,5 @@
-"""Repository functions on a real SQLite file: participants, sessions, statuses, the event log."""
+"""Repository functions on a real SQLite file and PostgreSQL database: participants, sessions,
+statuses, the event log."""
 
 from __future__ import annotations
 
@@ -186,7 +187,9 @@ def test_failed_append_keeps_nothing(db: Session, make_session: Make) -> None:
     repo.append_events(db, session_id=s.id, events=[ev(0)])
     with pytest.raises(repo.UnknownSession):
         repo.append_events(db, session_id="s-missing", events=[ev(1)])
-    with pytest.raises(StatementError):  # a payload that is not JSON: nothing of the batch stays
+    # a payload that is not JSON (SQLAlchemy's StatementError on SQLite; psycopg dumps JSON
+    # itself, so PostgreSQL's is its TypeError): nothing of the batch stays
+    with pytest.raises((StatementError, TypeError)):
         repo.append_events(db, session_id=s.id, events=[ev(2), ("state", {"x": object()}, 0, 0)])
     with pytest.raises(repo.UnknownSession):  # one unknown session voids the whole batch
         repo.append_many(db, {s.id: [ev(3)], "s-missing": [ev(4)]})

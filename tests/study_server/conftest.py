@@ -7,8 +7,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import httpx
 import pytest
@@ -24,6 +23,9 @@ from services.common.settings import ZenohSettings
 from services.study_server.cli import WS_HARD_LIMIT_FACTOR
 from services.study_server.config import ServerSettings
 from services.study_server.main import create_app
+
+if TYPE_CHECKING:
+    from tests.conftest import Databases
 
 TOKEN = "test-token-0123456789abcdef"
 
@@ -60,14 +62,16 @@ class ThreadServer:
 
 
 @pytest.fixture(scope="module")
-def server(router: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[ThreadServer]:
-    db = tmp_path_factory.mktemp("db") / "study.db"
-    settings = ServerSettings(db_url=f"sqlite:///{db}", token=TOKEN, zenoh=zsettings(router),
+def server(router: str, db_backend: Databases) -> Iterator[ThreadServer]:
+    """One study server per module and backend (a SQLite file, a PostgreSQL database)."""
+    url = db_backend.new_url()
+    settings = ServerSettings(db_url=url, token=TOKEN, zenoh=zsettings(router),
                               max_frame_bytes=4096, max_body_bytes=8192, ack_timeout_s=5.0,
                               failure_limit=1000)  # the auth tests fail on purpose, often
     srv = ThreadServer(settings)
     yield srv
     srv.stop()
+    db_backend.drop(url)
 
 
 @pytest.fixture()
@@ -161,8 +165,3 @@ def recv_json(ws: ClientConnection, want: str | None = None,
         frame = json.loads(ws.recv(timeout=max(0.01, deadline - time.monotonic())))
         if want is None or frame.get("type") == want:
             return dict(frame)
-
-
-@pytest.fixture()
-def db_path(server: ThreadServer) -> Path:
-    return Path(server.settings.db_url.removeprefix("sqlite:///"))

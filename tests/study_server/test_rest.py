@@ -8,7 +8,6 @@ import io
 import json
 import sqlite3
 import threading
-from pathlib import Path
 
 import httpx
 import pytest
@@ -326,11 +325,11 @@ def test_camera_frames_are_listed_but_not_kept_by_default(api: httpx.Client,
     assert api.get("/api/sessions/s-nope/frames").status_code == 404
 
 
-def test_record_camera_keeps_the_frames_the_participant_saw(tmp_path: Path) -> None:
+def test_record_camera_keeps_the_frames_the_participant_saw(db_url: str) -> None:
     """With --record-camera the images are in the database and come back byte for byte."""
     endpoint = bus.free_tcp_endpoint()  # a router of its own: no other recorder subscribes
     router = bus.open_router(endpoint)
-    srv = ThreadServer(ServerSettings(db_url=f"sqlite:///{tmp_path / 'cam.db'}", token=TOKEN,
+    srv = ThreadServer(ServerSettings(db_url=db_url, token=TOKEN,
                                       zenoh=zsettings(endpoint), record_camera=True))
     try:
         with bus.open_session(zsettings(endpoint)) as z, \

@@ -1,4 +1,5 @@
-"""SIGKILL the study server mid-session, start it again on the same database: nothing acked lost."""
+"""SIGKILL the study server mid-session, start it again on the same database (a SQLite file, a
+PostgreSQL database): nothing acked lost."""
 
 from __future__ import annotations
 
@@ -17,11 +18,15 @@ from typing import Any
 
 import httpx
 import pytest
+from sqlalchemy import select
 
 from services.common import bus
 from services.common.keys import build_key
 from services.common.messages import AdviceRequest, Message, State, encode
 from services.common.settings import ZenohSettings
+from services.study_server.token import token_file
+from storage.db import make_engine, session_factory
+from storage.models import Event, StudySession
 
 from .conftest import (
     TOKEN,
@@ -42,11 +47,11 @@ ROOT = Path(__file__).resolve().parents[2]
 class ServerProc:
     """``lunaa serve`` as a subprocess (stderr to a log file)."""
 
-    def __init__(self, db: Path, router: str, log: Path, argv: list[str] | None = None) -> None:
+    def __init__(self, db: str, router: str, log: Path, argv: list[str] | None = None) -> None:
         self.port = free_port()
         self.log = log
         env = {**os.environ, "PYTHONUNBUFFERED": "1", "LUNAA_EXPERIMENTER_TOKEN": TOKEN}
-        cmd = argv or [sys.executable, "-m", "services.cli", "serve", "--db", str(db),
+        cmd = argv or [sys.executable, "-m", "services.cli", "serve", "--db", db,
                        "--port", str(self.port), "--connect", router, "--log-level", "warning"]
         with open(log, "ab") as out:
             self.proc = subprocess.Popen(cmd, stdout=out, stderr=out, cwd=ROOT, env=env)
@@ -106,15 +111,17 @@ def router() -> Any:
     r.close()
 
 
-def test_sigkill_mid_session_loses_nothing_acknowledged(router: str, tmp_path: Path) -> None:
-    db = tmp_path / "study.db"
+def test_sigkill_mid_session_loses_nothing_acknowledged(router: str, tmp_path: Path,
+                                                        db_url: str) -> None:
+    db = db_url
     log = tmp_path / "server.log"
     srv = ServerProc(db, router, log)
     text = log.read_text()
     assert re.search(rf"dashboard: http://127\.0\.0\.1:{srv.port}/", text), text
     # a token from the environment is never printed (nor written beside the database)
     assert TOKEN not in text and "from $LUNAA_EXPERIMENTER_TOKEN" in text
-    assert not (tmp_path / "study.db.token").exists()
+    with contextlib.chdir(ROOT):  # the server's working directory
+        assert not token_file(db).exists()
     acked: list[tuple[int, str, dict[str, Any]]] = []  # what the dashboard saw (committed)
     acked_advice: list[str] = []
     with bus.open_session(ZenohSettings(mode="peer", connect=[router])) as z, srv.api() as api, \
@@ -170,16 +177,18 @@ def test_sigkill_mid_session_loses_nothing_acknowledged(router: str, tmp_path: P
         stop_dash.set()
         watcher.join(5)
 
-        # every acknowledged event is in the database, the file is intact
-        con = sqlite3.connect(db)
-        try:
-            assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
-            rows = {seq: (topic, json.loads(p)) for seq, topic, p in con.execute(
-                "SELECT seq, topic, payload FROM events WHERE session_id = ?", (sid,))}
-            status, last_seq = con.execute("SELECT status, last_seq FROM sessions WHERE id = ?",
-                                           (sid,)).fetchone()
-        finally:
-            con.close()
+        # every acknowledged event is in the database, a SQLite file is intact
+        if db.startswith("sqlite:///"):
+            with sqlite3.connect(db.removeprefix("sqlite:///")) as con:
+                assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        fresh = make_engine(db)
+        with session_factory(fresh)() as orm:
+            rows = {e.seq: (e.topic, e.payload) for e in orm.scalars(
+                select(Event).where(Event.session_id == sid))}
+            row = orm.get(StudySession, sid)
+            assert row is not None
+            status, last_seq = row.status, row.last_seq
+        fresh.dispose()
         assert len(acked) > 200
         for seq, topic, payload in acked:
             assert rows[seq] == (topic, payload), seq
@@ -217,15 +226,18 @@ def test_sigkill_mid_session_loses_nothing_acknowledged(router: str, tmp_path: P
     assert "Traceback" not in log.read_text()
 
 
-def test_up_starts_the_study_server_with_the_token(router: str, tmp_path: Path) -> None:
+def test_up_starts_the_study_server_with_the_token(router: str, tmp_path: Path,
+                                                   db_url: str) -> None:
+    """``lunaa up --db URL`` on SQLite and PostgreSQL: the study server answers with the token
+    it generated, which is kept (0600) beside the SQLite file or in the working directory."""
     listen = bus.free_tcp_endpoint()
     port = free_port()
     log = tmp_path / "up.log"
     env = {k: v for k, v in os.environ.items() if k != "LUNAA_EXPERIMENTER_TOKEN"}
     with open(log, "wb") as out:
         up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "--services", "",
-                               "--listen", listen, "--port", str(port), "--db",
-                               str(tmp_path / "up.db")], stdout=out, stderr=out, cwd=ROOT,
+                               "--listen", listen, "--port", str(port), "--db", db_url],
+                              stdout=out, stderr=out, cwd=tmp_path,
                               env={**env, "PYTHONUNBUFFERED": "1"})
     try:
         # The dashboard line comes after the token's: once it is there, the token line is whole.
@@ -246,15 +258,27 @@ def test_up_starts_the_study_server_with_the_token(router: str, tmp_path: Path) 
 
         wait_until(ready, 30, "the study server child")
         url = f"http://127.0.0.1:{port}/api/participants"
-        assert httpx.get(url, headers={"Authorization": f"Bearer {token}"}).status_code == 200
+        auth = {"Authorization": f"Bearer {token}"}
+        assert httpx.get(url, headers=auth).status_code == 200
         assert httpx.get(url, headers={"Authorization": "Bearer nope-nope-nope-nope"}
                          ).status_code == 401
+        r = httpx.post(url, headers=auth, json={"code": "UP-1"})
+        assert r.status_code == 201, r.text
+        r = httpx.post(f"http://127.0.0.1:{port}/api/sessions", headers=auth,
+                       json={"participant_id": r.json()["id"], "protocol": "ex1a"})
+        assert r.status_code == 201, r.text
+        sessions = httpx.get(f"http://127.0.0.1:{port}/api/sessions", headers=auth)
+        assert sessions.status_code == 200
+        assert [s["id"] for s in sessions.json()] == [r.json()["id"]]
     finally:
         up.send_signal(signal.SIGINT)
         up.wait(30)
     assert up.returncode == 0, log.read_text()[-2000:]
     assert "[up] stopped study_server" in log.read_text()
-    kept = tmp_path / "up.db.token"  # the generated token is kept beside the database, 0600
+    with contextlib.chdir(tmp_path):  # the generated token is kept beside the database, 0600
+        kept = token_file(db_url)
+    assert kept.parent == (Path(db_url.removeprefix("sqlite:///")).parent
+                           if db_url.startswith("sqlite") else tmp_path)
     assert kept.read_text().strip() == token and kept.stat().st_mode & 0o777 == 0o600
 
 
