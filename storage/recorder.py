@@ -23,7 +23,7 @@ from services.common.keys import ALL_SESSIONS_WILDCARD, Topic
 from services.common.messages import DecodeError, decode_sample
 from services.common.recorder_watch import RECORDER
 from storage import repo
-from storage.models import StudySession
+from storage.models import FINAL_STATUSES, StudySession
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +31,8 @@ log = logging.getLogger(__name__)
 CommittedCallback = Callable[[str, list[tuple[int, str, dict[str, Any]]]], None]
 Committed = dict[str, list[tuple[int, str, dict[str, Any]]]]
 UNKNOWN_SESSION = "unknown_session"
+#: An event of a stopped or finished session (other than its ``stop``): refused, counted.
+SESSION_ENDED = "session_ended"
 #: A batch that failed for a reason other than an unavailable database (logged with the cause).
 WRITE_ERROR = "write_error"
 
@@ -60,6 +62,12 @@ class Recorder:
 
     - Messages of a session that is not in the database are dropped and counted as
       ``unknown_session`` (sessions are created by the study server before anything is published).
+    - A stopped or finished session takes no more events: a late face frame, state or advice is
+      refused and counted as ``session_ended`` (the log says which session and status), so it
+      cannot land in a participant's finished record; only ``stop`` controls are still stored
+      (the server puts one on the bus after the status change). The status is read in the batch's
+      transaction and checked again by the UPDATE that reserves the seqs, so a stop committed
+      meanwhile is seen.
     - Camera frames are stored as metadata only (episode, step, size, encoding and ``data_len``, the
       length of the base64 image, instead of ``data_b64``): they are a best-effort stream for the
       live view, a few tens of kB each, and the state, decision and transition events already
@@ -82,7 +90,8 @@ class Recorder:
         self.rejects = rejects or bus.RejectCounter("recorder", logger=log)
         self._queue: queue.Queue[_Item | None] = queue.Queue(maxsize=max_queue)
         self._callbacks: list[CommittedCallback] = []
-        self._known: set[str] = set()
+        self._ended: dict[str, str] = {}
+        """Sessions seen stopped or finished (final: they stay so), with that status."""
         self._cond = threading.Condition()
         self._received = 0  # samples accepted into the queue
         self._done = 0  # of those, committed or dropped
@@ -201,25 +210,22 @@ class Recorder:
 
     def _write(self, items: list[_Item]) -> None:
         try:
-            committed, dropped = self._commit_retrying(items)
+            committed, rejected = self._commit_retrying(items)
         except Exception:  # noqa: BLE001 - not transient: one session at a time, so a bad
             # session (e.g. deleted meanwhile) cannot hold back the others
             log.warning("recorder batch failed; writing it session by session", exc_info=True)
-            self._known.clear()
-            committed, dropped = {}, {}
+            committed, rejected = {}, []
             for sid, group in _by_session(items).items():
                 try:
-                    c, d = self._commit_retrying(group)
+                    c, r = self._commit_retrying(group)
                 except Exception as exc:  # noqa: BLE001
                     log.exception("recorder dropped %d events of session %r", len(group), sid)
-                    for _ in group:
-                        self.rejects.reject(WRITE_ERROR, repr(exc))
+                    rejected += [(WRITE_ERROR, repr(exc))] * len(group)
                     continue
                 committed.update(c)
-                dropped.update(d)
-        for sid, n in dropped.items():
-            for _ in range(n):
-                self.rejects.reject(UNKNOWN_SESSION, f"session {sid!r} is not in the database")
+                rejected += r
+        for reason, detail in rejected:
+            self.rejects.reject(reason, detail)
         for sid, events in committed.items():
             for cb in list(self._callbacks):
                 try:
@@ -233,36 +239,67 @@ class Recorder:
             self.batches += 1
             self._cond.notify_all()
 
-    def _commit_retrying(self, items: list[_Item]) -> tuple[Committed, dict[str, int]]:
-        """Commit, retrying with back-off while the database is unavailable (locked, I/O)."""
+    def _commit_retrying(self, items: list[_Item]) -> tuple[Committed, list[tuple[str, str]]]:
+        """Commit, retrying with back-off while the database is unavailable (locked, I/O), and
+        at once when a session ended between reading its status and writing its events."""
         delay = 0.05
         while True:
             with self._cond:
                 self.commit_attempts += 1
             try:
                 return self._commit(items)
+            except repo.SessionEnded as ended:  # the next attempt refuses that session's events
+                self._ended[ended.session_id] = ended.status
             except OperationalError as exc:
                 log.warning("recorder could not commit %d events (retrying in %.2fs): %s",
                             len(items), delay, exc)
                 time.sleep(delay)
                 delay = min(delay * 2, 2.0)
 
-    def _commit(self, items: list[_Item]) -> tuple[Committed, dict[str, int]]:
+    def _commit(self, items: list[_Item]) -> tuple[Committed, list[tuple[str, str]]]:
+        """Write ``items`` in one transaction; return what was committed and the rejections
+        (reason, detail) of what was not: sessions not in the database, and the events of
+        stopped or finished sessions other than their ``stop``."""
         by_session = _by_session(items)
+        rejected: list[tuple[str, str]] = []
         with self.factory() as db:
-            unknown = set(by_session) - self._known
-            if unknown:
-                found = set(db.scalars(select(StudySession.id)
-                                       .where(StudySession.id.in_(unknown))))
-                self._known |= found
-            dropped = {sid: len(v) for sid, v in by_session.items() if sid not in self._known}
-            batches = {sid: [repo.NewEvent(i.topic, i.payload, i.mono_ns, i.wall_ms) for i in v]
-                       for sid, v in by_session.items() if sid in self._known}
-            seqs = repo.append_many(db, batches) if batches else {}
-        committed = {sid: [(seq, i.topic, i.payload) for seq, i in zip(s, by_session[sid],
+            ask = [sid for sid in by_session if sid not in self._ended]
+            status = dict(db.execute(select(StudySession.id, StudySession.status)
+                                     .where(StudySession.id.in_(ask))).all()) \
+                if ask else {}
+            self._ended.update({sid: st for sid, st in status.items() if st in FINAL_STATUSES})
+            keep: dict[str, list[_Item]] = {}
+            for sid, group in by_session.items():
+                ended = self._ended.get(sid)
+                if ended is None and sid not in status:
+                    rejected += [(UNKNOWN_SESSION,
+                                  f"session {sid!r} is not in the database")] * len(group)
+                    continue
+                if ended is not None:
+                    rejected += [(SESSION_ENDED, f"session {sid!r} is {ended}: its {i.topic} "
+                                  "is refused") for i in group if not _closes(i)]
+                    group = [i for i in group if _closes(i)]
+                if group:
+                    keep[sid] = group
+            try:
+                seqs = {sid: repo.add_events(
+                    db, session_id=sid, live_only=sid not in self._ended,
+                    events=[repo.NewEvent(i.topic, i.payload, i.mono_ns, i.wall_ms) for i in v])
+                    for sid, v in keep.items()}
+                db.commit()
+            except BaseException:
+                db.rollback()
+                raise
+        committed = {sid: [(seq, i.topic, i.payload) for seq, i in zip(s, keep[sid],
                                                                       strict=True)]
                      for sid, s in seqs.items()}
-        return committed, dropped
+        return committed, rejected
+
+
+def _closes(item: _Item) -> bool:
+    """A ``stop`` control: what a stopped or finished session still records (the server puts
+    it on the bus after the status change, so that every service frees the session)."""
+    return item.topic == Topic.CONTROL.value and item.payload.get("command") == "stop"
 
 
 def _by_session(items: list[_Item]) -> dict[str, list[_Item]]:

@@ -32,6 +32,8 @@ from storage.models import (
 #: No 0/O, 1/I/L: a join code may be read aloud or typed on a tablet.
 JOIN_CODE_ALPHABET = "ABCDEFGHJKMNPQRSTUVWXYZ23456789"
 EXPORT_COLUMNS = ("seq", "mono_ns", "wall_ms", "topic", "payload")
+#: The largest id of a study or participant (INTEGER: 32-bit on PostgreSQL).
+ID_MAX = 2**31 - 1
 
 
 class NewEvent(NamedTuple):
@@ -60,6 +62,14 @@ class StatusConflict(ValueError):
                                                                     tuple(expected), wanted)
 
 
+class SessionEnded(LookupError):
+    """The session is stopped or finished: it takes no more events (the recorder's rule)."""
+
+    def __init__(self, session_id: str, status: str) -> None:
+        super().__init__(f"session {session_id!r} is {status}")
+        self.session_id, self.status = session_id, status
+
+
 class StationBusy(ValueError):
     """Another session is running or paused at the station (one per station)."""
 
@@ -67,6 +77,13 @@ class StationBusy(ValueError):
         by = f" with session {session_id!r}" if session_id else ""
         super().__init__(f"station {station!r} is busy{by}")
         self.station, self.session_id = station, session_id
+
+
+def _is_id(value: int) -> bool:
+    """Whether ``value`` can be a study's or participant's id: their INTEGER columns hold 32 bits
+    on PostgreSQL (64 on SQLite), and PostgreSQL refuses a larger value in a query instead of
+    finding nothing; such an id is simply not found, on both backends."""
+    return not isinstance(value, bool) and isinstance(value, int) and 1 <= value <= ID_MAX
 
 
 # --- studies and participants ------------------------------------------------------------------
@@ -90,7 +107,7 @@ def create_participant(db: Session, *, code: str, study_id: int | None = None,
                          "'_' and '-'")
     if kind not in PARTICIPANT_KINDS:
         raise ValueError(f"participant kind {kind!r}: one of {', '.join(PARTICIPANT_KINDS)}")
-    if study_id is not None and db.get(Study, study_id) is None:
+    if study_id is not None and (not _is_id(study_id) or db.get(Study, study_id) is None):
         raise ValueError(f"no study with id {study_id}")
     if db.scalar(select(Participant.id).where(Participant.code == code)) is not None:
         raise ValueError(f"participant code {code!r} exists already")
@@ -101,12 +118,14 @@ def create_participant(db: Session, *, code: str, study_id: int | None = None,
 
 
 def get_participant(db: Session, *, participant_id: int) -> Participant | None:
-    return db.get(Participant, participant_id)
+    return db.get(Participant, participant_id) if _is_id(participant_id) else None
 
 
 def list_participants(db: Session, *, study_id: int | None = None) -> list[Participant]:
     query = select(Participant).order_by(Participant.id)
     if study_id is not None:
+        if not _is_id(study_id):
+            return []
         query = query.where(Participant.study_id == study_id)
     return list(db.scalars(query))
 
@@ -162,7 +181,7 @@ def create_session(db: Session, *, participant_id: int, protocol: str, variant: 
                    station: str | None = None) -> StudySession:
     """A new session (status ``created``) with a fresh id and an unguessable join code, to run
     at ``station`` (None: the default single-booth stack)."""
-    if db.get(Participant, participant_id) is None:
+    if get_participant(db, participant_id=participant_id) is None:
         raise ValueError(f"no participant with id {participant_id}")
     for what, value in (("protocol", protocol), ("variant", variant)):
         if not isinstance(value, str) or not 1 <= len(value) <= 64:
@@ -205,6 +224,8 @@ def list_sessions(db: Session, *, participant_id: int | None = None,
                   status: str | None = None) -> list[StudySession]:
     query = select(StudySession).order_by(StudySession.created_at, StudySession.id)
     if participant_id is not None:
+        if not _is_id(participant_id):
+            return []
         query = query.where(StudySession.participant_id == participant_id)
     if status is not None:
         query = query.where(StudySession.status == status)
@@ -297,24 +318,32 @@ def active_sessions(db: Session) -> list[StudySession]:
 
 
 # --- events ------------------------------------------------------------------------------------
-def reserve_seqs(db: Session, *, session_id: str, n: int) -> int:
+def reserve_seqs(db: Session, *, session_id: str, n: int, live_only: bool = False) -> int:
     """Advance the session's ``last_seq`` by ``n`` inside the current transaction; return the
     first reserved seq. The UPDATE takes the write lock first, so concurrent writers never get
-    the same numbers (on SQLite and PostgreSQL alike)."""
-    last = db.execute(update(StudySession).where(StudySession.id == session_id)
-                      .values(last_seq=StudySession.last_seq + n)
+    the same numbers (on SQLite and PostgreSQL alike).
+
+    ``live_only``: only while the session is not stopped or finished (the same UPDATE checks
+    it, so a status change committed meanwhile is seen), else :class:`SessionEnded`."""
+    query = update(StudySession).where(StudySession.id == session_id)
+    if live_only:
+        query = query.where(StudySession.status.not_in(sorted(FINAL_STATUSES)))
+    last = db.execute(query.values(last_seq=StudySession.last_seq + n)
                       .returning(StudySession.last_seq)).scalar_one_or_none()
     if last is None:
+        if live_only and (s := db.get(StudySession, session_id, populate_existing=True)):
+            raise SessionEnded(session_id, s.status)
         raise UnknownSession(f"no session {session_id!r}")
     return int(last) - n + 1
 
 
-def add_events(db: Session, *, session_id: str,
-               events: Sequence[EventLike]) -> list[int]:
-    """Insert ``events`` with consecutive seqs after ``last_seq``, without committing."""
+def add_events(db: Session, *, session_id: str, events: Sequence[EventLike],
+               live_only: bool = False) -> list[int]:
+    """Insert ``events`` with consecutive seqs after ``last_seq``, without committing
+    (``live_only``: as :func:`reserve_seqs` says)."""
     if not events:
         return []
-    first = reserve_seqs(db, session_id=session_id, n=len(events))
+    first = reserve_seqs(db, session_id=session_id, n=len(events), live_only=live_only)
     rows = [{"session_id": session_id, "seq": first + i, "topic": str(topic),
              "payload": payload, "mono_ns": int(mono_ns), "wall_ms": float(wall_ms)}
             for i, (topic, payload, mono_ns, wall_ms) in enumerate(events)]
@@ -418,7 +447,8 @@ def _commit(db: Session, duplicate: str) -> None:
         raise ValueError(duplicate) from None
 
 
-__all__ = ["EXPORT_COLUMNS", "JOIN_CODE_ALPHABET", "NewEvent", "ParticipantBusy", "UnknownSession",
+__all__ = ["EXPORT_COLUMNS", "ID_MAX", "JOIN_CODE_ALPHABET", "NewEvent", "ParticipantBusy",
+           "SessionEnded", "UnknownSession",
            "add_events", "append_events", "append_many", "create_participant", "create_session",
            "create_study", "delete_participant", "FACE_TOPICS", "topics_without_face",
            "get_event", "get_participant",

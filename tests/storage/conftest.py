@@ -62,7 +62,7 @@ def raw_connection(url: str) -> Any:
 @contextmanager
 def write_lock(url: str) -> Iterator[Callable[[str], Any]]:
     """Hold the database's write lock from another connection until the block ends; yields
-    ``query(sql) -> first row`` on that connection. SQLite: ``BEGIN IMMEDIATE`` (a committer
+    ``execute(sql) -> cursor`` on that connection. SQLite: ``BEGIN IMMEDIATE`` (a committer
     waits, then gets "database is locked"); PostgreSQL: ``LOCK TABLE sessions IN EXCLUSIVE
     MODE`` (reads go on, the recorder's seq reservation, an UPDATE of sessions, waits)."""
     conn = raw_connection(url)
@@ -71,7 +71,7 @@ def write_lock(url: str) -> Iterator[Callable[[str], Any]]:
         if not is_sqlite(url):
             conn.execute("LOCK TABLE sessions IN EXCLUSIVE MODE")
         try:
-            yield lambda sql: conn.execute(sql).fetchone()
+            yield conn.execute
         finally:
             conn.execute("COMMIT")
     finally:

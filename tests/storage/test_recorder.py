@@ -30,7 +30,7 @@ from services.common.polling import wait_until
 from services.common.settings import ZenohSettings
 from storage import repo
 from storage.models import StudySession
-from storage.recorder import UNKNOWN_SESSION, Recorder
+from storage.recorder import SESSION_ENDED, UNKNOWN_SESSION, Recorder
 
 from .conftest import raw_connection, write_lock
 
@@ -133,7 +133,7 @@ def test_no_acknowledgement_while_the_database_is_locked(
         # the recorder is inside a transaction it cannot commit: nothing may be acked yet
         wait_until(lambda: rec.stats["commit_attempts"] >= 1)
         assert acked == []
-        assert blocker("SELECT count(*) FROM events")[0] == 0
+        assert blocker("SELECT count(*) FROM events").fetchone()[0] == 0
     assert rec.flush(WAIT)
     assert acked == list(range(1, 21))
 
@@ -321,3 +321,47 @@ def test_messages_published_on_the_recorders_own_session_are_recorded(
     assert acked == [1, 2]
     with factory() as db:
         assert {e.topic for e in repo.list_events(db, session_id=sid)} == {"advice", "control"}
+
+
+@pytest.mark.parametrize("final", ["finished", "stopped"])
+def test_a_stopped_or_finished_session_takes_no_more_events(
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make, db: Session,
+        factory: sessionmaker[Session], final: str) -> None:
+    ended, live = make_session("P01").id, make_session("P02").id
+    repo.set_status(db, session_id=ended, status="running")
+    bus.wait_matched(pub_z, build_key(ended, "state"))
+    bus.send(pub_z, State(session_id=ended, episode=0, step=0, state_id=0, actions=[0]))
+    wait_until(lambda: rec.received >= 1)
+    assert rec.flush(WAIT)  # recorded while running
+    repo.set_status(db, session_id=ended, status=final)
+    late = [State(session_id=ended, episode=0, step=1, state_id=1, actions=[0]),
+            Advice(session_id=ended, request_id="r-late", action=0, response_time_ms=9.0),
+            Control(session_id=ended, command="stop"),  # the server's stop after the change
+            State(session_id=live, episode=0, step=0, state_id=0, actions=[0])]
+    for m in late:
+        bus.send(pub_z, m)
+    wait_until(lambda: rec.received >= 5)
+    assert rec.flush(WAIT)
+    assert rec.rejects.counts == {SESSION_ENDED: 2}
+    with factory() as check:
+        assert [(e.seq, e.topic) for e in repo.list_events(check, session_id=ended)] == [
+            (1, "state"), (2, "control")]
+        assert [e.topic for e in repo.list_events(check, session_id=live)] == ["state"]
+        assert repo.get_session(check, session_id=ended).last_seq == 2
+
+
+
+def test_a_stop_committed_while_the_recorder_waits_is_seen(
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make, db: Session,
+        factory: sessionmaker[Session], db_url: str) -> None:
+    sid = make_session().id
+    repo.set_status(db, session_id=sid, status="running")
+    bus.wait_matched(pub_z, build_key(sid, "state"))
+    with write_lock(db_url) as blocker:  # the recorder waits; meanwhile the session stops
+        bus.send(pub_z, State(session_id=sid, episode=0, step=0, state_id=0, actions=[0]))
+        wait_until(lambda: rec.stats["commit_attempts"] >= 1)
+        blocker(f"UPDATE sessions SET status = 'stopped' WHERE id = '{sid}'")
+    assert rec.flush(WAIT)
+    assert rec.rejects.counts == {SESSION_ENDED: 1}
+    with factory() as check:
+        assert repo.list_events(check, session_id=sid) == []

@@ -234,3 +234,39 @@ def test_session_objects_see_last_seq_after_append(db: Session, make_session: Ma
     fresh = db.get(StudySession, s.id)
     db.refresh(fresh)
     assert fresh.last_seq == 2
+
+
+def test_live_only_appends_refuse_an_ended_session(
+        make_session: Make, db: Session, factory: sessionmaker[Session]) -> None:
+    """``live_only`` (the recorder's): the UPDATE that reserves the seqs checks the status, so a
+    session stopped by another connection meanwhile takes nothing."""
+    sid = make_session().id
+    with factory() as writer:
+        repo.add_events(writer, session_id=sid, events=[("state", {}, 0, 0.0)], live_only=True)
+        writer.commit()
+        repo.set_status(db, session_id=sid, status="stopped")
+        with pytest.raises(repo.SessionEnded, match="is stopped"):
+            repo.add_events(writer, session_id=sid, events=[("state", {}, 1, 1.0)],
+                            live_only=True)
+        writer.rollback()
+        with pytest.raises(repo.UnknownSession):
+            repo.add_events(writer, session_id="s-missing", events=[("state", {}, 1, 1.0)],
+                            live_only=True)
+        writer.rollback()
+    assert [e.seq for e in repo.list_events(db, session_id=sid)] == [1]
+
+
+def test_ids_beyond_32_bits_are_not_found(db: Session) -> None:
+    """PostgreSQL's INTEGER ids hold 32 bits and it refuses a larger one in a query: such an id
+    is not found (as on SQLite), never a database error (a 500 of the REST API)."""
+    p = repo.create_participant(db, code="P01")
+    repo.create_session(db, participant_id=p.id, protocol="ex1a", variant="t-sc")
+    for big in (repo.ID_MAX + 1, 2**63 - 1):
+        assert repo.get_participant(db, participant_id=big) is None
+        assert repo.list_sessions(db, participant_id=big) == []
+        assert repo.list_participants(db, study_id=big) == []
+        with pytest.raises(ValueError, match="no participant"):
+            repo.create_session(db, participant_id=big, protocol="ex1a", variant="t-sc")
+        with pytest.raises(ValueError, match="no study"):
+            repo.create_participant(db, code="P02", study_id=big)
+    assert len(repo.list_sessions(db, participant_id=p.id)) == 1
