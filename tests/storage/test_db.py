@@ -174,7 +174,8 @@ def test_participants_from_before_the_kind_migration_are_real(db_url: str) -> No
             assert conn.execute(text("SELECT id, participant_id FROM sessions")).all() == [
                 ("S1", 1)]
             assert conn.execute(text("SELECT count(*) FROM events")).scalar() == 1
-            assert conn.execute(text("PRAGMA foreign_keys")).scalar() == 1
+            if storage_db.is_sqlite(url):  # switched off for the batch copies, on again
+                assert conn.execute(text("PRAGMA foreign_keys")).scalar() == 1
             with pytest.raises(IntegrityError):
                 conn.execute(text("INSERT INTO participants (code, created_at, kind) VALUES "
                                   "('P2', '2026-01-01 00:00:00', 'robot')"))

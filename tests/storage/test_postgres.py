@@ -51,13 +51,14 @@ def test_concurrent_starts_on_postgresql_one_wins(db_url: str) -> None:
         engine.dispose()
 
 
-def test_one_active_session_per_station_on_postgresql(pg_url: str) -> None:
+@pytest.mark.parametrize("db_backend", ["postgresql"], indirect=True)
+def test_one_active_session_per_station_on_postgresql(db_url: str) -> None:
     """The partial unique index of migration 0004: of 4 sessions started at once on one station
     exactly one holds it; a stopped one frees it."""
     from storage import repo
     from storage.db import init_db, session_factory
 
-    engine = init_db(pg_url)
+    engine = init_db(db_url)
     factory = session_factory(engine)
     try:
         with factory() as db:
