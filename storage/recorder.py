@@ -64,8 +64,8 @@ class Recorder:
       ``unknown_session`` (sessions are created by the study server before anything is published).
     - A stopped or finished session takes no more events: a late face frame, state or advice is
       refused and counted as ``session_ended`` (the log says which session and status), so it
-      cannot land in a participant's finished record; only ``stop`` controls are still stored
-      (the server puts one on the bus after the status change). The status is read in the batch's
+      cannot land in a participant's finished record; only ``stop`` controls and the learner's
+      ``trust`` are still stored (:data:`AFTER_END`). The status is read in the batch's
       transaction and checked again by the UPDATE that reserves the seqs, so a stop committed
       meanwhile is seen.
     - Camera frames are stored as metadata only (episode, step, size, encoding and ``data_len``, the
@@ -259,7 +259,7 @@ class Recorder:
     def _commit(self, items: list[_Item]) -> tuple[Committed, list[tuple[str, str]]]:
         """Write ``items`` in one transaction; return what was committed and the rejections
         (reason, detail) of what was not: sessions not in the database, and the events of
-        stopped or finished sessions other than their ``stop``."""
+        stopped or finished sessions other than :data:`AFTER_END`."""
         by_session = _by_session(items)
         rejected: list[tuple[str, str]] = []
         with self.factory() as db:
@@ -277,8 +277,8 @@ class Recorder:
                     continue
                 if ended is not None:
                     rejected += [(SESSION_ENDED, f"session {sid!r} is {ended}: its {i.topic} "
-                                  "is refused") for i in group if not _closes(i)]
-                    group = [i for i in group if _closes(i)]
+                                  "is refused") for i in group if not _after_end(i)]
+                    group = [i for i in group if _after_end(i)]
                 if group:
                     keep[sid] = group
             try:
@@ -296,10 +296,17 @@ class Recorder:
         return committed, rejected
 
 
-def _closes(item: _Item) -> bool:
-    """A ``stop`` control: what a stopped or finished session still records (the server puts
-    it on the bus after the status change, so that every service frees the session)."""
-    return item.topic == Topic.CONTROL.value and item.payload.get("command") == "stop"
+#: What a stopped or finished session still records: its ``stop`` controls (the server puts one
+#: on the bus after the status change, so that every service frees the session) and ``trust``
+#: (the learner's summary of an episode, sent on its last transition at the same time as robot_sim
+#: sends the ``episode`` that finishes the session, so it may arrive just after).
+AFTER_END = (Topic.TRUST.value,)
+
+
+def _after_end(item: _Item) -> bool:
+    """Whether a stopped or finished session still takes ``item`` (see :data:`AFTER_END`)."""
+    return item.topic in AFTER_END or (item.topic == Topic.CONTROL.value
+                                       and item.payload.get("command") == "stop")
 
 
 def _by_session(items: list[_Item]) -> dict[str, list[_Item]]:

@@ -24,6 +24,7 @@ from services.common.messages import (
     Message,
     State,
     Transition,
+    Trust,
     encode,
 )
 from services.common.polling import wait_until
@@ -337,17 +338,21 @@ def test_a_stopped_or_finished_session_takes_no_more_events(
     late = [State(session_id=ended, episode=0, step=1, state_id=1, actions=[0]),
             Advice(session_id=ended, request_id="r-late", action=0, response_time_ms=9.0),
             Control(session_id=ended, command="stop"),  # the server's stop after the change
+            Trust(session_id=ended, episode=0, trust=[None], advised_actions=[None], t_q=0.5),
+            Control(session_id=ended, command="pause"),
             State(session_id=live, episode=0, step=0, state_id=0, actions=[0])]
     for m in late:
         bus.send(pub_z, m)
-    wait_until(lambda: rec.received >= 5)
+    wait_until(lambda: rec.received >= 7)
     assert rec.flush(WAIT)
-    assert rec.rejects.counts == {SESSION_ENDED: 2}
+    assert rec.rejects.counts == {SESSION_ENDED: 3}
     with factory() as check:
-        assert [(e.seq, e.topic) for e in repo.list_events(check, session_id=ended)] == [
-            (1, "state"), (2, "control")]
+        rows = repo.list_events(check, session_id=ended)  # priorities differ: any order
+        assert [e.seq for e in rows] == [1, 2, 3] and rows[0].topic == "state"
+        assert sorted((e.topic, e.payload.get("command")) for e in rows[1:]) == [
+            ("control", "stop"), ("trust", None)]
         assert [e.topic for e in repo.list_events(check, session_id=live)] == ["state"]
-        assert repo.get_session(check, session_id=ended).last_seq == 2
+        assert repo.get_session(check, session_id=ended).last_seq == 3
 
 
 
