@@ -146,7 +146,7 @@ def delete_participant(db: Session, *, participant_id: int, actor: str) -> dict[
     sqlite = db.get_bind().dialect.name == "sqlite"
     if sqlite:  # overwrite the freed pages, so the data is gone from the file, not just unlinked
         db.execute(text("PRAGMA secure_delete = ON"))
-    participant = db.get(Participant, participant_id)
+    participant = get_participant(db, participant_id=participant_id)
     if participant is None:
         return None
     ids = [s.id for s in participant.sessions]

@@ -265,6 +265,7 @@ def test_ids_beyond_32_bits_are_not_found(db: Session) -> None:
         assert repo.get_participant(db, participant_id=big) is None
         assert repo.list_sessions(db, participant_id=big) == []
         assert repo.list_participants(db, study_id=big) == []
+        assert repo.delete_participant(db, participant_id=big, actor="test") is None
         with pytest.raises(ValueError, match="no participant"):
             repo.create_session(db, participant_id=big, protocol="ex1a", variant="t-sc")
         with pytest.raises(ValueError, match="no study"):
