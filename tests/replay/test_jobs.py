@@ -59,6 +59,10 @@ def _count(engine: Engine) -> int:
         return int(db.scalar(select(func.count()).select_from(ReplayResult)) or 0)
 
 
+# The longest replay test (three variants through the CLI, twice) runs on SQLite only: its
+# database work (reading the events, storing and finding the results) is what the PostgreSQL
+# variants of the tests below do too, in a fraction of the time.
+@pytest.mark.parametrize("db_backend", ["sqlite"], indirect=True)
 def test_replay_cli_statistics_skips_and_resume(engine: Engine, db_url: str,
                                                tmp_path: Path) -> None:
     good = make_study(engine, "ex1a", N_SESSIONS, p_prior=0.9, seed=100)
