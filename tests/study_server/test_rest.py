@@ -6,17 +6,18 @@ import base64
 import csv
 import io
 import json
-import sqlite3
 import threading
 
 import httpx
 import pytest
 import zenoh
+from sqlalchemy import text
 
 from services.common import bus
 from services.common.keys import session_wildcard
 from services.common.messages import AdviceRequest, CameraFrame, Control, FaceAUs, State
 from services.study_server.config import ServerSettings
+from storage.db import make_engine
 
 from .conftest import (
     TOKEN,
@@ -236,7 +237,7 @@ def test_events_and_exports(api: httpx.Client, peer: zenoh.Session) -> None:
 
 
 def test_withdrawal_deletes_the_participants_records_and_exports_leave_out_face_data(
-        api: httpx.Client, peer: zenoh.Session, db_path: Path) -> None:
+        api: httpx.Client, peer: zenoh.Session, server: ThreadServer) -> None:
     s = new_session(api, "P-withdraw")
     sid, pid = s["id"], s["participant_id"]
     publish_when_recorded(peer, State(session_id=sid, episode=0, step=0, state_id=2,
@@ -264,11 +265,16 @@ def test_withdrawal_deletes_the_participants_records_and_exports_leave_out_face_
     assert "P-withdraw" not in [p["code"] for p in api.get("/api/participants").json()]
     assert api.delete(f"/api/participants/{pid}").status_code == 404
     assert api.delete(f"/api/participants/{2**64}").status_code == 422
-    with sqlite3.connect(db_path) as c:
-        assert c.execute("SELECT count(*) FROM events WHERE session_id = ?",
-                         (sid,)).fetchone() == (0,)
-        (actor, action, detail), = c.execute("SELECT actor, action, detail FROM audit_log "
-                                             "WHERE action = 'participant_deleted'").fetchall()
+    engine = make_engine(server.settings.db_url)  # the database itself, SQLite or PostgreSQL
+    try:
+        with engine.connect() as c:
+            assert c.execute(text("SELECT count(*) FROM events WHERE session_id = :s"),
+                             {"s": sid}).scalar() == 0
+            (actor, detail), = c.execute(text("SELECT actor, detail FROM audit_log WHERE "
+                                              "action = 'participant_deleted'")).all()
+    finally:
+        engine.dispose()
+    detail = detail if isinstance(detail, str) else json.dumps(detail)  # JSON text on SQLite
     assert actor.startswith("api ") and "P-withdraw" not in detail
 
 
