@@ -64,10 +64,10 @@ class Recorder:
       ``unknown_session`` (sessions are created by the study server before anything is published).
     - A stopped or finished session takes no more events: a late face frame, state or advice is
       refused and counted as ``session_ended`` (the log says which session and status), so it
-      cannot land in a participant's finished record; only ``stop`` controls and the learner's
-      ``trust`` are still stored (:data:`AFTER_END`). The status is read in the batch's
-      transaction and checked again by the UPDATE that reserves the seqs, so a stop committed
-      meanwhile is seen.
+      cannot land in a participant's finished record; only the server's ``control`` messages
+      and the learner's ``trust`` are still stored (:data:`AFTER_END`). The status is read in
+      the batch's transaction and checked again by the UPDATE that reserves the seqs, so a stop
+      committed meanwhile is seen.
     - Camera frames are stored as metadata only (episode, step, size, encoding and ``data_len``, the
       length of the base64 image, instead of ``data_b64``): they are a best-effort stream for the
       live view, a few tens of kB each, and the state, decision and transition events already
@@ -296,17 +296,17 @@ class Recorder:
         return committed, rejected
 
 
-#: What a stopped or finished session still records: its ``stop`` controls (the server puts one
-#: on the bus after the status change, so that every service frees the session) and ``trust``
-#: (the learner's summary of an episode, sent on its last transition at the same time as robot_sim
-#: sends the ``episode`` that finishes the session, so it may arrive just after).
-AFTER_END = (Topic.TRUST.value,)
+#: What a stopped or finished session still records: its ``control`` messages (the study
+#: server's own: it puts a ``stop`` on the bus after the status change, so that every service
+#: frees the session, and a ``start`` published just before a quick stop may arrive after that
+#: change) and ``trust`` (the learner's summary of an episode, sent on its last transition at the
+#: same time as robot_sim sends the ``episode`` that finishes the session, so it may come after).
+AFTER_END = (Topic.CONTROL.value, Topic.TRUST.value)
 
 
 def _after_end(item: _Item) -> bool:
     """Whether a stopped or finished session still takes ``item`` (see :data:`AFTER_END`)."""
-    return item.topic in AFTER_END or (item.topic == Topic.CONTROL.value
-                                       and item.payload.get("command") == "stop")
+    return item.topic in AFTER_END
 
 
 def _by_session(items: list[_Item]) -> dict[str, list[_Item]]:

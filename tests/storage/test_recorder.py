@@ -21,6 +21,7 @@ from services.common.messages import (
     AdviceRequest,
     CameraFrame,
     Control,
+    FaceAUs,
     Message,
     State,
     Transition,
@@ -339,7 +340,8 @@ def test_a_stopped_or_finished_session_takes_no_more_events(
             Advice(session_id=ended, request_id="r-late", action=0, response_time_ms=9.0),
             Control(session_id=ended, command="stop"),  # the server's stop after the change
             Trust(session_id=ended, episode=0, trust=[None], advised_actions=[None], t_q=0.5),
-            Control(session_id=ended, command="pause"),
+            FaceAUs(session_id=ended, frame=1, capture_ms=1.0, confidence=0.9, success=True,
+                    intensities={"AU04": 2.0}),  # e.g. the next participant's face
             State(session_id=live, episode=0, step=0, state_id=0, actions=[0])]
     for m in late:
         bus.send(pub_z, m)
