@@ -297,7 +297,8 @@ def test_only_the_recorder_subscribes_to_everything(lab: Lab) -> None:
 def test_a_role_cannot_hold_another_roles_liveliness_token(lab: Lab) -> None:
     seen = Seen()
     with lab.session("study_server") as watcher, lab.session("learner") as z:
-        sub = watcher.liveliness().declare_subscriber("lunaa/v1/services/**", seen)
+        # history: the tokens may reach the router before this subscriber does
+        sub = watcher.liveliness().declare_subscriber("lunaa/v1/services/**", seen, history=True)
         fake = z.liveliness().declare_token("lunaa/v1/services/robot_sim/fake")
         own = z.liveliness().declare_token("lunaa/v1/services/learner/real")
         keys = seen.wait_for("lunaa/v1/services/learner/real")
