@@ -18,6 +18,8 @@ played) and, after every training episode, records at P (means over the experime
   experiments whose expected return is >= the primary threshold (90 % of the optimum);
 - ``exp_return_Q``: the same for the greedy Q policy alone (what the agent has learned
   itself, the evaluation policy once t_q = 1);
+- ``q_best_P``: fraction of experiments whose greedy Q action at P is the optimal one;
+  ``v_P``: visits of P so far (Algorithm 1 line 7);
 - ``reject_rate_other``: rejected / given advice in the states other than P (correct advice);
 - per variant, the median episodes to convergence (primary criterion) of the noise-free
   curves ``exp_return`` and ``exp_return_fixP``: what P's residual wrong action costs.
@@ -63,7 +65,8 @@ from services.robot_sim.teacher import SimulatedTeacher
 WINDOW = 5  # the primary criterion's consecutive evaluation points
 FIELDS = ("visit_P", "advice_P", "reject_rate_P", "p_reject_P", "t_h_wrong", "o_wrong",
           "b_wrong", "rmax_wrong_pos", "t_q", "p_wrong_eval", "exp_return", "exp_return_fixP",
-          "loss_P", "above", "above_fixP", "reject_rate_other", "exp_return_Q")
+          "loss_P", "above", "above_fixP", "reject_rate_other", "exp_return_Q",
+          "q_best_P", "v_P")
 
 
 def eval_policy(agent: LunaaAgent) -> np.ndarray:
@@ -154,6 +157,8 @@ def run_one(variant: str, setting: Setting, threshold: float) -> dict[str, np.nd
                 "exp_return": er, "exp_return_fixP": er_fix, "loss_P": er_fix - er,
                 "above": float(er >= threshold), "above_fixP": float(er_fix >= threshold),
                 "exp_return_Q": expected_return(env, pi_q),
+                "q_best_P": float(int(np.argmax(agent.Q[P])) == best_P),
+                "v_P": float(agent.v[P]),
                 "reject_rate_other": rejected_other / given_other if given_other else np.nan,
             }
             for f, val in row_out.items():
