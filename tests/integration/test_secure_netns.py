@@ -92,7 +92,7 @@ def test_two_host_recipe_gives_a_secured_lab(two_hosts: Hosts, tmp_path: Path) -
         s = api("POST", "/api/sessions", json={"participant_id": participant["id"],
                                                "protocol": "ex1a", "seed": 1})
         assert s["tablet_url"].startswith("https://")
-        ws = lab.submit(lambda: connect(f"wss://{NET}.1:8000/ws/tablet/{s['join_code']}",
+        ws = lab.submit(lambda: connect(f"wss://{NET}.1:8000/ws/tablet/{s['join_code']}?device=host-b-tablet",
                                         ssl=ca, origin=SERVER, open_timeout=10)
                         .__enter__()).result()
         try:
