@@ -17,7 +17,6 @@ import ssl
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,29 +25,24 @@ import pytest
 
 from services import secure
 from services.common.polling import wait_until
-from tests.integration.test_stations_netns import NET, TOKEN, Hosts, _cannot, choose, in_netns
+
+# hosts: the namespaces fixture of the stations test (made, skipped with a reason, torn down)
+from tests.integration.test_stations_netns import (  # noqa: F401
+    NET,
+    TOKEN,
+    Hosts,
+    choose,
+    hosts,
+    in_netns,
+)
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 SERVER = f"https://{NET}.1:8000"
 
 
-@pytest.fixture()
-def two_hosts(tmp_path: Path) -> Iterator[Hosts]:
-    reason = _cannot()
-    if reason is not None:
-        pytest.skip(reason)
-    h = Hosts(tmp_path)
-    try:
-        h.build()
-        yield h
-    finally:
-        h.close()
-
-
-def test_two_host_recipe_gives_a_secured_lab(two_hosts: Hosts, tmp_path: Path) -> None:
+def test_two_host_recipe_gives_a_secured_lab(hosts: Hosts, tmp_path: Path) -> None:  # noqa: F811
     from websockets.sync.client import connect
 
-    hosts = two_hosts
     lab_dir = secure.init(tmp_path / "host-a" / "lunaa-lab", [f"{NET}.1"])
     b_dir = tmp_path / "host-b" / "lunaa-lab"
     b_dir.mkdir(parents=True)
