@@ -35,6 +35,10 @@ def register(sub: Any) -> None:
                    help="use a running study server (e.g. from lunaa up) instead of starting one")
     p.add_argument("--token", help="experimenter token of --server (default "
                                    "$LUNAA_EXPERIMENTER_TOKEN)")
+    p.add_argument("--station", action="append", metavar="NAME", default=[],
+                   help="with --server: run the sessions at this station (booth), one at a "
+                        "time; repeat for several stations (sessions run at the free ones, at "
+                        "most one per station). Needed when the lab has stations")
     p.add_argument("--connect", metavar="ENDPOINT",
                    help="with --server: Zenoh router for the face_aus frames (none: no faces)")
     p.add_argument("--prefix", default="sim", help="participant codes <prefix>-01 ... (reused "
@@ -48,8 +52,25 @@ def register(sub: Any) -> None:
     p.set_defaults(func=run_simulate)
 
 
+def _check_stations(api: Any, stations: tuple[str, ...]) -> None:
+    """Before any session: a lab with stations needs ``--station``, and each named one must be
+    known to the server (it would refuse every start with 422 otherwise)."""
+    try:
+        known = [str(s["name"]) for s in api.call("GET", "/api/stations")]
+    except RuntimeError as err:
+        raise UsageError(f"--server: GET /api/stations: {str(err).splitlines()[0]}") from None
+    if known and not stations:
+        raise UsageError(f"this lab has stations ({', '.join(known)}): name the one(s) the "
+                         "sessions run at with --station")
+    unknown = [n for n in stations if n not in known]
+    if unknown:
+        raise UsageError(f"--station {unknown[0]}: no such station at the server (known: "
+                         f"{', '.join(known) or 'none'})")
+
+
 def run_simulate(args: argparse.Namespace) -> int:
     from services.common import bus
+    from services.common.keys import InvalidKey, validate_name
     from services.common.settings import ZenohSettings
     from services.protocols import load_protocol
     from services.simulate.driver import SimConfig, simulate
@@ -66,9 +87,15 @@ def run_simulate(args: argparse.Namespace) -> int:
         raise UsageError(f"--protocol {args.protocol}: {str(err).splitlines()[0]}") from None
     if args.server is None and not args.db:
         raise UsageError("--db PATH is required (or --server URL of a running study server)")
+    if args.station and args.server is None:
+        raise UsageError("--station needs --server: the stack started here has no stations")
+    try:
+        stations = tuple(dict.fromkeys(validate_name(n, "station") for n in args.station))
+    except InvalidKey as err:
+        raise UsageError(f"--station: {err}") from None
     cfg = SimConfig(protocol=args.protocol, participants=args.participants, seed=args.seed,
                     variant=args.variant, speed=args.speed, prefix=args.prefix,
-                    concurrency=args.concurrency)
+                    concurrency=args.concurrency, stations=stations)
     stack = None
     z = None
     try:
@@ -92,6 +119,7 @@ def run_simulate(args: argparse.Namespace) -> int:
             api, endpoint = Api(args.server, token), args.connect
             if not api.healthy():
                 raise UsageError(f"--server {args.server}: no study server answers /healthz")
+            _check_stations(api, stations)
         if endpoint:
             z = bus.open_session(ZenohSettings(mode="client", connect=[endpoint]))
 

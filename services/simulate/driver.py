@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import queue
 import threading
 import time
 import zlib
@@ -209,6 +210,9 @@ class SimConfig:
     session_timeout_s: float | None = None
     stall_s: float | None = None
     """No server frame for this long: the session is stuck (default 20 s fast, 90 s real)."""
+    stations: tuple[str, ...] = ()
+    """Stations (booths) the sessions run at, each one session at a time (``--station``);
+    empty: none named (a lab without stations)."""
 
 
 def participant_rngs(seed: int, index: int, protocol: str) -> tuple[np.random.Generator,
@@ -232,9 +236,21 @@ def _participant_id(api: Any, code: str, lock: threading.Lock) -> int:
 
 
 def run_one(api: Any, cfg: SimConfig, index: int, zenoh_session: Any,
-            lock: threading.Lock, announce: Callable[[str], None] | None = None
-            ) -> SessionResult:
-    """One participant's whole session, from creation to ``stop``."""
+            lock: threading.Lock, announce: Callable[[str], None] | None = None,
+            free: queue.Queue[str] | None = None) -> SessionResult:
+    """One participant's whole session, from creation to ``stop``; at a station taken from
+    ``free`` (and given back after the session) when the lab has stations."""
+    if free is None:
+        return _run_one(api, cfg, index, zenoh_session, lock, announce, None)
+    station = free.get()
+    try:
+        return _run_one(api, cfg, index, zenoh_session, lock, announce, station)
+    finally:
+        free.put(station)
+
+
+def _run_one(api: Any, cfg: SimConfig, index: int, zenoh_session: Any, lock: threading.Lock,
+             announce: Callable[[str], None] | None, station: str | None) -> SessionResult:
     from services.protocols import load_protocol
 
     protocol = load_protocol(cfg.protocol)
@@ -244,6 +260,8 @@ def run_one(api: Any, cfg: SimConfig, index: int, zenoh_session: Any,
                             "seed": cfg.seed * 1000 + index}
     if cfg.variant:
         body["variant"] = cfg.variant
+    if station is not None:
+        body["station"] = station
     s = api.call("POST", "/api/sessions", body)
     sid = str(s["id"])
     result = SessionResult(code, sid, cfg.protocol, str(s.get("variant")))
@@ -301,8 +319,15 @@ def simulate(api: Any, cfg: SimConfig, zenoh_session: Any,
         raise ValueError(f"--speed {cfg.speed!r}: real or fast")
     ProtocolView.of(load_protocol(cfg.protocol))  # a bad protocol fails before any session
     lock = threading.Lock()
-    with ThreadPoolExecutor(max_workers=max(1, cfg.concurrency)) as pool:
-        futures = [pool.submit(run_one, api, cfg, i, zenoh_session, lock, announce)
+    free: queue.Queue[str] | None = None
+    workers = max(1, cfg.concurrency)
+    if cfg.stations:  # a station serves one session at a time
+        free = queue.Queue()
+        for name in cfg.stations:
+            free.put(name)
+        workers = min(workers, len(cfg.stations))
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(run_one, api, cfg, i, zenoh_session, lock, announce, free)
                    for i in range(cfg.participants)]
         results = []
         for f in futures:

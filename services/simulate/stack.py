@@ -57,11 +57,12 @@ class OwnStack:
     the same :class:`~services.supervisor.Supervisor`, here without restarts (a child that dies
     is an error of the simulation). Ready once every service's liveliness token is on the bus
     and the server answers ``/healthz``. Logs go to ``log_dir`` (a temporary directory by
-    default, named in errors).
+    default, named in errors). With ``station`` the robot and the face feed serve that station
+    only (a one-booth lab with stations).
     """
 
     def __init__(self, db: str, *, camera: bool = False, log_dir: str | None = None,
-                 sim: str = "logic") -> None:
+                 sim: str = "logic", station: str | None = None) -> None:
         from services.common import bus
 
         self.log_dir = Path(log_dir or tempfile.mkdtemp(prefix="lunaa-simulate-"))
@@ -73,8 +74,10 @@ class OwnStack:
         # simulated participants need no time to watch: robot_sim acts at once (no pace)
         env = {TOKEN_ENV: self.token, "LUNAA__ROBOT_SIM__CAMERA": "true" if camera else "false",
                "LUNAA__ROBOT_SIM__ACTION_PACE_S": "0"}
-        children = [Child(name, service_argv(name, self.endpoint, sim=sim), env=env,
-                          log_path=self.log_dir / f"{name}.log") for name in SERVICES]
+        at = ["--station", station] if station else []  # the booth's services (the learner: any)
+        children = [Child(name, [*service_argv(name, self.endpoint, sim=sim),
+                                 *(at if name in ("robot_sim", "cue_fusion") else [])],
+                          env=env, log_path=self.log_dir / f"{name}.log") for name in SERVICES]
         children.append(Child("serve", serve_argv(
             self.endpoint, db=db, host="127.0.0.1", port=self.port, log_level="warning"),
             env=env, log_path=self.log_dir / "serve.log"))

@@ -164,6 +164,10 @@ def test_participants_follow_the_colour_prior(ex1b: tuple[Path, dict[str, Any]])
     (["--protocol", "ex1a", "--participants", "1"], "--db PATH is required"),
     (["--protocol", "ex1a", "--participants", "1", "--server", "http://127.0.0.1:9",
       "--token", "t" * 20], "no study server answers"),
+    (["--protocol", "ex1a", "--participants", "1", "--db", "x.db", "--station", "booth-a"],
+     "--station needs --server"),
+    (["--protocol", "ex1a", "--participants", "1", "--server", "http://127.0.0.1:9",
+      "--token", "t" * 20, "--station", "booth/a"], "--station"),
 ])
 def test_bad_arguments_one_line(args: list[str], message: str, tmp_path: Path,
                                 capsys: pytest.CaptureFixture[str],
@@ -175,3 +179,27 @@ def test_bad_arguments_one_line(args: list[str], message: str, tmp_path: Path,
     err = capsys.readouterr().err
     assert err.count("lunaa: error:") == 1 and message in err, err
     assert not list(tmp_path.iterdir()), "nothing is created for a refused command"
+
+
+def test_server_with_stations_needs_station(tmp_path: Path) -> None:
+    """Against a lab with stations, ``--server`` without ``--station`` (or with an unknown one)
+    is refused in one line before any session; with it the session runs at that station."""
+    from services.simulate.stack import OwnStack
+
+    db = tmp_path / "lab.db"
+    stack = OwnStack(str(db), log_dir=str(tmp_path / "logs"), station="booth-s")
+    try:
+        server = ["simulate", "--protocol", "ex1a", "--participants", "1", "--speed", "fast",
+                  "--server", stack.base_url, "--token", stack.token, "--prefix", "st"]
+        for extra, message in (([], "this lab has stations (booth-s)"),
+                               (["--station", "booth-x"], "--station booth-x: no such station")):
+            refused = lunaa(*server, *extra)
+            assert refused.returncode == 2, refused.stderr[-2000:]
+            assert refused.stderr.count("lunaa: error:") == 1 and message in refused.stderr, \
+                refused.stderr
+        ran = lunaa(*server, "--station", "booth-s", "--connect", stack.endpoint)
+        assert ran.returncode == 0, ran.stderr[-3000:]
+    finally:
+        stack.close()
+    (row,) = rows(db, "SELECT status, station FROM sessions")
+    assert row == ("finished", "booth-s")
