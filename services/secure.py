@@ -235,19 +235,13 @@ def make_leaf(ca_cert: Any, ca_key: Any, common_name: str,
     return cert, key
 
 
-def spki_sha256_b64(cert_pem: bytes) -> str:
-    """Base64 SHA-256 of a certificate's public key (Chromium's
-    ``--ignore-certificate-errors-spki-list`` and HPKP-style pins)."""
-    import base64
-    import hashlib
-
+def ca_fingerprint(cert_path: Path) -> str:
+    """A certificate's SHA-256 fingerprint as devices show it (``AB:CD:...``)."""
     from cryptography import x509
-    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives import hashes
 
-    cert = x509.load_pem_x509_certificate(cert_pem)
-    spki = cert.public_key().public_bytes(serialization.Encoding.DER,
-                                          serialization.PublicFormat.SubjectPublicKeyInfo)
-    return base64.b64encode(hashlib.sha256(spki).digest()).decode()
+    cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
+    return ":".join(f"{b:02X}" for b in cert.fingerprint(hashes.SHA256()))
 
 
 # --- the directory ----------------------------------------------------------------------------
@@ -366,5 +360,7 @@ def run_init(args: argparse.Namespace) -> int:
     print(f"[secure] wrote {d}: CA {CA_CERT}, router and HTTPS certificates for "
           f"{', '.join(san_names(hosts))}, credentials for {', '.join(ROLES)}, "
           f"{ROUTER_CONFIG} and one client config per role")
+    print(f"[secure] CA SHA-256 fingerprint (check it on each device that installs "
+          f"{CA_CERT}): {ca_fingerprint(d / CA_CERT)}")
     print(f"[secure] next: lunaa up --secure {args.dir}   (docs/SECURITY.md)")
     return 0

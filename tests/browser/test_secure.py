@@ -1,15 +1,21 @@
 """A whole Ex.1A session under ``lunaa up --secure``, in Chromium over HTTPS trusting the lab CA.
 
-Chromium is made to trust exactly our server certificate with
-``--ignore-certificate-errors-spki-list=<base64 SHA-256 of its public key>`` (a pin, not "ignore
-every error": contexts keep ``ignore_https_errors=False``, and the unpinned browser of the other
-tests refuses the same page). Everything else is the real secured stack: the TLS router with
-credentials and the access list, each service with its own config, the server over HTTPS.
+Chromium trusts the lab CA the way a lab's Linux machine or tablet does: ``ca.pem`` of
+``lunaa secure init`` is imported as an authority (``certutil -A -t "C,,"``) into the NSS
+database of the browser's own throwaway ``$HOME`` (``$HOME/.pki/nssdb``, where Chromium on
+Linux keeps its user's trusted authorities; docs/SECURITY.md tells a lab the same). No
+certificate-error flag, every context ``ignore_https_errors=False``. The control is the same
+launch with an NSS database without the CA: it refuses the page. Everything else is the real
+secured stack: the TLS router with credentials and the access list, each service with its own
+config, the server over HTTPS.
 """
 
 from __future__ import annotations
 
+import os
+import shutil
 import ssl
+import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -67,38 +73,64 @@ def secure_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SecureSta
         s.close()
 
 
+def nss_home(home: Path, ca: Path | None) -> Path:
+    """A ``$HOME`` whose NSS database (``.pki/nssdb``) trusts ``ca`` as an authority for web
+    sites (``None``: an empty database), as docs/SECURITY.md has a lab do on a Linux machine."""
+    certutil = shutil.which("certutil")
+    if certutil is None:
+        pytest.fail("certutil is absent: apt-get install libnss3-tools (.ci/run installs it)")
+    db = home / ".pki" / "nssdb"
+    db.mkdir(parents=True)
+    subprocess.run([certutil, "-d", f"sql:{db}", "-N", "--empty-password"], check=True,
+                   capture_output=True, timeout=60)
+    if ca is not None:
+        subprocess.run([certutil, "-d", f"sql:{db}", "-A", "-t", "C,,", "-n", "lunaa-lab-ca",
+                        "-i", str(ca)], check=True, capture_output=True, timeout=60)
+    return home
+
+
+def launch_with_home(browser: Any, home: Path) -> Any:
+    """Chromium (a second one: one Playwright per process, the session's) with ``$HOME`` set
+    to ``home``, and no certificate flag."""
+    return browser.browser_type.launch(executable_path=CHROMIUM, headless=True,
+                                       args=CHROMIUM_ARGS, env={**os.environ, "HOME": str(home)})
+
+
 @pytest.fixture(scope="module")
-def pinned(secure_stack: SecureStack, browser: Any) -> Iterator[Any]:
-    """A second Chromium (one Playwright per process: the session's) pinning our cert."""
-    pin = secure.spki_sha256_b64((secure_stack.dir / "https-cert.pem").read_bytes())
-    b = browser.browser_type.launch(executable_path=CHROMIUM, headless=True, args=[
-        *CHROMIUM_ARGS, f"--ignore-certificate-errors-spki-list={pin}"])
+def trusting(secure_stack: SecureStack, browser: Any,
+             tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
+    """Chromium whose NSS database trusts the lab CA ``ca.pem``."""
+    home = nss_home(tmp_path_factory.mktemp("home-with-ca"), secure_stack.dir / "ca.pem")
+    b = launch_with_home(browser, home)
     try:
         yield b
     finally:
         b.close()
 
 
-def test_unpinned_chromium_refuses_the_lab_certificate(secure_stack: SecureStack,
-                                                       browser: Any) -> None:
-    """The control: without the pin the same page is a certificate error (so the pin, not a
-    lax browser, is what lets the secured session below through)."""
+def test_chromium_without_the_lab_ca_refuses_the_page(secure_stack: SecureStack, browser: Any,
+                                                      tmp_path: Path) -> None:
+    """The control: the same launch whose NSS database lacks the CA gets a certificate error
+    (so the imported CA, not a lax browser, is what lets the secured session below through)."""
     from playwright.sync_api import Error as PlaywrightError
 
-    page = browser.new_page(ignore_https_errors=False)
-    with pytest.raises(PlaywrightError, match="ERR_CERT_AUTHORITY_INVALID"):
-        page.goto(f"{secure_stack.base}/")
-    page.close()
+    b = launch_with_home(browser, nss_home(tmp_path / "home-without-ca", None))
+    try:
+        page = b.new_page(ignore_https_errors=False)
+        with pytest.raises(PlaywrightError, match="ERR_CERT_AUTHORITY_INVALID"):
+            page.goto(f"{secure_stack.base}/")
+    finally:
+        b.close()
 
 
-def test_ex1a_session_over_https_and_wss(secure_stack: SecureStack, pinned: Any) -> None:
+def test_ex1a_session_over_https_and_wss(secure_stack: SecureStack, trusting: Any) -> None:
     stack = secure_stack
     detail = protocol_detail(stack, "ex1a")
     n_advice = int(detail["advice"]["episodes"])
     prior = colour_prior(detail)
     sockets: list[str] = []
 
-    dash_ctx = pinned.new_context(viewport=DESKTOP_SIZE, ignore_https_errors=False)
+    dash_ctx = trusting.new_context(viewport=DESKTOP_SIZE, ignore_https_errors=False)
     dash = dash_ctx.new_page()
     dash.on("websocket", lambda ws: sockets.append(ws.url))
     dash_errors = page_errors(dash)
@@ -116,7 +148,7 @@ def test_ex1a_session_over_https_and_wss(secure_stack: SecureStack, pinned: Any)
     assert session["tablet_url"].startswith("https://")
     row = dash.locator(f"#sessions tr[data-session-id='{sid}']")
 
-    tab_ctx = pinned.new_context(viewport=TABLET_SIZE, has_touch=True,
+    tab_ctx = trusting.new_context(viewport=TABLET_SIZE, has_touch=True,
                                  ignore_https_errors=False)
     tab = tab_ctx.new_page()
     tab.on("websocket", lambda ws: sockets.append(ws.url))
@@ -124,13 +156,17 @@ def test_ex1a_session_over_https_and_wss(secure_stack: SecureStack, pinned: Any)
     tab.goto(session["tablet_url"])
     tab.wait_for_selector("#conn[data-state='online']")
     row.locator("button[data-command='start']").click()
+    assert tab.evaluate("location.protocol") == "https:" and tab.evaluate("isSecureContext")
     tablet = Tablet(tab, stack, sid)
+    shot = stack.tmp / "tablet-https.png"
     deadline = time.monotonic() + 120
     while sum(1 for e in stack.events(sid) if e["topic"] == "episode") < n_advice:
         assert time.monotonic() < deadline, f"session did not progress\n{stack.logs()}"
         rid = tablet.try_choosing(5_000)
         if not rid:
             continue
+        if not shot.exists():  # the tablet over HTTPS, options on screen (look at it)
+            tab.screenshot(path=str(shot))
         st = tablet.state(rid)
         tablet.tap(rid, human(st.get("state_name"), tablet.names(),
                               prior_box=prior.get(st["episode"])))

@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import socket
@@ -45,6 +46,8 @@ def test_init_writes_owner_only_files_and_refuses_a_second_run(tmp_path: Path) -
                           "--hosts", "labpc.local,10.0.0.5"], cwd=ROOT, capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 0, out.stderr
+    digest = hashlib.sha256(ssl.PEM_cert_to_DER_cert((d / "ca.pem").read_text())).hexdigest()
+    assert ":".join(digest[i:i + 2] for i in range(0, 64, 2)).upper() in out.stdout  # to check
     assert stat.S_IMODE(d.stat().st_mode) == 0o700
     written = sorted(p.name for p in d.iterdir())
     assert written == sorted(p.name for p in secure.files(d))
