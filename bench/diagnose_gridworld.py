@@ -16,13 +16,24 @@ played) and, after every training episode, records at P (means over the experime
   version of the curve's point; ``exp_return_fixP``: the same with P's action replaced by
   the optimal one; ``loss_P`` = their difference; ``above``/``above_fixP``: fraction of
   experiments whose expected return is >= the primary threshold (90 % of the optimum);
+- ``exp_return_fixOther``: the expected return with every state *other* than P replaced by
+  the optimal action and P keeping the agent's mix: what P alone allows (its convergence is
+  the episode from which P's residual alone stays within the margin); ``cost_P_alone`` = the
+  optimum minus it;
 - ``exp_return_Q``: the same for the greedy Q policy alone (what the agent has learned
-  itself, the evaluation policy once t_q = 1);
+  itself, the evaluation policy once t_q = 1); ``exp_return_Q_fixP``: the greedy Q policy
+  with P's action replaced by the optimal one (what the Q of the other states gives);
+- ``q_opt_other``: fraction of the start states other than P whose greedy Q action is an
+  optimal one (ties kept, ``optimal_actions``);
 - ``q_best_P``: fraction of experiments whose greedy Q action at P is the optimal one;
   ``v_P``: visits of P so far (Algorithm 1 line 7);
 - ``reject_rate_other``: rejected / given advice in the states other than P (correct advice);
-- per variant, the median episodes to convergence (primary criterion) of the noise-free
-  curves ``exp_return`` and ``exp_return_fixP``: what P's residual wrong action costs.
+- per variant, the median episodes to convergence (primary criterion) of each noise-free
+  curve in ``CONV_CURVES``, and per seed Conover's p between the variants on each of them
+  (the JSON keeps the per-experiment values under ``convergence``);
+- per layout, ``cost_curve``: the expected return of the optimal policy whose action at P is
+  the wrong one with probability p, and the largest p that stays at the threshold
+  (``p_tolerated``): how much a wrong action at P costs in that layout.
 
     .venv/bin/python bench/diagnose_gridworld.py --layout services/robot_sim/layouts/fire.txt \\
         --advice consistent --wrong-action up --variants policy,t-sc,lunaa-cr,lunaa-bcr \\
@@ -37,6 +48,7 @@ import argparse
 import json
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -45,6 +57,7 @@ from services.experiments.gridworld import (
     build_world,
     convergence_threshold,
     episodes_to_convergence,
+    group_statistics,
     optimal_expected_return,
     parse_action,
 )
@@ -59,14 +72,19 @@ from services.learner.agent import (
 )
 from services.learner.config import variant_config
 from services.learner.reference import RunSpec, start_state
-from services.robot_sim.gridworld import GridWorldEnv
+from services.robot_sim.gridworld import GridWorldEnv, optimal_actions
 from services.robot_sim.teacher import SimulatedTeacher
 
 WINDOW = 5  # the primary criterion's consecutive evaluation points
 FIELDS = ("visit_P", "advice_P", "reject_rate_P", "p_reject_P", "t_h_wrong", "o_wrong",
           "b_wrong", "rmax_wrong_pos", "t_q", "p_wrong_eval", "exp_return", "exp_return_fixP",
           "loss_P", "above", "above_fixP", "reject_rate_other", "exp_return_Q",
-          "q_best_P", "v_P")
+          "q_best_P", "v_P", "exp_return_fixOther", "cost_P_alone", "exp_return_Q_fixP",
+          "q_opt_other")
+#: Noise-free curves whose episodes to convergence are computed per experiment.
+CONV_CURVES = ("exp_return", "exp_return_fixP", "exp_return_fixOther", "exp_return_Q",
+               "exp_return_Q_fixP")
+COST_PS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.7, 1.0)
 
 
 def eval_policy(agent: LunaaAgent) -> np.ndarray:
@@ -94,6 +112,34 @@ def expected_return(env: GridWorldEnv, pi: np.ndarray) -> float:
     return float(v[t.start_states].mean())
 
 
+def wrong_at_P_policy(env: GridWorldEnv, teacher: SimulatedTeacher, wrong: int,
+                      p: float) -> np.ndarray:
+    """The teacher's optimal policy, except that P takes ``wrong`` with probability ``p``."""
+    P = env.layout.unreliable_state
+    pi = np.zeros(env.tables.next_state.shape)
+    pi[np.arange(len(pi)), teacher.correct_action] = 1.0
+    pi[P] = 0.0
+    pi[P, teacher.correct_action[P]] = 1.0 - p
+    pi[P, wrong] += p
+    return pi
+
+
+def cost_curve(setting: Setting, threshold: float) -> dict[str, Any]:
+    """Expected return when only P errs, with probability p, and the largest p tolerated."""
+    env, teacher = build_world(setting)
+    wrong = parse_action(setting.wrong_action)
+    curve = {p: expected_return(env, wrong_at_P_policy(env, teacher, wrong, p)) for p in COST_PS}
+    lo, hi = 0.0, 1.0  # bisection on a return that falls monotonically with p
+    if expected_return(env, wrong_at_P_policy(env, teacher, wrong, 1.0)) >= threshold:
+        lo = 1.0
+    else:
+        for _ in range(40):
+            mid = (lo + hi) / 2
+            ok = expected_return(env, wrong_at_P_policy(env, teacher, wrong, mid)) >= threshold
+            lo, hi = (mid, hi) if ok else (lo, mid)
+    return {"returns": curve, "p_tolerated": lo}
+
+
 def run_one(variant: str, setting: Setting, threshold: float) -> dict[str, np.ndarray]:
     env, teacher = build_world(setting)
     teacher_: SimulatedTeacher = teacher
@@ -102,6 +148,11 @@ def run_one(variant: str, setting: Setting, threshold: float) -> dict[str, np.nd
     P = env.layout.unreliable_state
     wrong = parse_action(setting.wrong_action)
     best_P = int(teacher_.correct_action[P])
+    optimum = optimal_expected_return(env.tables)
+    pi_opt = np.zeros(env.tables.next_state.shape)
+    pi_opt[np.arange(len(pi_opt)), teacher_.correct_action] = 1.0
+    optimal = optimal_actions(env.tables)
+    others = [int(s) for s in env.tables.start_states if s != P]
     M = env.max_steps
     out = {f: np.zeros((setting.experiments, spec.episodes)) for f in FIELDS}
     children = np.random.SeedSequence(setting.seed).spawn(setting.experiments)
@@ -144,8 +195,15 @@ def run_one(variant: str, setting: Setting, threshold: float) -> dict[str, np.nd
             pi_fix[P] = 0.0
             pi_fix[P, best_P] = 1.0
             er_fix = expected_return(env, pi_fix)
+            pi_other = pi_opt.copy()
+            pi_other[P] = pi[P]
+            er_other = expected_return(env, pi_other)
+            greedy_q = np.argmax(agent.Q, axis=1)
             pi_q = np.zeros_like(pi)
-            pi_q[np.arange(len(pi)), np.argmax(agent.Q, axis=1)] = 1.0
+            pi_q[np.arange(len(pi)), greedy_q] = 1.0
+            pi_q_fix = pi_q.copy()
+            pi_q_fix[P] = 0.0
+            pi_q_fix[P, best_P] = 1.0
             row_out = {
                 "visit_P": visited, "advice_P": given,
                 "reject_rate_P": rejected / given if given else np.nan,
@@ -159,6 +217,9 @@ def run_one(variant: str, setting: Setting, threshold: float) -> dict[str, np.nd
                 "exp_return_Q": expected_return(env, pi_q),
                 "q_best_P": float(int(np.argmax(agent.Q[P])) == best_P),
                 "v_P": float(agent.v[P]),
+                "exp_return_fixOther": er_other, "cost_P_alone": optimum - er_other,
+                "exp_return_Q_fixP": expected_return(env, pi_q_fix),
+                "q_opt_other": float(np.mean([greedy_q[o] in optimal[o] for o in others])),
                 "reject_rate_other": rejected_other / given_other if given_other else np.nan,
             }
             for f, val in row_out.items():
@@ -178,29 +239,52 @@ def main() -> None:
                                                                 70, 80, 100])
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
-    result: dict[str, dict[str, dict[str, list[float]]]] = {}
+    result: dict[str, Any] = {}
+    layout_setting = Setting(advice=args.advice, layout=args.layout,
+                             wrong_action=args.wrong_action)
+    env, _ = build_world(layout_setting)
+    threshold = convergence_threshold(optimal_expected_return(env.tables), 0.9)
+    costs = cost_curve(layout_setting, threshold)
+    result["layout"] = {"cost_curve": costs, "threshold": threshold}
+    print(f"# layout {args.layout or 'default'}: optimum "
+          f"{optimal_expected_return(env.tables):.2f}, threshold {threshold:.2f}; expected "
+          f"return of the optimal policy with '{args.wrong_action}' at P with probability p: "
+          + ", ".join(f"{p:g}: {r:.2f}" for p, r in costs["returns"].items())
+          + f"; largest p at the threshold {costs['p_tolerated']:.3f}")
     for seed in (int(x) for x in args.seeds.split(",")):
         setting = Setting(advice=args.advice, experiments=args.experiments, seed=seed,
                           layout=args.layout, wrong_action=args.wrong_action)
-        env, _ = build_world(setting)
-        threshold = convergence_threshold(optimal_expected_return(env.tables), 0.9)
+        conv_all: dict[str, dict[str, np.ndarray]] = {}
         for variant in args.variants.split(","):
             out = run_one(variant, setting, threshold)
             with warnings.catch_warnings():  # NaN columns: no advice at P in those episodes
                 warnings.simplefilter("ignore", RuntimeWarning)
                 means = {f: np.nanmean(v, axis=0) for f, v in out.items()}
-            conv = {f: float(np.median(episodes_to_convergence(out[f], threshold, WINDOW)))
-                    for f in ("exp_return", "exp_return_fixP")}
-            result.setdefault(f"seed{seed}", {})[variant] = {f: m.tolist() for f, m in
-                                                            means.items()}
-            result[f"seed{seed}"][variant]["median_convergence"] = conv  # type: ignore[assignment]
+            per_exp = {f: episodes_to_convergence(out[f], threshold, WINDOW) for f in CONV_CURVES}
+            conv_all[variant] = per_exp
+            conv = {f: float(np.median(v)) for f, v in per_exp.items()}
+            entry: dict[str, Any] = {f: m.tolist() for f, m in means.items()}
+            entry["median_convergence"] = conv
+            entry["convergence"] = {f: v.tolist() for f, v in per_exp.items()}
+            result.setdefault(f"seed{seed}", {})[variant] = entry
             print(f"\n# seed {seed} {variant} (threshold {threshold:.2f}); noise-free median "
-                  f"episodes to convergence {conv['exp_return']:g}, with P fixed "
-                  f"{conv['exp_return_fixP']:g}; after episode:")
-            print("field            " + " ".join(f"{e:>6}" for e in args.episodes))
+                  "episodes to convergence: "
+                  + ", ".join(f"{f} {conv[f]:g}" for f in CONV_CURVES) + "; after episode:")
+            print("field               " + " ".join(f"{e:>6}" for e in args.episodes))
             for f in FIELDS:
                 vals = " ".join(f"{means[f][e - 1]:6.2f}" for e in args.episodes)
-                print(f"{f:<16} {vals}")
+                print(f"{f:<19} {vals}")
+        if len(conv_all) > 1:
+            tests = {f: group_statistics({v: c[f] for v, c in conv_all.items()})["posthoc_conover"]
+                     for f in CONV_CURVES}
+            result[f"seed{seed}"]["conover"] = tests
+            names = list(conv_all)
+            print(f"\n# seed {seed}: Conover p between the variants' noise-free episodes to "
+                  "convergence")
+            for f in CONV_CURVES:
+                pairs = ", ".join(f"{a}-{b} {tests[f][a][b]:.3g}"
+                                  for i, a in enumerate(names) for b in names[i + 1:])
+                print(f"{f:<19} {pairs}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(result))

@@ -9,10 +9,12 @@ from types import ModuleType
 import numpy as np
 
 from services.experiments.gridworld import (
+    Job,
     Setting,
     build_world,
     convergence_threshold,
     optimal_expected_return,
+    run_job,
 )
 
 SCRIPT = Path(__file__).resolve().parents[2] / "bench" / "diagnose_gridworld.py"
@@ -50,3 +52,44 @@ def test_run_one_records_advice_at_P_only_for_advised_variants() -> None:
     assert bcr["advice_P"][:, :20].sum() > 0
     np.testing.assert_allclose(bcr["loss_P"],
                                bcr["exp_return_fixP"] - bcr["exp_return"])
+
+
+def test_exact_expected_return_matches_the_cli_s_sampled_evaluation() -> None:
+    # run_one replays the CLI's random streams, so its agents are the engine's agents: the
+    # engine's sampled evaluation points (50 runs each) scatter around the exact values.
+    diag = _load()
+    setting = Setting(advice="consistent", experiments=3, episodes=30, seed=5)
+    env, _ = build_world(setting)
+    thr = convergence_threshold(optimal_expected_return(env.tables), 0.9)
+    exact = diag.run_one("lunaa-cr", setting, thr)["exp_return"]
+    sampled = run_job(Job("lunaa-cr", setting))
+    assert exact.shape == sampled.shape
+    # one point's sampling std is at most ~100 / sqrt(50) = 14, the mean of 90 points' ~1.5
+    # (measured: 47.8 vs 47.9, correlation 0.91; the agents of seed 6 give 74.6 and 0.46)
+    assert abs(sampled.mean() - exact.mean()) < 3.0
+    assert np.corrcoef(sampled.ravel(), exact.ravel())[0, 1] > 0.8
+
+
+def test_counterfactuals_and_the_cost_of_a_wrong_action_at_P() -> None:
+    diag = _load()
+    setting = Setting(advice="consistent", experiments=2, episodes=25, eval_runs=1, seed=3)
+    env, _ = build_world(setting)
+    optimum = optimal_expected_return(env.tables)
+    thr = convergence_threshold(optimum, 0.9)
+    costs = diag.cost_curve(setting, thr)
+    returns = list(costs["returns"].values())
+    assert np.isclose(returns[0], optimum)  # p = 0: the optimal policy
+    assert all(a > b for a, b in zip(returns, returns[1:], strict=False))  # 'up' is fire
+    p = costs["p_tolerated"]
+    assert 0.0 < p < 1.0
+    _, teacher = build_world(setting)
+    at = diag.expected_return(env, diag.wrong_at_P_policy(env, teacher, 0, p))
+    beyond = diag.expected_return(env, diag.wrong_at_P_policy(env, teacher, 0, p + 1e-3))
+    assert at >= thr > beyond
+    out = diag.run_one("t-sc", setting, thr)
+    np.testing.assert_allclose(out["cost_P_alone"], optimum - out["exp_return_fixOther"])
+    assert (out["exp_return_fixOther"] <= optimum + 1e-9).all()
+    assert ((out["q_opt_other"] >= 0) & (out["q_opt_other"] <= 1)).all()
+    # T-SC follows the advice module with 1 - t_q: in the first episodes t_q = 0 and P's
+    # action is the advised 'up' whenever 'up' was advised at P, so P alone costs then
+    assert out["cost_P_alone"][:, 10].max() > 0
