@@ -6,9 +6,14 @@ export function wsUrl(path) {
   return `${scheme}//${location.host}${path}`;
 }
 
-/** Readable label of an action name: "GO-TO-BOX-1" -> "Go to box 1". */
-export function actionLabel(name) {
+/** Readable label of an action name. A box is named by its protocol label when ``boxes``
+ *  ([{id, label}], the tablet's hello and the dashboard's session frame) has it:
+ *  "GO-TO-BOX-1" -> "Go to the blue box"; otherwise "Go to box 1". */
+export function actionLabel(name, boxes = []) {
   if (!name) return "?";
+  const m = /^GO-TO-BOX-(\d+)$/.exec(String(name));
+  const box = m && (boxes || []).find((b) => String(b.id) === m[1]);
+  if (box?.label) return `Go to the ${box.label} box`;
   const words = String(name).toLowerCase().split(/[-_\s]+/).filter(Boolean);
   const text = words.join(" ");
   return text.charAt(0).toUpperCase() + text.slice(1);

@@ -47,6 +47,7 @@ export class LiveView {
     this.count = 0;
     this.stateNames = new Map(); // from the server's session frame, then from state events
     this.optionNames = new Map();
+    this.boxes = []; // the protocol's box labels (session frame), as the tablet names them
     this.plan = new Map(); // episode -> {advice, run_name, object_id} (session frame)
     this.advice = new Map(); // request_id -> advice payload
     this.returns = []; // [{episode, return}]
@@ -102,7 +103,7 @@ export class LiveView {
   }
 
   name(action) {
-    return actionLabel(this.optionNames.get(action) ?? `action ${action}`);
+    return actionLabel(this.optionNames.get(action) ?? `action ${action}`, this.boxes);
   }
 
   stateLabel(stateId) {
@@ -145,6 +146,7 @@ export class LiveView {
   onSession(f) {
     (f.state_names || []).forEach((n, s) => this.stateNames.set(s, n));
     (f.action_names || []).forEach((n, a) => this.optionNames.set(a, n));
+    this.boxes = f.boxes || [];
     for (const e of f.episodes || []) this.plan.set(e.episode, e);
     if (f.status) this.setStatus(f.status);
     this.schedule();

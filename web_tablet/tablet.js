@@ -80,9 +80,7 @@ function clearNotice(...kinds) {
 /** Button text of an action; a box is named by its protocol label (hello.boxes):
  *  "GO-TO-BOX-1" -> "Go to the blue box". */
 function actionLabel(name) {
-  const m = /^GO-TO-BOX-(\d+)$/.exec(String(name));
-  const box = m && (state.hello?.boxes || []).find((b) => String(b.id) === m[1]);
-  return box?.label ? `Go to the ${box.label} box` : plainLabel(name);
+  return plainLabel(name, state.hello?.boxes);
 }
 
 function nameOf(action) {

@@ -33,8 +33,9 @@ class DashboardView:
         self.status = status
 
     def hello(self, *, session_id: str, status: str, last_seq: int) -> dict[str, Any]:
-        """The first frame: status, state and action names, and the episodes the protocol plans
-        (0-based ``episode`` as stored; pages show ``episode + 1``)."""
+        """The first frame: status, state and action names, the protocol's box labels (the
+        tablet's ``hello`` sends the same, so both pages say "Go to the blue box"), and the
+        episodes the protocol plans (0-based ``episode`` as stored; pages show ``episode + 1``)."""
         p = self.protocol
         episodes = [{"episode": e.index, "run": e.run, "run_name": e.run_name,
                      "object_id": e.object_id, "advice": e.advice,
@@ -44,6 +45,7 @@ class DashboardView:
                 "last_seq": last_seq, "protocol": getattr(p, "name", None),
                 "state_names": list(env.state_names) if env is not None else [],
                 "action_names": list(env.action_names) if env is not None else [],
+                "boxes": [{"id": b.id, "label": b.label} for b in getattr(p, "boxes", ())],
                 "episodes": episodes}
 
     def correct(self, state_id: Any, action: Any) -> bool | None:

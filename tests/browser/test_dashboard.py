@@ -84,6 +84,7 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     # request is in flight, and the server lets one start through (one `start` control).
     row.locator("button[data-command='start']").dblclick()
     tablet = Tablet(tab, stack, sid)
+    said: list[str] = []  # the options' words where a box was among them
     deadline = time.monotonic() + 120
     while sum(1 for e in stack.events(sid) if e["topic"] == "episode") < n_advice:
         assert time.monotonic() < deadline, f"session did not progress\n{stack.logs()}"
@@ -94,6 +95,13 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
         assert names and all(re.fullmatch(r"[A-Z0-9-]+", n) for n in names), names
         st = tablet.state(rid)
         tablet.where[rid] = st.get("state_name")
+        # The dashboard's options are the tablet's words: the protocol's box labels.
+        words = ", ".join(" ".join(b.inner_text().split())
+                          for b in tab.locator("#options button.option").all())
+        dash.wait_for_function("(w) => document.getElementById('live-options').textContent "
+                               "=== w", arg=words, timeout=10_000)
+        if any(n.startswith("GO-TO-BOX-") for n in names):
+            said.append(words)
         tablet.tap(rid, human(st.get("state_name"), names, prior_box=prior.get(st["episode"])))
         if len(tablet.taps) == 3:  # live, not afterwards: decisions appear while playing
             wait_until(lambda: dash.locator("#decisions tr").count() >= 2, 10, interval=0.05,
@@ -128,6 +136,11 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     assert int(dash.get_attribute("#trust-map svg", "data-episodes") or -1) == \
         min(len({t["episode"] for t in trust_rows}), 40)
     assert dash.locator("#live-decision").inner_text().strip() not in {"", "\u2013"}
+    # Boxes by the protocol's labels, on the tablet and in the dashboard's words alike.
+    boxes = [f"Go to the {b['label']} box" for b in detail["boxes"]]
+    assert said and all(any(b in w for b in boxes) for w in said), said
+    log = dash.inner_text("#decisions")
+    assert "Go to box" not in log and any(b in log for b in boxes), log[:500]
     # Heat-map rows carry the task's state names (sent by the server), every one of them.
     labels = dash.eval_on_selector_all("#trust-map svg text", "ts => ts.map((t) => t.textContent)")
     assert len(labels) == int(dash.get_attribute("#trust-map svg", "data-states") or -1)

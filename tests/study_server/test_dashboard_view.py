@@ -20,6 +20,10 @@ def test_hello_names_every_state_and_plans_every_episode(name: str) -> None:
     assert [e["episode"] for e in hello["episodes"]] == list(range(len(plan)))
     assert [e["advice"] for e in hello["episodes"]] == [p.advice for p in plan]
     assert (hello["type"], hello["status"], hello["last_seq"]) == ("session", "running", 7)
+    # the tablet's hello has the same labels: both pages name a box the protocol's way
+    assert hello["boxes"] == [{"id": b.id, "label": b.label} for b in protocol.boxes]
+    assert {b["label"] for b in hello["boxes"]} == (
+        {"blue", "orange"} if name == "ex1a" else {"light", "medium", "heavy"})
 
 
 @pytest.mark.parametrize("name", ["ex1a", "ex2"])
@@ -63,3 +67,4 @@ def test_a_control_is_followed_by_the_status_it_leads_to_and_camera_data_is_drop
     assert "data_b64" not in cam["payload"]
     assert view.frames(5, "advice", {"request_id": "r", "action": 1})[0]["advice_correct"] is None
     assert view.hello(session_id="s", status="created", last_seq=0)["state_names"] == []
+    assert view.hello(session_id="s", status="created", last_seq=0)["boxes"] == []
