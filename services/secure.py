@@ -31,9 +31,17 @@ from pathlib import Path
 from typing import Any
 
 from services.cli import UsageError
+from services.common.keys import TOPICS, Topic
 
-#: The Zenoh roles with a credential and a client config of their own.
-ROLES: tuple[str, ...] = ("learner", "robot_sim", "cue_fusion", "study_server")
+#: The services: each a credential, a client config and the puts of PROTOCOL.md's table.
+SERVICE_ROLES: tuple[str, ...] = ("learner", "robot_sim", "cue_fusion", "study_server")
+#: The commands that speak on the bus, each with a credential and a config of its own
+#: (``lunaa play --secure DIR`` loads ``play.json5``, ``lunaa simulate`` ``simulate.json5``).
+TOOL_ROLES: tuple[str, ...] = ("play", "simulate")
+#: Every Zenoh role with a credential and a client config of its own.
+ROLES: tuple[str, ...] = SERVICE_ROLES + TOOL_ROLES
+#: The session ids ``lunaa play`` publishes into start with this (``play-3f9c...``).
+REPLAY_PREFIX = "play-"
 #: What each role may put: the "who speaks" table of docs/PROTOCOL.md §2 (the tablet's advice
 #: and the experimenter's control go out through the study server; cue_fusion also publishes
 #: the face frames of its OpenFace tail, for the recorder).
@@ -42,6 +50,14 @@ PUTS: dict[str, tuple[str, ...]] = {
     "robot_sim": ("state", "transition", "episode", "camera"),
     "cue_fusion": ("certainty", "face_aus"),
     "study_server": ("control", "advice"),
+}
+#: The key expressions each command may put: ``lunaa play`` republishes every recorded topic,
+#: but only into replay sessions (``lunaa/v1/play-$*/...``), so its credential can never speak
+#: into a live session; ``lunaa simulate``'s synthetic faces stand in for the OpenFace adapter,
+#: ``face_aus`` only. Neither subscribes to anything or holds a liveliness token.
+TOOL_PUTS: dict[str, tuple[str, ...]] = {
+    "play": tuple(f"lunaa/v1/{REPLAY_PREFIX}$*/{t}" for t in TOPICS if t != Topic.TABLES),
+    "simulate": ("lunaa/v1/*/face_aus",),
 }
 #: What each role may subscribe to (key expressions as the services declare them): the
 #: learner's worker takes every topic of every session, robot_sim its actions and control,
@@ -98,7 +114,7 @@ def acl(usernames: dict[str, str]) -> dict[str, Any]:
     """The access-control section: deny by default; each role its puts, its subscriptions,
     its own liveliness tokens (robot_sim and cue_fusion also their station's); every role
     sees liveliness and receives what it subscribed to; the learner answers the tables
-    query, the study server asks it."""
+    query, the study server asks it; the commands (:data:`TOOL_PUTS`) only put."""
     rules: list[dict[str, Any]] = [
         {"id": "deliver", "permission": "allow", "flows": ["egress"],
          "messages": ["put", "delete", "query", "reply", "declare_subscriber",
@@ -118,7 +134,12 @@ def acl(usernames: dict[str, str]) -> dict[str, Any]:
     policies: list[dict[str, Any]] = [{"id": "all", "rules": ["deliver", "presence",
                                                                "presence-out"],
                                        "subjects": ["all"]}]
-    for role in ROLES:
+    for role in TOOL_ROLES:
+        rules.append({"id": f"{role}-put", "permission": "allow", "flows": ["ingress"],
+                      "messages": ["put"], "key_exprs": list(TOOL_PUTS[role])})
+        subjects.append({"id": role, "usernames": [usernames[role]]})
+        policies.append({"id": role, "rules": [f"{role}-put"], "subjects": [role]})
+    for role in SERVICE_ROLES:
         rules += [
             {"id": f"{role}-put", "permission": "allow", "flows": ["ingress"],
              "messages": ["put"], "key_exprs": [f"lunaa/v1/*/{t}" for t in PUTS[role]]},

@@ -22,17 +22,24 @@ SERVICES: dict[str, str] = {
 }
 
 
+def add_config_options(p: argparse.ArgumentParser, secure_help: str,
+                       config_help: str = "Zenoh JSON5 config loaded first (TLS, auth, access "
+                                          "control)") -> None:
+    """``--zenoh-config FILE`` and ``--secure DIR`` of every command on the bus; the command
+    then loads :func:`zenoh_config_file` (``DIR/<its role>.json5``)."""
+    p.add_argument("--zenoh-config", metavar="FILE", help=config_help)
+    p.add_argument("--secure", metavar="DIR",
+                   help=f"the directory of `lunaa secure init`: {secure_help}")
+
+
 def _zenoh_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint to connect to (repeatable), e.g. tcp/10.0.0.5:7447")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on (repeatable)")
     p.add_argument("--mode", choices=["peer", "client", "router"], help="Zenoh mode")
-    p.add_argument("--zenoh-config", metavar="FILE",
-                   help="Zenoh JSON5 config loaded first (TLS, auth, access control)")
-    p.add_argument("--secure", metavar="DIR",
-                   help="the directory of `lunaa secure init`: this service's <name>.json5 "
-                        "(TLS against the lab CA, its credentials)")
+    add_config_options(p, "this service's <name>.json5 (TLS against the lab CA, its "
+                          "credentials)")
 
 
 def register(sub: Any) -> None:
@@ -60,12 +67,10 @@ def register(sub: Any) -> None:
     up.add_argument("--host", default="127.0.0.1", help="study server address (default 127.0.0.1)")
     up.add_argument("--port", type=int, default=8000, help="study server port (default 8000)")
     up.add_argument("--no-server", action="store_true", help="do not start the study server")
-    up.add_argument("--secure", metavar="DIR",
-                    help="the directory of `lunaa secure init`: the router with TLS, "
-                         "credentials and access control, each service with its own config, "
-                         "the study server over HTTPS (docs/SECURITY.md)")
-    up.add_argument("--zenoh-config", metavar="FILE",
-                    help="the embedded router's Zenoh JSON5 config, loaded first")
+    add_config_options(up, "the router with TLS, credentials and access control, each "
+                           "service with its own config, the study server over HTTPS "
+                           "(docs/SECURITY.md)",
+                       "the embedded router's Zenoh JSON5 config, loaded first")
     up.set_defaults(func=run_up)
 
     router = sub.add_parser("router", help="a Zenoh router alone (the Python binding in router "
@@ -73,11 +78,8 @@ def register(sub: Any) -> None:
     router.add_argument("--listen", default=None, metavar="ENDPOINT",
                         help="router endpoint (default: the config file's, else "
                              "tcp/127.0.0.1:7447)")
-    router.add_argument("--secure", metavar="DIR",
-                        help="the directory of `lunaa secure init`: its router.json5 (TLS, "
-                             "credentials, access control)")
-    router.add_argument("--zenoh-config", metavar="FILE",
-                        help="the router's Zenoh JSON5 config, loaded first")
+    add_config_options(router, "its router.json5 (TLS, credentials, access control)",
+                       "the router's Zenoh JSON5 config, loaded first")
     router.set_defaults(func=run_router)
 
 
@@ -112,7 +114,8 @@ def _settings(args: argparse.Namespace) -> Any:
 
 def zenoh_config_file(args: argparse.Namespace, role: str | None) -> Path | None:
     """The Zenoh config a command loads: ``--zenoh-config FILE``, or ``role``'s file in
-    ``--secure DIR`` (``router.json5`` for a router); not both."""
+    ``--secure DIR`` (``router.json5`` for a router, ``play.json5`` for ``lunaa play``...);
+    not both."""
     from services.secure import role_config
 
     secure, file = getattr(args, "secure", None), getattr(args, "zenoh_config", None)

@@ -14,6 +14,8 @@ from services.play.player import Player, with_episodes
 
 
 def register(sub: Any) -> None:
+    from services.service_cli import add_config_options
+
     p = sub.add_parser("play", help="republish a recorded session over Zenoh (like rosbag play)")
     p.add_argument("--db", required=True, help="SQLite file (or SQLAlchemy URL) of the study")
     p.add_argument("--session", required=True, help="recorded session id")
@@ -25,7 +27,7 @@ def register(sub: Any) -> None:
     p.add_argument("--as-session", default=None,
                    help="publish under this session id (default: a fresh play-... id); an id "
                         "the study database holds is refused, so a live record is never "
-                        "appended to")
+                        "appended to; with --secure it must start with play-)")
     p.add_argument("--with-control", action="store_true",
                    help="republish the recorded control messages too (they start, pause and "
                         "stop a running learner and robot_sim in the target session; their "
@@ -33,6 +35,8 @@ def register(sub: Any) -> None:
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint (default: the lunaa up router)")
     p.add_argument("--mode", choices=["peer", "client"], default="client")
+    add_config_options(p, "its play.json5 (TLS against the lab CA, the play credential, "
+                          "which may publish into replay sessions play-... only)")
     p.set_defaults(func=run_play)
 
 
@@ -66,6 +70,8 @@ def run_play(args: argparse.Namespace) -> int:
     from services.common.keys import TOPICS, Topic, new_session_id, validate_session_id
     from services.common.messages import model_for
     from services.common.settings import load_settings
+    from services.secure import REPLAY_PREFIX
+    from services.service_cli import zenoh_config_file
 
     topics = None
     if args.topics:
@@ -83,6 +89,12 @@ def run_play(args: argparse.Namespace) -> int:
         target = validate_session_id(args.as_session or new_session_id("play"))
     except ValueError as exc:
         raise UsageError(f"--as-session: {exc}") from None
+    config = zenoh_config_file(args, "play")
+    if args.secure and not target.startswith(REPLAY_PREFIX):
+        # the lab's access list would drop every put silently
+        raise UsageError(f"--as-session {target}: with --secure, play publishes only into "
+                         f"replay sessions {REPLAY_PREFIX}... (the play credential may not "
+                         "speak into any other session)")
     player = Player(with_episodes(_load(args.db, args.session, target)), args.speed, topics)
     if not player.events:
         raise UsageError(f"session {args.session!r} has no events to play")
@@ -95,7 +107,8 @@ def run_play(args: argparse.Namespace) -> int:
         print("[play] keys: p + Enter pause/resume, e N + Enter seek to episode N, q quit",
               file=sys.stderr)
         threading.Thread(target=_commands, args=(commands,), daemon=True).start()
-    settings = load_settings(connect=args.connect, mode=args.mode)
+    settings = load_settings(connect=args.connect, mode=args.mode,
+                             **({} if config is None else {"zenoh": {"config_file": str(config)}}))
     sent = 0
     with bus.open_session(settings.zenoh) as z:
         pubs = bus.Publishers(z)

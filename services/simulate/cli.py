@@ -15,6 +15,8 @@ from services.cli import UsageError, check_protocols
 
 
 def register(sub: Any) -> None:
+    from services.service_cli import add_config_options
+
     p = sub.add_parser(
         "simulate", help="run simulated participants through the study server and services",
         description="Create participants and sessions over REST and advise on each session's "
@@ -40,7 +42,13 @@ def register(sub: Any) -> None:
                         "time; repeat for several stations (sessions run at the free ones, at "
                         "most one per station). Needed when the lab has stations")
     p.add_argument("--connect", metavar="ENDPOINT",
-                   help="with --server: Zenoh router for the face_aus frames (none: no faces)")
+                   help="with --server: Zenoh router for the face_aus frames (none: no faces, "
+                        "unless --secure or --zenoh-config names one)")
+    add_config_options(p, "with --server: trust its ca.pem for the server's HTTPS and wss, "
+                          "and publish the faces with its simulate.json5 (the simulate "
+                          "credential, face_aus only)",
+                       "with --server: Zenoh JSON5 config of the face_aus session (TLS, "
+                       "auth)")
     p.add_argument("--prefix", default="sim", help="participant codes <prefix>-01 ... (reused "
                                                    "across protocols)")
     p.add_argument("--concurrency", type=int, default=4, help="sessions at a time (default 4)")
@@ -73,6 +81,8 @@ def run_simulate(args: argparse.Namespace) -> int:
     from services.common.keys import InvalidKey, validate_name
     from services.common.settings import ZenohSettings
     from services.protocols import load_protocol
+    from services.secure import CA_CERT
+    from services.service_cli import zenoh_config_file
     from services.simulate.driver import SimConfig, simulate
     from services.simulate.stack import Api, OwnStack, StackError
 
@@ -87,6 +97,13 @@ def run_simulate(args: argparse.Namespace) -> int:
         raise UsageError(f"--protocol {args.protocol}: {str(err).splitlines()[0]}") from None
     if args.server is None and not args.db:
         raise UsageError("--db PATH is required (or --server URL of a running study server)")
+    if (args.secure or args.zenoh_config) and args.server is None:
+        raise UsageError(f"{'--secure' if args.secure else '--zenoh-config'} needs --server: "
+                         "the stack simulate starts itself is on loopback; for a secured lab "
+                         "start `lunaa up --secure DIR` and give its https:// URL to --server")
+    config = zenoh_config_file(args, "simulate")
+    cafile = None if not args.secure else str(
+        Path(args.secure).expanduser().resolve() / CA_CERT)
     if args.station and args.server is None:
         raise UsageError("--station needs --server: the stack started here has no stations")
     try:
@@ -116,12 +133,15 @@ def run_simulate(args: argparse.Namespace) -> int:
             token = args.token or os.environ.get("LUNAA_EXPERIMENTER_TOKEN", "")
             if not token:
                 raise UsageError("--server needs --token or $LUNAA_EXPERIMENTER_TOKEN")
-            api, endpoint = Api(args.server, token), args.connect
-            if not api.healthy():
-                raise UsageError(f"--server {args.server}: no study server answers /healthz")
+            api, endpoint = Api(args.server, token, cafile=cafile), args.connect
+            why = api.unhealthy()
+            if why:
+                raise UsageError(f"--server {args.server}: {why}")
             _check_stations(api, stations)
-        if endpoint:
-            z = bus.open_session(ZenohSettings(mode="client", connect=[endpoint]))
+        if endpoint or config:
+            z = bus.open_session(ZenohSettings(mode="client",
+                                               connect=[endpoint] if endpoint else [],
+                                               config_file=config))
 
         def progress(r: Any) -> None:
             print(f"[simulate] {r.code} {r.session_id}: {r.advice} advice "

@@ -91,7 +91,8 @@ class Tablet:
 
     def __init__(self, base_url: str, join_code: str, session_id: str, participant: Participant,
                  face: SyntheticFace, zenoh_session: Any, scale: float,
-                 optimal: Callable[[int, str | None], str | None]) -> None:
+                 optimal: Callable[[int, str | None], str | None],
+                 ssl_context: Any = None) -> None:
         self.url = base_url.replace("http://", "ws://").replace("https://", "wss://") + \
             f"/ws/tablet/{join_code}?device=sim-{join_code}"
         self.origin = base_url.rstrip("/")
@@ -104,11 +105,13 @@ class Tablet:
         self.clock_ms = 0.0
         self.answered: set[str] = set()
         self.ws: Any = None
+        self.ssl_context = ssl_context  # wss: the lab CA (``Api.ssl_context``), else the system's
 
     def connect(self) -> None:
         from websockets.sync.client import connect
 
-        self.ws = connect(self.url, origin=self.origin, open_timeout=15)  # type: ignore[arg-type]
+        self.ws = connect(self.url, origin=self.origin, open_timeout=15,  # type: ignore[arg-type]
+                          ssl=self.ssl_context)
 
     def close(self) -> None:
         if self.ws is not None:
@@ -272,7 +275,7 @@ def _run_one(api: Any, cfg: SimConfig, index: int, zenoh_session: Any, lock: thr
                          traits.expressiveness)
     scale = FAST_SCALE if cfg.speed == "fast" else 1.0
     tablet = Tablet(api.base, str(s["join_code"]), sid, person, face, zenoh_session, scale,
-                    correct_names(protocol))
+                    correct_names(protocol), getattr(api, "ssl_context", None))
     n_episodes = protocol.n_episodes
 
     def done() -> bool:

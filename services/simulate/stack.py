@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import ssl
 import tempfile
 import time
 import urllib.error
@@ -13,7 +14,7 @@ from typing import Any
 
 from services.common.polling import free_port, wait_until
 from services.service_cli import SERVICES as _SERVICES
-from services.stack import LiveServices, http_ok, serve_argv, service_argv
+from services.stack import LiveServices, serve_argv, service_argv
 from services.study_server.config import TOKEN_ENV
 from services.study_server.token import new_token
 from services.supervisor import Child, Supervisor
@@ -29,25 +30,44 @@ class StackError(RuntimeError):
 class Api:
     """Experimenter REST client (Bearer token) of a study server; stdlib only."""
 
-    def __init__(self, base_url: str, token: str, timeout_s: float = 15.0) -> None:
+    def __init__(self, base_url: str, token: str, timeout_s: float = 15.0, *,
+                 cafile: str | None = None) -> None:
         self.base = base_url.rstrip("/")
         self.token = token
         self.timeout_s = timeout_s
+        #: HTTPS and wss verified against ``cafile`` (the lab CA), else the system's CAs.
+        self.ssl_context = ssl.create_default_context(cafile=cafile) if cafile else None
 
     def call(self, method: str, path: str, body: dict[str, Any] | None = None) -> Any:
         data = None if body is None else json.dumps(body).encode()
         req = urllib.request.Request(f"{self.base}{path}", data=data, method=method, headers={
             "Authorization": f"Bearer {self.token}", "Content-Type": "application/json"})
         try:
-            with urllib.request.urlopen(req, timeout=self.timeout_s) as r:
+            with urllib.request.urlopen(req, timeout=self.timeout_s,
+                                        context=self.ssl_context) as r:
                 text = r.read().decode()
         except urllib.error.HTTPError as err:
             detail = err.read().decode(errors="replace")[:300]
             raise RuntimeError(f"{method} {path}: HTTP {err.code}: {detail}") from None
         return json.loads(text) if text else None
 
+    def unhealthy(self) -> str | None:
+        """None when ``/healthz`` answers 200, else why not (e.g. an HTTPS certificate that
+        is not trusted)."""
+        try:
+            with urllib.request.urlopen(f"{self.base}/healthz", timeout=5,
+                                        context=self.ssl_context) as r:
+                return None if r.status == 200 else f"/healthz answers {r.status}"
+        except urllib.error.URLError as err:
+            if isinstance(err.reason, ssl.SSLCertVerificationError):
+                return (f"its HTTPS certificate is not trusted ({err.reason.verify_message}); "
+                        "pass --secure DIR to trust the lab CA DIR/ca.pem")
+            return f"no study server answers /healthz ({err.reason})"
+        except OSError as err:
+            return f"no study server answers /healthz ({err})"
+
     def healthy(self) -> bool:
-        return http_ok(f"{self.base}/healthz")
+        return self.unhealthy() is None
 
 
 class OwnStack:

@@ -15,6 +15,8 @@ RECORD_CAMERA_ENV = "LUNAA_RECORD_CAMERA"
 
 
 def register(sub: Any) -> None:
+    from services.service_cli import add_config_options
+
     p = sub.add_parser("serve", help="run the study server (dashboard, tablet pages, REST)")
     p.add_argument("--db", default="lunaa.db", metavar="PATH",
                    help="SQLite file or SQLAlchemy URL (default ./lunaa.db)")
@@ -25,11 +27,8 @@ def register(sub: Any) -> None:
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on (repeatable)")
     p.add_argument("--mode", choices=["peer", "client", "router"], help="Zenoh mode")
-    p.add_argument("--zenoh-config", metavar="FILE",
-                   help="Zenoh JSON5 config loaded first (TLS, auth, access control)")
-    p.add_argument("--secure", metavar="DIR",
-                   help="the directory of `lunaa secure init`: Zenoh with its "
-                        "study_server.json5, and HTTPS with its https-cert.pem / https-key.pem")
+    add_config_options(p, "Zenoh with its study_server.json5, and HTTPS with its "
+                          "https-cert.pem / https-key.pem")
     p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
                    help="extra WebSocket origin, e.g. http://10.0.0.7:8000 (repeatable)")
     p.add_argument("--public-url", metavar="URL",

@@ -77,7 +77,7 @@ def test_certificates_name_the_hosts_and_chain_to_the_ca(tmp_path: Path) -> None
         assert {str(ip) for ip in san.get_values_for_type(x509.IPAddress)} == \
             {"10.0.0.5", "127.0.0.1"}
     creds = dict(line.split(":", 1) for line in (d / "credentials.txt").read_text().split())
-    assert sorted(creds) == sorted(secure.ROLES) and len(set(creds.values())) == 4
+    assert sorted(creds) == sorted(secure.ROLES) and len(set(creds.values())) == 6
     learner = json.loads((d / "learner.json5").read_text())
     assert learner["connect"]["endpoints"] == ["tls/labpc.local:7447"]
     assert learner["transport"]["auth"]["usrpwd"] == {"user": "learner",
@@ -261,22 +261,27 @@ class Seen:
 
 
 @pytest.mark.parametrize(("role", "forbidden", "allowed"), [
-    ("cue_fusion", "action", "certainty"),
-    ("learner", "advice", "action"),
-    ("robot_sim", "control", "state"),
-    ("study_server", "state", "advice"),
+    ("cue_fusion", "s-acl/action", "s-acl/certainty"),
+    ("learner", "s-acl/advice", "s-acl/action"),
+    ("robot_sim", "s-acl/control", "s-acl/state"),
+    ("study_server", "s-acl/state", "s-acl/advice"),
+    # lunaa play: any topic, but only into a replay session, never a live one
+    ("play", "s-acl/advice", "play-acl/advice"),
+    ("play", "s-acl/control", "play-acl/control"),
+    # lunaa simulate: the synthetic faces, nothing else
+    ("simulate", "s-acl/action", "s-acl/face_aus"),
 ])
 def test_a_roles_forbidden_put_never_arrives_its_allowed_put_does(
         lab: Lab, role: str, forbidden: str, allowed: str) -> None:
     seen = Seen()
     with lab.session("study_server") as recorder, lab.session(role) as z:
         sub = recorder.declare_subscriber("lunaa/v1/**", seen)
-        bus.wait_matched(z, f"lunaa/v1/s-acl/{allowed}")
-        z.put(f"lunaa/v1/s-acl/{forbidden}", b"{}")
-        z.put(f"lunaa/v1/s-acl/{allowed}", b"{}")
-        keys = seen.wait_for(f"lunaa/v1/s-acl/{allowed}")
+        bus.wait_matched(z, f"lunaa/v1/{allowed}")
+        z.put(f"lunaa/v1/{forbidden}", b"{}")
+        z.put(f"lunaa/v1/{allowed}", b"{}")
+        keys = seen.wait_for(f"lunaa/v1/{allowed}")
         sub.undeclare()
-    assert f"SampleKind.PUT:lunaa/v1/s-acl/{forbidden}" not in keys
+    assert f"SampleKind.PUT:lunaa/v1/{forbidden}" not in keys
 
 
 def test_only_the_recorder_subscribes_to_everything(lab: Lab) -> None:
@@ -337,6 +342,107 @@ def test_the_study_server_queries_the_learners_tables(lab: Lab) -> None:
                          "a reply to the tables query")
         assert got == [b"tables"]
         q.undeclare()
+
+
+# --- the commands: lunaa play and lunaa simulate ----------------------------------------------
+def test_play_secure_replays_into_a_replay_session_only(lab: Lab, tmp_path: Path) -> None:
+    """``lunaa play --secure DIR`` loads play.json5: the recorder (the study server's role)
+    receives every replayed event under a fresh play-... id; a target that is not a replay
+    session is refused before anything is published (the access list would drop it)."""
+    from services.common.keys import ALL_SESSIONS_WILDCARD
+    from tests.play.test_play_cli import SID, _record
+
+    db = tmp_path / "study.db"
+    _record(db)
+    got: list[str] = []
+    lock = threading.Lock()
+
+    def on(key: Any, _msg: Any) -> None:
+        with lock:
+            got.append(key.session_id)
+
+    with lab.session("study_server") as recorder:
+        rejects = bus.RejectCounter("test")
+        _sub = bus.subscribe(recorder, ALL_SESSIONS_WILDCARD, on, rejects)
+        with lab.session("play") as probe:  # the router knows the recorder's subscriber
+            bus.wait_matched(probe, f"lunaa/v1/{secure.REPLAY_PREFIX}probe/state")
+
+        def play(*extra: str) -> subprocess.CompletedProcess[str]:
+            return subprocess.run(
+                [sys.executable, "-m", "services.cli", "play", "--db", str(db), "--session",
+                 SID, "--secure", str(lab.dir), "--connect", lab.endpoint, "--speed", "0",
+                 *extra], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                stdin=subprocess.DEVNULL)
+
+        done = play()
+        assert done.returncode == 0 and "published 9 events" in done.stderr, done.stderr
+        wait_until(lambda: len(got) >= 9, 20, "the 9 replayed events at the recorder")
+        with lock:
+            assert len(set(got)) == 1 and got[0].startswith(secure.REPLAY_PREFIX)
+        refused = play("--as-session", "s-live")
+        assert refused.returncode == 2 and "play-" in refused.stderr, refused
+        assert "published" not in refused.stderr
+    assert rejects.total == 0
+
+
+class SecureUp:
+    """``lunaa up --secure DIR`` (logic robot, no pacing) on free ports, as a lab runs it."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.dir = secure.init(tmp / "lab")
+        self.endpoint = f"tls/127.0.0.1:{free_port()}"
+        self.port = free_port()
+        self.db = tmp / "study.db"
+        self.log = tmp / "up.log"
+        with open(self.log, "wb") as out:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "services.cli", "up", "--secure", str(self.dir),
+                 "--sim", "logic", "--listen", self.endpoint, "--port", str(self.port),
+                 "--db", str(self.db)], cwd=ROOT, stdout=out, stderr=subprocess.STDOUT,
+                env={**os.environ, "PYTHONUNBUFFERED": "1", "LUNAA_EXPERIMENTER_TOKEN": TOKEN,
+                     "LUNAA__ROBOT_SIM__ACTION_PACE_S": "0"})
+        wait_until(lambda: "[up] ready" in self.log.read_text() or self.proc.poll() is not None,
+                   90, "lunaa up --secure ready", interval=0.2)
+        assert self.proc.poll() is None, self.log.read_text()
+
+    def close(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(30)
+
+
+def test_simulate_secure_runs_a_session_against_the_secured_lab(tmp_path: Path) -> None:
+    """``lunaa simulate --server https://... --secure DIR``: REST and the tablet's wss trust
+    the lab CA, the faces go out with simulate.json5 and are recorded; without --secure the
+    lab's certificate is refused in one line."""
+    import sqlite3
+
+    up = SecureUp(tmp_path)
+    try:
+        def simulate(*extra: str) -> subprocess.CompletedProcess[str]:
+            return subprocess.run(
+                [sys.executable, "-m", "services.cli", "simulate", "--protocol", "ex1a",
+                 "--participants", "1", "--speed", "fast", "--server",
+                 f"https://127.0.0.1:{up.port}", "--token", TOKEN, *extra], cwd=ROOT,
+                capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
+
+        untrusted = simulate()
+        assert untrusted.returncode == 2, untrusted
+        assert "not trusted" in untrusted.stderr and "--secure" in untrusted.stderr
+        out = tmp_path / "sim.json"
+        done = simulate("--secure", str(up.dir), "--connect", up.endpoint, "--json", str(out))
+        assert done.returncode == 0, done.stderr[-3000:]
+        (session,) = json.loads(out.read_text())["sessions"]
+        assert session["advice"] > 0 and session["face_frames"] > 0 and not session["errors"]
+        con = sqlite3.connect(up.db)
+        try:
+            topics = dict(con.execute("SELECT topic, COUNT(*) FROM events WHERE session_id = ? "
+                                      "GROUP BY topic", (session["session_id"],)).fetchall())
+        finally:
+            con.close()
+        assert topics.get("advice") == session["advice"]
+        assert topics.get("face_aus", 0) > 0, topics  # the simulate credential's puts arrived
+    finally:
+        up.close()
 
 
 # --- HTTPS ------------------------------------------------------------------------------------
