@@ -3,6 +3,7 @@
     .venv/bin/python bench/bench_scene.py                         # 640x480, 4 motion frames
     .venv/bin/python bench/bench_scene.py --size 1024x768 --frames 6 --repeat 5
     .venv/bin/python bench/bench_scene.py --screenshots docs/screenshots   # also save examples
+    .venv/bin/python bench/bench_scene.py --schematic --repeat 100   # the logic sim's picture
 
 Builds the Ex.2 scene (three signed boxes, an object of the protocol's with visible contents),
 then times, per picture: the software render (``SortingScene.camera_rgb``), JPEG and PNG
@@ -10,6 +11,7 @@ encoding, and, per action of one sorted object, ``render_motion(action, frames)`
 plain ``step``. CPU time of this process is printed beside wall time: on a shared machine the
 wall time also counts waiting for a core. ``--screenshots DIR`` writes the example frames of
 the README (Ex.1A's colour signs and objects, Ex.2's fillings) as PNG into DIR.
+``--schematic`` times the logic sim's picture instead (``SortingEnv.render_frame``, Ex.2).
 """
 
 from __future__ import annotations
@@ -97,6 +99,22 @@ def bench(size: tuple[int, int], frames: int, repeat: int) -> None:
     env.close()
 
 
+def bench_schematic(size: tuple[int, int], repeat: int) -> None:
+    """The logic sim's camera frame: the schematic drawn and encoded, per picture."""
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; "
+          f"{size[0]}x{size[1]} schematic, median of {repeat}")
+    p = load_protocol("ex2")
+    env = protocol_sorting_env(p, "logic", image_size=size)
+    objects = {ep.object_id: ep.obj for ep in plan_from_protocol(p).episodes if ep.obj}
+    env.reset(options={"object": objects["mixed-half"]})
+    for enc in ("jpeg", "png"):
+        env.render_frame(enc)  # the signs are drawn once, then cached
+        wall, cpu, data = timed(lambda e=enc: env.render_frame(e), repeat)  # type: ignore[misc]
+        assert isinstance(data, bytes)
+        print(f"draw + {enc:4}:  {wall:6.1f} ms wall  {cpu:6.1f} ms CPU  "
+              f"{len(data) / 1024:6.1f} KiB")
+
+
 def screenshots(directory: Path, size: tuple[int, int]) -> None:
     """Example frames as the tablet gets them (JPEG), saved as PNG for the docs."""
     from PIL import Image
@@ -142,9 +160,14 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=4, help="motion frames per action")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--screenshots", type=Path, help="also write example frames here")
+    ap.add_argument("--schematic", action="store_true",
+                    help="time the logic sim's picture instead of the scene's")
     args = ap.parse_args()
     w, _, h = args.size.partition("x")
     size = (int(w), int(h))
+    if args.schematic:
+        bench_schematic(size, args.repeat)
+        return
     if args.screenshots:
         screenshots(args.screenshots, size)
     bench(size, args.frames, args.repeat)

@@ -156,6 +156,8 @@ export class LiveView {
     if (!p.data_b64) return; // stored frames carry metadata only
     const img = $("live-camera");
     img.src = imageSrc(p);
+    img.dataset.episode = String(p.episode);
+    img.dataset.step = String(p.step);
     img.hidden = false;
     $("live-camera-placeholder").hidden = true;
   }

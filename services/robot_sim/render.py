@@ -1,18 +1,23 @@
 """Pictures of the sorting task without physics: named colours, the flat schematic, PNG / JPEG.
 
-Pure (numpy, and Pillow for JPEG): the logic env draws its schematic here, and the pybullet scene
-encodes its camera images here, so neither the env nor the scene imports the other for pictures.
+Pure (numpy, and Pillow for JPEG and the schematic's drawing): the logic env draws its schematic
+here, and the pybullet scene encodes its camera images here, so neither the env nor the scene
+imports the other for pictures.
 """
 
 from __future__ import annotations
 
+import functools
 import io
 import struct
 import zlib
 from collections.abc import Sequence
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from PIL import Image
 
 Encoding = Literal["png", "jpeg"]
 """How a camera frame is encoded on the wire (``CameraFrame.encoding``)."""
@@ -95,47 +100,96 @@ def encode_image(rgb: np.ndarray, encoding: Encoding = "jpeg",
     raise ValueError(f"encoding {encoding!r} is not one of {', '.join(ENCODINGS)}")
 
 
+#: The schematic's layout, drawn for 320x240 and scaled: where each place is (x, y).
+SCHEMATIC_SIZE = (320, 240)
+OBJECT_PLACE = (160, 164)
+HOME = (160, 214)
+_BACKGROUND = (235, 235, 235)
+_PLACE = (150, 150, 150)
+_BOX_WALL = (0.45, 0.3, 0.15)
+_OUTLINE = (20, 20, 20)
+
+
+def _u8(rgb: Sequence[float]) -> tuple[int, int, int]:
+    return (round(rgb[0] * 255), round(rgb[1] * 255), round(rgb[2] * 255))
+
+
+@functools.lru_cache(maxsize=64)
+def _sign(label: str, colour: str | None, size: tuple[int, int]) -> Image.Image:
+    from services.robot_sim.textures import sign_image
+
+    return sign_image(label, rgb_for(colour) if colour else None, size)
+
+
+def box_layout(n_boxes: int) -> list[tuple[float, float, float]]:
+    """(x, y, half size) of each box in the 320x240 layout: a row across the top, as large as
+    the row allows (a sign with the box's label under each)."""
+    half = min(0.36 * SCHEMATIC_SIZE[0] / max(n_boxes, 1), 46.0)
+    return [(SCHEMATIC_SIZE[0] * (j + 0.5) / n_boxes, 10 + half, half) for j in range(n_boxes)]
+
+
 def draw_schematic(box_labels: Sequence[str], gripper_at: int, object_at: int, colour: str,
                    filling: str, width: int = 320, height: int = 240,
                    box_colours: Sequence[str | None] | None = None,
                    contents: Sequence[tuple[str, float]] = ()) -> np.ndarray:
-    """A flat top view (boxes, object, gripper cross) for pages in logic mode, ``(H, W, 3)``.
+    """A flat top view for pages in logic mode, ``(H, W, 3)``: the whole picture, like the
+    physics camera's, not a small drawing at its top.
 
-    Places are the sorting env's positions: 0 home, 1 the object's place, 1 + j box j. A box
-    is drawn in its colour if it has one, else in its label's (``rgb_for``). An object with
-    ``contents`` (material, level) shows them as coloured layers from the bottom of its square,
-    else a square of its filling's colour in the middle. Drawn for 320x240 and scaled to the
-    size asked for.
+    Places are the sorting env's positions: 0 home, 1 the object's place, 1 + j box j. The
+    boxes stand in a row across the top, each with a sign carrying its protocol label under it
+    (the same sign as the physics scene's: on the box's colour if it has one, else black on
+    white), so the picture names the boxes as the tablet's buttons do. Home and the object's
+    place are marked even when empty. A box is drawn in its colour if it has one, else in its
+    label's (``rgb_for``). An object with ``contents`` (material, level) shows them as coloured
+    layers from the bottom of its square, else a square of its filling's colour in the middle
+    (none for an ``opaque`` one);
+    the gripper is a cross. Drawn for 320x240, scaled to fit the size asked for and centred.
     """
-    img = np.full((height, width, 3), 235, dtype=np.uint8)
-    k = min(width / 320, height / 240)
+    from PIL import Image, ImageDraw
+
+    img = Image.new("RGB", (width, height), _BACKGROUND)
+    d = ImageDraw.Draw(img)
+    k = min(width / SCHEMATIC_SIZE[0], height / SCHEMATIC_SIZE[1])
+    dx, dy = (width - SCHEMATIC_SIZE[0] * k) / 2, (height - SCHEMATIC_SIZE[1] * k) / 2
+
+    def rect(cx: float, cy: float, half: float, fill: tuple[int, int, int] | None,
+             outline: tuple[int, int, int] | None = None, line: float = 0) -> None:
+        r = max(half * k, 1)
+        x, y = dx + cx * k, dy + cy * k
+        d.rectangle([round(x - r), round(y - r), round(x + r) - 1, round(y + r) - 1], fill=fill,
+                    outline=outline, width=max(round(line * k), 1) if outline else 0)
+
     n_boxes = len(box_labels)
     colours = list(box_colours) if box_colours else [None] * n_boxes
-    slot = width // (n_boxes + 1)
-
-    def rect(cx: int, cy: int, half: float, rgb: tuple[float, float, float]) -> None:
-        r = max(round(half * k), 1)
-        img[max(cy - r, 0):cy + r, max(cx - r, 0):cx + r] = np.round(np.array(rgb) * 255)
-    top = round(40 * k)
-    centres = {0: (width // 2, height - round(30 * k)), 1: (width // 2, height // 2)}
-    for j in range(1, n_boxes + 1):
-        centres[1 + j] = (slot * j, top)
-        rect(slot * j, top, 28, (0.45, 0.3, 0.15))
-        rect(slot * j, top, 22, rgb_for(colours[j - 1] or box_labels[j - 1]))
+    centres: dict[int, tuple[float, float]] = {0: HOME, 1: OBJECT_PLACE}
+    rect(*OBJECT_PLACE, 26, None, _PLACE, 2)
+    hx, hy = HOME
+    r = 13 * k
+    d.ellipse([round(dx + hx * k - r), round(dy + hy * k - r), round(dx + hx * k + r),
+               round(dy + hy * k + r)], outline=_PLACE, width=max(round(2 * k), 1))
+    for j, (bx, by, half) in enumerate(box_layout(n_boxes), start=1):
+        centres[1 + j] = (bx, by)
+        rect(bx, by, half, _u8(_BOX_WALL))
+        rect(bx, by, half - 6, _u8(rgb_for(colours[j - 1] or box_labels[j - 1])))
+        sw, sh = round((2 * half + 8) * k), round((2 * half + 8) * 0.4 * k)
+        if sh >= 16:  # a sign smaller than that has no readable letters
+            sign = _sign(box_labels[j - 1], colours[j - 1], (sw, sh))
+            img.paste(sign, (round(dx + bx * k - sw / 2), round(dy + (by + half + 4) * k)))
     ox, oy = centres[object_at]
-    rect(ox, oy, 14, rgb_for(colour))
+    rect(ox, oy, 22, (255, 255, 255))  # a white rim: seen in a box of its own colour too
+    rect(ox, oy, 20, _u8(rgb_for(colour)), _OUTLINE, 1)
     if contents:
-        r = max(round(12 * k), 1)
-        bottom = oy + r
+        r = max(16 * k, 1)
+        bottom = dy + oy * k + r
+        x0, x1 = round(dx + ox * k - r), round(dx + ox * k + r) - 1
         for material, level in contents:
-            top = bottom - max(round(2 * r * level), 1)
-            img[max(top, 0):bottom, max(ox - r, 0):ox + r] = np.round(
-                np.array(rgb_for(material)) * 255)
+            top = bottom - max(2 * r * level, 1)
+            d.rectangle([x0, round(top), x1, round(bottom) - 1], fill=_u8(rgb_for(material)))
             bottom = top
-    else:
-        rect(ox, oy, 6, rgb_for(filling, colour))
+    elif filling.strip().lower() not in ("", "none", "opaque"):
+        rect(ox, oy, 8, _u8(rgb_for(filling, colour)))
     gx, gy = centres[gripper_at]
-    arm, t = round(20 * k), max(round(k), 1)
-    img[max(gy - arm, 0):gy + arm, gx - t:gx + t + 1] = 20
-    img[gy - t:gy + t + 1, max(gx - arm, 0):gx + arm] = 20
-    return img
+    x, y, arm, t = dx + gx * k, dy + gy * k, 20 * k, max(1.5 * k, 1)
+    d.rectangle([round(x - t), round(y - arm), round(x + t), round(y + arm)], fill=_OUTLINE)
+    d.rectangle([round(x - arm), round(y - t), round(x + arm), round(y + t)], fill=_OUTLINE)
+    return np.asarray(img, dtype=np.uint8).copy()

@@ -416,3 +416,57 @@ def test_a_dead_learner_is_shown_and_a_resume_hands_the_session_over(stack: Stac
             p.stop()
             stack.procs.remove(p)
         wait_until(lambda: stack.api("GET", "/api/stations") == [], 20, "the booth to go")
+
+
+#: In the page: the live picture's drawn part (pixels off the schematic's grey 235) as shares of
+#: the picture's width and height, and the picture's shown width as a share of its column's.
+PICTURE_FILL = """() => {
+  const img = document.getElementById('live-camera');
+  const c = document.createElement('canvas');
+  c.width = img.naturalWidth; c.height = img.naturalHeight;
+  const g = c.getContext('2d');
+  g.drawImage(img, 0, 0);
+  const d = g.getImageData(0, 0, c.width, c.height).data;
+  let top = c.height, bottom = -1, left = c.width, right = -1;
+  for (let y = 0; y < c.height; y += 1) for (let x = 0; x < c.width; x += 1) {
+    const i = 4 * (y * c.width + x);
+    if (Math.max(Math.abs(d[i] - 235), Math.abs(d[i + 1] - 235), Math.abs(d[i + 2] - 235)) > 24) {
+      top = Math.min(top, y); bottom = Math.max(bottom, y);
+      left = Math.min(left, x); right = Math.max(right, x);
+    }
+  }
+  return [(bottom - top) / c.height, (right - left) / c.width,
+          img.getBoundingClientRect().width / img.parentElement.getBoundingClientRect().width];
+}"""
+
+
+def test_live_picture_fills_its_area_and_is_the_current_one(stack: Stack, browser: Any) -> None:
+    """The logic sim's schematic fills the live view's picture area as the pybullet picture
+    does (it sat small at the top once the gripper and the object were at a box), and the
+    picture shown is that of the step shown."""
+    s = stack.new_session("P-picture", "ex1a")
+    ctx, dash, errors = open_dashboard(browser, stack)
+    tab_ctx = browser.new_context(viewport=TABLET_SIZE, has_touch=True)
+    tab = tab_ctx.new_page()
+    tab.goto(s["tablet_url"])
+    tab.wait_for_selector("#conn[data-state='online']")
+    stack.api("POST", f"/api/sessions/{s['id']}/start")
+    tablet = Tablet(tab, stack, s["id"])
+    for _ in range(3):  # to the object, grasp, to a box: gripper and object at the box
+        rid = tablet.wait_choosing()
+        names = tablet.names()
+        tablet.tap(rid, next(n for n in ("GO-TO-OBJECT", "GRASP", "GO-TO-BOX-1") if n in names))
+    tablet.wait_choosing()
+    dash.wait_for_selector("#live-camera[data-step='3']:not([hidden])")
+    dash.wait_for_function("document.getElementById('live-camera').complete")
+    assert dash.inner_text("#live-where").startswith("Episode 1, step 4")
+    assert dash.inner_text("#live-state").endswith("/AT-BOX-1")
+    tall, wide, column = dash.evaluate(PICTURE_FILL)
+    assert tall > 0.8 and wide > 0.8, (tall, wide)
+    assert column > 0.95, column
+    screenshot(dash, "dashboard-live", DESKTOP_SIZE)
+    screenshot(tab, "tablet-ex1a-logic", TABLET_SIZE)
+    stack.api("POST", f"/api/sessions/{s['id']}/stop")
+    assert not errors, errors
+    tab_ctx.close()
+    ctx.close()

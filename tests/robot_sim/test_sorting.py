@@ -14,7 +14,7 @@ from gymnasium.utils.env_checker import check_env
 
 from services.robot_sim.factory import make_sorting_env
 from services.robot_sim.gridworld import optimal_actions
-from services.robot_sim.render import encode_png, rgb_for
+from services.robot_sim.render import OBJECT_PLACE, box_layout, encode_png, rgb_for
 from services.robot_sim.sorting import (
     DROP,
     GO_TO_OBJECT,
@@ -270,9 +270,37 @@ def test_schematic_shows_contents_as_layers() -> None:
     env.reset(options={"object": SortObject(Weight.HIGH, colour="clear",
                                             contents=(("stones", 0.5), ("feathers", 0.5)))})
     img = env.schematic(320, 240)
-    x, y = 160, 120  # the object's place
+    x, y = OBJECT_PLACE
     stones = np.round(np.array(rgb_for("stones")) * 255)
     feathers = np.round(np.array(rgb_for("feathers")) * 255)
     assert (img[y + 6, x] == stones).all() and (img[y - 6, x] == feathers).all()
     with pytest.raises(ValueError, match="sum to at most 1"):
         SortObject(Weight.LOW, contents=(("stones", 0.7), ("screws", 0.5)))
+
+
+@pytest.mark.parametrize(("labels", "colours"), [(["blue", "orange"], ["blue", "orange"]),
+                                                 (["light", "medium", "heavy"], None)])
+def test_schematic_fills_the_picture_and_names_the_boxes(labels: list[str],
+                                                         colours: list[str] | None) -> None:
+    """The whole picture, in every state (it sat small at the top once the gripper and the
+    object were at a box), with each box's protocol label on the physics scene's sign."""
+    from services.robot_sim.textures import sign_image
+
+    env = SortingEnv(len(labels), box_labels=labels, box_colours=colours)
+    env.reset(options={"object": SortObject(Weight.HIGH, colour="red")})
+    pictures = [env.schematic()]
+    for action in (GO_TO_OBJECT, GRASP, env.go_to_box(1), DROP):
+        env.step(action)
+        pictures.append(env.schematic())
+    for img in pictures:
+        content = np.argwhere((img != 235).any(axis=2))
+        (top, left), (bottom, right) = content.min(axis=0), content.max(axis=0)
+        assert (bottom - top) / img.shape[0] > 0.8 and (right - left) / img.shape[1] > 0.8, \
+            (top, left, bottom, right)
+    k = 2  # 640x480 is the 320x240 layout scaled by 2
+    for (bx, by, half), label, colour in zip(box_layout(len(labels)), labels,
+                                             colours or [None] * len(labels), strict=True):
+        sw, sh = round((2 * half + 8) * k), round((2 * half + 8) * 0.4 * k)
+        x0, y0 = round(bx * k - sw / 2), round((by + half + 4) * k)
+        sign = np.asarray(sign_image(label, rgb_for(colour) if colour else None, (sw, sh)))
+        assert (pictures[0][y0:y0 + sh, x0:x0 + sw] == sign).all(), label
