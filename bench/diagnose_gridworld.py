@@ -24,13 +24,23 @@ played) and, after every training episode, records at P (means over the experime
   itself, the evaluation policy once t_q = 1); ``exp_return_Q_fixP``: the greedy Q policy
   with P's action replaced by the optimal one (what the Q of the other states gives);
 - ``q_opt_other``: fraction of the start states other than P whose greedy Q action is an
-  optimal one (ties kept, ``optimal_actions``);
+  optimal one (ties kept, ``optimal_actions``); ``q_opt_via_P`` / ``q_opt_not_via_P``: the
+  same over the start states whose optimal path (the teacher's correct actions) passes P /
+  does not; ``exp_return_Q_fixViaP``: the greedy Q policy with P and the states whose optimal
+  path passes P set to the optimal action (what the Q of the states off P's paths gives);
 - ``q_best_P``: fraction of experiments whose greedy Q action at P is the optimal one;
   ``v_P``: visits of P so far (Algorithm 1 line 7);
 - ``reject_rate_other``: rejected / given advice in the states other than P (correct advice);
 - per variant, the median episodes to convergence (primary criterion) of each noise-free
   curve in ``CONV_CURVES``, and per seed Conover's p between the variants on each of them
-  (the JSON keeps the per-experiment values under ``convergence``);
+  (the JSON keeps the per-experiment values under ``convergence``); for
+  ``exp_return_fixOther`` also ``settled_fixOther``, the episode from which that curve stays
+  at or above the threshold to the end (P's residual alone stays within the margin; the
+  primary criterion's first window can come before P is first advised);
+- per variant with advice, the experiments split by whether R_max(P, wrong) is a goal return
+  after the advice episodes (``split``): how many, their noise-free median episodes to
+  convergence, with P fixed and with every other state fixed, their mean P(wrong action at P)
+  in evaluation over the episodes between the advice and the first with t_q = 1;
 - per layout, ``cost_curve``: the expected return of the optimal policy whose action at P is
   the wrong one with probability p, and the largest p that stays at the threshold
   (``p_tolerated``): how much a wrong action at P costs in that layout.
@@ -80,10 +90,10 @@ FIELDS = ("visit_P", "advice_P", "reject_rate_P", "p_reject_P", "t_h_wrong", "o_
           "b_wrong", "rmax_wrong_pos", "t_q", "p_wrong_eval", "exp_return", "exp_return_fixP",
           "loss_P", "above", "above_fixP", "reject_rate_other", "exp_return_Q",
           "q_best_P", "v_P", "exp_return_fixOther", "cost_P_alone", "exp_return_Q_fixP",
-          "q_opt_other")
+          "q_opt_other", "q_opt_via_P", "q_opt_not_via_P", "exp_return_Q_fixViaP")
 #: Noise-free curves whose episodes to convergence are computed per experiment.
 CONV_CURVES = ("exp_return", "exp_return_fixP", "exp_return_fixOther", "exp_return_Q",
-               "exp_return_Q_fixP")
+               "exp_return_Q_fixP", "exp_return_Q_fixViaP")
 COST_PS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.7, 1.0)
 
 
@@ -124,6 +134,23 @@ def wrong_at_P_policy(env: GridWorldEnv, teacher: SimulatedTeacher, wrong: int,
     return pi
 
 
+def states_via_P(env: GridWorldEnv, teacher: SimulatedTeacher) -> list[int]:
+    """Start states other than P whose optimal path (the teacher's correct actions) passes P."""
+    P, t = env.layout.unreliable_state, env.tables
+    out = []
+    for s0 in (int(s) for s in t.start_states if s != P):
+        s = s0
+        for _ in range(t.max_steps):
+            a = int(teacher.correct_action[s])
+            if t.terminal[s, a]:
+                break
+            s = int(t.next_state[s, a])
+            if s == P:
+                out.append(s0)
+                break
+    return out
+
+
 def cost_curve(setting: Setting, threshold: float) -> dict[str, Any]:
     """Expected return when only P errs, with probability p, and the largest p tolerated."""
     env, teacher = build_world(setting)
@@ -153,6 +180,8 @@ def run_one(variant: str, setting: Setting, threshold: float) -> dict[str, np.nd
     pi_opt[np.arange(len(pi_opt)), teacher_.correct_action] = 1.0
     optimal = optimal_actions(env.tables)
     others = [int(s) for s in env.tables.start_states if s != P]
+    via = states_via_P(env, teacher_)
+    not_via = [o for o in others if o not in via]
     M = env.max_steps
     out = {f: np.zeros((setting.experiments, spec.episodes)) for f in FIELDS}
     children = np.random.SeedSequence(setting.seed).spawn(setting.experiments)
@@ -204,6 +233,8 @@ def run_one(variant: str, setting: Setting, threshold: float) -> dict[str, np.nd
             pi_q_fix = pi_q.copy()
             pi_q_fix[P] = 0.0
             pi_q_fix[P, best_P] = 1.0
+            pi_q_via = pi_q_fix.copy()
+            pi_q_via[via] = pi_opt[via]
             row_out = {
                 "visit_P": visited, "advice_P": given,
                 "reject_rate_P": rejected / given if given else np.nan,
@@ -220,11 +251,45 @@ def run_one(variant: str, setting: Setting, threshold: float) -> dict[str, np.nd
                 "exp_return_fixOther": er_other, "cost_P_alone": optimum - er_other,
                 "exp_return_Q_fixP": expected_return(env, pi_q_fix),
                 "q_opt_other": float(np.mean([greedy_q[o] in optimal[o] for o in others])),
+                "q_opt_via_P": float(np.mean([greedy_q[o] in optimal[o] for o in via]))
+                if via else np.nan,
+                "q_opt_not_via_P": float(np.mean([greedy_q[o] in optimal[o] for o in not_via])),
+                "exp_return_Q_fixViaP": expected_return(env, pi_q_via),
                 "reject_rate_other": rejected_other / given_other if given_other else np.nan,
             }
             for f, val in row_out.items():
                 out[f][k, e] = val
     return out
+
+
+def settled(curves: np.ndarray, threshold: float) -> np.ndarray:
+    """Per experiment, the first episode (1-based) from which the curve stays >= threshold to
+    the end of the budget; episodes + 1 if its last point is below."""
+    below = curves < threshold
+    n_ep = curves.shape[1]
+    last_below = n_ep - 1 - np.argmax(below[:, ::-1], axis=1)  # index of the last miss
+    return np.where(below.any(axis=1), last_below + 2, 1).astype(np.int64)
+
+
+def rmax_split(out: dict[str, np.ndarray], per_exp: dict[str, np.ndarray],
+               advice_episodes: int) -> dict[str, dict[str, float]]:
+    """Experiments grouped by R_max(P, wrong) being a goal return after the advice episodes."""
+    if advice_episodes == 0 or np.isnan(out["t_h_wrong"]).all():
+        return {}  # policy-only: no advice, no R_max
+    goal = out["rmax_wrong_pos"][:, advice_episodes - 1] > 0
+    full_tq = np.flatnonzero(out["t_q"].mean(axis=0) >= 1.0)
+    stop = int(full_tq[0]) if len(full_tq) else out["t_q"].shape[1]
+    window = slice(advice_episodes, max(stop, advice_episodes + 1))
+    groups: dict[str, dict[str, float]] = {}
+    for name, mask in (("goal", goal), ("not goal", ~goal)):
+        if not mask.any():
+            continue
+        g: dict[str, float] = {"n": int(mask.sum())}
+        for f in (*CONV_CURVES[:3], "settled_fixOther"):
+            g[f] = float(np.median(per_exp[f][mask]))
+        g["p_wrong_eval"] = float(out["p_wrong_eval"][mask, window].mean())
+        groups[name] = g
+    return groups
 
 
 def main() -> None:
@@ -246,7 +311,8 @@ def main() -> None:
     threshold = convergence_threshold(optimal_expected_return(env.tables), 0.9)
     costs = cost_curve(layout_setting, threshold)
     result["layout"] = {"cost_curve": costs, "threshold": threshold}
-    print(f"# layout {args.layout or 'default'}: optimum "
+    print(f"# layout {args.layout or 'default'}: start states whose optimal path passes P: "
+          f"{states_via_P(env, build_world(layout_setting)[1])}; optimum "
           f"{optimal_expected_return(env.tables):.2f}, threshold {threshold:.2f}; expected "
           f"return of the optimal policy with '{args.wrong_action}' at P with probability p: "
           + ", ".join(f"{p:g}: {r:.2f}" for p, r in costs["returns"].items())
@@ -261,27 +327,35 @@ def main() -> None:
                 warnings.simplefilter("ignore", RuntimeWarning)
                 means = {f: np.nanmean(v, axis=0) for f, v in out.items()}
             per_exp = {f: episodes_to_convergence(out[f], threshold, WINDOW) for f in CONV_CURVES}
+            per_exp["settled_fixOther"] = settled(out["exp_return_fixOther"], threshold)
             conv_all[variant] = per_exp
             conv = {f: float(np.median(v)) for f, v in per_exp.items()}
+            split = rmax_split(out, per_exp, setting.advice_episodes)
             entry: dict[str, Any] = {f: m.tolist() for f, m in means.items()}
             entry["median_convergence"] = conv
             entry["convergence"] = {f: v.tolist() for f, v in per_exp.items()}
+            entry["split"] = split
             result.setdefault(f"seed{seed}", {})[variant] = entry
             print(f"\n# seed {seed} {variant} (threshold {threshold:.2f}); noise-free median "
                   "episodes to convergence: "
-                  + ", ".join(f"{f} {conv[f]:g}" for f in CONV_CURVES) + "; after episode:")
+                  + ", ".join(f"{f} {conv[f]:g}" for f in conv) + "; after episode:")
             print("field               " + " ".join(f"{e:>6}" for e in args.episodes))
             for f in FIELDS:
                 vals = " ".join(f"{means[f][e - 1]:6.2f}" for e in args.episodes)
                 print(f"{f:<19} {vals}")
+            for group, g in split.items():
+                print(f"R_max(P, wrong) {group}: {g['n']} experiments, noise-free median "
+                      + ", ".join(f"{f} {g[f]:g}" for f in (*CONV_CURVES[:3], "settled_fixOther"))
+                      + f"; P(wrong at P) in evaluation {g['p_wrong_eval']:.2f}")
         if len(conv_all) > 1:
+            curves = (*CONV_CURVES, "settled_fixOther")
             tests = {f: group_statistics({v: c[f] for v, c in conv_all.items()})["posthoc_conover"]
-                     for f in CONV_CURVES}
+                     for f in curves}
             result[f"seed{seed}"]["conover"] = tests
             names = list(conv_all)
             print(f"\n# seed {seed}: Conover p between the variants' noise-free episodes to "
                   "convergence")
-            for f in CONV_CURVES:
+            for f in curves:
                 pairs = ", ".join(f"{a}-{b} {tests[f][a][b]:.3g}"
                                   for i, a in enumerate(names) for b in names[i + 1:])
                 print(f"{f:<19} {pairs}")

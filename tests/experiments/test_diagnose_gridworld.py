@@ -93,3 +93,18 @@ def test_counterfactuals_and_the_cost_of_a_wrong_action_at_P() -> None:
     # T-SC follows the advice module with 1 - t_q: in the first episodes t_q = 0 and P's
     # action is the advised 'up' whenever 'up' was advised at P, so P alone costs then
     assert out["cost_P_alone"][:, 10].max() > 0
+    # the shipped layout: only the cell below P (row 3, column 1) goes through P optimally
+    assert diag.states_via_P(env, teacher) == [16]
+    assert set(np.unique(out["q_opt_via_P"])) <= {0.0, 1.0}  # one state
+    assert (out["exp_return_Q_fixViaP"] <= optimum + 1e-9).all()
+    per_exp = {f: np.arange(2) + 1 for f in (*diag.CONV_CURVES, "settled_fixOther")}
+    split = diag.rmax_split(out, per_exp, setting.advice_episodes)
+    assert sum(g["n"] for g in split.values()) == 2
+    assert diag.rmax_split(diag.run_one("policy", setting, thr), per_exp, 20) == {}
+
+
+def test_settled_is_the_episode_from_which_a_curve_stays_above() -> None:
+    diag = _load()
+    curves = np.array([[90.0, 80, 90, 90], [80.0, 80, 80, 80], [90.0, 90, 90, 90],
+                       [90.0, 90, 90, 80]])
+    np.testing.assert_array_equal(diag.settled(curves, 87.5), [3, 5, 1, 5])
