@@ -467,6 +467,7 @@ function setStatus(status) {
     state.unacked = null;
     clearTimeout(state.pictureTimer);
     clearNotice("rejected", "timeout");
+    $("run-note").hidden = true; // "please watch" and the like are about a run now over
     clearOptions("The session is over. Thank you for your help!");
     setPhase("over");
   } else if (status === "running") {

@@ -193,6 +193,44 @@ def test_tablet_reconnects_to_a_restarted_server(stack: Stack, browser: Any) -> 
     ctx.close()
 
 
+#: Every visible thing a participant can tap on the page, with its size in CSS px.
+TARGETS = """() => [...document.querySelectorAll('button, summary, a[href], input, select')]
+  .filter((n) => n.offsetParent !== null)
+  .map((n) => { const r = n.getBoundingClientRect();
+                return [n.id || n.dataset.action || n.tagName, Math.round(r.width),
+                        Math.round(r.height)]; })"""
+
+
+def small_targets(page: Any) -> list[Any]:
+    """Tap targets under 44 x 44 CSS px (WCAG 2.5.5's size, and the options' own)."""
+    return [t for t in page.evaluate(TARGETS) if t[1] < 44 or t[2] < 44]
+
+
+def test_touch_targets_are_44_px_and_the_run_note_ends_with_the_session(
+        stack: Stack, browser: Any) -> None:
+    """Whatever the participant taps is at least 44 px (the folded "Instructions" were 21 px
+    tall), and a run's note ("please watch" and the like) does not outlive the session."""
+    session = stack.new_session("P-targets", "ex2", seed=2)
+    ctx, tab, errors = open_tablet(browser, session["tablet_url"])
+    assert tab.locator("#instructions-box summary").is_visible()
+    assert small_targets(tab) == []
+    stack.api("POST", f"/api/sessions/{session['id']}/start")
+    tablet = Tablet(tab, stack, session["id"])
+    assert tablet.wait_choosing()
+    assert tab.locator("#run-note").is_visible()  # Ex.2's familiarisation run says what it is
+    assert tab.get_attribute("#instructions-box", "open") is None  # folded once running
+    targets = tab.evaluate(TARGETS)
+    assert "SUMMARY" in [t[0] for t in targets] and len(targets) > 2, targets
+    assert small_targets(tab) == []
+    stack.api("POST", f"/api/sessions/{session['id']}/stop")
+    tab.wait_for_function(f"{PHASE} === 'over'")
+    assert tab.locator("#run-note").is_hidden()
+    assert "over" in tab.inner_text("#prompt").lower()
+    screenshot(tab, "tablet-over", TABLET_SIZE)
+    assert not errors, errors
+    ctx.close()
+
+
 # --- whole sessions on the pybullet stack: the picture of the moment, labelled boxes ----------
 AXE = Path(__file__).resolve().parent / "vendor" / "axe.min.js"
 
