@@ -387,13 +387,16 @@ def list_events(db: Session, *, session_id: str, after_seq: int = 0, limit: int 
 
 
 def latest_events(db: Session, *, session_id: str, n: int = 200,
-                  skip_topics: Iterable[str] = ()) -> list[Event]:
-    """The last ``n`` events of a session (none of ``skip_topics``), in seq order (a dashboard's
-    replay on connect)."""
+                  skip_topics: Iterable[str] = (),
+                  topics: Iterable[str] | None = None) -> list[Event]:
+    """The last ``n`` events of a session (none of ``skip_topics``; only ``topics`` if given),
+    in seq order (a dashboard's replay on connect, a resume's handover)."""
     query = select(Event).where(Event.session_id == session_id)
     skip = list(skip_topics)
     if skip:
         query = query.where(Event.topic.not_in(skip))
+    if topics is not None:
+        query = query.where(Event.topic.in_(list(topics)))
     query = query.order_by(Event.seq.desc()).limit(max(0, int(n)))
     return list(reversed(list(db.scalars(query))))
 

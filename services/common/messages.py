@@ -118,11 +118,22 @@ class Control(Message):
     replaces_learner: str | None = Field(default=None, max_length=128)
     """With ``resume``: the learner that served the session before and is gone. ``learner``
     takes the session over with empty tables (Q, H and trust start anew): analysis must know."""
+    handover: Handover | None = None
+    """With ``resume``: the step the session's robot waits on, from the record (the study
+    server sets it on every resume). A learner that does not hold the session (restarted, or
+    taking it over from a dead one) takes it up from here: the robot does not send its state
+    again, and a pending advice request is answered under its own id. Ignored by a learner
+    that holds the session, and by every other service."""
 
     @model_validator(mode="after")
     def _start_needs_protocol(self) -> Control:
         if self.command == "start" and not self.protocol:
             raise ValueError("command 'start' needs a protocol")
+        if self.handover is not None:
+            if self.command != "resume":
+                raise ValueError("only a resume carries a handover")
+            if self.handover.state.session_id != self.session_id:
+                raise ValueError("the handover is of another session")
         return self
 
 
@@ -358,6 +369,37 @@ def _check_options(ids: list[int], names: list[str], ids_name: str, names_name: 
     if names and len(names) != len(ids):
         raise ValueError(f"{names_name} has {len(names)} entries for {len(ids)} {ids_name}")
 
+
+class Handover(BaseModel):
+    """What a learner needs to take up a session at the step its robot waits on (a resume's
+    ``Control.handover``): the last recorded ``state`` no action answered, the advice request
+    pending for it, and the advice (and its certainty) given while no learner was alive."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True, allow_inf_nan=False)
+    state: State
+    request: AdviceRequest | None = None
+    """The advice request asked for ``state`` and not answered by an action: the learner
+    that takes the session up answers this one (same ``request_id``) instead of asking anew."""
+    advice: Advice | None = None
+    """Advice recorded for ``request`` while no learner was alive to act on it."""
+    certainty: Certainty | None = None
+    """cue_fusion's certainty of ``advice``, if it was recorded."""
+
+    @model_validator(mode="after")
+    def _parts_agree(self) -> Handover:
+        s, r = self.state, self.request
+        if r is not None and (r.session_id, r.episode, r.step, r.state_id) != (
+                s.session_id, s.episode, s.step, s.state_id):
+            raise ValueError("the handover's request is not for its state")
+        for part in (self.advice, self.certainty):
+            if part is None:
+                continue
+            if r is None or (part.session_id, part.request_id) != (r.session_id, r.request_id):
+                raise ValueError("the handover's advice / certainty is not for its request")
+        return self
+
+
+Control.model_rebuild()
 
 #: One topic -> one payload model.
 TOPIC_MODELS: dict[Topic, type[Message]] = {

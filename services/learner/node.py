@@ -151,13 +151,16 @@ class LearnerNode:
             return []
         ls = self.sessions.get(sid)
         if ls is None and c.command == "resume" and c.protocol:
-            # Re-attach after a learner restart: the session is made afresh (empty tables);
-            # robot_sim answers the same resume by publishing its current state again.
+            # Re-attach after a learner restart or a take-over: the session is made afresh
+            # (empty tables) and taken up at the step of the resume's handover (the robot
+            # does not send its state again); without one it waits for the robot's next state.
             self._start(sid, c)
             log.warning("session %s re-attached by resume%s: its tables start empty", sid,
                         f" (taken over from learner {c.replaces_learner})"
                         if c.replaces_learner else "")
-            return []
+            if c.handover is None:
+                return []
+            return self.sessions[sid].take_up(c.handover, now)
         if ls is None:
             raise Rejected("unknown_session", f"{c.command} for unknown session {sid!r}")
         if sid in self.held_for_recorder and c.command in ("pause", "resume"):

@@ -17,6 +17,7 @@ from services.common.messages import (
     Advice,
     AdviceRequest,
     Certainty,
+    Handover,
     Message,
     Rejected,
     State,
@@ -264,6 +265,23 @@ class LearnerSession:
                            q=q.tolist(), h=self.agent.H.tolist(),
                            trust=self.trust_message(self.agent.episode).trust,
                            t_q=self.agent.t_q, variant=self.config.variant)
+
+    def take_up(self, h: Handover, now_ms: float) -> list[Message]:
+        """Take the session up at the step its robot waits on (a resume's handover, for a
+        learner that did not hold the session): no ``state`` is sent again. A pending request
+        is answered under its own id: asked again on the tablet, or, with advice given while
+        no learner was alive, acted on now (after the certainty wait, as any advice)."""
+        state = h.state
+        self._ensure(state.state_id, state.actions)
+        self.last_state, self.pending, self.last_action = state, None, None
+        if h.request is None:
+            return [] if self.paused else self._decide_or_ask(state, now_ms)
+        self.pending = _Pending(h.request, self._advice_deadline(now_ms))
+        if h.certainty is not None:
+            self.certainties[h.request.request_id] = h.certainty
+        if h.advice is not None:
+            return self._on_advice(h.advice, now_ms)
+        return [] if self.paused else [h.request]
 
     def pause(self) -> None:
         self.paused = True

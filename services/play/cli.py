@@ -137,8 +137,9 @@ def run_play(args: argparse.Namespace) -> int:
                 payload = {**event.payload, "session_id": target}
                 if event.topic == Topic.CONTROL.value:
                     # the recorded run's owners (its booth, its learner) are not this stack's:
-                    # the replayed controls go to the instances of the default stack
-                    for owner in ("station", "learner", "replaces_learner"):
+                    # the replayed controls go to the instances of the default stack (and the
+                    # replay sends the recorded states themselves: no handover)
+                    for owner in ("station", "learner", "replaces_learner", "handover"):
                         payload.pop(owner, None)
                 try:
                     message = model_for(event.topic).model_validate(payload)

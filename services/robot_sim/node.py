@@ -167,10 +167,9 @@ class RobotSimNode:
             elif msg.command == "pause":
                 rs.pause()
             else:
-                out = rs.resume(now)
-                if is_reattach(msg) and not out and not rs.finished and not rs.scheduled:
-                    out = rs.announce()  # a restarted learner needs the state again
-                return out
+                # A learner that lost the session takes it up from the resume's handover
+                # (Control.handover): the state is not sent again (one per step in the record).
+                return rs.resume(now)
             return []
         if isinstance(msg, Action):
             rs = self.sessions.get(sid)

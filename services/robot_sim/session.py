@@ -369,5 +369,7 @@ def _quality(rs: RobotSimSettings) -> int:
 
 
 def is_reattach(c: Control) -> bool:
-    """A ``resume`` carrying the session's protocol re-attaches a restarted learner."""
+    """A ``resume`` carrying the session's protocol re-attaches a service that lost the
+    session: a restarted robot_sim (at ``episode``), a restarted or new learner (at the
+    ``handover``)."""
     return c.command == "resume" and bool(c.protocol)

@@ -213,8 +213,8 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     advice = [p for _, t, p in rows if t == "advice"]
     assert [(a["request_id"], a["action"]) for a in advice] == \
         [(r, a) for r, a, _ in tablet.taps]
-    # Every step that asked was answered by a tap (after the resume the learner re-asks the
-    # step with a new request, which supersedes the one shown before the pause).
+    # Every step that asked was answered by a tap (after the resume the learner asks the
+    # pending request again, under its own id: the robot sends no state again).
     asked = {p["request_id"]: (p["episode"], p["step"]) for _, t, p in rows
              if t == "advice_request"}
     assert {r for r, _, _ in tablet.taps} <= set(asked)

@@ -11,7 +11,7 @@ import zenoh
 
 from services.common import bus
 from services.common.keys import Topic, build_key, build_tables_key, new_session_id
-from services.common.messages import Action, Advice, AdviceRequest, State
+from services.common.messages import Action, Advice, AdviceRequest, Handover, State
 from services.common.polling import wait_until
 
 from .conftest import Lab, Recorder, ServiceProc
@@ -209,14 +209,16 @@ def test_sigkill_learner_then_reattach_continues_the_session(lab: Lab,
                                                              router: zenoh.Session) -> None:
     """A restarted learner has lost its tables; `resume` with the session's protocol re-attaches.
 
-    The experimenter (dashboard) sends ``resume`` with the start's protocol / variant / seed:
-    the new learner creates the session afresh and robot_sim, not paused, answers that resume
-    by publishing its current state again, so the episode goes on where the robot is.
+    The experimenter (dashboard) sends ``resume`` with the start's protocol / variant / seed and
+    the handover the study server builds from the record: the step the robot waits on and its
+    pending request. The new learner creates the session afresh and answers that request under
+    its own id; robot_sim sends no state again, so the record has one state per step.
     """
     z, procs = start_stack(lab)
     sid, rec, tablet = start_session(lab, z)
     tablet.answer()
     before = tablet.answer()
+    state, req = tablet.pending()  # the next step, asked: the learner dies before its answer
     procs["learner"].kill()
     wait_until(lambda: not lab.alive(z, "learner"), 10, interval=0.1, what="learner token gone")
     assert procs["robot_sim"].alive() and procs["cue_fusion"].alive()
@@ -225,15 +227,18 @@ def test_sigkill_learner_then_reattach_continues_the_session(lab: Lab,
     lab.wait_alive(z, "learner")
     wait_until(lambda: procs["learner"].log().count("cue_fusion available") >= 2, 15, interval=0.05,
                what="the new learner seeing cue_fusion")
-    tablet.ignore_pending()
-    lab.control(z, sid, "resume", protocol="ex1a", variant="lunaa-bcr", seed=0)
+    lab.control(z, sid, "resume", protocol="ex1a", variant="lunaa-bcr", seed=0,
+                handover=Handover(state=state, request=req))
     a = tablet.answer(15)
-    # the robot's position was kept: the decision is for the step after the last one
-    assert (a.episode, a.step) > (before.episode, before.step)
-    assert a.source == "advice"
+    # the robot's position was kept: the pending request is decided, under its own id
+    assert (a.request_id, a.episode, a.step) == (req.request_id, state.episode, state.step)
+    assert (a.episode, a.step) > (before.episode, before.step) and a.source == "advice"
     wait_until(lambda: any(t.step == a.step and t.episode == a.episode
                            for t in rec.of("transition")), 10, "the robot executing it",
                interval=0.05)
+    tablet.answer()  # and the session goes on
+    steps = [(s.episode, s.step) for s in rec.of("state")]
+    assert len(steps) == len(set(steps)), steps
 
 
 def test_router_restart_services_reconnect(lab: Lab) -> None:

@@ -7,9 +7,11 @@ tailing its own OpenFace CSV (written live by the test: booth-a's frames are num
 1,000,000, booth-b's from 1); ``compute`` two learners. Each namespace is joined to the bridge
 by a veth pair, with a 10.77.0.x address only inside these namespaces. Two tablets (WebSocket
 clients, from a thread inside ``lab``) run two Ex.1A sessions at once, one per booth.
-Shown: one ``state`` per (episode, step) and one ``action`` per request; no face frame of
-booth-a in session B; after a SIGKILL of session A's learner and a resume, A finishes on the
-other learner; after a SIGKILL of booth-a's robot, session B is untouched.
+Shown: one ``state`` per (episode, step) and one ``action`` per request and per state, across
+the take-over too; no face frame of booth-a in session B; after a SIGKILL of session A's learner
+(with an advice request pending) and a resume, A finishes on the other learner, which answers
+that request under its own id (the resume's handover); after a SIGKILL of booth-a's robot,
+session B is untouched.
 """
 
 from __future__ import annotations
@@ -186,7 +188,9 @@ def choose(frame: dict[str, Any]) -> int:
 
 class Tablet:
     """A participant's tablet (WebSocket client) answering every advice request at once,
-    except the one ``hold`` picks: that one waits for ``release`` (None: never answered)."""
+    except the one ``hold`` picks: that one waits for ``release`` (None: until the session runs
+    again after a pause, as the page gives its options back then; meanwhile its learner is
+    killed and the resume hands the session, and that request, to the other learner)."""
 
     def __init__(self, lab: ThreadPoolExecutor, join_code: str,
                  hold: Callable[[dict[str, Any]], bool]) -> None:
@@ -201,22 +205,33 @@ class Tablet:
         self.thread.start()
 
     def _run(self) -> None:
+        held: dict[str, Any] | None = None
+        paused = False
         with contextlib.suppress(Exception):  # the socket closes at the end
             while True:
                 f = json.loads(self.ws.recv())
+                if f.get("type") == "status" and held is not None:
+                    paused = paused or f["status"] == "paused"
+                    if paused and f["status"] == "running":  # the options are given back
+                        self._advise(held)
+                        held = None
+                    continue
                 if f.get("type") != "advice_request" or f["request_id"] == self.held_request:
                     continue
                 if not self.held.is_set() and self.hold(f):
                     self.held_request = f["request_id"]
                     self.held.set()
                     if self.release is None:
-                        continue  # never answered (its learner dies)
+                        held = f  # answered once the session runs again after a pause
+                        continue
                     self.release.wait()
-                now = time.time() * 1e3
-                self.ws.send(json.dumps({"type": "advice", "request_id": f["request_id"],
-                                         "action": choose(f), "response_time_ms": 800.0,
-                                         "options_shown_at_ms": now - 800.0,
-                                         "client_sent_at_ms": now}))
+                self._advise(f)
+
+    def _advise(self, f: dict[str, Any]) -> None:
+        now = time.time() * 1e3
+        self.ws.send(json.dumps({"type": "advice", "request_id": f["request_id"],
+                                 "action": choose(f), "response_time_ms": 800.0,
+                                 "options_shown_at_ms": now - 800.0, "client_sent_at_ms": now}))
 
     def close(self) -> None:
         self.ws.close()
@@ -299,6 +314,7 @@ def test_two_booths_two_learners_across_hosts(hosts: Hosts, tmp_path: Path) -> N
 
         # session A's learner dies while A waits for advice; pause, resume: the other takes it
         wait_until(tab_a.held.is_set, 60, "session A to reach episode 2")
+        held_a = tab_a.held_request
         name_a = next(n for n in ("learner-1", "learner-2")
                       if str(hosts.procs[n].pid) in learner_a)
         hosts.kill(name_a)
@@ -317,23 +333,22 @@ def test_two_booths_two_learners_across_hosts(hosts: Hosts, tmp_path: Path) -> N
         wait_until(lambda: api("GET", f"/api/sessions/{b}").json()["status"] == "finished", 120,
                    "session B to finish")
 
-        # --- the record ---------------------------------------------------------------------
-        for sid, resumed in ((a, True), (b, False)):
+        # --- the record: one state per step, one action per request, across the take-over -
+        for sid in (a, b):
             states = Counter((s["episode"], s["step"]) for s in events(api, sid, "state"))
-            twice = {k: n for k, n in states.items() if n > 1}
-            if resumed:  # the robot sends its current state again for the new learner, once
-                assert len(twice) == 1 and set(twice.values()) == {2}, twice
-            else:
-                assert not twice, twice
+            assert not {k: n for k, n in states.items() if n > 1}, states
             assert max(e for e, _ in states) == 19  # all 20 episodes of Ex.1A
-            requests = [r["request_id"] for r in events(api, sid, "advice_request")]
-            acted = Counter(x["request_id"] for x in events(api, sid, "action")
-                            if x["request_id"] is not None)
-            assert all(n == 1 for n in acted.values()), acted
-            unanswered = [r for r in requests if r not in acted]
-            # only the request pending when its learner was killed got no action
-            assert unanswered == ([tab_a.held_request] if resumed else []), unanswered
-            assert set(acted) <= set(requests)
+            requests = {r["request_id"] for r in events(api, sid, "advice_request")}
+            actions = events(api, sid, "action")
+            acted = Counter(x["request_id"] for x in actions if x["request_id"] is not None)
+            assert set(acted) == requests and set(acted.values()) == {1}, acted
+            # and every state the robot entered was decided once (none left, none twice)
+            steps = Counter((x["episode"], x["step"]) for x in actions)
+            assert steps == states, set(steps) ^ set(states)
+        # the request pending when A's learner was killed: handed over by the resume and acted
+        # on by the other learner under its own id
+        (resume,) = [c for c in events(api, a, "control") if c.get("handover")]
+        assert resume["handover"]["request"]["request_id"] == held_a
         frames_a = [f["frame"] for f in events(api, a, "face_aus")]
         frames_b = [f["frame"] for f in events(api, b, "face_aus")]
         assert frames_a and frames_b, "each session's advice windows took its booth's frames"

@@ -10,6 +10,8 @@ from services.common.messages import (
     Advice,
     AdviceRequest,
     Certainty,
+    Control,
+    Handover,
     Rejected,
     State,
     Transition,
@@ -189,3 +191,46 @@ def test_ids_beyond_the_task_are_refused_and_tables_do_not_grow() -> None:
         ls.handle(Transition(session_id=SID, episode=0, step=0, state_id=11, action=act.action,
                              reward=0, next_state_id=12, done=False), 1.0)
     assert info.value.reason == "state_out_of_range" and ls.agent.Q.shape == (12, 5)
+
+
+def test_take_up_a_handed_over_step_without_the_state_again() -> None:
+    """A learner taking a session over (a resume's handover) decides the step the robot waits
+    on: the pending request is asked again under its own id and answered once; the advice
+    given while no learner was alive is acted on at once; a step never asked is asked."""
+    st = state(episode=0, step=2, s=1)
+    req = AdviceRequest(session_id=SID, request_id="r-old", state_id=1, options=[0, 1, 2],
+                        episode=0, step=2)
+    ls = session()
+    assert ls.take_up(Handover(state=st, request=req), 0.0) == [req]  # the same request
+    (act,) = ls.handle(Advice(session_id=SID, request_id="r-old", action=2,
+                              response_time_ms=900), 5.0) + ls.tick(200.0)
+    assert (act.request_id, act.episode, act.step, act.action) == ("r-old", 0, 2, 2)
+    with pytest.raises(Rejected, match="stale_request"):  # one action per request
+        ls.handle(Advice(session_id=SID, request_id="r-old", action=1, response_time_ms=9), 6.0)
+
+    given = Advice(session_id=SID, request_id="r-old", action=1, response_time_ms=700)
+    certainty = Certainty(session_id=SID, request_id="r-old", b_i=0.4, pool="rt_only")
+    (act,) = session().take_up(Handover(state=st, request=req, advice=given,
+                                        certainty=certainty), 0.0)
+    assert (act.request_id, act.advised_action, act.b_i, act.b_i_source) == (
+        "r-old", 1, 0.4, "cue_fusion")
+
+    (asked,) = session().take_up(Handover(state=st), 0.0)
+    assert isinstance(asked, AdviceRequest) and (asked.episode, asked.step) == (0, 2)
+    (alone,) = session(advice_episodes=0).take_up(Handover(state=st), 0.0)
+    assert isinstance(alone, Action) and alone.request_id is None
+
+
+def test_a_handover_must_agree_with_itself() -> None:
+    st = state(episode=0, step=2, s=1)
+    other = AdviceRequest(session_id=SID, request_id="r", state_id=1, options=[0, 1, 2],
+                          episode=0, step=3)
+    with pytest.raises(ValueError, match="not for its state"):
+        Handover(state=st, request=other)
+    with pytest.raises(ValueError, match="not for its request"):
+        Handover(state=st, advice=Advice(session_id=SID, request_id="r", action=0,
+                                         response_time_ms=1))
+    with pytest.raises(ValueError, match="only a resume"):
+        Control(session_id=SID, command="pause", handover=Handover(state=st))
+    with pytest.raises(ValueError, match="another session"):
+        Control(session_id="s-other", command="resume", handover=Handover(state=st))

@@ -274,6 +274,21 @@ def test_pause_holds_the_action_until_resume_then_stop(node: rn.RobotSimNode,
     s.close()
 
 
+def test_a_resume_sends_no_state_again(node: rn.RobotSimNode, z: zenoh.Session) -> None:
+    """The study server's resume (protocol, episode, the handover for a learner that lost the
+    session) leaves the robot waiting: its state is not sent again, one per step."""
+    s = Session(z, "s-once")
+    st = s.start("ex1a")
+    s.control("pause")
+    wait_until(lambda: node.sessions["s-once"].paused, what="paused")
+    bus.send(z, Control(session_id="s-once", command="resume", protocol="ex1a", episode=0))
+    wait_until(lambda: not node.sessions["s-once"].paused, what="resumed")
+    s.act(GO_TO_OBJECT, st)  # its transition follows anything the resume had made the robot send
+    assert [(m.episode, m.step) for m in s.of(State)] == [(0, 0), (0, 1)]
+    s.control("stop")
+    s.close()
+
+
 def test_truncation_ends_the_episode(node: rn.RobotSimNode, z: zenoh.Session) -> None:
     s = Session(z, "s-trunc")
     s.start("tiny")

@@ -15,7 +15,15 @@ from sqlalchemy import text
 
 from services.common import bus
 from services.common.keys import session_wildcard
-from services.common.messages import AdviceRequest, CameraFrame, Control, FaceAUs, State
+from services.common.messages import (
+    Advice,
+    AdviceRequest,
+    CameraFrame,
+    Control,
+    FaceAUs,
+    Handover,
+    State,
+)
 from services.study_server.config import ServerSettings
 from storage.db import make_engine
 
@@ -177,17 +185,29 @@ def test_control_is_published_on_zenoh_and_follows_the_status(api: httpx.Client,
         assert (c.session_id, c.protocol, c.seed, c.participant_id) == (s["id"], "ex2", 3,
                                                                         "P-control")
         assert api.post(f"/api/sessions/{s['id']}/start").status_code == 409
-        # the robot's last recorded state: a resume names its episode (robot_sim re-attach)
+        # the robot's last recorded state: a resume names its episode (robot_sim re-attach),
+        # and hands it over with its pending request and the advice given for it (a learner
+        # that lost the session takes it up there)
         publish_when_recorded(peer, State(session_id=s["id"], episode=2, step=1, state_id=3,
                                           actions=[0, 1]))
-        wait_until(lambda: api.get(f"/api/sessions/{s['id']}/events",
-                                   params={"topic": "state"}).json(), what="the state recorded")
+        publish_when_recorded(peer, AdviceRequest(session_id=s["id"], request_id="r-pend",
+                                                  state_id=3, options=[0, 1], episode=2, step=1))
+        publish_when_recorded(peer, Advice(session_id=s["id"], request_id="r-pend", action=1,
+                                           response_time_ms=900))
+        wait_until(lambda: len(api.get(f"/api/sessions/{s['id']}/events", params={
+            "topic": ["state", "advice_request", "advice"]}).json()) == 3, what="3 recorded")
         for cmd, status in (("pause", "paused"), ("resume", "running"), ("stop", "stopped")):
             r = api.post(f"/api/sessions/{s['id']}/{cmd}")
             assert r.status_code == 200 and r.json()["status"] == status
             c = seen.get()
-            assert c.command == cmd  # type: ignore[attr-defined]
-            assert c.episode == (2 if cmd == "resume" else None)  # type: ignore[attr-defined]
+            assert isinstance(c, Control) and c.command == cmd
+            assert c.episode == (2 if cmd == "resume" else None)
+            h = c.handover
+            assert (h is not None) == (cmd == "resume")
+            if h is not None:
+                assert (h.state.episode, h.state.step, h.state.state_id) == (2, 1, 3)
+                assert h.request is not None and h.request.request_id == "r-pend"
+                assert h.advice is not None and h.advice.action == 1 and h.certainty is None
         r = api.post(f"/api/sessions/{s['id']}/resume")
         assert r.status_code == 409 and "stopped" in r.json()["detail"]
         assert r.json()["code"] == "status_conflict"
@@ -201,6 +221,27 @@ def test_control_is_published_on_zenoh_and_follows_the_status(api: httpx.Client,
         assert [e["payload"]["command"] for e in events] == ["start", "pause", "resume", "stop"]
     finally:
         seen.close()
+
+
+def test_a_handover_is_the_step_no_action_answered() -> None:
+    """The resume's handover from the recorded events: none once an action answered the last
+    state; the last request of that step (recorded before or after the state), its advice."""
+    from services.study_server.api.routes.sessions import _handover
+
+    st = State(session_id="s-h", episode=1, step=2, state_id=4, actions=[0, 2])
+
+    def req(rid: str, step: int = 2) -> dict[str, object]:
+        return AdviceRequest(session_id="s-h", request_id=rid, state_id=4, options=[0, 2],
+                             episode=1, step=step).model_dump(mode="json")
+
+    act = {"session_id": "s-h", "episode": 1, "step": 2, "state_id": 4, "action": 2}
+    assert _handover(st, [("advice_request", req("r1")), ("action", act)]) is None
+    assert _handover(st, []) == Handover(state=st)
+    h = _handover(st, [("advice_request", req("r0", step=1)), ("advice_request", req("r1")),
+                       ("advice", {"session_id": "s-h", "request_id": "r0", "action": 0,
+                                   "response_time_ms": 5})])
+    assert h is not None and h.request is not None and h.request.request_id == "r1"
+    assert h.advice is None  # r0's advice is not r1's
 
 
 def test_events_and_exports(api: httpx.Client, peer: zenoh.Session) -> None:
