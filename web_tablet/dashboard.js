@@ -419,6 +419,12 @@ function watch(sessionId) {
       $("conn").dataset.state = kind;
       $("conn").textContent = text;
     },
+    // The session finished, or was started or paused elsewhere: its row and its buttons follow
+    // now, not at the next poll (a finished session kept its Pause and Stop for up to 3 s).
+    onStatus: (status) => {
+      const s = sessions.find((x) => x.id === sessionId);
+      if (s && s.status !== status) refresh();
+    },
   });
   const s = sessions.find((x) => x.id === sessionId);
   if (s) live.setStatus(s.status);

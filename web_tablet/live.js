@@ -41,7 +41,9 @@ function trustColour(t) {
 const ERROR_SHOWN_MS = 10000;
 
 export class LiveView {
-  constructor(sessionId, token, { conn }) {
+  /** ``conn(kind, text)`` shows the socket's state; ``onStatus(status)`` hears each status the
+   *  server sends (so the page's sessions table can follow at once, not at its next poll). */
+  constructor(sessionId, token, { conn, onStatus }) {
     this.sessionId = sessionId;
     this.lastSeq = 0;
     this.count = 0;
@@ -55,6 +57,7 @@ export class LiveView {
     this.pending = false;
     this.errorTimer = null;
     this.conn = conn;
+    this.onStatus = onStatus;
     $("live").hidden = false;
     $("live-title").textContent = sessionId;
     this.resetView();
@@ -127,6 +130,7 @@ export class LiveView {
     }
     if (f.type === "status") {
       this.setStatus(f.status);
+      if (f.status) this.onStatus?.(f.status);
       return;
     }
     if (f.type !== "event") return;
@@ -148,7 +152,10 @@ export class LiveView {
     (f.action_names || []).forEach((n, a) => this.optionNames.set(a, n));
     this.boxes = f.boxes || [];
     for (const e of f.episodes || []) this.plan.set(e.episode, e);
-    if (f.status) this.setStatus(f.status);
+    if (f.status) {
+      this.setStatus(f.status);
+      this.onStatus?.(f.status);
+    }
     this.schedule();
   }
 

@@ -470,3 +470,33 @@ def test_live_picture_fills_its_area_and_is_the_current_one(stack: Stack, browse
     assert not errors, errors
     tab_ctx.close()
     ctx.close()
+
+
+def test_the_sessions_row_follows_the_live_status_at_once(stack: Stack, browser: Any) -> None:
+    """A status the live socket hears (a start or stop from elsewhere, a session finishing)
+    updates the session's row and its buttons at once. The page's clock is paused, so its
+    3-s poll never runs: without the live socket's word the row kept the old status. (The
+    start comes while the socket's replay may still be read: that replay once sent the row's
+    status from before its events, and the page stayed "created".)"""
+    s = stack.new_session("P-row", "ex1a")
+    ctx = browser.new_context(viewport=DESKTOP_SIZE)
+    dash = ctx.new_page()
+    errors = page_errors(dash)
+    dash.clock.install()
+    dash.goto(f"{stack.base}/#token={TOKEN}")
+    row = dash.locator(f"#sessions tr[data-session-id='{s['id']}']")
+    row.locator("button.watch").click()
+    dash.wait_for_selector("#conn[data-state='online']")
+    # Python's clock takes seconds; from here on no timer of the page fires
+    dash.clock.pause_at(dash.evaluate("Date.now()") / 1000 + 1)
+    assert row.locator(".status").inner_text() == "created"
+    stack.api("POST", f"/api/sessions/{s['id']}/start")
+    row.locator(".status[data-status='running']").wait_for(timeout=10_000)
+    row.locator("button[data-command='pause']").wait_for()
+    assert dash.get_attribute("#live-status", "data-status") == "running"
+    stack.api("POST", f"/api/sessions/{s['id']}/stop")
+    row.locator(".status[data-status='stopped']").wait_for(timeout=10_000)
+    assert row.locator("button[data-command]").count() == 0
+    assert dash.get_attribute("#live-status", "data-status") == "stopped"
+    assert not errors, errors
+    ctx.close()

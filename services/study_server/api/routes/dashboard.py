@@ -63,6 +63,10 @@ def _replay(factory: Any, session_id: str, n: int,
                                     skip_topics=("camera",)) if n else []
         frames = [f for e in events for f in view.frames(e.seq, e.topic, e.payload)
                   if f["type"] == "event"]  # the replay ends in the row's status, sent first
+        # Read after the events: a control committed meanwhile (a start while this tab
+        # connects) is in the replay, so its status must be too; the row changes before its
+        # control is published. (It was read before them: the page kept "created".)
+        db.refresh(s)
         view.set_status(s.status)
         last = events[-1].seq if events else 0
         status = {"type": "status", "status": s.status, "last_seq": s.last_seq}
