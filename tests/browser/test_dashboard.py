@@ -490,10 +490,21 @@ def test_the_sessions_row_follows_the_live_status_at_once(stack: Stack, browser:
     # Python's clock takes seconds; from here on no timer of the page fires
     dash.clock.pause_at(dash.evaluate("Date.now()") / 1000 + 1)
     assert row.locator(".status").inner_text() == "created"
+    # The session id reads as one word (it broke after "s-"), and the picture's place is kept
+    # before the first picture (the facts under it jumped down when it came).
+    lines = dash.evaluate("(b) => { const r = document.createRange(); r.selectNodeContents(b); "
+                          "return r.getClientRects().length; }",
+                          row.locator("button.watch").element_handle())
+    assert lines == 1, lines
+    before = dash.locator("#live-camera-placeholder").bounding_box()
     stack.api("POST", f"/api/sessions/{s['id']}/start")
     row.locator(".status[data-status='running']").wait_for(timeout=10_000)
     row.locator("button[data-command='pause']").wait_for()
     assert dash.get_attribute("#live-status", "data-status") == "running"
+    dash.wait_for_selector("#live-camera:not([hidden])")
+    dash.wait_for_function("document.getElementById('live-camera').complete")
+    after = dash.locator("#live-camera").bounding_box()
+    assert before and after and abs(before["height"] - after["height"]) <= 2, (before, after)
     stack.api("POST", f"/api/sessions/{s['id']}/stop")
     row.locator(".status[data-status='stopped']").wait_for(timeout=10_000)
     assert row.locator("button[data-command]").count() == 0
