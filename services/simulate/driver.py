@@ -283,8 +283,12 @@ def _run_one(api: Any, cfg: SimConfig, index: int, zenoh_session: Any, lock: thr
         return api.call("GET", f"/api/sessions/{sid}")["status"] in ("finished", "stopped")
 
     advised = sum(1 for p in protocol.plan() if p.advice)
+    # the robot shows each action for at least its pace (1 s in the built-in protocols, as a
+    # lab's `lunaa up` runs them): --speed fast against such a stack waits for the robot too
     timeout = cfg.session_timeout_s or (120.0 + advised * protocol.max_steps_per_episode
-                                        * 12.0 * scale + n_episodes * 2.0)
+                                        * 12.0 * scale + n_episodes * 2.0
+                                        + n_episodes * protocol.max_steps_per_episode
+                                        * protocol.motion.action_pace_s)
     t0 = time.monotonic()
     try:
         tablet.connect()

@@ -75,17 +75,20 @@ def secure_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SecureSta
 
 def nss_home(home: Path, ca: Path | None) -> Path:
     """A ``$HOME`` whose NSS database (``.pki/nssdb``) trusts ``ca`` as an authority for web
-    sites (``None``: an empty database), as docs/SECURITY.md has a lab do on a Linux machine."""
+    sites, by docs/SECURITY.md's two commands for a Linux machine (``None``: the directory
+    only, as before a first Chromium run)."""
     certutil = shutil.which("certutil")
     if certutil is None:
         pytest.fail("certutil is absent: apt-get install libnss3-tools (.ci/run installs it)")
     db = home / ".pki" / "nssdb"
     db.mkdir(parents=True)
-    subprocess.run([certutil, "-d", f"sql:{db}", "-N", "--empty-password"], check=True,
-                   capture_output=True, timeout=60)
     if ca is not None:
         subprocess.run([certutil, "-d", f"sql:{db}", "-A", "-t", "C,,", "-n", "lunaa-lab-ca",
-                        "-i", str(ca)], check=True, capture_output=True, timeout=60)
+                        "-i", str(ca)], check=True, capture_output=True, timeout=60,
+                       stdin=subprocess.DEVNULL)
+        listed = subprocess.run([certutil, "-d", f"sql:{db}", "-L"], capture_output=True,
+                                text=True, timeout=60, stdin=subprocess.DEVNULL).stdout
+        assert "lunaa-lab-ca" in listed and "C,," in listed, listed
     return home
 
 
@@ -110,7 +113,7 @@ def trusting(secure_stack: SecureStack, browser: Any,
 
 def test_chromium_without_the_lab_ca_refuses_the_page(secure_stack: SecureStack, browser: Any,
                                                       tmp_path: Path) -> None:
-    """The control: the same launch whose NSS database lacks the CA gets a certificate error
+    """The control: the same launch whose NSS directory lacks the CA gets a certificate error
     (so the imported CA, not a lax browser, is what lets the secured session below through)."""
     from playwright.sync_api import Error as PlaywrightError
 
