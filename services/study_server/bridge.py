@@ -181,8 +181,14 @@ class Bridge:
 
     # --- out to Zenoh -----------------------------------------------------------------------
     def publish(self, message: Message) -> None:
-        """Publish a Control or Advice with its topic's QoS (reliable, express)."""
+        """Publish a Control or Advice with its topic's QoS (reliable, express); after a
+        session's ``stop`` its publishers are undeclared and what the bridge kept for it is
+        freed (200 sessions leave the server's memory as it was, tests/integration)."""
         self.pubs.send(message)
+        if isinstance(message, Control) and message.command == "stop":
+            self.pubs.forget(message.session_id)
+            with self._lock:
+                self._last_episode.pop(message.session_id, None)
 
     def claim_advice(self, session_id: str, request_id: str) -> bool:
         """True if this advice is new and must be published; False while the same request's
@@ -275,8 +281,10 @@ class Bridge:
                                                                    self.protocol_dir)
                 last = self._last_episode[session_id]
                 s = repo.get_session(db, session_id=session_id)
-                if last is None or episode < last or s is None or \
-                        s.status not in ("running", "paused"):
+                if s is None or s.status not in ("running", "paused"):
+                    self._last_episode.pop(session_id, None)  # a late episode: nothing to keep
+                    return
+                if last is None or episode < last:
                     return
                 s = repo.set_status(db, session_id=session_id, status="finished")
                 station, learner = s.station, s.learner
