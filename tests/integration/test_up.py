@@ -167,3 +167,83 @@ def test_up_stops_on_a_childs_configuration_error(tmp_path: Path) -> None:
 
 def _started_text(text: str) -> list[tuple[str, int]]:
     return [(m.group(1), int(m.group(2))) for m in STARTED.finditer(text)]
+
+
+def test_up_restarted_learner_takes_the_session_up_where_it_was(lab: Lab, tmp_path: Path) -> None:
+    """SIGKILL `lunaa up`'s learner while an advice request is pending: the supervisor restarts
+    it (a new instance), the experimenter pauses and resumes, and the new learner takes the
+    session over at that step. The robot sends no state again and the pending request is the
+    one answered: one state per (episode, step), one action per request, all the way to the
+    session's end."""
+    import httpx
+
+    from services.common.messages import AdviceRequest, State
+
+    from .test_lifecycle import ONE_OBJECT, right
+
+    (tmp_path / "one.yaml").write_text(ONE_OBJECT)
+    token = "up-restart-token-0123456789"
+    port = free_port()
+    log = tmp_path / "up.log"
+    argv = [sys.executable, "-m", "services.cli", "up", "--listen", lab.endpoint, "--sim",
+            "logic", "--port", str(port), "--db", str(tmp_path / "study.db")]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "LUNAA_EXPERIMENTER_TOKEN": token,
+           "LUNAA__PROTOCOL_DIR": str(tmp_path), "LUNAA__ROBOT_SIM__CAMERA": "false",
+           "LUNAA__ROBOT_SIM__ACTION_PACE_S": "0"}
+    with open(log, "wb") as out:
+        up = subprocess.Popen(argv, stdout=out, stderr=out, cwd=ROOT, env=env)
+    api = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10,
+                       headers={"Authorization": f"Bearer {token}"})
+    copies: dict[str, int] = {}
+
+    def hold_step_1_once(state: State, req: AdviceRequest) -> tuple[int, float] | None:
+        copies[req.request_id] = copies.get(req.request_id, 0) + 1
+        if req.step == 1 and copies[req.request_id] == 1:
+            return None  # pending while its learner is killed; answered when asked again
+        return right(state, req)
+
+    try:
+        z = lab.client()
+        lab.wait_alive(z, *SERVICES)
+
+        def learners() -> list[str]:
+            try:
+                return [x["instance"] for x in api.get("/api/learners").json()]
+            except (httpx.HTTPError, ValueError):
+                return []  # the server is not up yet
+
+        wait_until(learners, 30, "the study server and its learner")
+        pid = api.post("/api/participants", json={"code": "P-up"}).json()["id"]
+        sid = api.post("/api/sessions", json={"participant_id": pid,
+                                              "protocol": "one"}).json()["id"]
+        rec = lab.recorder(z, sid)
+        lab.advisor(z, sid, hold_step_1_once)
+        first = api.post(f"/api/sessions/{sid}/start").json()["learner"]
+        held = rec.wait(lambda r: next((q for q in r.of("advice_request") if q.step == 1), None),
+                        20, "the request of step 1")
+        old_pid = dict(_started(log))["learner"]
+        os.kill(old_pid, signal.SIGKILL)
+        wait_until(lambda: [p for n, p in _started(log) if n == "learner" and p != old_pid], 15,
+                   what="the learner restarted")
+        wait_until(lambda: (live := learners()) and first not in live, 30,
+                   "the restarted learner's token, the old one gone")
+        assert api.post(f"/api/sessions/{sid}/pause").status_code == 200
+        r = api.post(f"/api/sessions/{sid}/resume")
+        assert r.status_code == 200 and r.json()["learner"] != first, r.text
+        wait_until(lambda: api.get(f"/api/sessions/{sid}").json()["status"] == "finished", 30,
+                   "the session finished on the restarted learner")
+        assert copies[held.request_id] == 2  # asked again under its own id, then answered
+        states = [(s.episode, s.step) for s in rec.of("state")]
+        assert len(states) == len(set(states)) == 4, states
+        acted = [a.request_id for a in rec.of("action")]
+        assert sorted(acted) == sorted(copies), (acted, copies)
+    finally:
+        api.close()
+        up.send_signal(signal.SIGINT)
+        try:
+            up.wait(30)
+        except subprocess.TimeoutExpired:
+            up.kill()
+            raise
+    assert "Traceback" not in log.read_text(), log.read_text()[-3000:]
+
