@@ -452,6 +452,13 @@ $("participant-form").addEventListener("submit", async (ev) => {
   }
 });
 
+// The browser's own "Please match the requested format." does not say which format.
+$("participant-code").addEventListener("input", (ev) => {
+  const input = ev.currentTarget;
+  input.setCustomValidity(input.validity.patternMismatch
+    ? "Use letters, digits, - and _ only (at most 32 characters), e.g. P01." : "");
+});
+
 $("session-protocol").addEventListener("change", showProtocolInstructions);
 
 $("session-form").addEventListener("submit", async (ev) => {

@@ -285,6 +285,10 @@ def test_stop_asks_first_and_a_new_tab_watches_the_running_session(stack: Stack,
     dash.fill("#participant-code", "P-stop")  # taken
     dash.click("#participant-form button[type=submit]")
     dash.wait_for_selector("#participant-error:text('exists')")
+    dash.fill("#participant-code", "P stop 3")  # the browser refuses it and says why
+    dash.click("#participant-form button[type=submit]")
+    why = dash.eval_on_selector("#participant-code", "e => e.validationMessage")
+    assert "letters, digits, - and _" in why, why
     dash.fill("#participant-code", "P-stop-3")
     dash.click("#participant-form button[type=submit]")
     dash.wait_for_function("document.getElementById('participant-error').textContent === ''")

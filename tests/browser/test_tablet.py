@@ -227,6 +227,15 @@ def test_touch_targets_are_44_px_and_the_run_note_ends_with_the_session(
     assert tab.locator("#run-note").is_hidden()
     assert "over" in tab.inner_text("#prompt").lower()
     screenshot(tab, "tablet-over", TABLET_SIZE)
+    # The link of an ended session, or a mistyped one: a sentence, not the API's JSON.
+    for url in (session["tablet_url"], f"{stack.base}/tablet/ZZZZZZZZ"):
+        gone = browser.new_page(viewport=TABLET_SIZE)  # not this context's cached page
+        response = gone.goto(url)
+        assert response is not None and response.status == 404
+        assert "ask the experimenter" in gone.inner_text("#gone")
+        assert "{" not in gone.inner_text("body")
+        screenshot(gone, "tablet-no-session", TABLET_SIZE)
+        gone.close()
     assert not errors, errors
     ctx.close()
 

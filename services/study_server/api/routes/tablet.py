@@ -9,7 +9,6 @@ from typing import Annotated, Any
 
 from fastapi import (
     APIRouter,
-    HTTPException,
     Path,
     Request,
     WebSocket,
@@ -67,7 +66,9 @@ def tablet_page(join_code: str, db: DbDep, settings: SettingsDep,
         raise blocked
     if _live_session(db, join_code) is None:
         limiter.fail(addr)
-        raise HTTPException(status.HTTP_404_NOT_FOUND, "no session with this join code")
+        # A page the participant can read (the API's JSON was shown on the tablet), still 404
+        return FileResponse(settings.web_dir / "no-session.html", media_type="text/html",
+                            status_code=status.HTTP_404_NOT_FOUND)
     return FileResponse(settings.web_dir / "tablet.html", media_type="text/html")
 
 
