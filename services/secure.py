@@ -46,25 +46,29 @@ REPLAY_PREFIX = "play-"
 #: and the experimenter's control go out through the study server; cue_fusion also publishes
 #: the face frames of its OpenFace tail, for the recorder).
 PUTS: dict[str, tuple[str, ...]] = {
-    "learner": ("advice_request", "action", "trust"),
-    "robot_sim": ("state", "transition", "episode", "camera"),
+    "learner": ("advice_request", "action", "trust", "hold"),
+    "robot_sim": ("state", "transition", "episode", "camera", "hold"),
     "cue_fusion": ("certainty", "face_aus"),
-    "study_server": ("control", "advice"),
+    "study_server": ("control", "advice", "ack"),
 }
 #: The key expressions each command may put: ``lunaa play`` republishes every recorded topic,
 #: but only into replay sessions (``lunaa/v1/play-$*/...``), so its credential can never speak
 #: into a live session; ``lunaa simulate``'s synthetic faces stand in for the OpenFace adapter,
 #: ``face_aus`` only. Neither subscribes to anything or holds a liveliness token.
 TOOL_PUTS: dict[str, tuple[str, ...]] = {
-    "play": tuple(f"lunaa/v1/{REPLAY_PREFIX}$*/{t}" for t in TOPICS if t != Topic.TABLES),
+    "play": tuple(f"lunaa/v1/{REPLAY_PREFIX}$*/{t}" for t in TOPICS
+                  if t not in (Topic.TABLES, Topic.ACK)),  # acks are not recorded
     "simulate": ("lunaa/v1/*/face_aus",),
 }
+#: The roles that keep what they send until the recorder acknowledges it and send it again on
+#: ``lunaa/v1/resend/<session>/<topic>`` (services/common/outbox.py): their puts there too.
+RESENDERS = ("learner", "robot_sim")
 #: What each role may subscribe to (key expressions as the services declare them): the
 #: learner's worker takes every topic of every session, robot_sim its actions and control,
 #: cue_fusion advice and its requests, control and face frames; the recorder everything.
 SUBSCRIBES: dict[str, tuple[str, ...]] = {
     "learner": ("lunaa/v1/*/*",),
-    "robot_sim": ("lunaa/v1/*/action", "lunaa/v1/*/control"),
+    "robot_sim": ("lunaa/v1/*/action", "lunaa/v1/*/control", "lunaa/v1/*/ack"),
     "cue_fusion": ("lunaa/v1/*/advice$*", "lunaa/v1/*/control", "lunaa/v1/*/face_aus"),
     "study_server": ("lunaa/v1/**",),
 }
@@ -142,7 +146,8 @@ def acl(usernames: dict[str, str]) -> dict[str, Any]:
     for role in SERVICE_ROLES:
         rules += [
             {"id": f"{role}-put", "permission": "allow", "flows": ["ingress"],
-             "messages": ["put"], "key_exprs": [f"lunaa/v1/*/{t}" for t in PUTS[role]]},
+             "messages": ["put"], "key_exprs": [f"lunaa/v1/*/{t}" for t in PUTS[role]]
+             + ([f"lunaa/v1/resend/*/{t}" for t in PUTS[role]] if role in RESENDERS else [])},
             {"id": f"{role}-sub", "permission": "allow", "flows": ["ingress"],
              "messages": ["declare_subscriber"], "key_exprs": list(SUBSCRIBES[role])},
             {"id": f"{role}-token", "permission": "allow", "flows": ["ingress"],

@@ -158,6 +158,8 @@ class Event(Base):
     __table_args__ = (
         UniqueConstraint("session_id", "seq", name="uq_events_session_seq"),
         CheckConstraint("seq >= 1", name="seq_positive"),
+        # A stamped message is stored once (a copy sent again after a recorder gap is not).
+        Index("uq_events_producer", "session_id", "producer", "producer_seq", unique=True),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
@@ -170,6 +172,11 @@ class Event(Base):
     topic: Mapped[str] = mapped_column(String(32))
     payload: Mapped[dict[str, Any]] = mapped_column(JSON)
     """The message as received (a JSON object; stored as JSON text on SQLite)."""
+    producer: Mapped[str | None] = mapped_column(String(160), nullable=True)
+    """Who sent it: the producer stamp's id (``<service>.<instance>.<boot>``), or None for an
+    unstamped message (the study server's own, older records); services/common/outbox.py."""
+    producer_seq: Mapped[int | None] = mapped_column(BigInteger, nullable=True)
+    """The producer's sequence number of the message (1, 2, 3, ... over its sessions)."""
 
 
 class ReplayResult(Base):

@@ -15,12 +15,20 @@ from typing import Any, NamedTuple
 
 import zenoh
 from sqlalchemy import select
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.common import bus
-from services.common.keys import ALL_SESSIONS_WILDCARD, Topic
-from services.common.messages import DecodeError, decode_sample
+from services.common.keys import (
+    ALL_SESSIONS_WILDCARD,
+    RESEND_CHUNK,
+    ROOT,
+    InvalidKey,
+    Topic,
+    parse_resend_key,
+)
+from services.common.messages import Ack, DecodeError, DecodeReason, decode, decode_sample
+from services.common.outbox import parse_stamp
 from services.common.recorder_watch import RECORDER
 from storage import repo
 from storage.models import FINAL_STATUSES, StudySession
@@ -43,6 +51,18 @@ class _Item(NamedTuple):
     payload: dict[str, Any]
     mono_ns: int
     wall_ms: float
+    producer: str | None = None
+    producer_seq: int | None = None
+    """The producer stamp (services/common/outbox.py), if the message had one."""
+    resent: bool = False
+    """Came on ``lunaa/v1/resend/...``: perhaps stored already (by a recorder since killed)."""
+
+
+def resend_key_expr(key_expr: str) -> str:
+    """The resend twin of a session key expression (``lunaa/v1/*/*`` ->
+    ``lunaa/v1/resend/*/*``)."""
+    rest = key_expr.removeprefix(ROOT + "/")
+    return f"{ROOT}/{RESEND_CHUNK}/{rest}"
 
 
 class Recorder:
@@ -60,6 +80,13 @@ class Recorder:
 
     Decisions:
 
+    - Acknowledgements: a message with a producer stamp (the Zenoh attachment ``<producer>
+      <seq>``, services/common/outbox.py) is acknowledged to its producer on the session's
+      ``ack`` topic once its batch is done with: committed, found stored already, or refused by
+      the rules below. Producers send again what no recorder acknowledged (on
+      ``lunaa/v1/resend/<session>/<topic>``) when a recorder is back; a stamp is stored once
+      (checked for resent messages, and a unique index for all), so a copy of what a killed
+      recorder had committed is acknowledged without being stored twice.
     - Messages of a session that is not in the database are dropped and counted as
       ``unknown_session`` (sessions are created by the study server before anything is published).
     - A stopped or finished session takes no more events: a late face frame, state or advice is
@@ -98,12 +125,18 @@ class Recorder:
         self.committed = 0
         self.batches = 0
         self.callback_errors = 0
+        self.duplicates = 0
+        """Resent messages found stored already: acknowledged, not stored again."""
+        self.acks = 0
         self.commit_attempts = 0
         """Transactions begun (retries of a locked or failing database included)."""
         self._closed = False
         self._writer = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._writer.start()
+        self._z = zenoh_session
         self._sub = zenoh_session.declare_subscriber(key_expr, self._on_sample)
+        self._resub = zenoh_session.declare_subscriber(resend_key_expr(key_expr),
+                                                      self._on_resend)
         # Announced once it subscribes: the learner and robot_sim pause the sessions started
         # under a recorder while none is alive (services/common/recorder_watch.py).
         self._token = bus.declare_token(zenoh_session, RECORDER, f"rec-{uuid.uuid4().hex[:12]}")
@@ -127,7 +160,8 @@ class Recorder:
             return {"received": self._received, "committed": self.committed,
                     "pending": self._received - self._done, "batches": self.batches,
                     "rejected": self.rejects.counts, "callback_errors": self.callback_errors,
-                    "commit_attempts": self.commit_attempts}
+                    "commit_attempts": self.commit_attempts, "duplicates": self.duplicates,
+                    "acks": self.acks}
 
     def flush(self, timeout: float | None = 10.0) -> bool:
         """Wait until everything received before this call is committed and its callbacks have
@@ -153,10 +187,11 @@ class Recorder:
             self._token.undeclare()  # first: the services pause, then nothing more is missed
         except Exception:  # noqa: BLE001 - the Zenoh session may already be closed
             log.debug("token undeclare failed", exc_info=True)
-        try:
-            self._sub.undeclare()
-        except Exception:  # noqa: BLE001 - the Zenoh session may already be closed
-            log.debug("subscriber undeclare failed", exc_info=True)
+        for sub in (self._sub, self._resub):
+            try:
+                sub.undeclare()
+            except Exception:  # noqa: BLE001 - the Zenoh session may already be closed
+                log.debug("subscriber undeclare failed", exc_info=True)
         self.flush(timeout)
         self._queue.put(None)
         self._writer.join(timeout)
@@ -169,10 +204,23 @@ class Recorder:
 
     # --- receiving -----------------------------------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        self._accept(sample, resent=False)
+
+    def _on_resend(self, sample: zenoh.Sample) -> None:
+        self._accept(sample, resent=True)
+
+    def _accept(self, sample: zenoh.Sample, *, resent: bool) -> None:
         mono_ns, wall_ms = time.monotonic_ns(), time.time() * 1000.0
         key = str(sample.key_expr)
         try:
-            sk, msg = decode_sample(key, sample.payload.to_bytes())
+            if resent:
+                try:
+                    sk = parse_resend_key(key)
+                except InvalidKey as err:
+                    raise DecodeError(DecodeReason.BAD_KEY, str(err)) from None
+                msg = decode(sk.topic, sample.payload.to_bytes(), session_id=sk.session_id)
+            else:
+                sk, msg = decode_sample(key, sample.payload.to_bytes())
             # The validated message is stored, not the raw JSON: unknown fields are dropped
             # and defaults filled in, so what the log holds is what the services read.
             payload = msg.model_dump(mode="json", by_alias=True)
@@ -182,12 +230,20 @@ class Recorder:
         except Exception as exc:  # noqa: BLE001 - never let a bad sample kill Zenoh's thread
             self.rejects.reject("invalid", repr(exc), key)
             return
+        if sk.topic == Topic.ACK:
+            return  # acknowledgements (ours, another recorder's) are not part of the record
         if sk.topic == Topic.CAMERA and not self.store_camera:
             data = payload.pop("data_b64", "")
             payload["data_len"] = len(data) if isinstance(data, str) else 0
+        stamp = parse_stamp(sample.attachment)
+        if stamp is None and sample.attachment is not None:
+            self.rejects.reject("bad_stamp", "attachment is not '<producer> <seq>': stored "
+                                "without it", key)
+        producer, pseq = stamp if stamp is not None else (None, None)
         with self._cond:
             self._received += 1
-        self._queue.put(_Item(sk.session_id, sk.topic.value, payload, mono_ns, wall_ms))
+        self._queue.put(_Item(sk.session_id, sk.topic.value, payload, mono_ns, wall_ms,
+                              producer, pseq, resent))
 
     # --- writing -------------------------------------------------------------------------------
     def _run(self) -> None:
@@ -233,33 +289,58 @@ class Recorder:
                 except Exception:  # noqa: BLE001 - one bad listener must not stop recording
                     self.callback_errors += 1
                     log.exception("on_committed callback failed")
+        self._ack(items)
         with self._cond:  # after the callbacks: flush() means committed *and* acknowledged
             self._done += len(items)
             self.committed += sum(len(v) for v in committed.values())
             self.batches += 1
             self._cond.notify_all()
 
+    def _ack(self, items: list[_Item]) -> None:
+        """Tell each producer that its stamped messages of ``items`` are done with (the batch
+        is committed, or what of it was refused is logged and counted)."""
+        stamped: dict[tuple[str, str], list[int]] = {}
+        for i in items:
+            if i.producer is not None and i.producer_seq is not None:
+                stamped.setdefault((i.session_id, i.producer), []).append(i.producer_seq)
+        for (sid, producer), seqs in stamped.items():
+            try:
+                bus.send(self._z, Ack(session_id=sid, producer=producer, seqs=seqs))
+            except Exception:  # noqa: BLE001 - the producer sends them again; never stop
+                log.warning("ack to %s failed", producer, exc_info=True)
+                continue
+            self.acks += 1
+
     def _commit_retrying(self, items: list[_Item]) -> tuple[Committed, list[tuple[str, str]]]:
-        """Commit, retrying with back-off while the database is unavailable (locked, I/O), and
-        at once when a session ended between reading its status and writing its events."""
+        """Commit, retrying with back-off while the database is unavailable (locked, I/O), at
+        once when a session ended between reading its status and writing its events, and once
+        with every stamp checked when the unique stamp index refused one (another recorder on
+        the same database stored it meanwhile)."""
         delay = 0.05
+        check_all = False
         while True:
             with self._cond:
                 self.commit_attempts += 1
             try:
-                return self._commit(items)
+                return self._commit(items, check_all=check_all)
             except repo.SessionEnded as ended:  # the next attempt refuses that session's events
                 self._ended[ended.session_id] = ended.status
+            except IntegrityError:
+                if check_all:
+                    raise
+                check_all = True
             except OperationalError as exc:
                 log.warning("recorder could not commit %d events (retrying in %.2fs): %s",
                             len(items), delay, exc)
                 time.sleep(delay)
                 delay = min(delay * 2, 2.0)
 
-    def _commit(self, items: list[_Item]) -> tuple[Committed, list[tuple[str, str]]]:
+    def _commit(self, items: list[_Item], *, check_all: bool = False,
+                ) -> tuple[Committed, list[tuple[str, str]]]:
         """Write ``items`` in one transaction; return what was committed and the rejections
         (reason, detail) of what was not: sessions not in the database, and the events of
-        stopped or finished sessions other than :data:`AFTER_END`."""
+        stopped or finished sessions other than :data:`AFTER_END`. Resent messages (all
+        stamped ones with ``check_all``) whose stamp is stored already are left out."""
         by_session = _by_session(items)
         rejected: list[tuple[str, str]] = []
         with self.factory() as db:
@@ -279,12 +360,14 @@ class Recorder:
                     rejected += [(SESSION_ENDED, f"session {sid!r} is {ended}: its {i.topic} "
                                   "is refused") for i in group if not _after_end(i)]
                     group = [i for i in group if _after_end(i)]
+                group = self._new_only(db, sid, group, check_all)
                 if group:
                     keep[sid] = group
             try:
                 seqs = {sid: repo.add_events(
                     db, session_id=sid, live_only=sid not in self._ended,
-                    events=[repo.NewEvent(i.topic, i.payload, i.mono_ns, i.wall_ms) for i in v])
+                    events=[repo.NewEvent(i.topic, i.payload, i.mono_ns, i.wall_ms, i.producer,
+                                          i.producer_seq) for i in v])
                     for sid, v in keep.items()}
                 db.commit()
             except BaseException:
@@ -294,6 +377,28 @@ class Recorder:
                                                                       strict=True)]
                      for sid, s in seqs.items()}
         return committed, rejected
+
+
+    def _new_only(self, db: Session, sid: str, group: list[_Item],
+                  check_all: bool) -> list[_Item]:
+        """``group`` without the stamped messages stored already (or twice in ``group``)."""
+        check = [i for i in group if i.producer is not None and (i.resent or check_all)]
+        if not check:
+            return group
+        stored = repo.stored_stamps(db, session_id=sid, stamps=[
+            (i.producer, i.producer_seq) for i in check
+            if i.producer is not None and i.producer_seq is not None])
+        out: list[_Item] = []
+        for i in group:
+            stamp = (i.producer, i.producer_seq)
+            if i.producer is not None and stamp in stored:
+                with self._cond:
+                    self.duplicates += 1
+                continue
+            if i.producer is not None and i.producer_seq is not None:
+                stored.add((i.producer, i.producer_seq))  # a second copy in this batch
+            out.append(i)
+        return out
 
 
 #: What a stopped or finished session still records: its ``control`` messages (the study

@@ -37,12 +37,15 @@ ID_MAX = 2**31 - 1
 
 
 class NewEvent(NamedTuple):
-    """An event to append: ``(topic, payload, mono_ns, wall_ms)``; a plain tuple works too."""
+    """An event to append: ``(topic, payload, mono_ns, wall_ms)``; a plain tuple works too.
+    ``producer`` and ``producer_seq``: the message's producer stamp, if it had one."""
 
     topic: str
     payload: dict[str, Any]
     mono_ns: int
     wall_ms: float
+    producer: str | None = None
+    producer_seq: int | None = None
 
 
 EventLike = NewEvent | tuple[str, Mapping[str, Any], int, float]
@@ -344,11 +347,28 @@ def add_events(db: Session, *, session_id: str, events: Sequence[EventLike],
     if not events:
         return []
     first = reserve_seqs(db, session_id=session_id, n=len(events), live_only=live_only)
-    rows = [{"session_id": session_id, "seq": first + i, "topic": str(topic),
-             "payload": payload, "mono_ns": int(mono_ns), "wall_ms": float(wall_ms)}
-            for i, (topic, payload, mono_ns, wall_ms) in enumerate(events)]
+    rows = []
+    for i, ev in enumerate(events):
+        e = ev if isinstance(ev, NewEvent) else NewEvent(ev[0], dict(ev[1]), ev[2], ev[3])
+        rows.append({"session_id": session_id, "seq": first + i, "topic": str(e.topic),
+                     "payload": e.payload, "mono_ns": int(e.mono_ns),
+                     "wall_ms": float(e.wall_ms), "producer": e.producer,
+                     "producer_seq": e.producer_seq})
     db.execute(insert(Event), rows)
     return list(range(first, first + len(events)))
+
+
+def stored_stamps(db: Session, *, session_id: str,
+                  stamps: Iterable[tuple[str, int]]) -> set[tuple[str, int]]:
+    """Which of the ``(producer, producer_seq)`` stamps the session's log holds already."""
+    wanted = set(stamps)
+    if not wanted:
+        return set()
+    rows = db.execute(select(Event.producer, Event.producer_seq).where(
+        Event.session_id == session_id,
+        Event.producer.in_(sorted({p for p, _ in wanted})),
+        Event.producer_seq.in_(sorted({s for _, s in wanted}))))
+    return {(p, s) for p, s in rows if (p, s) in wanted}
 
 
 def append_events(db: Session, *, session_id: str,
@@ -451,7 +471,7 @@ def _commit(db: Session, duplicate: str) -> None:
 
 
 __all__ = ["EXPORT_COLUMNS", "ID_MAX", "JOIN_CODE_ALPHABET", "NewEvent", "ParticipantBusy",
-           "SessionEnded", "UnknownSession",
+           "SessionEnded", "UnknownSession", "stored_stamps",
            "add_events", "append_events", "append_many", "create_participant", "create_session",
            "create_study", "delete_participant", "FACE_TOPICS", "topics_without_face",
            "get_event", "get_participant",

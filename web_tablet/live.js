@@ -37,6 +37,11 @@ function trustColour(t) {
   return `hsl(${hue.toFixed(0)}, 65%, ${(52 - 8 * x).toFixed(0)}%)`;
 }
 
+/** Why the services held a session (``Hold.reason``, docs/PROTOCOL.md). */
+const HOLD_WHY = {
+  no_recorder: "no recorder was alive",
+  unacknowledged: "the recorder did not acknowledge what was sent",
+};
 /** How long a refused-frame error stays on the live view (it also clears at the next event). */
 const ERROR_SHOWN_MS = 10000;
 
@@ -54,6 +59,7 @@ export class LiveView {
     this.advice = new Map(); // request_id -> advice payload
     this.returns = []; // [{episode, return}]
     this.trust = []; // [{episode, trust: [...]}]
+    this.holds = []; // [{since_ms, until_ms, reason, services: Set}], overlapping ones merged
     this.pending = false;
     this.errorTimer = null;
     this.conn = conn;
@@ -65,10 +71,16 @@ export class LiveView {
       () => wsUrl(`/ws/sessions/${encodeURIComponent(sessionId)}`),
       {
         firstFrame: () => ({ type: "auth", token }),
-        onopen: () => conn("online", "Live"),
+        onopen: () => {
+          conn("online", "Live");
+          this.serverLost(false);
+        },
         onmessage: (f) => this.onFrame(f),
-        onclose: (ev, retry) => conn(retry === null ? "dead" : "offline",
-          retry === null ? `Closed (${ev?.code ?? "?"})` : `Reconnecting in ${Math.ceil(retry / 1000)} s`),
+        onclose: (ev, retry) => {
+          conn(retry === null ? "dead" : "offline",
+            retry === null ? `Closed (${ev?.code ?? "?"})` : `Reconnecting in ${Math.ceil(retry / 1000)} s`);
+          if (retry !== null) this.serverLost(true);
+        },
         giveUp: (ev) => ev.code === 1008 || (ev.code >= 4000 && ev.code < 4999),
       }, { pingMs: 15000 });
   }
@@ -76,6 +88,7 @@ export class LiveView {
   close() {
     this.socket.close();
     this.showError("");
+    this.serverLost(false);
     this.conn("idle", "Not watching");
   }
 
@@ -86,6 +99,7 @@ export class LiveView {
     $("live-camera").hidden = true;
     $("live-camera-placeholder").hidden = false;
     $("decisions").replaceChildren();
+    $("live-holds").replaceChildren();
     this.showError("");
     this.drawReturns();
     this.drawTrust();
@@ -95,6 +109,36 @@ export class LiveView {
     const s = $("live-status");
     s.textContent = status || "";
     s.dataset.status = status || "";
+  }
+
+  /** The socket lost its server (not a refusal): while the recorder is down with it the
+   * learner and robot_sim hold a running session, so the banner says so. */
+  serverLost(lost) {
+    const status = $("live-status").dataset.status;
+    $("live-server-lost").hidden = !lost || !(status === "running" || status === "paused");
+  }
+
+  /** A hold the services recorded (a recorder gap): one line per hold, the services that held
+   * at the same time (the learner and robot_sim) in one. Idempotent: a hold both in the
+   * session frame and in the replayed events shows once. */
+  on_hold(p) {
+    if (typeof p.since_ms !== "number" || typeof p.until_ms !== "number") return;
+    let h = this.holds.find((x) => x.reason === p.reason && p.since_ms <= x.until_ms &&
+      x.since_ms <= p.until_ms);
+    if (!h) {
+      h = { reason: p.reason, since_ms: p.since_ms, until_ms: p.until_ms, services: new Set() };
+      this.holds.push(h);
+    }
+    h.until_ms = Math.max(h.until_ms, p.until_ms);
+    h.since_ms = Math.min(h.since_ms, p.since_ms);
+    h.services.add(p.service);
+    const clock = (ms) => new Date(ms).toLocaleTimeString([], { hour12: false });
+    const items = [...this.holds].sort((a, b) => a.since_ms - b.since_ms).map((x) =>
+      el("li", { dataset: { reason: x.reason } },
+        `held ${clock(x.since_ms)}\u2013${clock(x.until_ms)} ` +
+        `(${fmt((x.until_ms - x.since_ms) / 1000, 1)} s): ${HOLD_WHY[x.reason] ?? x.reason}` +
+        ` \u2013 ${[...x.services].sort().join(", ")}`));
+    $("live-holds").replaceChildren(...items);
   }
 
   /** A refused frame, shown for a while with its code; "" clears it. */
@@ -152,6 +196,7 @@ export class LiveView {
     (f.action_names || []).forEach((n, a) => this.optionNames.set(a, n));
     this.boxes = f.boxes || [];
     for (const e of f.episodes || []) this.plan.set(e.episode, e);
+    for (const h of f.holds || []) this.on_hold(h); // every hold, older than the replay too
     if (f.status) {
       this.setStatus(f.status);
       this.onStatus?.(f.status);

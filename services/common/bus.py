@@ -68,6 +68,9 @@ TOPIC_QOS: dict[Topic, QoS] = {
     Topic.TABLES: _RECORD,
     Topic.FACE_AUS: QoS(reliable=False, priority=zenoh.Priority.DATA),
     Topic.CAMERA: QoS(reliable=True, priority=zenoh.Priority.INTERACTIVE_HIGH),
+    # the recorder's acknowledgements free the producers' outboxes; a hold is a record
+    Topic.ACK: _DECISION,
+    Topic.HOLD: _RECORD,
 }
 assert set(TOPIC_QOS) == set(Topic)
 
@@ -206,10 +209,12 @@ class Publishers:
         self._of_session: dict[str, list[tuple[str, bool]]] = {}
         self._lock = threading.Lock()
 
-    def send(self, message: Message, *, batch: bool = False) -> None:
+    def send(self, message: Message, *, batch: bool = False,
+             attachment: bytes | None = None) -> None:
         """Put ``message`` with its topic's QoS; ``batch=True`` lets Zenoh batch it even on an
         express topic (a sender with more messages queued: the last one, sent express, flushes
-        the batch, and within one priority Zenoh keeps the order)."""
+        the batch, and within one priority Zenoh keeps the order). ``attachment``: Zenoh's
+        attachment of the sample (the outbox's producer stamp)."""
         key = build_key(message.session_id, message.topic)
         cache = (key, batch)
         pub = self._pubs.get(cache)
@@ -220,7 +225,10 @@ class Publishers:
                     pub = self._pubs[cache] = declare_publisher(
                         self.session, key, express=False if batch else None)
                     self._of_session.setdefault(message.session_id, []).append(cache)
-        pub.put(encode(message))
+        if attachment is None:
+            pub.put(encode(message))
+        else:
+            pub.put(encode(message), attachment=attachment)
 
     def forget(self, session_id: str) -> None:
         """Undeclare the publishers of a finished session."""

@@ -21,12 +21,17 @@ LIVELINESS_KEY_FORMAT = ROOT + "/" + SERVICES_CHUNK + "/{service}/{instance}"
 #: serves; declared beside its service token).
 STATIONS_CHUNK = "stations"
 STATION_KEY_FORMAT = ROOT + "/" + STATIONS_CHUNK + "/{station}/{service}/{instance}"
+#: Re-sent messages, for the recorder only: ``lunaa/v1/resend/<session_id>/<topic>`` (a producer
+#: sends what no recorder acknowledged again when one is back; services/common/outbox.py). Five
+#: chunks, so no ``lunaa/v1/*/*`` subscriber (a service, a page) takes a copy as new input.
+RESEND_CHUNK = "resend"
+RESEND_KEY_FORMAT = ROOT + "/" + RESEND_CHUNK + "/{session_id}/{topic}"
 
 #: One key chunk we produce: unreserved URL characters and %XX escapes (never / * $ # ? @ ~).
 _CHUNK = re.compile(r"^(?:[A-Za-z0-9_.\-]|%[0-9A-F]{2})+$")
 MAX_ID_LENGTH = 128
 #: Chunks that may not be session ids because they would collide with other key families.
-RESERVED_SESSION_IDS = frozenset({SERVICES_CHUNK, STATIONS_CHUNK})
+RESERVED_SESSION_IDS = frozenset({SERVICES_CHUNK, STATIONS_CHUNK, RESEND_CHUNK})
 
 
 class Topic(StrEnum):
@@ -44,6 +49,8 @@ class Topic(StrEnum):
     TRUST = "trust"
     CAMERA = "camera"
     TABLES = "tables"
+    ACK = "ack"
+    HOLD = "hold"
 
 
 TOPICS: tuple[str, ...] = tuple(t.value for t in Topic)
@@ -166,6 +173,20 @@ def _parse_key(key: str) -> SessionKey:
     return SessionKey(validate_session_id(parts[2]), _topic(parts[3]))
 
 
+def build_resend_key(session_id: str, topic: str) -> str:
+    """``lunaa/v1/resend/<session_id>/<topic>``: a message sent again for the recorder."""
+    return RESEND_KEY_FORMAT.format(session_id=validate_session_id(session_id),
+                                    topic=_topic(topic).value)
+
+
+def parse_resend_key(key: str) -> SessionKey:
+    """The session key a resend key stands for (raises :class:`InvalidKey`)."""
+    parts = str(key).split("/")
+    if len(parts) != 5 or parts[:3] != [PREFIX, VERSION, RESEND_CHUNK]:
+        raise InvalidKey(f"key {key!r} is not of the form {RESEND_KEY_FORMAT}")
+    return parse_key("/".join([PREFIX, VERSION, *parts[3:]]))
+
+
 def build_tables_key(session_id: str) -> str:
     """Query key of a session's learner tables (Q, H, trust): ``lunaa/v1/<session_id>/tables``."""
     return build_key(session_id, Topic.TABLES)
@@ -223,6 +244,8 @@ def session_wildcard(session_id: str) -> str:
 
 #: Every per-session topic of every session (does not match liveliness tokens: 5 chunks).
 ALL_SESSIONS_WILDCARD = f"{ROOT}/*/*"
+#: Every resent message of every session (the recorder's second subscription).
+ALL_RESENDS_WILDCARD = f"{ROOT}/{RESEND_CHUNK}/*/*"
 #: ``advice`` and ``advice_request`` of every session and nothing else (``$*`` matches within
 #: a chunk: ``advice`` followed by anything).
 ADVICE_TOPICS_WILDCARD = f"{ROOT}/*/{Topic.ADVICE.value}$*"

@@ -363,6 +363,49 @@ class TablesReply(Message):
         return self
 
 
+#: Producer ids: ``<service>.<instance>.<boot>`` (one per process start, see
+#: services/common/outbox.py).
+ProducerId = Annotated[str, Field(min_length=1, max_length=160, pattern=r"^[A-Za-z0-9_.\-]+$")]
+#: A per-producer sequence number (1, 2, 3, ... over all sessions of one producer).
+ProducerSeq = Annotated[int, Field(ge=1, le=INT64_MAX)]
+
+
+class Ack(Message):
+    """recorder -> the producer it names: these messages of the session are done with.
+
+    Sent after the commit, for every message that carried a producer stamp (the Zenoh
+    attachment ``<producer> <seq>``, services/common/outbox.py): stored now, stored already
+    (a copy sent again is not stored twice) or refused by the recorder's rules (a session not
+    in the database, an ended session); the producer then stops keeping them. Not recorded."""
+
+    topic: ClassVar[Topic] = Topic.ACK
+    producer: ProducerId
+    seqs: list[ProducerSeq] = Field(min_length=1, max_length=100_000)
+
+
+#: Why a service held a session: no recorder alive, or too much of it not acknowledged.
+HoldReason = Literal["no_recorder", "unacknowledged"]
+
+
+class Hold(Message):
+    """learner, robot_sim -> recorder, dashboard: the service held the session (played nothing
+    of it) from ``since_ms`` to ``until_ms``, and why.
+
+    Sent when the hold ends, so that it is recorded by the recorder that came back: while no
+    recorder is alive nothing the service sends could be recorded (``no_recorder``), and a
+    service also holds a session while more than a few hundred of its messages wait for the
+    recorder's acknowledgement (``unacknowledged``: a recorder alive but not committing)."""
+
+    topic: ClassVar[Topic] = Topic.HOLD
+    service: str = Field(min_length=1, max_length=64)
+    instance: str = Field(min_length=1, max_length=128)
+    reason: HoldReason
+    since_ms: float
+    """Wall clock (epoch ms) when the service held the session."""
+    until_ms: float
+    """Wall clock (epoch ms) when it let the session go on."""
+
+
 def _check_options(ids: list[int], names: list[str], ids_name: str, names_name: str) -> None:
     if len(set(ids)) != len(ids):
         raise ValueError(f"{ids_name} has duplicates")
@@ -405,7 +448,7 @@ Control.model_rebuild()
 TOPIC_MODELS: dict[Topic, type[Message]] = {
     m.topic: m
     for m in (Control, State, AdviceRequest, Advice, FaceAUs, Certainty, Action, Transition,
-              Episode, Trust, CameraFrame, TablesReply)
+              Episode, Trust, CameraFrame, TablesReply, Ack, Hold)
 }
 assert set(TOPIC_MODELS) == set(Topic)
 

@@ -19,7 +19,9 @@ log = logging.getLogger("services.recorder_watch")
 
 class RecorderWatch:
     """Follows the recorders' liveliness tokens and calls ``on_change(alive)`` when the first
-    one appears or the last one goes.
+    one appears or the last one goes, and ``on_change(True)`` for every new recorder (a
+    restarted one may appear before the old one's token is withdrawn: what the old one missed
+    is sent again for it, services/common/outbox.py).
 
     ``seen`` tells whether a recorder was ever alive: a service running without any (a test
     of one service, a demo without the study server) keeps playing; sessions started while a
@@ -45,6 +47,7 @@ class RecorderWatch:
         key = str(sample.key_expr)
         with self._lock:
             before = bool(self.tokens)
+            new = sample.kind == zenoh.SampleKind.PUT and key not in self.tokens
             if sample.kind == zenoh.SampleKind.PUT:
                 self.tokens.add(key)
                 self.seen = True
@@ -54,6 +57,7 @@ class RecorderWatch:
         if before != after:
             log.warning("recorder %s", "back: sessions resume" if after else
                         "gone: sessions started under a recorder pause until one is back")
+        if before != after or new:
             try:
                 self.on_change(after)
             except Exception:  # noqa: BLE001 - never kill Zenoh's callback thread

@@ -25,6 +25,7 @@ from services.common.keys import (
     liveliness_wildcard,
 )
 from services.common.messages import Control, Message, Rejected, now_ms
+from services.common.outbox import Outbox, SessionHolds
 from services.common.ownership import Ownership
 from services.common.recorder_watch import RecorderWatch
 from services.common.settings import Settings
@@ -54,16 +55,15 @@ class LearnerNode:
         self.z = z
         self.settings = settings
         self.rejects = bus.RejectCounter(SERVICE)
-        self.pubs = bus.Publishers(z)
+        self.pubs = Outbox(z, SERVICE, settings.instance, on_acked=self._on_acked,
+                           rejects=self.rejects)
+        """Sends stamped and keeps what a recorder has not acknowledged (common/outbox.py)."""
+        self.holds = SessionHolds(SERVICE, settings.instance, self.pubs)
+        """Sessions held while what is sent might not be recorded (no recorder alive, too
+        much unacknowledged); they go on once everything kept is acknowledged."""
         self.sessions: dict[str, LearnerSession] = {}
         self.cue_fusion_alive = False
         self.cue_fusion_tokens: set[str] = set()
-        self.recorder: RecorderWatch | None = None
-        """Set by :func:`main`: sessions started under a recorder pause while none is alive."""
-        self.recorded: set[str] = set()
-        self.held_for_recorder: dict[str, bool] = {}
-        """Sessions paused because no recorder is alive -> whether the experimenter had paused
-        them already."""
         self.deadlines: dict[str, float] = {}
         """Session -> its next advice / certainty deadline (ms)."""
         self.owners = Ownership("learner", settings.instance)
@@ -96,22 +96,58 @@ class LearnerNode:
         log.info("cue_fusion %s", "available" if self.cue_fusion_alive
                  else "gone: advice gets b_i = 1 (decisions say b_i_source=default)")
 
+    # --- holds while what is sent might not be recorded (services/common/outbox.py) --------
+    @property
+    def recorder(self) -> RecorderWatch | None:
+        """Set by :func:`main`: sessions started under a recorder pause while none is alive."""
+        return self.holds.recorder
+
+    @recorder.setter
+    def recorder(self, watch: RecorderWatch | None) -> None:
+        self.holds.recorder = watch
+
+    @property
+    def recorded(self) -> set[str]:
+        """Sessions started while a recorder was alive."""
+        return self.holds.recorded
+
+    @property
+    def held_for_recorder(self) -> dict[str, Any]:
+        """Sessions held now (:class:`~services.common.outbox.Held`)."""
+        return self.holds.held
+
     def on_recorder(self, alive: bool) -> None:
-        """No recorder: pause every recorded session (no decision, no request goes out). Back:
-        go on quietly; robot_sim shows the waiting state again, which the learner answers."""
+        """No recorder: pause every recorded session (no decision, no request goes out). A
+        recorder (back): send it what no recorder acknowledged; each session goes on once all
+        it sent is acknowledged."""
         with self.lock:
-            if not alive:
-                for sid in self.recorded & set(self.sessions):
-                    ls = self.sessions[sid]
-                    self.held_for_recorder.setdefault(sid, ls.paused)
-                    ls.pause()
-                return
-            held, self.held_for_recorder = self.held_for_recorder, {}
-            for sid, was_paused in held.items():
-                back = self.sessions.get(sid)
-                if back is not None and not was_paused:
-                    back.paused = False
-                    self._track(sid)  # its advice / certainty deadline runs again
+            if alive:
+                self.pubs.resend()
+            for sid in self.recorded & set(self.sessions):
+                self._check_hold(sid)
+
+    def _on_acked(self, sid: str) -> None:
+        if sid in self.holds.held:  # the ack may let a held session go on
+            with self.lock:
+                self._check_hold(sid)
+
+    def _check_hold(self, sid: str) -> None:
+        """Hold the session or let it go on, as :class:`SessionHolds` says (under the lock)."""
+        ls = self.sessions.get(sid)
+        if ls is None:
+            return
+        reason = self.holds.reason(sid)
+        held = sid in self.holds.held
+        if reason is not None and not held:
+            self.holds.hold(sid, reason, ls.paused)
+            ls.pause()
+        elif reason is None and held:
+            h, record = self.holds.release(sid)
+            self.pubs.send(record)
+            if not h.was_paused:  # a state that came meanwhile is answered now
+                for out in ls.resume(now_ms(), ask_again=False):
+                    self.pubs.send(out)
+                self._track(sid)  # its advice / certainty deadline runs again
 
     # --- worker side --------------------------------------------------------------------
     def _start(self, sid: str, c: Control) -> None:
@@ -129,13 +165,11 @@ class LearnerNode:
             raise Rejected("too_many_sessions", f"{len(self.sessions)} sessions running")
         self.sessions[sid] = LearnerSession(sid, config, rules, seed=c.seed or 0,
                                             expect_certainty=self.cue_fusion_alive)
-        if self.recorder is not None and self.recorder.seen:
-            self.recorded.add(sid)
+        self.holds.start(sid)
         log.info("session %s started: %s, variant %s", sid, c.protocol, config.variant)
 
     def _drop(self, sid: str) -> None:
-        self.recorded.discard(sid)
-        self.held_for_recorder.pop(sid, None)
+        self.holds.stop(sid)
         if self.sessions.pop(sid, None) is not None:
             self.pubs.forget(sid)
         self.deadlines.pop(sid, None)
@@ -163,8 +197,9 @@ class LearnerNode:
             return self.sessions[sid].take_up(c.handover, now)
         if ls is None:
             raise Rejected("unknown_session", f"{c.command} for unknown session {sid!r}")
-        if sid in self.held_for_recorder and c.command in ("pause", "resume"):
-            self.held_for_recorder[sid] = c.command == "pause"  # done once a recorder is back
+        held = self.holds.held.get(sid)
+        if held is not None and c.command in ("pause", "resume"):
+            held.was_paused = c.command == "pause"  # done once the hold ends
             return []
         if c.command == "pause":
             ls.pause()
@@ -199,11 +234,14 @@ class LearnerNode:
         """Handle one message and publish the decisions that follow: batched while more input
         is queued, so that a busy learner spends its CPU on decisions rather than on one network
         write per message; express otherwise (the express one flushes the batch)."""
+        sid = key.session_id
         try:
             for out in self.handle(key, msg, now_ms()):
                 self.pubs.send(out, batch=more)
         finally:
-            deadline = self._track(key.session_id)
+            if sid in self.recorded and self.pubs.pending(sid) > self.holds.bound:
+                self._check_hold(sid)
+            deadline = self._track(sid)
         return deadline
 
     def tick(self, now: float) -> float | None:
@@ -220,6 +258,8 @@ class LearnerNode:
                 if ls is not None:
                     for out in ls.tick(now):
                         self.pubs.send(out)
+                    if sid in self.recorded and self.pubs.pending(sid) > self.holds.bound:
+                        self._check_hold(sid)
                 self._track(sid)
         return min(self.deadlines.values()) if self.deadlines else None
 

@@ -286,12 +286,14 @@ class LearnerSession:
     def pause(self) -> None:
         self.paused = True
 
-    def resume(self, now_ms: float) -> list[Message]:
-        """Continue; a state that arrived while paused is answered now."""
+    def resume(self, now_ms: float, *, ask_again: bool = True) -> list[Message]:
+        """Continue; a state that arrived while paused is answered now. An open advice request
+        gets its whole timeout again and is sent again (``ask_again=False``: not sent again,
+        e.g. after a recorder gap, when it is in the record and the tablet has it)."""
         self.paused = False
         if self.last_state is not None and self.last_action is None:
             if self.pending is not None:
                 self.pending.deadline_ms = self._advice_deadline(now_ms)
-                return [self.pending.request]
+                return [self.pending.request] if ask_again else []
             return self._decide_or_ask(self.last_state, now_ms)
         return []

@@ -30,12 +30,14 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
+from typing import Any
 
 import zenoh
 
 from services.common import bus
 from services.common.keys import SessionKey, Topic
 from services.common.messages import Action, Control, Message, Rejected, Transition, now_ms
+from services.common.outbox import Outbox, SessionHolds
 from services.common.ownership import Ownership
 from services.common.recorder_watch import RecorderWatch
 from services.common.settings import Settings
@@ -60,41 +62,73 @@ class RobotSimNode:
         self.settings = settings
         self.rs = settings.robot_sim
         self.rejects = bus.RejectCounter(SERVICE)
-        self.pubs = bus.Publishers(z)
+        self.pubs = Outbox(z, SERVICE, settings.instance, on_acked=self._on_acked,
+                           rejects=self.rejects)
+        """Sends stamped and keeps what a recorder has not acknowledged (common/outbox.py)."""
+        self.holds = SessionHolds(SERVICE, settings.instance, self.pubs)
+        """Sessions held while what is sent might not be recorded (no recorder alive, too
+        much unacknowledged); they go on once everything kept is acknowledged."""
         self.sessions: dict[str, RobotSession] = {}
         self.plan_loader = plan_loader or self.load_plan
         self.transitions = 0
         self.owners = Ownership("station", settings.station)
         """Sessions of other stations (their controls name another): ignored silently."""
         self.lock = threading.RLock()  # held by the worker around process()
-        self.recorder: RecorderWatch | None = None
+
+    # --- holds while what is sent might not be recorded (services/common/outbox.py) --------
+    @property
+    def recorder(self) -> RecorderWatch | None:
         """Set by :func:`main`: sessions started under a recorder pause while none is alive."""
-        self.recorded: set[str] = set()
+        return self.holds.recorder
+
+    @recorder.setter
+    def recorder(self, watch: RecorderWatch | None) -> None:
+        self.holds.recorder = watch
+
+    @property
+    def recorded(self) -> set[str]:
         """Sessions started while a recorder was alive."""
-        self.held_for_recorder: dict[str, bool] = {}
-        """Sessions paused because no recorder is alive -> whether the experimenter had paused
-        them already (then they stay paused when the recorder is back)."""
+        return self.holds.recorded
+
+    @property
+    def held_for_recorder(self) -> dict[str, Any]:
+        """Sessions held now (:class:`~services.common.outbox.Held`; one the experimenter had
+        paused stays paused when the hold ends)."""
+        return self.holds.held
 
     def on_recorder(self, alive: bool) -> None:
-        """No recorder: hold every recorded session (actions wait, paced outcomes wait). Back:
-        resume them; one waiting for an action shows its state again, so the step is recorded."""
+        """No recorder: hold every recorded session (actions wait, paced outcomes wait). A
+        recorder (back): send it what no recorder acknowledged; each session goes on once all
+        it sent is acknowledged (an action that came meanwhile is executed then; the learner
+        has the state it waits on, and the recorder has it from the resend, so it is not sent
+        twice)."""
         with self.lock:
-            if not alive:
-                for sid in self.recorded & set(self.sessions):
-                    rs = self.sessions[sid]
-                    self.held_for_recorder.setdefault(sid, rs.paused)
-                    rs.pause()
-                return
-            held, self.held_for_recorder = self.held_for_recorder, {}
-            now = now_ms()
-            for sid, was_paused in held.items():
-                back = self.sessions.get(sid)
-                if back is None or was_paused:
-                    continue
-                out = back.resume(now)
-                if not out and not back.finished and not back.scheduled:
-                    out = back.announce()
-                self._publish(sid, out + back.due(now))
+            if alive:
+                self.pubs.resend()
+            for sid in self.recorded & set(self.sessions):
+                self._check_hold(sid)
+
+    def _on_acked(self, sid: str) -> None:
+        if sid in self.holds.held:  # the ack may let a held session go on
+            with self.lock:
+                self._check_hold(sid)
+
+    def _check_hold(self, sid: str) -> None:
+        """Hold the session or let it go on, as :class:`SessionHolds` says (under the lock)."""
+        rs = self.sessions.get(sid)
+        if rs is None:
+            return
+        reason = self.holds.reason(sid)
+        held = sid in self.holds.held
+        if reason is not None and not held:
+            self.holds.hold(sid, reason, rs.paused)
+            rs.pause()
+        elif reason is None and held:
+            h, record = self.holds.release(sid)
+            self.pubs.send(record)
+            if not h.was_paused:
+                now = now_ms()
+                self._publish(sid, rs.resume(now) + rs.due(now))
 
     def load_plan(self, c: Control) -> TaskPlan:
         from services.protocols import load_protocol_cached
@@ -122,8 +156,7 @@ class RobotSimNode:
                                                 camera=self.rs if self.rs.camera else None,
                                                 pace_s=pace, motion_frames=n_motion)
         rs.index = index - 1  # begin() moves on to the episode at ``index``
-        if self.recorder is not None and self.recorder.seen:
-            self.recorded.add(sid)
+        self.holds.start(sid)
         log.info("session %s %s: %s, %d episodes, %s sim", sid,
                  "started" if from_episode is None else f"re-attached at episode {from_episode}",
                  c.protocol, len(plan.episodes),
@@ -131,8 +164,7 @@ class RobotSimNode:
         return rs.begin()
 
     def _stop(self, sid: str) -> None:
-        self.recorded.discard(sid)
-        self.held_for_recorder.pop(sid, None)
+        self.holds.stop(sid)
         old = self.sessions.pop(sid, None)
         if old is not None:
             old.close()
@@ -162,8 +194,8 @@ class RobotSimNode:
             if msg.command == "stop":
                 self._stop(sid)
                 log.info("session %s stopped", sid)
-            elif sid in self.held_for_recorder:  # no recorder: what to do once one is back
-                self.held_for_recorder[sid] = msg.command == "pause"
+            elif sid in self.holds.held:  # held: what to do once the hold ends
+                self.holds.held[sid].was_paused = msg.command == "pause"
             elif msg.command == "pause":
                 rs.pause()
             else:
@@ -191,6 +223,8 @@ class RobotSimNode:
     def _publish(self, sid: str, out: list[Message], more: bool = False) -> None:
         for i, m in enumerate(out):
             self.pubs.send(m, batch=more or i < len(out) - 1)
+        if out and sid in self.recorded and self.pubs.pending(sid) > self.holds.bound:
+            self._check_hold(sid)
         if not any(isinstance(m, Transition) for m in out):
             return
         self.transitions += 1

@@ -32,10 +32,13 @@ class DashboardView:
         """The row's status (after the replay) or one the server set itself (``finished``)."""
         self.status = status
 
-    def hello(self, *, session_id: str, status: str, last_seq: int) -> dict[str, Any]:
+    def hello(self, *, session_id: str, status: str, last_seq: int,
+              holds: list[dict[str, Any]] | None = None) -> dict[str, Any]:
         """The first frame: status, state and action names, the protocol's box labels (the
-        tablet's ``hello`` sends the same, so both pages say "Go to the blue box"), and the
-        episodes the protocol plans (0-based ``episode`` as stored; pages show ``episode + 1``)."""
+        tablet's ``hello`` sends the same, so both pages say "Go to the blue box"), the
+        episodes the protocol plans (0-based ``episode`` as stored; pages show
+        ``episode + 1``) and every ``hold`` the services recorded (a recorder gap, however long
+        ago: the replay has only the latest events)."""
         p = self.protocol
         episodes = [{"episode": e.index, "run": e.run, "run_name": e.run_name,
                      "object_id": e.object_id, "advice": e.advice,
@@ -46,7 +49,7 @@ class DashboardView:
                 "state_names": list(env.state_names) if env is not None else [],
                 "action_names": list(env.action_names) if env is not None else [],
                 "boxes": [{"id": b.id, "label": b.label} for b in getattr(p, "boxes", ())],
-                "episodes": episodes}
+                "episodes": episodes, "holds": list(holds or [])}
 
     def correct(self, state_id: Any, action: Any) -> bool | None:
         """Whether advising ``action`` in ``state_id`` is the task's optimal action."""

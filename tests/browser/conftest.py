@@ -186,9 +186,17 @@ class Stack:
 
     def restart_server(self) -> None:
         """SIGKILL the study server (no cleanup, like a crash) and start it again."""
+        self.kill_server()
+        self.start_server()
+
+    def kill_server(self) -> None:
+        """SIGKILL the study server (no cleanup, like a crash)."""
         assert self.server.proc is not None
         self.server.proc.kill()
         self.server.proc.wait(10)
+
+    def start_server(self) -> None:
+        """Start the killed study server again on the same database and port."""
         self.server.start()
         wait_until(self._healthy, 40, interval=0.2, what="restarted study server /healthz")
 

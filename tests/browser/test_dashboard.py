@@ -515,3 +515,44 @@ def test_the_sessions_row_follows_the_live_status_at_once(stack: Stack, browser:
     assert dash.get_attribute("#live-status", "data-status") == "stopped"
     assert not errors, errors
     ctx.close()
+
+
+def test_a_killed_server_is_explained_and_the_hold_is_listed(stack: Stack, browser: Any) -> None:
+    """SIGKILL the study server while the dashboard watches a running session: the banner says
+    that the services hold the session until the server is back; once it is, the session's view
+    lists the hold both services recorded ("held HH:MM:SS-HH:MM:SS: no recorder was alive")."""
+    s = stack.new_session("P-server-lost", "ex1a")
+    sid = s["id"]
+    stack.api("POST", f"/api/sessions/{sid}/start")
+    ctx, dash, errors = open_dashboard(browser, stack)
+    try:
+        dash.locator(f"#sessions tr[data-session-id='{sid}'] button.watch").click()
+        dash.wait_for_selector("#conn[data-state='online']")
+        dash.wait_for_selector("#live-status[data-status='running']")
+        dash.wait_for_function("document.getElementById('live-state').textContent.includes('/')")
+        assert dash.locator("#live-server-lost").is_hidden()
+        stack.kill_server()
+        dash.wait_for_selector("#live-server-lost:not([hidden])", timeout=15_000)
+        assert "hold this session" in dash.inner_text("#live-server-lost")
+        screenshot(dash, "dashboard-server-lost", DESKTOP_SIZE)
+        stack.start_server()
+        dash.wait_for_selector("#conn[data-state='online']", timeout=30_000)
+        hold = dash.locator("#live-holds li[data-reason='no_recorder']")
+        hold.filter(has_text="learner, robot_sim").wait_for(timeout=30_000)
+        assert dash.locator("#live-server-lost").is_hidden()
+        text = hold.inner_text()
+        assert text.startswith("held ") and "no recorder was alive" in text, text
+        rows = [p for _, t, p in stack.db_rows(sid) if t == "hold"]
+        assert {p["service"] for p in rows} == {"learner", "robot_sim"}, rows
+        screenshot(dash, "dashboard-held", DESKTOP_SIZE)
+        # A new tab (the session frame carries every hold) shows the same line.
+        tab = ctx.new_page()
+        tab.goto(f"{stack.base}/#token={TOKEN}")
+        tab.locator(f"#sessions tr[data-session-id='{sid}'] button.watch").click()
+        tab.locator("#live-holds li[data-reason='no_recorder']").wait_for(timeout=15_000)
+        assert tab.locator("#live-holds li").inner_text() == text
+        assert not [e for e in errors if "WebSocket connection to" not in e
+                    and "Failed to load resource" not in e and "Failed to fetch" not in e], errors
+    finally:
+        ctx.close()
+        stack.api("POST", f"/api/sessions/{sid}/stop")

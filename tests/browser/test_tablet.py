@@ -170,22 +170,21 @@ def test_tablet_reconnects_to_a_restarted_server(stack: Stack, browser: Any) -> 
     rid = tablet.wait_choosing()
     assert tab.get_attribute("#conn", "data-connections") == "1"
     stack.restart_server()
+    asked = [p["request_id"] for _, t, p in stack.db_rows(sid) if t == "advice_request"]
     tab.wait_for_selector("#conn[data-state='online'][data-connections='2']", timeout=30_000)
-    # While no recorder is alive the learner and robot_sim hold the session; when it is back,
-    # robot_sim sends its waiting state again and the learner asks anew (a new request id)
-    # for the same (episode, step): the tablet shows that request.
-    def asked_again() -> str | None:
-        asked = {p["request_id"]: (p["episode"], p["step"])
-                 for _, t, p in stack.db_rows(sid) if t == "advice_request"}
-        return next((r for r in asked if r != rid and asked[r] == asked[rid]), None)
-
-    rid = wait_until(asked_again, 30, interval=0.1, what="the same step asked again")
-    tab.wait_for_selector(f"#options[data-request-id='{rid}']", timeout=15_000)
+    # While no recorder is alive the learner and robot_sim hold the session; when it is back
+    # they send it what it had not committed and go on once it is acknowledged. The learner
+    # keeps its open request (it is in the record, sent again if the killed server had not
+    # committed it), so the restarted server shows the tablet that same request again, and
+    # nothing is asked twice (services/common/outbox.py).
+    tab.wait_for_selector(f"#options[data-request-id='{rid}']", timeout=30_000)
     assert tablet.wait_choosing() == rid
     tablet.tap(rid, human(tablet.state_name(rid), tablet.names()))
     wait_until(lambda: [p for _, t, p in stack.db_rows(sid)
                         if t == "action" and p.get("request_id") == rid], 15, interval=0.1,
                what="the learner acting on advice given after the restart")
+    again = [p["request_id"] for _, t, p in stack.db_rows(sid) if t == "advice_request"]
+    assert again[:len(asked)] == asked and again.count(rid) == 1, (asked, again)
     assert tab.locator("#notice[data-kind='error']").count() == 0
     stack.api("POST", f"/api/sessions/{sid}/stop")
     tab.wait_for_function(f"{PHASE} === 'over'", timeout=15_000)

@@ -35,6 +35,9 @@ EXAMPLES: dict[Topic, m.Message] = {
                                 data_b64="iVBORw0KGgo="),
     Topic.TABLES: m.TablesReply(session_id=S, episode=1, q=[[0.0, 1.0], [2.0, 3.0]],
                                 h=[[0.0, 0.1], [0.0, 0.0]], trust=[None, 0.4]),
+    Topic.ACK: m.Ack(session_id=S, producer="robot_sim.default.0a1b2c3d", seqs=[3, 1, 2]),
+    Topic.HOLD: m.Hold(session_id=S, service="robot_sim", instance="default",
+                       reason="no_recorder", since_ms=1.7e12, until_ms=1.7e12 + 5000),
 }
 
 

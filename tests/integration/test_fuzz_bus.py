@@ -83,6 +83,9 @@ BASES: dict[Topic, list[dict[str, Any]]] = {
     Topic.CAMERA: [{"episode": 0, "step": 0, "width": 2, "height": 2, "encoding": "png",
                     "data_b64": "iVBORw0KGgo="}],
     Topic.TABLES: [{"episode": 0, "q": [[0.0, 1.0]], "h": [[0.0, 0.0]], "trust": [None]}],
+    Topic.ACK: [{"producer": "learner.x.00000000", "seqs": [1, 2]}],
+    Topic.HOLD: [{"service": "robot_sim", "instance": "default", "reason": "no_recorder",
+                  "since_ms": 1.0, "until_ms": 2.0}],
 }
 
 #: Which of the services takes which topic (the others skip it, or never get it).
@@ -95,6 +98,7 @@ _TAKERS: dict[Topic, tuple[str, ...]] = {
     Topic.ACTION: ("robot_sim",),
     Topic.ADVICE_REQUEST: ("cue_fusion",),
     Topic.FACE_AUS: ("cue_fusion",),
+    Topic.ACK: ("learner", "robot_sim"),  # their outboxes (services/common/outbox.py)
 }
 TAKERS = {t: (*_TAKERS.get(t, ()), "recorder") for t in Topic}
 

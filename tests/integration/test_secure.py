@@ -111,12 +111,13 @@ def test_the_acl_puts_are_protocol_md_who_speaks_table() -> None:
 
     speaker = {"study server / experimenter": "study_server", "tablet": "study_server",
                "robot": "robot_sim", "learner": "learner", "cue_fusion": "cue_fusion",
-               "OpenFace adapter": "cue_fusion"}
+               "OpenFace adapter": "cue_fusion", "recorder": "study_server"}
     table: dict[str, set[str]] = {}
     text = (ROOT / "docs" / "PROTOCOL.md").read_text()
     for topic, by in re.findall(r"^\| `(\w+)` \| ([^|]+?) \| `\w+` \|", text, flags=re.M):
         if topic != "tables":
-            table.setdefault(speaker[by.strip()], set()).add(topic)
+            for who in by.split(","):
+                table.setdefault(speaker[who.strip()], set()).add(topic)
     assert table == {role: set(puts) for role, puts in secure.PUTS.items()}
 
 

@@ -29,7 +29,8 @@ def test_upgrade_head_on_an_empty_database_creates_the_schema(db_url: str) -> No
     insp = inspect(engine)
     assert set(insp.get_table_names()) == TABLES
     assert {c["name"] for c in insp.get_columns("events")} == {
-        "id", "session_id", "seq", "mono_ns", "wall_ms", "topic", "payload"}
+        "id", "session_id", "seq", "mono_ns", "wall_ms", "topic", "payload", "producer",
+        "producer_seq"}
     assert {c["name"] for c in insp.get_columns("sessions")} == {
         "id", "participant_id", "protocol", "variant", "seed", "status", "join_code",
         "created_at", "started_at", "ended_at", "last_seq", "station", "learner"}
@@ -179,5 +180,42 @@ def test_participants_from_before_the_kind_migration_are_real(db_url: str) -> No
             with pytest.raises(IntegrityError):
                 conn.execute(text("INSERT INTO participants (code, created_at, kind) VALUES "
                                   "('P2', '2026-01-01 00:00:00', 'robot')"))
+    finally:
+        engine.dispose()
+
+
+def test_a_producer_stamp_is_stored_once_per_session_after_the_migration(db_url: str) -> None:
+    """Migration 0006 on a database with a recorded session: the old event keeps no stamp, a
+    stamp repeats in no session's log (services/common/outbox.py), unstamped rows still may."""
+    url = db_url
+    engine = storage_db.make_engine(url)
+    storage_db.upgrade(engine, "0005_audit_log")
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO participants (code, created_at, kind) VALUES ('P1', "
+                          "'2026-01-01 00:00:00', 'real')"))
+        conn.execute(text("INSERT INTO sessions (id, participant_id, protocol, variant, seed, "
+                          "status, join_code, created_at, last_seq) VALUES ('S1', 1, 'ex1a', "
+                          "'lunaa-cr', 0, 'running', 'ABCD2345', '2026-01-01 00:00:00', 1)"))
+        conn.execute(text("INSERT INTO events (session_id, seq, mono_ns, wall_ms, topic, "
+                          "payload) VALUES ('S1', 1, 0, 0.0, 'control', '{}')"))
+    engine.dispose()
+    engine = storage_db.open_existing(url)  # upgrades to head
+    row = ("INSERT INTO events (session_id, seq, mono_ns, wall_ms, topic, payload, producer, "
+           "producer_seq) VALUES ('S1', :seq, 0, 0.0, 'state', '{}', :producer, :pseq)")
+    try:
+        with engine.begin() as conn:
+            assert conn.execute(text("SELECT producer, producer_seq FROM events")).all() == [
+                (None, None)]
+            conn.execute(text(row), {"seq": 2, "producer": None, "pseq": None})
+            conn.execute(text(row), {"seq": 3, "producer": "robot_sim.a.1", "pseq": 7})
+            conn.execute(text(row), {"seq": 4, "producer": "robot_sim.a.1", "pseq": 8})
+        with pytest.raises(IntegrityError), engine.begin() as conn:
+            conn.execute(text(row), {"seq": 5, "producer": "robot_sim.a.1", "pseq": 7})
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT count(*) FROM events")).scalar() == 4
+        with engine.connect() as conn:
+            assert compare_metadata(MigrationContext.configure(conn), Base.metadata) == []
+        command.downgrade(storage_db.alembic_config(url), "0005_audit_log")
+        assert "producer" not in {c["name"] for c in inspect(engine).get_columns("events")}
     finally:
         engine.dispose()

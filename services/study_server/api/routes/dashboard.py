@@ -70,7 +70,9 @@ def _replay(factory: Any, session_id: str, n: int,
         view.set_status(s.status)
         last = events[-1].seq if events else 0
         status = {"type": "status", "status": s.status, "last_seq": s.last_seq}
-        hello = view.hello(session_id=s.id, status=s.status, last_seq=s.last_seq)
+        holds = [e.payload for e in repo.list_events(db, session_id=session_id,
+                                                     topics=("hold",))]
+        hello = view.hello(session_id=s.id, status=s.status, last_seq=s.last_seq, holds=holds)
         return [status, hello, *frames], last, view
 
 

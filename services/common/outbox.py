@@ -1,0 +1,236 @@
+"""No unrecorded steps: what a service sent is kept until a recorder has committed it.
+
+Zenoh delivers reliably between live sessions, but a recorder killed by SIGKILL loses what it
+had received and not yet committed, and what reached the router between its death and the
+withdrawal of its liveliness token. So the producers (learner, robot_sim) keep what they send:
+
+- :class:`Outbox` stamps every message with ``<producer> <seq>`` (the Zenoh attachment; the
+  producer id is new at every process start, the seq counts over all its sessions) and keeps
+  the messages of recorded sessions until a recorder's ``ack`` (sent after its commit) names
+  them. When a recorder is back it sends what is still kept again, on
+  ``lunaa/v1/resend/<session>/<topic>``, which only recorders subscribe to (no service takes a
+  copy as new input); the recorder stores a stamp once (a unique index), so a copy of what the
+  dead recorder had committed is acknowledged, not stored twice.
+- :class:`SessionHolds` says which recorded sessions a service holds: while no recorder is
+  alive, while more than :data:`OUTBOX_BOUND` of its messages of the session wait for their
+  ack, and after a hold until every kept message of the session is acknowledged (so the
+  record keeps its order). What is kept is bounded: a held session sends (almost) nothing.
+  When a hold ends the service sends a :class:`~services.common.messages.Hold` (since, until,
+  why), which the recorder stores and the dashboard shows.
+
+Why not ``zenoh.ext``'s AdvancedPublisher / AdvancedSubscriber: their cache keeps the last N
+samples per key whether or not anyone stored them, and gives the publisher no word of what
+was stored, so it can neither hold a session on it nor know when to forget
+(docs/ARCHITECTURE.md).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import zenoh
+
+from services.common import bus
+from services.common.keys import Topic, build_resend_key, topic_wildcard
+from services.common.messages import (
+    Ack,
+    DecodeError,
+    Hold,
+    HoldReason,
+    Message,
+    decode_sample,
+    encode,
+    now_ms,
+)
+
+if TYPE_CHECKING:
+    from services.common.recorder_watch import RecorderWatch
+
+log = logging.getLogger(__name__)
+
+#: Messages of one session a service may have sent without an ack before it holds the session.
+OUTBOX_BOUND = 256
+NO_RECORDER: HoldReason = "no_recorder"
+UNACKNOWLEDGED: HoldReason = "unacknowledged"
+
+
+def stamp(producer: str, seq: int) -> bytes:
+    """The attachment that names a message: ``b"<producer> <seq>"``."""
+    return f"{producer} {seq}".encode()
+
+
+def parse_stamp(attachment: zenoh.ZBytes | bytes | None) -> tuple[str, int] | None:
+    """``(producer, seq)`` of a stamped sample; None for an unstamped or malformed one."""
+    if attachment is None:
+        return None
+    raw = attachment if isinstance(attachment, bytes) else attachment.to_bytes()
+    try:
+        producer, seq = raw.decode().split(" ")
+        n = int(seq)
+    except (UnicodeDecodeError, ValueError):
+        return None
+    if not producer or len(producer) > 160 or not 1 <= n < 2**63:
+        return None
+    return producer, n
+
+
+class Outbox:
+    """Sends a service's messages (as :class:`~services.common.bus.Publishers` does, same
+    QoS), stamped, and keeps those of the sessions it was told to keep until acknowledged.
+
+    ``on_acked(session_id)`` runs on a Zenoh thread after an ack freed some of a session's
+    messages. Thread-safe."""
+
+    def __init__(self, z: zenoh.Session, service: str, instance: str,
+                 on_acked: Callable[[str], None] | None = None,
+                 rejects: bus.RejectCounter | None = None) -> None:
+        self.z = z
+        self.rejects = rejects or bus.RejectCounter(service, logger=log)
+        """Bad acks are counted (and logged) here: the service's own counter."""
+        self.producer = f"{service}.{instance}.{uuid.uuid4().hex[:8]}"
+        self.pubs = bus.Publishers(z)
+        self.on_acked = on_acked
+        self._lock = threading.Lock()
+        self._seq = 0
+        self._keep: set[str] = set()
+        self._kept: dict[str, dict[int, Message]] = {}
+        """Session -> seq -> message not yet acknowledged, in the order sent."""
+        self.resent = 0
+        self._sub = z.declare_subscriber(topic_wildcard(Topic.ACK), self._on_ack)
+
+    # --- sending -----------------------------------------------------------------------
+    def keep(self, session_id: str) -> None:
+        """Keep what is sent in this session until a recorder acknowledges it."""
+        with self._lock:
+            self._keep.add(session_id)
+
+    def send(self, message: Message, *, batch: bool = False) -> None:
+        sid = message.session_id
+        with self._lock:
+            self._seq += 1
+            seq = self._seq
+            if sid in self._keep:
+                self._kept.setdefault(sid, {})[seq] = message
+        self.pubs.send(message, batch=batch, attachment=stamp(self.producer, seq))
+
+    def forget(self, session_id: str) -> None:
+        """The session ended here: undeclare its publishers and keep nothing new of it (what is
+        kept stays until acknowledged: a session's last messages are recorded too)."""
+        with self._lock:
+            self._keep.discard(session_id)
+        self.pubs.forget(session_id)
+
+    def pending(self, session_id: str) -> int:
+        """Messages of the session sent and not acknowledged yet."""
+        with self._lock:
+            return len(self._kept.get(session_id, ()))
+
+    def resend(self) -> int:
+        """Send every kept message again, for recorders only, in the order first sent; return
+        how many. A recorder that stored one already acknowledges it without storing it."""
+        with self._lock:
+            todo = sorted((seq, m) for kept in self._kept.values() for seq, m in kept.items())
+        for seq, m in todo:
+            qos = bus.TOPIC_QOS[m.topic]
+            self.z.put(build_resend_key(m.session_id, m.topic), encode(m), encoding=bus.JSON,
+                       congestion_control=qos.congestion_control, priority=qos.priority,
+                       attachment=stamp(self.producer, seq))
+        if todo:
+            self.resent += len(todo)
+            log.info("%s sent %d unacknowledged messages again for the recorder", self.producer,
+                     len(todo))
+        return len(todo)
+
+    # --- acknowledgements --------------------------------------------------------------
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        try:
+            _, ack = decode_sample(str(sample.key_expr), sample.payload)
+        except DecodeError as err:
+            self.rejects.reject_error(err, str(sample.key_expr))
+            return
+        if not isinstance(ack, Ack) or ack.producer != self.producer:
+            return  # another producer's
+        sid = ack.session_id
+        with self._lock:
+            kept = self._kept.get(sid)
+            if not kept:
+                return
+            for seq in ack.seqs:
+                kept.pop(seq, None)
+            if not kept:
+                del self._kept[sid]
+        if self.on_acked is not None:
+            try:
+                self.on_acked(sid)
+            except Exception:  # noqa: BLE001 - never kill Zenoh's callback thread
+                log.exception("on_acked failed for session %s", sid)
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()  # type: ignore[no-untyped-call]
+
+
+@dataclass
+class Held:
+    """A session a service holds: since when, why, and whether the experimenter had paused it
+    (then it stays paused when the hold ends)."""
+
+    since_ms: float
+    reason: HoldReason
+    was_paused: bool
+
+
+class SessionHolds:
+    """Which recorded sessions a service holds (see the module docstring); the service pauses
+    and resumes them, this class decides and remembers.
+
+    A session is *recorded* when it started while a recorder had been seen
+    (:attr:`RecorderWatch.seen`): a service run without any recorder (a test of one service, a
+    demo without the study server) keeps playing and keeps nothing."""
+
+    def __init__(self, service: str, instance: str, outbox: Outbox,
+                 bound: int = OUTBOX_BOUND) -> None:
+        self.service = service
+        self.instance = instance
+        self.outbox = outbox
+        self.bound = bound
+        self.recorder: RecorderWatch | None = None
+        self.recorded: set[str] = set()
+        self.held: dict[str, Held] = {}
+
+    def start(self, session_id: str) -> None:
+        """A session starts here: recorded (and its messages kept) if a recorder was seen."""
+        if self.recorder is not None and self.recorder.seen:
+            self.recorded.add(session_id)
+            self.outbox.keep(session_id)
+
+    def stop(self, session_id: str) -> None:
+        self.recorded.discard(session_id)
+        self.held.pop(session_id, None)
+
+    def reason(self, session_id: str) -> HoldReason | None:
+        """Why the session must be held now, or None."""
+        if session_id not in self.recorded:
+            return None
+        if self.recorder is not None and not self.recorder.alive:
+            return NO_RECORDER
+        n = self.outbox.pending(session_id)
+        return UNACKNOWLEDGED if n > (0 if session_id in self.held else self.bound) else None
+
+    def hold(self, session_id: str, reason: HoldReason, was_paused: bool) -> None:
+        self.held[session_id] = Held(now_ms(), reason, was_paused)
+        log.warning("%s holds session %s: %s", self.service, session_id,
+                    "no recorder is alive" if reason == NO_RECORDER else
+                    f"more than {self.bound} messages wait for the recorder's ack")
+
+    def release(self, session_id: str) -> tuple[Held, Hold]:
+        """End the hold; return it and the :class:`Hold` record to send."""
+        h = self.held.pop(session_id)
+        log.warning("%s lets session %s go on (held %.1f s)", self.service, session_id,
+                    (now_ms() - h.since_ms) / 1000.0)
+        return h, Hold(session_id=session_id, service=self.service, instance=self.instance,
+                       reason=h.reason, since_ms=h.since_ms, until_ms=now_ms())

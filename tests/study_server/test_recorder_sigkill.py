@@ -1,0 +1,312 @@
+"""No unrecorded steps: SIGKILL the study server (its recorder) with messages in flight, start it
+again on the same database; every state, action and transition the services sent is then in
+the database exactly once (services/common/outbox.py).
+
+The stack is real: a Zenoh router, the learner and robot_sim (logic env) in this process,
+``lunaa serve`` as a subprocess, a scripted tablet on its WebSocket and a "bus tap", an
+independent subscriber that keeps every stamped state, action and transition the services put
+on the bus. To be sure that the kill lands while the recorder holds messages it has received
+but not committed, the test takes the database's write lock (as a stalled disk would) before
+the tablet's advice: the recorder receives the advice's action, transition and the next state
+but cannot commit them, and the kill loses them at the recorder. The services keep them (no
+ack came), hold the session while no recorder is alive, send them again when the server is
+back, and go on once they are acknowledged.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import sqlite3
+import threading
+import time
+from collections import Counter
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+from sqlalchemy import create_engine, select, text
+
+from services.common import bus
+from services.common.keys import ALL_SESSIONS_WILDCARD
+from services.common.messages import decode_sample
+from services.common.outbox import NO_RECORDER, parse_stamp
+from services.common.settings import load_settings
+from storage.db import make_engine, session_factory
+from storage.models import Event
+
+from .conftest import new_session, tablet, wait_until
+from .test_sigkill import ServerProc
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+TAPPED = ("state", "action", "transition")
+#: Advice answered before the lock (the session is well under way when the kill lands).
+BEFORE_KILL = 3
+PROTOCOL = "ex1a"
+
+
+class Tap:
+    """Every stamped state, action and transition on the bus: (producer, seq) -> (topic,
+    payload), payload as the recorder stores it (the validated message)."""
+
+    def __init__(self, z: zenoh.Session) -> None:
+        self.seen: dict[tuple[str, int], tuple[str, dict[str, Any]]] = {}
+        self.unstamped = 0
+        self.cond = threading.Condition()
+        self.sub = z.declare_subscriber(ALL_SESSIONS_WILDCARD, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if key.rsplit("/", 1)[1] not in TAPPED:
+            return
+        _, msg = decode_sample(key, sample.payload)
+        st = parse_stamp(sample.attachment)
+        with self.cond:
+            if st is None:
+                self.unstamped += 1
+            else:
+                self.seen[st] = (msg.topic.value, msg.model_dump(mode="json", by_alias=True))
+            self.cond.notify_all()
+
+    def of(self, topic: str) -> list[dict[str, Any]]:
+        with self.cond:
+            return [p for t, p in self.seen.values() if t == topic]
+
+
+@contextlib.contextmanager
+def write_lock(db_url: str) -> Iterator[None]:
+    """Hold the database's write lock (readers go on): SQLite ``BEGIN EXCLUSIVE`` (WAL), a
+    PostgreSQL ``LOCK TABLE events IN EXCLUSIVE MODE``. Rolled back on exit."""
+    if db_url.startswith("sqlite"):
+        con = sqlite3.connect(db_url.removeprefix("sqlite:///"), isolation_level=None)
+        con.execute("BEGIN EXCLUSIVE")
+        try:
+            yield
+        finally:
+            con.execute("ROLLBACK")
+            con.close()
+        return
+    engine = create_engine(db_url)
+    try:
+        with engine.connect() as conn:
+            tx = conn.begin()
+            conn.execute(text("LOCK TABLE events IN EXCLUSIVE MODE"))
+            try:
+                yield
+            finally:
+                tx.rollback()
+    finally:
+        engine.dispose()
+
+
+@pytest.fixture
+def services(router: str, tmp_path: Path) -> Iterator[dict[str, Any]]:
+    """learner and robot_sim (logic env, no pacing, small pictures) in threads."""
+    from services.learner import node as learner
+    from services.robot_sim import node as robot_sim
+
+    settings = load_settings(connect=[router], mode="client",
+                             robot_sim={"sim": "logic", "action_pace_s": 0, "camera_width": 64,
+                                        "camera_height": 48})
+    stop, nodes, ready = threading.Event(), {}, threading.Condition()
+
+    def on_ready(name: str) -> Any:
+        def done(node: Any) -> None:
+            with ready:
+                nodes[name] = node
+                ready.notify_all()
+        return done
+
+    threads = [threading.Thread(target=mod.main, args=(settings, stop, on_ready(name)),
+                                daemon=True) for name, mod in (("learner", learner),
+                                                               ("robot_sim", robot_sim))]
+    for t in threads:
+        t.start()
+    with ready:
+        assert ready.wait_for(lambda: len(nodes) == 2, 30), "nodes did not start"
+    yield nodes
+    stop.set()
+    for t in threads:
+        t.join(10)
+
+
+class ScriptedTablet:
+    """Answers every advice request on the tablet socket with its first option, until told to
+    stop answering (``answer.clear()``); reconnects to ``url`` when the server changed. A
+    request shown again (by a restarted server) is answered again unless its advice was
+    acknowledged, as a participant taps again what the page shows."""
+
+    def __init__(self, join_code: str) -> None:
+        self.join_code = join_code
+        self.url = ""
+        self.answer = threading.Event()
+        self.answer.set()
+        self.answered: list[str] = []
+        self.asked: list[str] = []
+        self.acked: set[str] = set()
+        self.cond = threading.Condition()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def connect(self, url: str) -> None:
+        with self.cond:
+            self.url = url
+            self.cond.notify_all()
+        if not self.thread.is_alive():
+            self.thread.start()
+
+    def _run(self) -> None:
+        while not self.stop.is_set():
+            url = self.url
+            try:
+                with tablet(url, self.join_code) as ws:
+                    self._serve(ws, url)
+            except Exception:  # noqa: BLE001 - the server was killed: wait for the next one
+                with self.cond:
+                    self.cond.wait_for(lambda url=url: self.url != url
+                                       or self.stop.is_set())
+
+    def _serve(self, ws: Any, url: str) -> None:
+        waiting: dict[str, Any] | None = None
+        while not self.stop.is_set() and self.url == url:
+            try:
+                frame = json.loads(ws.recv(timeout=0.2))
+            except TimeoutError:
+                frame = None
+            if frame is not None and frame.get("type") == "advice_request":
+                with self.cond:
+                    self.asked.append(frame["request_id"])
+                    self.cond.notify_all()
+                waiting = None if frame["request_id"] in self.acked else frame
+            if frame is not None and frame.get("type") == "ack":
+                self.acked.add(frame["request_id"])
+            if waiting is not None and self.answer.is_set():
+                now = time.time() * 1e3
+                ws.send(json.dumps({"type": "advice", "request_id": waiting["request_id"],
+                                    "action": waiting["options"][0]["id"],
+                                    "response_time_ms": 900.0, "options_shown_at_ms": now,
+                                    "client_sent_at_ms": now}))
+                with self.cond:
+                    self.answered.append(waiting["request_id"])
+                    self.cond.notify_all()
+                waiting = None
+
+    def close(self) -> None:
+        self.stop.set()
+        with self.cond:
+            self.cond.notify_all()
+        self.thread.join(10)
+
+
+def _stored(db_url: str, sid: str) -> list[Event]:
+    engine = make_engine(db_url)
+    try:
+        with session_factory(engine)() as db:
+            return list(db.scalars(select(Event).where(Event.session_id == sid)
+                                   .order_by(Event.seq)))
+    finally:
+        engine.dispose()
+
+
+def test_sigkill_with_messages_in_flight_loses_no_step(router: str, services: dict[str, Any],
+                                                       tmp_path: Path, db_url: str) -> None:
+    learner, robot = services["learner"], services["robot_sim"]
+    log = tmp_path / "server.log"
+    with bus.open_session(load_settings(connect=[router], mode="client").zenoh) as z:
+        tap = Tap(z)
+        srv = ServerProc(db_url, router, log)
+        wait_until(lambda: learner.recorder.alive and robot.recorder.alive, 20,
+                   "both services to see the recorder")
+        with srv.api() as api:
+            s = new_session(api, "NO-GAP", PROTOCOL)
+            sid = s["id"]
+            pad = ScriptedTablet(s["join_code"])
+            pad.connect(srv.url)
+            assert api.post(f"/api/sessions/{sid}/start").status_code == 200
+        try:
+            with pad.cond:  # a few steps played and recorded
+                assert pad.cond.wait_for(lambda: len(pad.answered) >= BEFORE_KILL, 30)
+                pad.answer.clear()
+                assert pad.cond.wait_for(lambda: len(pad.asked) > BEFORE_KILL, 30)
+            rid = pad.asked[-1]  # asked, not answered yet
+            wait_until(lambda: srv_has(db_url, sid, "advice_request", rid), 20,
+                       "the open request recorded")
+            with write_lock(db_url):
+                pad.answer.set()  # its action, transition and next state: received, not committed
+                wait_until(lambda: [a for a in tap.of("action") if a.get("request_id") == rid]
+                           and [t for t in tap.of("transition") if t.get("request_id") == rid],
+                           20, "the advised action and its transition on the bus")
+                srv.kill()
+            lost = {k for k in tap_keys(tap) if k not in stamps(_stored(db_url, sid))}
+            assert lost, "the kill was to land with stamped messages not committed"
+            wait_until(lambda: held(robot, sid) and held(learner, sid), 20,
+                       "both services to hold the session: no recorder is alive")
+            srv = ServerProc(db_url, router, log)
+            pad.connect(srv.url)
+            try:
+                wait_until(lambda: robot.sessions.get(sid) is None
+                           or (robot.sessions[sid].finished and not robot.sessions[sid].scheduled),
+                           60, "the session to play to its end")
+            except AssertionError:
+                rs, ls = robot.sessions.get(sid), learner.sessions.get(sid)
+                print("DEBUG robot", rs and (rs.episode, rs.step, rs.paused, rs.held, rs.finished),
+                      robot.held_for_recorder, robot.pubs.pending(sid))
+                print("DEBUG learner", ls and (ls.paused, ls.pending, ls.last_state,
+                                               ls.last_action),
+                      learner.held_for_recorder, learner.pubs.pending(sid), learner.deadlines)
+                print("DEBUG pad", pad.asked[-3:], pad.answered[-3:], pad.acked)
+                print("DEBUG rejects", robot.rejects.counts, learner.rejects.counts)
+                raise
+            wait_until(lambda: learner.pubs.pending(sid) == 0 and robot.pubs.pending(sid) == 0,
+                       20, "everything the services sent acknowledged")
+        finally:
+            pad.close()
+            srv.stop()
+        events = _stored(db_url, sid)
+    tapped = dict(tap.seen)
+    assert tap.unstamped == 0
+    counts = Counter((e.producer, e.producer_seq) for e in events if e.producer is not None)
+    assert max(counts.values()) == 1  # nothing stored twice
+    by_stamp = {(e.producer, e.producer_seq): (e.topic, e.payload) for e in events}
+    missing = [k for k in tapped if k not in by_stamp]
+    assert not missing, f"{len(missing)} of {len(tapped)} tapped messages not recorded"
+    for k, (topic, payload) in tapped.items():
+        assert by_stamp[k] == (topic, payload), k
+    assert lost <= set(by_stamp)  # what the killed recorder lost is in the record after all
+    assert {t for t, _ in tapped.values()} == set(TAPPED)
+    # the holds are recorded: both services, no recorder, from when to when
+    # (on a slow machine a service may also have held while > 256 messages waited for acks)
+    holds = [e.payload for e in events if e.topic == "hold"]
+    assert {h["service"] for h in holds if h["reason"] == NO_RECORDER} == {
+        "learner", "robot_sim"}, holds
+    assert all(h["since_ms"] < h["until_ms"] for h in holds), holds
+    # the session played to its end: one transition per step of every episode
+    steps = Counter((p["episode"], p["step"]) for t, p in tapped.values() if t == "transition")
+    assert max(steps.values()) == 1, steps
+    print(f"\n[recorder sigkill] {len(tapped)} tapped messages, {len(lost)} lost by the killed "
+          f"recorder and recorded after the restart, holds: "
+          f"{sorted(Counter(h['reason'] for h in holds).items())}")
+    assert "Traceback" not in log.read_text()
+
+
+def srv_has(db_url: str, sid: str, topic: str, request_id: str) -> bool:
+    return any(e.topic == topic and e.payload.get("request_id") == request_id
+               for e in _stored(db_url, sid))
+
+
+def stamps(events: list[Event]) -> set[tuple[str, int]]:
+    return {(e.producer, e.producer_seq) for e in events
+            if e.producer is not None and e.producer_seq is not None}
+
+
+def tap_keys(tap: Tap) -> set[tuple[str, int]]:
+    with tap.cond:
+        return set(tap.seen)
+
+
+def held(node: Any, sid: str) -> bool:
+    with node.lock:
+        h = node.held_for_recorder.get(sid)
+        return h is not None and h.reason == NO_RECORDER
