@@ -17,21 +17,40 @@ from typing import Any
 import zenoh
 
 from services.common import bus
-from services.common.keys import build_key
-from services.common.messages import Transition, encode
+from services.common.keys import build_key, topic_wildcard
+from services.common.messages import Ack, Transition, decode_sample, encode
+from services.common.outbox import stamp
 from services.common.settings import ZenohSettings
 from storage import repo
 from storage.db import init_db, session_factory
 from storage.recorder import Recorder
+
+PRODUCER = "bench.publisher.00000000"
 
 
 def client(ep: str) -> zenoh.Session:
     return bus.open_session(ZenohSettings(mode="client", connect=[ep], multicast_scouting=False))
 
 
-def publish(ep: str, sids: list[str], per: int, rate: float | None, conn: Connection) -> None:
-    """Child process: put ``per`` Transition events on each session's key, round robin."""
+def publish(ep: str, sids: list[str], per: int, rate: float | None, conn: Connection,
+            stamped: bool = False) -> None:
+    """Child process: put ``per`` Transition events on each session's key, round robin; with
+    ``stamped`` each carries a producer stamp (services/common/outbox.py) and the child counts
+    the recorder's acks of them, reporting when the last one came."""
+    acked = 0
+    last_ack = [0.0]
+    lock = threading.Lock()
+
+    def on_ack(sample: zenoh.Sample) -> None:
+        nonlocal acked
+        ack = decode_sample(str(sample.key_expr), sample.payload)[1]
+        if isinstance(ack, Ack) and ack.producer == PRODUCER:
+            with lock:
+                acked += len(ack.seqs)
+                last_ack[0] = time.time()
+
     with client(ep) as z:
+        sub = z.declare_subscriber(topic_wildcard("ack"), on_ack) if stamped else None
         pubs = [bus.declare_publisher(z, build_key(sid, "transition")) for sid in sids]
         deadline = time.monotonic() + 10
         while not all(p.matching_status.matching for p in pubs):
@@ -47,15 +66,24 @@ def publish(ep: str, sids: list[str], per: int, rate: float | None, conn: Connec
         for k in range(per):
             for sid, pub in zip(sids, pubs, strict=True):
                 # Made at put time: its timestamp_ms gives the put -> acknowledgement latency.
-                pub.put(encode(Transition(session_id=sid, episode=k // 100, step=k % 100,
-                                          state_id=k % 7, action=k % 4, reward=-1.0,
-                                          next_state_id=(k + 1) % 7, done=False)))
+                msg = encode(Transition(session_id=sid, episode=k // 100, step=k % 100,
+                                        state_id=k % 7, action=k % 4, reward=-1.0,
+                                        next_state_id=(k + 1) % 7, done=False))
+                if stamped:
+                    pub.put(msg, attachment=stamp(PRODUCER, n + 1))
+                else:
+                    pub.put(msg)
                 n += 1
                 if gap:
                     target = t0 + n * gap
                     while (left := target - time.time()) > 0:
                         time.sleep(min(0.001, left))
         conn.send(("sent", (t0, time.time())))
+        if sub is not None:
+            deadline = time.monotonic() + 120
+            while acked < n and time.monotonic() < deadline:
+                time.sleep(0.01)
+            conn.send(("acked", (acked, last_ack[0])))
         # Keep the session open until everything is committed: closing a Zenoh session drops
         # what is still queued for sending (a put returns once queued, not once delivered).
         conn.poll(120)
@@ -94,7 +122,8 @@ def run(args: argparse.Namespace, synchronous: str, workdir: Path, ep: str) -> d
 
         parent, child = mp.Pipe()
         proc = mp.get_context("spawn").Process(target=publish,
-                                               args=(ep, sids, per, args.rate, child))
+                                               args=(ep, sids, per, args.rate, child,
+                                                     args.stamped))
         proc.start()
         kind, detail = parent.recv()
         if kind != "ready":
@@ -105,6 +134,7 @@ def run(args: argparse.Namespace, synchronous: str, workdir: Path, ep: str) -> d
             parent.send("done")
             raise SystemExit(f"only {committed} of {total} events committed "
                              f"(recorder: {rec.stats})")
+        n_acked, t_acked = parent.recv()[1] if args.stamped else (0, 0.0)
         parent.send("done")
         proc.join(10)
         stats = rec.stats
@@ -117,7 +147,8 @@ def run(args: argparse.Namespace, synchronous: str, workdir: Path, ep: str) -> d
             "put_rate": total / (t_sent - t0), "batches": stats["batches"],
             "mean_batch": total / max(1, stats["batches"]),
             "p50_ms": statistics.median(lat), "p99_ms": lat[int(0.99 * (len(lat) - 1))],
-            "db_mb": size_mb, "rejected": sum(stats["rejected"].values())}
+            "db_mb": size_mb, "rejected": sum(stats["rejected"].values()),
+            "acked": n_acked, "acked_rate": total / (t_acked - t0) if n_acked else 0.0}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -129,6 +160,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=None,
                     help="pace the puts at this many events/s (default: as fast as possible)")
     ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--stamped", action="store_true",
+                    help="the events carry producer stamps: the recorder stores them and acks "
+                         "each batch to the publisher, which counts the acks")
     ap.add_argument("--dir", type=Path, default=None,
                     help="where the database goes (default: a temporary directory under the "
                          "working directory, i.e. on the disk a study would use)")
@@ -151,7 +185,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{level:>11} {r['rate']:>10,.0f} {r['put_rate']:>10,.0f} "
                       f"{r['seconds']:>8.2f} {r['batches']:>8,.0f} {r['mean_batch']:>9.1f} "
                       f"{r['p50_ms']:>7.1f}ms {r['p99_ms']:>7.1f}ms {r['db_mb']:>7.1f}"
-                      + (f"  ({r['rejected']:.0f} rejected!)" if r["rejected"] else ""),
+                      + (f"  ({r['rejected']:.0f} rejected!)" if r["rejected"] else "")
+                      + (f"  acked {r['acked']:,.0f} at {r['acked_rate']:,.0f}/s"
+                         if args.stamped else ""),
                       flush=True)
     finally:
         router.close()
