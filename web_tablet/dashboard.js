@@ -270,8 +270,26 @@ function renderSessions() {
   if (live) {
     const s = sessions.find((x) => x.id === live.sessionId);
     if (s) live.setStatus(s.status);
+    showTabletLink(s);
     $("live-kind").replaceChildren(kindBadge(s?.participant_kind) ?? "");
   }
+}
+
+/** The watched session's tablet link in full, to open or type on the tablet (the table shows
+ *  its join code only); none once the session has ended, when the link stops working. */
+function showTabletLink(s) {
+  const url = s && !["stopped", "finished"].includes(s.status) ? s.tablet_url ?? "" : "";
+  const link = $("live-tablet");
+  link.textContent = url || "\u2013";
+  if (url) link.setAttribute("href", url);
+  else link.removeAttribute("href");
+  let host = "";
+  try {
+    host = url ? new URL(url).hostname : "";
+  } catch {
+    /* not a URL: no note */
+  }
+  $("live-tablet-note").hidden = !["127.0.0.1", "localhost", "[::1]"].includes(host);
 }
 
 // --- actions ---------------------------------------------------------------------------------

@@ -500,6 +500,11 @@ def test_the_sessions_row_follows_the_live_status_at_once(stack: Stack, browser:
                           "return r.getClientRects().length; }",
                           row.locator("button.watch").element_handle())
     assert lines == 1, lines
+    # The tablet link in full (the table shows the join code), with a word that a tablet
+    # cannot open this machine's loopback address.
+    assert dash.inner_text("#live-tablet") == s["tablet_url"]
+    assert s["tablet_url"].startswith("http://127.0.0.1:")
+    assert dash.locator("#live-tablet-note").is_visible()
     before = dash.locator("#live-camera-placeholder").bounding_box()
     stack.api("POST", f"/api/sessions/{s['id']}/start")
     row.locator(".status[data-status='running']").wait_for(timeout=10_000)
@@ -513,6 +518,7 @@ def test_the_sessions_row_follows_the_live_status_at_once(stack: Stack, browser:
     row.locator(".status[data-status='stopped']").wait_for(timeout=10_000)
     assert row.locator("button[data-command]").count() == 0
     assert dash.get_attribute("#live-status", "data-status") == "stopped"
+    assert dash.inner_text("#live-tablet") == "\u2013"  # an ended session's link works no more
     assert not errors, errors
     ctx.close()
 
