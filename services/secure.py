@@ -90,8 +90,14 @@ CA_DAYS, LEAF_DAYS = 3650, 397
 
 def role_config(secure_dir: str | Path, role: str) -> Path:
     """``DIR/<role>.json5`` (``router`` for the router), refusing a DIR that lacks it."""
-    path = Path(secure_dir).expanduser().resolve() / f"{role}.json5"
+    d = Path(secure_dir).expanduser().resolve()
+    path = d / f"{role}.json5"
     if not path.is_file():
+        if (d / CA_CERT).is_file():  # a lab directory from before this role existed
+            raise UsageError(f"--secure {secure_dir}: no {path.name} there (written by a newer "
+                             f"`lunaa secure init`); `lunaa secure init {secure_dir} --force` "
+                             "with the same --hosts writes it, and new credentials for every "
+                             "host (docs/SECURITY.md, rotating)")
         raise UsageError(f"--secure {secure_dir}: no {path.name} there; create the directory "
                          f"with `lunaa secure init {secure_dir}`")
     return path

@@ -101,6 +101,9 @@ def test_secure_flags_refuse_what_would_not_be_secured(tmp_path: Path) -> None:
     assert "give one" in lunaa("service", "learner", "--secure", str(d), "--zenoh-config",
                                str(d / "learner.json5"))
     assert "lunaa secure init" in lunaa("serve", "--secure", str(tmp_path / "nowhere"))
+    (d / "play.json5").unlink()  # a directory from before the play role: rotate to get it
+    assert f"lunaa secure init {d} --force" in lunaa("play", "--db", "x.db", "--session", "s-1",
+                                                     "--secure", str(d))
 
 
 def test_the_acl_puts_are_protocol_md_who_speaks_table() -> None:

@@ -166,6 +166,10 @@ def test_participants_follow_the_colour_prior(ex1b: tuple[Path, dict[str, Any]])
       "--token", "t" * 20], "no study server answers"),
     (["--protocol", "ex1a", "--participants", "1", "--db", "x.db", "--station", "booth-a"],
      "--station needs --server"),
+    (["--protocol", "ex1a", "--participants", "1", "--db", "x.db", "--secure", "lab"],
+     "--secure needs --server"),
+    (["--protocol", "ex1a", "--participants", "1", "--server", "https://127.0.0.1:9",
+      "--token", "t" * 20, "--secure", "lab"], "no simulate.json5 there"),
     (["--protocol", "ex1a", "--participants", "1", "--server", "http://127.0.0.1:9",
       "--token", "t" * 20, "--station", "booth/a"], "--station"),
 ])
