@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import time
 from collections.abc import Iterator
@@ -25,11 +26,16 @@ from .participant import PHASE, Tablet, colour_prior, human, protocol_detail
 pytestmark = [pytest.mark.browser, pytest.mark.integration, pytest.mark.slow]
 
 
-def open_tablet(browser: Any, url: str) -> tuple[Any, Any, list[str]]:
-    """A touch tablet's browser context and page at ``url``, connected; its page errors."""
+def open_tablet(browser: Any, url: str,
+                frames: list[str] | None = None) -> tuple[Any, Any, list[str]]:
+    """A touch tablet's browser context and page at ``url``, connected; its page errors.
+    With ``frames``, every text frame its sockets receive is appended there."""
     ctx = browser.new_context(viewport=TABLET_SIZE, has_touch=True)
     tab = ctx.new_page()
     errors = page_errors(tab)
+    if frames is not None:
+        tab.on("websocket", lambda ws: ws.on(
+            "framereceived", lambda f: frames.append(f) if isinstance(f, str) else None))
     tab.goto(url)
     tab.wait_for_selector("#conn[data-state='online']")
     return ctx, tab, errors
@@ -38,7 +44,8 @@ def open_tablet(browser: Any, url: str) -> tuple[Any, Any, list[str]]:
 def test_ex2_rejected_advice_is_shown_on_the_tablet(stack: Stack, browser: Any) -> None:
     session = stack.new_session("P-ex2", "ex2", seed=1)
     sid = session["id"]
-    ctx, tab, errors = open_tablet(browser, session["tablet_url"])
+    frames: list[str] = []
+    ctx, tab, errors = open_tablet(browser, session["tablet_url"], frames)
     instructions = tab.inner_text("#instructions").strip()
     assert instructions, "the protocol's instructions are shown"
     stack.api("POST", f"/api/sessions/{sid}/start")
@@ -78,6 +85,14 @@ def test_ex2_rejected_advice_is_shown_on_the_tablet(stack: Stack, browser: Any) 
     assert re.fullmatch(r"Object \d+: sorted into the (right|wrong) box\. Points: [+-]?\d+(\.\d+)?",
                         feedback.inner_text().strip()), feedback.inner_text()
     assert any(t == "episode" and p["feedback_shown"] for _, t, p in stack.db_rows(sid))
+    # The tablet receives only what it shows: none of the learner's numbers, in any frame.
+    def keys(x: Any) -> set[str]:
+        if isinstance(x, dict):
+            return set(x) | {k for v in x.values() for k in keys(v)}
+        return {k for v in x for k in keys(v)} if isinstance(x, list) else set()
+    received = [json.loads(f) for f in frames]
+    assert {"action", "episode", "advice_request"} <= {f.get("type") for f in received}
+    assert not {"t_h", "t_q", "p_reject", "beta", "b_i"} & keys(received)
     stack.api("POST", f"/api/sessions/{sid}/stop")
     assert not errors, errors
     ctx.close()
