@@ -28,9 +28,17 @@ played) and, after every training episode, records at P (means over the experime
   same over the start states whose optimal path (the teacher's correct actions) passes P /
   does not; ``exp_return_Q_fixViaP``: the greedy Q policy with P and the states whose optimal
   path passes P set to the optimal action (what the Q of the states off P's paths gives);
+  ``untried_via_P``: fraction of those states whose greedy Q action was never updated (Q still
+  the initial 0, which beats every tried action while their values are below 0);
+  ``v_via_P``: their mean visits (exploration there is 1/sqrt(v));
 - ``q_best_P``: fraction of experiments whose greedy Q action at P is the optimal one;
   ``v_P``: visits of P so far (Algorithm 1 line 7);
 - ``reject_rate_other``: rejected / given advice in the states other than P (correct advice);
+  ``follow_other``: mean over the start states other than P of the probability that the
+  evaluation policy takes the advice module's action there (1 - beta; 0 without advice);
+  ``o_other``: mean o of the advice module's action over the advised start states other than
+  P (t_h for LUNAA-CR, whose c is 1 under consistent advice); ``rmax_min`` / ``rmax_max``: the
+  lowest and highest R_max, between which Eq. (3) normalises;
 - per variant, the median episodes to convergence (primary criterion) of each noise-free
   curve in ``CONV_CURVES``, and per seed Conover's p between the variants on each of them
   (the JSON keeps the per-experiment values under ``convergence``); for
@@ -90,15 +98,18 @@ FIELDS = ("visit_P", "advice_P", "reject_rate_P", "p_reject_P", "t_h_wrong", "o_
           "b_wrong", "rmax_wrong_pos", "t_q", "p_wrong_eval", "exp_return", "exp_return_fixP",
           "loss_P", "above", "above_fixP", "reject_rate_other", "exp_return_Q",
           "q_best_P", "v_P", "exp_return_fixOther", "cost_P_alone", "exp_return_Q_fixP",
-          "q_opt_other", "q_opt_via_P", "q_opt_not_via_P", "exp_return_Q_fixViaP")
+          "q_opt_other", "q_opt_via_P", "q_opt_not_via_P", "exp_return_Q_fixViaP",
+          "untried_via_P", "v_via_P", "follow_other", "o_other", "rmax_min", "rmax_max")
 #: Noise-free curves whose episodes to convergence are computed per experiment.
 CONV_CURVES = ("exp_return", "exp_return_fixP", "exp_return_fixOther", "exp_return_Q",
                "exp_return_Q_fixP", "exp_return_Q_fixViaP")
 COST_PS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.7, 1.0)
 
 
-def eval_policy(agent: LunaaAgent) -> np.ndarray:
-    """pi[s, a] of the evaluation policy: advice module with 1 - beta, greedy Q with beta."""
+def eval_policy(agent: LunaaAgent, follow: np.ndarray | None = None) -> np.ndarray:
+    """pi[s, a] of the evaluation policy: advice module with 1 - beta, greedy Q with beta.
+
+    ``follow``, if given, receives 1 - beta per state (0 where the advice module is empty)."""
     n_s, n_a = agent.Q.shape
     pi = np.zeros((n_s, n_a))
     for s in range(n_s):
@@ -108,6 +119,8 @@ def eval_policy(agent: LunaaAgent) -> np.ndarray:
             pi[s, greedy] = 1.0
             continue
         beta = max(1.0 - agent.t_h(s, a_h), agent.t_q)
+        if follow is not None:
+            follow[s] = 1.0 - beta
         pi[s, a_h] += 1.0 - beta
         pi[s, greedy] += beta
     return pi
@@ -218,7 +231,8 @@ def run_one(variant: str, setting: Setting, threshold: float) -> dict[str, np.nd
                 done = terminated or truncated
             agent.end_episode(r_xi)
             rng.random((spec.eval_runs, M, N_UNIFORMS))  # keep the CLI's random stream
-            pi = eval_policy(agent)
+            follow = np.zeros(len(agent.Q))
+            pi = eval_policy(agent, follow)
             er = expected_return(env, pi)
             pi_fix = pi.copy()
             pi_fix[P] = 0.0
@@ -255,6 +269,15 @@ def run_one(variant: str, setting: Setting, threshold: float) -> dict[str, np.nd
                 if via else np.nan,
                 "q_opt_not_via_P": float(np.mean([greedy_q[o] in optimal[o] for o in not_via])),
                 "exp_return_Q_fixViaP": expected_return(env, pi_q_via),
+                "untried_via_P": float(np.mean([agent.Q[o, greedy_q[o]] == 0.0 for o in via]))
+                if via else np.nan,
+                "v_via_P": float(np.mean(agent.v[via])) if via else np.nan,
+                "follow_other": float(follow[others].mean()),
+                "o_other": float(np.mean(o_adv)) if (o_adv := [
+                    float(agent.o[o, a]) for o in others
+                    if (a := agent.advice_module_action(o)) is not None]) else np.nan,
+                "rmax_min": min(agent.r_max.values()) if agent.r_max else np.nan,
+                "rmax_max": max(agent.r_max.values()) if agent.r_max else np.nan,
                 "reject_rate_other": rejected_other / given_other if given_other else np.nan,
             }
             for f, val in row_out.items():

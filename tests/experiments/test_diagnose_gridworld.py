@@ -97,6 +97,13 @@ def test_counterfactuals_and_the_cost_of_a_wrong_action_at_P() -> None:
     assert diag.states_via_P(env, teacher) == [16]
     assert set(np.unique(out["q_opt_via_P"])) <= {0.0, 1.0}  # one state
     assert (out["exp_return_Q_fixViaP"] <= optimum + 1e-9).all()
+    # T-SC trusts every advice fully (t_h = 1): it follows the advice module with 1 - t_q
+    assert (out["follow_other"] <= 1.0 - out["t_q"] + 1e-9).all()
+    assert out["follow_other"][:, 5].max() > 0.5  # t_q = 0 and advice seen in most states
+    seen = ~np.isnan(out["rmax_min"])
+    assert seen[:, -1].all() and (out["rmax_min"][seen] <= out["rmax_max"][seen]).all()
+    o = out["o_other"][~np.isnan(out["o_other"])]
+    assert ((o >= 0) & (o <= 1)).all()
     per_exp = {f: np.arange(2) + 1 for f in (*diag.CONV_CURVES, "settled_fixOther")}
     split = diag.rmax_split(out, per_exp, setting.advice_episodes)
     assert sum(g["n"] for g in split.values()) == 2
