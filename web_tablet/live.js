@@ -332,7 +332,7 @@ export class LiveView {
         fill: "#5d6678" }, String(Math.round(v))));
     }
     root.append(svg("text", { x: (L + W - R) / 2, y: H - 6, "text-anchor": "middle", "font-size": 11,
-      fill: "#5d6678" }, `episode (1\u2013${shown(maxEp)})`));
+      fill: "#5d6678" }, data.length ? `episode (1\u2013${shown(maxEp)})` : "episode"));
     if (data.length) {
       root.append(svg("polyline", { points: data.map((d) => `${x(d.episode)},${y(d.value)}`).join(" "),
         fill: "none", stroke: "#1f6feb", "stroke-width": 2 }));

@@ -496,6 +496,7 @@ def test_the_sessions_row_follows_the_live_status_at_once(stack: Stack, browser:
     assert row.locator(".status").inner_text() == "created"
     # The session id reads as one word (it broke after "s-"), and the picture's place is kept
     # before the first picture (the facts under it jumped down when it came).
+    assert "1\u20132" not in dash.inner_text("#returns-plot")  # no episode yet: no range
     lines = dash.evaluate("(b) => { const r = document.createRange(); r.selectNodeContents(b); "
                           "return r.getClientRects().length; }",
                           row.locator("button.watch").element_handle())
