@@ -320,6 +320,9 @@ async function moveTablet(sessionId) {
   try {
     await api("POST", `/api/sessions/${encodeURIComponent(sessionId)}/tablet/move`);
     flash("sessions-error", "");
+    // Nothing on this page changes otherwise: say what the press did.
+    flash("sessions-note", `Session ${sessionId}: the tablet that had it is let go; the next ` +
+      "device that opens the tablet link takes the session.");
   } catch (err) {
     flash("sessions-error", `Move tablet failed: ${err.message}`);
   }

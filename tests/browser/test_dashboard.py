@@ -563,3 +563,34 @@ def test_a_killed_server_is_explained_and_the_hold_is_listed(stack: Stack, brows
     finally:
         ctx.close()
         stack.api("POST", f"/api/sessions/{sid}/stop")
+
+
+def test_move_tablet_says_what_it_did_and_the_waiting_tablet_takes_over(
+        stack: Stack, browser: Any) -> None:
+    """A second tablet opens a session held by a first one; the experimenter presses "Move
+    tablet": the dashboard says what that did (it said nothing), the first tablet is told to
+    put itself away and the second one takes the session."""
+    s = stack.new_session("P-move", "ex1a")
+    ctx, dash, errors = open_dashboard(browser, stack)
+    tablets = []
+    for _ in range(2):  # two devices: each context has its own stored device id
+        t_ctx = browser.new_context(viewport=TABLET_SIZE, has_touch=True)
+        page = t_ctx.new_page()
+        page.goto(s["tablet_url"])
+        tablets.append((t_ctx, page))
+    (first_ctx, first), (second_ctx, second) = tablets
+    first.wait_for_selector("#conn[data-state='online']")
+    second.wait_for_function("document.getElementById('prompt').textContent"
+                             ".includes('open on another tablet')")
+    row = dash.locator(f"#sessions tr[data-session-id='{s['id']}']")
+    row.locator("button[data-move-tablet]").click()
+    dash.wait_for_selector("#sessions-note:has-text('the next device that opens')")
+    first.wait_for_selector("#conn[data-state='dead']")
+    assert "moved to another tablet" in first.inner_text("#prompt")
+    second.wait_for_selector("#conn[data-state='online']", timeout=30_000)  # its next retry
+    second.wait_for_function("document.getElementById('prompt').textContent"
+                             ".includes('Waiting for the experimenter')")
+    stack.api("POST", f"/api/sessions/{s['id']}/stop")
+    assert not errors, errors
+    for c in (first_ctx, second_ctx, ctx):
+        c.close()
