@@ -276,6 +276,15 @@ def ca_fingerprint(cert_path: Path) -> str:
     return ":".join(f"{b:02X}" for b in cert.fingerprint(hashes.SHA256()))
 
 
+def certificate_hosts(cert_path: Path) -> list[str]:
+    """The names and addresses a certificate is for (its SANs), in their order."""
+    from cryptography import x509
+
+    cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
+    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    return [str(name.value) for name in san]
+
+
 # --- the directory ----------------------------------------------------------------------------
 def _write(path: Path, data: bytes | str) -> None:
     raw = data.encode() if isinstance(data, str) else data

@@ -212,6 +212,21 @@ def _announce_token(db: str) -> None:
     print(f"[up] {describe(token, source, path)}", file=sys.stderr, flush=True)
 
 
+def _announce_lab_url(secure: str, port: int) -> None:
+    """Where the other machines reach a secured server listening on every interface: its
+    certificate's first name (``secure init --hosts``). The tablet links the dashboard gives
+    take the dashboard's own address, so it is opened there, not at 127.0.0.1."""
+    from services.secure import certificate_hosts, https_files
+    from services.study_server.cli import dashboard_url
+
+    names = [h for h in certificate_hosts(https_files(secure)[0])
+             if h not in ("localhost", "127.0.0.1")]
+    if names:
+        print(f"[up] tablets and other machines: {dashboard_url(names[0], port, https=True)} "
+              "(open the dashboard there: its tablet links take its address)", file=sys.stderr,
+              flush=True)
+
+
 def run_up(args: argparse.Namespace) -> int:
     """Check the ports and the database, open the router, then supervise the children; stop
     with the child's own message when one exits with a usage or configuration error."""
@@ -251,6 +266,8 @@ def run_up(args: argparse.Namespace) -> int:
     if not args.no_server:
         _announce_token(args.db)
         print(f"[up] dashboard: {url}", file=sys.stderr, flush=True)
+        if secure and args.host in ("0.0.0.0", "::"):
+            _announce_lab_url(secure, args.port)
         children.append(Child("study_server", stack.serve_argv(
             connect, db=args.db, host=args.host, port=args.port, secure=secure)))
     live = stack.LiveServices(router)

@@ -371,18 +371,24 @@ def test_play_secure_replays_into_a_replay_session_only(lab: Lab, tmp_path: Path
         with lab.session("play") as probe:  # the router knows the recorder's subscriber
             bus.wait_matched(probe, f"lunaa/v1/{secure.REPLAY_PREFIX}probe/state")
 
-        def play(*extra: str) -> subprocess.CompletedProcess[str]:
+        def play(*extra: str, config: tuple[str, str] = ("--secure", str(lab.dir))
+                 ) -> subprocess.CompletedProcess[str]:
             return subprocess.run(
                 [sys.executable, "-m", "services.cli", "play", "--db", str(db), "--session",
-                 SID, "--secure", str(lab.dir), "--connect", lab.endpoint, "--speed", "0",
-                 *extra], cwd=ROOT, capture_output=True, text=True, timeout=60,
-                stdin=subprocess.DEVNULL)
+                 SID, *config, "--connect", lab.endpoint, "--speed", "0", *extra], cwd=ROOT,
+                capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
 
         done = play()
         assert done.returncode == 0 and "published 9 events" in done.stderr, done.stderr
         wait_until(lambda: len(got) >= 9, 20, "the 9 replayed events at the recorder")
         with lock:
             assert len(set(got)) == 1 and got[0].startswith(secure.REPLAY_PREFIX)
+        # --zenoh-config FILE loads the same file by name
+        done = play(config=("--zenoh-config", str(lab.dir / "play.json5")))
+        assert done.returncode == 0 and "published 9 events" in done.stderr, done.stderr
+        wait_until(lambda: len(got) >= 18, 20, "the second replay at the recorder")
+        with lock:
+            assert len(set(got)) == 2 and all(s.startswith(secure.REPLAY_PREFIX) for s in got)
         refused = play("--as-session", "s-live")
         assert refused.returncode == 2 and "play-" in refused.stderr, refused
         assert "published" not in refused.stderr

@@ -74,6 +74,8 @@ def test_two_host_recipe_gives_a_secured_lab(hosts: Hosts, tmp_path: Path) -> No
 
     try:
         wait_until(services_up, 90, "host B's services on host A's secured bus", interval=0.5)
+        # where the tablets go: the certificate's name, not the loopback the server prints first
+        assert f"tablets and other machines: {SERVER}/ " in (hosts.tmp / "up.log").read_text()
         # host B without the files: plain TCP to host A's router is refused
         plain = subprocess.run(
             ["ip", "netns", "exec", hosts.ns["booth-a"], sys.executable, "-c",
