@@ -109,3 +109,49 @@ def test_sessions_pause_without_a_recorder_and_every_step_is_recorded(
         assert steps == list(range(len(steps))), (episode, steps)
     assert set(transitions) <= actions and set(transitions) <= states
     assert held_at in states  # the step the recorder missed is in the record after all
+
+
+def test_a_session_is_held_while_too_much_waits_for_the_recorders_ack(
+        stack: dict[str, Any], tmp_path: Path) -> None:
+    """A recorder alive but not committing (its database locked, as a stalled disk would): the
+    services keep at most a few hundred unacknowledged messages of a session, then hold it; once
+    the commits and their acks come, the session goes on, and the hold is recorded."""
+    import sqlite3
+
+    from services.common.outbox import OUTBOX_BOUND, UNACKNOWLEDGED
+
+    nodes, factory, settings = stack["nodes"], stack["factory"], stack["settings"]
+    learner, robot = nodes["learner"], nodes["robot_sim"]
+    with bus.open_session(settings.zenoh) as z, bus.open_session(settings.zenoh) as control:
+        rec = Recorder(z, factory)
+        wait_until(lambda: robot.recorder.alive and learner.recorder.alive, 10,
+                   "the recorder seen")
+        bus.wait_matched(control, f"lunaa/v1/{SID}/control")
+        lock = sqlite3.connect(tmp_path / "gap.db", isolation_level=None)
+        lock.execute("BEGIN EXCLUSIVE")  # the recorder receives but cannot commit
+        try:
+            bus.send(control, Control(session_id=SID, command="start", protocol="grid"))
+            wait_until(lambda: any(h.reason == UNACKNOWLEDGED
+                                   for n in (robot, learner)
+                                   for s, h in list(n.held_for_recorder.items()) if s == SID),
+                       30, "a service to hold the session on its unacknowledged messages")
+            kept = max(robot.pubs.pending(SID), learner.pubs.pending(SID))
+            assert OUTBOX_BOUND < kept < 2 * OUTBOX_BOUND, kept  # bounded: nothing piles up
+            with robot.lock:
+                held_at = (robot.sessions[SID].episode, robot.sessions[SID].step)
+        finally:
+            lock.execute("ROLLBACK")
+            lock.close()
+        wait_until(lambda: robot.sessions[SID].finished, 60, "the session to finish")
+        wait_until(lambda: robot.pubs.pending(SID) == 0 and learner.pubs.pending(SID) == 0, 20,
+                   "everything acknowledged")
+        assert rec.flush(10)
+        rec.close()
+    with factory() as db:
+        events = [(e.topic, e.payload) for e in repo.list_events(db, session_id=SID)]
+    holds = [p for t, p in events if t == "hold"]
+    assert any(h["reason"] == UNACKNOWLEDGED for h in holds), holds
+    states = {(p["episode"], p["step"]) for t, p in events if t == "state"}
+    assert held_at in states
+    transitions = [(p["episode"], p["step"]) for t, p in events if t == "transition"]
+    assert len(transitions) == len(set(transitions)) and transitions[-1][0] == EPISODES - 1

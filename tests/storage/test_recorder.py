@@ -372,3 +372,51 @@ def test_a_stop_committed_while_the_recorder_waits_is_seen(
     assert rec.rejects.counts == {SESSION_ENDED: 1}
     with factory() as check:
         assert repo.list_events(check, session_id=sid) == []
+
+
+def test_a_stamp_is_stored_once_and_every_copy_acknowledged(
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make,
+        factory: sessionmaker[Session]) -> None:
+    """A producer's stamped messages (services/common/outbox.py): stored with their stamp and
+    acknowledged to that producer after the commit; a copy sent again on the resend key (as
+    after a recorder gap) is acknowledged but not stored twice; a malformed attachment is
+    counted as ``bad_stamp`` and the message stored without one; acks are not recorded."""
+    from services.common.keys import build_resend_key, topic_wildcard
+    from services.common.messages import Ack, decode_sample
+    from services.common.outbox import stamp
+
+    sid = make_session().id
+    acked: list[tuple[str, int]] = []
+    lock = threading.Lock()
+
+    def on_ack(sample: zenoh.Sample) -> None:
+        ack = decode_sample(str(sample.key_expr), sample.payload)[1]
+        assert isinstance(ack, Ack)
+        with lock:
+            acked.extend((ack.producer, s) for s in ack.seqs)
+
+    sub = pub_z.declare_subscriber(topic_wildcard("ack"), on_ack)
+    key = build_key(sid, "state")
+    bus.wait_matched(pub_z, key)
+    states = [State(session_id=sid, episode=0, step=k, state_id=k, actions=[0, 1])
+              for k in range(3)]
+    for k, m in enumerate(states):
+        pub_z.put(key, encode(m), attachment=stamp("robot_sim.a.00000001", k + 1))
+    wait_until(lambda: len(acked) == 3, WAIT, "the first three acks")
+    bus.wait_matched(pub_z, build_resend_key(sid, "state"))
+    for k, m in enumerate(states[:2]):  # the killed recorder had committed these: copies
+        pub_z.put(build_resend_key(sid, "state"), encode(m),
+                  attachment=stamp("robot_sim.a.00000001", k + 1))
+    pub_z.put(key, encode(states[2]), attachment=b"no-seq-here")
+    wait_until(lambda: len(acked) == 5 and rec.rejects["bad_stamp"] == 1, WAIT,
+               "the copies acknowledged, the bad stamp counted")
+    assert rec.flush(WAIT)
+    sub.undeclare()
+    with factory() as db:
+        rows = repo.list_events(db, session_id=sid)
+    assert [(r.payload["step"], r.producer, r.producer_seq) for r in rows] == [
+        (0, "robot_sim.a.00000001", 1), (1, "robot_sim.a.00000001", 2),
+        (2, "robot_sim.a.00000001", 3), (2, None, None)]
+    assert sorted(acked) == sorted([("robot_sim.a.00000001", s) for s in (1, 2, 3, 1, 2)])
+    assert rec.stats["duplicates"] == 2
+    assert {r.topic for r in rows} == {"state"}  # the acks are not part of the record
