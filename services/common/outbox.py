@@ -84,7 +84,9 @@ class Outbox:
     QoS), stamped, and keeps those of the sessions it was told to keep until acknowledged.
 
     ``on_acked(session_id)`` runs on a Zenoh thread after an ack freed some of a session's
-    messages. Thread-safe."""
+    messages. Acks are heard once :meth:`listen` is called (a service's ``main``; a node built
+    without Zenoh, as bench/bench_nodes.py does, never listens and keeps nothing, since no
+    recorder is ever seen). Thread-safe."""
 
     def __init__(self, z: zenoh.Session, service: str, instance: str,
                  on_acked: Callable[[str], None] | None = None,
@@ -101,7 +103,12 @@ class Outbox:
         self._kept: dict[str, dict[int, Message]] = {}
         """Session -> seq -> message not yet acknowledged, in the order sent."""
         self.resent = 0
-        self._sub = z.declare_subscriber(topic_wildcard(Topic.ACK), self._on_ack)
+        self._sub: zenoh.Subscriber[None] | None = None
+
+    def listen(self) -> None:
+        """Subscribe to the recorders' acks (before a recorder is watched for)."""
+        if self._sub is None:
+            self._sub = self.z.declare_subscriber(topic_wildcard(Topic.ACK), self._on_ack)
 
     # --- sending -----------------------------------------------------------------------
     def keep(self, session_id: str) -> None:
@@ -171,7 +178,9 @@ class Outbox:
                 log.exception("on_acked failed for session %s", sid)
 
     def undeclare(self) -> None:
-        self._sub.undeclare()  # type: ignore[no-untyped-call]
+        if self._sub is not None:
+            self._sub.undeclare()  # type: ignore[no-untyped-call]
+            self._sub = None
 
 
 @dataclass

@@ -281,6 +281,7 @@ def main(settings: Settings, stop: threading.Event | None = None,
         ]
         node.cue_fusion_tokens.update(bus.alive(z, liveliness_wildcard("cue_fusion"), 1.0))
         node.cue_fusion_alive = bool(node.cue_fusion_tokens)
+        node.pubs.listen()  # the recorder's acks, before the recorder is watched for
         node.recorder = RecorderWatch(z, node.on_recorder)
         _token = bus.declare_token(z, SERVICE, settings.instance)
         log.info("learner %s up (cue_fusion %s)", settings.instance,

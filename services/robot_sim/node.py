@@ -259,6 +259,7 @@ def main(settings: Settings, stop: threading.Event | None = None,
         # REMOTE: robot_sim's own states and transitions do not come back to it
         worker = Worker(z, node, (Topic.ACTION,), side_topics=(Topic.CONTROL,), name=SERVICE,
                         allowed_origin=zenoh.Locality.REMOTE)
+        node.pubs.listen()  # the recorder's acks, before the recorder is watched for
         node.recorder = RecorderWatch(z, node.on_recorder)
         _tokens = bus.declare_tokens(z, SERVICE, settings.instance, settings.station)
         log.info("robot_sim %s up (%s sim, camera %s, station %s)", settings.instance,
