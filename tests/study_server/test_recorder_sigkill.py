@@ -182,16 +182,24 @@ class ScriptedTablet:
                 waiting = None if frame["request_id"] in self.acked else frame
             if frame is not None and frame.get("type") == "ack":
                 self.acked.add(frame["request_id"])
-            if waiting is not None and self.answer.is_set():
+            if waiting is None:
+                continue
+            with self.cond:  # decided under the lock the test stops answering under
+                go = self.answer.is_set()
+                if go:
+                    self.answered.append(waiting["request_id"])
+                    self.cond.notify_all()
+            if go:
                 now = time.time() * 1e3
                 ws.send(json.dumps({"type": "advice", "request_id": waiting["request_id"],
                                     "action": waiting["options"][0]["id"],
                                     "response_time_ms": 900.0, "options_shown_at_ms": now,
                                     "client_sent_at_ms": now}))
-                with self.cond:
-                    self.answered.append(waiting["request_id"])
-                    self.cond.notify_all()
                 waiting = None
+
+    def open_request(self) -> str | None:
+        """The latest request asked and not answered (under ``cond``)."""
+        return next((r for r in reversed(self.asked) if r not in self.answered), None)
 
     def close(self) -> None:
         self.stop.set()
@@ -229,8 +237,8 @@ def test_sigkill_with_messages_in_flight_loses_no_step(router: str, services: di
             with pad.cond:  # a few steps played and recorded
                 assert pad.cond.wait_for(lambda: len(pad.answered) >= BEFORE_KILL, 30)
                 pad.answer.clear()
-                assert pad.cond.wait_for(lambda: len(pad.asked) > BEFORE_KILL, 30)
-            rid = pad.asked[-1]  # asked, not answered yet
+                assert pad.cond.wait_for(lambda: pad.open_request() is not None, 30)
+                rid = pad.open_request()  # asked, not answered: nothing acted on it yet
             wait_until(lambda: srv_has(db_url, sid, "advice_request", rid), 20,
                        "the open request recorded")
             with write_lock(db_url):
@@ -245,20 +253,9 @@ def test_sigkill_with_messages_in_flight_loses_no_step(router: str, services: di
                        "both services to hold the session: no recorder is alive")
             srv = ServerProc(db_url, router, log)
             pad.connect(srv.url)
-            try:
-                wait_until(lambda: robot.sessions.get(sid) is None
-                           or (robot.sessions[sid].finished and not robot.sessions[sid].scheduled),
-                           60, "the session to play to its end")
-            except AssertionError:
-                rs, ls = robot.sessions.get(sid), learner.sessions.get(sid)
-                print("DEBUG robot", rs and (rs.episode, rs.step, rs.paused, rs.held, rs.finished),
-                      robot.held_for_recorder, robot.pubs.pending(sid))
-                print("DEBUG learner", ls and (ls.paused, ls.pending, ls.last_state,
-                                               ls.last_action),
-                      learner.held_for_recorder, learner.pubs.pending(sid), learner.deadlines)
-                print("DEBUG pad", pad.asked[-3:], pad.answered[-3:], pad.acked)
-                print("DEBUG rejects", robot.rejects.counts, learner.rejects.counts)
-                raise
+            wait_until(lambda: robot.sessions.get(sid) is None
+                       or (robot.sessions[sid].finished and not robot.sessions[sid].scheduled),
+                       60, "the session to play to its end")
             wait_until(lambda: learner.pubs.pending(sid) == 0 and robot.pubs.pending(sid) == 0,
                        20, "everything the services sent acknowledged")
         finally:
