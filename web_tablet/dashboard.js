@@ -16,6 +16,7 @@ let learners = null; // instances of the live learners (null: not known yet)
 let protocols = [];
 let live = null;
 let refreshTimer = null;
+let refreshFailed = false;
 const errorTimers = new Map();
 
 /** Show ``text`` in the error line ``id`` for a while; "" clears it at once. */
@@ -68,6 +69,13 @@ async function api(method, path, body) {
   return data;
 }
 
+/** What went wrong, in words: the server's message, or (the request never got an answer:
+ *  fetch's bare "Failed to fetch") that the server cannot be reached. */
+function reason(err) {
+  return err instanceof ApiError ? err.message
+    : "the study server cannot be reached (the network or the server is down)";
+}
+
 /** A list from a response that is either a list or an object holding one. */
 function listOf(data, key) {
   if (Array.isArray(data)) return data;
@@ -99,7 +107,7 @@ async function enter(candidate) {
     await api("GET", "/api/participants");
   } catch (err) {
     showLogin(err.code === "unauthorized" ? "The token was not accepted."
-      : `Cannot reach the server: ${err.message}`);
+      : `Cannot reach the server: ${reason(err)}`);
     return;
   }
   sessionStorage.setItem(TOKEN_KEY, token);
@@ -168,9 +176,15 @@ async function refresh() {
     stations = listOf(st, "stations");
     learners = new Set(listOf(ls, "learners").map((l) => l.instance));
   } catch (err) {
-    if (token) flash("sessions-error", `Refresh failed: ${err.message}`);
+    if (token) {
+      flash("sessions-error", `Refresh failed: ${reason(err)}; this page tries again every ` +
+        `${REFRESH_MS / 1000} s.`);
+      refreshFailed = true;
+    }
     return;
   }
+  if (refreshFailed) flash("sessions-error", ""); // back: the old failure is not left up
+  refreshFailed = false;
   renderParticipants();
   renderStations();
   renderSessions();
@@ -306,7 +320,7 @@ async function control(sessionId, command, button) {
     flash("sessions-error", "");
     if (command === "start" || command === "resume") watch(sessionId);
   } catch (err) {
-    flash("sessions-error", `${actionLabel(command)} failed: ${err.message}`);
+    flash("sessions-error", `${actionLabel(command)} failed: ${reason(err)}`);
   }
   try {
     await refresh(); // the buttons of the new status replace this one
@@ -324,7 +338,7 @@ async function moveTablet(sessionId) {
     flash("sessions-note", `Session ${sessionId}: the tablet that had it is let go; the next ` +
       "device that opens the tablet link takes the session.");
   } catch (err) {
-    flash("sessions-error", `Move tablet failed: ${err.message}`);
+    flash("sessions-error", `Move tablet failed: ${reason(err)}`);
   }
 }
 

@@ -15,7 +15,7 @@ import pytest
 
 from services.common.polling import wait_until
 
-from .conftest import DESKTOP_SIZE, TABLET_SIZE, TOKEN, Stack, page_errors, screenshot
+from .conftest import DESKTOP_SIZE, TABLET_SIZE, TOKEN, LinkProxy, Stack, page_errors, screenshot
 from .participant import PHASE, Tablet, colour_prior, human, protocol_detail
 
 pytestmark = [pytest.mark.browser, pytest.mark.integration, pytest.mark.slow]
@@ -594,3 +594,25 @@ def test_move_tablet_says_what_it_did_and_the_waiting_tablet_takes_over(
     assert not errors, errors
     for c in (first_ctx, second_ctx, ctx):
         c.close()
+
+
+def test_a_lost_server_is_said_in_words_and_cleared_when_it_is_back(
+        stack: Stack, browser: Any, proxy: LinkProxy) -> None:
+    """The link to the server drops (a relay cut, as Wi-Fi going away): the sessions panel says
+    the server cannot be reached (it said "Refresh failed: Failed to fetch"), and the next
+    refresh that works clears it (it stayed up to 10 s more). The page's clock is driven by
+    the test, so each poll runs when the test says."""
+    ctx = browser.new_context(viewport=DESKTOP_SIZE)
+    dash = ctx.new_page()
+    dash.clock.install()
+    dash.goto(f"http://127.0.0.1:{proxy.port}/#token={TOKEN}")
+    dash.wait_for_selector("#app:not([hidden])")
+    dash.clock.pause_at(dash.evaluate("Date.now()") / 1000 + 1)  # seconds, in Python
+    proxy.cut()
+    dash.clock.run_for(3000)  # one poll, through the cut link
+    dash.wait_for_selector("#sessions-error:has-text('cannot be reached')")
+    assert "Failed to fetch" not in dash.inner_text("#sessions-error")
+    proxy.restore()
+    dash.clock.run_for(3000)  # the next poll gets through
+    dash.wait_for_function("document.getElementById('sessions-error').textContent === ''")
+    ctx.close()
