@@ -323,6 +323,10 @@ def main() -> None:
     ap.add_argument("--variants", default="policy,t-sc,lunaa-cr,lunaa-bcr")
     ap.add_argument("--seeds", default="1,2,3")
     ap.add_argument("--experiments", type=int, default=100)
+    ap.add_argument("--p-certain-incorrect", type=float, default=0.05,
+                    help="false positives of the simulated cue (Fig. 4c)")
+    ap.add_argument("--p-uncertain-correct", type=float, default=0.05,
+                    help="false negatives of the simulated cue (Fig. 4c)")
     ap.add_argument("--episodes", type=int, nargs="+", default=[1, 5, 10, 20, 30, 40, 50, 60,
                                                                 70, 80, 100])
     ap.add_argument("--json", default=None)
@@ -342,7 +346,9 @@ def main() -> None:
           + f"; largest p at the threshold {costs['p_tolerated']:.3f}")
     for seed in (int(x) for x in args.seeds.split(",")):
         setting = Setting(advice=args.advice, experiments=args.experiments, seed=seed,
-                          layout=args.layout, wrong_action=args.wrong_action)
+                          layout=args.layout, wrong_action=args.wrong_action,
+                          p_certain_incorrect=args.p_certain_incorrect,
+                          p_uncertain_correct=args.p_uncertain_correct)
         conv_all: dict[str, dict[str, np.ndarray]] = {}
         for variant in args.variants.split(","):
             out = run_one(variant, setting, threshold)
