@@ -573,13 +573,14 @@ def test_move_tablet_says_what_it_did_and_the_waiting_tablet_takes_over(
     s = stack.new_session("P-move", "ex1a")
     ctx, dash, errors = open_dashboard(browser, stack)
     tablets = []
-    for _ in range(2):  # two devices: each context has its own stored device id
+    for n in range(2):  # two devices: each context has its own stored device id
         t_ctx = browser.new_context(viewport=TABLET_SIZE, has_touch=True)
         page = t_ctx.new_page()
         page.goto(s["tablet_url"])
+        if n == 0:  # the first holds the session before the second comes
+            page.wait_for_selector("#conn[data-state='online']")
         tablets.append((t_ctx, page))
     (first_ctx, first), (second_ctx, second) = tablets
-    first.wait_for_selector("#conn[data-state='online']")
     second.wait_for_function("document.getElementById('prompt').textContent"
                              ".includes('open on another tablet')")
     row = dash.locator(f"#sessions tr[data-session-id='{s['id']}']")
