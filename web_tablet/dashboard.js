@@ -267,7 +267,9 @@ function renderSessions() {
           "gone; a resume gives the session to another learner (its tables start empty)" },
         s.status === "paused" ? "learner gone: resume" : "learner gone: pause, then resume")
           : null),
-      el("td", {}, tablet ? el("a", { href: tablet, target: "_blank", rel: "noopener", class: "mono" },
+      // The join code as text, not a link: the first device to open the link holds the
+      // session's tablet, so a click here took it from the participant's tablet.
+      el("td", {}, tablet ? el("span", { class: "mono join-code", title: tablet },
         s.join_code ?? "tablet") : "", " ", ["stopped", "finished"].includes(s.status) ? "" :
         el("button", {
           type: "button", dataset: { moveTablet: s.id }, onclick: () => moveTablet(s.id),
@@ -293,10 +295,7 @@ function renderSessions() {
  *  its join code only); none once the session has ended, when the link stops working. */
 function showTabletLink(s) {
   const url = s && !["stopped", "finished"].includes(s.status) ? s.tablet_url ?? "" : "";
-  const link = $("live-tablet");
-  link.textContent = url || "\u2013";
-  if (url) link.setAttribute("href", url);
-  else link.removeAttribute("href");
+  $("live-tablet").textContent = url || "\u2013";
   let host = "";
   try {
     host = url ? new URL(url).hostname : "";

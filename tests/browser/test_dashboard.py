@@ -504,6 +504,9 @@ def test_the_sessions_row_follows_the_live_status_at_once(stack: Stack, browser:
     # The tablet link in full (the table shows the join code), with a word that a tablet
     # cannot open this machine's loopback address.
     assert dash.inner_text("#live-tablet") == s["tablet_url"]
+    # and no link to it: a click would make this browser the session's tablet
+    assert dash.locator("a[href*='/tablet/']").count() == 0
+    assert row.locator(".join-code").inner_text() == s["join_code"]
     assert s["tablet_url"].startswith("http://127.0.0.1:")
     assert dash.locator("#live-tablet-note").is_visible()
     before = dash.locator("#live-camera-placeholder").bounding_box()
