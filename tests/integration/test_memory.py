@@ -5,11 +5,13 @@ file), the learner, robot_sim (logic, no camera, no pace) and cue_fusion run as 
 scripted advisor answers every request, the session plays one object, and the study server
 marks it finished and sends the ``stop`` that makes every service let go of it (the test waits
 for that ``stop``). Memory is each process's resident set (VmRSS of /proc/<pid>/status).
-Nothing about time is asserted.
+Nothing about time is asserted. ``LUNAA_TEST_MEMORY_SESSIONS=1300`` runs more sessions (for
+docs/PERFORMANCE.md, "Memory per session"; the 10 % bound is the issue's, for 200).
 """
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import httpx
@@ -23,7 +25,7 @@ from .conftest import Lab, ServiceProc
 from .test_lifecycle import ONE_OBJECT, right
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
-SESSIONS = 200
+SESSIONS = int(os.environ.get("LUNAA_TEST_MEMORY_SESSIONS", "200"))
 SERVICES = ("learner", "robot_sim", "cue_fusion")
 TOKEN = "memory-token-0123456789abcdef"
 
