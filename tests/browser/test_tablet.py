@@ -215,6 +215,22 @@ TARGETS = """() => [...document.querySelectorAll('button, summary, a[href], inpu
                         Math.round(r.height)]; })"""
 
 
+#: Text contrast of each option button as drawn: its colours with its opacity over the page's
+#: white panel (WCAG 2 relative luminance).
+OPTION_CONTRAST = """() => {
+  const rgb = (c) => c.match(/[\\d.]+/g).slice(0, 3).map(Number);
+  const over = (c, a) => c.map((v) => a * v + (1 - a) * 255);
+  const lum = (c) => { const l = c.map((v) => { v /= 255;
+      return v <= 0.03928 ? v / 12.92 : ((v + 0.055) / 1.055) ** 2.4; });
+    return 0.2126 * l[0] + 0.7152 * l[1] + 0.0722 * l[2]; };
+  return [...document.querySelectorAll('#options button.option')].map((b) => {
+    const st = getComputedStyle(b), a = Number(st.opacity);
+    const fg = lum(over(rgb(st.color), a)), bg = lum(over(rgb(st.backgroundColor), a));
+    return [b.dataset.action, b.disabled, (Math.max(fg, bg) + 0.05) / (Math.min(fg, bg) + 0.05)];
+  });
+}"""
+
+
 def small_targets(page: Any) -> list[Any]:
     """Tap targets under 44 x 44 CSS px (WCAG 2.5.5's size, and the options' own)."""
     return [t for t in page.evaluate(TARGETS) if t[1] < 44 or t[2] < 44]
@@ -236,6 +252,13 @@ def test_touch_targets_are_44_px_and_the_run_note_ends_with_the_session(
     targets = tab.evaluate(TARGETS)
     assert "SUMMARY" in [t[0] for t in targets] and len(targets) > 2, targets
     assert small_targets(tab) == []
+    # Paused, the options stay readable (text contrast >= 4.5:1), disabled as they are.
+    stack.api("POST", f"/api/sessions/{session['id']}/pause")
+    tab.wait_for_selector("body[data-status='paused']")
+    contrast = tab.evaluate(OPTION_CONTRAST)
+    assert contrast and all(disabled and ratio >= 4.5 for _, disabled, ratio in contrast), \
+        contrast
+    screenshot(tab, "tablet-paused", TABLET_SIZE)
     stack.api("POST", f"/api/sessions/{session['id']}/stop")
     tab.wait_for_function(f"{PHASE} === 'over'")
     assert tab.locator("#run-note").is_hidden()
