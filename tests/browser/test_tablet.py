@@ -231,6 +231,17 @@ OPTION_CONTRAST = """() => {
 }"""
 
 
+#: The notice, episode feedback and countdown the tablet shows, filled with their longest texts.
+EVERYTHING_AT_ONCE = """() => {
+  const show = (id, text) => { const n = document.getElementById(id); n.textContent = text;
+                               n.hidden = false; return n; };
+  show('notice', 'The robot did not follow your advice. You said \u201cGo to the medium box\u201d;'
+       + ' it chose \u201cGo to the light box\u201d instead.').dataset.kind = 'rejected';
+  show('feedback', 'Object 22: sorted into the wrong box. Points: -10');
+  show('countdown', 'The robot goes on by itself in 10 s.');
+}"""
+
+
 def small_targets(page: Any) -> list[Any]:
     """Tap targets under 44 x 44 CSS px (WCAG 2.5.5's size, and the options' own)."""
     return [t for t in page.evaluate(TARGETS) if t[1] < 44 or t[2] < 44]
@@ -259,6 +270,17 @@ def test_touch_targets_are_44_px_and_the_run_note_ends_with_the_session(
     assert contrast and all(disabled and ratio >= 4.5 for _, disabled, ratio in contrast), \
         contrast
     screenshot(tab, "tablet-paused", TABLET_SIZE)
+    # Ex.2's most at once: its run's note, a rejection on the episode's last step, that
+    # episode's feedback and the countdown, over four options: all in a 1024x768 view (the
+    # feedback ended below it). The texts are the page's own longest ones.
+    tab.evaluate(EVERYTHING_AT_ONCE)
+    bottoms = tab.evaluate("() => ['notice', 'feedback', 'options', 'countdown'].map((id) => "
+                           "document.getElementById(id).getBoundingClientRect().bottom)")
+    assert tab.locator("#run-note").is_visible() and len(tablet.names()) == 4
+    assert max(bottoms) <= TABLET_SIZE["height"], bottoms
+    assert tab.evaluate("document.scrollingElement.scrollHeight") <= TABLET_SIZE["height"]
+    tab.evaluate("() => ['notice', 'feedback', 'countdown'].forEach((id) => "
+                 "{ document.getElementById(id).hidden = true; })")
     stack.api("POST", f"/api/sessions/{session['id']}/stop")
     tab.wait_for_function(f"{PHASE} === 'over'")
     assert tab.locator("#run-note").is_hidden()
