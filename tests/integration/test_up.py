@@ -170,14 +170,16 @@ def _started_text(text: str) -> list[tuple[str, int]]:
 
 
 def test_up_restarted_learner_takes_the_session_up_where_it_was(lab: Lab, tmp_path: Path) -> None:
-    """SIGKILL `lunaa up`'s learner while an advice request is pending: the supervisor restarts
-    it (a new instance), the experimenter pauses and resumes, and the new learner takes the
-    session over at that step. The robot sends no state again and the pending request is the
-    one answered: one state per (episode, step), one action per request, all the way to the
-    session's end."""
+    """SIGKILL `lunaa up`'s learner while an advice request is pending; the participant
+    answers it while no learner is alive. The supervisor restarts the learner (a new
+    instance), the experimenter pauses and resumes, and the new learner takes the session over
+    at that step and acts on that advice (the resume's handover) without asking again. The
+    robot sends no state again: one state per (episode, step), one action per request, all the
+    way to the session's end (test_stations_netns has the request unanswered until after the
+    resume)."""
     import httpx
 
-    from services.common.messages import AdviceRequest, State
+    from services.common.messages import Advice, AdviceRequest, State
 
     from .test_lifecycle import ONE_OBJECT, right
 
@@ -196,11 +198,9 @@ def test_up_restarted_learner_takes_the_session_up_where_it_was(lab: Lab, tmp_pa
                        headers={"Authorization": f"Bearer {token}"})
     copies: dict[str, int] = {}
 
-    def hold_step_1_once(state: State, req: AdviceRequest) -> tuple[int, float] | None:
+    def hold_step_1(state: State, req: AdviceRequest) -> tuple[int, float] | None:
         copies[req.request_id] = copies.get(req.request_id, 0) + 1
-        if req.step == 1 and copies[req.request_id] == 1:
-            return None  # pending while its learner is killed; answered when asked again
-        return right(state, req)
+        return None if req.step == 1 else right(state, req)  # step 1: answered by hand
 
     try:
         z = lab.client()
@@ -217,7 +217,7 @@ def test_up_restarted_learner_takes_the_session_up_where_it_was(lab: Lab, tmp_pa
         sid = api.post("/api/sessions", json={"participant_id": pid,
                                               "protocol": "one"}).json()["id"]
         rec = lab.recorder(z, sid)
-        lab.advisor(z, sid, hold_step_1_once)
+        lab.advisor(z, sid, hold_step_1)
         first = api.post(f"/api/sessions/{sid}/start").json()["learner"]
         held = rec.wait(lambda r: next((q for q in r.of("advice_request") if q.step == 1), None),
                         20, "the request of step 1")
@@ -227,12 +227,20 @@ def test_up_restarted_learner_takes_the_session_up_where_it_was(lab: Lab, tmp_pa
                    what="the learner restarted")
         wait_until(lambda: (live := learners()) and first not in live, 30,
                    "the restarted learner's token, the old one gone")
+        state = next(x for x in rec.of("state") if (x.episode, x.step) == (held.episode, 1))
+        advised = right(state, held)[0]
+        bus.send(z, Advice(session_id=sid, request_id=held.request_id, action=advised,
+                           response_time_ms=900.0))  # while no learner serves the session
+        wait_until(lambda: api.get(f"/api/sessions/{sid}/events",
+                                   params={"topic": "advice"}).json(), 20, "the advice recorded")
         assert api.post(f"/api/sessions/{sid}/pause").status_code == 200
         r = api.post(f"/api/sessions/{sid}/resume")
         assert r.status_code == 200 and r.json()["learner"] != first, r.text
         wait_until(lambda: api.get(f"/api/sessions/{sid}").json()["status"] == "finished", 30,
                    "the session finished on the restarted learner")
-        assert copies[held.request_id] == 2  # asked again under its own id, then answered
+        assert copies[held.request_id] == 1  # not asked again: its advice was handed over
+        (late,) = [a for a in rec.of("action") if a.request_id == held.request_id]
+        assert late.advised_action == advised
         states = [(s.episode, s.step) for s in rec.of("state")]
         assert len(states) == len(set(states)) == 4, states
         acted = [a.request_id for a in rec.of("action")]
