@@ -4,15 +4,17 @@ study database on both backends (a SQLite file, or a database of a throwaway Pos
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import pwd
 import shutil
 import subprocess
 import tempfile
+import threading
 from collections.abc import Iterator
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 import pytest
 
@@ -178,3 +180,35 @@ def db_url(db_backend: Databases) -> Iterator[str]:
     url = db_backend.new_url()
     yield url
     db_backend.drop(url)
+
+
+# --- services run in this process ---------------------------------------------------------------
+@contextlib.contextmanager
+def service_nodes(settings: Any, *names: str) -> Iterator[dict[str, Any]]:
+    """The services ``names`` (``learner``, ``robot_sim``, ``cue_fusion``) run by their own
+    ``main`` in threads of this process on ``settings``: yields their nodes by name once all
+    are up, stops them afterwards."""
+    import importlib
+
+    stop, nodes, ready = threading.Event(), {}, threading.Condition()
+
+    def on_ready(name: str) -> Any:
+        def done(node: Any) -> None:
+            with ready:
+                nodes[name] = node
+                ready.notify_all()
+        return done
+
+    threads = [threading.Thread(target=importlib.import_module(f"services.{name}.node").main,
+                                args=(settings, stop, on_ready(name)), daemon=True,
+                                name=f"test-{name}") for name in names]
+    for t in threads:
+        t.start()
+    try:
+        with ready:
+            assert ready.wait_for(lambda: len(nodes) == len(names), 30), "nodes did not start"
+        yield nodes
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(10)

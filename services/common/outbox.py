@@ -29,9 +29,9 @@ from __future__ import annotations
 import logging
 import threading
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Protocol
 
 import zenoh
 
@@ -243,3 +243,80 @@ class SessionHolds:
                     (now_ms() - h.since_ms) / 1000.0)
         return h, Hold(session_id=session_id, service=self.service, instance=self.instance,
                        reason=h.reason, since_ms=h.since_ms, until_ms=now_ms())
+
+
+class _Pausable(Protocol):
+    paused: bool
+
+    def pause(self) -> None: ...
+
+
+class HoldingNode:
+    """What the learner's and robot_sim's nodes share about holds: the recorder watch's
+    callback, the acks' callback, and the decision to hold or let go on (under the node's
+    lock). A node gives ``pubs`` (its :class:`Outbox`), ``holds``, ``lock`` and ``sessions``,
+    and says how a session goes on after a hold (:meth:`_go_on`)."""
+
+    pubs: Outbox
+    holds: SessionHolds
+    lock: Any
+    sessions: Mapping[str, _Pausable]
+
+    @property
+    def recorder(self) -> RecorderWatch | None:
+        """Set by the service's ``main``: sessions started under a recorder hold while none is
+        alive."""
+        return self.holds.recorder
+
+    @recorder.setter
+    def recorder(self, watch: RecorderWatch | None) -> None:
+        self.holds.recorder = watch
+
+    @property
+    def recorded(self) -> set[str]:
+        """Sessions started while a recorder was alive."""
+        return self.holds.recorded
+
+    @property
+    def held_for_recorder(self) -> dict[str, Held]:
+        """Sessions held now (one the experimenter had paused stays paused when it ends)."""
+        return self.holds.held
+
+    def on_recorder(self, alive: bool) -> None:
+        """No recorder: hold every recorded session. A recorder (back, or a new one): send it
+        what no recorder acknowledged; each session goes on once all it sent is acknowledged."""
+        with self.lock:
+            if alive:
+                self.pubs.resend()
+            for sid in self.recorded & set(self.sessions):
+                self._check_hold(sid)
+
+    def _on_acked(self, sid: str) -> None:
+        if sid in self.holds.held:  # the ack may let a held session go on
+            with self.lock:
+                self._check_hold(sid)
+
+    def _check_hold_if_full(self, sid: str) -> None:
+        """After sending: hold the session if too much of it waits for acks."""
+        if sid in self.holds.recorded and self.pubs.pending(sid) > self.holds.bound:
+            self._check_hold(sid)
+
+    def _check_hold(self, sid: str) -> None:
+        """Hold the session or let it go on, as :class:`SessionHolds` says (under the lock)."""
+        session = self.sessions.get(sid)
+        if session is None:
+            return
+        reason = self.holds.reason(sid)
+        held = sid in self.holds.held
+        if reason is not None and not held:
+            self.holds.hold(sid, reason, session.paused)
+            session.pause()
+        elif reason is None and held:
+            h, record = self.holds.release(sid)
+            self.pubs.send(record)
+            if not h.was_paused:
+                self._go_on(sid)
+
+    def _go_on(self, sid: str) -> None:
+        """Continue a session after its hold (the node's own way)."""
+        raise NotImplementedError

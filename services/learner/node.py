@@ -25,7 +25,7 @@ from services.common.keys import (
     liveliness_wildcard,
 )
 from services.common.messages import Control, Message, Rejected, now_ms
-from services.common.outbox import Outbox, SessionHolds
+from services.common.outbox import HoldingNode, Outbox, SessionHolds
 from services.common.ownership import Ownership
 from services.common.recorder_watch import RecorderWatch
 from services.common.settings import Settings
@@ -48,8 +48,10 @@ def session_rules(protocol: Any, settings: Settings) -> tuple[SessionRules, bool
     return rules, bool(protocol.may_reject_advice), protocol.default_variant
 
 
-class LearnerNode:
-    """All learner sessions of this process, fed by Zenoh and answering on Zenoh."""
+class LearnerNode(HoldingNode):
+    """All learner sessions of this process, fed by Zenoh and answering on Zenoh. Sessions
+    started under a recorder hold while what they send might not be recorded
+    (:class:`~services.common.outbox.HoldingNode`)."""
 
     def __init__(self, z: zenoh.Session, settings: Settings) -> None:
         self.z = z
@@ -96,58 +98,13 @@ class LearnerNode:
         log.info("cue_fusion %s", "available" if self.cue_fusion_alive
                  else "gone: advice gets b_i = 1 (decisions say b_i_source=default)")
 
-    # --- holds while what is sent might not be recorded (services/common/outbox.py) --------
-    @property
-    def recorder(self) -> RecorderWatch | None:
-        """Set by :func:`main`: sessions started under a recorder pause while none is alive."""
-        return self.holds.recorder
-
-    @recorder.setter
-    def recorder(self, watch: RecorderWatch | None) -> None:
-        self.holds.recorder = watch
-
-    @property
-    def recorded(self) -> set[str]:
-        """Sessions started while a recorder was alive."""
-        return self.holds.recorded
-
-    @property
-    def held_for_recorder(self) -> dict[str, Any]:
-        """Sessions held now (:class:`~services.common.outbox.Held`)."""
-        return self.holds.held
-
-    def on_recorder(self, alive: bool) -> None:
-        """No recorder: pause every recorded session (no decision, no request goes out). A
-        recorder (back): send it what no recorder acknowledged; each session goes on once all
-        it sent is acknowledged."""
-        with self.lock:
-            if alive:
-                self.pubs.resend()
-            for sid in self.recorded & set(self.sessions):
-                self._check_hold(sid)
-
-    def _on_acked(self, sid: str) -> None:
-        if sid in self.holds.held:  # the ack may let a held session go on
-            with self.lock:
-                self._check_hold(sid)
-
-    def _check_hold(self, sid: str) -> None:
-        """Hold the session or let it go on, as :class:`SessionHolds` says (under the lock)."""
-        ls = self.sessions.get(sid)
-        if ls is None:
-            return
-        reason = self.holds.reason(sid)
-        held = sid in self.holds.held
-        if reason is not None and not held:
-            self.holds.hold(sid, reason, ls.paused)
-            ls.pause()
-        elif reason is None and held:
-            h, record = self.holds.release(sid)
-            self.pubs.send(record)
-            if not h.was_paused:  # a state that came meanwhile is answered now
-                for out in ls.resume(now_ms(), ask_again=False):
-                    self.pubs.send(out)
-                self._track(sid)  # its advice / certainty deadline runs again
+    def _go_on(self, sid: str) -> None:
+        """After a hold: a state that came meanwhile is answered now, an open request keeps
+        its id (it is in the record, and the tablet has it) with its whole timeout again."""
+        ls = self.sessions[sid]
+        for out in ls.resume(now_ms(), ask_again=False):
+            self.pubs.send(out)
+        self._track(sid)  # its advice / certainty deadline runs again
 
     # --- worker side --------------------------------------------------------------------
     def _start(self, sid: str, c: Control) -> None:
@@ -239,8 +196,7 @@ class LearnerNode:
             for out in self.handle(key, msg, now_ms()):
                 self.pubs.send(out, batch=more)
         finally:
-            if sid in self.recorded and self.pubs.pending(sid) > self.holds.bound:
-                self._check_hold(sid)
+            self._check_hold_if_full(sid)
             deadline = self._track(sid)
         return deadline
 
@@ -258,8 +214,7 @@ class LearnerNode:
                 if ls is not None:
                     for out in ls.tick(now):
                         self.pubs.send(out)
-                    if sid in self.recorded and self.pubs.pending(sid) > self.holds.bound:
-                        self._check_hold(sid)
+                    self._check_hold_if_full(sid)
                 self._track(sid)
         return min(self.deadlines.values()) if self.deadlines else None
 

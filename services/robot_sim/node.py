@@ -30,14 +30,13 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
-from typing import Any
 
 import zenoh
 
 from services.common import bus
 from services.common.keys import SessionKey, Topic
 from services.common.messages import Action, Control, Message, Rejected, Transition, now_ms
-from services.common.outbox import Outbox, SessionHolds
+from services.common.outbox import HoldingNode, Outbox, SessionHolds
 from services.common.ownership import Ownership
 from services.common.recorder_watch import RecorderWatch
 from services.common.settings import Settings
@@ -53,8 +52,10 @@ MAX_SESSIONS = 1000
 PlanLoader = Callable[[Control], TaskPlan]
 
 
-class RobotSimNode:
-    """All robot sessions of this process, fed by Zenoh and answering on Zenoh."""
+class RobotSimNode(HoldingNode):
+    """All robot sessions of this process, fed by Zenoh and answering on Zenoh. Sessions
+    started under a recorder hold while what they send might not be recorded
+    (:class:`~services.common.outbox.HoldingNode`)."""
 
     def __init__(self, z: zenoh.Session, settings: Settings,
                  plan_loader: PlanLoader | None = None) -> None:
@@ -75,60 +76,13 @@ class RobotSimNode:
         """Sessions of other stations (their controls name another): ignored silently."""
         self.lock = threading.RLock()  # held by the worker around process()
 
-    # --- holds while what is sent might not be recorded (services/common/outbox.py) --------
-    @property
-    def recorder(self) -> RecorderWatch | None:
-        """Set by :func:`main`: sessions started under a recorder pause while none is alive."""
-        return self.holds.recorder
-
-    @recorder.setter
-    def recorder(self, watch: RecorderWatch | None) -> None:
-        self.holds.recorder = watch
-
-    @property
-    def recorded(self) -> set[str]:
-        """Sessions started while a recorder was alive."""
-        return self.holds.recorded
-
-    @property
-    def held_for_recorder(self) -> dict[str, Any]:
-        """Sessions held now (:class:`~services.common.outbox.Held`; one the experimenter had
-        paused stays paused when the hold ends)."""
-        return self.holds.held
-
-    def on_recorder(self, alive: bool) -> None:
-        """No recorder: hold every recorded session (actions wait, paced outcomes wait). A
-        recorder (back): send it what no recorder acknowledged; each session goes on once all
-        it sent is acknowledged (an action that came meanwhile is executed then; the learner
-        has the state it waits on, and the recorder has it from the resend, so it is not sent
-        twice)."""
-        with self.lock:
-            if alive:
-                self.pubs.resend()
-            for sid in self.recorded & set(self.sessions):
-                self._check_hold(sid)
-
-    def _on_acked(self, sid: str) -> None:
-        if sid in self.holds.held:  # the ack may let a held session go on
-            with self.lock:
-                self._check_hold(sid)
-
-    def _check_hold(self, sid: str) -> None:
-        """Hold the session or let it go on, as :class:`SessionHolds` says (under the lock)."""
-        rs = self.sessions.get(sid)
-        if rs is None:
-            return
-        reason = self.holds.reason(sid)
-        held = sid in self.holds.held
-        if reason is not None and not held:
-            self.holds.hold(sid, reason, rs.paused)
-            rs.pause()
-        elif reason is None and held:
-            h, record = self.holds.release(sid)
-            self.pubs.send(record)
-            if not h.was_paused:
-                now = now_ms()
-                self._publish(sid, rs.resume(now) + rs.due(now))
+    def _go_on(self, sid: str) -> None:
+        """After a hold: an action that came meanwhile is executed now, paced outcomes due are
+        sent. The state it waits in is not sent again: the learner has it, and the recorder
+        has it from the resend (one state per step in the record)."""
+        rs = self.sessions[sid]
+        now = now_ms()
+        self._publish(sid, rs.resume(now) + rs.due(now))
 
     def load_plan(self, c: Control) -> TaskPlan:
         from services.protocols import load_protocol_cached
@@ -223,8 +177,8 @@ class RobotSimNode:
     def _publish(self, sid: str, out: list[Message], more: bool = False) -> None:
         for i, m in enumerate(out):
             self.pubs.send(m, batch=more or i < len(out) - 1)
-        if out and sid in self.recorded and self.pubs.pending(sid) > self.holds.bound:
-            self._check_hold(sid)
+        if out:
+            self._check_hold_if_full(sid)
         if not any(isinstance(m, Transition) for m in out):
             return
         self.transitions += 1

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -17,6 +16,7 @@ from services.common.settings import load_settings
 from storage import repo
 from storage.db import init_db, session_factory
 from storage.recorder import Recorder
+from tests.conftest import service_nodes
 
 pytestmark = pytest.mark.integration
 SID = "s-gap"
@@ -35,38 +35,17 @@ instructions: reach the goal
 
 @pytest.fixture
 def stack(router: zenoh.Session, endpoint: str, tmp_path: Path) -> Iterator[dict[str, Any]]:
-    from services.learner import node as learner
-    from services.robot_sim import node as robot_sim
-
     (tmp_path / "grid.yaml").write_text(GRID)
     settings = load_settings(connect=[endpoint], mode="client", protocol_dir=tmp_path,
                              robot_sim={"sim": "logic", "action_pace_s": 0})
-    stop, nodes, ready = threading.Event(), {}, threading.Condition()
-
-    def on_ready(name: str) -> Any:
-        def done(node: Any) -> None:
-            with ready:
-                nodes[name] = node
-                ready.notify_all()
-        return done
-
-    threads = [threading.Thread(target=mod.main, args=(settings, stop, on_ready(name)),
-                                daemon=True) for name, mod in (("learner", learner),
-                                                               ("robot_sim", robot_sim))]
-    for t in threads:
-        t.start()
-    with ready:
-        assert ready.wait_for(lambda: len(nodes) == 2, 30), "nodes did not start"
-    engine = init_db(f"sqlite:///{tmp_path / 'gap.db'}")
-    factory = session_factory(engine)
-    with factory() as db:
-        p = repo.create_participant(db, code="GAP")
-        repo.create_session(db, participant_id=p.id, protocol="grid", variant="t-sc",
-                            session_id=SID)
-    yield {"nodes": nodes, "factory": factory, "settings": settings}
-    stop.set()
-    for t in threads:
-        t.join(10)
+    with service_nodes(settings, "learner", "robot_sim") as nodes:
+        engine = init_db(f"sqlite:///{tmp_path / 'gap.db'}")
+        factory = session_factory(engine)
+        with factory() as db:
+            p = repo.create_participant(db, code="GAP")
+            repo.create_session(db, participant_id=p.id, protocol="grid", variant="t-sc",
+                                session_id=SID)
+        yield {"nodes": nodes, "factory": factory, "settings": settings}
     engine.dispose()
 
 

@@ -36,6 +36,7 @@ from services.common.outbox import NO_RECORDER, parse_stamp
 from services.common.settings import load_settings
 from storage.db import make_engine, session_factory
 from storage.models import Event
+from tests.conftest import service_nodes
 
 from .conftest import new_session, tablet, wait_until
 from .test_sigkill import ServerProc
@@ -102,34 +103,13 @@ def write_lock(db_url: str) -> Iterator[None]:
 
 
 @pytest.fixture
-def services(router: str, tmp_path: Path) -> Iterator[dict[str, Any]]:
+def services(router: str) -> Iterator[dict[str, Any]]:
     """learner and robot_sim (logic env, no pacing, small pictures) in threads."""
-    from services.learner import node as learner
-    from services.robot_sim import node as robot_sim
-
     settings = load_settings(connect=[router], mode="client",
                              robot_sim={"sim": "logic", "action_pace_s": 0, "camera_width": 64,
                                         "camera_height": 48})
-    stop, nodes, ready = threading.Event(), {}, threading.Condition()
-
-    def on_ready(name: str) -> Any:
-        def done(node: Any) -> None:
-            with ready:
-                nodes[name] = node
-                ready.notify_all()
-        return done
-
-    threads = [threading.Thread(target=mod.main, args=(settings, stop, on_ready(name)),
-                                daemon=True) for name, mod in (("learner", learner),
-                                                               ("robot_sim", robot_sim))]
-    for t in threads:
-        t.start()
-    with ready:
-        assert ready.wait_for(lambda: len(nodes) == 2, 30), "nodes did not start"
-    yield nodes
-    stop.set()
-    for t in threads:
-        t.join(10)
+    with service_nodes(settings, "learner", "robot_sim") as nodes:
+        yield nodes
 
 
 class ScriptedTablet:
