@@ -56,11 +56,11 @@ def sign_image(label: str, colour: RGB | None = None,
     d.rectangle([0, 0, w - 1, h - 1], outline=(40, 30, 20), width=border)
     text = label.strip() or "?"
     px = int(h * 0.72)
-    while px > 8:
-        font = ImageFont.load_default(size=px)
+    while True:  # the largest size that fits, 8 px at least (a tiny sign raised here once)
+        font = ImageFont.load_default(size=max(px, 8))
         stroke = max(px // 28, 1)
         x0, y0, x1, y1 = d.textbbox((0, 0), text, font=font, stroke_width=stroke)
-        if x1 - x0 <= w - 4 * border and y1 - y0 <= h - 3 * border:
+        if px <= 8 or (x1 - x0 <= w - 4 * border and y1 - y0 <= h - 3 * border):
             break
         px -= 4
     d.text((w / 2, h / 2), text, fill=ink, font=font, anchor="mm", stroke_width=stroke,

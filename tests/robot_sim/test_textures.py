@@ -35,6 +35,9 @@ def test_sign_text_fits_and_differs() -> None:
     assert (dark[0] != dark[1]).mean() > 0.1
     # the long label was shrunk to fit inside the frame: no letter pixels touch the border band
     assert not dark[1][:, :4].any() and not dark[1][:, -4:].any()
+    # a sign too small for letters of more than 8 px gets 8-px ones (it raised UnboundLocalError)
+    for size in ((40, 10), (24, 12)):
+        assert np.asarray(sign_image("medium", size=size)).shape == (size[1], size[0], 3)
 
 
 def test_materials_differ() -> None:
