@@ -150,9 +150,10 @@ def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
     wait_until(lambda: sid not in services.sessions, 20, "robot_sim dropped the session")
     wait_until(lambda: not bus.query(peer, build_tables_key(sid), timeout_s=2.0), 20,
                "the learner dropped the session")
-    bridge = server.app.state.bridge  # and the server too: its publishers of the session
-    wait_until(lambda: sid not in bridge.pubs._of_session and sid not in bridge._last_episode,
-               20, "the study server let go of the session")
+    bridge = server.app.state.bridge  # and the server too: its publishers of the session,
+    seats = server.app.state.tablet_seats  # and its tablet's seat once the tablet is gone
+    wait_until(lambda: sid not in bridge.pubs._of_session and sid not in bridge._last_episode
+               and seats.holder(sid) is None, 20, "the study server let go of the session")
 
     wait_until(lambda: len(controls()) > 1, 20, "the stop recorded")
     assert controls() == ["start", "stop"]

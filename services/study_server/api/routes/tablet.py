@@ -190,6 +190,20 @@ async def tablet_socket(ws: WebSocket, join_code: str) -> None:
     finally:
         seats.disconnected(sid, ws)
         bridge.unlisten(lst)
+        if not seats.sockets(sid):  # its last socket: an ended session's seat is freed
+            await _free_seat_if_ended(seats, factory, sid, join_code)
+
+
+async def _free_seat_if_ended(seats: Any, factory: Any, sid: str, join_code: str) -> None:
+    """Forget the tablet seat of a session that has ended (no device can join it again), so
+    a server running many sessions does not keep one per session (docs/PERFORMANCE.md)."""
+    try:
+        ended = await run_in_threadpool(_session_id, factory, join_code) is None
+    except Exception:  # noqa: BLE001 - the database is away: the seat stays, as before
+        log.warning("could not read session %s at its tablet's disconnect", sid, exc_info=True)
+        return
+    if ended:
+        seats.release(sid)
 
 
 def _session_id(factory: Any, join_code: str) -> str | None:
