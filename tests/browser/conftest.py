@@ -309,6 +309,19 @@ def page_errors(page: Any) -> list[str]:
     return errors
 
 
+AXE = Path(__file__).resolve().parent / "vendor" / "axe.min.js"
+
+
+def axe_violations(page: Any) -> list[str]:
+    """WCAG 2 A/AA rules of the vendored axe-core (tests/browser/vendor) on the page as it is."""
+    page.add_script_tag(path=str(AXE))
+    found = page.evaluate("axe.run(document, {runOnly: {type: 'tag', values: "
+                          "['wcag2a', 'wcag2aa', 'wcag21a', 'wcag21aa']}})"
+                          ".then(r => r.violations.map(v => v.id + ': ' + v.nodes.map("
+                          "n => n.target.join(' ')).join(', ')))")
+    return [str(v) for v in found]
+
+
 def screenshot(page: Any, name: str, size: dict[str, int]) -> Path:
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
     page.set_viewport_size(size)
@@ -318,5 +331,5 @@ def screenshot(page: Any, name: str, size: dict[str, int]) -> Path:
     return path
 
 
-__all__ = ["DESKTOP_SIZE", "TABLET_SIZE", "TOKEN", "LinkProxy", "Stack", "page_errors",
-           "screenshot", "wait_until"]
+__all__ = ["DESKTOP_SIZE", "TABLET_SIZE", "TOKEN", "LinkProxy", "Stack", "axe_violations",
+           "page_errors", "screenshot", "wait_until"]

@@ -15,7 +15,16 @@ import pytest
 
 from services.common.polling import wait_until
 
-from .conftest import DESKTOP_SIZE, TABLET_SIZE, TOKEN, LinkProxy, Stack, page_errors, screenshot
+from .conftest import (
+    DESKTOP_SIZE,
+    TABLET_SIZE,
+    TOKEN,
+    LinkProxy,
+    Stack,
+    axe_violations,
+    page_errors,
+    screenshot,
+)
 from .participant import PHASE, Tablet, colour_prior, human, protocol_detail
 
 pytestmark = [pytest.mark.browser, pytest.mark.integration, pytest.mark.slow]
@@ -468,6 +477,8 @@ def test_live_picture_fills_its_area_and_is_the_current_one(stack: Stack, browse
     tall, wide, column = dash.evaluate(PICTURE_FILL)
     assert tall > 0.8 and wide > 0.8, (tall, wide)
     assert column > 0.95, column
+    # WCAG 2 A/AA (axe-core) on the dashboard as the experimenter has it during a session
+    assert axe_violations(dash) == []
     screenshot(dash, "dashboard-live", DESKTOP_SIZE)
     screenshot(tab, "tablet-ex1a-logic", TABLET_SIZE)
     stack.api("POST", f"/api/sessions/{s['id']}/stop")

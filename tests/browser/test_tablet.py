@@ -6,7 +6,6 @@ import json
 import re
 import time
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -18,6 +17,7 @@ from .conftest import (
     TABLET_SIZE,
     LinkProxy,
     Stack,
+    axe_violations,
     page_errors,
     screenshot,
 )
@@ -293,6 +293,7 @@ def test_touch_targets_are_44_px_and_the_run_note_ends_with_the_session(
         assert response is not None and response.status == 404
         assert "ask the experimenter" in gone.inner_text("#gone")
         assert "{" not in gone.inner_text("body")
+        assert axe_violations(gone) == []
         screenshot(gone, "tablet-no-session", TABLET_SIZE)
         gone.close()
     assert not errors, errors
@@ -300,7 +301,6 @@ def test_touch_targets_are_44_px_and_the_run_note_ends_with_the_session(
 
 
 # --- whole sessions on the pybullet stack: the picture of the moment, labelled boxes ----------
-AXE = Path(__file__).resolve().parent / "vendor" / "axe.min.js"
 
 
 @pytest.fixture(scope="module")
@@ -310,16 +310,6 @@ def pybullet_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         yield s
     finally:
         s.close()
-
-
-def axe_violations(page: Any) -> list[str]:
-    """WCAG 2 A/AA rules of the vendored axe-core (tests/browser/vendor) on the page as it is."""
-    page.add_script_tag(path=str(AXE))
-    found = page.evaluate("axe.run(document, {runOnly: {type: 'tag', values: "
-                          "['wcag2a', 'wcag2aa', 'wcag21a', 'wcag21aa']}})"
-                          ".then(r => r.violations.map(v => v.id + ': ' + v.nodes.map("
-                          "n => n.target.join(' ')).join(', ')))")
-    return [str(v) for v in found]
 
 
 #: Collects every text #where and #run-note showed (the robot-alone run passes without a tap).
