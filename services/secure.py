@@ -62,14 +62,15 @@ TOOL_PUTS: dict[str, tuple[str, ...]] = {
 }
 #: The roles that keep what they send until the recorder acknowledges it and send it again on
 #: ``lunaa/v1/resend/<session>/<topic>`` (services/common/outbox.py): their puts there too.
-RESENDERS = ("learner", "robot_sim")
+RESENDERS = ("learner", "robot_sim", "cue_fusion")
 #: What each role may subscribe to (key expressions as the services declare them): the
 #: learner's worker takes every topic of every session, robot_sim its actions and control,
 #: cue_fusion advice and its requests, control and face frames; the recorder everything.
 SUBSCRIBES: dict[str, tuple[str, ...]] = {
     "learner": ("lunaa/v1/*/*",),
     "robot_sim": ("lunaa/v1/*/action", "lunaa/v1/*/control", "lunaa/v1/*/ack"),
-    "cue_fusion": ("lunaa/v1/*/advice$*", "lunaa/v1/*/control", "lunaa/v1/*/face_aus"),
+    "cue_fusion": ("lunaa/v1/*/advice$*", "lunaa/v1/*/control", "lunaa/v1/*/face_aus",
+                   "lunaa/v1/*/ack"),
     "study_server": ("lunaa/v1/**",),
 }
 #: Liveliness families: service tokens and station tokens (docs/PROTOCOL.md §5).

@@ -90,8 +90,12 @@ class Outbox:
 
     def __init__(self, z: zenoh.Session, service: str, instance: str,
                  on_acked: Callable[[str], None] | None = None,
-                 rejects: bus.RejectCounter | None = None) -> None:
+                 rejects: bus.RejectCounter | None = None,
+                 keep_topics: frozenset[str] | None = None) -> None:
         self.z = z
+        self.keep_topics = keep_topics
+        """Only these topics are kept (None: all); cue_fusion keeps its ``certainty``, not its
+        30-per-second face frames."""
         self.rejects = rejects or bus.RejectCounter(service, logger=log)
         """Bad acks are counted (and logged) here: the service's own counter."""
         self.producer = f"{service}.{instance}.{uuid.uuid4().hex[:8]}"
@@ -121,7 +125,8 @@ class Outbox:
         with self._lock:
             self._seq += 1
             seq = self._seq
-            if sid in self._keep:
+            if sid in self._keep and (self.keep_topics is None
+                                      or message.topic in self.keep_topics):
                 self._kept.setdefault(sid, {})[seq] = message
         self.pubs.send(message, batch=batch, attachment=stamp(self.producer, seq))
 

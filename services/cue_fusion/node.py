@@ -30,7 +30,9 @@ import zenoh
 from services.common import bus
 from services.common.keys import ADVICE_TOPICS_WILDCARD, SessionKey, Topic
 from services.common.messages import Certainty, Control, FaceAUs, Message, now_ms
+from services.common.outbox import Outbox
 from services.common.ownership import Ownership
+from services.common.recorder_watch import RecorderWatch
 from services.common.settings import CueFusionSettings, Settings
 from services.common.worker import Worker
 from services.cue_fusion.fusion import AUFrame, CueThresholds
@@ -60,7 +62,13 @@ class CueFusionNode:
         self.settings = settings
         self.thresholds = thresholds_from(settings.cue_fusion)
         self.rejects = bus.RejectCounter(SERVICE)
-        self.pubs = bus.Publishers(z)
+        self.pubs = Outbox(z, SERVICE, settings.instance, rejects=self.rejects,
+                           keep_topics=frozenset({Topic.CERTAINTY.value}))
+        """Sends stamped and keeps each ``certainty`` until a recorder acknowledges it, sent
+        again when a recorder is back (services/common/outbox.py). cue_fusion holds nothing:
+        while the learner and robot_sim hold a session no advice comes, so no certainty."""
+        self.recorder: RecorderWatch | None = None
+        """Set by :func:`main`: sessions first seen while a recorder was alive are kept."""
         self.sessions: OrderedDict[str, CueSession] = OrderedDict()
         self._gates: dict[str, FaceGate] = {}
         """Sessions with an advice window that takes face frames (see ``sessions_for_frame``)."""
@@ -70,6 +78,11 @@ class CueFusionNode:
         """Sessions of this station (with a station, only those a control named it for: the
         face of this booth's participant must never reach another session)."""
         self.lock = threading.RLock()  # held by the worker around process() and tick()
+
+    def on_recorder(self, alive: bool) -> None:
+        """A recorder (back, or a new one): send it the certainties no recorder acknowledged."""
+        if alive:
+            self.pubs.resend()
 
     def sessions_for_frame(self, capture_ms: float, now: float) -> list[str]:
         """Sessions with an advice window around ``capture_ms`` that still takes frames at
@@ -89,6 +102,8 @@ class CueFusionNode:
         cs = self.sessions.get(sid)
         if cs is None:
             cs = self.sessions[sid] = CueSession(sid, self.thresholds)
+            if self.recorder is not None and self.recorder.seen:
+                self.pubs.keep(sid)
             while len(self.sessions) > MAX_SESSIONS:
                 old, _ = self.sessions.popitem(last=False)
                 self.rejects.reject("session_evicted", f"session {old!r} dropped: too many")
@@ -215,6 +230,8 @@ def main(settings: Settings, stop: threading.Event | None = None,
         worker = Worker(z, node, (Topic.ADVICE_REQUEST, Topic.ADVICE),
                         key_expr=ADVICE_TOPICS_WILDCARD, side_topics=_SIDE_TOPICS, name=SERVICE,
                         allowed_origin=zenoh.Locality.REMOTE)
+        node.pubs.listen()  # the recorder's acks, before the recorder is watched for
+        node.recorder = RecorderWatch(z, node.on_recorder)
         _tokens = bus.declare_tokens(z, SERVICE, settings.instance, settings.station)
         feeder_thread = None
         csv = settings.cue_fusion.openface_csv

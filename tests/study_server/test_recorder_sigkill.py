@@ -1,16 +1,16 @@
 """No unrecorded steps: SIGKILL the study server (its recorder) with messages in flight, start it
-again on the same database; every state, action and transition the services sent is then in
-the database exactly once (services/common/outbox.py).
+again on the same database; every state, action, transition and certainty the services sent
+is then in the database exactly once (services/common/outbox.py).
 
-The stack is real: a Zenoh router, the learner and robot_sim (logic env) in this process,
-``lunaa serve`` as a subprocess, a scripted tablet on its WebSocket and a "bus tap", an
-independent subscriber that keeps every stamped state, action and transition the services put
-on the bus. To be sure that the kill lands while the recorder holds messages it has received
-but not committed, the test takes the database's write lock (as a stalled disk would) before
-the tablet's advice: the recorder receives the advice's action, transition and the next state
-but cannot commit them, and the kill loses them at the recorder. The services keep them (no
-ack came), hold the session while no recorder is alive, send them again when the server is
-back, and go on once they are acknowledged.
+The stack is real: a Zenoh router, the learner, robot_sim (logic env) and cue_fusion in this
+process, ``lunaa serve`` as a subprocess, a scripted tablet on its WebSocket and a "bus tap",
+an independent subscriber that keeps every stamped state, action, transition and certainty the
+services put on the bus. To be sure that the kill lands while the recorder holds messages it
+has received but not committed, the test takes the database's write lock (as a stalled disk
+would) before the tablet's advice: the recorder receives the advice's certainty, action,
+transition and the next state but cannot commit them, and the kill loses them at the recorder.
+The services keep them (no ack came), hold the session while no recorder is alive, send them
+again when the server is back, and go on once they are acknowledged.
 """
 
 from __future__ import annotations
@@ -42,15 +42,15 @@ from .conftest import new_session, tablet, wait_until
 from .test_sigkill import ServerProc
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
-TAPPED = ("state", "action", "transition")
+TAPPED = ("state", "action", "transition", "certainty")
 #: Advice answered before the lock (the session is well under way when the kill lands).
 BEFORE_KILL = 3
 PROTOCOL = "ex1a"
 
 
 class Tap:
-    """Every stamped state, action and transition on the bus: (producer, seq) -> (topic,
-    payload), payload as the recorder stores it (the validated message)."""
+    """Every stamped state, action, transition and certainty on the bus: (producer, seq) ->
+    (topic, payload), payload as the recorder stores it (the validated message)."""
 
     def __init__(self, z: zenoh.Session) -> None:
         self.seen: dict[tuple[str, int], tuple[str, dict[str, Any]]] = {}
@@ -104,11 +104,11 @@ def write_lock(db_url: str) -> Iterator[None]:
 
 @pytest.fixture
 def services(router: str) -> Iterator[dict[str, Any]]:
-    """learner and robot_sim (logic env, no pacing, small pictures) in threads."""
+    """learner, robot_sim (logic env, no pacing, small pictures) and cue_fusion in threads."""
     settings = load_settings(connect=[router], mode="client",
                              robot_sim={"sim": "logic", "action_pace_s": 0, "camera_width": 64,
                                         "camera_height": 48})
-    with service_nodes(settings, "learner", "robot_sim") as nodes:
+    with service_nodes(settings, "learner", "robot_sim", "cue_fusion") as nodes:
         yield nodes
 
 
