@@ -94,7 +94,9 @@ def test_finished_sessions_are_let_go_by_every_service(lab: Lab, nodes: dict[str
     for name, node in nodes.items():
         with node.lock:
             assert not node.sessions, name
-            assert not node.pubs._pubs and not node.pubs._of_session, name
+            pubs = node.pubs.pubs  # the Outbox's declared publishers (services/common/outbox)
+            assert not pubs._pubs and not pubs._of_session, name
+            assert not node.pubs._keep and not any(node.pubs._kept.values()), name
     with learner.lock:
         assert not learner.deadlines
     with cue.lock:
