@@ -11,6 +11,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
+from concurrent.futures import Future
 from typing import Any, NamedTuple
 
 import zenoh
@@ -27,7 +28,14 @@ from services.common.keys import (
     Topic,
     parse_resend_key,
 )
-from services.common.messages import Ack, DecodeError, DecodeReason, decode, decode_sample
+from services.common.messages import (
+    Ack,
+    DecodeError,
+    DecodeReason,
+    Message,
+    decode,
+    decode_sample,
+)
 from services.common.outbox import parse_stamp
 from services.common.recorder_watch import RECORDER
 from storage import repo
@@ -56,6 +64,13 @@ class _Item(NamedTuple):
     """The producer stamp (services/common/outbox.py), if the message had one."""
     resent: bool = False
     """Came on ``lunaa/v1/resend/...``: perhaps stored already (by a recorder since killed)."""
+    done: Future[int] | None = None
+    """Written ahead (:meth:`Recorder.write_ahead`): set to the record's seq once committed, or
+    to :class:`NotRecorded`."""
+
+
+class NotRecorded(Exception):
+    """A message written ahead was not committed (unknown or ended session, write error)."""
 
 
 def resend_key_expr(key_expr: str) -> str:
@@ -87,6 +102,12 @@ class Recorder:
       ``lunaa/v1/resend/<session>/<topic>``) when a recorder is back; a stamp is stored once
       (checked for resent messages, and a unique index for all), so a copy of what a killed
       recorder had committed is acknowledged without being stored twice.
+    - Write-ahead (the study server's own ``control`` and ``advice``): :meth:`write_ahead`
+      queues a message with its producer's stamp and gives a future set once it is committed;
+      only then does the producer put it on the bus with the same stamp. The recorder hears that
+      copy, finds the stamp stored (a producer it wrote ahead for is always checked) and does
+      not store it again, nor acknowledge it. So what the learner acts on is in the record even
+      when the server is SIGKILLed right after its put.
     - Messages of a session that is not in the database are dropped and counted as
       ``unknown_session`` (sessions are created by the study server before anything is published).
     - A stopped or finished session takes no more events: a late face frame, state or advice is
@@ -128,6 +149,10 @@ class Recorder:
         self.duplicates = 0
         """Resent messages found stored already: acknowledged, not stored again."""
         self.acks = 0
+        self.own_copies = 0
+        """Bus copies of messages written ahead, found stored: not stored again."""
+        self._own: set[str] = set()
+        """Producers that write ahead here (the study server's bridge)."""
         self.commit_attempts = 0
         """Transactions begun (retries of a locked or failing database included)."""
         self._closed = False
@@ -161,7 +186,25 @@ class Recorder:
                     "pending": self._received - self._done, "batches": self.batches,
                     "rejected": self.rejects.counts, "callback_errors": self.callback_errors,
                     "commit_attempts": self.commit_attempts, "duplicates": self.duplicates,
-                    "acks": self.acks}
+                    "acks": self.acks, "own_copies": self.own_copies}
+
+    def write_ahead(self, message: Message, producer: str, seq: int) -> Future[int]:
+        """Queue ``message``, stamped ``<producer> <seq>``, for the next commit; the future is
+        set to its record seq once committed (its ``on_committed`` callbacks have run), or to
+        :class:`NotRecorded`. Put it on the bus (with the same stamp) only then: its copy
+        heard back is recognised by the stamp and not stored twice. Thread-safe; blocks only
+        while the queue is full (a stuck database), as Zenoh's callback does."""
+        if self._closed:
+            raise NotRecorded("the recorder is closed")
+        done: Future[int] = Future()
+        with self._cond:
+            self._own.add(producer)
+            self._received += 1
+        self._queue.put(_Item(message.session_id, message.topic.value,
+                              message.model_dump(mode="json", by_alias=True),
+                              time.monotonic_ns(), time.time() * 1000.0, producer, seq,
+                              done=done))
+        return done
 
     def flush(self, timeout: float | None = 10.0) -> bool:
         """Wait until everything received before this call is committed and its callbacks have
@@ -265,15 +308,17 @@ class Recorder:
             self._write(items)
 
     def _write(self, items: list[_Item]) -> None:
+        written: dict[int, int] = {}  # id(item) -> record seq
         try:
-            committed, rejected = self._commit_retrying(items)
+            committed, rejected = self._commit_retrying(items, written)
         except Exception:  # noqa: BLE001 - not transient: one session at a time, so a bad
             # session (e.g. deleted meanwhile) cannot hold back the others
             log.warning("recorder batch failed; writing it session by session", exc_info=True)
             committed, rejected = {}, []
+            written.clear()
             for sid, group in _by_session(items).items():
                 try:
-                    c, r = self._commit_retrying(group)
+                    c, r = self._commit_retrying(group, written)
                 except Exception as exc:  # noqa: BLE001
                     log.exception("recorder dropped %d events of session %r", len(group), sid)
                     rejected += [(WRITE_ERROR, repr(exc))] * len(group)
@@ -290,6 +335,14 @@ class Recorder:
                     self.callback_errors += 1
                     log.exception("on_committed callback failed")
         self._ack(items)
+        for i in items:  # in queue order: the producer puts its messages in stamp order
+            if i.done is not None:
+                seq = written.get(id(i))
+                if seq is not None:
+                    i.done.set_result(seq)
+                else:
+                    i.done.set_exception(NotRecorded(
+                        f"{i.topic} of session {i.session_id!r} was not recorded (see the log)"))
         with self._cond:  # after the callbacks: flush() means committed *and* acknowledged
             self._done += len(items)
             self.committed += sum(len(v) for v in committed.values())
@@ -301,7 +354,8 @@ class Recorder:
         is committed, or what of it was refused is logged and counted)."""
         stamped: dict[tuple[str, str], list[int]] = {}
         for i in items:
-            if i.producer is not None and i.producer_seq is not None:
+            if i.producer is not None and i.producer_seq is not None \
+                    and i.producer not in self._own:  # no one waits for an ack of one's own
                 stamped.setdefault((i.session_id, i.producer), []).append(i.producer_seq)
         for (sid, producer), seqs in stamped.items():
             try:
@@ -311,7 +365,8 @@ class Recorder:
                 continue
             self.acks += 1
 
-    def _commit_retrying(self, items: list[_Item]) -> tuple[Committed, list[tuple[str, str]]]:
+    def _commit_retrying(self, items: list[_Item], written: dict[int, int],
+                         ) -> tuple[Committed, list[tuple[str, str]]]:
         """Commit, retrying with back-off while the database is unavailable (locked, I/O), at
         once when a session ended between reading its status and writing its events, and once
         with every stamp checked when the unique stamp index refused one (another recorder on
@@ -322,7 +377,7 @@ class Recorder:
             with self._cond:
                 self.commit_attempts += 1
             try:
-                return self._commit(items, check_all=check_all)
+                return self._commit(items, written, check_all=check_all)
             except repo.SessionEnded as ended:  # the next attempt refuses that session's events
                 self._ended[ended.session_id] = ended.status
             except IntegrityError:
@@ -335,12 +390,13 @@ class Recorder:
                 time.sleep(delay)
                 delay = min(delay * 2, 2.0)
 
-    def _commit(self, items: list[_Item], *, check_all: bool = False,
+    def _commit(self, items: list[_Item], written: dict[int, int], *, check_all: bool = False,
                 ) -> tuple[Committed, list[tuple[str, str]]]:
         """Write ``items`` in one transaction; return what was committed and the rejections
         (reason, detail) of what was not: sessions not in the database, and the events of
-        stopped or finished sessions other than :data:`AFTER_END`. Resent messages (all
-        stamped ones with ``check_all``) whose stamp is stored already are left out."""
+        stopped or finished sessions other than :data:`AFTER_END`. Resent messages and copies
+        of messages written ahead (all stamped ones with ``check_all``) whose stamp is stored
+        already are left out. ``written`` gets ``id(item) -> seq`` of what was committed."""
         by_session = _by_session(items)
         rejected: list[tuple[str, str]] = []
         with self.factory() as db:
@@ -376,13 +432,16 @@ class Recorder:
         committed = {sid: [(seq, i.topic, i.payload) for seq, i in zip(s, keep[sid],
                                                                       strict=True)]
                      for sid, s in seqs.items()}
+        written.update({id(i): seq for sid, s in seqs.items()
+                        for seq, i in zip(s, keep[sid], strict=True)})
         return committed, rejected
 
 
     def _new_only(self, db: Session, sid: str, group: list[_Item],
                   check_all: bool) -> list[_Item]:
         """``group`` without the stamped messages stored already (or twice in ``group``)."""
-        check = [i for i in group if i.producer is not None and (i.resent or check_all)]
+        check = [i for i in group if i.producer is not None and i.done is None
+                 and (i.resent or check_all or i.producer in self._own)]
         if not check:
             return group
         stored = repo.stored_stamps(db, session_id=sid, stamps=[
@@ -393,7 +452,10 @@ class Recorder:
             stamp = (i.producer, i.producer_seq)
             if i.producer is not None and stamp in stored:
                 with self._cond:
-                    self.duplicates += 1
+                    if i.producer in self._own and not i.resent:
+                        self.own_copies += 1
+                    else:
+                        self.duplicates += 1
                 continue
             if i.producer is not None and i.producer_seq is not None:
                 stored.add((i.producer, i.producer_seq))  # a second copy in this batch

@@ -2,7 +2,10 @@
 
 Every ``lunaa/v1/<session>/*`` message is persisted by storage's :class:`Recorder`; only after
 its commit does the bridge hand it to the WebSocket clients of that session (the commit is the
-acknowledgement). Camera images are a best-effort stream, forwarded straight from Zenoh
+acknowledgement). The server's own Control and Advice are written ahead: stamped with the
+bridge's producer id, committed through the recorder, and only then put on the bus with the
+same stamp (:meth:`Bridge.publish`), so nothing a service acts on is missing from the record
+when the server is SIGKILLed. Camera images are a best-effort stream, forwarded straight from Zenoh
 (the recorder keeps only their metadata, or the images too with ``record_camera``).
 """
 
@@ -12,7 +15,8 @@ import asyncio
 import json
 import logging
 import threading
-from concurrent.futures import ThreadPoolExecutor
+import uuid
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,6 +25,7 @@ import zenoh
 from services.common import bus
 from services.common.keys import SessionKey, Topic, topic_wildcard
 from services.common.messages import CameraFrame, Control, Message
+from services.common.outbox import stamp
 
 log = logging.getLogger("services.study_server")
 
@@ -118,6 +123,9 @@ class Bridge:
         self.client_queue = client_queue
         self.rejects = bus.RejectCounter("study_server")
         self.pubs = bus.Publishers(z)
+        self.producer = f"study_server.server.{uuid.uuid4().hex[:8]}"
+        """The stamp of what the server publishes (services/common/outbox.py), new per start."""
+        self._seq = 0
         self._listeners: dict[str, set[Listener]] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._lock = threading.Lock()
@@ -180,11 +188,36 @@ class Bridge:
         return self._recorder
 
     # --- out to Zenoh -----------------------------------------------------------------------
-    def publish(self, message: Message) -> None:
-        """Publish a Control or Advice with its topic's QoS (reliable, express); after a
-        session's ``stop`` its publishers are undeclared and what the bridge kept for it is
-        freed (200 sessions leave the server's memory as it was, tests/integration)."""
-        self.pubs.send(message)
+    def publish(self, message: Message) -> Future[None]:
+        """Write a Control or Advice ahead and publish it: stamp it ``<producer> <seq>``, have
+        the recorder commit it, and only then put it on the bus with the same stamp and its
+        topic's QoS (reliable, express); the recorder knows its copy by the stamp and does not
+        store it twice. Never blocks: the future is set once it is put (on the recorder's
+        writer thread, in stamp order), or to the error (:class:`storage.recorder.NotRecorded`,
+        or the put's) and then it was not published. After a session's ``stop`` its
+        publishers are undeclared and what the bridge kept for it is freed (200 sessions leave
+        the server's memory as it was, tests/integration)."""
+        if self._recorder is None:
+            raise RuntimeError("the bridge is not started: nothing records")
+        with self._lock:
+            self._seq += 1
+            seq = self._seq
+        out: Future[None] = Future()
+
+        def committed(done: Future[int]) -> None:
+            try:
+                done.result()
+                self._put(message, seq)
+            except Exception as err:  # noqa: BLE001 - the caller hears of it
+                out.set_exception(err)
+            else:
+                out.set_result(None)
+
+        self._recorder.write_ahead(message, self.producer, seq).add_done_callback(committed)
+        return out
+
+    def _put(self, message: Message, seq: int) -> None:
+        self.pubs.send(message, attachment=stamp(self.producer, seq))
         if isinstance(message, Control) and message.command == "stop":
             self.pubs.forget(message.session_id)
             with self._lock:
@@ -298,14 +331,22 @@ class Bridge:
         if loop is not None:  # before the stop: the pages hear of finished first, and keep it
             loop.call_soon_threadsafe(self._dispatch, session_id, StatusChange("finished"))
         try:  # every service frees what it holds for the session, as after an experimenter's stop
-            self.publish(Control(session_id=session_id, command="stop", station=station,
-                                 learner=learner))
+            sent = self.publish(Control(session_id=session_id, command="stop", station=station,
+                                        learner=learner))
         except Exception:  # noqa: BLE001 - the bus is down: the services evict it when idle
             log.exception("could not publish stop for finished session %s", session_id)
+            return
+        sent.add_done_callback(lambda f: _log_failed(f, f"stop of finished session {session_id}"))
 
     def _dispatch(self, session_id: str, item: Item) -> None:
         for lst in self._targets(session_id):
             lst.offer(item)
+
+
+def _log_failed(done: Future[None], what: str) -> None:
+    err = done.exception()
+    if err is not None:
+        log.error("could not publish %s: %s", what, err)
 
 
 def _last_episode(db: Any, session_id: str, protocol_dir: Any) -> int | None:

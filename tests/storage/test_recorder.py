@@ -420,3 +420,51 @@ def test_a_stamp_is_stored_once_and_every_copy_acknowledged(
     assert sorted(acked) == sorted([("robot_sim.a.00000001", s) for s in (1, 2, 3, 1, 2)])
     assert rec.stats["duplicates"] == 2
     assert {r.topic for r in rows} == {"state"}  # the acks are not part of the record
+
+
+def test_written_ahead_is_stored_first_and_its_bus_copy_not_again(
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make,
+        factory: sessionmaker[Session]) -> None:
+    """Write-ahead (the study server's own advice and control): ``write_ahead`` commits the
+    stamped message and sets its future to the record seq; the copy then put on the bus with
+    the same stamp is recognised and neither stored again nor acknowledged; a message of a
+    session not in the database is not recorded (the future says so, nothing is put)."""
+    from services.common.keys import topic_wildcard
+    from services.common.outbox import stamp
+    from storage.recorder import NotRecorded
+
+    sid = make_session().id
+    acks: list[bytes] = []
+    sub = pub_z.declare_subscriber(topic_wildcard("ack"), lambda s: acks.append(
+        s.payload.to_bytes()))
+    producer = "study_server.server.0000000a"
+    advice = Advice(session_id=sid, request_id="r0", action=1, response_time_ms=700.0,
+                    server_received_at_ms=1234.5, picture_episode=0, picture_step=3)
+    first = rec.write_ahead(advice, producer, 1).result(WAIT)
+    with factory() as db:  # committed before anything went on the bus
+        rows = repo.list_events(db, session_id=sid)
+    assert [(r.seq, r.topic, r.producer, r.producer_seq) for r in rows] == [
+        (first, "advice", producer, 1)]
+    assert rows[0].payload == advice.model_dump(mode="json", by_alias=True)
+    key = build_key(sid, "advice")
+    bus.wait_matched(pub_z, key)
+    pub_z.put(key, encode(advice), attachment=stamp(producer, 1))  # the bus copy
+    # a later stamped message of another producer, so the copy is known to be handled
+    pub_z.put(build_key(sid, "state"), encode(State(session_id=sid, episode=0, step=3,
+                                                    state_id=3, actions=[0, 1])),
+              attachment=stamp("robot_sim.a.00000001", 1))
+    wait_until(lambda: rec.stats["own_copies"] == 1 and rec.stats["committed"] == 2, WAIT,
+               "the bus copy recognised, the state stored")
+    assert rec.flush(WAIT)
+    with pytest.raises(NotRecorded):
+        rec.write_ahead(Control(session_id="no-such-session", command="stop"), producer,
+                        2).result(WAIT)
+    sub.undeclare()
+    with factory() as db:
+        rows = repo.list_events(db, session_id=sid)
+    assert [(r.topic, r.producer, r.producer_seq) for r in rows] == [
+        ("advice", producer, 1), ("state", "robot_sim.a.00000001", 1)]
+    assert rows[0].seq < rows[1].seq
+    assert rec.stats["duplicates"] == 0 and rec.rejects.counts == {UNKNOWN_SESSION: 1}
+    wait_until(lambda: len(acks) == 1, WAIT, "the state's ack")
+    assert producer.encode() not in acks[0]  # no ack of one's own

@@ -1,16 +1,19 @@
 """No unrecorded steps: SIGKILL the study server (its recorder) with messages in flight, start it
-again on the same database; every state, action, transition and certainty the services sent
-is then in the database exactly once (services/common/outbox.py).
+again on the same database; every state, action, transition and certainty the services sent,
+and every advice and control the server published, is then in the database exactly once
+(services/common/outbox.py, write-ahead in services/study_server/bridge.py).
 
 The stack is real: a Zenoh router, the learner, robot_sim (logic env) and cue_fusion in this
 process, ``lunaa serve`` as a subprocess, a scripted tablet on its WebSocket and a "bus tap",
-an independent subscriber that keeps every stamped state, action, transition and certainty the
-services put on the bus. To be sure that the kill lands while the recorder holds messages it
-has received but not committed, the test takes the database's write lock (as a stalled disk
-would) before the tablet's advice: the recorder receives the advice's certainty, action,
-transition and the next state but cannot commit them, and the kill loses them at the recorder.
-The services keep them (no ack came), hold the session while no recorder is alive, send them
-again when the server is back, and go on once they are acknowledged.
+an independent subscriber that keeps every stamped message of those topics put on the bus. To
+be sure that the kill lands while the recorder holds messages it has received but not
+committed, the test holds the learner's lock (a slow learner) while the tablet's advice is
+published, then takes the database's write lock (as a stalled disk would) and lets the learner
+act: the recorder receives the advised action, its transition, certainty and the next state
+but cannot commit them, and the kill loses them at the recorder. The services keep them (no
+ack came), hold the session while no recorder is alive, send them again when the server is
+back, and go on once they are acknowledged. The advice itself, which the learner acted on, was
+written ahead (committed before its put), so it is in the record too, once.
 """
 
 from __future__ import annotations
@@ -42,14 +45,14 @@ from .conftest import new_session, tablet, wait_until
 from .test_sigkill import ServerProc
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
-TAPPED = ("state", "action", "transition", "certainty")
+TAPPED = ("state", "action", "transition", "certainty", "advice", "control")
 #: Advice answered before the lock (the session is well under way when the kill lands).
 BEFORE_KILL = 3
 PROTOCOL = "ex1a"
 
 
 class Tap:
-    """Every stamped state, action, transition and certainty on the bus: (producer, seq) ->
+    """Every stamped message of :data:`TAPPED` on the bus: (producer, seq) ->
     (topic, payload), payload as the recorder stores it (the validated message)."""
 
     def __init__(self, z: zenoh.Session) -> None:
@@ -221,10 +224,15 @@ def test_sigkill_with_messages_in_flight_loses_no_step(router: str, services: di
                 rid = pad.open_request()  # asked, not answered: nothing acted on it yet
             wait_until(lambda: srv_has(db_url, sid, "advice_request", rid), 20,
                        "the open request recorded")
-            with write_lock(db_url):
-                pad.answer.set()  # its action, transition and next state: received, not committed
-                wait_until(lambda: [a for a in tap.of("action") if a.get("request_id") == rid]
-                           and [t for t in tap.of("transition") if t.get("request_id") == rid],
+            with contextlib.ExitStack() as locked:
+                with learner.lock:  # the learner takes the advice only after the write lock
+                    pad.answer.set()
+                    wait_until(lambda: of_request(tap.of("advice"), rid), 20,
+                               "the advice on the bus (written ahead: committed)")
+                    locked.enter_context(write_lock(db_url))
+                # its action, transition and next state: received, not committed
+                wait_until(lambda: of_request(tap.of("action"), rid)
+                           and of_request(tap.of("transition"), rid),
                            20, "the advised action and its transition on the bus")
                 srv.kill()
             lost = {k for k in tap_keys(tap) if k not in stamps(_stored(db_url, sid))}
@@ -253,6 +261,17 @@ def test_sigkill_with_messages_in_flight_loses_no_step(router: str, services: di
         assert by_stamp[k] == (topic, payload), k
     assert lost <= set(by_stamp)  # what the killed recorder lost is in the record after all
     assert {t for t, _ in tapped.values()} == set(TAPPED)
+    # the advice published just before the kill (the learner acted on it): recorded once, by
+    # the server that published it, before its action; so is every advice of the session
+    advised = of_request([p for t, p in by_stamp.values() if t == "advice"], rid)
+    assert len(advised) == 1 and advised[0]["server_received_at_ms"] is not None, advised
+    seq_of = {(e.topic, e.payload.get("request_id")): e.seq for e in events
+              if e.topic in ("advice", "action")}
+    for e in events:
+        if e.topic == "advice":
+            assert e.producer is not None and e.producer.startswith("study_server."), e.producer
+            action = seq_of.get(("action", e.payload["request_id"]))
+            assert action is None or e.seq < action, e.payload
     # the holds are recorded: both services, no recorder, from when to when
     # (on a slow machine a service may also have held while > 256 messages waited for acks)
     holds = [e.payload for e in events if e.topic == "hold"]
@@ -266,6 +285,10 @@ def test_sigkill_with_messages_in_flight_loses_no_step(router: str, services: di
           f"recorder and recorded after the restart, holds: "
           f"{sorted(Counter(h['reason'] for h in holds).items())}")
     assert "Traceback" not in log.read_text()
+
+
+def of_request(payloads: list[dict[str, Any]], request_id: str | None) -> list[dict[str, Any]]:
+    return [p for p in payloads if p.get("request_id") == request_id]
 
 
 def srv_has(db_url: str, sid: str, topic: str, request_id: str) -> bool:

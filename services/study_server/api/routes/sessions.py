@@ -211,8 +211,12 @@ def control(session_id: SessionIdPath, command: Command, db: DbDep, bridge: Brid
     if gone is not None:
         log.warning("session %s: learner %s is gone; learner %s takes it over with empty "
                     "tables", s.id, gone, learner)
-    try:
-        bridge.publish(msg)
+    try:  # written ahead: committed, then put on the bus (a worker thread may wait for it)
+        bridge.publish(msg).result(timeout=settings.ack_timeout_s)
+    except TimeoutError:  # the database is stuck: it goes out once the recorder commits it
+        raise ApiError(status.HTTP_503_SERVICE_UNAVAILABLE,
+                       f"status set to {s.status} but Control not recorded within "
+                       f"{settings.ack_timeout_s:g} s; it is published once it is") from None
     except Exception as err:  # noqa: BLE001 - the bus is down: say so, the status is kept
         raise ApiError(status.HTTP_503_SERVICE_UNAVAILABLE,
                             f"status set to {s.status} but Control not published: {err}") from None

@@ -252,15 +252,22 @@ def _publish_advice(bridge: Any, sid: str, frame: AdviceFrame, view: TabletView,
                  picture_episode=frame.picture_episode, picture_step=frame.picture_step,
                  server_received_at_ms=received)
     view.awaiting_ack.add(frame.request_id)
+
+    def not_sent(err: BaseException) -> None:
+        view.awaiting_ack.discard(frame.request_id)
+        bridge.release_advice(sid, frame.request_id)
+        queue_error(lst, ErrorCode.NOT_SENT, f"advice not sent: {err}",
+                    request_id=frame.request_id)
+
     if bridge.claim_advice(sid, frame.request_id):
+        # Written ahead: the recorder commits it (its commit acks the page), then the bridge
+        # puts it on the bus; the event loop does not wait for either.
         try:
-            bridge.publish(msg)
-        except Exception as err:  # noqa: BLE001 - the bus is down: tell the page, it may retry
-            view.awaiting_ack.discard(frame.request_id)
-            bridge.release_advice(sid, frame.request_id)
-            queue_error(lst, ErrorCode.NOT_SENT, f"advice not sent: {err}",
-                        request_id=frame.request_id)
+            sent = bridge.publish(msg)
+        except Exception as err:  # noqa: BLE001 - not started or closing: tell the page
+            not_sent(err)
             return
+        sent.add_done_callback(lambda f: _on_loop(loop, not_sent, f.exception()))
     # else: a previous connection's advice for this request is on its way; ack on its commit
 
     def _late() -> None:
@@ -272,3 +279,13 @@ def _publish_advice(bridge: Any, sid: str, frame: AdviceFrame, view: TabletView,
                         request_id=frame.request_id)
 
     loop.call_later(timeout_s, _late)
+
+
+def _on_loop(loop: asyncio.AbstractEventLoop, fn: Any, err: BaseException | None) -> None:
+    """``fn(err)`` on the event loop if ``err`` (a done callback's, from another thread)."""
+    if err is None:
+        return
+    try:
+        loop.call_soon_threadsafe(fn, err)
+    except RuntimeError:  # the loop is closed: the server is stopping
+        log.debug("advice error after the loop closed: %s", err)
