@@ -188,6 +188,12 @@ class Recorder:
                     "commit_attempts": self.commit_attempts, "duplicates": self.duplicates,
                     "acks": self.acks, "own_copies": self.own_copies}
 
+    def own_producer(self, producer: str) -> None:
+        """Take ``producer``'s stamps as written ahead here (a study server before this one):
+        a copy of one heard on the bus is found stored, neither stored again nor acked."""
+        with self._cond:
+            self._own.add(producer)
+
     def write_ahead(self, message: Message, producer: str, seq: int) -> Future[int]:
         """Queue ``message``, stamped ``<producer> <seq>``, for the next commit; the future is
         set to its record seq once committed (its ``on_committed`` callbacks have run), or to

@@ -161,7 +161,7 @@ class LearnerNode(HoldingNode):
         if c.command == "pause":
             ls.pause()
         elif c.command == "resume":
-            return ls.resume(now)
+            return ls.resume(now, handover=c.handover)
         else:
             self._drop(sid)
         return []

@@ -286,12 +286,23 @@ class LearnerSession:
     def pause(self) -> None:
         self.paused = True
 
-    def resume(self, now_ms: float, *, ask_again: bool = True) -> list[Message]:
+    def resume(self, now_ms: float, *, ask_again: bool = True,
+               handover: Handover | None = None) -> list[Message]:
         """Continue; a state that arrived while paused is answered now. An open advice request
         gets its whole timeout again and is sent again (``ask_again=False``: not sent again,
-        e.g. after a recorder gap, when it is in the record and the tablet has it)."""
+        e.g. after a recorder gap, when it is in the record and the tablet has it), unless
+        the resume's ``handover`` has advice recorded for it that never reached this learner
+        (written ahead by a study server killed before it put it on the bus): that is acted on
+        now, as the tablet, which saw it acknowledged, does not ask again."""
         self.paused = False
         if self.last_state is not None and self.last_action is None:
+            p = self.pending
+            if (p is not None and p.advice is None and handover is not None
+                    and handover.advice is not None and handover.request is not None
+                    and handover.request.request_id == p.request.request_id):
+                if handover.certainty is not None:
+                    self.certainties.setdefault(p.request.request_id, handover.certainty)
+                return self._on_advice(handover.advice, now_ms)
             if self.pending is not None:
                 self.pending.deadline_ms = self._advice_deadline(now_ms)
                 return [self.pending.request] if ask_again else []

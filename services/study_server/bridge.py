@@ -24,7 +24,7 @@ import zenoh
 
 from services.common import bus
 from services.common.keys import SessionKey, Topic, topic_wildcard
-from services.common.messages import CameraFrame, Control, Message
+from services.common.messages import Advice, CameraFrame, Control, Message
 from services.common.outbox import stamp
 
 log = logging.getLogger("services.study_server")
@@ -168,6 +168,7 @@ class Bridge:
         # committed copy; the advice itself is still acknowledged only after its commit.
         self._request_sub = bus.subscribe(self.z, topic_wildcard(Topic.ADVICE_REQUEST),
                                           self._on_request, self.rejects, direct=True)
+        self._db_worker.submit(self._redeliver_unheard_advice)
 
     def close(self) -> None:
         """Stop the camera stream, flush and close the recorder (committing what it holds)."""
@@ -215,6 +216,34 @@ class Bridge:
 
         self._recorder.write_ahead(message, self.producer, seq).add_done_callback(committed)
         return out
+
+    def _redeliver_unheard_advice(self) -> None:
+        """At start: put again, with its own stamp, the advice a server before this one wrote
+        ahead for a running session's pending request (committed; killed, maybe, before its
+        put), so that its learner acts on it. The tablet does not ask again (the advice is
+        acknowledged in the record); a learner that had heard it refuses the copy as a stale
+        request or a duplicate advice, and the recorder knows the stamp, so nothing is
+        stored or acted on twice."""
+        from services.study_server.handover import unanswered_advice
+        from storage import repo
+
+        try:
+            with self.session_factory() as db:
+                found = [(s.id, unanswered_advice(db, s)) for s in repo.active_sessions(db)
+                         if s.status == "running"]
+            for sid, event in found:
+                if event is None or event.producer is None or event.producer_seq is None \
+                        or not event.producer.startswith("study_server.") \
+                        or event.producer == self.producer:
+                    continue
+                self._recorder.own_producer(event.producer)
+                self.pubs.send(Advice.model_validate(event.payload),
+                               attachment=stamp(event.producer, event.producer_seq))
+                log.warning("session %s: advice for request %s, recorded by %s, put on the bus "
+                            "again (the server may have been killed before it did)", sid,
+                            event.payload.get("request_id"), event.producer)
+        except Exception:  # noqa: BLE001 - the experimenter's pause + resume hands it over too
+            log.exception("could not put unanswered advice again")
 
     def _put(self, message: Message, seq: int) -> None:
         self.pubs.send(message, attachment=stamp(self.producer, seq))

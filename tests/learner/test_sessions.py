@@ -221,6 +221,23 @@ def test_take_up_a_handed_over_step_without_the_state_again() -> None:
     assert isinstance(alone, Action) and alone.request_id is None
 
 
+def test_a_resume_acts_on_recorded_advice_the_learner_never_heard() -> None:
+    """The learner holds the session with its request open; the resume's handover has advice
+    recorded for that request (a study server wrote it ahead and was killed before its put):
+    it is acted on, once; a handover of another request, or none, asks again as before."""
+    ls = session(variant="lunaa-cr")
+    (req,) = ls.handle(state(), 0.0)
+    assert isinstance(req, AdviceRequest)
+    given = Advice(session_id=SID, request_id=req.request_id, action=1, response_time_ms=800)
+    ls.pause()
+    assert ls.resume(1.0, handover=Handover(state=state())) == [req]  # no advice: asked again
+    ls.pause()
+    (act,) = ls.resume(2.0, handover=Handover(state=state(), request=req, advice=given))
+    assert (act.request_id, act.advised_action) == (req.request_id, 1)
+    with pytest.raises(Rejected, match="stale_request"):  # its bus copy, if it comes
+        ls.handle(given, 3.0)
+
+
 def test_a_handover_must_agree_with_itself() -> None:
     st = state(episode=0, step=2, s=1)
     other = AdviceRequest(session_id=SID, request_id="r", state_id=1, options=[0, 1, 2],

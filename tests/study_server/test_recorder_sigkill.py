@@ -37,6 +37,7 @@ from services.common.keys import ALL_SESSIONS_WILDCARD
 from services.common.messages import decode_sample
 from services.common.outbox import NO_RECORDER, parse_stamp
 from services.common.settings import load_settings
+from storage import repo
 from storage.db import make_engine, session_factory
 from storage.models import Event
 from tests.conftest import service_nodes
@@ -310,3 +311,66 @@ def held(node: Any, sid: str) -> bool:
     with node.lock:
         h = node.held_for_recorder.get(sid)
         return h is not None and h.reason == NO_RECORDER
+
+
+def test_advice_written_ahead_but_never_put_is_acted_on_after_the_restart(
+        router: str, services: dict[str, Any], tmp_path: Path, db_url: str) -> None:
+    """The server is killed between an advice's commit and its put (the state it leaves is
+    made here: the advice committed with a server's stamp, nothing on the bus). The tablet,
+    shown the request, does not ask again after the restart (the advice is in the record);
+    the new server puts it on the bus again, and the learner acts on it: once, and the
+    session plays to its end. Without that the Ex.1 session, which awaits advice without a
+    timeout, would wait for good."""
+    learner, robot = services["learner"], services["robot_sim"]
+    log = tmp_path / "server.log"
+    srv = ServerProc(db_url, router, log)
+    wait_until(lambda: learner.recorder.alive and robot.recorder.alive, 20,
+               "both services to see the recorder")
+    with srv.api() as api:
+        s = new_session(api, "NEVER-PUT", PROTOCOL)
+        sid = s["id"]
+        pad = ScriptedTablet(s["join_code"])
+        pad.connect(srv.url)
+        assert api.post(f"/api/sessions/{sid}/start").status_code == 200
+    try:
+        with pad.cond:
+            assert pad.cond.wait_for(lambda: len(pad.answered) >= BEFORE_KILL, 30)
+            pad.answer.clear()
+            assert pad.cond.wait_for(lambda: pad.open_request() is not None, 30)
+            rid = pad.open_request()
+        wait_until(lambda: srv_has(db_url, sid, "advice_request", rid), 20,
+                   "the open request recorded")
+        srv.kill()
+        wait_until(lambda: held(learner, sid), 20, "the learner to hold the session")
+        events = _stored(db_url, sid)
+        request = next(e.payload for e in events
+                       if e.topic == "advice_request" and e.payload["request_id"] == rid)
+        given = next(e.payload for e in reversed(events) if e.topic == "advice")
+        advice = {**given, "request_id": rid, "action": request["options"][0]}
+        engine = make_engine(db_url)
+        try:
+            with session_factory(engine)() as db:  # what the killed server had committed
+                repo.add_events(db, session_id=sid, events=[repo.NewEvent(
+                    "advice", advice, time.monotonic_ns(), time.time() * 1e3,
+                    "study_server.server.killed01", 1)])
+                db.commit()
+        finally:
+            engine.dispose()
+        srv = ServerProc(db_url, router, log)
+        pad.connect(srv.url)
+        wait_until(lambda: srv_has(db_url, sid, "action", rid), 30,
+                   "the learner to act on the advice the killed server never put")
+        pad.answer.set()
+        wait_until(lambda: robot.sessions.get(sid) is None
+                   or (robot.sessions[sid].finished and not robot.sessions[sid].scheduled),
+                   60, "the session to play to its end")
+        wait_until(lambda: learner.pubs.pending(sid) == 0, 20, "the learner's messages acked")
+    finally:
+        pad.close()
+        srv.stop()
+    events = _stored(db_url, sid)
+    assert rid not in pad.answered  # the tablet was not asked again
+    assert len(of_request([e.payload for e in events if e.topic == "advice"], rid)) == 1
+    acted = of_request([e.payload for e in events if e.topic == "action"], rid)
+    assert len(acted) == 1 and acted[0]["advised_action"] == advice["action"], acted
+    assert "Traceback" not in log.read_text()

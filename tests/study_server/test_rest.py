@@ -226,7 +226,7 @@ def test_control_is_published_on_zenoh_and_follows_the_status(api: httpx.Client,
 def test_a_handover_is_the_step_no_action_answered() -> None:
     """The resume's handover from the recorded events: none once an action answered the last
     state; the last request of that step (recorded before or after the state), its advice."""
-    from services.study_server.api.routes.sessions import _handover
+    from services.study_server.handover import handover_at as _handover
 
     st = State(session_id="s-h", episode=1, step=2, state_id=4, actions=[0, 2])
 

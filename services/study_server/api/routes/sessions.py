@@ -10,15 +10,16 @@ import json
 import logging
 from collections import Counter
 from collections.abc import Iterator
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Path, Query, Request, status
 from fastapi.responses import Response, StreamingResponse
 
-from services.common.messages import Advice, AdviceRequest, Certainty, Control, Handover, State
+from services.common.messages import Control
 from services.study_server import protocols
 from services.study_server.deps import BridgeDep, DbDep, Experimenter, RosterDep, SettingsDep
 from services.study_server.errors import ApiError, ApiErrorCode, unprocessable
+from services.study_server.handover import resumed_at
 from services.study_server.schemas import (
     INT64_MAX,
     SESSION_ID_PATTERN,
@@ -115,60 +116,6 @@ def get_session(session_id: SessionIdPath, db: DbDep, request: Request,
     return public(_get(db, session_id), request, settings.public_url)
 
 
-HANDOVER_LOOKBACK = 64
-"""Recorded requests, advice, certainties and actions looked at for a resume's handover (a
-step has one of each; a request may be recorded just before its state)."""
-
-
-def _resumed_at(db: DbDep, s: StudySession, command: str) -> tuple[int | None, Handover | None]:
-    """For ``resume``, from the record: the episode of the session's last state, so that a
-    robot_sim restarted while the session was paused re-attaches there (docs/OPERATIONS.md),
-    and the handover for a learner that does not hold the session (docs/PROTOCOL.md, resume
-    and take-over): that state unless an action answered it, its pending request, and the
-    advice and certainty recorded for that request."""
-    if command != "resume":
-        return None, None
-    last = repo.last_event(db, session_id=s.id, topic="state")
-    if last is None:
-        return None, None
-    episode = last.payload.get("episode")
-    episode = episode if isinstance(episode, int) and episode >= 0 else None
-    try:
-        state = State.model_validate(last.payload)
-    except ValueError:  # recorded by an older version, or not ours: no handover
-        return episode, None
-    recent = repo.latest_events(db, session_id=s.id, n=HANDOVER_LOOKBACK,
-                                topics=("advice_request", "advice", "certainty", "action"))
-    return episode, _handover(state, [(e.topic, e.payload) for e in recent])
-
-
-def _handover(state: State, recent: list[tuple[str, dict[str, Any]]]) -> Handover | None:
-    """The handover at ``state`` from the recorded events after (and just before) it: None
-    when an action answered it (the robot sends the next state to whoever serves it)."""
-    at = (state.episode, state.step)
-
-    def of(topic: str) -> list[dict[str, Any]]:
-        return [p for t, p in recent if t == topic]
-
-    if any((a.get("episode"), a.get("step"), a.get("state_id")) == (*at, state.state_id)
-           for a in of("action")):
-        return None
-    asked = [r for r in of("advice_request") if (r.get("episode"), r.get("step")) == at
-             and r.get("state_id") == state.state_id]
-    if not asked:
-        return Handover(state=state)
-    rid = asked[-1].get("request_id")
-    advice = [a for a in of("advice") if a.get("request_id") == rid]
-    certainty = [c for c in of("certainty") if c.get("request_id") == rid]
-    try:
-        return Handover(state=state, request=AdviceRequest.model_validate(asked[-1]),
-                        advice=Advice.model_validate(advice[-1]) if advice else None,
-                        certainty=Certainty.model_validate(certainty[-1]) if certainty
-                        else None)
-    except ValueError:  # a recorded part that no longer validates: the state alone
-        return Handover(state=state)
-
-
 @router.post("/{session_id}/{command}", response_model=SessionPublic)
 def control(session_id: SessionIdPath, command: Command, db: DbDep, bridge: BridgeDep,
             roster: RosterDep, request: Request, settings: SettingsDep,
@@ -194,7 +141,7 @@ def control(session_id: SessionIdPath, command: Command, db: DbDep, bridge: Brid
             station = body.station
         _check_station(roster, db, station)
     learner, gone = _learner_for(roster, db, s, command)
-    episode, handover = _resumed_at(db, s, command)
+    episode, handover = resumed_at(db, s) if command == "resume" else (None, None)
     msg = Control(session_id=s.id, command=command, protocol=s.protocol, variant=s.variant,
                   seed=s.seed, run=body.run if body else None,
                   participant_id=s.participant.code, episode=episode,
