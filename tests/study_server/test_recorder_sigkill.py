@@ -202,6 +202,35 @@ def _stored(db_url: str, sid: str) -> list[Event]:
         engine.dispose()
 
 
+def played_to_an_open_request(srv: ServerProc, services: dict[str, Any], db_url: str,
+                              code: str) -> tuple[str, ScriptedTablet, str]:
+    """Start a session of participant ``code`` on ``srv`` with a scripted tablet that answers
+    :data:`BEFORE_KILL` requests and then stops answering: the session's id, the tablet, and
+    the request it was asked last (recorded, not answered: nothing acted on it yet)."""
+    learner, robot = services["learner"], services["robot_sim"]
+    wait_until(lambda: learner.recorder.alive and robot.recorder.alive, 20,
+               "both services to see the recorder")
+    with srv.api() as api:
+        s = new_session(api, code, PROTOCOL)
+        sid = s["id"]
+        pad = ScriptedTablet(s["join_code"])
+        pad.connect(srv.url)
+        assert api.post(f"/api/sessions/{sid}/start").status_code == 200
+    try:
+        with pad.cond:  # a few steps played and recorded
+            assert pad.cond.wait_for(lambda: len(pad.answered) >= BEFORE_KILL, 30)
+            pad.answer.clear()
+            assert pad.cond.wait_for(lambda: pad.open_request() is not None, 30)
+            rid = pad.open_request()
+        assert rid is not None
+        wait_until(lambda: srv_has(db_url, sid, "advice_request", rid), 20,
+                   "the open request recorded")
+    except BaseException:
+        pad.close()
+        raise
+    return sid, pad, rid
+
+
 def test_sigkill_with_messages_in_flight_loses_no_step(router: str, services: dict[str, Any],
                                                        tmp_path: Path, db_url: str) -> None:
     learner, robot = services["learner"], services["robot_sim"]
@@ -209,22 +238,8 @@ def test_sigkill_with_messages_in_flight_loses_no_step(router: str, services: di
     with bus.open_session(load_settings(connect=[router], mode="client").zenoh) as z:
         tap = Tap(z)
         srv = ServerProc(db_url, router, log)
-        wait_until(lambda: learner.recorder.alive and robot.recorder.alive, 20,
-                   "both services to see the recorder")
-        with srv.api() as api:
-            s = new_session(api, "NO-GAP", PROTOCOL)
-            sid = s["id"]
-            pad = ScriptedTablet(s["join_code"])
-            pad.connect(srv.url)
-            assert api.post(f"/api/sessions/{sid}/start").status_code == 200
+        sid, pad, rid = played_to_an_open_request(srv, services, db_url, "NO-GAP")
         try:
-            with pad.cond:  # a few steps played and recorded
-                assert pad.cond.wait_for(lambda: len(pad.answered) >= BEFORE_KILL, 30)
-                pad.answer.clear()
-                assert pad.cond.wait_for(lambda: pad.open_request() is not None, 30)
-                rid = pad.open_request()  # asked, not answered: nothing acted on it yet
-            wait_until(lambda: srv_has(db_url, sid, "advice_request", rid), 20,
-                       "the open request recorded")
             with contextlib.ExitStack() as locked:
                 with learner.lock:  # the learner takes the advice only after the write lock
                     pad.answer.set()
@@ -324,22 +339,8 @@ def test_advice_written_ahead_but_never_put_is_acted_on_after_the_restart(
     learner, robot = services["learner"], services["robot_sim"]
     log = tmp_path / "server.log"
     srv = ServerProc(db_url, router, log)
-    wait_until(lambda: learner.recorder.alive and robot.recorder.alive, 20,
-               "both services to see the recorder")
-    with srv.api() as api:
-        s = new_session(api, "NEVER-PUT", PROTOCOL)
-        sid = s["id"]
-        pad = ScriptedTablet(s["join_code"])
-        pad.connect(srv.url)
-        assert api.post(f"/api/sessions/{sid}/start").status_code == 200
+    sid, pad, rid = played_to_an_open_request(srv, services, db_url, "NEVER-PUT")
     try:
-        with pad.cond:
-            assert pad.cond.wait_for(lambda: len(pad.answered) >= BEFORE_KILL, 30)
-            pad.answer.clear()
-            assert pad.cond.wait_for(lambda: pad.open_request() is not None, 30)
-            rid = pad.open_request()
-        wait_until(lambda: srv_has(db_url, sid, "advice_request", rid), 20,
-                   "the open request recorded")
         srv.kill()
         wait_until(lambda: held(learner, sid), 20, "the learner to hold the session")
         events = _stored(db_url, sid)
