@@ -2,7 +2,8 @@
 
 Zenoh delivers reliably between live sessions, but a recorder killed by SIGKILL loses what it
 had received and not yet committed, and what reached the router between its death and the
-withdrawal of its liveliness token. So the producers (learner, robot_sim) keep what they send:
+withdrawal of its liveliness token. So the producers keep what they send (learner and
+robot_sim all of it, cue_fusion its ``certainty``; the study server writes its own ahead):
 
 - :class:`Outbox` stamps every message with ``<producer> <seq>`` (the Zenoh attachment; the
   producer id is new at every process start, the seq counts over all its sessions) and keeps
