@@ -36,6 +36,9 @@ from services.simulate.participant import Participant, ProtocolView, Traits
 log = logging.getLogger("services.simulate")
 FAST_SCALE = 0.02
 """``--speed fast``: real waiting time per advice = drawn RT x this (1.8 s -> 36 ms)."""
+DRAIN_S = 5.0
+"""After the server says the session ended, the longest the tablet still reads its socket for
+the frames sent before the end (the last episodes' feedback)."""
 
 
 class SessionStuck(RuntimeError):
@@ -104,6 +107,8 @@ class Tablet:
         self.optimal = optimal
         self.clock_ms = 0.0
         self.answered: set[str] = set()
+        self.ended = False
+        """A ``status`` frame said finished or stopped: every frame before it was read."""
         self.ws: Any = None
         self.ssl_context = ssl_context  # wss: the lab CA (``Api.ssl_context``), else the system's
 
@@ -119,21 +124,27 @@ class Tablet:
 
     def run(self, done: Callable[[], bool], result: SessionResult, timeout_s: float,
             stall_s: float) -> None:
-        """Answer frames until ``done()`` (checked twice a second); raise :class:`SessionStuck`
-        after ``timeout_s`` in all or ``stall_s`` without any frame from the server."""
+        """Answer frames until ``done()`` (checked twice a second) and the socket's own
+        ``status`` frame of the end has been read, so that the last episodes' feedback, sent
+        before it, is not left unread (up to :data:`DRAIN_S` after ``done()``); raise
+        :class:`SessionStuck` after ``timeout_s`` in all or ``stall_s`` without any frame
+        from the server."""
         t0 = time.monotonic()
         last_frame = last_check = t0
+        drain_until: float | None = None
         while True:
             now = time.monotonic()
+            if drain_until is not None and (self.ended or now > drain_until):
+                return
             if now - t0 > timeout_s:
                 raise SessionStuck(f"not finished after {timeout_s:g} s")
             if now - last_frame > stall_s:
                 raise SessionStuck(f"no frame from the server for {stall_s:g} s (is the "
                                    "learner / robot_sim running?)")
-            if now - last_check > 0.5:
+            if drain_until is None and now - last_check > 0.5:
                 last_check = now
                 if done():
-                    return
+                    drain_until = now + DRAIN_S
             try:
                 raw = self.ws.recv(timeout=0.25)
             except TimeoutError:
@@ -156,6 +167,8 @@ class Tablet:
             self.participant.feedback(int(frame.get("episode") or 0), frame.get("success"))
         elif kind == "action" and frame.get("rejected"):
             result.rejected += 1
+        elif kind == "status" and frame.get("status") in ("finished", "stopped"):
+            self.ended = True
         elif kind == "error":
             result.errors.append(str(frame.get("detail")))
             log.warning("session %s: tablet error: %s", self.session_id, frame.get("detail"))

@@ -301,13 +301,13 @@ class Bridge:
             elif topic == Topic.CONTROL and isinstance(p, dict) and p.get("command") == "stop":
                 with self._lock:
                     self._latest_camera.pop(session_id, None)
-        if episodes:
-            self._db_worker.submit(self._finish_if_done, session_id, max(episodes))
         loop = self._loop
-        if loop is None or not self._targets(session_id):
-            return
-        batch = [(int(seq), str(topic), _payload(p)) for seq, topic, p in events]
-        loop.call_soon_threadsafe(self._dispatch, session_id, Events(batch))
+        if loop is not None and self._targets(session_id):
+            batch = [(int(seq), str(topic), _payload(p)) for seq, topic, p in events]
+            loop.call_soon_threadsafe(self._dispatch, session_id, Events(batch))
+        if episodes:  # after the events' dispatch, so pages get the last episode before
+            # the status "finished" (its feedback would otherwise race the end screen)
+            self._db_worker.submit(self._finish_if_done, session_id, max(episodes))
 
     def _on_camera(self, key: SessionKey, msg: Message) -> None:
         loop = self._loop
