@@ -152,21 +152,28 @@ def test_open_existing_refuses_a_missing_file_and_creates_nothing(tmp_path: Path
         engine.dispose()
 
 
-def test_participants_from_before_the_kind_migration_are_real(db_url: str) -> None:
-    url = db_url
+def _one_recorded_session(url: str, revision: str, *, status: str) -> None:
+    """A database at ``revision`` holding participant P1 (id 1), its session S1 of ``status``
+    and one event of it (seq 1), as a lab's file of that version would."""
     engine = storage_db.make_engine(url)
-    storage_db.upgrade(engine, "0002_replay")
+    storage_db.upgrade(engine, revision)
     with engine.begin() as conn:
         conn.execute(text("INSERT INTO participants (code, created_at) VALUES ('P1', "
                           "'2026-01-01 00:00:00')"))
-        # A recorded session and its event refer to the participant and the session: the
-        # batch migrations copy those tables and drop the old ones, which foreign keys refuse.
         conn.execute(text("INSERT INTO sessions (id, participant_id, protocol, variant, seed, "
                           "status, join_code, created_at, last_seq) VALUES ('S1', 1, 'ex1a', "
-                          "'lunaa-cr', 0, 'finished', 'ABCD2345', '2026-01-01 00:00:00', 1)"))
+                          "'lunaa-cr', 0, :status, 'ABCD2345', '2026-01-01 00:00:00', 1)"),
+                     {"status": status})
         conn.execute(text("INSERT INTO events (session_id, seq, mono_ns, wall_ms, topic, "
                           "payload) VALUES ('S1', 1, 0, 0.0, 'control', '{}')"))
     engine.dispose()
+
+
+def test_participants_from_before_the_kind_migration_are_real(db_url: str) -> None:
+    url = db_url
+    # A recorded session and its event refer to the participant and the session: the batch
+    # migrations copy those tables and drop the old ones, which foreign keys refuse.
+    _one_recorded_session(url, "0002_replay", status="finished")
     engine = storage_db.open_existing(url)  # upgrades to head
     try:
         with engine.connect() as conn:
@@ -188,17 +195,7 @@ def test_a_producer_stamp_is_stored_once_per_session_after_the_migration(db_url:
     """Migration 0006 on a database with a recorded session: the old event keeps no stamp, a
     stamp repeats in no session's log (services/common/outbox.py), unstamped rows still may."""
     url = db_url
-    engine = storage_db.make_engine(url)
-    storage_db.upgrade(engine, "0005_audit_log")
-    with engine.begin() as conn:
-        conn.execute(text("INSERT INTO participants (code, created_at, kind) VALUES ('P1', "
-                          "'2026-01-01 00:00:00', 'real')"))
-        conn.execute(text("INSERT INTO sessions (id, participant_id, protocol, variant, seed, "
-                          "status, join_code, created_at, last_seq) VALUES ('S1', 1, 'ex1a', "
-                          "'lunaa-cr', 0, 'running', 'ABCD2345', '2026-01-01 00:00:00', 1)"))
-        conn.execute(text("INSERT INTO events (session_id, seq, mono_ns, wall_ms, topic, "
-                          "payload) VALUES ('S1', 1, 0, 0.0, 'control', '{}')"))
-    engine.dispose()
+    _one_recorded_session(url, "0005_audit_log", status="running")
     engine = storage_db.open_existing(url)  # upgrades to head
     row = ("INSERT INTO events (session_id, seq, mono_ns, wall_ms, topic, payload, producer, "
            "producer_seq) VALUES ('S1', :seq, 0, 0.0, 'state', '{}', :producer, :pseq)")
