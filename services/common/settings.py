@@ -61,8 +61,6 @@ class ZenohSettings(BaseModel):
 class LearnerSettings(BaseModel):
     """The learner node."""
 
-    default_variant: str | None = None
-    """Variant when neither control nor protocol names one."""
     advice_timeout_ms: float | None = None
     """Overrides the protocol's advice timeout when set."""
     certainty_wait_ms: float = 250.0

@@ -12,8 +12,10 @@ VARIANTS = ("policy", "advice-module", "t-sc", "lunaa-c", "lunaa-r", "lunaa-b", 
 """Every variant name, in the order the paper introduces them (a LUNAA variant's letters may
 come in any order: ``lunaa-rc`` is ``lunaa-cr``)."""
 DEFAULT_VARIANT = "lunaa-bcr"
-"""The variant of a session when neither the start, the protocol file nor the learner's
-settings name one."""
+"""The variant of a session when neither its start nor its protocol file names one
+(:attr:`services.protocols.Protocol.default_variant`'s default). The study server writes the
+session's variant in its row and names it in every start; the learner has no default of its
+own, so the variant a session ran is the one recorded."""
 LUNAA_VARIANT = re.compile(r"^lunaa-([bcr]{1,3})$")
 
 

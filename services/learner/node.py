@@ -31,7 +31,6 @@ from services.common.outbox import HoldingNode, Outbox, SessionHolds
 from services.common.ownership import Ownership
 from services.common.recorder_watch import RecorderWatch
 from services.common.settings import Settings
-from services.common.variants import DEFAULT_VARIANT
 from services.common.worker import Worker, subscriptions
 from services.learner.config import variant_config
 from services.learner.sessions import LearnerSession, SessionRules
@@ -44,7 +43,7 @@ _INPUT_TOPICS = (Topic.CONTROL, Topic.STATE, Topic.ADVICE, Topic.CERTAINTY, Topi
 SUBSCRIBES = subscriptions(_INPUT_TOPICS)
 
 
-def session_rules(protocol: Any, settings: Settings) -> tuple[SessionRules, bool, str | None]:
+def session_rules(protocol: Any, settings: Settings) -> tuple[SessionRules, bool, str]:
     """The learner's share of a protocol: advice phase, timeouts, rejection, default variant."""
     timeout = settings.learner.advice_timeout_ms or protocol.advice.timeout_ms
     n_states, n_actions = protocol.task_size()
@@ -123,7 +122,7 @@ class LearnerNode(HoldingNode):
         except Exception as exc:  # noqa: BLE001 - a bad protocol rejects this start only
             raise Rejected("bad_protocol", f"{c.protocol!r}: {exc}") from None
         rules, may_reject, default = session_rules(protocol, self.settings)
-        variant = c.variant or default or self.settings.learner.default_variant or DEFAULT_VARIANT
+        variant = c.variant or default  # the study server's starts always name it
         config = variant_config(variant, reject_advice=may_reject, task=protocol.task)
         full = len(self.sessions) >= self.settings.learner.max_sessions
         if full and sid not in self.sessions:

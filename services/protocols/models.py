@@ -154,7 +154,8 @@ class Protocol(_Strict):
     description: str = ""
     task: Literal["sorting", "gridworld"] = "sorting"
     default_variant: str = DEFAULT_VARIANT
-    """Learner variant when the start command names none."""
+    """Learner variant when the start command names none (the study server records it in the
+    session's row and names it in the start; a learner given a start without one uses this)."""
     boxes: list[Box] = Field(default_factory=list)
     correct_box: dict[Weight, int] = Field(default_factory=dict)
     """Box id that is correct for each sensed weight (+10; any other box -10)."""

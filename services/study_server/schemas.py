@@ -125,7 +125,8 @@ class ProtocolPublic(BaseModel):
     instructions: str = ""
     feedback: bool = False
     may_reject: bool = False
-    default_variant: str | None = None
+    default_variant: str
+    """The variant a session of this protocol gets when its start names none."""
     detail: dict[str, Any] = Field(default_factory=dict)
     """The whole protocol file, validated."""
 

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Literal, Protocol
 from fastapi import status
 
 from services.common.messages import Control
-from services.common.variants import DEFAULT_VARIANT, check_variant
+from services.common.variants import check_variant
 from services.study_server import protocols
 from services.study_server.errors import ApiError, ApiErrorCode, unprocessable
 from services.study_server.handover import resumed_at
@@ -67,7 +67,7 @@ def create(db: Session, body: SessionCreate, settings: ServerSettings,
         proto = protocols.load(body.protocol, settings.protocol_dir)
     except (LookupError, ValueError, OSError) as err:
         raise unprocessable("protocol", str(err)) from None
-    variant = body.variant or proto.default_variant or DEFAULT_VARIANT
+    variant = body.variant or proto.default_variant
     try:
         check_variant(variant)
     except ValueError as err:

@@ -4,11 +4,15 @@ tests; here the routing: start, ownership in a learner pool, re-attach, unknown 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
+from services import protocols
 from services.common.keys import SessionKey, Topic
 from services.common.messages import AdviceRequest, Control, Rejected, State
 from services.common.settings import load_settings
+from services.common.variants import DEFAULT_VARIANT
 from services.learner.node import LearnerNode
 
 S = "s-node"
@@ -62,3 +66,22 @@ def test_an_unknown_protocol_rejects_the_start_only(node: LearnerNode) -> None:
     with pytest.raises(Rejected) as err:
         control(node, "start", protocol="no-such-protocol")
     assert err.value.reason == "bad_protocol" and S not in node.sessions
+
+
+def test_the_variant_is_the_controls_else_the_protocol_files(tmp_path: Path) -> None:
+    """The variant a learner runs: the start's (the study server always names the one it
+    recorded in the session's row), else the protocol file's ``default_variant`` (ex1a names
+    lunaa-cr), else DEFAULT_VARIANT for a lab's file that names none. The learner has no
+    default of its own (a setting of one was never read, and would have run a variant no
+    session row records)."""
+    text = (Path(protocols.__file__).parent / "ex1a.yaml").read_text()
+    assert "default_variant: lunaa-cr\n" in text
+    (tmp_path / "mine.yaml").write_text(text.replace("name: ex1a", "name: mine").replace(
+        "default_variant: lunaa-cr\n", ""))
+    n = LearnerNode(None, load_settings(instance="L1", protocol_dir=tmp_path))  # type: ignore[arg-type]
+    for protocol, variant, runs in (("ex1a", "t-sc", "t-sc"), ("ex1a", None, "lunaa-cr"),
+                                    ("mine", None, DEFAULT_VARIANT)):
+        control(n, "start", protocol=protocol, variant=variant)
+        assert n.sessions[S].config.variant == runs, (protocol, variant)
+        control(n, "stop")
+    assert DEFAULT_VARIANT == "lunaa-bcr"  # the last case tells the file's default apart

@@ -10,7 +10,6 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Path, Query, Request, status
 
 from services.common.messages import INT64_MAX
-from services.common.variants import DEFAULT_VARIANT
 from services.studies import StudyError, list_studies
 from services.studies.assignment import StudyFull
 from services.study_server import visits as vsm
@@ -30,8 +29,8 @@ from services.study_server.schemas import (
     VisitEnd,
     VisitWithdraw,
 )
-from storage import repo
 from storage import visits as vrepo
+from storage import withdrawal
 from storage.models import VISIT_STATUSES, Visit
 
 log = logging.getLogger("services.study_server")
@@ -184,7 +183,7 @@ def _new_run(db: DbDep, v: Visit, step: dict[str, Any]) -> Any:
 def _default_variant(protocol: str) -> str:
     from services.protocols import load_protocol_cached
 
-    return load_protocol_cached(protocol).default_variant or DEFAULT_VARIANT
+    return load_protocol_cached(protocol).default_variant
 
 
 def _seed(v: Visit, db: DbDep) -> int:
@@ -258,8 +257,8 @@ def _end(visit_id: int, outcome: str, reason: str, delete_data: bool, db: DbDep,
         raise ApiError(status.HTTP_409_CONFLICT, str(err), ApiErrorCode.STEP_CONFLICT) from None
     if delete_data and v.participant_id is not None:
         try:
-            repo.delete_participant(db, participant_id=v.participant_id, actor=actor)
-        except repo.ParticipantBusy as err:
+            withdrawal.delete_participant(db, participant_id=v.participant_id, actor=actor)
+        except withdrawal.ParticipantBusy as err:
             raise ApiError(status.HTTP_409_CONFLICT, str(err),
                            ApiErrorCode.STATUS_CONFLICT) from None
         v = _visit(db, visit_id)
