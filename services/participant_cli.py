@@ -20,7 +20,7 @@ def register(sub: Any) -> None:
 
 
 def run_delete(args: argparse.Namespace) -> int:
-    from storage import repo
+    from storage import repo, withdrawal
     from storage.db import open_existing, session_factory
 
     engine = open_existing(args.db)
@@ -30,9 +30,9 @@ def run_delete(args: argparse.Namespace) -> int:
             if p is None:
                 raise UsageError(f"no participant {args.code!r} in {args.db}")
             try:
-                counts = repo.delete_participant(db, participant_id=p.id,
+                counts = withdrawal.delete_participant(db, participant_id=p.id,
                                                  actor=f"cli {getpass.getuser()}")
-            except repo.ParticipantBusy as err:
+            except withdrawal.ParticipantBusy as err:
                 raise UsageError(str(err)) from None
     finally:
         engine.dispose()

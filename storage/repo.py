@@ -11,14 +11,12 @@ from sqlalchemy import (
     Connection,
     Table,
     bindparam,
-    delete,
     exists,
     func,
     insert,
     literal,
     literal_column,
     select,
-    text,
     update,
 )
 from sqlalchemy.engine import CursorResult, Result
@@ -36,7 +34,6 @@ from storage.models import (
     AuditEntry,
     Event,
     Participant,
-    ReplayResult,
     Study,
     StudySession,
     UTCDateTime,
@@ -155,51 +152,8 @@ def list_participants(db: Session, *, study_id: int | None = None) -> list[Parti
     return list(db.scalars(query))
 
 
-class ParticipantBusy(ValueError):
-    """The participant has a running or paused session: stop it before deleting."""
-
-
 def get_participant_by_code(db: Session, *, code: str) -> Participant | None:
     return db.scalar(select(Participant).where(Participant.code == code))
-
-
-def delete_participant(db: Session, *, participant_id: int, actor: str) -> dict[str, int] | None:
-    """Withdraw a participant: delete their sessions with every event (camera frames and face
-    data included) and replay result, their questionnaire answers and consents, then the
-    participant, and leave an audit row saying when, by whom and how much went (never what).
-    Their study visits stay as shells without them (status ``withdrawn``, slot freed with an
-    ``assignments`` row: storage.visits.delete_visit_records). One transaction. None if
-    there is no such participant; :class:`ParticipantBusy` while one of their sessions runs
-    or is paused."""
-    sqlite = db.get_bind().dialect.name == "sqlite"
-    if sqlite:  # overwrite the freed pages, so the data is gone from the file, not just unlinked
-        db.execute(text("PRAGMA secure_delete = ON"))
-    participant = get_participant(db, participant_id=participant_id)
-    if participant is None:
-        return None
-    ids = [s.id for s in participant.sessions]
-    busy = [s.id for s in participant.sessions if s.status in ACTIVE_STATUSES]
-    if busy:
-        raise ParticipantBusy(f"participant {participant_id} has session(s) {', '.join(busy)} "
-                              "running or paused: stop them first")
-    counts = {"participant_id": participant_id, "sessions": len(ids), "events": 0,
-              "replay_results": 0}
-    from storage.visits import delete_visit_records  # visits import this module
-
-    counts.update(delete_visit_records(db, participant_id=participant_id, actor=actor))
-    if ids:
-        counts["events"] = _rowcount(db.execute(delete(Event).where(Event.session_id.in_(ids))))
-        counts["replay_results"] = _rowcount(db.execute(
-            delete(ReplayResult).where(ReplayResult.session_id.in_(ids))))
-        db.execute(delete(StudySession).where(StudySession.id.in_(ids)))
-    db.execute(delete(Participant).where(Participant.id == participant_id))
-    db.add(AuditEntry(actor=actor[:128], action="participant_deleted", detail=counts))
-    db.commit()
-    db.expire_all()
-    if sqlite:  # the WAL still holds the old pages until a checkpoint resets it
-        db.execute(text("PRAGMA wal_checkpoint(TRUNCATE)"))
-        db.commit()
-    return counts
 
 
 def list_audit(db: Session) -> list[AuditEntry]:
@@ -584,10 +538,10 @@ def _commit(db: Session, duplicate: str) -> None:
         raise ValueError(duplicate) from None
 
 
-__all__ = ["EXPORT_COLUMNS", "ID_MAX", "JOIN_CODE_ALPHABET", "NewEvent", "ParticipantBusy",
+__all__ = ["EXPORT_COLUMNS", "ID_MAX", "JOIN_CODE_ALPHABET", "NewEvent",
            "SessionEnded", "UnknownSession", "stored_stamps",
            "add_events", "append_events", "append_many", "create_participant", "create_session",
-           "create_study", "delete_participant", "FACE_TOPICS", "topics_without_face",
+           "create_study", "FACE_TOPICS", "topics_without_face",
            "get_event", "get_participant",
            "get_participant_by_code", "get_session", "list_audit",
            "get_session_by_join_code",

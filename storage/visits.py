@@ -295,7 +295,7 @@ def end_visit(db: Session, *, visit: Visit, status: str, rule: str, reason: str,
 
 
 def delete_visit_records(db: Session, *, participant_id: int, actor: str) -> dict[str, int]:
-    """Inside a participant's deletion (storage.repo.delete_participant, not committed here):
+    """Inside a participant's deletion (storage.withdrawal.delete_participant, not committed here):
     delete their answers and consents; their visits stay as shells (``participant_id``
     NULL, status ``withdrawn``) so the participant flow still counts them, and a visit that
     counted frees its slot (an ``assignments`` row)."""

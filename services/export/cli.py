@@ -8,14 +8,13 @@ from pathlib import Path
 from typing import Any
 
 from services.cli import UsageError, add_participants_option, print_participants
+from services.export.collect import collect_tables
 from services.export.tables import (
     BOOLEAN_COLUMNS,
     CAMERA_DIR,
     COLUMNS,
     INTEGER_COLUMNS,
     camera_image,
-    event_rows,
-    replay_rows,
 )
 
 
@@ -37,18 +36,6 @@ def register(sub: Any) -> None:
                         "Package (DIR/datapackage.json) with the study's own tables")
     add_participants_option(p)
     p.set_defaults(func=run_export)
-
-
-def _replay_results(db: Any, session_ids: list[str]) -> list[Any]:
-    from sqlalchemy import inspect, select
-
-    from storage.models import ReplayResult
-
-    if not inspect(db.get_bind()).has_table(ReplayResult.__tablename__):
-        return []  # a database from before the replay migration
-    query = (select(ReplayResult).where(ReplayResult.session_id.in_(session_ids))
-             .order_by(ReplayResult.session_id, ReplayResult.variant, ReplayResult.seed))
-    return list(db.scalars(query))
 
 
 class _Images:
@@ -73,38 +60,6 @@ class _Images:
             f.write(data)
         self.count += 1
         return rel
-
-
-def collect_tables(db: Any, sessions: list[Any], *, with_face: bool,
-                   images: _Images | None = None,
-                   ) -> tuple[dict[str, list[dict[str, Any]]], dict[str, set[str]]]:
-    """Rows of every session table (:data:`COLUMNS`) for ``sessions`` (storage models), and
-    the participant codes used per kind; face data only ``with_face``; camera images only
-    with ``images`` (written as files there, never into a cell)."""
-    from storage import repo
-
-    tables: dict[str, list[dict[str, Any]]] = {t: [] for t in COLUMNS}
-    used: dict[str, set[str]] = {}
-    for s in sessions:
-        used.setdefault(s.participant.kind, set()).add(s.participant.code)
-        topics = None if with_face else repo.topics_without_face()
-        rows = event_rows(s.id, repo.iter_export_rows(db, session_id=s.id, topics=topics,
-                                                      images=images is not None),
-                          images.put if images is not None else None)
-        for name, values in rows.items():
-            tables[name] += values
-        tables["sessions"].append({
-            "session_id": s.id, "participant_code": s.participant.code,
-            "participant_kind": s.participant.kind,
-            "protocol": s.protocol, "variant": s.variant, "seed": s.seed,
-            "status": s.status,
-            "started_at": s.started_at.isoformat() if s.started_at else None,
-            "ended_at": s.ended_at.isoformat() if s.ended_at else None,
-            "n_events": len(rows["events"])})
-    for result in _replay_results(db, [s.id for s in sessions]):
-        for name, values in replay_rows(result).items():
-            tables[name] += values
-    return tables, used
 
 
 def run_export(args: argparse.Namespace) -> int:
@@ -135,7 +90,7 @@ def run_export(args: argparse.Namespace) -> int:
             sessions = [s for s in sessions
                         if args.participants in ("all", s.participant.kind)]
             tables, used = collect_tables(db, sessions, with_face=args.with_face,
-                                          images=images)
+                                          put_image=images.put if images else None)
     finally:
         engine.dispose()
     print_participants(participant_counts(used))

@@ -212,7 +212,7 @@ def write_package(factory: Any, study: str, out: str | Path, *, with_face: bool 
     ``ValueError`` for a study the database does not hold."""
     from sqlalchemy import select
 
-    from services.export.cli import collect_tables
+    from services.export.collect import collect_tables
     from storage import repo
     from storage.models import Answer, Assignment, Consent, Participant, Study, Visit
     from storage.visits import study_session_ids

@@ -19,7 +19,7 @@ from services.export.study_tables import FIELD_TYPES, STUDY_COLUMNS, field_type
 from services.export.tables import COLUMNS
 from services.studies import load_study, study_text
 from services.studies.models import study_sha256
-from storage import repo, visits
+from storage import repo, visits, withdrawal
 from storage.db import init_db, session_factory
 from storage.models import ReplayResult
 
@@ -97,7 +97,7 @@ def study_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
                          reason="fire alarm", actor="cli test")
         w = consent(vs[5])
         _record(db, w, 2, w.steps[2]["protocol"], 99)
-        repo.delete_participant(db, participant_id=w.participant_id, actor="cli test")
+        withdrawal.delete_participant(db, participant_id=w.participant_id, actor="cli test")
     engine.dispose()
     return path
 

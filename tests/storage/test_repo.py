@@ -13,7 +13,7 @@ from sqlalchemy.exc import StatementError
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.common.keys import is_valid_session_id
-from storage import repo
+from storage import repo, withdrawal
 from storage.models import Event, StudySession
 
 Make = Callable[..., StudySession]
@@ -265,7 +265,7 @@ def test_ids_beyond_32_bits_are_not_found(db: Session) -> None:
         assert repo.get_participant(db, participant_id=big) is None
         assert repo.list_sessions(db, participant_id=big) == []
         assert repo.list_participants(db, study_id=big) == []
-        assert repo.delete_participant(db, participant_id=big, actor="test") is None
+        assert withdrawal.delete_participant(db, participant_id=big, actor="test") is None
         with pytest.raises(ValueError, match="no participant"):
             repo.create_session(db, participant_id=big, protocol="ex1a", variant="t-sc")
         with pytest.raises(ValueError, match="no study"):

@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from services.studies import load_study, study_text
 from services.studies.models import study_sha256
-from storage import repo, visits
+from storage import visits, withdrawal
 from storage.models import Answer, Assignment, AuditEntry, Consent, Visit
 
 
@@ -98,7 +98,7 @@ def test_a_visit_from_consent_to_end_and_its_records(factory: sessionmaker[Sessi
         # withdrawal: answers and consent go, the visit's shell and the audit stay
         pid = v.participant_id
         assert pid is not None
-        counts = repo.delete_participant(db, participant_id=pid, actor="cli test")
+        counts = withdrawal.delete_participant(db, participant_id=pid, actor="cli test")
         assert counts is not None and counts["answers"] == 3 and counts["consents"] == 1
         assert db.scalars(select(Answer)).all() == [] and db.scalars(select(Consent)).all() == []
         shell = db.get(Visit, v.id, populate_existing=True)

@@ -10,7 +10,7 @@ from services.common.messages import INT64_MAX
 from services.study_server.deps import DbDep, Experimenter
 from services.study_server.errors import ApiError, ApiErrorCode
 from services.study_server.schemas import ParticipantCreate, ParticipantPublic
-from storage import repo
+from storage import repo, withdrawal
 
 router = APIRouter(prefix="/api/participants", tags=["participants"], dependencies=[Experimenter])
 
@@ -37,8 +37,8 @@ def delete_participant(participant_id: Annotated[int, Path(ge=1, le=INT64_MAX)],
     of the participant goes; an audit row keeps when, by whom and how much, no data."""
     who = f"api {request.client.host if request.client else 'unknown'}"
     try:
-        counts = repo.delete_participant(db, participant_id=participant_id, actor=who)
-    except repo.ParticipantBusy as err:
+        counts = withdrawal.delete_participant(db, participant_id=participant_id, actor=who)
+    except withdrawal.ParticipantBusy as err:
         raise ApiError(status.HTTP_409_CONFLICT, str(err), ApiErrorCode.STATUS_CONFLICT) from None
     if counts is None:
         raise ApiError(status.HTTP_404_NOT_FOUND, f"no participant {participant_id}")
