@@ -51,7 +51,7 @@ from services.common import bus  # noqa: E402
 from services.common.keys import Topic, liveliness_wildcard, topic_wildcard  # noqa: E402
 from services.common.messages import Advice, Control, encode  # noqa: E402
 from services.common.settings import ZenohSettings  # noqa: E402
-from services.supervisor import stop_processes  # noqa: E402
+from services.launch.supervisor import stop_processes  # noqa: E402
 
 ECHO_CODE = """
 import sys, threading, zenoh

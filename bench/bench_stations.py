@@ -54,7 +54,7 @@ from services.common.messages import (  # noqa: E402
 )
 from services.common.polling import wait_until  # noqa: E402
 from services.common.settings import ZenohSettings  # noqa: E402
-from services.stack import cli_argv, service_argv  # noqa: E402
+from services.launch.children import cli_argv, service_argv  # noqa: E402
 
 EPISODES = 20  # Ex.1A
 

@@ -41,8 +41,8 @@ from services.common import bus  # noqa: E402
 from services.common.keys import liveliness_wildcard  # noqa: E402
 from services.common.polling import free_port  # noqa: E402
 from services.common.settings import ZenohSettings  # noqa: E402
+from services.launch.supervisor import stop_processes  # noqa: E402
 from services.study_server.frames import page_frame  # noqa: E402
-from services.supervisor import stop_processes  # noqa: E402
 
 SERVICES = ("learner", "robot_sim", "cue_fusion")
 TOKEN = "bench-token-" + "0" * 16

@@ -70,15 +70,6 @@ from typing import Any
 
 import numpy as np
 
-from services.experiments.gridworld import (
-    Setting,
-    build_world,
-    convergence_threshold,
-    episodes_to_convergence,
-    group_statistics,
-    optimal_expected_return,
-    parse_action,
-)
 from services.learner.agent import (
     N_UNIFORMS,
     U_B,
@@ -90,6 +81,15 @@ from services.learner.agent import (
 )
 from services.learner.config import variant_config
 from services.learner.reference import RunSpec, start_state
+from services.reproduction.runs import (
+    Setting,
+    build_world,
+    convergence_threshold,
+    episodes_to_convergence,
+    group_statistics,
+    optimal_expected_return,
+    parse_action,
+)
 from services.robot_sim.gridworld import GridWorldEnv, optimal_actions
 from services.robot_sim.teacher import SimulatedTeacher
 

@@ -16,9 +16,9 @@ from typing import NoReturn
 
 #: Modules that register subcommand groups; add one line per group.
 GROUPS: tuple[str, ...] = (
-    "services.experiments.gridworld_cli",
+    "services.reproduction.cli",
     "services.replay.cli",
-    "services.service_cli",
+    "services.launch.cli",
     "services.play.cli",
     "services.export.cli",
     "services.study_server.cli",

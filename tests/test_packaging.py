@@ -117,7 +117,7 @@ def test_dashboard_and_tablet_pages_and_their_scripts(server: str) -> None:
         dashboard = client.get("/")
         assert dashboard.status_code == 200, dashboard.text[:300]
         assert "text/html" in dashboard.headers["content-type"]
-        assert {"/static/dashboard.js", "/static/common.js", "/static/style.css"} <= \
+        assert {"/static/dashboard/dashboard.js", "/static/common.js", "/static/style.css"} <= \
             _assets(client, dashboard.text)
 
         p = client.post("/api/participants", json={"code": "wheel-01"}, headers=auth)

@@ -15,7 +15,7 @@ from services.play.player import Player, with_episodes
 
 
 def register(sub: Any) -> None:
-    from services.service_cli import add_config_options
+    from services.launch.cli import add_config_options
 
     p = sub.add_parser("play", help="republish a recorded session over Zenoh (like rosbag play)")
     p.add_argument("--db", required=True, help="SQLite file (or SQLAlchemy URL) of the study")
@@ -86,7 +86,7 @@ def run_play(args: argparse.Namespace) -> int:
     )
     from services.common.messages import model_for
     from services.common.settings import load_settings
-    from services.service_cli import zenoh_config_file
+    from services.launch.cli import zenoh_config_file
 
     topics = None
     if args.topics:

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from services.experiments.gridworld import (
+from services.reproduction.runs import (
     convergence_threshold,
     episodes_to_convergence,
     optimal_expected_return,

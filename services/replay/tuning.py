@@ -13,11 +13,11 @@ from typing import Any
 
 import numpy as np
 
-from services.experiments.tuning import edge_flags
 from services.learner.config import variant_config
 from services.replay import stats
 from services.replay.jobs import ReplayArgs, load_sessions, run_batch
 from services.replay.report import session_optima
+from services.reproduction.tuning import edge_flags
 from storage.db import open_existing, session_factory, upgrade
 
 E_STARTS = (0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 20.0)

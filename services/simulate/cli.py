@@ -16,7 +16,7 @@ from services.cli import UsageError, check_protocols
 
 
 def register(sub: Any) -> None:
-    from services.service_cli import add_config_options
+    from services.launch.cli import add_config_options
 
     p = sub.add_parser(
         "simulate", help="run simulated participants through the study server and services",
@@ -95,9 +95,9 @@ def _connect(args: argparse.Namespace,
     from services.common import bus
     from services.common.keys import InvalidKey, validate_name
     from services.common.settings import ZenohSettings
+    from services.launch.cli import zenoh_config_file
     from services.secure import CA_CERT
-    from services.service_cli import zenoh_config_file
-    from services.simulate.stack import Api, OwnStack, StackError
+    from services.simulate.local_stack import Api, OwnStack, StackError
 
     if args.server is None and not args.db:
         raise UsageError("--db PATH is required (or --server URL of a running study server)")

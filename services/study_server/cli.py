@@ -27,8 +27,8 @@ def websocket_options(max_frame_bytes: int) -> dict[str, Any]:
 
 def register(sub: Any) -> None:
     from services.common.defaults import DEFAULT_DB, DEFAULT_PORT
+    from services.launch.cli import add_config_options
     from services.lsl.settings import LSL_ENV, env_enabled
-    from services.service_cli import add_config_options
 
     p = sub.add_parser("serve", help="run the study server (dashboard, tablet pages, REST)")
     p.add_argument("--db", default=DEFAULT_DB, metavar="PATH",
@@ -62,8 +62,8 @@ def register(sub: Any) -> None:
 
 def build_settings(args: argparse.Namespace, token: str) -> Any:
     from services.common.settings import load_settings
+    from services.launch.cli import zenoh_config_file
     from services.lsl.settings import MarkerSettings
-    from services.service_cli import zenoh_config_file
     from services.study_server.config import TOKEN_ENV, ServerSettings
     from services.study_server.token import MIN_TOKEN_CHARS
     from storage.db import normalise_url
@@ -87,7 +87,7 @@ def run_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from services.common.defaults import dashboard_url
-    from services.stack import prepare_database
+    from services.launch.children import prepare_database
     from services.study_server.config import TOKEN_HANDED_OVER_ENV
     from services.study_server.main import create_app
     from services.study_server.token import check_environment_token, describe, resolve_token

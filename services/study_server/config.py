@@ -12,7 +12,8 @@ from services.common.defaults import TOKEN_HANDED_OVER_ENV as TOKEN_HANDED_OVER_
 from services.common.settings import ZenohSettings
 from services.lsl.settings import MarkerSettings
 
-#: The static pages (tablet.html, index.html, assets) shipped beside the services.
+#: The static pages (tablet.html, visit.html, dashboard/index.html, assets) shipped beside the
+#: services.
 WEB_DIR = Path(__file__).resolve().parents[2] / "web_tablet"
 
 

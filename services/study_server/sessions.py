@@ -26,7 +26,7 @@ from fastapi import status
 
 from services.common.messages import Control
 from services.common.variants import check_variant
-from services.study_server import protocols
+from services.study_server import protocol_catalog
 from services.study_server.errors import ApiError, ApiErrorCode, unprocessable
 from services.study_server.handover import resumed_at
 from services.study_server.stations import Roster, StationRefused
@@ -64,7 +64,7 @@ def create(db: Session, body: SessionCreate, settings: ServerSettings,
     if repo.get_participant(db, participant_id=body.participant_id) is None:
         raise unprocessable("participant_id", f"no participant with id {body.participant_id}")
     try:
-        proto = protocols.load(body.protocol, settings.protocol_dir)
+        proto = protocol_catalog.load(body.protocol, settings.protocol_dir)
     except (LookupError, ValueError, OSError) as err:
         raise unprocessable("protocol", str(err)) from None
     variant = body.variant or proto.default_variant

@@ -17,7 +17,7 @@ import pytest
 from scipy import stats
 
 from services.simulate.face import SyntheticFace, write_openface_csv
-from services.simulate.stack import OwnStack
+from services.simulate.local_stack import OwnStack
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 ROOT = Path(__file__).resolve().parents[2]

@@ -252,7 +252,7 @@ def test_decision_reasons_and_numbering_in_the_page(stack: Stack, browser: Any) 
     page = browser.new_page()
     page.goto(f"{stack.base}/")
     reasons = page.evaluate(
-        "async () => { const m = await import('/static/live.js'); return ["
+        "async () => { const m = await import('/static/dashboard/live.js'); return ["
         "m.decisionReason({source: 'advice', rejected: false}).key,"
         "m.decisionReason({source: 'policy', rejected: true}).key,"
         "m.decisionReason({source: 'advice_module', rejected: false}).key,"

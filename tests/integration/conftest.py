@@ -21,7 +21,7 @@ from services.common.keys import Topic, build_key, liveliness_wildcard, session_
 from services.common.messages import Advice, AdviceRequest, Control, Message, State
 from services.common.polling import wait_until
 from services.common.settings import ZenohSettings
-from services.stack import service_argv
+from services.launch.children import service_argv
 from tests.integration.netns import Hosts, cannot_make_namespaces
 
 ROOT = Path(__file__).resolve().parents[2]

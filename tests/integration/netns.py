@@ -15,7 +15,7 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from services.supervisor import stop_processes
+from services.launch.supervisor import stop_processes
 
 ROOT = Path(__file__).resolve().parents[2]
 TOKEN = "netns-token-0123456789abcdef"

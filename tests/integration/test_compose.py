@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from services.cli import build_parser
-from services.service_cli import SERVICES
+from services.launch.cli import SERVICES
 
 ROOT = Path(__file__).resolve().parents[2]
 SERVER = "study_server"

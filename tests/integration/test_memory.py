@@ -19,7 +19,7 @@ import pytest
 import zenoh
 
 from services.common.polling import free_port, wait_until
-from services.stack import serve_argv
+from services.launch.children import serve_argv
 
 from .conftest import Lab, ServiceProc
 from .lifecycle_plan import ONE_OBJECT, right

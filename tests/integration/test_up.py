@@ -16,7 +16,7 @@ import pytest
 from services.cli import build_parser
 from services.common import bus
 from services.common.polling import free_port, wait_until
-from services.service_cli import SERVICES
+from services.launch.cli import SERVICES
 
 from .conftest import ROOT, Lab
 

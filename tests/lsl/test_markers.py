@@ -24,7 +24,7 @@ STATION = "booth-l"
 
 def test_every_recorded_event_has_its_marker_at_its_recorded_time(
         tmp_path: Path, unique: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    from services.simulate.stack import OwnStack
+    from services.simulate.local_stack import OwnStack
 
     # the study server OwnStack starts (`lunaa serve`, as `lunaa up` does) takes these from
     # its environment: LUNAA_LSL=1 is `--lsl`

@@ -188,7 +188,7 @@ def test_bad_arguments_one_line(args: list[str], message: str, tmp_path: Path,
 def test_server_with_stations_needs_station(tmp_path: Path) -> None:
     """Against a lab with stations, ``--server`` without ``--station`` (or with an unknown one)
     is refused in one line before any session; with it the session runs at that station."""
-    from services.simulate.stack import OwnStack
+    from services.simulate.local_stack import OwnStack
 
     db = tmp_path / "lab.db"
     stack = OwnStack(str(db), log_dir=str(tmp_path / "logs"), station="booth-s")

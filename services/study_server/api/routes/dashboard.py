@@ -40,7 +40,7 @@ AUTH_FRAME_BYTES = 4096
 
 @router.get("/", include_in_schema=False)
 def index(settings: SettingsDep) -> FileResponse:
-    return FileResponse(settings.web_dir / "index.html", media_type="text/html")
+    return FileResponse(settings.web_dir / "dashboard" / "index.html", media_type="text/html")
 
 
 def _replay(factory: Any, session_id: str, n: int,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from services.study_server import protocols
+from services.study_server import protocol_catalog
 from services.study_server.deps import Experimenter, SettingsDep
 from services.study_server.schemas import ProtocolPublic
 
@@ -13,4 +13,4 @@ router = APIRouter(prefix="/api/protocols", tags=["protocols"], dependencies=[Ex
 
 @router.get("", response_model=list[ProtocolPublic])
 def list_protocols(settings: SettingsDep) -> list[ProtocolPublic]:
-    return protocols.list_all(settings.protocol_dir)
+    return protocol_catalog.list_all(settings.protocol_dir)

@@ -22,7 +22,7 @@ from fastapi.responses import FileResponse, RedirectResponse
 
 from services.common.messages import Advice, AdviceTimingFields, now_ms
 from services.protocols import load_protocol_cached, planned_episodes
-from services.study_server import protocols
+from services.study_server import protocol_catalog
 from services.study_server.api.routes._ws import (
     pump,
     queue_error,
@@ -108,7 +108,7 @@ def shows(obj: SortObject) -> str:
 
 def tablet_rules(name: str, protocol_dir: FilePath | None) -> dict[str, Any]:
     """The protocol's share of the tablet's ``hello``: texts, box labels, runs, time pressure."""
-    public = protocols.load(name, protocol_dir)
+    public = protocol_catalog.load(name, protocol_dir)
     proto = load_protocol_cached(name, protocol_dir)
     plan = proto.plan()
     runs = []

@@ -1,4 +1,5 @@
-"""services/supervisor.py on real child processes: restart with backoff, stop on exit code 2."""
+"""services/launch/supervisor.py on real child processes: restart with backoff, stop on exit
+code 2."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from services.common.polling import wait_until
-from services.supervisor import USAGE_EXIT, Child, ChildFailed, Supervisor, stop_processes
+from services.launch.supervisor import USAGE_EXIT, Child, ChildFailed, Supervisor, stop_processes
 
 SLEEPER = "import sys, time\nprint('up', flush=True)\nwhile True: time.sleep(60)\n"
 

@@ -1,4 +1,5 @@
-"""The real stack for simulations: embedded Zenoh router, services and ``lunaa serve`` children."""
+"""``lunaa simulate``'s own local stack: an embedded Zenoh router, the services and a
+``lunaa serve`` child, started from :mod:`services.launch.children` (the real processes)."""
 
 from __future__ import annotations
 
@@ -15,9 +16,9 @@ from typing import Any
 from services.common.defaults import TOKEN_ENV, TOKEN_HANDED_OVER_ENV, new_token
 from services.common.liveliness import LiveServices
 from services.common.polling import free_port, wait_until
-from services.stack import SERVICES as _SERVICES
-from services.stack import serve_argv, service_argv
-from services.supervisor import Child, Supervisor
+from services.launch.children import SERVICES as _SERVICES
+from services.launch.children import serve_argv, service_argv
+from services.launch.supervisor import Child, Supervisor
 
 SERVICES = tuple(_SERVICES)
 START_TIMEOUT_S = 60.0
@@ -73,8 +74,9 @@ class Api:
 class OwnStack:
     """Router (in this process), learner, robot_sim ``--sim logic``, cue_fusion and the server.
 
-    The children are those of ``lunaa up``: the same command lines (``services/stack.py``) under
-    the same :class:`~services.supervisor.Supervisor`, here without restarts (a child that dies
+    The children are those of ``lunaa up``: the same command lines
+    (``services/launch/children.py``) under the same
+    :class:`~services.launch.supervisor.Supervisor`, here without restarts (a child that dies
     is an error of the simulation). Ready once every service's liveliness token is on the bus
     and the server answers ``/healthz``. Logs go to ``log_dir`` (a temporary directory by
     default, named in errors). With ``station`` the robot and the face feed serve that station

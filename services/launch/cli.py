@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from services.cli import UsageError
-from services.stack import SERVICES as SERVICES  # re-exported
+from services.launch.children import SERVICES as SERVICES  # re-exported
 
 
 def add_config_options(p: argparse.ArgumentParser, secure_help: str,
@@ -194,7 +194,7 @@ def _open_router(listen: str, config: Path | None = None) -> Any:
 
 def run_router(args: argparse.Namespace) -> int:
     """``lunaa router``: what ``lunaa up`` embeds, alone (tests, benches, a lab's own router)."""
-    from services.stack import check_endpoint
+    from services.launch.children import check_endpoint
 
     config = zenoh_config_file(args, "router")
     listen = _router_listen(args, config)
@@ -243,10 +243,10 @@ def _announce_lab_url(secure: str, port: int) -> None:
 def run_up(args: argparse.Namespace) -> int:
     """Check the ports and the database, open the router, then supervise the children; stop
     with the child's own message when one exits with a usage or configuration error."""
-    from services import stack
     from services.common.defaults import dashboard_url
     from services.common.liveliness import LiveServices
-    from services.supervisor import Child, ChildFailed, Supervisor
+    from services.launch import children as stack
+    from services.launch.supervisor import Child, ChildFailed, Supervisor
 
     names = [n.strip() for n in args.services.split(",") if n.strip()]
     unknown = sorted(set(names) - set(SERVICES))

@@ -131,7 +131,7 @@ def test_malformed_layout_names_line_and_column(tmp_path: Path) -> None:
 
 
 def test_figure_legends_give_the_unit_and_say_did_not_converge() -> None:
-    from services.experiments.figures import legend_label
+    from services.reproduction.figures import legend_label
 
     def v(etc: list[float]) -> dict[str, object]:
         return {"episodes_to_convergence": etc, "median": float(sorted(etc)[len(etc) // 2]),

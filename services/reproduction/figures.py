@@ -14,7 +14,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from services.experiments.gridworld import (  # noqa: E402
+from services.learner.config import variant_config  # noqa: E402
+from services.reproduction.runs import (  # noqa: E402
     ENGINE,
     Job,
     Setting,
@@ -24,8 +25,7 @@ from services.experiments.gridworld import (  # noqa: E402
     run_jobs,
     validate,
 )
-from services.experiments.tuning import first_tq_episode  # noqa: E402
-from services.learner.config import variant_config  # noqa: E402
+from services.reproduction.tuning import first_tq_episode  # noqa: E402
 
 P_FALSE = (0.05, 0.1, 0.2, 0.3, 0.5)
 """P(uncertain | correct) and P(certain | incorrect) tested in Fig. 4c."""

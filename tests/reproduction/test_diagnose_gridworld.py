@@ -8,7 +8,7 @@ from types import ModuleType
 
 import numpy as np
 
-from services.experiments.gridworld import (
+from services.reproduction.runs import (
     Job,
     Setting,
     build_world,

@@ -9,7 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from services.experiments.gridworld import (
+from services.learner.config import variant_config
+from services.reproduction.runs import (
     ENGINE,
     PRIMARY,
     Job,
@@ -20,7 +21,6 @@ from services.experiments.gridworld import (
     run_jobs,
     validate,
 )
-from services.learner.config import variant_config
 
 E_STARTS = (0.0, 5.0, 10.0, 20.0, 30.0, 40.0, 60.0, 80.0, 100.0)
 """e_start grid. 100 = the default budget: t_q stays 0 in every training episode, i.e. "no

@@ -1,7 +1,7 @@
 // Experimenter dashboard: token, participants, sessions, controls, exports; live view in live.js.
 import { actionLabel, el } from "/static/common.js";
-import { LiveView } from "/static/live.js";
-import { StudiesView } from "/static/studies.js";
+import { LiveView } from "/static/dashboard/live.js";
+import { StudiesView } from "/static/dashboard/studies.js";
 
 const $ = (id) => document.getElementById(id);
 const TOKEN_KEY = "lunaa.experimenter_token";

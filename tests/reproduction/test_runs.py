@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from services.experiments.gridworld import (
+from services.reproduction.runs import (
     PRIMARY,
     Job,
     Setting,
@@ -131,7 +131,7 @@ def test_inconsistent_wrong_advice_breaks_the_advice_module_but_not_lunaa_cr() -
 
 
 def test_first_tq_episode_and_edge_flags() -> None:
-    from services.experiments.tuning import edge_flags, first_tq_episode
+    from services.reproduction.tuning import edge_flags, first_tq_episode
 
     # Training episode k (1-based) has e = k - 1; t_q = (e - e_start) * slope > 0 once e > e_start.
     assert first_tq_episode(0.0, 0.1, 100) == 2
@@ -145,8 +145,8 @@ def test_first_tq_episode_and_edge_flags() -> None:
 
 
 def test_fig4_variations_all_act_within_the_budget() -> None:
-    from services.experiments.figures import variations
-    from services.experiments.tuning import first_tq_episode
+    from services.reproduction.figures import variations
+    from services.reproduction.tuning import first_tq_episode
 
     for variant in ("t-sc", "lunaa-bcr"):
         for e_start in (10.0, 100.0):

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from services.experiments.gridworld import Setting
+    from services.reproduction.runs import Setting
 
 # numpy, the engine and tqdm load inside the commands, not when the `lunaa` parser is built.
 
@@ -58,7 +58,7 @@ def _common(p: argparse.ArgumentParser, seed: int | None = 0) -> None:
 
 
 def _setting(args: argparse.Namespace, advice: str = "inconsistent") -> Setting:
-    from services.experiments.gridworld import Setting
+    from services.reproduction.runs import Setting
 
     return Setting(advice=advice, experiments=args.experiments, eval_runs=args.eval_runs,
                    episodes=args.episodes, advice_episodes=args.advice_episodes, seed=args.seed,
@@ -74,7 +74,7 @@ def _write_json(doc: dict[str, Any], path: Path) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from services.experiments.gridworld import run_comparison
+    from services.reproduction.runs import run_comparison
 
     setting = _setting(args, args.advice)
     t0 = time.perf_counter()
@@ -96,7 +96,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
-    from services.experiments.figures import run_figures  # matplotlib only when plotting
+    from services.reproduction.figures import run_figures  # matplotlib only when plotting
 
     t0 = time.perf_counter()
     out = Path(args.out)
@@ -110,7 +110,7 @@ def cmd_figures(args: argparse.Namespace) -> int:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    from services.experiments.tuning import E_STARTS, SLOPES, TUNE_SEED, tune
+    from services.reproduction.tuning import E_STARTS, SLOPES, TUNE_SEED, tune
 
     # The defaults live in tuning.py (numpy): filled in here, not at parser build.
     for name, default in (("e_starts", E_STARTS), ("slopes", SLOPES)):
@@ -139,7 +139,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
 
 def _check_variants(text: str) -> list[str]:
-    from services.experiments.gridworld import Setting, validate
+    from services.reproduction.runs import Setting, validate
 
     names = _csv(str)(text)
     validate(Setting(), names)  # unknown names -> ValueError naming the known ones

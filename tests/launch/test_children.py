@@ -1,4 +1,5 @@
-"""services/stack.py: the children's command lines, the checks before start, liveliness."""
+"""services/launch/children.py: the children's command lines, the checks before start,
+liveliness."""
 
 from __future__ import annotations
 
@@ -13,8 +14,7 @@ from services.cli import UsageError, build_parser
 from services.common import bus
 from services.common.liveliness import LiveServices
 from services.common.settings import ZenohSettings
-from services.service_cli import SERVICES
-from services.stack import (
+from services.launch.children import (
     check_database,
     check_endpoint,
     check_port,
@@ -22,6 +22,7 @@ from services.stack import (
     serve_argv,
     service_argv,
 )
+from services.launch.cli import SERVICES
 
 
 @pytest.mark.parametrize("name", sorted(SERVICES))

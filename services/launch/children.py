@@ -1,4 +1,5 @@
-"""What a stack is made of, for ``lunaa up`` and ``lunaa simulate`` alike.
+"""The children a stack starts, for ``lunaa up`` and ``lunaa simulate`` alike: their command
+lines, the checks before any of them starts, and readiness.
 
 - The children's command lines (:func:`service_argv`, :func:`serve_argv`): one place, so the
   two launchers (and the tests) start the services the same way.

@@ -1,1 +1,0 @@
-"""Batch experiment jobs (gridworld reproduction) behind the CLI."""

@@ -1,0 +1,2 @@
+"""The paper's gridworld reproduction (Sec. IV-A): the runs, figures and tuning of
+``lunaa gridworld``."""
