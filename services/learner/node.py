@@ -33,7 +33,7 @@ from services.common.recorder_watch import RecorderWatch
 from services.common.settings import Settings
 from services.common.worker import Worker, subscriptions
 from services.learner.config import variant_config
-from services.learner.sessions import LearnerSession, SessionRules
+from services.learner.session import LearnerSession, SessionRules
 
 log = logging.getLogger("services.learner")
 SERVICE = "learner"

@@ -78,7 +78,7 @@ def test_cue_fusion_settings_are_the_cue_thresholds_declared_once():
 
 def test_the_learner_session_default_wait_is_the_settings_one():
     from services.common.settings import LearnerSettings
-    from services.learner.sessions import SessionRules
+    from services.learner.session import SessionRules
 
     assert SessionRules().certainty_wait_ms == LearnerSettings().certainty_wait_ms == 250.0
 

@@ -24,7 +24,7 @@ from services.common.messages import (
     Transition,
 )
 from services.learner.config import variant_config
-from services.learner.sessions import LearnerSession, SessionRules
+from services.learner.session import LearnerSession, SessionRules
 from services.protocols import Protocol, load_protocol
 from services.replay.replay import episode_objects, sorting_env
 from storage import repo

@@ -18,7 +18,7 @@ from services.common.messages import (
     Trust,
 )
 from services.learner.config import variant_config
-from services.learner.sessions import LearnerSession, SessionRules
+from services.learner.session import LearnerSession, SessionRules
 
 SID = "s-test"
 
