@@ -272,6 +272,9 @@ def run_up(args: argparse.Namespace) -> int:
         if not 0 < args.port < 65536:
             raise UsageError(f"--port {args.port}: must be 1-65535")
         stack.check_port(args.host, args.port, f"--port {args.port}")
+        from services.study_server.token import check_environment_token
+
+        check_environment_token()  # the server child would refuse it: say so before it starts
         made = stack.prepare_database(args.db)
         if made:  # said first: a mistyped --db shows at once
             print(f"[up] {made}", file=sys.stderr, flush=True)

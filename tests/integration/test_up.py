@@ -147,16 +147,35 @@ def test_up_unusable_database_is_one_line(tmp_path: Path) -> None:
                        f"database\n", r.stderr
 
 
-def test_up_stops_on_a_childs_configuration_error(tmp_path: Path) -> None:
-    """A token under 16 characters: the study server exits with code 2, and `up` stops with
-    its message instead of restarting it forever (the learner beside it is stopped too)."""
+def test_up_refuses_a_short_token_before_starting_anything(tmp_path: Path) -> None:
+    """A $LUNAA_EXPERIMENTER_TOKEN under 16 characters: one line, exit 2, before the router or
+    any child starts and before the database is made (the study server child refused it only
+    after the others had started)."""
     r = _up("--listen", bus.free_tcp_endpoint(), "--port", str(free_port()), "--db",
             str(tmp_path / "study.db"), "--services", "learner",
             env={"LUNAA_EXPERIMENTER_TOKEN": "short"})
     assert r.returncode == 2, r.stderr[-3000:]
+    assert r.stderr == ("lunaa: error: LUNAA_EXPERIMENTER_TOKEN must be at least 16 "
+                        "characters\n"), r.stderr[-3000:]
+    assert not list(tmp_path.iterdir()), "nothing is made for a refused start"
+
+
+def test_up_stops_on_a_childs_configuration_error(tmp_path: Path) -> None:
+    """A lab directory without the study server's HTTPS key, which only the server child reads:
+    it exits with code 2, and `up` stops with its message instead of restarting it forever (the
+    learner beside it, up on the TLS router, is stopped too)."""
+    lab = tmp_path / "lab"
+    init = subprocess.run([sys.executable, "-m", "services.cli", "secure", "init", str(lab)],
+                          capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert init.returncode == 0, init.stderr
+    (lab / "https-key.pem").unlink()
+    port = bus.free_tcp_endpoint().rsplit(":", 1)[1]
+    r = _up("--secure", str(lab), "--listen", f"tls/127.0.0.1:{port}", "--port",
+            str(free_port()), "--db", str(tmp_path / "study.db"), "--services", "learner")
+    assert r.returncode == 2, r.stderr[-3000:]
     last = r.stderr.strip().splitlines()[-1]
-    assert last == ("lunaa: error: study_server: LUNAA_EXPERIMENTER_TOKEN must be at least 16 "
-                    "characters"), r.stderr[-3000:]
+    assert last == (f"lunaa: error: study_server: --secure {lab}: no https-key.pem there; "
+                    f"create the directory with `lunaa secure init {lab}`"), r.stderr[-3000:]
     started = _started_text(r.stderr)
     assert [n for n, _ in started].count("study_server") == 1, r.stderr  # never restarted
     assert "[up] stopped learner" in r.stderr
