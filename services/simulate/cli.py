@@ -8,7 +8,7 @@ import json
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -86,11 +86,13 @@ def _check_stations(api: Any, stations: tuple[str, ...]) -> None:
                          f"{', '.join(known) or 'none'})")
 
 
-def _connect(args: argparse.Namespace,
-             before: Callable[[tuple[str, ...]], None] | None = None
-             ) -> tuple[Any, Any, Any, tuple[str, ...]]:
+@contextlib.contextmanager
+def _connected(args: argparse.Namespace,
+               before: Callable[[tuple[str, ...]], None] | None = None
+               ) -> Iterator[tuple[Any, Any, Any, tuple[str, ...]]]:
     """Check the connection arguments, then start the stack (or reach ``--server``):
-    (the started stack or None, the REST client, the Zenoh session or None, the stations).
+    (the started stack or None, the REST client, the Zenoh session or None, the stations),
+    closed again (the Zenoh session, then the stack) however the block ends.
     ``before(stations)``: the caller's last checks, before anything starts."""
     from services.common import bus
     from services.common.keys import InvalidKey, validate_name
@@ -146,11 +148,12 @@ def _connect(args: argparse.Namespace,
             z = bus.open_session(ZenohSettings(mode="client",
                                                connect=[endpoint] if endpoint else [],
                                                config_file=config))
-    except BaseException:
+        yield stack, api, z, stations
+    finally:
+        if z is not None:
+            z.close()
         if stack is not None:
             stack.close()
-        raise
-    return stack, api, z, stations
 
 
 def _keep_running(args: argparse.Namespace, stack: Any) -> None:
@@ -179,9 +182,6 @@ def run_study(args: argparse.Namespace) -> int:
         study = load_study(args.study)
     except (StudyError, LookupError) as err:
         raise UsageError(f"--study {args.study}: {str(err).splitlines()[0]}") from None
-    stack, api, z, stations = _connect(args)
-    cfg = StudyConfig(study=study.name, participants=args.participants, dropout=args.dropout,
-                      seed=args.seed, speed=args.speed, prefix=args.prefix, stations=stations)
 
     def say(line: str) -> None:
         print(f"[simulate] {line}", file=sys.stderr, flush=True)
@@ -191,18 +191,16 @@ def run_study(args: argparse.Namespace) -> int:
             f"session(s), {r.answers} answer(s), {r.seconds:.1f} s"
             + (f"; ERRORS: {'; '.join(r.errors)}" if r.errors else ""))
 
-    try:
+    with _connected(args) as (stack, api, z, stations):
+        cfg = StudyConfig(study=study.name, participants=args.participants,
+                          dropout=args.dropout, seed=args.seed, speed=args.speed,
+                          prefix=args.prefix, stations=stations)
         try:
             results = simulate_study(api, cfg, z, progress, say)
         except RuntimeError as err:  # the server refused an enrolment
             raise UsageError(str(err).splitlines()[0]) from None
         report = audit_report(api, study, results)
         _keep_running(args, stack)
-    finally:
-        if z is not None:
-            z.close()
-        if stack is not None:
-            stack.close()
     if args.json:
         Path(args.json).write_text(json.dumps({"study": study.name, "seed": args.seed,
                                                "dropout": args.dropout, **report,
@@ -243,28 +241,21 @@ def run_simulate(args: argparse.Namespace) -> int:
                               prefix=args.prefix, concurrency=args.concurrency,
                               stations=stations))
 
-    stack, api, z, _stations = _connect(args, config)
-    cfg = cfgs[0]
-    try:
-        def progress(r: Any) -> None:
-            print(f"[simulate] {r.code} {r.session_id}: {r.advice} advice "
-                  f"({r.wrong_advice} wrong), {r.rejected} rejected, {r.episodes} episodes, "
-                  f"{r.face_frames} face frames, {r.seconds:.1f} s"
-                  + (f"; ERRORS: {'; '.join(r.errors)}" if r.errors else ""),
-                  file=sys.stderr, flush=True)
+    def progress(r: Any) -> None:
+        print(f"[simulate] {r.code} {r.session_id}: {r.advice} advice "
+              f"({r.wrong_advice} wrong), {r.rejected} rejected, {r.episodes} episodes, "
+              f"{r.face_frames} face frames, {r.seconds:.1f} s"
+              + (f"; ERRORS: {'; '.join(r.errors)}" if r.errors else ""),
+              file=sys.stderr, flush=True)
 
+    with _connected(args, config) as (stack, api, z, _stations):
         try:
-            results = simulate(api, cfg, z, progress,
+            results = simulate(api, cfgs[0], z, progress,
                                lambda line: print(f"[simulate] {line}", file=sys.stderr,
                                                   flush=True))
         except RuntimeError as err:  # the server refused a participant or session
             raise UsageError(str(err).splitlines()[0]) from None
         _keep_running(args, stack)
-    finally:
-        if z is not None:
-            z.close()
-        if stack is not None:
-            stack.close()
     out = [r.as_dict() for r in results]
     if args.json:
         Path(args.json).write_text(json.dumps({"protocol": args.protocol, "seed": args.seed,

@@ -16,16 +16,17 @@ wall clock by the time saved. Server-side timestamps stay real.
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import logging
 import queue
 import threading
 import time
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from websockets.exceptions import ConnectionClosed, InvalidHandshake
@@ -44,8 +45,46 @@ DRAIN_S = 5.0
 the frames sent before the end (the last episodes' feedback)."""
 
 
+ABORT_WAIT_S = 20.0
+"""On Ctrl-C, the longest the sessions under way are waited for to stop theirs (each stops
+its session on the server within a quarter of a second, or after the advice it is giving)."""
+R = TypeVar("R")
+
+
 class SessionStuck(RuntimeError):
     """A session that stopped making progress; it is stopped and reported, the batch goes on."""
+
+
+class Interrupted(RuntimeError):
+    """The batch was interrupted (Ctrl-C): the session (or visit) stops where it is."""
+
+
+def run_in_order(workers: int, jobs: Sequence[Callable[[threading.Event], R]],
+                 progress: Callable[[R], None] | None = None) -> list[R]:
+    """Run ``jobs`` on ``workers`` threads; their results in the jobs' order, each given to
+    ``progress`` once it and every job before it are done. Each job gets the batch's abort
+    event. On Ctrl-C (or any error here): no further job starts, the event tells the jobs under
+    way to stop (a session is stopped on the server), they are waited for (at most
+    :data:`ABORT_WAIT_S`), and the exception goes on, so the caller closes the stack only once
+    nothing uses it."""
+    abort = threading.Event()
+    pool = ThreadPoolExecutor(max_workers=max(1, workers))
+    futures: list[concurrent.futures.Future[R]] = []
+    try:
+        futures = [pool.submit(job, abort) for job in jobs]
+        results = []
+        for f in futures:
+            r = f.result()
+            if progress is not None:
+                progress(r)
+            results.append(r)
+    except BaseException:
+        abort.set()
+        pool.shutdown(wait=False, cancel_futures=True)
+        concurrent.futures.wait(futures, timeout=ABORT_WAIT_S)
+        raise
+    pool.shutdown()
+    return results
 
 
 @dataclass
@@ -98,16 +137,18 @@ class Tablet:
         self.client.close()
 
     def run(self, done: Callable[[], bool], result: SessionResult, timeout_s: float,
-            stall_s: float) -> None:
+            stall_s: float, abort: threading.Event | None = None) -> None:
         """Answer frames until ``done()`` (checked twice a second) and the socket's own
         ``status`` frame of the end has been read, so that the last episodes' feedback, sent
         before it, is not left unread (up to :data:`DRAIN_S` after ``done()``); raise
         :class:`SessionStuck` after ``timeout_s`` in all or ``stall_s`` without any frame
-        from the server."""
+        from the server, :class:`Interrupted` once ``abort`` is set."""
         t0 = time.monotonic()
         last_frame = last_check = t0
         drain_until: float | None = None
         while True:
+            if abort is not None and abort.is_set():
+                raise Interrupted("interrupted")
             now = time.monotonic()
             if drain_until is not None and (self.ended or now > drain_until):
                 return
@@ -226,22 +267,27 @@ def _participant_id(api: Any, code: str, lock: threading.Lock) -> int:
 
 def run_one(api: Any, cfg: SimConfig, index: int, zenoh_session: Any,
             lock: threading.Lock, announce: Callable[[str], None] | None = None,
-            free: queue.Queue[str] | None = None) -> SessionResult:
+            free: queue.Queue[str] | None = None,
+            abort: threading.Event | None = None) -> SessionResult:
     """One participant's whole session, from creation to ``stop``; at a station taken from
-    ``free`` (and given back after the session) when the lab has stations."""
+    ``free`` (and given back after the session) when the lab has stations. ``abort``: the
+    batch's Ctrl-C (:func:`run_in_order`)."""
     if free is None:
-        return _run_one(api, cfg, index, zenoh_session, lock, announce, None)
+        return _run_one(api, cfg, index, zenoh_session, lock, announce, None, abort)
     station = free.get()
     try:
-        return _run_one(api, cfg, index, zenoh_session, lock, announce, station)
+        return _run_one(api, cfg, index, zenoh_session, lock, announce, station, abort)
     finally:
         free.put(station)
 
 
 def _run_one(api: Any, cfg: SimConfig, index: int, zenoh_session: Any, lock: threading.Lock,
-             announce: Callable[[str], None] | None, station: str | None) -> SessionResult:
+             announce: Callable[[str], None] | None, station: str | None,
+             abort: threading.Event | None) -> SessionResult:
     from services.protocols import load_protocol
 
+    if abort is not None and abort.is_set():  # e.g. waited for a station meanwhile
+        raise Interrupted("interrupted before its session was made")
     protocol = load_protocol(cfg.protocol)
     code = f"{cfg.prefix}-{index + 1:02d}"
     pid = _participant_id(api, code, lock)
@@ -258,17 +304,21 @@ def _run_one(api: Any, cfg: SimConfig, index: int, zenoh_session: Any, lock: thr
 
     sid = str(s["id"])
     return play_session(api, cfg, index, zenoh_session, protocol, sid, str(s["join_code"]),
-                        str(s.get("variant")), code, start, announce, s.get("tablet_url"))
+                        str(s.get("variant")), code, start, announce, s.get("tablet_url"),
+                        abort)
 
 
 def play_session(api: Any, cfg: SimConfig, index: int, zenoh_session: Any, protocol: Any,
                  sid: str, join_code: str, variant: str, code: str,
                  start: Callable[[], None] | None,
                  announce: Callable[[str], None] | None = None,
-                 tablet_url: str | None = None) -> SessionResult:
+                 tablet_url: str | None = None,
+                 abort: threading.Event | None = None) -> SessionResult:
     """Participant ``index`` advises session ``sid`` on its tablet socket until it finishes
     (``start``: how to start it once the socket is open; None: it was started already, e.g.
-    by a visit's run step), then stops it if it is still live and counts its episodes."""
+    by a visit's run step), then stops it if it is still live and counts its episodes. Once
+    ``abort`` is set (Ctrl-C) it stops the session where it is, with the error
+    ``interrupted``."""
     result = SessionResult(code, sid, protocol.name, variant)
     trait_rng, rng = participant_rngs(cfg.seed, index, protocol.name)
     traits = Traits.draw(trait_rng)
@@ -299,7 +349,11 @@ def play_session(api: Any, cfg: SimConfig, index: int, zenoh_session: Any, proto
         if announce is not None:
             announce(f"{code} {sid} started ({protocol.name}, {result.variant}); tablet "
                      f"{tablet_url}")
-        tablet.run(done, result, timeout, cfg.stall_s or (20.0 if scale < 1.0 else 90.0))
+        tablet.run(done, result, timeout, cfg.stall_s or (20.0 if scale < 1.0 else 90.0),
+                   abort)
+    except Interrupted:
+        result.errors.append("interrupted")
+        log.warning("session %s (%s) interrupted: stopped", sid, code)
     except SessionStuck as err:
         result.errors.append(f"stuck: {err}")
         log.error("session %s (%s) stuck: %s", sid, code, err)
@@ -320,7 +374,8 @@ def play_session(api: Any, cfg: SimConfig, index: int, zenoh_session: Any, proto
 def simulate(api: Any, cfg: SimConfig, zenoh_session: Any,
              progress: Callable[[SessionResult], None] | None = None,
              announce: Callable[[str], None] | None = None) -> list[SessionResult]:
-    """All participants, ``cfg.concurrency`` sessions at a time; results in participant order."""
+    """All participants, ``cfg.concurrency`` sessions at a time; results in participant order.
+    Ctrl-C starts no further session and stops the ones under way (:func:`run_in_order`)."""
     from services.protocols import load_protocol
 
     if cfg.participants < 1:
@@ -336,13 +391,8 @@ def simulate(api: Any, cfg: SimConfig, zenoh_session: Any,
         for name in cfg.stations:
             free.put(name)
         workers = min(workers, len(cfg.stations))
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(run_one, api, cfg, i, zenoh_session, lock, announce, free)
-                   for i in range(cfg.participants)]
-        results = []
-        for f in futures:
-            r = f.result()
-            if progress is not None:
-                progress(r)
-            results.append(r)
-    return results
+
+    def job(i: int) -> Callable[[threading.Event], SessionResult]:
+        return lambda abort: run_one(api, cfg, i, zenoh_session, lock, announce, free, abort)
+
+    return run_in_order(workers, [job(i) for i in range(cfg.participants)], progress)

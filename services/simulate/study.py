@@ -13,15 +13,15 @@ from __future__ import annotations
 
 import logging
 import queue
+import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from services.simulate.driver import SimConfig, play_session
+from services.simulate.driver import Interrupted, SimConfig, play_session, run_in_order
 
 log = logging.getLogger("services.simulate")
 #: How long a visit's tablet waits for the server to move past a finished run.
@@ -86,9 +86,12 @@ class Visitor:
     """One simulated participant's visit, over the visit's tablet REST."""
 
     def __init__(self, api: Any, cfg: StudyConfig, index: int, zenoh_session: Any,
-                 station: str | None, announce: Callable[[str], None] | None) -> None:
+                 station: str | None, announce: Callable[[str], None] | None,
+                 abort: threading.Event | None = None) -> None:
         self.api, self.cfg, self.index, self.z = api, cfg, index, zenoh_session
         self.station, self.announce = station, announce
+        self.abort = abort or threading.Event()
+        """Ctrl-C: the visit stops where it is (its session stopped, the visit left open)."""
         self.rng = np.random.default_rng([cfg.seed, index, 17])
         self.code = f"{cfg.prefix}-{index + 1:02d}"
 
@@ -123,6 +126,8 @@ class Visitor:
         code, vid = v["join_code"], v["id"]
         path = f"/api/visit/{code}"
         for _ in range(4 * len(v["steps"]) + 4):
+            if self.abort.is_set():
+                raise Interrupted("interrupted")
             view = self.api.call("GET", path)
             if view["step"] is None or view["status"] in ("completed", "refused",
                                                           "abandoned", "withdrawn"):
@@ -159,8 +164,10 @@ class Visitor:
                         speed=self.cfg.speed, prefix=self.cfg.prefix)
         r = play_session(self.api, cfg, self.index, self.z, load(step["protocol"]),
                          str(s["id"]), str(s["join_code"]), str(step.get("variant")),
-                         self.code, None, self.announce, s["tablet_url"])
+                         self.code, None, self.announce, s["tablet_url"], self.abort)
         result.errors += r.errors
+        if self.abort.is_set():  # Ctrl-C: its session was stopped, the visit goes no further
+            return
         # the server moves the visit on once it has the session finished
         deadline = time.monotonic() + STEP_WAIT_S
         while time.monotonic() < deadline:
@@ -183,27 +190,20 @@ def simulate_study(api: Any, cfg: StudyConfig, zenoh_session: Any,
     for name in cfg.stations or (None,):
         free.put(name)
 
-    def one(i: int) -> VisitResult:
-        station = free.get()
-        try:
-            return Visitor(api, cfg, i, zenoh_session, station, announce).run()
-        finally:
-            free.put(station)
+    def one(i: int) -> Callable[[threading.Event], VisitResult]:
+        def visit(abort: threading.Event) -> VisitResult:
+            station = free.get()
+            try:
+                if abort.is_set():  # Ctrl-C while it waited for a station
+                    raise Interrupted("interrupted before its visit")
+                return Visitor(api, cfg, i, zenoh_session, station, announce, abort).run()
+            finally:
+                free.put(station)
+        return visit
 
-    pool = ThreadPoolExecutor(max_workers=max(1, len(cfg.stations)))
-    try:
-        futures = [pool.submit(one, i) for i in range(cfg.participants)]
-        results = []
-        for f in futures:
-            r = f.result()
-            if progress is not None:
-                progress(r)
-            results.append(r)
-    except BaseException:  # Ctrl-C: no further visit starts (the ones under way end theirs)
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown()
-    return results
+    # Ctrl-C: no further visit starts, the ones under way stop theirs (run_in_order)
+    return run_in_order(len(cfg.stations), [one(i) for i in range(cfg.participants)],
+                        progress)
 
 
 def audit_report(api: Any, study: Any, results: list[VisitResult]) -> dict[str, Any]:

@@ -207,3 +207,55 @@ def test_server_with_stations_needs_station(tmp_path: Path) -> None:
         stack.close()
     (row,) = rows(db, "SELECT status, station FROM sessions")
     assert row == ("finished", "booth-s")
+
+
+def test_ctrl_c_stops_a_protocol_batch(tmp_path: Path) -> None:
+    """SIGINT to `lunaa simulate --protocol` while its first session runs: no further session
+    is made, the one under way is stopped on the server (not left running, not played to its
+    end), and the command ends at once with `lunaa: interrupted` (exit 130)."""
+    import signal
+    import threading
+    import time
+
+    db = tmp_path / "study.db"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "simulate", "--protocol", "ex1a",
+         "--participants", "4", "--concurrency", "1", "--speed", "real", "--db", str(db),
+         "--log-dir", str(tmp_path / "logs")],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    started = threading.Event()
+
+    def read() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            lines.append(line)
+            if "sim-01" in line and " started (" in line:
+                started.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        assert started.wait(120), "".join(lines)[-3000:]
+        # until the first advice is in (a real-speed participant takes ~2 s per advice)
+        deadline = time.monotonic() + 60
+        while not rows(db, "SELECT 1 FROM events WHERE topic = 'advice'"):
+            assert time.monotonic() < deadline and proc.poll() is None, "".join(lines)[-3000:]
+            time.sleep(0.2)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        proc.wait(45)  # before the fix it went on to play all four sessions (minutes)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        reader.join(10)
+        assert proc.stderr is not None
+        proc.stderr.close()
+    err = "".join(lines)
+    assert proc.returncode == 130, err[-3000:]
+    assert err.strip().splitlines()[-1] == "lunaa: interrupted", err[-3000:]
+    assert "Traceback" not in err, err[-3000:]
+    assert rows(db, "SELECT p.code, s.status FROM sessions s JOIN participants p ON "
+                    "p.id = s.participant_id") == [("sim-01", "stopped")], (took, err[-3000:])
