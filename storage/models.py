@@ -32,18 +32,22 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, column_property, mapped_colu
 #: Session status values; ``stopped`` and ``finished`` are final.
 STATUSES = ("created", "running", "paused", "stopped", "finished")
 FINAL_STATUSES = frozenset({"stopped", "finished"})
+#: Statuses of a session not yet over (``stop`` is allowed in each).
+OPEN_STATUSES = tuple(s for s in STATUSES if s not in FINAL_STATUSES)
 #: Experimenter command -> (the statuses it may be given in, the status it leads to). The one
 #: copy of the rule: the REST control route, the tablet view and the pages (sent to them) use it.
 COMMANDS: dict[str, tuple[tuple[str, ...], str]] = {
     "start": (("created",), "running"),
     "pause": (("running",), "paused"),
     "resume": (("paused",), "running"),
-    "stop": (("created", "running", "paused"), "stopped"),
+    "stop": (OPEN_STATUSES, "stopped"),
 }
 #: A study visit's status (docs/STUDY_SERVER.md "Studies"): enrolled -> in_progress -> completed;
 #: refused, abandoned and withdrawn end it early and free its slot.
 VISIT_STATUSES = ("enrolled", "in_progress", "completed", "refused", "abandoned", "withdrawn")
 VISIT_FINAL = frozenset({"completed", "refused", "abandoned", "withdrawn"})
+VISIT_ENDED_EARLY = frozenset({"refused", "abandoned", "withdrawn"})
+"""Final, not completed: the visit's slot is freed (an ``assignments`` row says so)."""
 VISIT_ACTIVE = ("enrolled", "in_progress")
 #: What an ``assignments`` audit row records.
 ASSIGNMENT_EVENTS = ("assigned", "reassigned", "freed")
@@ -65,7 +69,8 @@ NAMING = {
 }
 
 
-_ACTIVE_WHERE = "station IS NOT NULL AND status IN ('running', 'paused')"
+_ACTIVE_WHERE = ("station IS NOT NULL AND status IN ("
+                 + ", ".join(f"'{s}'" for s in ACTIVE_STATUSES) + ")")
 
 
 def utcnow() -> datetime:
@@ -363,6 +368,6 @@ class Assignment(Base):
 
 __all__ = ["ACTIVE_STATUSES", "ASSIGNMENT_EVENTS", "Answer", "Assignment", "AuditEntry",
            "COMMANDS", "Base", "CODE_PATTERN", "Consent", "Event", "FINAL_STATUSES",
-           "JOIN_CODE_LENGTH", "PARTICIPANT_KINDS", "Participant", "ReplayResult", "STATUSES",
-           "Study", "StudySession", "UTCDateTime", "VISIT_ACTIVE", "VISIT_FINAL",
-           "VISIT_STATUSES", "Visit", "utcnow"]
+           "JOIN_CODE_LENGTH", "OPEN_STATUSES", "PARTICIPANT_KINDS", "Participant",
+           "ReplayResult", "STATUSES", "Study", "StudySession", "UTCDateTime", "VISIT_ACTIVE",
+           "VISIT_ENDED_EARLY", "VISIT_FINAL", "VISIT_STATUSES", "Visit", "utcnow"]

@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session
 
 from storage.models import (
     VISIT_ACTIVE,
+    VISIT_ENDED_EARLY,
     VISIT_FINAL,
     Answer,
     Assignment,
@@ -307,7 +308,7 @@ def delete_visit_records(db: Session, *, participant_id: int, actor: str) -> dic
         "visits": 0}
     for v in db.scalars(select(Visit).where(Visit.participant_id == participant_id)):
         counts["visits"] += 1
-        if v.status not in ("refused", "abandoned", "withdrawn"):
+        if v.status not in VISIT_ENDED_EARLY:
             _freed(db, v, rule=assigned_rule(db, visit_id=v.id), reason="participant deleted",
                    actor=actor, now=now)
         ended = v.ended_at or now

@@ -1,38 +1,11 @@
-// Helpers shared by the tablet and the dashboard pages (no dependencies, no build step).
+// Helpers shared by the tablet and the dashboard pages (no dependencies, no build step). What
+// the pages show for an action or state name, and the rules they follow (close codes, id
+// patterns), come from the server: its frames (`labels`) and /pages/rules.js.
 
 /** WebSocket URL on this page's own origin (ws: or wss: to match http: or https:). */
 export function wsUrl(path) {
   const scheme = location.protocol === "https:" ? "wss:" : "ws:";
   return `${scheme}//${location.host}${path}`;
-}
-
-/** Readable label of an action name. A box is named by its protocol label when ``boxes``
- *  ([{id, label}], the tablet's hello and the dashboard's session frame) has it:
- *  "GO-TO-BOX-1" -> "Go to the blue box"; otherwise "Go to box 1". */
-export function actionLabel(name, boxes = []) {
-  if (!name) return "?";
-  const m = /^GO-TO-BOX-(\d+)$/.exec(String(name));
-  const box = m && (boxes || []).find((b) => String(b.id) === m[1]);
-  if (box?.label) return `Go to the ${box.label} box`;
-  const words = String(name).toLowerCase().split(/[-_\s]+/).filter(Boolean);
-  const text = words.join(" ");
-  return text.charAt(0).toUpperCase() + text.slice(1);
-}
-
-/** Readable label of a state name, its boxes by their protocol labels as ``actionLabel`` names
- *  them: "HIGH/AT-BOX-1" -> "HIGH, at the light box"; "EMPTY/AT-HOME" -> "EMPTY, at home";
- *  a box without a label: "at box 1". A name of another shape is kept as it is. */
-export function stateLabel(name, boxes = []) {
-  if (!name) return "?";
-  const m = /^([A-Z0-9_-]+)\/AT-(.+)$/.exec(String(name));
-  if (!m) return String(name);
-  const at = /^BOX-(\d+)$/.exec(m[2]);
-  const box = at && (boxes || []).find((b) => String(b.id) === at[1]);
-  let where;
-  if (box?.label) where = `at the ${box.label} box`;
-  else if (at) where = `at box ${at[1]}`;
-  else where = `at ${m[2].toLowerCase().split(/[-_]+/).join(" ")}`;
-  return `${m[1]}, ${where}`;
 }
 
 /** Create an element with attributes and children (strings become text nodes, never HTML). */

@@ -12,8 +12,10 @@
 // BroadcastChannel when another page of the browser announces its own id: a page that hears
 // its id is already taken by a live page takes a new one (`onTaken` reconnects with it).
 
+import { RULES } from "/pages/rules.js";
+
 const KEY = "lunaa-tablet-seat";
-const VALID = /^[A-Za-z0-9_-]{8,64}$/;
+const VALID = new RegExp(RULES.device_pattern); // the server's (study_server/guards.py DEVICE)
 
 function newId() {
   const bytes = crypto.getRandomValues(new Uint8Array(12));

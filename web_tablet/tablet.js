@@ -19,7 +19,8 @@
 //   connecting -> waiting (no request: before the start, the robot moving or alone)
 //   -> picture (a request waits for its picture) -> rendering -> choosing (options on screen)
 //   -> sent | queued (tap sent / kept while offline) -> acked -> waiting ... -> over.
-import { ReconnectingSocket, actionLabel as plainLabel, el, showImage, wsUrl } from "/static/common.js";
+import { ReconnectingSocket, el, showImage, wsUrl } from "/static/common.js";
+import { RULES } from "/pages/rules.js";
 import { ClockSync, FrameMonitor, PaintWatch, clockResolution } from "/static/timing.js";
 import { TabletSeat } from "/static/seat.js";
 
@@ -27,7 +28,7 @@ const $ = (id) => document.getElementById(id);
 const joinCode = decodeURIComponent(location.pathname.replace(/\/+$/, "").split("/").pop() || "");
 /** The study visit this run belongs to (`?visit=CODE`): its page takes over when the run ends. */
 const visitParam = new URLSearchParams(location.search).get("visit") || "";
-const visitCode = /^[A-Za-z0-9]{8}$/.test(visitParam) ? visitParam : null;
+const visitCode = new RegExp(RULES.join_code_pattern).test(visitParam) ? visitParam : null;
 
 const state = {
   phase: "connecting",
@@ -146,10 +147,10 @@ function clearNotice(...kinds) {
   }
 }
 
-/** Button text of an action; a box is named by its protocol label (hello.boxes):
- *  "GO-TO-BOX-1" -> "Go to the blue box". */
+/** Button text of an action, the server's words for its name (hello.labels): "GO-TO-BOX-1"
+ *  -> "Go to the blue box"; the name itself when the server has none (its protocol is gone). */
 function actionLabel(name) {
-  return plainLabel(name, state.hello?.boxes);
+  return state.hello.labels.actions[name] ?? name;
 }
 
 function nameOf(action) {
@@ -170,12 +171,12 @@ function renderParagraphs(box, text) {
 function atEpisode(episode) {
   if (typeof episode !== "number" || episode < 0) return;
   state.episode = episode;
-  const shows = state.hello?.episodes?.[episode];
-  const total = state.hello?.episodes?.length;
+  const shows = state.hello.episodes[episode]; // every frame that leads here follows hello
+  const total = state.hello.episodes.length;
   let text = total ? `Object ${episode + 1} of ${total}` : `Object ${episode + 1}`;
   if (shows) text += `: ${shows}`;
   $("where").textContent = text;
-  const runs = state.hello?.runs || [];
+  const runs = state.hello.runs;
   const r = runs.findIndex((run) => episode >= run.first_episode &&
     episode < run.first_episode + run.episodes);
   if (r >= 0 && r !== state.run) {
@@ -229,7 +230,7 @@ function awaitPicture(request) {
   if (f && !f.motion && f.episode === request.episode && f.step === request.step) showPicture(f);
   state.pictureTimer = setTimeout(() => {
     if (state.request === request && state.phase === "picture") renderOptions(request);
-  }, Number(state.hello?.picture_wait_ms ?? 3000));
+  }, state.hello.picture_wait_ms);
 }
 
 function renderOptions(request) {
@@ -296,7 +297,7 @@ function startCountdown(request) {
   stopCountdown();
   const timeout = Number(request.timeoutMs);
   if (!(timeout > 0)) return; // advice is awaited: no countdown, no pressure
-  const from = state.hello?.countdown_ms ?? timeout;
+  const from = state.hello.countdown_ms ?? timeout; // null: the whole timeout
   const tick = () => {
     if (state.request !== request || request.tapped !== undefined ||
         state.status !== "running" || state.phase !== "choosing") {
@@ -419,10 +420,8 @@ const handlers = {
   },
 
   advice_request(f) {
-    const options = (f.options || []).map((o) =>
-      typeof o === "object" ? { id: Number(o.id), name: String(o.name) } : { id: Number(o), name: "" });
-    for (const o of options) if (o.name) state.names.set(o.id, o.name);
-    for (const o of options) if (!o.name) o.name = nameOf(o.id);
+    const options = f.options; // [{id, name}] (services/study_server/frames.py TabletView)
+    for (const o of options) state.names.set(o.id, o.name);
     const current = state.request;
     if (current && current.request_id === f.request_id) {
       // The server repeats the pending request after a reconnect: keep the original timing,
@@ -432,8 +431,8 @@ const handlers = {
     }
     if (state.unacked && state.unacked.request_id !== f.request_id) state.unacked = null;
     state.request = {
-      request_id: f.request_id, options, episode: Number(f.episode ?? 0),
-      step: Number(f.step ?? 0), timeoutMs: f.timeout_ms,
+      request_id: f.request_id, options, episode: f.episode, step: f.step,
+      timeoutMs: f.timeout_ms,
     };
     // An error was about an earlier question; a rejection or timeout notice stays into this
     // one (it tells what happened to the last advice) until the next tap.
@@ -476,9 +475,7 @@ const handlers = {
     }
   },
 
-  episode(f) {
-    const shows = f.feedback_shown !== false && state.hello?.feedback !== false;
-    if (!shows) return;
+  episode(f) { // sent only when the protocol gives feedback and this episode showed it
     const n = Number(f.episode) + 1;
     const ret = f.return;
     let text;
@@ -634,10 +631,9 @@ const socket = new ReconnectingSocket(
     }
     setConn("offline", `Connection lost, retrying in ${Math.ceil(retryMs / 1000)} s\u2026`);
   },
-  // Application close codes (4000-4999) and policy violations mean: do not try again.
-  // 4009: another device holds the session (try again later, it may be moved here).
-  giveUp: (ev) => isOver() || ev.code === 1008 ||
-    (ev.code >= 4000 && ev.code < 4999 && ev.code !== 4009),
+  // The server's close codes that mean "do not try again" (the tablet moved to another
+  // device, a refusal); another device holding the session is tried again: it may move here.
+  giveUp: (ev) => isOver() || RULES.give_up_close_codes.includes(ev.code),
 }, { pingMs: 10000 });
 
 window.addEventListener("online", () => socket.kick());

@@ -12,8 +12,6 @@ import { el } from "/static/common.js";
 const $ = (id) => document.getElementById(id);
 const code = decodeURIComponent(location.pathname.replace(/\/+$/, "").split("/").pop() || "");
 const API = `/api/visit/${encodeURIComponent(code)}`;
-/** Step states where the page waits for the experimenter and asks the server again. */
-const WAITING = new Set(["waiting", "interrupted"]);
 const POLL_MS = 2000;
 
 let view = null;
@@ -104,10 +102,10 @@ async function load() {
 function show(next) {
   const same = view && next && view.step_index === next.step_index &&
     view.step_state === next.step_state && view.status === next.status &&
-    !next.ended_text && !WAITING.has(next.step_state);
+    !next.ended_text && !next.waits;
   view = next;
   if (!same) render(next);
-  if (WAITING.has(next.step_state)) schedule(POLL_MS);
+  if (next.waits) schedule(POLL_MS); // waits for the experimenter: asks the server again
 }
 
 function render(v) {
@@ -136,8 +134,8 @@ function render(v) {
   if (kind === "consent") renderConsent(v);
   else if (kind === "questionnaire") renderQuestionnaire(v);
   else if (kind === "run") renderRun(v);
-  else if (kind === "break") renderWait(v.step.break?.text);
-  else if (kind === "end") body.append(...paragraphs(v.step.end?.text || "Thank you!"));
+  else if (kind === "break") renderWait(v.step.break.text);
+  else if (kind === "end") body.append(...paragraphs(v.step.end.text));
   $("card").focus?.();
 }
 
@@ -149,7 +147,7 @@ function renderWait(text) {
 // --- consent ---------------------------------------------------------------------------------
 
 function renderConsent(v) {
-  const c = v.step.consent || {};
+  const c = v.step.consent;
   const body = $("step-body");
   if (c.title) $("step-title").textContent = c.title;
   if (c.template) {
@@ -178,7 +176,7 @@ function confirmRefusal(v) {
 
 async function consent(v, given) {
   await send({ kind: "consent", data: { step_index: v.step_index,
-    version: v.step.consent?.version, given } });
+    version: v.step.consent.version, given } });
 }
 
 // --- questionnaires --------------------------------------------------------------------------
@@ -213,19 +211,18 @@ function itemField(item, draft) {
   const choice = (type, opt, checked) => el("label", { class: "q-choice" },
     el("input", { type, name, value: String(opt.value), checked: checked || undefined,
       required: type === "radio" && item.required ? true : undefined }),
-    el("span", {}, opt.label ?? String(opt.value)));
+    el("span", {}, opt.label));
   const value = draft[item.id];
   if (item.type === "single") {
-    box.append(el("div", { class: "q-choices" }, (item.options || []).map((o) =>
+    box.append(el("div", { class: "q-choices" }, item.options.map((o) =>
       choice("radio", o, value === o.value))));
   } else if (item.type === "multiple") {
     const chosen = new Set(Array.isArray(value) ? value : []);
-    box.append(el("div", { class: "q-choices" }, (item.options || []).map((o) =>
+    box.append(el("div", { class: "q-choices" }, item.options.map((o) =>
       choice("checkbox", o, chosen.has(o.value)))));
   } else if (item.type === "likert") {
-    const points = Number(item.points) || 5;
-    const anchors = item.anchors || {};
-    const opts = Array.from({ length: points }, (_, i) => ({ value: i + 1,
+    const anchors = item.anchors;
+    const opts = Array.from({ length: item.points }, (_, i) => ({ value: i + 1,
       label: anchors[String(i + 1)] ? `${i + 1} \u2013 ${anchors[String(i + 1)]}` : String(i + 1) }));
     box.classList.add("q-likert");
     box.append(el("div", { class: "q-choices q-scale" }, opts.map((o) =>
@@ -233,16 +230,14 @@ function itemField(item, draft) {
   } else if (item.type === "number") {
     const unit = item.unit ? ` (${item.unit})` : "";
     box.append(el("label", { class: "q-field" },
-      el("span", { class: "muted" }, `A number${item.min !== undefined && item.min !== null &&
-        item.max !== undefined && item.max !== null ? ` from ${item.min} to ${item.max}` : ""}` +
-        unit),
+      el("span", { class: "muted" }, `A number from ${item.min} to ${item.max}${unit}`),
       el("input", { type: "number", name, inputmode: item.integer ? "numeric" : "decimal",
-        min: item.min ?? undefined, max: item.max ?? undefined, step: item.integer ? 1 : "any",
+        min: item.min, max: item.max, step: item.integer ? 1 : "any",
         value: value ?? undefined, required: item.required || undefined,
         "aria-labelledby": legendId })));
   } else {
     box.append(el("label", { class: "q-field" },
-      el("input", { type: "text", name, maxlength: item.max_length ?? undefined,
+      el("input", { type: "text", name, maxlength: item.max_length,
         value: value ?? undefined, required: item.required || undefined, autocomplete: "off",
         "aria-labelledby": legendId })));
   }
@@ -276,8 +271,8 @@ function problem(item, value) {
   if (item.type === "number") {
     if (!Number.isFinite(value)) return "Please give a number.";
     if (item.integer && !Number.isInteger(value)) return "Please give a whole number.";
-    if ((item.min ?? null) !== null && value < item.min) return `At least ${item.min}, please.`;
-    if ((item.max ?? null) !== null && value > item.max) return `At most ${item.max}, please.`;
+    if (value < item.min) return `At least ${item.min}, please.`;
+    if (value > item.max) return `At most ${item.max}, please.`;
   }
   if (item.type === "multiple") {
     if (item.min_choices && value.length < item.min_choices) {
@@ -306,21 +301,21 @@ function markItems(form, messages) {
 }
 
 function renderQuestionnaire(v) {
-  const q = v.step.questionnaire || { items: [] };
+  const q = v.step.questionnaire;
   if (q.title) $("step-title").textContent = q.title;
   const draft = loadDraft(v);
   const form = el("form", { id: "questionnaire", class: "questionnaire", novalidate: true });
   if (q.intro) form.append(...paragraphs(q.intro));
-  for (const item of q.items || []) form.append(itemField(item, draft));
+  for (const item of q.items) form.append(itemField(item, draft));
   form.append(el("div", { class: "visit-actions" },
     el("button", { type: "submit", class: "option", id: "questionnaire-submit" }, "Continue")));
-  form.addEventListener("input", () => saveDraft(v, collect(form, q.items || [])));
-  form.addEventListener("change", () => saveDraft(v, collect(form, q.items || [])));
+  form.addEventListener("input", () => saveDraft(v, collect(form, q.items)));
+  form.addEventListener("change", () => saveDraft(v, collect(form, q.items)));
   form.addEventListener("submit", async (ev) => {
     ev.preventDefault();
-    const answers = collect(form, q.items || []);
+    const answers = collect(form, q.items);
     const messages = {};
-    for (const item of q.items || []) {
+    for (const item of q.items) {
       const msg = problem(item, answers[item.id]);
       if (msg) messages[item.id] = msg;
     }
@@ -350,10 +345,10 @@ function goToRun(path) {
 }
 
 function renderRun(v) {
-  const run = v.step.run || {};
+  const run = v.step.run;
   const session = run.session;
-  if (run.title) $("step-title").textContent = run.title;
-  if (session?.tablet_path && (session.status === "running" || session.status === "paused")) {
+  $("step-title").textContent = run.title;
+  if (session?.active) { // running or paused (the server's ACTIVE_STATUSES)
     goToRun(session.tablet_path); // the run is under way: its page
     return;
   }
@@ -422,5 +417,4 @@ window.addEventListener("pageshow", (ev) => {
     load();
   }
 });
-if (/^[A-Za-z0-9]{8}$/.test(code)) load();
-else render({ ended_text: "This page needs a visit code in its address." });
+load(); // the server serves this page for a visit's join code only

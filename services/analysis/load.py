@@ -11,7 +11,6 @@ from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
-FINAL = ("finished", "stopped")
 PAGE = 10_000
 #: ``--participants`` of replay, analyze cues and export: which participants' sessions are used.
 PARTICIPANT_CHOICES = ("real", "simulated", "all")
@@ -213,6 +212,8 @@ def load_sessions(factory: Any, *, protocols: Iterable[str] | None = None,
     not validate against its topic's model); partial (not finished or stopped, or fewer
     episodes recorded than the session plays; ``include_partial`` keeps them); no advice.
     """
+    from storage.models import FINAL_STATUSES
+
     def build(s: SessionData, proto: Any) -> SessionData:
         try:
             s.events = validate(s.events)
@@ -220,7 +221,7 @@ def load_sessions(factory: Any, *, protocols: Iterable[str] | None = None,
         except (CorruptSession, ValueError) as err:
             raise CorruptSession(f"corrupt: {err}") from None
         n_ep = sum(1 for _, t, _, _ in s.events if t == "episode")
-        if not include_partial and (s.status not in FINAL or n_ep < want):
+        if not include_partial and (s.status not in FINAL_STATUSES or n_ep < want):
             raise CorruptSession(f"partial: status {s.status}, {n_ep} of {want} episodes")
         if not any(t == "advice" for _, t, _, _ in s.events):
             raise CorruptSession("no advice recorded")

@@ -14,7 +14,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from datetime import datetime
 from typing import Any
 
-VISIT_STATUSES = ("enrolled", "in_progress", "completed", "refused", "abandoned", "withdrawn")
+from storage.models import VISIT_ACTIVE
 
 #: The sessions table of a study package: today's columns and the visit it belongs to.
 SESSION_VISIT_COLUMNS = {
@@ -233,7 +233,7 @@ def flow_rows(visits: Iterable[Any], conditions: Sequence[str]) -> list[dict[str
             row = per[key]
             row["assigned"] += 1
             row["consented"] += v.consented_at is not None
-            if v.status in ("enrolled", "in_progress"):
+            if v.status in VISIT_ACTIVE:
                 row["in_progress"] += 1
             elif v.status in row:
                 row[v.status] += 1

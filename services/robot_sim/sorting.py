@@ -181,6 +181,7 @@ class SortingEnv(gym.Env[int, int]):
         if len(labels) != n_boxes:
             raise ValueError(f"{len(labels)} box labels for {n_boxes} boxes")
         self.box_labels = labels
+        self._labelled = bool(box_labels)  # "Go to the blue box"; without labels "Go to box 1"
         colours = tuple(box_colours) if box_colours else (None,) * n_boxes
         if len(colours) != n_boxes:
             raise ValueError(f"{len(colours)} box colours for {n_boxes} boxes")
@@ -257,6 +258,27 @@ class SortingEnv(gym.Env[int, int]):
     def box_of(self, a: int) -> int | None:
         """The box number of a GO-TO-BOX action, else None."""
         return a - 2 if a > DROP else None
+
+    # --- what the pages show --------------------------------------------------------------
+    def _box_words(self, j: int) -> str:
+        return f"the {self.box_labels[j - 1]} box" if self._labelled else f"box {j}"
+
+    def action_label(self, a: int) -> str:
+        """What the tablet's button and the dashboard say for action ``a``: a box by its
+        label ("Go to the blue box"; "Go to box 1" without labels), else the name in words
+        ("Go to object", "Grasp", "Drop")."""
+        box = self.box_of(a)
+        if box is not None:
+            return f"Go to {self._box_words(box)}"
+        return self.action_names[a].replace("-", " ").capitalize()
+
+    def state_label(self, s: int) -> str:
+        """What the dashboard says for state ``s``, its box as :meth:`action_label` names it:
+        "HIGH, at the light box", "EMPTY, at home", "LOW, at object"."""
+        w, pos = self.decode(s)
+        where = self._box_words(pos - 1) if pos > AT_OBJECT else \
+            self.position_names[pos].removeprefix("AT-").lower()
+        return f"{w.name}, at {where}"
 
     @property
     def state(self) -> int:

@@ -28,8 +28,10 @@ from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from typing import Any
 
+from storage.models import VISIT_ACTIVE
+
 #: Visit statuses that hold a slot while they last (and are younger than the cutoff).
-UNDER_WAY = ("enrolled", "in_progress")
+UNDER_WAY = VISIT_ACTIVE
 
 
 class StudyFull(ValueError):

@@ -6,6 +6,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from services.study_server.frames import STATUS_AFTER
+from services.study_server.protocol_catalog import labels
 from services.timing.bound import DEFAULT_WARN_MS, timing_summary
 from storage.models import ACTIVE_STATUSES, FINAL_STATUSES
 
@@ -59,8 +60,9 @@ class DashboardView:
 
     def hello(self, *, session_id: str, status: str, last_seq: int,
               holds: list[dict[str, Any]] | None = None) -> dict[str, Any]:
-        """The first frame: status, state and action names, the protocol's box labels (the
-        tablet's ``hello`` sends the same, so both pages say "Go to the blue box"), the
+        """The first frame: status, state and action names, the protocol's box labels and the
+        words for each name (``labels``, as the tablet's ``hello``: both pages say "Go to the
+        blue box", study_server/protocol_catalog.py), the
         episodes the protocol plans (0-based ``episode`` as stored; pages show
         ``episode + 1``) and every ``hold`` the services recorded (a recorder gap, however long
         ago: the replay has only the latest events)."""
@@ -74,6 +76,7 @@ class DashboardView:
                 "state_names": list(env.state_names) if env is not None else [],
                 "action_names": list(env.action_names) if env is not None else [],
                 "boxes": [{"id": b.id, "label": b.label} for b in (p.boxes if p else ())],
+                "labels": labels(p) if p is not None else {"actions": {}, "states": {}},
                 "episodes": episodes, "holds": list(holds or []),
                 "active_statuses": list(ACTIVE_STATUSES)}
 

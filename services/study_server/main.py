@@ -16,6 +16,7 @@ from fastapi.staticfiles import StaticFiles
 from services.study_server import errors
 from services.study_server.api.routes import (
     dashboard,
+    pages,
     participants,
     plays,
     protocols,
@@ -180,7 +181,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
     app.state.token_limiter = FailureLimiter(settings.failure_limit, settings.failure_window_s)
     app.state.tablet_seats = TabletSeats()
     for module in (participants, sessions, stations, protocols, variants, system, tablet,
-                   dashboard, studies, visit, plays):
+                   dashboard, studies, visit, plays, pages):
         app.include_router(module.router)
     app.include_router(stations.learners_router)
 

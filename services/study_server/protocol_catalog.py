@@ -1,4 +1,5 @@
-"""The study server's view of the protocol files (services.protocols): names and tablet rules."""
+"""The study server's view of the protocol files (services.protocols): names, tablet rules and
+the words the pages show for the task's actions and states."""
 
 from __future__ import annotations
 
@@ -35,3 +36,20 @@ def list_all(protocol_dir: Path | None) -> list[ProtocolPublic]:
 
     return [public(load_protocol(name, protocol_dir), name)
             for name in list_protocols(protocol_dir)]
+
+
+def labels(protocol: Protocol) -> dict[str, dict[str, str]]:
+    """What the pages show for the task's names: ``{"actions": {name: label}, "states":
+    {name: label}}``, sent in the tablet's ``hello`` (actions) and the dashboard's session
+    frame, so no page parses a name. Sorting: the env's own words, boxes by the protocol's
+    labels (:meth:`~services.robot_sim.sorting.SortingEnv.action_label`, ``state_label``);
+    a gridworld: its moves in words ("Up"), its cells by their names (no entry)."""
+    if protocol.task == "gridworld":
+        from services.robot_sim.gridworld import Action
+
+        return {"actions": {a.name: a.name.capitalize() for a in Action}, "states": {}}
+    from services.robot_sim.factory import protocol_sorting_env
+
+    env = protocol_sorting_env(protocol)
+    return {"actions": {n: env.action_label(a) for a, n in enumerate(env.action_names)},
+            "states": {n: env.state_label(s) for s, n in enumerate(env.state_names)}}

@@ -19,11 +19,22 @@ from sqlalchemy.orm import Session
 from services.studies import Study, load_study, parse_study, study_text
 from services.studies.models import study_sha256
 from storage import visits as vrepo
-from storage.models import VISIT_FINAL, StudySession, Visit
+from storage.models import (
+    ACTIVE_STATUSES,
+    VISIT_ACTIVE,
+    VISIT_ENDED_EARLY,
+    VISIT_FINAL,
+    VISIT_STATUSES,
+    StudySession,
+    Visit,
+)
 
 log = logging.getLogger("services.study_server")
 
 ENDED_TEXT = "This visit has ended. Thank you for your time."
+#: Step states in which the visit waits for the experimenter (Continue): a break, and a run
+#: whose session was stopped. The tablet's visit page asks again while it waits (``waits``).
+WAITING_STATES = ("waiting", "interrupted")
 
 
 @functools.lru_cache(maxsize=32)
@@ -49,7 +60,7 @@ def study_of(db: Session, visit: Visit, study_dir: Path | None) -> Study:
 
 
 def current_step(visit: Visit) -> dict[str, Any] | None:
-    if visit.status in ("refused", "abandoned", "withdrawn"):
+    if visit.status in VISIT_ENDED_EARLY:
         return None
     steps = visit.steps
     return steps[min(visit.step_index, len(steps) - 1)]
@@ -104,13 +115,13 @@ def sync(db: Session, visit: Visit) -> Visit:
 def commands(visit: Visit, state: str, has_sessions: bool = True) -> list[str]:
     """What the experimenter may do with the visit now (the dashboard's buttons)."""
     out = []
-    if state in ("waiting", "interrupted"):
+    if state in WAITING_STATES:
         out.append("continue")
-    if visit.status in ("enrolled", "in_progress") and not has_sessions:
+    if visit.status in VISIT_ACTIVE and not has_sessions:
         out.append("reassign")
-    if visit.status in ("enrolled", "in_progress"):
+    if visit.status in VISIT_ACTIVE:
         out.append("abandon")
-    if visit.status in ("enrolled", "in_progress", "completed"):
+    if visit.status not in VISIT_ENDED_EARLY:
         out.append("withdraw")
     return out
 
@@ -163,7 +174,7 @@ def tablet_view(db: Session, visit: Visit, study: Study, protocol_dir: Path | No
     state = step_state(visit, step, session)
     out: dict[str, Any] = {"study_title": study.title, "status": visit.status,
                            "step_index": visit.step_index, "steps": len(visit.steps),
-                           "step_state": state, "step": None,
+                           "step_state": state, "waits": state in WAITING_STATES, "step": None,
                            "ended_text": ENDED_TEXT if step is None else None}
     if step is None:
         return out
@@ -183,6 +194,7 @@ def tablet_view(db: Session, visit: Visit, study: Study, protocol_dir: Path | No
                            step["protocol"], protocol_dir),
                        "session": None if session is None else {
                            "status": session.status,
+                           "active": session.status in ACTIVE_STATUSES,
                            "tablet_path": tablet_path(session, visit)}}
     elif kind == "break":
         view["break"] = {"text": step.get("text") or ""}
@@ -213,8 +225,7 @@ def summary(db: Session, study: Study, *, detail: bool = False) -> dict[str, Any
     conds, spec = specs_of(study)
     tallies = counts(conds, [VisitFact(v.condition, v.status, v.enrolled_at, v.slot)
                              for v in vs], datetime.now(UTC), spec.cutoff_minutes)
-    by_status = {s: 0 for s in ("enrolled", "in_progress", "completed", "refused",
-                                "abandoned", "withdrawn")}
+    by_status = dict.fromkeys(VISIT_STATUSES, 0)
     for v in vs:
         by_status[v.status] = by_status.get(v.status, 0) + 1
     conditions = []
@@ -227,7 +238,7 @@ def summary(db: Session, study: Study, *, detail: bool = False) -> dict[str, Any
             "target": c.target, "cap": c.cap, "completed": t.completed, "active": t.active,
             "counted": t.counted,
             **{k: sum(1 for v in mine if v.status == k)
-               for k in ("refused", "abandoned", "withdrawn")}})
+               for k in sorted(VISIT_ENDED_EARLY, key=VISIT_STATUSES.index)}})
     out: dict[str, Any] = {
         "name": study.name, "title": study.title, "version": study.version,
         "ethics_reference": study.ethics_reference, "rule": study.assignment.rule,

@@ -263,20 +263,6 @@ def test_decision_reasons_and_numbering_in_the_page(stack: Stack, browser: Any) 
     page.close()
 
 
-def test_state_labels_name_the_boxes_as_the_options_do(stack: Stack, browser: Any) -> None:
-    """The dashboard's state names use the protocol's box labels, as options and advice do."""
-    page = browser.new_page()
-    page.goto(f"{stack.base}/")
-    boxes = [{"id": 1, "label": "light"}, {"id": 3, "label": "heavy"}]
-    got = page.evaluate(
-        "async (boxes) => { const m = await import('/static/common.js'); return ["
-        "'HIGH/AT-BOX-1', 'LOW/AT-BOX-3', 'EMPTY/AT-BOX-2', 'EMPTY/AT-HOME', 'LOW/AT-OBJECT',"
-        "'s7'].map((n) => m.stateLabel(n, boxes)); }", boxes)
-    assert got == ["HIGH, at the light box", "LOW, at the heavy box", "EMPTY, at box 2",
-                   "EMPTY, at home", "LOW, at object", "s7"]
-    page.close()
-
-
 def test_the_sessions_table_lists_the_newest_first(stack: Stack, browser: Any) -> None:
     older = stack.new_session("P-order-1", "ex1a")
     newer = stack.new_session("P-order-2", "ex1a")

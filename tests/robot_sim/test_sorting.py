@@ -113,6 +113,21 @@ def test_action_names() -> None:
         SortingEnv(2, box_labels=["a", "b", "c"])
 
 
+def test_labels_name_the_boxes_by_their_labels() -> None:
+    """The words the tablet's buttons and the dashboard show (the pages parse no name)."""
+    env = SortingEnv(3, box_labels=["light", "medium", "heavy"])
+    assert [env.action_label(a) for a in range(6)] == [
+        "Go to object", "Grasp", "Drop", "Go to the light box", "Go to the medium box",
+        "Go to the heavy box"]
+    named = {env.state_names[s]: env.state_label(s) for s in range(len(env.state_names))}
+    assert (named["HIGH/AT-BOX-1"], named["LOW/AT-BOX-3"], named["EMPTY/AT-HOME"],
+            named["LOW/AT-OBJECT"]) == ("HIGH, at the light box", "LOW, at the heavy box",
+                                        "EMPTY, at home", "LOW, at object")
+    plain = SortingEnv(2)  # no labels: the boxes by number
+    assert (plain.action_label(4), plain.state_label(plain.state_by_name("EMPTY/AT-BOX-2"))) \
+        == ("Go to box 2", "EMPTY, at box 2")
+
+
 def test_valid_mask_rules() -> None:
     env = SortingEnv(2)
     v = env.tables.valid

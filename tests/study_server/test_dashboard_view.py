@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from services.protocols import load_protocol
+from services.protocols import load_protocol, parse_protocol
 from services.robot_sim.sorting import SortingEnv
 from services.study_server.dashboard_view import DashboardView
 
@@ -25,6 +25,27 @@ def test_hello_names_every_state_and_plans_every_episode(name: str) -> None:
     assert hello["boxes"] == [{"id": b.id, "label": b.label} for b in protocol.boxes]
     assert {b["label"] for b in hello["boxes"]} == (
         {"blue", "orange"} if name == "ex1a" else {"light", "medium", "heavy"})
+    # every name in words, boxes by their labels (the page shows these, parsing nothing)
+    labels = hello["labels"]
+    assert set(labels["actions"]) == set(hello["action_names"])
+    assert set(labels["states"]) == set(hello["state_names"])
+    box1 = protocol.boxes[0].label
+    assert labels["actions"]["GO-TO-BOX-1"] == f"Go to the {box1} box"
+    assert labels["states"]["HIGH/AT-BOX-1"] == f"HIGH, at the {box1} box"
+    assert labels["states"]["EMPTY/AT-HOME"] == "EMPTY, at home"
+
+
+def test_a_session_without_its_protocol_has_no_labels_and_a_gridworld_names_its_moves() -> None:
+    none = DashboardView(None).hello(session_id="s", status="stopped", last_seq=0)
+    assert none["labels"] == {"actions": {}, "states": {}} and none["action_names"] == []
+    from services.study_server.protocol_catalog import labels
+
+    grid = labels(parse_protocol(
+        "name: grid\ntitle: gridworld\ntask: gridworld\ngridworld: {layout: default, episodes: 2}"
+        "\nfeedback_after_episode: false\nmay_reject_advice: false\ninstructions: go\n",
+        "grid.yaml", name="grid"))
+    assert grid == {"actions": {"UP": "Up", "DOWN": "Down", "LEFT": "Left", "RIGHT": "Right"},
+                    "states": {}}
 
 
 @pytest.mark.parametrize("name", ["ex1a", "ex2"])

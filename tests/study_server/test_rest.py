@@ -56,6 +56,23 @@ def test_every_experimenter_endpoint_needs_the_token(server: ThreadServer, metho
         assert "token" in r.json()["detail"] and r.json()["code"] == "unauthorized"
 
 
+def test_the_pages_rules_are_the_servers_own(server: ThreadServer) -> None:
+    """/pages/rules.js (imported by every page, public: it holds no secret) is made from the
+    server's constants: the pages write none of them again."""
+    from services.study_server.api.routes._ws import POLICY
+    from services.study_server.guards import CLOSE_IN_USE, CLOSE_MOVED, DEVICE
+    from services.study_server.schemas import JOIN_CODE_PATTERN
+
+    r = httpx.get(server.url + "/pages/rules.js")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/javascript")
+    head, rules = "export const RULES = Object.freeze(", r.text.splitlines()[-1]
+    assert rules.startswith(head) and rules.endswith(");")
+    assert json.loads(rules[len(head):-2]) == {
+        "device_pattern": DEVICE.pattern, "join_code_pattern": JOIN_CODE_PATTERN,
+        "give_up_close_codes": [POLICY, CLOSE_MOVED]}
+    assert CLOSE_IN_USE not in (POLICY, CLOSE_MOVED)  # another device holds it: tried again
+
+
 def test_pages_openapi_and_health_are_public(server: ThreadServer) -> None:
     assert httpx.get(server.url + "/healthz").json() == {"ok": True}
     spec = httpx.get(server.url + "/openapi.json").json()

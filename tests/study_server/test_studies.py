@@ -107,7 +107,7 @@ def test_a_lunaa_2022_visit_consent_answers_run_and_abandon(
         assert r.status_code == 409
         view = _ok(tab.post(f"{path}/run", json={"step_index": 2}))
         session = view["step"]["run"]["session"]
-        assert session["status"] == "running"
+        assert session["status"] == "running" and session["active"] is True  # the page's cue
         assert session["tablet_path"].endswith(f"?visit={v['join_code']}")
         again = _ok(tab.post(f"{path}/run", json={"step_index": 2}))  # idempotent
         assert again["step"]["run"]["session"] == session
@@ -174,15 +174,19 @@ def test_runs_break_continue_and_an_interrupted_run_continued(
             repo.set_status(db, session_id=sid, status="finished")
         view = _ok(tab.get(path))
         assert view["step"]["kind"] == "break" and view["step_state"] == "waiting"
+        assert view["waits"] is True  # the page asks again until the experimenter continues
         assert tab.post(f"{path}/run", json={"step_index": 3}).status_code == 409
         assert _ok(api.get(f"/api/visits/{v['id']}"))["commands"][0] == "continue"
         after = _ok(api.post(f"/api/visits/{v['id']}/continue"))
         assert after["step_index"] == 4 and after["step_state"] == "ready"
+        assert _ok(tab.get(path))["waits"] is False
         assert api.post(f"/api/visits/{v['id']}/continue").status_code == 409
         _ok(tab.post(f"{path}/run", json={"step_index": 4}))
         sid2 = _ok(api.get(f"/api/visits/{v['id']}"))["session"]["id"]
         _ok(api.post(f"/api/sessions/{sid2}/stop"))  # the experimenter stopped the run
-        assert _ok(tab.get(path))["step_state"] == "interrupted"
+        stopped = _ok(tab.get(path))
+        assert stopped["step_state"] == "interrupted" and stopped["waits"] is True
+        assert stopped["step"]["run"]["session"]["active"] is False
         cont = _ok(api.post(f"/api/visits/{v['id']}/continue"))
         assert cont["step_state"] == "ready" and cont["session"]["id"] != sid2
         _ok(tab.post(f"{path}/run", json={"step_index": 4}))

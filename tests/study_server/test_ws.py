@@ -74,6 +74,8 @@ def test_tablet_gets_request_advice_goes_to_zenoh_and_is_acked(
             assert hello["protocol"] == "ex1b" and hello["status"] == "running"
             assert hello["feedback"] is True and hello["may_reject"] is False
             assert hello["final_statuses"] == ["finished", "stopped"]  # the page reads these
+            # the buttons' words: the page parses no name (ex1b's boxes are blue, orange)
+            assert hello["labels"]["actions"]["GO-TO-BOX-2"] == "Go to the orange box"
             assert hello["instructions"]
             _request(peer, sid, "req-1")
             req = recv_json(ws, "advice_request")

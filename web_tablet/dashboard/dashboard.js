@@ -1,5 +1,5 @@
 // Experimenter dashboard: token, participants, sessions, controls, exports; live view in live.js.
-import { actionLabel, el } from "/static/common.js";
+import { el } from "/static/common.js";
 import { LiveView } from "/static/dashboard/live.js";
 import { StudiesView } from "/static/dashboard/studies.js";
 
@@ -79,13 +79,8 @@ function reason(err) {
     : "the study server cannot be reached (the network or the server is down)";
 }
 
-/** A list from a response that is either a list or an object holding one. */
-function listOf(data, key) {
-  if (Array.isArray(data)) return data;
-  if (data && Array.isArray(data[key])) return data[key];
-  if (data && Array.isArray(data.items)) return data.items;
-  return [];
-}
+/** A session command's button (the server's ``commands``: start, pause, resume, stop). */
+const COMMAND = { start: "Start", pause: "Pause", resume: "Resume", stop: "Stop" };
 
 // --- login -----------------------------------------------------------------------------------
 
@@ -135,17 +130,14 @@ function watchRunning() {
 
 async function loadProtocols() {
   try {
-    protocols = listOf(await api("GET", "/api/protocols"), "protocols");
+    protocols = await api("GET", "/api/protocols");
   } catch (err) {
     flash("session-error", `Protocols: ${err.message}`);
     protocols = [];
   }
   const select = $("session-protocol");
-  select.replaceChildren(...protocols.map((p) => {
-    const name = typeof p === "string" ? p : p.name;
-    const title = typeof p === "string" ? p : (p.title || p.name);
-    return el("option", { value: name }, title === name ? name : `${name} \u2013 ${title}`);
-  }));
+  select.replaceChildren(...protocols.map((p) => el("option", { value: p.name },
+    p.title === p.name ? p.name : `${p.name} \u2013 ${p.title}`)));
   showProtocolInstructions();
 }
 
@@ -153,7 +145,7 @@ async function loadProtocols() {
 async function loadVariants() {
   let names = [];
   try {
-    names = listOf(await api("GET", "/api/variants"), "variants");
+    names = await api("GET", "/api/variants");
   } catch (err) {
     flash("session-error", `Variants: ${err.message}`);
   }
@@ -161,14 +153,14 @@ async function loadVariants() {
 }
 
 function showProtocolInstructions() {
-  const p = protocols.find((x) => (typeof x === "string" ? x : x.name) === $("session-protocol").value);
-  const text = p && typeof p === "object" ? (p.instructions || p.description || "") : "";
+  const p = protocols.find((x) => x.name === $("session-protocol").value);
+  const text = p ? p.instructions || p.description : "";
   $("protocol-instructions").textContent = text ? `Tablet instructions: ${text}` : "";
-  const rules = p && typeof p === "object"
+  const rules = p
     ? [p.feedback ? "feedback after each episode" : "no feedback",
        p.may_reject ? "the robot may reject advice" : "advice never rejected"].join(", ") : "";
   $("protocol-rules").textContent = rules;
-  $("session-variant").placeholder = (p && p.default_variant) || "protocol default";
+  $("session-variant").placeholder = p ? p.default_variant : "protocol default";
 }
 
 async function refresh() {
@@ -176,11 +168,11 @@ async function refresh() {
     const [ps, ss, st, ls, pl] = await Promise.all([api("GET", "/api/participants"),
       api("GET", "/api/sessions"), api("GET", "/api/stations"), api("GET", "/api/learners"),
       api("GET", "/api/plays")]);
-    participants = listOf(ps, "participants");
-    plays = listOf(pl, "plays");
-    sessions = newestFirst(listOf(ss, "sessions"));
-    stations = listOf(st, "stations");
-    learners = new Set(listOf(ls, "learners").map((l) => l.instance));
+    participants = ps;
+    plays = pl;
+    sessions = newestFirst(ss);
+    stations = st;
+    learners = new Set(ls.map((l) => l.instance));
   } catch (err) {
     if (token) {
       flash("sessions-error", `Refresh failed: ${reason(err)}; this page tries again every ` +
@@ -201,7 +193,7 @@ async function refresh() {
 
 /** Sessions as the table lists them: the newest first (the API gives the oldest first). */
 function newestFirst(list) {
-  const at = (s) => Date.parse(s.created_at ?? "") || 0;
+  const at = (s) => Date.parse(s.created_at);
   return list.map((s, i) => [s, i]).sort(([a, i], [b, j]) => at(b) - at(a) || j - i)
     .map(([s]) => s); // the same second: the later in the API's list first
 }
@@ -214,7 +206,7 @@ function kindBadge(kind) {
 
 function renderParticipants() {
   $("participants").replaceChildren(...participants.map((p) =>
-    el("tr", { dataset: { participantId: String(p.id), kind: p.kind ?? "real" } },
+    el("tr", { dataset: { participantId: String(p.id), kind: p.kind } },
       el("td", {}, p.id), el("td", { class: "mono" }, p.code, " ", kindBadge(p.kind)),
       el("td", { class: "muted" }, shortTime(p.created_at)))));
   const select = $("session-participant");
@@ -230,12 +222,12 @@ function renderStations() {
   const none = stations.length === 0;
   $("stations-none").hidden = !none;
   $("stations-table").hidden = none;
-  const live = (s, service) => (s.services?.[service] ?? []).join(", ") ||
+  const live = (s, service) => (s.services[service] ?? []).join(", ") ||
     el("span", { class: "error" }, "none");
   $("stations").replaceChildren(...stations.map((s) => el("tr", {
     dataset: { station: s.name, busy: String(Boolean(s.busy)) } },
     el("td", { class: "mono" }, s.name), el("td", { class: "mono" }, live(s, "robot_sim")),
-    el("td", { class: "mono" }, (s.services?.cue_fusion ?? []).join(", ") || "none"),
+    el("td", { class: "mono" }, (s.services.cue_fusion ?? []).join(", ") || "none"),
     el("td", { class: "mono" }, s.busy ? `busy: ${s.session_id}` : "free"))));
   $("session-station-label").hidden = none;
   const select = $("session-station");
@@ -265,17 +257,17 @@ const inFlight = new Set();
 function renderSessions() {
   const codes = new Map(participants.map((p) => [p.id, p.code]));
   $("sessions").replaceChildren(...sessions.map((s) => {
-    const commands = s.commands ?? []; // the server says what the status allows
-    const tablet = s.tablet_url || (s.join_code ? `/tablet/${s.join_code}` : "");
+    const commands = s.commands; // the server says what the status allows
+    const tablet = s.tablet_url;
     return el("tr", { class: live?.sessionId === s.id ? "selected" : "",
-      dataset: { sessionId: s.id, participantKind: s.participant_kind ?? "real" } },
+      dataset: { sessionId: s.id, participantKind: s.participant_kind } },
       el("td", { class: "mono" }, el("button", {
         type: "button", class: "watch", title: "Watch live", onclick: () => watch(s.id),
       }, s.id)),
       el("td", {}, codes.get(s.participant_id) ?? s.participant_id, " ",
         kindBadge(s.participant_kind)),
       el("td", {}, s.protocol),
-      el("td", {}, `${s.variant ?? ""} / ${s.seed ?? ""}`),
+      el("td", {}, `${s.variant} / ${s.seed}`),
       el("td", { class: "mono nowrap" }, s.station ?? ""),
       el("td", {}, el("span", { class: "status", dataset: { status: s.status } }, s.status),
         learnerGone(s) ? el("span", { class: "learner-gone", title: `learner ${s.learner} is ` +
@@ -285,7 +277,7 @@ function renderSessions() {
       // The join code as text, not a link: the first device to open the link holds the
       // session's tablet, so a click here took it from the participant's tablet.
       el("td", {}, tablet ? el("span", { class: "mono join-code", title: tablet },
-        s.join_code ?? "tablet") : "", " ", s.final ? "" :
+        s.join_code) : "", " ", s.final ? "" :
         el("button", {
           type: "button", dataset: { moveTablet: s.id }, onclick: () => moveTablet(s.id),
           title: "Let the next device that opens the tablet link take over this session",
@@ -293,7 +285,7 @@ function renderSessions() {
       el("td", {}, el("div", { class: "actions-cell" }, commands.map((c) => el("button", {
         type: "button", class: c === "stop" ? "danger" : "", dataset: { command: c },
         disabled: inFlight.has(`${s.id}/${c}`), onclick: (ev) => control(s.id, c, ev.currentTarget),
-      }, actionLabel(c))))),
+      }, COMMAND[c])))),
       el("td", {}, el("div", { class: "actions-cell" }, ["csv", "jsonl"].map((f) => el("button", {
         type: "button", dataset: { export: f }, onclick: () => exportSession(s.id, f),
       }, f.toUpperCase())))));
@@ -309,7 +301,7 @@ function renderSessions() {
 /** The watched session's tablet link in full, to open or type on the tablet (the table shows
  *  its join code only); none once the session has ended, when the link stops working. */
 function showTabletLink(s) {
-  const url = s && !s.final ? s.tablet_url ?? "" : "";
+  const url = s && !s.final ? s.tablet_url : "";
   $("live-tablet").textContent = url || "\u2013";
   let host = "";
   try {
@@ -334,7 +326,7 @@ async function control(sessionId, command, button) {
     flash("sessions-error", "");
     if (command === "start" || command === "resume") watch(sessionId);
   } catch (err) {
-    flash("sessions-error", `${actionLabel(command)} failed: ${reason(err)}`);
+    flash("sessions-error", `${COMMAND[command]} failed: ${reason(err)}`);
   }
   try {
     await refresh(); // the buttons of the new status replace this one

@@ -1,5 +1,6 @@
 // Live view of one session on the dashboard: camera, state, advice, decisions, returns, trust.
-import { ReconnectingSocket, actionLabel, el, showImage, stateLabel, wsUrl } from "/static/common.js";
+import { ReconnectingSocket, el, showImage, wsUrl } from "/static/common.js";
+import { RULES } from "/pages/rules.js";
 
 const $ = (id) => document.getElementById(id);
 const SVG = "http://www.w3.org/2000/svg";
@@ -54,7 +55,7 @@ export class LiveView {
     this.count = 0;
     this.stateNames = new Map(); // from the server's session frame, then from state events
     this.optionNames = new Map();
-    this.boxes = []; // the protocol's box labels (session frame), as the tablet names them
+    this.labels = { actions: {}, states: {} }; // the server's words per name (session frame)
     this.activeStatuses = []; // the server's ACTIVE_STATUSES (session frame)
     this.plan = new Map(); // episode -> {advice, run_name, object_id} (session frame)
     this.advice = new Map(); // request_id -> advice payload
@@ -82,7 +83,7 @@ export class LiveView {
             retry === null ? `Closed (${ev?.code ?? "?"})` : `Reconnecting in ${Math.ceil(retry / 1000)} s`);
           if (retry !== null) this.serverLost(true);
         },
-        giveUp: (ev) => ev.code === 1008 || (ev.code >= 4000 && ev.code < 4999),
+        giveUp: (ev) => RULES.give_up_close_codes.includes(ev.code), // a refusal
       }, { pingMs: 15000 });
   }
 
@@ -153,22 +154,25 @@ export class LiveView {
     if (text) this.errorTimer = setTimeout(() => this.showError(""), ERROR_SHOWN_MS);
   }
 
+  /** An action in the server's words ("Go to the blue box", as on the tablet); its name where
+   *  the server has no words for it, ``action <id>`` while its name is not known. */
   name(action) {
-    return actionLabel(this.optionNames.get(action) ?? `action ${action}`, this.boxes);
+    const name = this.optionNames.get(action);
+    return name === undefined ? `action ${action}` : this.labels.actions[name] ?? name;
   }
 
-  /** A state by its name with the protocol's box labels ("HIGH, at the light box"), as the
-   *  options and advice name the boxes; ``s<id>`` while its name is not known. */
+  /** A state in the server's words ("HIGH, at the light box"), as the options name the
+   *  boxes; its name where the server has none (a gridworld cell), ``s<id>`` if unknown. */
   stateLabel(stateId) {
     const name = this.stateNames.get(stateId);
-    return name === undefined ? `s${stateId}` : stateLabel(name, this.boxes);
+    return name === undefined ? `s${stateId}` : this.labels.states[name] ?? name;
   }
 
   onFrame(f) {
     if (f.type === "error") {
       // The dashboard sends only pings: a refusal is the server's word on one frame (its code
       // decides; too_big also closes the socket, which reconnects by itself).
-      this.showError(`The server refused a frame (${f.code ?? "error"}): ${f.detail ?? ""}`);
+      this.showError(`The server refused a frame (${f.code}): ${f.detail}`);
       return;
     }
     if (f.type === "session") {
@@ -196,23 +200,21 @@ export class LiveView {
     this.count += 1;
     $("live-count").textContent = String(this.count);
     $("live").dataset.lastSeq = String(this.lastSeq);
-    const p = f.payload || {};
+    const p = f.payload;
     const handler = this[`on_${f.topic}`];
     if (handler) handler.call(this, p, f);
   }
 
   /** The server's names and plan of the session (first frame after the status). */
   onSession(f) {
-    (f.state_names || []).forEach((n, s) => this.stateNames.set(s, n));
-    (f.action_names || []).forEach((n, a) => this.optionNames.set(a, n));
-    this.boxes = f.boxes || [];
+    f.state_names.forEach((n, s) => this.stateNames.set(s, n));
+    f.action_names.forEach((n, a) => this.optionNames.set(a, n));
+    this.labels = f.labels;
     this.activeStatuses = f.active_statuses;
-    for (const e of f.episodes || []) this.plan.set(e.episode, e);
-    for (const h of f.holds || []) this.on_hold(h); // every hold, older than the replay too
-    if (f.status) {
-      this.setStatus(f.status);
-      this.onStatus?.(f.status);
-    }
+    for (const e of f.episodes) this.plan.set(e.episode, e);
+    for (const h of f.holds) this.on_hold(h); // every hold, older than the replay too
+    this.setStatus(f.status);
+    this.onStatus?.(f.status);
     this.schedule();
   }
 
@@ -221,7 +223,7 @@ export class LiveView {
     const ms = (x) => (typeof x !== "number" ? "\u2013"
       : `${x.toFixed(Math.abs(x) < 1 ? 3 : Math.abs(x) < 10 ? 2 : 1)} ms`);
     const card = $("live-timing");
-    card.dataset.timed = String(t.n_timed ?? 0);
+    card.dataset.timed = String(t.n_timed);
     $("timing-bound").textContent = t.n_timed
       ? `median ${ms(t.rt_bound_median_ms)}, p95 ${ms(t.rt_bound_p95_ms)} ` +
         `(${t.n_timed} of ${t.n_advice} advice timed)`
@@ -255,7 +257,7 @@ export class LiveView {
 
   on_state(p) {
     if (p.state_name) this.stateNames.set(p.state_id, p.state_name);
-    (p.actions || []).forEach((a, i) => p.action_names?.[i] && this.optionNames.set(a, p.action_names[i]));
+    p.action_names.forEach((n, i) => this.optionNames.set(p.actions[i], n)); // names: or none
     const planned = this.plan.get(p.episode);
     const run = planned?.run_name ?? p.phase;
     $("live-where").textContent = `Episode ${shown(p.episode)}, step ${shown(p.step)}` +
@@ -271,8 +273,8 @@ export class LiveView {
   }
 
   on_advice_request(p) {
-    (p.options || []).forEach((a, i) => p.option_names?.[i] && this.optionNames.set(a, p.option_names[i]));
-    $("live-options").textContent = (p.options || []).map((a) => this.name(a)).join(", ");
+    p.option_names.forEach((n, i) => this.optionNames.set(p.options[i], n)); // or none
+    $("live-options").textContent = p.options.map((a) => this.name(a)).join(", ");
     $("live-advice").textContent = "waiting for the participant\u2026";
     $("live-advice").dataset.phase = "waiting";
   }
@@ -336,7 +338,7 @@ export class LiveView {
 
   on_trust(p) {
     this.trust = this.trust.filter((t) => t.episode !== p.episode);
-    this.trust.push({ episode: p.episode, trust: p.trust || [] });
+    this.trust.push({ episode: p.episode, trust: p.trust });
     this.trust.sort((a, b) => a.episode - b.episode);
     this.schedule();
   }

@@ -26,14 +26,14 @@ function svg(tag, attrs = {}, ...children) {
 export function enrolmentChart(conditions) {
   const rowH = 26, L = 150, R = 150, W = 640, T = 6;
   const H = T + rowH * conditions.length + 22;
-  const most = Math.max(1, ...conditions.map((c) => Math.max(c.target ?? 0, c.cap ?? 0,
-    (c.completed ?? 0) + (c.active ?? 0))));
+  const most = Math.max(1, ...conditions.map((c) => Math.max(c.target, c.cap ?? 0,
+    c.completed + c.active)));
   const x = (n) => L + (W - L - R) * (n / most);
   const root = svg("svg", { viewBox: `0 0 ${W} ${H}`, width: W, role: "img",
     "aria-label": "Enrolment against target per condition", "data-conditions": conditions.length });
   conditions.forEach((c, i) => {
     const y = T + rowH * i;
-    const done = c.completed ?? 0, under = c.active ?? 0;
+    const done = c.completed, under = c.active;
     const words = `${c.name}: ${done} completed, ${under} under way, target ${c.target}` +
       (c.cap ? `, cap ${c.cap}` : "");
     const g = svg("g", { "data-condition": c.name, "data-completed": done, "data-active": under,
@@ -128,12 +128,12 @@ export class StudiesView {
       $("visits").replaceChildren();
       return;
     }
-    const v = study.visits || {};
+    const v = study.visits; // every visit status, 0 where none
     $("study-summary").textContent = `Version ${study.version} \u00b7 ethics reference ` +
       `${study.ethics_reference || "\u2013"} \u00b7 rule ${study.rule} \u00b7 visits: ` +
-      `${v.completed ?? 0} completed, ${(v.enrolled ?? 0) + (v.in_progress ?? 0)} under way, ` +
-      `${v.refused ?? 0} refused, ${v.abandoned ?? 0} abandoned, ${v.withdrawn ?? 0} withdrawn`;
-    $("study-chart").replaceChildren(enrolmentChart(study.conditions || []));
+      `${v.completed} completed, ${v.enrolled + v.in_progress} under way, ` +
+      `${v.refused} refused, ${v.abandoned} abandoned, ${v.withdrawn} withdrawn`;
+    $("study-chart").replaceChildren(enrolmentChart(study.conditions));
     const stations = this.stations();
     $("enrol-station-label").hidden = stations.length === 0;
     const select = $("enrol-station");
@@ -142,7 +142,7 @@ export class StudiesView {
     if (stations.some((s) => s.name === keep)) select.value = keep;
     // The newest visit first, as the sessions.
     const visits = [...this.visits].reverse();
-    const waiting = visits.filter((x) => (x.commands || []).includes("continue")).length;
+    const waiting = visits.filter((x) => x.commands.includes("continue")).length;
     $("study-details-summary").textContent = `Enrolment and visits: ${visits.length} ` +
       `visit${visits.length === 1 ? "" : "s"}` + (waiting ? `, ${waiting} waiting for you` : "");
     // Open once the study has visits (or one waits), unless the experimenter folded it.
@@ -151,13 +151,13 @@ export class StudiesView {
   }
 
   row(visit) {
-    const steps = visit.steps || [];
+    const steps = visit.steps;
     const session = visit.session;
     const current = visit.step;
     const stepText = current ? `${visit.step_index + 1}/${steps.length} ${current.title || current.id}` +
       ` (${visit.step_state})` : visit.status;
     return el("tr", { dataset: { visitId: String(visit.id), status: visit.status,
-      stepState: visit.step_state ?? "" } },
+      stepState: visit.step_state } },
       el("td", { class: "mono" }, visit.participant_code ?? "(deleted)",
         visit.participant_kind === "simulated" ? el("span", { class: "badge-simulated" },
           " simulated") : null),
@@ -169,10 +169,10 @@ export class StudiesView {
         el("ol", { class: "visit-steps", "aria-label": "Steps" }, steps.map((s) =>
           el("li", { dataset: { state: s.state } }, s.title || s.id))),
         session ? el("div", { class: "muted" }, `session ${session.id}: ${session.status}`) : null),
-      el("td", {}, el("span", { class: "mono join-code select-all", title: visit.visit_url ?? "" },
-        visit.visit_url ?? visit.join_code)),
+      el("td", {}, el("span", { class: "mono join-code select-all", title: visit.visit_url },
+        visit.visit_url)),
       el("td", {}, el("div", { class: "actions-cell" }, this.stationPicker(visit),
-        (visit.commands || []).map((c) =>
+        visit.commands.map((c) =>
         el("button", { type: "button", class: c === "continue" ? "primary" : (c === "abandon" ||
           c === "withdraw" ? "danger" : ""), dataset: { visitCommand: c },
         disabled: this.inFlight.has(`${visit.id}/${c}`),
@@ -184,7 +184,7 @@ export class StudiesView {
    *  the visit there, if it is free). */
   stationPicker(visit) {
     const stations = this.stations();
-    if (!stations.length || !(visit.commands || []).includes("continue")) return null;
+    if (!stations.length || !visit.commands.includes("continue")) return null;
     const names = stations.map((s) => s.name);
     if (visit.station && !names.includes(visit.station)) names.unshift(visit.station);
     const chosen = this.picked.get(visit.id) ?? visit.station; // kept across the 3-s refresh

@@ -31,7 +31,7 @@ from services.study_server.schemas import (
 )
 from storage import visits as vrepo
 from storage import withdrawal
-from storage.models import VISIT_STATUSES, Visit
+from storage.models import OPEN_STATUSES, VISIT_STATUSES, Visit
 
 log = logging.getLogger("services.study_server")
 router = APIRouter(tags=["studies"], dependencies=[Experimenter])
@@ -196,7 +196,7 @@ def _seed(v: Visit, db: DbDep) -> int:
 def _stop_run(db: DbDep, v: Visit, bridge: Any, roster: Any, request: Request,
               settings: Any) -> None:
     for s in vrepo.visit_sessions(db, visit_id=v.id):
-        if s.status in ("created", "running", "paused"):
+        if s.status in OPEN_STATUSES:
             try:
                 session_routes.control(s.id, "stop", db, bridge, roster, request, settings,
                                        None)

@@ -84,7 +84,7 @@ def tablet_page(join_code: str, db: DbDep, settings: SettingsDep,
         raise blocked
     if _live_session(db, join_code) is None:
         visit = request.query_params.get("visit") or ""
-        if re.fullmatch(r"[A-Za-z0-9]{8}", visit) and re.match(JOIN_CODE_PATTERN, join_code) \
+        if re.match(JOIN_CODE_PATTERN, visit) and re.match(JOIN_CODE_PATTERN, join_code) \
                 and repo.get_session_by_join_code(db, join_code=join_code) is not None:
             # A study visit's run that has ended (a reload after its end): back to the visit,
             # whose page shows its next step.
@@ -107,7 +107,8 @@ def shows(obj: SortObject) -> str:
 
 
 def tablet_rules(name: str, protocol_dir: FilePath | None) -> dict[str, Any]:
-    """The protocol's share of the tablet's ``hello``: texts, box labels, runs, time pressure."""
+    """The protocol's share of the tablet's ``hello``: texts, box labels, the words of its
+    actions (``labels``), runs, time pressure."""
     public = protocol_catalog.load(name, protocol_dir)
     proto = load_protocol_cached(name, protocol_dir)
     plan = proto.plan()
@@ -121,14 +122,15 @@ def tablet_rules(name: str, protocol_dir: FilePath | None) -> dict[str, Any]:
     return {"instructions": public.instructions, "feedback": public.feedback,
             "may_reject": public.may_reject,
             "boxes": [{"id": b.id, "label": b.label} for b in proto.boxes],
-            "runs": runs,
+            "labels": protocol_catalog.labels(proto), "runs": runs,
             "episodes": [shows(proto.object(p.object_id)) if p.object_id else "" for p in plan],
             "timeout_ms": proto.advice.timeout_ms, "countdown_ms": proto.advice.countdown_ms}
 
 
 #: The hello of a session whose protocol file is gone or broken: the tablet still works.
 NO_RULES: dict[str, Any] = {"instructions": "", "feedback": False, "may_reject": False,
-                            "boxes": [], "runs": [], "episodes": [], "timeout_ms": None,
+                            "boxes": [], "labels": {"actions": {}, "states": {}},
+                            "runs": [], "episodes": [], "timeout_ms": None,
                             "countdown_ms": None}
 
 

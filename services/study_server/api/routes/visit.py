@@ -5,6 +5,7 @@ its content, consent, questionnaire answers, a run's start (docs/STUDY_SERVER.md
 from __future__ import annotations
 
 import logging
+import re
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Request, status
@@ -29,7 +30,7 @@ from services.study_server.schemas import (
     RunBegin,
 )
 from storage import visits as vrepo
-from storage.models import Visit
+from storage.models import VISIT_FINAL, Visit
 
 log = logging.getLogger("services.study_server")
 router = APIRouter(tags=["visit (tablet)"])
@@ -58,7 +59,8 @@ def visit_page(join_code: str, db: DbDep, settings: SettingsDep,
     if blocked is not None:
         raise blocked
     page = settings.web_dir / "visit.html"
-    known = len(join_code) == 8 and vrepo.get_visit_by_join_code(db, join_code=join_code)
+    known = re.match(JOIN_CODE_PATTERN, join_code) and \
+        vrepo.get_visit_by_join_code(db, join_code=join_code)
     if not known:
         limiter.fail(addr)
     if not known or not page.is_file():
@@ -81,7 +83,7 @@ def get_view(join_code: CodePath, db: DbDep, request: Request,
 
 def _at(v: Visit, step_index: int, kind: str) -> dict[str, Any]:
     step = vsm.current_step(v)
-    if step is None or v.status in ("completed", "refused", "abandoned", "withdrawn") \
+    if step is None or v.status in VISIT_FINAL \
             or step["index"] != step_index or step["kind"] != kind:
         raise ApiError(status.HTTP_409_CONFLICT,
                        f"the visit is {v.status} at step {v.step_index}, not at {kind} step "
