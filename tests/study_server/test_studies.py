@@ -325,3 +325,55 @@ def test_ten_booths_enrolling_at_once_over_rest(server: ThreadServer) -> None:
         assert seen == list(range(seen[0], seen[0] + 10))
         for vid in ids:
             _ok(c.post(f"/api/visits/{vid}/abandon"))
+
+
+LAB_STUDY = """
+name: lab-study
+version: "1"
+title: A lab's own study
+ethics_reference: TEST-1
+consent: {version: "1", text: "I agree to take part."}
+steps:
+  - {id: consent, kind: consent}
+  - {id: part, kind: run, protocol: labsort}
+  - {id: end, kind: end}
+conditions:
+  - {name: only, target: 1}
+"""
+
+
+def test_a_run_of_a_lab_protocol_gets_that_files_variant(router: str, tmp_path: Any) -> None:
+    """A run step naming a protocol of the lab's directory, with no variant on its step or
+    condition: its session gets the variant that protocol file names (the file was looked
+    for among the packaged ones only, so Begin failed)."""
+    from pathlib import Path
+
+    from services import protocols
+    from services.study_server.config import ServerSettings
+    from tests.study_server.conftest import TOKEN, zsettings
+
+    lab = Path(tmp_path)
+    (lab / "protocols").mkdir()
+    (lab / "studies").mkdir()
+    ex1a = (Path(protocols.__file__).parent / "ex1a.yaml").read_text()
+    assert "default_variant: lunaa-cr\n" in ex1a
+    (lab / "protocols" / "labsort.yaml").write_text(ex1a.replace("name: ex1a", "name: labsort")
+                                                    .replace("default_variant: lunaa-cr",
+                                                             "default_variant: t-sc"))
+    (lab / "studies" / "lab-study.yaml").write_text(LAB_STUDY)
+    srv = ThreadServer(ServerSettings(db_url=f"sqlite:///{lab / 'lab.db'}", token=TOKEN,
+                                      zenoh=zsettings(router), protocol_dir=lab / "protocols",
+                                      study_dir=lab / "studies"))
+    try:
+        with httpx.Client(base_url=srv.url, headers={"Authorization": f"Bearer {TOKEN}"},
+                          timeout=10) as api, httpx.Client(base_url=srv.url, timeout=10) as tab:
+            v = _enrol(api, "lab-study")
+            path = f"/api/visit/{v['join_code']}"
+            _ok(tab.post(f"{path}/consent", json={"step_index": 0, "version": "1",
+                                                  "given": True}))
+            _ok(tab.post(f"{path}/run", json={"step_index": 1}))
+            sid = _ok(api.get(f"/api/visits/{v['id']}"))["session"]["id"]
+            s = _ok(api.get(f"/api/sessions/{sid}"))
+            assert (s["protocol"], s["variant"]) == ("labsort", "t-sc")
+    finally:
+        srv.stop()

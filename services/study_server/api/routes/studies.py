@@ -168,22 +168,21 @@ def continue_visit(visit_id: VisitIdPath, db: DbDep, request: Request, settings:
             v = vrepo.advance(db, visit=v, step=v.step_index,
                               next_kind=v.steps[v.step_index + 1]["kind"])
         else:  # interrupted: the stopped session stays recorded; a fresh one for the step
-            _new_run(db, v, step)
+            _new_run(db, v, step, settings.protocol_dir)
     except vrepo.StepConflict as err:
         raise ApiError(status.HTTP_409_CONFLICT, str(err), ApiErrorCode.STEP_CONFLICT) from None
     return vsm.public(db, _visit(db, visit_id), root_url(request, settings))
 
 
-def _new_run(db: DbDep, v: Visit, step: dict[str, Any]) -> Any:
-    variant = step.get("variant") or _default_variant(step["protocol"])
-    return vrepo.run_session(db, visit=v, step=v.step_index, protocol=step["protocol"],
-                             variant=variant, seed=_seed(v, db))
-
-
-def _default_variant(protocol: str) -> str:
+def _new_run(db: DbDep, v: Visit, step: dict[str, Any], protocol_dir: Any) -> Any:
+    """The step's session (made now, or the one made before and not stopped), its variant the
+    condition's or the step's, else its protocol file's (the lab's directory first)."""
     from services.protocols import load_protocol_cached
 
-    return load_protocol_cached(protocol).default_variant
+    variant = step.get("variant") or load_protocol_cached(step["protocol"],
+                                                          protocol_dir).default_variant
+    return vrepo.run_session(db, visit=v, step=v.step_index, protocol=step["protocol"],
+                             variant=variant, seed=_seed(v, db))
 
 
 def _seed(v: Visit, db: DbDep) -> int:

@@ -150,7 +150,7 @@ def begin_run(join_code: CodePath, body: RunBegin, db: DbDep, request: Request,
     v = _by_code(db, request, join_code)
     step = _at(v, body.step_index, "run")
     try:
-        s = _new_run(db, v, step)
+        s = _new_run(db, v, step, settings.protocol_dir)
     except vrepo.StepConflict as err:
         raise ApiError(status.HTTP_409_CONFLICT, str(err), ApiErrorCode.STEP_CONFLICT) from None
     if s.status == "created":
