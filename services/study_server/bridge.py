@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import zenoh
 
 from services.common import bus
-from services.common.keys import SessionKey, Topic, topic_wildcard
+from services.common.keys import SessionKey, Topic, is_play, topic_wildcard
 from services.common.messages import Advice, CameraFrame, Control, Message, encode_camera
 from services.common.outbox import stamp
 
@@ -35,6 +35,10 @@ if TYPE_CHECKING:
     from storage.recorder import Recorder
 
 log = logging.getLogger("services.study_server")
+#: Sessions whose latest camera frame the bridge keeps for a page that (re)connects: the most
+#: recently pictured ones. A session's frame goes at its stop or finish; this bounds what is left
+#: by sessions that never stop here (deleted, or not in the database).
+LATEST_CAMERA_KEPT = 1024
 
 #: One committed event as handed to clients: (seq, topic, payload).
 Committed = tuple[int, str, dict[str, Any]]
@@ -120,7 +124,8 @@ class Listener:
 def _payload(raw: Any) -> dict[str, Any]:
     if isinstance(raw, (bytes, bytearray, str)):
         raw = json.loads(raw)
-    return dict(raw) if isinstance(raw, dict) else {"value": raw}
+    # the recorder's payloads are fresh dicts, read and never changed by the listeners
+    return raw if isinstance(raw, dict) else {"value": raw}
 
 
 class Bridge:
@@ -148,7 +153,11 @@ class Bridge:
         self.protocol_dir = protocol_dir
         self._last_episode: dict[str, int | None] = {}
         self._latest_camera: dict[str, Camera] = {}
-        """Session -> its latest camera frame, for a page that connects (or reconnects) later."""
+        """Session -> its latest camera frame, for a page that connects (or reconnects) later;
+        least recently pictured first, at most :data:`LATEST_CAMERA_KEPT`, never a play's."""
+        self._handoff: list[tuple[str, Item]] = []
+        """Items for the event loop's listeners, from the Zenoh and recorder threads, in order."""
+        self._handoff_scheduled = False
         self._db_worker = ThreadPoolExecutor(1, thread_name_prefix="study-server-status")
         self.roster: Roster | None = None
         """The live stations and learners (:class:`stations.Roster`), from :meth:`start` on."""
@@ -314,33 +323,73 @@ class Bridge:
             elif topic == Topic.CONTROL and isinstance(p, dict) and p.get("command") == "stop":
                 with self._lock:
                     self._latest_camera.pop(session_id, None)
-        loop = self._loop
-        if loop is not None and self._targets(session_id):
+        if self._loop is not None and self._targets(session_id):
             batch = [(int(seq), str(topic), _payload(p)) for seq, topic, p in events]
-            loop.call_soon_threadsafe(self._dispatch, session_id, Events(batch))
-        if episodes:  # after the events' dispatch, so pages get the last episode before
-            # the status "finished" (its feedback would otherwise race the end screen)
+            self._to_loop(session_id, Events(batch))
+        if episodes and self._may_finish(session_id, max(episodes)):
+            # after the events' dispatch, so pages get the last episode before the status
+            # "finished" (its feedback would otherwise race the end screen)
             self._db_worker.submit(self._finish_if_done, session_id, max(episodes))
 
-    def _on_camera(self, key: SessionKey, msg: Message) -> None:
+    def _may_finish(self, session_id: str, episode: int) -> bool:
+        """False when the session's last episode is known (cached by the finish rule) and
+        ``episode`` is before it: the rule would only read the session to say not yet (a query
+        per episode on the status worker, 4-8 % of the server's CPU at 50 tablets)."""
+        with self._lock:
+            if session_id not in self._last_episode:
+                return True
+            end = self._last_episode[session_id]
+        return end is not None and episode >= end
+
+    def _to_loop(self, session_id: str, item: Item) -> None:
+        """Hand ``item`` to the event loop's listeners of ``session_id``, after every item
+        handed before it (from any thread). One wake-up of the loop takes all that came
+        meanwhile: at 50 tablets a commit, a camera frame or an advice request each woke it."""
         loop = self._loop
-        if loop is None or not isinstance(msg, CameraFrame):
+        if loop is None:
             return
+        with self._lock:
+            self._handoff.append((session_id, item))
+            if self._handoff_scheduled:
+                return
+            self._handoff_scheduled = True
+        try:
+            loop.call_soon_threadsafe(self._drain_handoff)
+        except RuntimeError:  # the loop is closed: the server is stopping
+            with self._lock:
+                self._handoff.clear()
+                self._handoff_scheduled = False
+
+    def _drain_handoff(self) -> None:
+        with self._lock:
+            items, self._handoff = self._handoff, []
+            self._handoff_scheduled = False
+        for session_id, item in items:
+            self._dispatch(session_id, item)
+
+    def _on_camera(self, key: SessionKey, msg: Message) -> None:
+        if self._loop is None or not isinstance(msg, CameraFrame):
+            return
+        sid = key.session_id
         # forwarded as it came: no base64, no JSON around the image (docs/PROTOCOL.md §3)
         frame = Camera(encode_camera(msg), msg.episode, msg.step, msg.motion)
         with self._lock:
-            self._latest_camera[key.session_id] = frame
-            if key.session_id not in self._listeners:
+            if not is_play(sid):  # a play's pages are the dashboard's live view: no tablet
+                # reconnects to it, and nothing stops it here (the recorder skips plays)
+                kept = self._latest_camera
+                kept.pop(sid, None)  # to the end: the least recently pictured goes first
+                kept[sid] = frame
+                if len(kept) > LATEST_CAMERA_KEPT:
+                    del kept[next(iter(kept))]
+            if sid not in self._listeners:
                 return
-        loop.call_soon_threadsafe(self._dispatch, key.session_id, frame)
+        self._to_loop(sid, frame)
 
     def _on_request(self, key: SessionKey, msg: Message) -> None:
-        loop = self._loop
-        if loop is None or not self._targets(key.session_id):
+        if self._loop is None or not self._targets(key.session_id):
             return
         payload = msg.model_dump(mode="json", by_alias=True)
-        loop.call_soon_threadsafe(self._dispatch, key.session_id,
-                                  Live(Topic.ADVICE_REQUEST.value, payload))
+        self._to_loop(key.session_id, Live(Topic.ADVICE_REQUEST.value, payload))
 
     # --- the end of a session -----------------------------------------------------------------
     def _finish_if_done(self, session_id: str, episode: int) -> None:
@@ -362,9 +411,8 @@ class Bridge:
             log.exception("could not mark session %s finished", session_id)
             return
         log.info("session %s finished (episode %d was the protocol's last)", session_id, episode)
-        loop = self._loop
-        if loop is not None:  # before the stop: the pages hear of finished first, and keep it
-            loop.call_soon_threadsafe(self._dispatch, session_id, StatusChange("finished"))
+        # before the stop: the pages hear of finished first, and keep it
+        self._to_loop(session_id, StatusChange("finished"))
         try:  # every service frees what it holds for the session, as after an experimenter's stop
             sent = self.publish(Control(session_id=session_id, command="stop", station=station,
                                         learner=learner))
