@@ -132,15 +132,13 @@ def software() -> dict[str, Any]:
 def protocol_source(name: str, directory: Any = None) -> tuple[str, str] | None:
     """The text of protocol ``name`` as the loaders find it now (a lab's file first, then the
     built-in one) and where it is; None for an unknown name."""
-    from services.protocols.models import _lab_files, _packaged
+    from services.protocols.models import protocol_location
 
-    lab = _lab_files(directory)
-    if name in lab:
-        return lab[name].read_text(encoding="utf-8"), str(lab[name])
-    packaged = _packaged()
-    if name in packaged:
-        return packaged[name].read_text(encoding="utf-8"), f"built-in {name}.yaml"
-    return None
+    found = protocol_location(name, directory)
+    if found is None:
+        return None
+    where, built_in = found
+    return where.read_text(encoding="utf-8"), f"built-in {name}.yaml" if built_in else str(where)
 
 
 def _schema(table: str, columns: Mapping[str, str], rows: list[dict[str, Any]]

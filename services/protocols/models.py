@@ -408,6 +408,17 @@ def _packaged() -> dict[str, Any]:
     return packaged(PACKAGE)
 
 
+def protocol_location(name: str, directory: str | os.PathLike[str] | None = None
+                      ) -> tuple[Any, bool] | None:
+    """Where protocol ``name`` is read from and whether it is a built-in one: a lab
+    directory's file first (a Path), else the packaged file; None for an unknown name."""
+    lab = _lab_files(directory)
+    if name in lab:
+        return lab[name], False
+    where = _packaged().get(name)
+    return None if where is None else (where, True)
+
+
 def list_protocols(directory: str | os.PathLike[str] | None = None) -> list[str]:
     """Names of every protocol: the built-in ones and the lab's (a lab file may replace one)."""
     return sorted(set(_packaged()) | set(_lab_files(directory)))
@@ -431,13 +442,10 @@ def load_protocol_named(name: str, directory: str | os.PathLike[str] | None = No
     if not NAME.match(text):
         raise UnknownProtocol(text[:64] or "<empty>",
                               [("", "not a protocol name (lower-case letters, digits, '_', '-')")])
-    lab = _lab_files(directory)
-    if text in lab:
-        return load_protocol_file(lab[text])
-    packaged = _packaged()
-    if text in packaged:
-        where = packaged[text]
-        if isinstance(where, Path):  # an installed package: a file, cached like a lab's
+    found = protocol_location(text, directory)
+    if found is not None:
+        where, _built_in = found
+        if isinstance(where, Path):  # a lab's file, or an installed package's: cached
             return load_protocol_file(where)
         return parse_protocol(where.read_text(encoding="utf-8"), f"{text}.yaml", name=text)
     raise UnknownProtocol(text or "<empty>", [("", "unknown protocol; known: "

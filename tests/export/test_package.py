@@ -273,3 +273,19 @@ def test_package_of_simulated_visits_through_the_real_stack(tmp_path: Path) -> N
     assert flow["abandoned"] == statuses.get("abandoned", 0)
     assert {"protocol-ex1a", "protocol-ex1b", "protocol-ex2"} <= {r["name"] for r in
                                                                   desc["resources"]}
+
+
+def test_protocol_source_finds_a_labs_file_first(tmp_path: Path) -> None:
+    """The protocol text a package keeps is the one the loaders read: a lab directory's file
+    first, else the built-in one (protocols.models.protocol_location, the loaders' lookup)."""
+    from services.export.package import protocol_source
+    from services.protocols import load_protocol
+
+    builtin = protocol_source("ex1a")
+    assert builtin is not None and builtin[1] == "built-in ex1a.yaml"
+    mine = builtin[0].replace('title: "Ex.1A', 'title: "Lab Ex.1A', 1)
+    assert mine != builtin[0]
+    (tmp_path / "ex1a.yaml").write_text(mine)
+    assert protocol_source("ex1a", tmp_path) == (mine, str(tmp_path / "ex1a.yaml"))
+    assert load_protocol("ex1a", tmp_path).title.startswith("Lab Ex.1A")  # the file read
+    assert protocol_source("no-such", tmp_path) is None
