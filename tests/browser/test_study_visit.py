@@ -73,7 +73,8 @@ def wait_state(page: Any, *states: str, timeout_ms: float = 30_000) -> str:
 
 
 def pick(names: list[str]) -> str:
-    """Advice from the options alone (fast: no look-up of the state); every episode ends."""
+    """Advice from the options alone (when the request's state is not known): every episode
+    ends, though a wrong box makes Ex.2's robot reject it and ask again."""
     for want in ("GRASP", "DROP"):
         if want in names:
             return want
@@ -81,30 +82,65 @@ def pick(names: list[str]) -> str:
     return boxes[0] if boxes else names[0]
 
 
-def play_run(page: Any) -> int:
-    """On the run's session page: tap until it is over and the page is back at the visit
-    (the page goes there by itself, at any moment once the run has ended)."""
+#: The options on screen ({rid, names}), {over: true} once the session is over, else false.
+OPTIONS = f"""() => {{
+  const phase = {PHASE};
+  if (phase === 'over') return {{over: true}};
+  if (phase !== 'choosing') return false;
+  const box = document.getElementById('options');
+  return {{rid: box.dataset.requestId,
+           names: [...box.querySelectorAll('button.option')].map((b) => b.dataset.action)}};
+}}"""
+
+
+def begin_and_play_run(page: Any, protocol: str) -> int:
+    """Tap Begin, then on the run's session page tap the right advice (the state of each
+    request from the frames the page's socket receives, the protocol's optimal action) until
+    the run is over and the page is back at the visit (it goes there by itself, at any moment
+    once the run has ended); the taps."""
     from playwright.sync_api import Error as PlaywrightError
 
-    page.wait_for_url("**/tablet/**", timeout=20_000)
-    taps = 0
-    while "/visit/" not in page.url:
-        try:
-            page.wait_for_function(f"['choosing', 'over'].includes({PHASE})", timeout=60_000)
-            if page.evaluate(PHASE) == "over":
+    from services.protocols import load_protocol
+    from services.simulate.tablet import SortingOracle
+
+    optimal = SortingOracle(load_protocol(protocol)).action_name
+    states: dict[str, str | None] = {}
+
+    def on_frame(payload: str | bytes) -> None:
+        if isinstance(payload, str) and '"advice_request"' in payload:
+            frame = json.loads(payload)
+            if frame.get("type") == "advice_request":
+                states[str(frame["request_id"])] = frame.get("state_name")
+
+    def on_socket(ws: Any) -> None:
+        ws.on("framereceived", on_frame)
+
+    page.on("websocket", on_socket)
+    try:
+        page.locator("#run-begin").tap()
+        page.wait_for_url("**/tablet/**", timeout=20_000)
+        taps = 0
+        while "/visit/" not in page.url:
+            try:
+                shown = page.wait_for_function(OPTIONS, timeout=60_000).json_value()
+                if shown.get("over"):
+                    break
+                rid, names = str(shown["rid"]), list(shown["names"])
+                if rid not in states:  # its frame's event not handled yet
+                    page.wait_for_timeout(50)
+                want = optimal(states.get(rid))
+                choice = want if want in names else pick(names)
+                page.locator(f"#options button[data-action='{choice}']").tap()
+                taps += 1
+                page.wait_for_function(f"{PHASE} !== 'choosing' || document.getElementById("
+                                       f"'options').dataset.requestId !== '{rid}'")
+            except PlaywrightError as err:  # the page navigated away under the call
+                if "context was destroyed" not in str(err) and "/visit/" not in page.url:
+                    raise
                 break
-            rid = str(page.get_attribute("#options", "data-request-id"))
-            names = [str(b.get_attribute("data-action"))
-                     for b in page.locator("#options button.option").all()]
-            page.locator(f"#options button[data-action='{pick(names)}']").tap()
-            taps += 1
-            page.wait_for_function(f"{PHASE} !== 'choosing' || document.getElementById("
-                                   f"'options').dataset.requestId !== '{rid}'")
-        except PlaywrightError as err:  # the page navigated away under the call
-            if "context was destroyed" not in str(err) and "/visit/" not in page.url:
-                raise
-            break
-    page.wait_for_url("**/visit/**", timeout=20_000)  # handed back to the visit
+        page.wait_for_url("**/visit/**", timeout=20_000)  # handed back to the visit
+    finally:
+        page.remove_listener("websocket", on_socket)
     return taps
 
 
@@ -162,13 +198,12 @@ def test_a_whole_lunaa_2022_visit_on_the_tablet(stack: Stack, browser: Any) -> N
 
     # The three runs, each with its instructions and Begin, then today's session page.
     played = []
-    for title in ("Part 1", "Part 2", "Part 3"):
+    for title, protocol in (("Part 1", "ex1a"), ("Part 2", "ex1b"), ("Part 3", "ex2")):
         wait_state(tab, "ready")
         assert tab.inner_text("#step-title").strip() == title
         assert tab.inner_text("#step-body").strip(), "the run's instructions"
         assert small_targets(tab) == []
-        tab.locator("#run-begin").tap()
-        played.append(play_run(tab))
+        played.append(begin_and_play_run(tab, protocol))
     assert all(n > 0 for n in played), played
 
     # The end.
@@ -260,8 +295,8 @@ def test_a_break_waits_for_the_experimenters_continue(stack: Stack, browser: Any
         tab.locator("#questionnaire-submit").tap()
         tab.wait_for_function("(s) => document.getElementById('progress').textContent !== s",
                               arg=step)
-    tab.locator("#run-begin").tap()
-    play_run(tab)
+    first = stack.api("GET", f"/api/visits/{vid}")["step"]["protocol"]
+    begin_and_play_run(tab, first)
     while (state := wait_state(tab, "waiting", "questionnaire")) == "questionnaire":
         for box in tab.locator("fieldset.q-item").all():
             first = box.locator("label.q-choice").first
