@@ -1,7 +1,14 @@
-"""`lunaa simulate --study variant-comparison --participants 24 --dropout 0.25` through the
+"""`lunaa simulate --study variant-comparison --participants 12 --dropout 0.25` through the
 real stack (router, learner, robot_sim on the logic simulation at pace 0, cue_fusion, study
 server) into a SQLite file: the completed visits per condition differ by at most one, and the
-assignment audit explains every visit."""
+assignment audit explains every visit.
+
+Twelve visits with seed 1 are enough for the balance to be able to fail:
+the seed's draws abandon 4 of the 12 visits, and were an abandoned visit to keep its slot
+(not freed), the completed visits would end 3, 2, 1, 2 per condition (a difference of 2).
+Checked with the rule itself (services/studies/assignment.assign, abandoned visits counted as
+under way) and once through this test with that change made in assignment.counts: it failed at
+``report["difference"] <= 1``. 24 visits took twice as long (132 s of a 21-minute suite run)."""
 
 from __future__ import annotations
 
@@ -27,20 +34,20 @@ def rows(db: Path, sql: str) -> list[tuple[Any, ...]]:
         con.close()
 
 
-@pytest.mark.timeout(1500)  # 24 whole visits, one after the other: minutes, not seconds
-def test_24_simulated_visits_with_dropouts_end_balanced_and_explained(tmp_path: Path) -> None:
+@pytest.mark.timeout(900)  # 12 whole visits, one after the other: a minute, not seconds
+def test_12_simulated_visits_with_dropouts_end_balanced_and_explained(tmp_path: Path) -> None:
     db, out = tmp_path / "pilot.db", tmp_path / "sim.json"
     r = subprocess.run([sys.executable, "-m", "services.cli", "simulate", "--study",
-                        "variant-comparison", "--participants", "24", "--dropout", "0.25",
+                        "variant-comparison", "--participants", "12", "--dropout", "0.25",
                         "--speed", "instant", "--seed", "1", "--db", str(db), "--json", str(out),
                         "--log-dir", str(tmp_path / "logs")],
-                       cwd=ROOT, capture_output=True, text=True, timeout=1500)
+                       cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     report = json.loads(out.read_text())
     assert report["unexplained"] == [] and report["difference"] <= 1
     assert "audit explains every visit" in r.stdout
     visits = rows(db, "SELECT id, condition, status FROM visits ORDER BY id")
-    assert len(visits) == 24
+    assert len(visits) == 12
     status = Counter(s for _i, _c, s in visits)
     assert set(status) <= {"completed", "abandoned"} and status["abandoned"] >= 1
     done = Counter(c for _i, c, s in visits if s == "completed")
