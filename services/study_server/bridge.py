@@ -335,11 +335,10 @@ class Bridge:
         """False when the session's last episode is known (cached by the finish rule) and
         ``episode`` is before it: the rule would only read the session to say not yet (a query
         per episode on the status worker, 4-8 % of the server's CPU at 50 tablets)."""
+        from services.study_server import sessions
+
         with self._lock:
-            if session_id not in self._last_episode:
-                return True
-            end = self._last_episode[session_id]
-        return end is not None and episode >= end
+            return sessions.may_finish(self._last_episode, session_id, episode)
 
     def _to_loop(self, session_id: str, item: Item) -> None:
         """Hand ``item`` to the event loop's listeners of ``session_id``, after every item

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
+from collections.abc import Mapping
 from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal, Protocol
@@ -180,6 +181,16 @@ def last_episode(db: Session, session_id: str, protocol_dir: Any) -> int | None:
     return max(indices) if indices else None
 
 
+def may_finish(last: Mapping[str, int | None], session_id: str, episode: int) -> bool:
+    """Whether ``episode`` may end the session by the finish rule, before any query: not
+    when its last episode is known (``last``, :func:`finish_if_done`'s cache) and ``episode``
+    is before it, or it has none. A session not in ``last`` yet may."""
+    if session_id not in last:
+        return True
+    end = last[session_id]
+    return end is not None and episode >= end
+
+
 def finish_if_done(db: Session, session_id: str, episode: int, last: dict[str, int | None],
                    protocol_dir: Any) -> Finished | None:
     """The finish rule: mark the session ``finished`` once ``episode`` (committed) is its
@@ -192,8 +203,7 @@ def finish_if_done(db: Session, session_id: str, episode: int, last: dict[str, i
     if s is None or s.status not in ACTIVE_STATUSES:
         last.pop(session_id, None)  # a late episode: nothing to keep
         return None
-    end = last[session_id]
-    if end is None or episode < end:
+    if not may_finish(last, session_id, episode):
         return None
     s = repo.set_status(db, session_id=session_id, status="finished")
     return Finished(session_id, s.station, s.learner)
