@@ -174,11 +174,13 @@ def main() -> int:
         print(f"{args.tablets} tablets, {args.protocol}, think {args.think_s:g} s +- 30 %, "
               f"{args.seconds:g} s; logs and database in {log_dir}", flush=True)
         cpu0 = {n: cpu_seconds(p.pid) for n, p in procs.items()}
+        own0 = cpu_seconds(os.getpid())
         t0 = time.monotonic()
         ack_ms, rtt_ms, errors = asyncio.run(run_tablets(url, codes, args.think_s,
                                                          args.seconds))
         elapsed = time.monotonic() - t0
         cpu = {n: cpu_seconds(p.pid) - cpu0[n] for n, p in procs.items()}
+        own = cpu_seconds(os.getpid()) - own0
         n_events = sum(api.get(f"/api/sessions/{sid}").json()["last_seq"] for sid in sessions)
         print(f"advice -> ack (committed)      {percentiles(ack_ms)}")
         print(f"advice -> next options         {percentiles(rtt_ms)}")
@@ -187,6 +189,8 @@ def main() -> int:
         n = max(1, len(rtt_ms))
         print("CPU per advice round           " + "  ".join(
             f"{name} {cpu[name] / n * 1e3:.2f} ms" for name in cpu))
+        print(f"CPU per round, this bench      {own / n * 1e3:.2f} ms (router and tablets); "
+              f"all: {(own + sum(cpu.values())) / elapsed:.2f} CPUs busy of {os.cpu_count()}")
         print(f"load average (1 min)           {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
         print(f"error frames                   {len(errors)}"
               + (f" (first: {errors[0]})" if errors else ""))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import queue
 import signal
@@ -551,7 +552,7 @@ class Recorder:
                               "producer": i.producer, "producer_seq": i.producer_seq,
                               "image": i.image}
                              for seq, i in zip(seqs[sid], group, strict=True)]
-                if repo.insert_events(conn, live, live_only=True) < len(live):
+                if _insert_live(conn, live) < len(live):
                     self._raise_ended(conn, {r["session_id"] for r in live})
                 repo.insert_events(conn, after_end, live_only=False)
                 db.commit()
@@ -629,6 +630,29 @@ AFTER_END = (Topic.CONTROL.value, Topic.TRUST.value)
 def _after_end(item: _Item) -> bool:
     """Whether a stopped or finished session still takes ``item`` (see :data:`AFTER_END`)."""
     return item.topic in AFTER_END
+
+
+_LIVE_SQL: dict[str, tuple[str, tuple[str, ...]]] = {}
+"""Dialect name -> the SQL of :data:`repo._INSERT_LIVE_EVENTS` and its parameters' order."""
+
+
+def _insert_live(conn: Any, rows: list[dict[str, Any]]) -> int:
+    """:func:`repo.insert_events` (``live_only``) for the writer's rows: on SQLite its
+    statement, compiled once, goes to the driver with the rows as tuples and each payload
+    serialised as SQLAlchemy's JSON type does (``json.dumps``), without SQLAlchemy's per-row
+    bind processing (14 % of the server's Python time at 50 tablets); elsewhere as it is."""
+    if not rows:
+        return 0
+    if conn.dialect.name != "sqlite":
+        return repo.insert_events(conn, rows, live_only=True)
+    compiled = _LIVE_SQL.get("sqlite")
+    if compiled is None:
+        c = repo._INSERT_LIVE_EVENTS.compile(dialect=conn.dialect)
+        compiled = _LIVE_SQL["sqlite"] = (c.string, tuple(c.positiontup or ()))
+    sql, order = compiled
+    dumps = conn.dialect._json_serializer or json.dumps
+    params = [tuple(dumps(r[k]) if k == "payload" else r[k] for k in order) for r in rows]
+    return int(conn.exec_driver_sql(sql, params).rowcount)
 
 
 def _by_session(items: list[_Item]) -> dict[str, list[_Item]]:

@@ -158,6 +158,8 @@ class Bridge:
         self._handoff: list[tuple[str, Item]] = []
         """Items for the event loop's listeners, from the Zenoh and recorder threads, in order."""
         self._handoff_scheduled = False
+        self._handoff_lock = threading.Lock()
+        """Guards the two above only (not :attr:`_lock`, which the listeners' lookups take)."""
         self._db_worker = ThreadPoolExecutor(1, thread_name_prefix="study-server-status")
         self.roster: Roster | None = None
         """The live stations and learners (:class:`stations.Roster`), from :meth:`start` on."""
@@ -347,7 +349,7 @@ class Bridge:
         loop = self._loop
         if loop is None:
             return
-        with self._lock:
+        with self._handoff_lock:
             self._handoff.append((session_id, item))
             if self._handoff_scheduled:
                 return
@@ -355,12 +357,12 @@ class Bridge:
         try:
             loop.call_soon_threadsafe(self._drain_handoff)
         except RuntimeError:  # the loop is closed: the server is stopping
-            with self._lock:
+            with self._handoff_lock:
                 self._handoff.clear()
                 self._handoff_scheduled = False
 
     def _drain_handoff(self) -> None:
-        with self._lock:
+        with self._handoff_lock:
             items, self._handoff = self._handoff, []
             self._handoff_scheduled = False
         for session_id, item in items:
