@@ -23,6 +23,8 @@ from __future__ import annotations
 import argparse
 import base64
 import datetime
+import functools
+import importlib
 import ipaddress
 import json
 import os
@@ -33,13 +35,15 @@ from typing import Any
 
 from services.cli import UsageError
 from services.common.keys import (
-    ADVICE_TOPICS_WILDCARD,
-    ALL_SESSIONS_WILDCARD,
     PLAY_PREFIX,
     PLAYS_CHUNK,
     ROOT,
+    SERVICES_CHUNK,
+    STATIONS_CHUNK,
     TOPICS,
     Topic,
+    liveliness_wildcard,
+    resend_key_expr,
     topic_wildcard,
 )
 
@@ -52,45 +56,67 @@ TOOL_ROLES: tuple[str, ...] = ("play", "simulate")
 ROLES: tuple[str, ...] = SERVICE_ROLES + TOOL_ROLES
 #: The session ids ``lunaa play`` publishes into start with this (``play-3f9c...``).
 REPLAY_PREFIX = PLAY_PREFIX
-#: What each role may put: the "who speaks" table of docs/PROTOCOL.md §2 (the tablet's advice
-#: and the experimenter's control go out through the study server; cue_fusion also publishes
-#: the face frames of its OpenFace tail, for the recorder).
-PUTS: dict[str, tuple[str, ...]] = {
-    "learner": ("advice_request", "action", "trust", "hold"),
-    "robot_sim": ("state", "transition", "episode", "camera", "hold"),
-    "cue_fusion": ("certainty", "face_aus"),
-    "study_server": ("control", "advice", "ack"),
-}
+#: The services whose node module declares what it subscribes to (``SUBSCRIBES``, key
+#: expressions built from keys.py) and the topics it puts (``PUBLISHES``): the ACL is made from
+#: these declarations (:func:`subscribes`, :func:`puts`), and tests/test_acl.py runs each node
+#: and checks that it subscribes to nothing it does not declare. Imported when the ACL is made,
+#: not with this module (every ``lunaa`` command imports it).
+NODE_MODULES: dict[str, str] = {"learner": "services.learner.node",
+                                "robot_sim": "services.robot_sim.node",
+                                "cue_fusion": "services.cue_fusion.node"}
+#: The study server's puts (the tablet's advice and the experimenter's control go out through
+#: it; its recorder acknowledges) and subscriptions (everything: the recorder, the pages).
+SERVER_PUTS: tuple[str, ...] = (Topic.CONTROL.value, Topic.ADVICE.value, Topic.ACK.value)
+SERVER_SUBSCRIBES: tuple[str, ...] = (f"{ROOT}/**",)
 #: The key expressions each command may put: ``lunaa play`` republishes every recorded topic,
 #: but only into replay sessions (``lunaa/v1/play-$*/...``), so its credential can never speak
 #: into a live session; ``lunaa simulate``'s synthetic faces stand in for the OpenFace adapter,
 #: ``face_aus`` only. Neither subscribes to anything; ``play`` holds its play's token
 #: (``lunaa/v1/plays/...``) while it plays.
 TOOL_PUTS: dict[str, tuple[str, ...]] = {
-    "play": tuple(f"lunaa/v1/{REPLAY_PREFIX}$*/{t}" for t in TOPICS
+    "play": tuple(topic_wildcard(t, session=f"{PLAY_PREFIX}$*") for t in TOPICS
                   if t not in (Topic.TABLES, Topic.ACK)),  # acks are not recorded
-    "simulate": ("lunaa/v1/*/face_aus",),
+    "simulate": (topic_wildcard(Topic.FACE_AUS),),
 }
 #: The roles that keep what they send until the recorder acknowledges it and send it again on
 #: ``lunaa/v1/resend/<session>/<topic>`` (services/common/outbox.py): their puts there too.
-RESENDERS = ("learner", "robot_sim", "cue_fusion")
-#: What each role may subscribe to (key expressions as the services declare them): the
-#: learner's worker takes every topic of every session, robot_sim its actions and control,
-#: cue_fusion advice and its requests, control and face frames; the recorder everything.
-#: Built from keys.py; each service's own ``SUBSCRIBES`` (its node module) must equal its
-#: entry (tests/test_acl.py), so a service that subscribes to more fails the test, not the lab.
-SUBSCRIBES: dict[str, tuple[str, ...]] = {
-    "learner": (ALL_SESSIONS_WILDCARD,),
-    "robot_sim": (topic_wildcard(Topic.ACTION), topic_wildcard(Topic.CONTROL),
-                  topic_wildcard(Topic.ACK)),
-    "cue_fusion": (ADVICE_TOPICS_WILDCARD, topic_wildcard(Topic.CONTROL),
-                   topic_wildcard(Topic.FACE_AUS), topic_wildcard(Topic.ACK)),
-    "study_server": (f"{ROOT}/**",),
-}
+RESENDERS = tuple(NODE_MODULES)
+
+
+@functools.cache
+def _node(role: str) -> Any:
+    return importlib.import_module(NODE_MODULES[role])
+
+
+def puts() -> dict[str, tuple[str, ...]]:
+    """What each service role may put (topics): the "who speaks" table of docs/PROTOCOL.md §2,
+    from the nodes' own ``PUBLISHES`` (a test checks the two agree)."""
+    out = {role: tuple(str(t) for t in _node(role).PUBLISHES) for role in NODE_MODULES}
+    return {**out, "study_server": SERVER_PUTS}
+
+
+def subscribes() -> dict[str, tuple[str, ...]]:
+    """What each service role may subscribe to: the key expressions its node declares
+    (``SUBSCRIBES``): the learner's worker takes every topic of every session, robot_sim its
+    actions and control, cue_fusion advice and its requests, control and face frames, each its
+    own acks (``lunaa/v1/*/ack/<service>.$*``); the study server everything."""
+    out = {role: tuple(_node(role).SUBSCRIBES) for role in NODE_MODULES}
+    return {**out, "study_server": SERVER_SUBSCRIBES}
+
+
+def __getattr__(name: str) -> Any:
+    """``PUTS`` and ``SUBSCRIBES``, made from the nodes' declarations when first asked for."""
+    if name == "PUTS":
+        return puts()
+    if name == "SUBSCRIBES":
+        return subscribes()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 #: Liveliness families: service tokens, station tokens (docs/PROTOCOL.md §5) and running
 #: plays' tokens (``lunaa play``; the study server lists the plays from them).
-PLAY_TOKENS = f"lunaa/v1/{PLAYS_CHUNK}/**"
-LIVELINESS = ("lunaa/v1/services/**", "lunaa/v1/stations/**", PLAY_TOKENS)
+PLAY_TOKENS = f"{ROOT}/{PLAYS_CHUNK}/**"
+LIVELINESS = (f"{ROOT}/{SERVICES_CHUNK}/**", f"{ROOT}/{STATIONS_CHUNK}/**", PLAY_TOKENS)
 #: The roles that serve a station (``--station``) and so declare a station token.
 STATION_ROLES = ("robot_sim", "cue_fusion")
 TABLES = topic_wildcard(Topic.TABLES)
@@ -146,7 +172,7 @@ def acl(usernames: dict[str, str]) -> dict[str, Any]:
         {"id": "deliver", "permission": "allow", "flows": ["egress"],
          "messages": ["put", "delete", "query", "reply", "declare_subscriber",
                       "declare_queryable"],
-         "key_exprs": ["lunaa/v1/**"]},
+         "key_exprs": [f"{ROOT}/**"]},
         {"id": "presence", "permission": "allow", "flows": ["ingress", "egress"],
          "messages": ["declare_liveliness_subscriber", "liveliness_query"],
          "key_exprs": list(LIVELINESS)},
@@ -158,6 +184,7 @@ def acl(usernames: dict[str, str]) -> dict[str, Any]:
          "messages": ["query"], "key_exprs": [TABLES]},
     ]
     subjects: list[dict[str, Any]] = [{"id": "all", "usernames": sorted(usernames.values())}]
+    put_topics, subscriptions = puts(), subscribes()
     policies: list[dict[str, Any]] = [{"id": "all", "rules": ["deliver", "presence",
                                                                "presence-out"],
                                        "subjects": ["all"]}]
@@ -174,14 +201,15 @@ def acl(usernames: dict[str, str]) -> dict[str, Any]:
     for role in SERVICE_ROLES:
         rules += [
             {"id": f"{role}-put", "permission": "allow", "flows": ["ingress"],
-             "messages": ["put"], "key_exprs": [f"lunaa/v1/*/{t}" for t in PUTS[role]]
-             + ([f"lunaa/v1/resend/*/{t}" for t in PUTS[role]] if role in RESENDERS else [])},
+             "messages": ["put"], "key_exprs": [topic_wildcard(t) for t in put_topics[role]]
+             + ([resend_key_expr(topic_wildcard(t)) for t in put_topics[role]]
+                if role in RESENDERS else [])},
             {"id": f"{role}-sub", "permission": "allow", "flows": ["ingress"],
-             "messages": ["declare_subscriber"], "key_exprs": list(SUBSCRIBES[role])},
+             "messages": ["declare_subscriber"], "key_exprs": list(subscriptions[role])},
             {"id": f"{role}-token", "permission": "allow", "flows": ["ingress"],
              "messages": ["liveliness_token"],
-             "key_exprs": [f"lunaa/v1/services/{role}/*",
-                           *([f"lunaa/v1/stations/*/{role}/*"] if role in STATION_ROLES
+             "key_exprs": [liveliness_wildcard(role),
+                           *([f"{ROOT}/{STATIONS_CHUNK}/*/{role}/*"] if role in STATION_ROLES
                              else [])]},
         ]
         subjects.append({"id": role, "usernames": [usernames[role]]})

@@ -17,12 +17,14 @@ from services.common.keys import (
     InvalidKey,
     SessionKey,
     Topic,
+    build_ack_key,
     build_key,
     build_liveliness_key,
     build_station_key,
+    parse_ack_key,
     parse_key,
 )
-from services.common.messages import DecodeError, Message, decode, decode_sample, encode
+from services.common.messages import Ack, DecodeError, Message, decode, decode_sample, encode
 from services.common.polling import free_port, wait_until
 from services.common.settings import DEFAULT_ROUTER_ENDPOINT, ZenohSettings
 
@@ -176,9 +178,18 @@ def qos_for(key: str, reliable: bool | None = None) -> QoS:
     return QoS(reliable=reliable, priority=qos.priority, express=qos.express)
 
 
+def message_key(message: Message) -> str:
+    """The key a message is sent on: ``lunaa/v1/<session>/<topic>``, an ack's
+    ``lunaa/v1/<session>/ack/<producer>`` (docs/PROTOCOL.md §1)."""
+    if isinstance(message, Ack):
+        return build_ack_key(message.session_id, message.producer)
+    return build_key(message.session_id, message.topic)
+
+
 def _check(key: str, message: Message) -> None:
     sk = parse_key(key)
-    if sk.topic != message.topic or sk.session_id != message.session_id:
+    if sk.topic != message.topic or sk.session_id != message.session_id or (
+            isinstance(message, Ack) and parse_ack_key(key).producer != message.producer):
         raise ValueError(f"{type(message).__name__} of session {message.session_id!r} "
                          f"does not belong on {key!r}")
 
@@ -194,8 +205,8 @@ def publish(session: zenoh.Session, key: str, message: Message, *,
 
 
 def send(session: zenoh.Session, message: Message, *, reliable: bool | None = None) -> None:
-    """Publish on the message's own key ``lunaa/v1/<message.session_id>/<message.topic>``."""
-    publish(session, build_key(message.session_id, message.topic), message, reliable=reliable)
+    """Publish on the message's own key (:func:`message_key`)."""
+    publish(session, message_key(message), message, reliable=reliable)
 
 
 def declare_publisher(session: zenoh.Session, key: str, reliable: bool | None = None,
@@ -224,7 +235,7 @@ class Publishers:
         express topic (a sender with more messages queued: the last one, sent express, flushes
         the batch, and within one priority Zenoh keeps the order). ``attachment``: Zenoh's
         attachment of the sample (the outbox's producer stamp)."""
-        key = build_key(message.session_id, message.topic)
+        key = message_key(message)
         cache = (key, batch)
         pub = self._pubs.get(cache)
         if pub is None:
@@ -374,7 +385,7 @@ def alive(session: zenoh.Session, key_expr: str, timeout_s: float = 2.0) -> list
 def answer(query: zenoh.Query, message: Message) -> None:
     """Reply to a query with a message on the message's own key."""
     # QoS of a reply follows the query's (Zenoh >= 1.x ignores per-reply settings).
-    query.reply(build_key(message.session_id, message.topic), encode(message), encoding=JSON)
+    query.reply(message_key(message), encode(message), encoding=JSON)
 
 
 def query(session: zenoh.Session, selector: str, *, timeout_s: float = 2.0,
@@ -429,6 +440,6 @@ def decode_query_key(q: zenoh.Query) -> SessionKey:
 __all__ = [
     "JSON", "QoS", "TOPIC_QOS", "Publishers", "RejectCounter", "alive", "answer",
     "declare_publisher", "declare_queryable", "declare_token", "decode", "decode_query_key",
-    "free_tcp_endpoint", "open_router", "open_session", "publish", "qos_for", "query", "send",
-    "subscribe", "wait_matched", "zenoh_config",
+    "free_tcp_endpoint", "message_key", "open_router", "open_session", "publish", "qos_for",
+    "query", "send", "subscribe", "wait_matched", "zenoh_config",
 ]

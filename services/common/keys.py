@@ -10,13 +10,20 @@ from typing import NamedTuple
 from urllib.parse import quote, unquote
 
 from services.common.ids import MAX_ID_LENGTH as MAX_ID_LENGTH  # re-exported
-from services.common.ids import SESSION_ID_PATTERN
+from services.common.ids import MAX_PRODUCER_LENGTH, NAME_PATTERN, SESSION_ID_PATTERN
 
 PREFIX = "lunaa"
 VERSION = "v1"
 ROOT = f"{PREFIX}/{VERSION}"
 #: Per-session data: ``lunaa/v1/<session_id>/<topic>``.
 SESSION_KEY_FORMAT = ROOT + "/{session_id}/{topic}"
+#: Acknowledgements, one key per producer: ``lunaa/v1/<session_id>/ack/<producer>`` (since
+#: 2026-12-24, docs/PROTOCOL.md §6). Five chunks, so ``lunaa/v1/*/*`` (the learner's channel,
+#: the recorder) does not match them, and each producer subscribes to its own acks only.
+ACK_KEY_FORMAT = ROOT + "/{session_id}/ack/{producer}"
+#: Who stamps a message (services/common/outbox.py): ``<service>.<instance>.<boot>``, the boot
+#: new at every process start. It is the ack key's last chunk.
+PRODUCER_FORMAT = "{service}.{instance}.{boot}"
 #: Liveliness tokens: ``lunaa/v1/services/<service>/<instance>``.
 SERVICES_CHUNK = "services"
 LIVELINESS_KEY_FORMAT = ROOT + "/" + SERVICES_CHUNK + "/{service}/{instance}"
@@ -40,6 +47,7 @@ PLAY_KEY_FORMAT = ROOT + "/" + PLAYS_CHUNK + "/{play}/{protocol}/{source}"
 
 #: One key chunk we produce: unreserved URL characters and %XX escapes (never / * $ # ? @ ~).
 _CHUNK = re.compile(SESSION_ID_PATTERN)
+_PRODUCER = re.compile(NAME_PATTERN)
 #: Chunks that may not be session ids because they would collide with other key families.
 RESERVED_SESSION_IDS = frozenset({SERVICES_CHUNK, STATIONS_CHUNK, RESEND_CHUNK, PLAYS_CHUNK})
 
@@ -80,6 +88,11 @@ class InvalidKey(ValueError):
 class SessionKey(NamedTuple):
     session_id: str
     topic: Topic
+
+
+class AckKey(NamedTuple):
+    session_id: str
+    producer: str
 
 
 class ServiceToken(NamedTuple):
@@ -163,24 +176,72 @@ def _topic(topic: str) -> Topic:
 
 @lru_cache(maxsize=_KEY_CACHE)
 def build_key(session_id: str, topic: str) -> str:
-    """``lunaa/v1/<session_id>/<topic>``."""
-    return SESSION_KEY_FORMAT.format(session_id=validate_session_id(session_id),
-                                     topic=_topic(topic).value)
+    """``lunaa/v1/<session_id>/<topic>``; an ack's key names its producer
+    (:func:`build_ack_key`)."""
+    t = _topic(topic)
+    if t is Topic.ACK:
+        raise InvalidKey("an ack's key names its producer: build_ack_key(session_id, producer)")
+    return SESSION_KEY_FORMAT.format(session_id=validate_session_id(session_id), topic=t.value)
+
+
+def validate_producer(producer: str) -> str:
+    """Return ``producer`` if it can be a producer id (and so an ack key's last chunk)."""
+    if not isinstance(producer, str) or not producer or len(producer) > MAX_PRODUCER_LENGTH \
+            or not _PRODUCER.match(producer):
+        raise InvalidKey(f"producer {producer!r} is not 1-{MAX_PRODUCER_LENGTH} letters, "
+                         "digits, '_', '.', '-'")
+    return producer
+
+
+def build_producer_id(service: str, instance: str, boot: str) -> str:
+    """A producer id, :data:`PRODUCER_FORMAT`."""
+    return validate_producer(PRODUCER_FORMAT.format(
+        service=validate_name(service, "service"), instance=validate_name(instance, "instance"),
+        boot=validate_name(boot, "boot")))
+
+
+@lru_cache(maxsize=_KEY_CACHE)
+def build_ack_key(session_id: str, producer: str) -> str:
+    """``lunaa/v1/<session_id>/ack/<producer>``: the recorder's acks of one producer."""
+    return ACK_KEY_FORMAT.format(session_id=validate_session_id(session_id),
+                                 producer=validate_producer(producer))
 
 
 def parse_key(key: str) -> SessionKey:
-    """Split ``lunaa/v1/<session_id>/<topic>``; raise :class:`InvalidKey` naming the bad part."""
+    """Split ``lunaa/v1/<session_id>/<topic>`` (an ack's ``lunaa/v1/<session_id>/ack/<producer>``);
+    raise :class:`InvalidKey` naming the bad part."""
     return _parse_key(str(key))
+
+
+#: Why a key of before a contract change of v1 is refused (docs/PROTOCOL.md §6).
+_MOVED = {Topic.ACK.value: f"acks name their producer since 2026-12-24: {ACK_KEY_FORMAT}"}
 
 
 @lru_cache(maxsize=_KEY_CACHE)
 def _parse_key(key: str) -> SessionKey:
     parts = key.split("/")
+    if len(parts) == 5 and parts[3] == Topic.ACK.value and parts[0] == PREFIX:
+        if parts[1] != VERSION:
+            raise InvalidKey(f"key {key!r} has version {parts[1]!r}, expected {VERSION!r}")
+        validate_producer(parts[4])
+        return SessionKey(validate_session_id(parts[2]), Topic.ACK)
     if len(parts) != 4 or parts[0] != PREFIX:
         raise InvalidKey(f"key {key!r} is not of the form {SESSION_KEY_FORMAT}")
     if parts[1] != VERSION:
         raise InvalidKey(f"key {key!r} has version {parts[1]!r}, expected {VERSION!r}")
+    moved = _MOVED.get(parts[3])
+    if moved is not None:
+        raise InvalidKey(f"key {key!r} is of an older contract: {moved}")
     return SessionKey(validate_session_id(parts[2]), _topic(parts[3]))
+
+
+def parse_ack_key(key: str) -> AckKey:
+    """The session and producer of an ack key (raises :class:`InvalidKey`)."""
+    parts = str(key).split("/")
+    if len(parts) != 5 or parts[3] != Topic.ACK.value:
+        raise InvalidKey(f"key {key!r} is not of the form {ACK_KEY_FORMAT}")
+    sk = parse_key(key)
+    return AckKey(sk.session_id, parts[4])
 
 
 def build_resend_key(session_id: str, topic: str) -> str:
@@ -289,9 +350,23 @@ def liveliness_wildcard(service: str | None = None) -> str:
     return f"{ROOT}/{SERVICES_CHUNK}/{svc}/*"
 
 
-def topic_wildcard(topic: str) -> str:
-    """One topic of every session, e.g. ``lunaa/v1/*/advice``."""
-    return f"{ROOT}/*/{_topic(topic).value}"
+def topic_wildcard(topic: str, *, session: str = "*") -> str:
+    """One topic of every session, e.g. ``lunaa/v1/*/advice`` (``lunaa/v1/*/ack/*``: the acks
+    of every producer); ``session`` another chunk pattern (``play-$*``: every play's)."""
+    t = _topic(topic)
+    tail = f"{t.value}/*" if t is Topic.ACK else t.value
+    return f"{ROOT}/{session}/{tail}"
+
+
+def ack_wildcard(producer: str | None = None) -> str:
+    """The acks of one producer in every session (what its outbox subscribes to), or of all."""
+    return f"{ROOT}/*/{Topic.ACK.value}/{'*' if producer is None else validate_producer(producer)}"
+
+
+def service_acks_wildcard(service: str) -> str:
+    """The acks of every producer of one service, whatever its instance and boot
+    (``lunaa/v1/*/ack/learner.$*``): what the secure stack lets that service subscribe to."""
+    return f"{ROOT}/*/{Topic.ACK.value}/{validate_name(service, 'service')}.$*"
 
 
 def session_wildcard(session_id: str) -> str:

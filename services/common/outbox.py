@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import zenoh
 
 from services.common import bus
-from services.common.keys import Topic, build_resend_key, topic_wildcard
+from services.common.keys import ack_wildcard, build_producer_id, build_resend_key
 from services.common.messages import (
     Ack,
     DecodeError,
@@ -99,7 +99,7 @@ class Outbox:
         30-per-second face frames."""
         self.rejects = rejects or bus.RejectCounter(service, logger=log)
         """Bad acks are counted (and logged) here: the service's own counter."""
-        self.producer = f"{service}.{instance}.{uuid.uuid4().hex[:8]}"
+        self.producer = build_producer_id(service, instance, uuid.uuid4().hex[:8])
         self.pubs = bus.Publishers(z)
         self.on_acked = on_acked
         self._lock = threading.Lock()
@@ -111,9 +111,10 @@ class Outbox:
         self._sub: zenoh.Subscriber[None] | None = None
 
     def listen(self) -> None:
-        """Subscribe to the recorders' acks (before a recorder is watched for)."""
+        """Subscribe to the recorders' acks of this producer, and of no other (before a
+        recorder is watched for): ``lunaa/v1/*/ack/<producer>``."""
         if self._sub is None:
-            self._sub = self.z.declare_subscriber(topic_wildcard(Topic.ACK), self._on_ack)
+            self._sub = self.z.declare_subscriber(ack_wildcard(self.producer), self._on_ack)
 
     # --- sending -----------------------------------------------------------------------
     def keep(self, session_id: str) -> None:
@@ -168,7 +169,9 @@ class Outbox:
             self.rejects.reject_error(err, str(sample.key_expr))
             return
         if not isinstance(ack, Ack) or ack.producer != self.producer:
-            return  # another producer's
+            self.rejects.reject("producer_mismatch", f"an ack for {getattr(ack, 'producer', '?')!r}"
+                                f" on {self.producer!r}'s key", str(sample.key_expr))
+            return
         sid = ack.session_id
         with self._lock:
             kept = self._kept.get(sid)

@@ -30,7 +30,12 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from services.common import bus
-from services.common.keys import ADVICE_TOPICS_WILDCARD, SessionKey, Topic, topic_wildcard
+from services.common.keys import (
+    ADVICE_TOPICS_WILDCARD,
+    SessionKey,
+    Topic,
+    service_acks_wildcard,
+)
 from services.common.lifecycle import SessionLifecycle
 from services.common.messages import Certainty, Control, FaceAUs, Message, now_ms
 from services.common.outbox import Outbox
@@ -50,9 +55,13 @@ SERVICE = "cue_fusion"
 _INPUT_TOPICS = (Topic.ADVICE_REQUEST, Topic.ADVICE)
 _SIDE_TOPICS = (Topic.CONTROL, Topic.FACE_AUS)
 #: What cue_fusion subscribes to: advice and its requests, control, face frames, and its
-#: outbox's acks; the secure stack's ACL allows exactly this (tests/test_acl.py).
+#: outbox's own acks. The secure stack's ACL is made from this (services/secure.py), and
+#: tests/test_acl.py checks that :func:`main` subscribes to nothing else.
 SUBSCRIBES = (*subscriptions(_INPUT_TOPICS, side_topics=_SIDE_TOPICS,
-                             key_expr=ADVICE_TOPICS_WILDCARD), topic_wildcard(Topic.ACK))
+                             key_expr=ADVICE_TOPICS_WILDCARD), service_acks_wildcard(SERVICE))
+#: The topics it puts (docs/PROTOCOL.md §2: the face frames of its OpenFace tail, for the
+#: recorder), the ACL's puts too.
+PUBLISHES = (Topic.CERTAINTY, Topic.FACE_AUS)
 
 SESSION_IDLE_MS = 3_600_000.0
 """A session not heard of for an hour is forgotten."""

@@ -22,6 +22,7 @@ from services.common.keys import (
     SessionKey,
     Topic,
     liveliness_wildcard,
+    service_acks_wildcard,
     topic_wildcard,
 )
 from services.common.lifecycle import SessionLifecycle
@@ -38,9 +39,14 @@ from services.learner.session import LearnerSession, SessionRules
 log = logging.getLogger("services.learner")
 SERVICE = "learner"
 _INPUT_TOPICS = (Topic.CONTROL, Topic.STATE, Topic.ADVICE, Topic.CERTAINTY, Topic.TRANSITION)
-#: What the learner subscribes to (its worker's channel takes every session topic; the acks of
-#: its outbox come on it too): the secure stack's ACL allows exactly this (tests/test_acl.py).
-SUBSCRIBES = subscriptions(_INPUT_TOPICS)
+#: What the learner subscribes to: its worker's channel (every session topic) and its outbox's
+#: own acks. The secure stack's ACL is made from this (services/secure.py), and
+#: tests/test_acl.py checks that :func:`main` subscribes to nothing else.
+SUBSCRIBES = (*subscriptions(_INPUT_TOPICS), service_acks_wildcard(SERVICE))
+#: The topics it puts (docs/PROTOCOL.md §2), the ACL's puts too.
+PUBLISHES = (Topic.ADVICE_REQUEST, Topic.ACTION, Topic.TRUST, Topic.HOLD)
+#: The queryable it declares (the tables of a session).
+ANSWERS = (topic_wildcard(Topic.TABLES),)
 
 
 def session_rules(protocol: Any, settings: Settings) -> tuple[SessionRules, bool, str]:
@@ -224,8 +230,7 @@ def main(settings: Settings, stop: threading.Event | None = None,
         worker = Worker(z, node, _INPUT_TOPICS, name=SERVICE,
                         allowed_origin=zenoh.Locality.REMOTE)
         _subs = [
-            bus.declare_queryable(z, topic_wildcard(Topic.TABLES), node._on_query,
-                                  node.rejects),
+            bus.declare_queryable(z, key, node._on_query, node.rejects) for key in ANSWERS
         ]
         node.cue_fusion = LiveServices(z, liveliness_wildcard("cue_fusion"),
                                        on_change=node._on_cue_fusion, seed_timeout_s=1.0)

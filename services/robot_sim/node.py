@@ -34,7 +34,7 @@ from collections.abc import Callable
 import zenoh
 
 from services.common import bus
-from services.common.keys import SessionKey, Topic, topic_wildcard
+from services.common.keys import SessionKey, Topic, service_acks_wildcard
 from services.common.lifecycle import SessionLifecycle
 from services.common.messages import Action, Control, Message, Rejected, Transition, now_ms
 from services.common.outbox import HoldingNode, Outbox, SessionHolds
@@ -54,9 +54,13 @@ PlanLoader = Callable[[Control], TaskPlan]
 
 _INPUT_TOPICS = (Topic.ACTION,)
 _SIDE_TOPICS = (Topic.CONTROL,)
-#: What robot_sim subscribes to: its actions, control, and its outbox's acks; the secure
-#: stack's ACL allows exactly this (tests/test_acl.py).
-SUBSCRIBES = (*subscriptions(_INPUT_TOPICS, side_topics=_SIDE_TOPICS), topic_wildcard(Topic.ACK))
+#: What robot_sim subscribes to: its actions, control, and its outbox's own acks. The secure
+#: stack's ACL is made from this (services/secure.py), and tests/test_acl.py checks that
+#: :func:`main` subscribes to nothing else.
+SUBSCRIBES = (*subscriptions(_INPUT_TOPICS, side_topics=_SIDE_TOPICS),
+              service_acks_wildcard(SERVICE))
+#: The topics it puts (docs/PROTOCOL.md §2), the ACL's puts too.
+PUBLISHES = (Topic.STATE, Topic.TRANSITION, Topic.EPISODE, Topic.CAMERA, Topic.HOLD)
 
 class RobotSimNode(HoldingNode):
     """All robot sessions of this process, fed by Zenoh and answering on Zenoh. Sessions

@@ -87,12 +87,12 @@ def test_qos_table_reaches_the_wire(peers):
 
 def test_acks_travel_below_the_decisions_lane_and_may_be_batched(peers):
     """The recorder acks every commit (at study load about one ack per message a service
-    sends, heard by every service): acks must not take the decisions' lane or wake a service
-    express in the middle of an advice's round (issue 19)."""
+    sends, each on its producer's own key): acks must not take the decisions' lane or wake a
+    service express in the middle of an advice's round (issue 19)."""
     a, b = peers
     seen: dict[str, tuple[zenoh.Priority, bool]] = {}
-    b.declare_subscriber(f"lunaa/v1/{S}/*",
-                         lambda s: seen.setdefault(str(s.key_expr).rsplit("/", 1)[1],
+    b.declare_subscriber(f"lunaa/v1/{S}/**",
+                         lambda s: seen.setdefault(str(s.key_expr).split("/")[3],
                                                    (s.priority, s.express)))
     action = m.Action(session_id=S, state_id=0, action=1, source="policy")
     ack = m.Ack(session_id=S, producer="learner.default.00000000", seqs=[1, 2])

@@ -6,11 +6,34 @@ from services.common import keys
 from services.common.keys import InvalidKey, Topic
 
 
-@pytest.mark.parametrize("topic", list(Topic))
+@pytest.mark.parametrize("topic", [t for t in Topic if t is not Topic.ACK])
 def test_build_parse_round_trip_every_topic(topic):
     key = keys.build_key("s-1.a_B", topic)
     assert key == f"lunaa/v1/s-1.a_B/{topic.value}"
     assert keys.parse_key(key) == ("s-1.a_B", topic)
+
+
+def test_an_ack_key_names_its_producer_and_the_old_form_is_refused_with_the_new_one():
+    producer = keys.build_producer_id("robot_sim", "booth-2", "0a1b2c3d")
+    assert producer == "robot_sim.booth-2.0a1b2c3d"
+    key = keys.build_ack_key("s1", producer)
+    assert key == "lunaa/v1/s1/ack/robot_sim.booth-2.0a1b2c3d"
+    assert keys.parse_key(key) == ("s1", Topic.ACK)
+    assert keys.parse_ack_key(key) == ("s1", producer)
+    assert keys.ack_wildcard(producer) == "lunaa/v1/*/ack/robot_sim.booth-2.0a1b2c3d"
+    assert keys.topic_wildcard(Topic.ACK) == keys.ack_wildcard() == "lunaa/v1/*/ack/*"
+    assert keys.service_acks_wildcard("robot_sim") == "lunaa/v1/*/ack/robot_sim.$*"
+    with pytest.raises(InvalidKey, match="build_ack_key"):
+        keys.build_key("s1", Topic.ACK)
+    with pytest.raises(InvalidKey, match=r"older contract: .*lunaa/v1/\{session_id\}/ack/"):
+        keys.parse_key("lunaa/v1/s1/ack")  # before 2026-12-24 (docs/PROTOCOL.md §6)
+    for bad in ("a/b", "a*", "", "x" * 161, "l$*"):
+        with pytest.raises(InvalidKey):
+            keys.build_ack_key("s1", bad)
+    for bad in ("lunaa/v1/s1/ack/a*", "lunaa/v2/s1/ack/p", "lunaa/v1/services/ack/p",
+                "lunaa/v1/s1/state/p"):
+        with pytest.raises(InvalidKey):
+            keys.parse_key(bad)
 
 
 @pytest.mark.parametrize("bad", ["", "a/b", "a*", "**", "$x", "a#b", "q?", "@admin", "a b", "x~y",
@@ -37,6 +60,7 @@ def test_new_session_ids_are_valid_and_distinct():
 
 
 @pytest.mark.parametrize("bad", ["lunaa/v1/s1", "lunaa/v1/s1/advice/x", "other/v1/s1/advice",
+                                 "lunaa/v1/s1/ack",
                                  "lunaa/v2/s1/advice", "lunaa/v1/s1/nope", "lunaa/v1/a*/advice",
                                  "lunaa/v1/services/advice"])
 def test_parse_key_rejects(bad):

@@ -7,6 +7,7 @@ import typing
 import pytest
 from pydantic import ValidationError
 
+from services.common import bus
 from services.common import messages as m
 from services.common.keys import Topic
 from services.common.messages import DecodeError, DecodeReason
@@ -53,7 +54,9 @@ def test_round_trip(topic):
     data = fields_of(topic, raw)
     assert data["schema_version"] == 1 and data["session_id"] == S
     assert m.decode(topic, raw) == msg
-    assert m.decode_sample(f"lunaa/v1/{S}/{topic.value}", raw) == ((S, topic), msg)
+    key = bus.message_key(msg)
+    assert key == f"lunaa/v1/{S}/{topic.value}" + (f"/{msg.producer}" if topic == "ack" else "")
+    assert m.decode_sample(key, raw) == ((S, topic), msg)
 
 
 def test_episode_return_is_spelt_return_on_the_wire():

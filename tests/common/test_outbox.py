@@ -11,8 +11,8 @@ import pytest
 import zenoh
 
 from services.common import bus
-from services.common.keys import Topic, build_key, topic_wildcard
-from services.common.messages import Ack, Certainty, State, decode_sample
+from services.common.keys import Topic, build_ack_key, build_key, topic_wildcard
+from services.common.messages import Ack, Certainty, State, decode_sample, encode
 from services.common.outbox import Outbox, parse_stamp, stamp
 from services.common.polling import wait_until
 from services.common.settings import ZenohSettings
@@ -83,9 +83,14 @@ def test_kept_until_acknowledged_and_resent_to_recorders_only(
     assert [(k, st[1], m.step) for k, st, m in resent.items()] == [
         ("lunaa/v1/resend/s-outbox/state", 2, 1), ("lunaa/v1/resend/s-outbox/state", 3, 2)]
     assert len(live.items()) == 3  # a copy never reaches the live topic's subscribers
-    # an ack naming another producer frees nothing; this producer's frees what it names
-    bus.wait_matched(b, build_key(S, Topic.ACK))
+    # another producer's acks go on its own key: this outbox does not even hear them; one on
+    # this producer's key that names another is refused (counted); its own frees what it names
+    bus.wait_matched(b, build_ack_key(S, box.producer))
     bus.send(b, Ack(session_id=S, producer="robot_sim.x.00000000", seqs=[2, 3]))
+    b.put(build_ack_key(S, box.producer),
+          encode(Ack(session_id=S, producer="robot_sim.x.00000000", seqs=[2, 3])))
+    wait_until(lambda: box.rejects["producer_mismatch"] == 1, 10, "the misaddressed ack counted")
+    assert box.pending(S) == 2
     bus.send(b, Ack(session_id=S, producer=box.producer, seqs=[2]))
     wait_until(lambda: box.pending(S) == 1, 10, "seq 2 freed")
     bus.send(b, Ack(session_id=S, producer=box.producer, seqs=[3, 99]))
@@ -107,8 +112,8 @@ def test_only_the_kept_topics_are_kept_and_a_bad_ack_is_counted(
     box.send(Certainty(session_id=S, request_id="r1", b_i=0.5, rt=0.5, pool="rt_only",
                        response_time_ms=100.0))
     assert box.pending(S) == 1
-    bus.wait_matched(b, build_key(S, Topic.ACK))
-    b.put(build_key(S, Topic.ACK), b"{not json")
+    bus.wait_matched(b, build_ack_key(S, box.producer))
+    b.put(build_ack_key(S, box.producer), b"{not json")
     wait_until(lambda: box.rejects.total >= 1, 10, "the bad ack counted")
     assert box.pending(S) == 1
     box.undeclare()

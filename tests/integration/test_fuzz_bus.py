@@ -35,7 +35,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from services.common import bus
-from services.common.keys import Topic, build_key, liveliness_wildcard, new_session_id
+from services.common.keys import (
+    Topic,
+    build_ack_key,
+    build_key,
+    liveliness_wildcard,
+    new_session_id,
+)
 from services.common.messages import (
     CAMERA_HEADER,
     TOPIC_MODELS,
@@ -98,9 +104,11 @@ _TAKERS: dict[Topic, tuple[str, ...]] = {
     Topic.ACTION: ("robot_sim",),
     Topic.ADVICE_REQUEST: ("cue_fusion",),
     Topic.FACE_AUS: ("cue_fusion",),
-    Topic.ACK: ("learner", "robot_sim"),  # their outboxes (services/common/outbox.py)
+    # the learner's outbox, on its own key (lunaa/v1/<session>/ack/<producer>): no other
+    # producer hears it, and the recorder's lunaa/v1/*/* does not match it
+    Topic.ACK: ("learner",),
 }
-TAKERS = {t: (*_TAKERS.get(t, ()), "recorder") for t in Topic}
+TAKERS = {t: (*_TAKERS.get(t, ()), *(("recorder",) if t is not Topic.ACK else ())) for t in Topic}
 
 
 def message(topic: Topic, base: dict[str, Any], session_id: str = FUZZ_SESSION) -> dict[str, Any]:
@@ -158,8 +166,8 @@ def _dump(payload: Any) -> bytes:
 
 
 @st.composite
-def cases(draw: st.DrawFn, topic: Topic) -> Case:
-    case = draw(json_cases(topic))
+def cases(draw: st.DrawFn, topic: Topic, key: str) -> Case:
+    case = draw(json_cases(topic, key))
     if topic != Topic.CAMERA or case.kind in ("not_json", "not_object"):
         return case  # a JSON object on camera is the old format 1: refused as camera_format
     # camera format 2: the fuzzed JSON as the header of a binary payload, an image after it
@@ -169,9 +177,9 @@ def cases(draw: st.DrawFn, topic: Topic) -> Case:
 
 
 @st.composite
-def json_cases(draw: st.DrawFn, topic: Topic) -> Case:
+def json_cases(draw: st.DrawFn, topic: Topic, key: str) -> Case:
+    """Cases on ``key`` (the fuzzed session's key of ``topic``)."""
     base = message(topic, draw(st.sampled_from(BASES[topic])))
-    key = build_key(FUZZ_SESSION, topic)
     kind = draw(st.sampled_from(KINDS))
     name = draw(st.sampled_from(sorted(base)))
     payload = dict(base)
@@ -200,8 +208,8 @@ def json_cases(draw: st.DrawFn, topic: Topic) -> Case:
     elif kind == "bad_key":
         chunk = draw(st.sampled_from(["services", "x" * 129, "bad:id", "caf%C3%A9x",
                                       "\u00e9t\u00e9"]))
-        return Case(f"lunaa/v1/{chunk}/{topic.value}", _dump(payload), f"bad key {chunk[:20]}",
-                    kind)
+        return Case(key.replace(f"/{FUZZ_SESSION}/", f"/{chunk}/", 1), _dump(payload),
+                    f"bad key {chunk[:20]}", kind)
     elif kind == "not_json":
         raw = draw(st.binary(max_size=64) | st.just(b"") | st.just(b'{"session_id": ')
                    | st.just(b"\xc3\x28{}"))
@@ -295,12 +303,13 @@ def test_every_topic_payload_fuzzed_on_the_bus(lab: Lab, router: zenoh.Session,
     pubs: dict[str, zenoh.Publisher] = {}
     refused: Counter[str] = Counter()
     kinds: Counter[str] = Counter()
+    by_takers: dict[str, Counter[str]] = {}
 
     def publisher(key: str) -> zenoh.Publisher:
         if key not in pubs:
             # the topic's priority, but reliable whatever its QoS: the sentinel must not be
             # dropped (and Zenoh's own publisher: bus.declare_publisher refuses bad keys)
-            topic = Topic(key.rsplit("/", 1)[1])
+            topic = Topic(key.split("/")[3])
             pubs[key] = z.declare_publisher(
                 key, encoding=bus.JSON, priority=bus.TOPIC_QOS[topic].priority,
                 congestion_control=zenoh.CongestionControl.BLOCK,
@@ -310,11 +319,14 @@ def test_every_topic_payload_fuzzed_on_the_bus(lab: Lab, router: zenoh.Session,
         return pubs[key]
 
     for topic in Topic:
-        _fuzz_topic(topic, nodes, publisher, refused, kinds)
+        key = (build_ack_key(FUZZ_SESSION, nodes.nodes["learner"].pubs.producer)
+               if topic is Topic.ACK else build_key(FUZZ_SESSION, topic))
+        _fuzz_topic(topic, key, nodes, publisher, refused, kinds, by_takers)
     # the learner's tables queryable: garbage payloads, and keys that are no session key
     learner = nodes.nodes["learner"]
     bad_keys = learner.rejects["bad_key"]
-    for chunk in ("fuzz-1", "services", "x" * 129, "bad:id"):
+    # (a session of no learner: a fuzzed start of ex1a may have made one of fuzz-1)
+    for chunk in ("fuzz-none", "services", "x" * 129, "bad:id"):
         assert bus.query(z, f"lunaa/v1/{chunk}/tables", payload=b"\xff", timeout_s=5.0) == []
     wait_until(lambda: learner.rejects["bad_key"] >= bad_keys + 3, 20,
                "the learner to refuse three tables queries as bad_key")
@@ -326,7 +338,8 @@ def test_every_topic_payload_fuzzed_on_the_bus(lab: Lab, router: zenoh.Session,
     # the recorder refused exactly what decode refuses: no exception behind its "invalid"
     recorder = nodes.nodes["recorder"]
     assert recorder.flush(20)
-    assert recorder.rejects[DecodeReason.INVALID.value] == refused[DecodeReason.INVALID.value]
+    assert recorder.rejects[DecodeReason.INVALID.value] == \
+        by_takers["recorder"][DecodeReason.INVALID.value]
     with nodes.factory() as db:
         stored = repo.list_events(db, session_id=FUZZ_SESSION, limit=10_000)
     assert len(stored) > 20, len(stored)  # the valid-shaped payloads were recorded ...
@@ -342,16 +355,19 @@ def test_every_topic_payload_fuzzed_on_the_bus(lab: Lab, router: zenoh.Session,
     _a_valid_session_runs(lab, z, nodes)
 
 
-def _fuzz_topic(topic: Topic, nodes: Nodes, publisher: Callable[[str], zenoh.Publisher],
-                refused: Counter[str], kinds: Counter[str]) -> None:
+def _fuzz_topic(topic: Topic, key: str, nodes: Nodes,
+                publisher: Callable[[str], zenoh.Publisher], refused: Counter[str],
+                kinds: Counter[str], by_takers: dict[str, Counter[str]]) -> None:
     takers = TAKERS.get(topic, ())
 
-    @given(case=cases(topic))
+    @given(case=cases(topic, key))
     @settings(derandomize=True, max_examples=MAX_EXAMPLES, deadline=None, database=None,
               suppress_health_check=list(HealthCheck))
     def fuzz(case: Case) -> None:
         expected = _expected(case)
         refused.update(expected)
+        for name in takers:
+            by_takers.setdefault(name, Counter()).update(expected)
         kinds[case.kind] += 1
         before = nodes.counts()
         pub = publisher(case.key)

@@ -335,6 +335,26 @@ def test_only_the_recorder_subscribes_to_everything(lab: Lab) -> None:
             s.undeclare()
 
 
+def test_a_service_hears_only_its_own_acks(lab: Lab) -> None:
+    """robot_sim may subscribe to the acks of its own producers (``robot_sim.<instance>.<boot>``,
+    as its outbox does), not to the learner's: the recorder acks both, robot_sim's arrives, the
+    learner's (sent first) never does."""
+    from services.common.keys import ack_wildcard, build_ack_key
+
+    own, other = "robot_sim.booth-1.0a1b2c3d", "learner.default.0a1b2c3d"
+    mine, theirs = Seen(), Seen()
+    with lab.session("robot_sim") as robot, lab.session("study_server") as server:
+        subs = [robot.declare_subscriber(ack_wildcard(other), theirs),
+                robot.declare_subscriber(ack_wildcard(own), mine)]
+        bus.wait_matched(server, build_ack_key("s-ack", own))
+        server.put(build_ack_key("s-ack", other), b"{}")
+        server.put(build_ack_key("s-ack", own), b"{}")
+        mine.wait_for(build_ack_key("s-ack", own))
+        assert theirs.keys == [] and mine.keys == [f"SampleKind.PUT:{build_ack_key('s-ack', own)}"]
+        for s in subs:
+            s.undeclare()
+
+
 def test_a_role_cannot_hold_another_roles_liveliness_token(lab: Lab) -> None:
     seen = Seen()
     with lab.session("study_server") as watcher, lab.session("learner") as z:
