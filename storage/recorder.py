@@ -25,6 +25,7 @@ from services.common.keys import (
     PLAY_KEY_START,
     InvalidKey,
     Topic,
+    parse_key,
     parse_resend_key,
     resend_key_expr,
 )
@@ -307,9 +308,14 @@ class Recorder:
             self.plays_ignored += 1  # lunaa play's replays are watched, never recorded
             return
         if key.endswith(_ACK_KEY_END):
-            # acknowledgements (ours, another recorder's) are not part of the record: not
-            # decoded either (at 50 tablets they were a third of the samples heard); their
-            # producers validate the ones addressed to them
+            # Acks go on lunaa/v1/<session>/ack/<producer> (docs/PROTOCOL.md §1), which
+            # lunaa/v1/*/* does not match: one here has the key of before 2026-12-24 (a recorder
+            # of before in the lab), refused by its key (bad_key, naming the new one), never
+            # decoded. Acks are not part of the record anyway.
+            try:
+                parse_key(key)
+            except InvalidKey as err:
+                self.rejects.reject(DecodeReason.BAD_KEY.value, str(err), key)
             return
         self._accept(sample, resent=False)
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib
 import json
 import threading
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -55,7 +56,8 @@ def test_the_acl_keys_are_those_of_the_wire_contract() -> None:
 # --- what the nodes really subscribe to ------------------------------------------------------
 class AdminRouter:
     """A Zenoh router with its admin space readable: ``@/<zid>/router/subscriber/<key>`` lists
-    the sessions (clients) subscribed to each key expression routed to it."""
+    the sessions (clients) subscribed to each key expression routed to it. One per node: the
+    admin space of zenoh 1.x stops answering once it lists a few dozen subscriptions."""
 
     def __init__(self) -> None:
         self.endpoint = bus.free_tcp_endpoint()
@@ -65,11 +67,23 @@ class AdminRouter:
                                                                     "write": False}}))
         self.z = zenoh.open(conf)
         self.prefix = f"@/{self.z.info.zid()}/router/subscriber/"
+        self.asker = bus.open_session(ZenohSettings(mode="client", connect=[self.endpoint]))
 
-    def subscriptions(self, zid: str) -> set[str]:
-        """The key expressions that session ``zid`` subscribes to, as the router has them."""
+    def subscriptions(self, zid: str) -> set[str] | None:
+        """The key expressions that session ``zid`` subscribes to, as the router has them;
+        None if the admin space did not answer within 5 s (the caller asks again)."""
         out = set()
-        for reply in self.z.get(self.prefix + "**", timeout=5.0):
+        replies = self.asker.get(self.prefix + "**", zenoh.handlers.FifoChannel(1024),
+                                 timeout=3.0)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            try:
+                reply = replies.try_recv()
+            except zenoh.ZError:  # all replies in: the channel is closed
+                return out
+            if reply is None:
+                time.sleep(0.01)
+                continue
             if reply.ok is None:
                 continue
             try:
@@ -78,16 +92,20 @@ class AdminRouter:
                 continue
             if zid in who.get("clients", ()):
                 out.add(str(reply.ok.key_expr).removeprefix(self.prefix))
-        return out
+        return None
+
+    def close(self) -> None:
+        self.asker.close()
+        self.z.close()
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def admin_router() -> Iterator[AdminRouter]:
     r = AdminRouter()
     try:
         yield r
     finally:
-        r.z.close()
+        r.close()
 
 
 def _run_node(service: str, endpoint: str) -> tuple[Any, threading.Event, threading.Thread]:
@@ -119,11 +137,14 @@ def _wait_for(router: AdminRouter, zid: str, want: int) -> set[str]:
     seen: set[str] = set()
 
     def enough() -> bool:
+        now = router.subscriptions(zid)
+        if now is None:
+            return False
         seen.clear()
-        seen.update(router.subscriptions(zid))
+        seen.update(now)
         return len(seen) >= want
 
-    wait_until(enough, 20, f"{want} subscriptions of {zid} at the router")
+    wait_until(enough, 30, f"{want} subscriptions of {zid} at the router")
     return seen
 
 

@@ -435,6 +435,34 @@ def test_a_stamp_is_stored_once_and_every_copy_acknowledged(
     assert {r.topic for r in rows} == {"state"}  # the acks are not part of the record
 
 
+def test_an_ack_on_the_key_of_before_2026_12_24_is_refused_and_the_acks_go_to_their_producer(
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make) -> None:
+    """Acks go on ``lunaa/v1/<session>/ack/<producer>``: the recorder's own reach the producer
+    it names on that key (and no other producer's subscription); an ack put on the old
+    ``lunaa/v1/<session>/ack`` (a recorder of before the change) is counted as ``bad_key``, the
+    detail naming the new key (docs/PROTOCOL.md §6), and not recorded."""
+    from services.common.keys import ack_wildcard
+    from services.common.outbox import stamp
+
+    sid = make_session().id
+    mine, others = [], []
+    subs = [pub_z.declare_subscriber(ack_wildcard("robot_sim.a.00000002"),
+                                     lambda s: mine.append(str(s.key_expr))),
+            pub_z.declare_subscriber(ack_wildcard("learner.a.00000002"),
+                                     lambda s: others.append(str(s.key_expr)))]
+    key = build_key(sid, "state")
+    bus.wait_matched(pub_z, key)
+    pub_z.put(f"lunaa/v1/{sid}/ack", b'{"schema_version": 1}')
+    pub_z.put(key, encode(State(session_id=sid, episode=0, step=0, state_id=0, actions=[0])),
+              attachment=stamp("robot_sim.a.00000002", 1))
+    wait_until(lambda: mine and rec.rejects["bad_key"] == 1, WAIT,
+               "the state acknowledged, the old ack refused")
+    assert mine == [f"lunaa/v1/{sid}/ack/robot_sim.a.00000002"] and others == []
+    assert rec.flush(WAIT) and rec.stats["committed"] == 1
+    for sub in subs:
+        sub.undeclare()
+
+
 def test_written_ahead_is_stored_first_and_its_bus_copy_not_again(
         rec: Recorder, pub_z: zenoh.Session, make_session: Make,
         factory: sessionmaker[Session]) -> None:
