@@ -11,6 +11,12 @@ from services.common.polling import wait_until
 from .conftest import TABLET_SIZE, Stack, page_errors
 
 PHASE = "document.body.dataset.phase"
+#: 'over' once the session is over, the request id of the options on screen, else false.
+CHOOSING = f"""() => {{
+  const phase = {PHASE};
+  if (phase === 'over') return 'over';
+  return phase === 'choosing' && (document.getElementById('options').dataset.requestId || '');
+}}"""
 
 
 def human(state_name: str | None, names: list[str], visits: dict[str, int] | None = None,
@@ -54,10 +60,8 @@ class Tablet:
 
     def wait_choosing(self, timeout_ms: float = 20_000) -> str:
         """Wait until options are on screen (or the session is over); the request id or ''."""
-        self.page.wait_for_function(f"['choosing', 'over'].includes({PHASE})", timeout=timeout_ms)
-        if self.phase() == "over":
-            return ""
-        return str(self.page.get_attribute("#options", "data-request-id"))
+        found = self.page.wait_for_function(CHOOSING, timeout=timeout_ms).json_value()
+        return "" if found == "over" else str(found)
 
     def try_choosing(self, timeout_ms: float) -> str:
         """Like :meth:`wait_choosing`, '' when no options came within ``timeout_ms``."""
@@ -67,8 +71,8 @@ class Tablet:
             return ""
 
     def names(self) -> list[str]:
-        return [str(b.get_attribute("data-action"))
-                for b in self.page.locator("#options button.option").all()]
+        return [str(n) for n in self.page.eval_on_selector_all(
+            "#options button.option", "bs => bs.map((b) => b.getAttribute('data-action'))")]
 
     def state_name(self, request_id: str) -> str | None:
         name = self.where[request_id] = self.state(request_id).get("state_name")
@@ -90,8 +94,9 @@ class Tablet:
 
     def tap(self, request_id: str, name: str) -> None:
         button = self.page.locator(f"#options button[data-action='{name}']")
-        action = int(button.get_attribute("data-action-id") or -1)
-        self.labels[request_id] = " ".join(button.inner_text().split())
+        action_id, text = button.evaluate("(b) => [b.getAttribute('data-action-id'), b.innerText]")
+        action = int(action_id or -1)
+        self.labels[request_id] = " ".join(str(text).split())
         button.tap()
         self.taps.append((request_id, action, name))
         self.page.wait_for_function(f"{PHASE} !== 'choosing' || document.getElementById("

@@ -309,6 +309,27 @@ SEEN_TEXTS = """() => {
 }"""
 
 
+#: The options' picture, the camera's, whether it and the countdown are visible (as
+#: Playwright's is_visible: a box of some size, not visibility: hidden) and the option
+#: buttons (action, text), in one call.
+SCREEN = """() => {
+  const box = document.getElementById('options');
+  const camera = document.getElementById('camera');
+  const visible = (n) => {
+    const r = n.getBoundingClientRect();
+    return r.width > 0 && r.height > 0 && getComputedStyle(n).visibility !== 'hidden';
+  };
+  return {
+    picture: [box.getAttribute('data-picture-episode'), box.getAttribute('data-picture-step')],
+    camera: [camera.getAttribute('data-episode'), camera.getAttribute('data-step')],
+    camera_visible: visible(camera),
+    countdown_visible: visible(document.getElementById('countdown')),
+    buttons: [...box.querySelectorAll('button.option')].map(
+      (b) => [b.getAttribute('data-action'), b.innerText]),
+  };
+}"""
+
+
 def play_whole_session(stack: Stack, browser: Any, protocol: str, seed: int) -> dict[str, Any]:
     """Tap every decision of a whole session until the tablet says it is over; for each one
     assert that the request's own picture was on screen before its options, and that every
@@ -332,21 +353,21 @@ def play_whole_session(stack: Stack, browser: Any, protocol: str, seed: int) -> 
         req = wait_until(lambda: next((p for _, t, p in stack.db_rows(sid)
                                        if t == "advice_request" and p["request_id"] == rid),
                                       None), 10, f"request {rid} recorded", interval=0.05)
-        here = (str(req["episode"]), str(req["step"]))
-        shown = (tab.get_attribute("#options", "data-picture-episode"),
-                 tab.get_attribute("#options", "data-picture-step"))
-        assert shown == here, f"options of {here} appeared with the picture of {shown}"
-        assert tab.locator("#camera").is_visible()
-        assert (tab.get_attribute("#camera", "data-episode"),
-                tab.get_attribute("#camera", "data-step")) == here
-        names = tablet.names()
-        for b in tab.locator("#options button[data-action^='GO-TO-BOX-']").all():
-            text = " ".join(b.inner_text().split())
-            label = labels[int(str(b.get_attribute("data-action")).rsplit("-", 1)[1]) - 1]
-            assert text == f"Go to the {label} box", text
+        here = [str(req["episode"]), str(req["step"])]
+        screen = tab.evaluate(SCREEN)  # what is on screen, read at once
+        assert screen["picture"] == here, \
+            f"options of {here} appeared with the picture of {screen['picture']}"
+        assert screen["camera_visible"]
+        assert screen["camera"] == here
+        names = [name for name, _text in screen["buttons"]]
+        for name, text in screen["buttons"]:
+            if not name.startswith("GO-TO-BOX-"):
+                continue
+            label = labels[int(name.rsplit("-", 1)[1]) - 1]
+            assert " ".join(text.split()) == f"Go to the {label} box", text
             seen_words.add(label)
         if detail["advice"].get("timeout_ms") is None:
-            assert tab.locator("#countdown").is_hidden(), "advice is awaited: no countdown"
+            assert not screen["countdown_visible"], "advice is awaited: no countdown"
         elif not tablet.taps:  # once: the countdown appears for the last countdown_ms
             tab.wait_for_selector("#countdown:visible", timeout=60_000)
             left = int(re.findall(r"\d+", tab.inner_text("#countdown"))[0])
