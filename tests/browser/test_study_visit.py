@@ -82,10 +82,12 @@ def pick(names: list[str]) -> str:
     return boxes[0] if boxes else names[0]
 
 
-#: The options on screen ({rid, names}), {over: true} once the session is over, else false.
+#: The options on screen ({rid, names}), {over: true} once the session is over or the page
+#: has gone back to the visit (Playwright's wait goes on in the next document: without this it
+#: waited out its 60 s timeout there whenever the page went back while it waited), else false.
 OPTIONS = f"""() => {{
   const phase = {PHASE};
-  if (phase === 'over') return {{over: true}};
+  if (phase === 'over' || !location.pathname.startsWith('/tablet/')) return {{over: true}};
   if (phase !== 'choosing') return false;
   const box = document.getElementById('options');
   return {{rid: box.dataset.requestId,
