@@ -70,7 +70,15 @@ def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
         episode = None
         cameras = 0
         deadline = time.monotonic() + 60
-        while episode is None and time.monotonic() < deadline:
+
+        def undecided() -> list[str]:  # advice of the finished episode with no action yet
+            seen = {a["request_id"] for a in actions}
+            return [rid for rid, _ in answered
+                    if request_episode[rid] == episode["episode"] and rid not in seen]
+
+        # The action comes from the learner and the episode from robot_sim, and Zenoh orders
+        # per publisher only (docs/PROTOCOL.md): the last step's action may follow the episode.
+        while (episode is None or undecided()) and time.monotonic() < deadline:
             f = recv_json(ws, timeout=20)
             if f["type"] == "advice_request":
                 assert f["options"] and all(isinstance(o["name"], str) for o in f["options"])
@@ -86,7 +94,7 @@ def test_tablet_plays_an_episode_with_the_real_learner_and_robot(
                 actions.append(f)
             elif f["type"] == "camera":
                 cameras += 1
-            elif f["type"] == "episode":
+            elif f["type"] == "episode" and episode is None:
                 episode = f
             elif f["type"] == "error":
                 raise AssertionError(f["detail"])
