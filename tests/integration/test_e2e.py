@@ -112,7 +112,9 @@ def _run_ex1a(lab: Lab, sim: str, variant: str,
     advisor = lab.advisor(z, sid, prior)
     lab.control(z, sid, "start", protocol="ex1a", variant=variant, seed=3)
     n = protocol.n_episodes
-    rec.wait(lambda r: len(r.of("trust")) >= n, timeout,
+    # The learner's last trust table and robot_sim's last episode come from two publishers,
+    # and Zenoh orders per publisher only: wait for both.
+    rec.wait(lambda r: len(r.of("trust")) >= n and len(r.of("episode")) >= n, timeout,
              f"{n} trust tables (got {len(rec.of('trust'))}, {len(rec.of('episode'))} episodes)")
     tables = bus.query(z, build_tables_key(sid), timeout_s=5.0)
     assert len(tables) == 1 and isinstance(tables[0], TablesReply), tables
