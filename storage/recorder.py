@@ -71,12 +71,6 @@ WRITE_ERROR = "write_error"
 LAST_SEQ_CACHE = 10_000
 #: Stamps written ahead whose bus copy the recorder expects (older ones: checked in the database).
 AHEAD_KEPT = 10_000
-#: How long the writer waits for more events before it commits a batch that holds nothing
-#: written ahead (group commit). A commit costs about 0.3 ms of CPU on this machine (the fsync
-#: of synchronous FULL alone 0.1-0.2 ms, in the kernel) and at 50 tablets the events came
-#: about one per batch; what is written ahead (the tablet's advice, which the learner waits
-#: for) is committed at once, with whatever is queued.
-LINGER_S = 0.005
 #: Key end of acknowledgements, which the recorder does not record (skipped before decoding).
 _ACK_KEY_END = "/" + Topic.ACK.value
 
@@ -159,12 +153,10 @@ class Recorder:
     def __init__(self, zenoh_session: zenoh.Session, factory: sessionmaker[Session], *,
                  key_expr: str = ALL_SESSIONS_WILDCARD, store_camera: bool = False,
                  max_batch: int = 5000, max_queue: int = 100_000,
-                 rejects: bus.RejectCounter | None = None, linger_s: float = LINGER_S) -> None:
+                 rejects: bus.RejectCounter | None = None) -> None:
         self.factory = factory
         self.store_camera = store_camera
         self.max_batch = max_batch
-        self.linger_s = linger_s
-        """Group commit: how long a batch without a write-ahead waits for more (0: never)."""
         self.rejects = rejects or bus.RejectCounter("recorder", logger=log)
         self.plays_ignored = 0
         """Messages of plays' sessions (``play-...``) skipped: not recorded, not rejects."""
@@ -367,36 +359,16 @@ class Recorder:
             if first is None:
                 break
             items = [first]
-            stop = self._gather(items)
-            self._write(items)
-
-    def _gather(self, items: list[_Item]) -> bool:
-        """Add to ``items`` what is queued, up to :attr:`max_batch`; while nothing in it is
-        written ahead, wait up to :attr:`linger_s` (from the first item) for more, so that one
-        commit (one fsync) takes the events of several sessions. True when the queue's end
-        (``None``) was taken."""
-        deadline = None
-        urgent = items[0].done is not None
-        while len(items) < self.max_batch:
-            try:
-                nxt = self._queue.get_nowait()
-            except queue.Empty:
-                if urgent or self.linger_s <= 0 or self._closed:
-                    return False
-                now = time.monotonic()
-                if deadline is None:
-                    deadline = now + self.linger_s
-                if now >= deadline:
-                    return False
+            while len(items) < self.max_batch:
                 try:
-                    nxt = self._queue.get(timeout=deadline - now)
+                    nxt = self._queue.get_nowait()
                 except queue.Empty:
-                    return False
-            if nxt is None:
-                return True
-            items.append(nxt)
-            urgent = urgent or nxt.done is not None
-        return False
+                    break
+                if nxt is None:
+                    stop = True
+                    break
+                items.append(nxt)
+            self._write(items)
 
     def _write(self, items: list[_Item]) -> None:
         written: dict[int, int] = {}  # id(item) -> record seq
