@@ -218,8 +218,13 @@ def test_ctrl_c_stops_a_protocol_batch(tmp_path: Path) -> None:
     import time
 
     db = tmp_path / "study.db"
+    # Python leaves SIGINT ignored when it starts with it ignored (a test run started in the
+    # background, as `cmd &` does in a script): the child puts back Ctrl-C's handler first.
+    interruptible = ("import runpy, signal, sys; signal.signal(signal.SIGINT, "
+                     "signal.default_int_handler); sys.argv[0] = 'lunaa'; "
+                     "runpy.run_module('services.cli', run_name='__main__', alter_sys=True)")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "simulate", "--protocol", "ex1a",
+        [sys.executable, "-c", interruptible, "simulate", "--protocol", "ex1a",
          "--participants", "4", "--concurrency", "1", "--speed", "real", "--db", str(db),
          "--log-dir", str(tmp_path / "logs")],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
