@@ -332,7 +332,7 @@ def play_session(api: Any, cfg: SimConfig, index: int, zenoh_session: Any, proto
 
     def done() -> bool:
         # the server marks a session finished when its last episode is recorded
-        return api.call("GET", f"/api/sessions/{sid}")["status"] in ("finished", "stopped")
+        return bool(api.call("GET", f"/api/sessions/{sid}")["final"])  # the server's FINAL_STATUSES
 
     advised = sum(1 for p in protocol.plan() if p.advice)
     # the robot shows each action for at least its pace (1 s in the built-in protocols, as a
@@ -362,7 +362,7 @@ def play_session(api: Any, cfg: SimConfig, index: int, zenoh_session: Any, proto
         log.error("session %s (%s) failed: %r", sid, code, err)
     finally:
         tablet.close()
-        if api.call("GET", f"/api/sessions/{sid}")["status"] in ("created", "running", "paused"):
+        if not api.call("GET", f"/api/sessions/{sid}")["final"]:  # still open: stop it
             api.call("POST", f"/api/sessions/{sid}/stop")
     result.episodes = len(api.call("GET", f"/api/sessions/{sid}/events?topic=episode"
                                           "&limit=10000"))
