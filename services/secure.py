@@ -58,8 +58,8 @@ ROLES: tuple[str, ...] = SERVICE_ROLES + TOOL_ROLES
 REPLAY_PREFIX = PLAY_PREFIX
 #: The services whose node module declares what it subscribes to (``SUBSCRIBES``, key
 #: expressions built from keys.py) and the topics it puts (``PUBLISHES``): the ACL is made from
-#: these declarations (:func:`subscribes`, :func:`puts`), and tests/test_acl.py runs each node
-#: and checks that it subscribes to nothing it does not declare. Imported when the ACL is made,
+#: these declarations (:func:`subscribes`, :func:`puts`; tests/test_acl.py checks it is made of
+#: them, and of nothing else). Imported when the ACL is made,
 #: not with this module (every ``lunaa`` command imports it).
 NODE_MODULES: dict[str, str] = {"learner": "services.learner.node",
                                 "robot_sim": "services.robot_sim.node",

@@ -109,8 +109,8 @@ def subscriptions(topics: Collection[str], *, side_topics: Collection[str] = (),
     """The key expressions a :class:`Worker` of these arguments subscribes to: its channel's
     (``key_expr``, default the one topic's wildcard, else every session topic), then one per
     side topic. A service declares them once (its node module's ``SUBSCRIBES``, with its
-    outbox's acks); the secure stack's ACL is made from that (services/secure.py), and
-    tests/test_acl.py checks that the node subscribes to nothing else."""
+    outbox's acks); the secure stack's ACL is made from that (services/secure.py; checked by
+    tests/test_acl.py)."""
     names = sorted(str(t) for t in topics)
     if key_expr is None:
         key_expr = topic_wildcard(names[0]) if len(names) == 1 else ALL_SESSIONS_WILDCARD

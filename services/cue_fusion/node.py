@@ -55,8 +55,8 @@ SERVICE = "cue_fusion"
 _INPUT_TOPICS = (Topic.ADVICE_REQUEST, Topic.ADVICE)
 _SIDE_TOPICS = (Topic.CONTROL, Topic.FACE_AUS)
 #: What cue_fusion subscribes to: advice and its requests, control, face frames, and its
-#: outbox's own acks. The secure stack's ACL is made from this (services/secure.py), and
-#: tests/test_acl.py checks that :func:`main` subscribes to nothing else.
+#: outbox's own acks. The secure stack's ACL is made from this (services/secure.py; checked by
+#: tests/test_acl.py): a subscription it does not list gets nothing behind that router.
 SUBSCRIBES = (*subscriptions(_INPUT_TOPICS, side_topics=_SIDE_TOPICS,
                              key_expr=ADVICE_TOPICS_WILDCARD), service_acks_wildcard(SERVICE))
 #: The topics it puts (docs/PROTOCOL.md §2: the face frames of its OpenFace tail, for the

@@ -40,8 +40,8 @@ log = logging.getLogger("services.learner")
 SERVICE = "learner"
 _INPUT_TOPICS = (Topic.CONTROL, Topic.STATE, Topic.ADVICE, Topic.CERTAINTY, Topic.TRANSITION)
 #: What the learner subscribes to: its worker's channel (every session topic) and its outbox's
-#: own acks. The secure stack's ACL is made from this (services/secure.py), and
-#: tests/test_acl.py checks that :func:`main` subscribes to nothing else.
+#: own acks. The secure stack's ACL is made from this (services/secure.py; checked by
+#: tests/test_acl.py): a subscription it does not list gets nothing behind that router.
 SUBSCRIBES = (*subscriptions(_INPUT_TOPICS), service_acks_wildcard(SERVICE))
 #: The topics it puts (docs/PROTOCOL.md §2), the ACL's puts too.
 PUBLISHES = (Topic.ADVICE_REQUEST, Topic.ACTION, Topic.TRUST, Topic.HOLD)

@@ -55,8 +55,8 @@ PlanLoader = Callable[[Control], TaskPlan]
 _INPUT_TOPICS = (Topic.ACTION,)
 _SIDE_TOPICS = (Topic.CONTROL,)
 #: What robot_sim subscribes to: its actions, control, and its outbox's own acks. The secure
-#: stack's ACL is made from this (services/secure.py), and tests/test_acl.py checks that
-#: :func:`main` subscribes to nothing else.
+#: stack's ACL is made from this (services/secure.py; tests/test_acl.py checks it is made of
+#: this): a subscription it does not list gets nothing behind that router.
 SUBSCRIBES = (*subscriptions(_INPUT_TOPICS, side_topics=_SIDE_TOPICS),
               service_acks_wildcard(SERVICE))
 #: The topics it puts (docs/PROTOCOL.md §2), the ACL's puts too.
