@@ -26,14 +26,15 @@ def add_config_options(p: argparse.ArgumentParser, secure_help: str,
                    help=f"the directory of `lunaa secure init`: {secure_help}")
 
 
-def _zenoh_flags(p: argparse.ArgumentParser) -> None:
+def add_zenoh_options(p: argparse.ArgumentParser, secure_help: str) -> None:
+    """``--connect``, ``--listen`` and ``--mode`` of a command that joins the bus as one
+    process (``lunaa service``, ``lunaa serve``), with :func:`add_config_options`."""
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint to connect to (repeatable), e.g. tcp/10.0.0.5:7447")
     p.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint to listen on (repeatable)")
     p.add_argument("--mode", choices=["peer", "client", "router"], help="Zenoh mode")
-    add_config_options(p, "this service's <name>.json5 (TLS against the lab CA, its "
-                          "credentials)")
+    add_config_options(p, secure_help)
 
 
 def register(sub: Any) -> None:
@@ -41,7 +42,8 @@ def register(sub: Any) -> None:
     from services.lsl.settings import env_enabled as lsl_env_enabled
 
     svc = sub.add_parser("service", help="run one service in this process")
-    _zenoh_flags(svc)
+    add_zenoh_options(svc, "this service's <name>.json5 (TLS against the lab CA, its "
+                           "credentials)")
     svc.add_argument("name", choices=sorted(SERVICES))
     svc.add_argument("--sim", choices=["logic", "pybullet"],
                      help="robot_sim: pybullet physics or pure logic")

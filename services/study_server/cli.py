@@ -27,7 +27,7 @@ def websocket_options(max_frame_bytes: int) -> dict[str, Any]:
 
 def register(sub: Any) -> None:
     from services.common.defaults import DEFAULT_DB, DEFAULT_PORT
-    from services.launch.cli import add_config_options
+    from services.launch.cli import add_zenoh_options
     from services.lsl.settings import LSL_ENV, env_enabled
 
     p = sub.add_parser("serve", help="run the study server (dashboard, tablet pages, REST)")
@@ -36,13 +36,8 @@ def register(sub: Any) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT,
                    help=f"port (default {DEFAULT_PORT})")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help="Zenoh endpoint to connect to (repeatable)")
-    p.add_argument("--listen", action="append", metavar="ENDPOINT",
-                   help="Zenoh endpoint to listen on (repeatable)")
-    p.add_argument("--mode", choices=["peer", "client", "router"], help="Zenoh mode")
-    add_config_options(p, "Zenoh with its study_server.json5, and HTTPS with its "
-                          "https-cert.pem / https-key.pem")
+    add_zenoh_options(p, "Zenoh with its study_server.json5, and HTTPS with its "
+                         "https-cert.pem / https-key.pem")
     p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
                    help="extra WebSocket origin, e.g. http://10.0.0.7:8000 (repeatable)")
     p.add_argument("--public-url", metavar="URL",
