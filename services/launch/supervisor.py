@@ -91,9 +91,12 @@ class Child:
         if sys.platform == "linux":
             argv = [sys.executable, "-c", _ORPHAN_GUARD, str(os.getpid()), *argv]
         self.tail.clear()
+        # Its own process group: a terminal's Ctrl-C (SIGINT to the foreground group) reaches
+        # only the supervising command, which stops the children in order (``lunaa simulate``
+        # first stops its sessions on the server); PR_SET_PDEATHSIG still ends it with us.
         self.process = subprocess.Popen(
             argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            env={**os.environ, "PYTHONUNBUFFERED": "1", **self.env})
+            env={**os.environ, "PYTHONUNBUFFERED": "1", **self.env}, process_group=0)
         self.started_at = time.monotonic()
         assert self.process.stdout is not None
         self._reader = threading.Thread(target=self._forward, args=(self.process.stdout,),

@@ -210,9 +210,12 @@ def test_server_with_stations_needs_station(tmp_path: Path) -> None:
 
 
 def test_ctrl_c_stops_a_protocol_batch(tmp_path: Path) -> None:
-    """SIGINT to `lunaa simulate --protocol` while its first session runs: no further session
-    is made, the one under way is stopped on the server (not left running, not played to its
-    end), and the command ends at once with `lunaa: interrupted` (exit 130)."""
+    """Ctrl-C at the terminal (SIGINT to the whole foreground process group) while `lunaa
+    simulate --protocol`'s first session runs: no further session is made, the one under way is
+    stopped on the server (not left running, not played to its end), and the command ends at
+    once with `lunaa: interrupted` (exit 130). The stack's children are in their own process
+    groups, so the terminal's SIGINT reaches only the command, which stops them in order."""
+    import os
     import signal
     import threading
     import time
@@ -227,7 +230,8 @@ def test_ctrl_c_stops_a_protocol_batch(tmp_path: Path) -> None:
         [sys.executable, "-c", interruptible, "simulate", "--protocol", "ex1a",
          "--participants", "4", "--concurrency", "1", "--speed", "real", "--db", str(db),
          "--log-dir", str(tmp_path / "logs")],
-        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        start_new_session=True)  # the process group a terminal's foreground job would be
     lines: list[str] = []
     started = threading.Event()
 
@@ -248,7 +252,7 @@ def test_ctrl_c_stops_a_protocol_batch(tmp_path: Path) -> None:
             assert time.monotonic() < deadline and proc.poll() is None, "".join(lines)[-3000:]
             time.sleep(0.2)
         t0 = time.monotonic()
-        proc.send_signal(signal.SIGINT)
+        os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C does: the whole foreground group
         proc.wait(45)  # before the fix it went on to play all four sessions (minutes)
         took = time.monotonic() - t0
     finally:
