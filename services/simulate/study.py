@@ -129,8 +129,7 @@ class Visitor:
             if self.abort.is_set():
                 raise Interrupted("interrupted")
             view = self.api.call("GET", path)
-            if view["step"] is None or view["status"] in ("completed", "refused",
-                                                          "abandoned", "withdrawn"):
+            if view["step"] is None or view["final"]:
                 return
             i, step = view["step_index"], view["step"]
             if result.dropout_before is not None and i >= result.dropout_before:
@@ -220,7 +219,7 @@ def audit_report(api: Any, study: Any, results: list[VisitResult]) -> dict[str, 
         rows = [a for a in audit if a["visit_id"] == v["id"]]
         assigned = [a for a in rows if a["event"] in ("assigned", "reassigned")]
         ok = bool(assigned) and assigned[-1]["result"] == v["condition"]
-        if v["status"] in ("refused", "abandoned", "withdrawn"):
+        if v["ended_early"]:
             ok = ok and any(a["event"] == "freed" and a["id"] > assigned[-1]["id"]
                             for a in rows)
         if not ok:

@@ -153,8 +153,9 @@ def public(db: Session, visit: Visit, root: str) -> dict[str, Any]:
         "participant_code": participant.code if participant else None,
         "participant_kind": participant.kind if participant else None,
         "condition": visit.condition, "slot": visit.slot, "station": visit.station,
-        "status": visit.status, "step_index": visit.step_index, "step_state": state,
-        "step": step, "steps": steps,
+        "status": visit.status, "final": visit.status in VISIT_FINAL,
+        "ended_early": visit.status in VISIT_ENDED_EARLY,
+        "step_index": visit.step_index, "step_state": state, "step": step, "steps": steps,
         "session": _session_public(session, root, visit) if session else None,
         "sessions": [{"step_index": s.visit_step, "id": s.id, "status": s.status}
                      for s in sessions],
@@ -173,6 +174,7 @@ def tablet_view(db: Session, visit: Visit, study: Study, protocol_dir: Path | No
     session = step_session(db, visit) if step is not None and step["kind"] == "run" else None
     state = step_state(visit, step, session)
     out: dict[str, Any] = {"study_title": study.title, "status": visit.status,
+                           "final": visit.status in VISIT_FINAL,
                            "step_index": visit.step_index, "steps": len(visit.steps),
                            "step_state": state, "waits": state in WAITING_STATES, "step": None,
                            "ended_text": ENDED_TEXT if step is None else None}

@@ -114,6 +114,7 @@ def test_a_lunaa_2022_visit_consent_answers_run_and_abandon(
         exp = _ok(api.get(f"/api/visits/{v['id']}"))
         assert exp["step_state"] == "running" and exp["session"]["id"]
         assert exp["commands"] == ["abandon", "withdraw"]
+        assert (exp["final"], exp["ended_early"]) == (False, False) and view["final"] is False
         with factory() as db:
             s = db.get(StudySession, exp["session"]["id"])
             assert s is not None and (s.visit_id, s.visit_step, s.protocol, s.variant) == (
@@ -124,7 +125,8 @@ def test_a_lunaa_2022_visit_consent_answers_run_and_abandon(
                 ("age_band", "25-34"), ("gender", "female"), ("robot_contact", "once")]
         gone = _ok(api.post(f"/api/visits/{v['id']}/abandon", json={"reason": "fire alarm"}))
         assert gone["status"] == "abandoned" and gone["sessions"][0]["status"] == "stopped"
-        assert _ok(tab.get(path))["ended_text"]
+        assert (gone["final"], gone["ended_early"]) == (True, True)
+        assert _ok(tab.get(path))["ended_text"] and _ok(tab.get(path))["final"] is True
         assert api.post(f"/api/visits/{v['id']}/abandon").status_code == 409
         audit = _ok_list(api.get("/api/studies/lunaa-2022/assignments"))
         mine = [(a["event"], a["reason"]) for a in audit if a["visit_id"] == v["id"]]
@@ -202,7 +204,9 @@ def test_runs_break_continue_and_an_interrupted_run_continued(
         done = _ok(tab.post(f"{path}/answers", json={"step_index": 5, "answers": {
             "robot_listened": 4, "unsure_count": 3, "unsure_moments": ["filling", "colour"]}}))
         assert done["status"] == "completed" and done["step"]["kind"] == "end"
+        assert done["final"] is True  # what lunaa simulate's driver reads, not the status list
         exp = _ok(api.get(f"/api/visits/{v['id']}"))
+        assert (exp["final"], exp["ended_early"]) == (True, False)
         assert [s["step_index"] for s in exp["sessions"]] == [2, 4, 4]
         assert {c["name"]: c["completed"] for c in _ok(api.get(
             "/api/studies/variant-comparison"))["conditions"]}[exp["condition"]] >= 1
@@ -212,6 +216,7 @@ def test_runs_break_continue_and_an_interrupted_run_continued(
         assert deleted["answers"] == 4 and deleted["consents"] == 1
         shell = _ok(api.get(f"/api/visits/{v['id']}"))
         assert shell["status"] == "withdrawn" and shell["participant_id"] is None
+        assert shell["ended_early"] is True
     finally:
         engine.dispose()
 
