@@ -191,6 +191,9 @@ def main() -> int:
             f"{name} {cpu[name] / n * 1e3:.2f} ms" for name in cpu))
         print(f"CPU per round, this bench      {own / n * 1e3:.2f} ms (router and tablets); "
               f"all: {(own + sum(cpu.values())) / elapsed:.2f} CPUs busy of {os.cpu_count()}")
+        print("CPUs busy per process          " + "  ".join(
+            f"{name} {c / elapsed:.2f}" for name, c in sorted({**cpu, "bench": own}.items(),
+                                                             key=lambda kv: -kv[1])))
         print(f"load average (1 min)           {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
         print(f"error frames                   {len(errors)}"
               + (f" (first: {errors[0]})" if errors else ""))

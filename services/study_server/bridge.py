@@ -16,6 +16,7 @@ import json
 import logging
 import threading
 import uuid
+from collections.abc import Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,8 +26,17 @@ import zenoh
 
 from services.common import bus
 from services.common.keys import SessionKey, Topic, is_play, topic_wildcard
-from services.common.messages import Advice, CameraFrame, Control, Message, encode_camera
+from services.common.messages import (
+    Advice,
+    CameraFrame,
+    Control,
+    DecodeError,
+    Message,
+    decode_sample,
+    encode_camera,
+)
 from services.common.outbox import stamp
+from services.study_server import sessions
 
 if TYPE_CHECKING:
     from sqlalchemy.orm import Session, sessionmaker
@@ -108,12 +118,22 @@ class Listener:
 
     session_id: str
     limit: int
+    topics: frozenset[str] | None = None
+    """The committed events' topics the client shows (the tablet's view); None: every one (the
+    dashboard). A commit of none of them is not handed to the event loop for this client."""
     queue: asyncio.Queue[Item] = field(default_factory=asyncio.Queue)
     overflow: bool = False
 
     def offer(self, item: Item) -> None:
         if self.overflow:
             return
+        if self.topics is not None and isinstance(item, Events):
+            wanted = self.topics
+            if not all(e[1] in wanted for e in item.batch):
+                batch = [e for e in item.batch if e[1] in wanted]
+                if not batch:
+                    return
+                item = Events(batch)
         if self.queue.qsize() >= self.limit:
             self.overflow = True
             self.queue.put_nowait(Overflow())
@@ -183,8 +203,9 @@ class Bridge:
         # Both on Zenoh's receiving thread (direct), so a state's camera frame, which robot_sim
         # sends before the state, reaches the pages before the advice request for that state
         # (two ordinary subscribers run on two Python threads, in either order).
-        self._camera_sub = bus.subscribe(self.z, topic_wildcard(Topic.CAMERA), self._on_camera,
-                                         self.rejects, direct=True)
+        self._camera_sub = self.z.declare_subscriber(
+            topic_wildcard(Topic.CAMERA),
+            zenoh.handlers.Callback(self._on_camera_sample, indirect=False))
         # Advice requests also go to tablets straight from Zenoh: waiting for their commit (an
         # fsync) would be on every advice -> next options round trip. The tablet view drops the
         # committed copy; the advice itself is still acknowledged only after its commit.
@@ -290,9 +311,11 @@ class Bridge:
             self._in_flight.discard((session_id, request_id))
 
     # --- in from the recorder / Zenoh -------------------------------------------------------
-    def listen(self, session_id: str) -> Listener:
-        """A new listener of ``session_id``'s committed events; call from the event loop."""
-        lst = Listener(session_id, self.client_queue)
+    def listen(self, session_id: str, topics: Iterable[str] | None = None) -> Listener:
+        """A new listener of ``session_id``'s committed events (only those of ``topics``, if
+        given); call from the event loop."""
+        lst = Listener(session_id, self.client_queue,
+                       None if topics is None else frozenset(topics))
         with self._lock:
             self._listeners.setdefault(session_id, set()).add(lst)
         return lst
@@ -317,17 +340,35 @@ class Bridge:
     def _on_committed(self, session_id: str, events: list[tuple[int, str, Any]]) -> None:
         # Recorder's writer thread, after the commit: hop onto the event loop.
         episodes = []
+        start = None
         for _seq, topic, p in events:
             if topic == Topic.ADVICE and isinstance(p, dict):
                 self.release_advice(session_id, str(p.get("request_id")))
             elif topic == Topic.EPISODE and isinstance(p, dict):
                 episodes.append(int(p.get("episode", -1)))
-            elif topic == Topic.CONTROL and isinstance(p, dict) and p.get("command") == "stop":
-                with self._lock:
-                    self._latest_camera.pop(session_id, None)
-        if self._loop is not None and self._targets(session_id):
-            batch = [(int(seq), str(topic), _payload(p)) for seq, topic, p in events]
-            self._to_loop(session_id, Events(batch))
+            elif topic == Topic.CONTROL and isinstance(p, dict):
+                if p.get("command") == "stop":
+                    with self._lock:
+                        self._latest_camera.pop(session_id, None)
+                elif p.get("command") == "start":
+                    start = p
+        if start is not None:  # the finish rule's last episode, without a query per session
+            self._db_worker.submit(self._note_last_episode, session_id, start.get("protocol"),
+                                   start.get("run"))
+        targets = self._targets(session_id) if self._loop is not None else []
+        if targets:
+            wanted: frozenset[str] | None = frozenset()
+            for lst in targets:
+                if lst.topics is None:
+                    wanted = None
+                    break
+                wanted = lst.topics if not wanted else wanted | lst.topics
+            # only what a page shows wakes the event loop (not a commit of certainty, transition
+            # or camera metadata alone, for a tablet)
+            batch = [(int(seq), str(topic), _payload(p)) for seq, topic, p in events
+                     if wanted is None or topic in wanted]
+            if batch:
+                self._to_loop(session_id, Events(batch))
         if episodes and self._may_finish(session_id, max(episodes)):
             # after the events' dispatch, so pages get the last episode before the status
             # "finished" (its feedback would otherwise race the end screen)
@@ -337,10 +378,21 @@ class Bridge:
         """False when the session's last episode is known (cached by the finish rule) and
         ``episode`` is before it: the rule would only read the session to say not yet (a query
         per episode on the status worker, 4-8 % of the server's CPU at 50 tablets)."""
-        from services.study_server import sessions
-
         with self._lock:
             return sessions.may_finish(self._last_episode, session_id, episode)
+
+    def _note_last_episode(self, session_id: str, protocol: Any, run: Any) -> None:
+        """Cache the last episode of a session whose ``start`` was committed, from its protocol
+        (on the status worker, before any finish rule of the session submitted after it): its
+        earlier episodes then need no query (at 200 tablets each session's first episode read
+        the session and its controls, 0.3 of a CPU while they started)."""
+        try:
+            end = sessions.planned_last_episode(str(protocol), run, self.protocol_dir)
+        except Exception:  # noqa: BLE001 - the finish rule reads it from the record instead
+            log.debug("last episode of %s from its start", session_id, exc_info=True)
+            return
+        with self._lock:
+            self._last_episode.setdefault(session_id, end)
 
     def _to_loop(self, session_id: str, item: Item) -> None:
         """Hand ``item`` to the event loop's listeners of ``session_id``, after every item
@@ -368,12 +420,29 @@ class Bridge:
         for session_id, item in items:
             self._dispatch(session_id, item)
 
-    def _on_camera(self, key: SessionKey, msg: Message) -> None:
+    def _on_camera_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh's receiving thread (as :func:`bus.subscribe` with ``direct``): a valid camera
+        payload goes to the pages as it came, its bytes not encoded again."""
+        key = str(sample.key_expr)
+        try:
+            raw = sample.payload.to_bytes()
+            sk, msg = decode_sample(key, raw)
+        except DecodeError as err:
+            self.rejects.reject_error(err, key)
+            return
+        try:
+            self._on_camera(sk, msg, raw)
+        except Exception as exc:  # noqa: BLE001 - Zenoh's thread must survive a bad message
+            self.rejects.log.exception("handler failed on %s", key)
+            self.rejects.reject("handler_error", repr(exc), key)
+
+    def _on_camera(self, key: SessionKey, msg: Message, raw: bytes | None = None) -> None:
         if self._loop is None or not isinstance(msg, CameraFrame):
             return
         sid = key.session_id
         # forwarded as it came: no base64, no JSON around the image (docs/PROTOCOL.md §3)
-        frame = Camera(encode_camera(msg), msg.episode, msg.step, msg.motion)
+        frame = Camera(encode_camera(msg) if raw is None else raw, msg.episode, msg.step,
+                       msg.motion)
         with self._lock:
             if not is_play(sid):  # a play's pages are the dashboard's live view: no tablet
                 # reconnects to it, and nothing stops it here (the recorder skips plays)
@@ -397,8 +466,6 @@ class Bridge:
         """When the session's rule says it is over (:func:`sessions.finish_if_done`: its
         protocol's last episode is committed), tell the pages and put a ``stop`` for it on the
         bus."""
-        from services.study_server import sessions
-
         try:
             with self.session_factory() as db:
                 done = sessions.finish_if_done(db, session_id, episode, self._last_episode,

@@ -169,15 +169,23 @@ class Finished:
 
 def last_episode(db: Session, session_id: str, protocol_dir: Any) -> int | None:
     """Index of the last episode the session plays: its protocol's, or its run's (start)."""
-    from services.protocols import load_protocol, planned_episodes
-
     s = repo.get_session(db, session_id=session_id)
     if s is None:
         return None
     starts = [e.payload for e in repo.list_events(db, session_id=session_id, topics=["control"])
               if e.payload.get("command") == "start"]
     run = starts[-1].get("run") if starts else None
-    indices = [p.index for p in planned_episodes(load_protocol(s.protocol, protocol_dir), run)]
+    return planned_last_episode(s.protocol, run, protocol_dir)
+
+
+def planned_last_episode(protocol: str, run: int | None, protocol_dir: Any) -> int | None:
+    """Index of the last episode a session of ``protocol`` plays (only ``run``'s, if its start
+    named one): the bridge's from a committed ``start``, :func:`last_episode`'s from the
+    record. ValueError (LookupError) for a run (protocol) there is not."""
+    from services.protocols import load_protocol_named, planned_episodes
+
+    indices = [p.index for p in planned_episodes(load_protocol_named(protocol, protocol_dir),
+                                                 run)]
     return max(indices) if indices else None
 
 

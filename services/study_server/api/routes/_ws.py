@@ -9,6 +9,7 @@ from collections.abc import Callable
 from typing import Any
 
 from fastapi import WebSocket, WebSocketDisconnect
+from pydantic_core import to_json
 
 from services.study_server.bridge import (
     Camera,
@@ -52,6 +53,17 @@ async def receive_text(ws: WebSocket) -> str | bytes | None:
     return text if text is not None else msg.get("bytes")
 
 
+def frame_text(frame: dict[str, Any]) -> str:
+    """A frame as compact JSON text (pydantic-core's encoder: a fifth of ``json.dumps``'
+    time, the same JSON; a page's frames are plain dicts of JSON values)."""
+    return to_json(frame).decode()
+
+
+async def send_frame(ws: WebSocket, frame: dict[str, Any]) -> None:
+    """``ws.send_json(frame)``, encoded by :func:`frame_text`."""
+    await ws.send({"type": "websocket.send", "text": frame_text(frame)})
+
+
 async def pump(ws: WebSocket, lst: Listener, last_seq: int,
                on_event: Callable[[int, str, dict[str, Any]], list[dict[str, Any]]],
                on_status: Callable[[str], None] | None = None,
@@ -60,8 +72,11 @@ async def pump(ws: WebSocket, lst: Listener, last_seq: int,
     """Send what reaches ``lst``: committed events (after ``last_seq``) mapped by ``on_event``,
     live (not yet committed) messages mapped by ``on_live`` (dropped without it), camera frames
     and frames the receiver queued; close when the client fell behind."""
+    queue = lst.queue
     while True:
-        match await lst.queue.get():
+        # what is queued is taken without a wait: one wake-up of the task sends it all
+        item = queue.get_nowait() if queue.qsize() else await queue.get()
+        match item:
             case Overflow():
                 await ws.close(code=TRY_AGAIN, reason="client too slow; reconnect")
                 return
@@ -71,18 +86,18 @@ async def pump(ws: WebSocket, lst: Listener, last_seq: int,
                         continue
                     last_seq = seq
                     for frame in on_event(seq, topic, payload):
-                        await ws.send_json(frame)
+                        await send_frame(ws, frame)
             case StatusChange(status):
                 if on_status is not None:
                     on_status(status)
-                await ws.send_json({"type": "status", "status": status})
+                await send_frame(ws, {"type": "status", "status": status})
             case Live(topic, payload):
                 for frame in on_live(topic, payload) if on_live is not None else []:
-                    await ws.send_json(frame)
+                    await send_frame(ws, frame)
             case Camera(data):  # binary, as it came from the robot (docs/PROTOCOL.md §3)
-                await ws.send_bytes(data)
+                await ws.send({"type": "websocket.send", "bytes": data})
             case Send(frame):
-                await ws.send_json(frame)
+                await send_frame(ws, frame)
             case Close(code, reason):
                 await ws.close(code=code, reason=reason)
                 return
@@ -100,22 +115,40 @@ async def read_frames(ws: WebSocket, lst: Listener, sender: asyncio.Task[None], 
 
     Each frame is validated; ``handle`` gets the valid ones and may raise :class:`FrameError`.
     A bad frame gets an error frame (and a close when it was too large); the socket stays open.
+    The read is awaited in this task (no task and no wait per frame): ``sender``'s end
+    cancels it.
     """
+    reader = asyncio.current_task()
+    assert reader is not None
+    reading = stopped = False
+
+    def on_sender_done(_task: asyncio.Task[None]) -> None:
+        nonlocal stopped
+        if reading:  # this task waits for the client's next frame: it is woken to stop
+            stopped = True
+            reader.cancel()
+
+    sender.add_done_callback(on_sender_done)
     try:
         while not sender.done() and not lst.overflow:
-            recv = asyncio.ensure_future(receive_text(ws))
-            done, _ = await asyncio.wait({recv, sender}, return_when=asyncio.FIRST_COMPLETED)
-            if recv not in done:
-                recv.cancel()
-                break
+            reading = True
             try:
-                handle(parse_frame(recv.result(), max_bytes=max_bytes, dashboard=dashboard))
+                text = await receive_text(ws)
+            except asyncio.CancelledError:
+                if stopped and reader.uncancel() == 0:
+                    break  # cancelled by the sender's end only
+                raise
+            finally:
+                reading = False
+            try:
+                handle(parse_frame(text, max_bytes=max_bytes, dashboard=dashboard))
             except FrameError as err:
                 log.info("refused a frame (%s): %s", err.code, err)
                 lst.offer(Send(err.frame()))
                 if isinstance(err, FrameTooBig):
                     lst.offer(Close(TOO_BIG, "frame too large"))
     finally:
+        sender.remove_done_callback(on_sender_done)
         sender.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await sender

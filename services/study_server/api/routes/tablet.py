@@ -65,6 +65,11 @@ log = logging.getLogger("services.study_server")
 router = APIRouter(tags=["tablet"])
 #: Topics that decide the tablet's view (status, pending request, state name).
 VIEW_TOPICS = ("control", "state", "advice_request", "advice", "action")
+#: Committed topics the tablet's socket shows (:meth:`TabletView.apply`): the others (certainty,
+#: transition, camera metadata, trust) never wake the event loop for a tablet.
+TABLET_TOPICS = (*VIEW_TOPICS, "episode")
+#: The timing fields of an advice frame, as copied into the Advice.
+_TIMING = set(AdviceTimingFields.model_fields)
 
 
 def _live_session(db: Session, join_code: str) -> StudySession | None:
@@ -212,7 +217,7 @@ async def tablet_socket(ws: WebSocket, join_code: str) -> None:
         await ws.close(code=CLOSE_IN_USE, reason="tablet in use")
         return
     seats.connected(sid, ws)
-    lst = bridge.listen(sid)  # before reading the log: nothing committed from now on is missed
+    lst = bridge.listen(sid, TABLET_TOPICS)  # before reading the log: nothing is missed
     try:
         await _serve(ws, lst, factory, join_code, settings, bridge)
     except WebSocketDisconnect:
@@ -279,7 +284,7 @@ def _publish_advice(bridge: Bridge, sid: str, frame: AdviceFrame, view: TabletVi
                     loop: asyncio.AbstractEventLoop, timeout_s: float,
                     advisor: str = "tablet") -> None:
     received = now_ms()
-    timing = frame.model_dump(include=set(AdviceTimingFields.model_fields))
+    timing = frame.model_dump(include=_TIMING)
     bounds = advice_timing(timing)
     msg = Advice(session_id=sid, request_id=frame.request_id, action=frame.action,
                  response_time_ms=frame.response_time_ms,
