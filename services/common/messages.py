@@ -6,18 +6,19 @@ import struct
 import time
 import uuid
 from enum import StrEnum
-from typing import Annotated, Any, ClassVar, Final, Literal
+from typing import Annotated, Any, ClassVar, Final, Literal, cast
 
 from pydantic import (
     AfterValidator,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     ValidationError,
     ValidationInfo,
     model_validator,
 )
-from pydantic_core import PydanticCustomError
+from pydantic_core import PydanticCustomError, from_json
 
 from services.common.ids import InstanceName, ProducerName, ShortName
 from services.common.keys import InvalidKey, SessionKey, Topic, parse_key, validate_session_id
@@ -25,17 +26,26 @@ from services.common.keys import InvalidKey, SessionKey, Topic, parse_key, valid
 SCHEMA_VERSION: Final = 1
 _WIRE: dict[str, bool] = {"wire": True}
 
+#: Integers on the wire fit a signed 64-bit column (SQLite, PostgreSQL ``BIGINT``).
+INT64_MAX = 2**63 - 1
+INT64_MIN = -(2**63)
+#: Every integer field is one of these (or has both bounds narrower): pydantic-core checks the
+#: bounds (in Rust), on the wire and in code alike, a number sent as a string ("99...9") too.
+#: Never give a field of these types a ``Field(ge=...)``: it would replace the type's bound.
+Int64 = Annotated[int, Field(ge=INT64_MIN, le=INT64_MAX)]
+Count = Annotated[int, Field(ge=0, le=INT64_MAX)]
+"""An episode, a step, a frame number: 0 or more, within 64 bits."""
 SessionId = Annotated[str, AfterValidator(validate_session_id)]
-ActionId = Annotated[int, Field(ge=0, description="Index of an action in the env's Discrete space")]
-StateId = Annotated[int, Field(ge=0, description="Index of a state in the env's Discrete space")]
+ActionId = Annotated[int, Field(ge=0, le=INT64_MAX,
+                                description="Index of an action in the env's Discrete space")]
+StateId = Annotated[int, Field(ge=0, le=INT64_MAX,
+                               description="Index of a state in the env's Discrete space")]
 RequestId = ShortName
 Unit = Annotated[float, Field(ge=0.0, le=1.0)]
 Source = Literal["advice", "advice_module", "policy"]
 #: Names of protocols (files in the protocol directory, without suffix): never a path.
 PROTOCOL_NAME_PATTERN = r"^[a-z0-9][a-z0-9_\-]*$"
 ProtocolName = Annotated[str, Field(min_length=1, max_length=64, pattern=PROTOCOL_NAME_PATTERN)]
-#: Integers on the wire fit a signed 64-bit column (SQLite, PostgreSQL ``BIGINT``).
-INT64_MAX = 2**63 - 1
 
 
 def now_ms() -> float:
@@ -47,41 +57,65 @@ def new_request_id() -> str:
     return uuid.uuid4().hex[:16]
 
 
+class _NoVersion:
+    """Default of ``schema_version`` until validated: tells a missing version from a given one."""
+
+    def __repr__(self) -> str:
+        return "<schema_version not given>"
+
+
+_NO_VERSION: Final = _NoVersion()
+
+
+def _version(value: Any, info: ValidationInfo) -> Any:
+    # On the wire the version is mandatory; in code the default (1) may be relied on. A bool
+    # would pass as 1 (JSON true). Runs once per model on that one field's value, so the rest
+    # of the payload is validated by pydantic-core straight from the JSON bytes.
+    if value is _NO_VERSION:
+        if info.context is _WIRE:
+            raise PydanticCustomError("bad_schema_version", "schema_version is missing")
+        return SCHEMA_VERSION
+    if isinstance(value, bool):
+        raise PydanticCustomError("bad_schema_version", "schema_version must be an integer")
+    return value
+
+
 class Message(BaseModel):
     """Fields every payload carries. Unknown fields are ignored (see docs/PROTOCOL.md).
 
-    NaN and Infinity are refused in every float, and every integer (nested ones included)
-    must fit 64 bits: such values cannot be stored or sent to pages as JSON."""
+    NaN and Infinity are refused in every float, and every integer must fit 64 bits (the
+    field types' bounds; :func:`decode` also refuses such an integer anywhere else in a
+    payload, an unknown field or a float field included): such values cannot be stored or
+    sent to pages as JSON."""
 
     model_config = ConfigDict(extra="ignore", frozen=True, populate_by_name=True,
                               allow_inf_nan=False)
     topic: ClassVar[Topic]
 
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Annotated[Literal[1], BeforeValidator(_version)] = Field(
+        default=cast(Literal[1], _NO_VERSION), validate_default=True)
     """Version of this contract; a breaking change bumps it (and the ``v1`` key chunk)."""
     session_id: SessionId
     """The study session the message belongs to; equals the key's session chunk."""
     timestamp_ms: float = Field(default_factory=now_ms)
     """Sender's wall clock when the message was made, ms since the Unix epoch."""
 
-    @model_validator(mode="before")
-    @classmethod
-    def _wire_needs_version(cls, data: Any, info: ValidationInfo) -> Any:
-        # On the wire the version is mandatory; in code the default (1) may be relied on.
-        if not isinstance(data, dict):
-            return data
-        if info.context is _WIRE and "schema_version" not in data:
-            raise PydanticCustomError("bad_schema_version", "schema_version is missing")
-        if isinstance(data.get("schema_version"), bool):
-            raise PydanticCustomError("bad_schema_version", "schema_version must be an integer")
-        if _has_huge_int(data):
-            raise PydanticCustomError("int_too_big", "an integer does not fit 64 bits")
-        return data
+
+#: A byte per byte value: 1 for an ASCII digit, else 0 (:func:`_may_hold_huge_int`).
+_DIGITS = bytes(1 if 0x30 <= b <= 0x39 else 0 for b in range(256))
+#: 19 digits in a row: the shortest integer that may not fit 64 bits (2**63 has 19).
+_LONG_RUN = b"\x01" * 19
+
+
+def _may_hold_huge_int(raw: bytes) -> bool:
+    """False proves that no integer of the JSON ``raw`` is beyond 64 bits (each has at most 18
+    digits); a few microseconds, in C, where walking the parsed payload takes tens."""
+    return raw.translate(_DIGITS).find(_LONG_RUN) >= 0
 
 
 def _has_huge_int(value: Any) -> bool:
     if isinstance(value, int):
-        return not -INT64_MAX - 1 <= value <= INT64_MAX
+        return not INT64_MIN <= value <= INT64_MAX
     if isinstance(value, dict):
         return any(_has_huge_int(v) for v in value.values())
     if isinstance(value, list):
@@ -99,12 +133,12 @@ class Control(Message):
     directory); required for ``start``. A name, never a path: services look it up by name."""
     variant: str | None = None
     """Learner variant (``lunaa-bcr``, ``t-sc``, ...); None means the protocol's default."""
-    seed: int | None = None
+    seed: Int64 | None = None
     """Seed of the learner's and simulator's random draws; None means 0."""
-    run: int | None = Field(default=None, ge=0)
+    run: Count | None = None
     """Index into the protocol's ``runs`` to play (Ex.2: 0 familiarisation, 1-3); None: all."""
     participant_id: str | None = None
-    episode: int | None = Field(default=None, ge=0)
+    episode: Count | None = None
     """With ``resume``: the episode the session is in (from the recorded states). A restarted
     robot_sim that has lost the session re-attaches there: it plays that episode again from its
     start. Ignored by a robot_sim that still holds the session."""
@@ -141,8 +175,8 @@ class State(Message):
     """robot_sim -> learner, tablet: the state the robot is in and which actions are possible."""
 
     topic: ClassVar[Topic] = Topic.STATE
-    episode: int = Field(ge=0)
-    step: int = Field(ge=0)
+    episode: Count
+    step: Count
     state_id: StateId
     actions: list[ActionId] = Field(min_length=1)
     """Actions possible in this state (indices)."""
@@ -152,7 +186,7 @@ class State(Message):
     """Readable state, e.g. ``EMPTY/AT-HOME``."""
     object_id: str | None = None
     """Protocol id of the object being sorted in this episode (sorting task)."""
-    run: int | None = None
+    run: Int64 | None = None
     phase: str | None = None
     """Protocol phase, e.g. ``familiarisation`` or ``run``."""
 
@@ -173,8 +207,8 @@ class AdviceRequest(Message):
     state_name: str | None = None
     """Readable state (copied from the robot's ``state``), so a receiver needs no other topic:
     Zenoh orders messages per publisher only, and state and request come from two services."""
-    episode: int = Field(default=0, ge=0)
-    step: int = Field(default=0, ge=0)
+    episode: Count = 0
+    step: Count = 0
     timeout_ms: float | None = Field(default=None, gt=0)
     """After this long without advice the learner acts on its own (protocol's advice timeout)."""
 
@@ -246,8 +280,8 @@ class Advice(Message, AdviceTimingFields):
     """Page's wall clock (epoch ms) when it sent the advice."""
     server_received_at_ms: float | None = None
     """Server's wall clock when the advice frame arrived (``timestamp_ms`` is when published)."""
-    picture_episode: int | None = Field(default=None, ge=0)
-    picture_step: int | None = Field(default=None, ge=0)
+    picture_episode: Count | None = None
+    picture_step: Count | None = None
     """(episode, step) of the camera frame on screen when the options appeared; None: none."""
     # Set by the study server from the timing fields (services/timing/bound.py):
     rt_bound_ms: float | None = Field(default=None, ge=0)
@@ -263,7 +297,7 @@ class FaceAUs(Message):
     """OpenFace adapter -> cue_fusion: one frame of facial action-unit intensities."""
 
     topic: ClassVar[Topic] = Topic.FACE_AUS
-    frame: int = Field(ge=0)
+    frame: Count
     """OpenFace frame number."""
     capture_ms: float
     """Wall clock (epoch ms) when the frame was captured (OpenFace timestamp mapped to epoch)."""
@@ -287,7 +321,7 @@ class Certainty(Message):
     pool: Literal["lop", "iop", "rt_only", "f_only"]
     """How b_i was made: linear / independent opinion pool, or one cue alone."""
     response_time_ms: float | None = Field(default=None, ge=0)
-    n_face_frames: int = Field(default=0, ge=0)
+    n_face_frames: Count = 0
 
 
 class Action(Message):
@@ -296,8 +330,8 @@ class Action(Message):
     topic: ClassVar[Topic] = Topic.ACTION
     request_id: RequestId | None = None
     """The advice request this decision answers, if advice was asked for."""
-    episode: int = Field(default=0, ge=0)
-    step: int = Field(default=0, ge=0)
+    episode: Count = 0
+    step: Count = 0
     state_id: StateId
     action: ActionId
     source: Source
@@ -330,8 +364,8 @@ class Transition(Message):
     """robot_sim -> learner: outcome of executing an action."""
 
     topic: ClassVar[Topic] = Topic.TRANSITION
-    episode: int = Field(ge=0)
-    step: int = Field(ge=0)
+    episode: Count
+    step: Count
     state_id: StateId
     action: ActionId
     reward: float
@@ -349,22 +383,22 @@ class Episode(Message):
     """robot_sim -> tablet, dashboard, recorder: end of an episode (its return and outcome)."""
 
     topic: ClassVar[Topic] = Topic.EPISODE
-    episode: int = Field(ge=0)
+    episode: Count
     return_: float = Field(alias="return")
     """Cumulative reward R_xi of the episode (JSON field ``return``)."""
-    steps: int = Field(default=0, ge=0)
+    steps: Count = 0
     feedback_shown: bool
     """Whether the participant is shown the outcome (protocol's ``feedback_after_episode``)."""
     success: bool | None = None
     object_id: str | None = None
-    run: int | None = None
+    run: Int64 | None = None
 
 
 class Trust(Message):
     """learner -> dashboard: the per-state trust table after an episode."""
 
     topic: ClassVar[Topic] = Topic.TRUST
-    episode: int = Field(ge=0)
+    episode: Count
     trust: list[float | None]
     """t_h(s, argmax_a H(s, a)) per state; null where no advice was ever given."""
     advised_actions: list[ActionId | None] = Field(default_factory=list)
@@ -395,10 +429,10 @@ class CameraFrame(Message):
     topic: ClassVar[Topic] = Topic.CAMERA
     camera_format: Literal[2] = CAMERA_FORMAT
     """The payload's format (:data:`CAMERA_FORMAT`); another value is refused."""
-    episode: int = Field(ge=0)
-    step: int = Field(ge=0)
-    width: int = Field(gt=0)
-    height: int = Field(gt=0)
+    episode: Count
+    step: Count
+    width: int = Field(gt=0, le=INT64_MAX)
+    height: int = Field(gt=0, le=INT64_MAX)
     encoding: Literal["png", "jpeg"] = "png"
     motion: bool = False
     """A frame of the robot moving (the action of state (episode, step)), not a state's still."""
@@ -439,7 +473,7 @@ class TablesReply(Message):
     """learner's reply to a query on ``lunaa/v1/<session_id>/tables``: Q, H and trust."""
 
     topic: ClassVar[Topic] = Topic.TABLES
-    episode: int = Field(ge=0)
+    episode: Count
     q: list[list[float]]
     """Q(s, a), Eq. (1)."""
     h: list[list[float]]
@@ -547,6 +581,8 @@ TOPIC_MODELS: dict[Topic, type[Message]] = {
               Episode, Trust, CameraFrame, TablesReply, Ack, Hold)
 }
 assert set(TOPIC_MODELS) == set(Topic)
+#: The same table keyed by the topic's str (a Topic is one): no enum look-up per message.
+_MODELS_BY_NAME: dict[str, type[Message]] = {t.value: m for t, m in TOPIC_MODELS.items()}
 
 
 class DecodeReason(StrEnum):
@@ -606,16 +642,26 @@ def summarise(err: ValidationError, limit: int = 5) -> str:
     parts = []
     for e in err.errors()[:limit]:
         loc = ".".join(str(p) for p in e["loc"]) or "<root>"
-        parts.append(f"{loc}: {e['msg']}")
+        parts.append(f"{loc}: {_INT64_BOUND if _beyond_64_bits(e) else e['msg']}")
     more = err.error_count() - limit
     return "; ".join(parts) + (f"; and {more} more" if more > 0 else "")
 
 
+_INT64_BOUND = "an integer does not fit 64 bits"
+
+
+def _beyond_64_bits(e: Any) -> bool:
+    """The error is an integer field's 64-bit bound (:data:`Int64`), not a narrower one."""
+    ctx = e.get("ctx") or {}
+    return ((e["type"] == "less_than_equal" and ctx.get("le") == INT64_MAX)
+            or (e["type"] == "greater_than_equal" and ctx.get("ge") == INT64_MIN))
+
+
 def model_for(topic: str) -> type[Message]:
-    try:
-        return TOPIC_MODELS[Topic(topic)]
-    except ValueError:
-        raise DecodeError(DecodeReason.UNKNOWN_TOPIC, f"unknown topic {topic!r}") from None
+    model: type[Message] | None = _MODELS_BY_NAME.get(topic)
+    if model is None:
+        raise DecodeError(DecodeReason.UNKNOWN_TOPIC, f"unknown topic {topic!r}")
+    return model
 
 
 def decode(topic: str, payload: Any, *, session_id: str | None = None) -> Message:
@@ -633,6 +679,11 @@ def decode(topic: str, payload: Any, *, session_id: str | None = None) -> Messag
         msg = model.model_validate_json(raw, context=_WIRE)
     except ValidationError as err:
         raise _classify(err, str(topic)) from None
+    # The fields' integers are bounded by their types; this refuses one beyond 64 bits that
+    # would be dropped (an unknown field) or taken as a float. The payload is walked only when
+    # its bytes hold 19 digits in a row (a rare case): it is valid JSON by now.
+    if _may_hold_huge_int(raw) and _has_huge_int(from_json(raw)):
+        raise DecodeError(DecodeReason.INVALID, f"<root>: {_INT64_BOUND}", str(topic))
     if image is not None:
         msg = msg.model_copy(update={"image": bytes(image)})
     if session_id is not None and msg.session_id != session_id:

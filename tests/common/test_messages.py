@@ -206,6 +206,73 @@ def test_integers_beyond_64_bits_are_refused(topic, bad, largest):
     m.decode(topic, _payload(topic, **largest))
 
 
+def _has_int(tp: object) -> bool:
+    return tp is int or any(_has_int(a) for a in typing.get_args(tp))
+
+
+INT_FIELDS = [(topic, name) for topic, model in m.TOPIC_MODELS.items()
+              for name, f in model.model_fields.items() if _has_int(f.annotation)]
+
+
+@pytest.mark.parametrize(("topic", "field"), INT_FIELDS)
+@pytest.mark.parametrize("bad", [2**63, -(2**63) - 1, 10**30, "9223372036854775808"])
+def test_every_integer_field_is_bounded_to_64_bits(topic, field, bad):
+    """The bound is the field's type (checked by pydantic-core): on the wire, a number sent as a
+    string included, and in code alike."""
+    model = m.TOPIC_MODELS[topic]
+    data = fields_of(topic, m.encode(EXAMPLES[topic]))
+    key = model.model_fields[field].alias or field
+    data[key] = _first_leaf(data.get(key) or ([0] if data.get(key) == [] else None), bad)
+    with pytest.raises(DecodeError) as info:
+        m.decode(topic, wire(topic, data))
+    assert info.value.reason == DecodeReason.INVALID and key in str(info.value)
+    if bad == 2**63 and field not in ("frames_dropped", "frames_dropped_after_onset"):
+        assert "does not fit 64 bits" in str(info.value)  # not pydantic's "less than ..."
+    code = {**EXAMPLES[topic].model_dump(), field: _first_leaf(data[key], bad)}
+    with pytest.raises(ValidationError):
+        model(**code)
+
+
+def test_every_model_has_int_fields_checked():
+    assert {(Topic.STATE, "actions"), (Topic.CONTROL, "seed"), (Topic.ACK, "seqs"),
+            (Topic.TRUST, "advised_actions"), (Topic.ADVICE, "clock_samples"),
+            (Topic.CAMERA, "width")} <= set(INT_FIELDS)
+
+
+@pytest.mark.parametrize("extra", [{"future": 2**63}, {"future": [1, {"n": -(2**64)}]},
+                                   {"timestamp_ms": 10**19}, {"response_time_ms": 2**70}])
+def test_an_integer_beyond_64_bits_is_refused_anywhere(extra):
+    """An unknown field (dropped) or a float field would take it without complaint: the payload
+    is refused all the same."""
+    with pytest.raises(DecodeError, match="does not fit 64 bits") as info:
+        m.decode("advice", _payload(Topic.ADVICE, **extra))
+    assert info.value.reason == DecodeReason.INVALID
+
+
+@pytest.mark.parametrize("extra", [{"future": "1234567890123456789012345"},
+                                   {"future": 9223372036854775807, "more": -(2**63)},
+                                   {"response_time_ms": 0.12345678901234567890123}])
+def test_long_digit_runs_that_fit_are_taken(extra):
+    msg = m.decode("advice", _payload(Topic.ADVICE, **extra))
+    assert msg.request_id == "r1"
+
+
+def test_schema_version_is_needed_on_the_wire_in_nested_messages_too():
+    state, request = EXAMPLES[Topic.STATE], m.AdviceRequest(
+        session_id=S, request_id="r1", state_id=4, options=[0, 3], episode=2, step=1)
+    resume = m.Control(session_id=S, command="resume", handover=m.Handover(
+        state=state, request=request))  # made in code: the versions are the default
+    assert resume.handover.state.schema_version == 1  # type: ignore[union-attr]
+    assert m.decode("control", m.encode(resume)) == resume
+    data = json.loads(m.encode(resume))
+    del data["handover"]["request"]["schema_version"]
+    with pytest.raises(DecodeError, match="schema_version is missing") as info:
+        m.decode("control", json.dumps(data).encode())
+    assert info.value.reason == DecodeReason.SCHEMA_VERSION
+    with pytest.raises(ValidationError, match="must be an integer"):
+        m.State(**{**state.model_dump(), "schema_version": True})
+
+
 @pytest.mark.parametrize("protocol", ["/dev/zero", "../ex1a", "ex1a.yaml", "Ex1A", "", "a" * 65])
 def test_control_protocol_is_a_name_never_a_path(protocol):
     with pytest.raises(DecodeError) as info:
