@@ -6,7 +6,7 @@ import struct
 import time
 import uuid
 from enum import StrEnum
-from typing import Annotated, Any, ClassVar, Final, Literal, cast
+from typing import Annotated, Any, ClassVar, Final, Literal, Self, cast
 
 from pydantic import (
     AfterValidator,
@@ -99,6 +99,12 @@ class Message(BaseModel):
     """The study session the message belongs to; equals the key's session chunk."""
     timestamp_ms: float = Field(default_factory=now_ms)
     """Sender's wall clock when the message was made, ms since the Unix epoch."""
+
+    @classmethod
+    def model_construct(cls, _fields_set: set[str] | None = None, **values: Any) -> Self:
+        # Not validated, so the default would stay the marker: the version is filled in here.
+        values.setdefault("schema_version", SCHEMA_VERSION)
+        return super().model_construct(_fields_set, **values)
 
 
 #: A byte per byte value: 1 for an ASCII digit, else 0 (:func:`_may_hold_huge_int`).

@@ -271,6 +271,9 @@ def test_schema_version_is_needed_on_the_wire_in_nested_messages_too():
     assert info.value.reason == DecodeReason.SCHEMA_VERSION
     with pytest.raises(ValidationError, match="must be an integer"):
         m.State(**{**state.model_dump(), "schema_version": True})
+    built = m.State.model_construct(**{k: v for k, v in state.model_dump().items()
+                                       if k != "schema_version"})
+    assert built == state and m.encode(built) == m.encode(state)
 
 
 @pytest.mark.parametrize("protocol", ["/dev/zero", "../ex1a", "ex1a.yaml", "Ex1A", "", "a" * 65])
