@@ -5,8 +5,9 @@
 
 ``decode`` is what every process on the live path runs on each Zenoh sample
 (``services.common.messages.decode_sample``: the key, the JSON, the pydantic checks); the
-recorder also dumps each message to the dict it stores (``model_dump(mode="json")``), shown as
-``+dump``. ``build`` is a model made in code from keyword arguments (a node's own messages).
+recorder also dumps each message to the dict it stores (``as_record``, or ``model_dump(mode=
+"json")`` in a checkout without it), shown as ``+dump``. ``build`` is a model made in code from
+keyword arguments (a node's own messages), ``encode`` its payload bytes (every publisher).
 With ``--against`` the other checkout's ``services/common/messages.py`` is loaded beside this one
 (under another module name, with this checkout's ``keys`` and ``ids``) and both are timed in
 turns in one run, so the machine's load falls on both alike; the ratio is theirs / ours.
@@ -102,20 +103,26 @@ def cases(mod: ModuleType) -> dict[str, tuple[str, bytes, Any]]:
 
 
 def timings(mod: ModuleType, number: int, repeat: int) -> dict[str, tuple[float, ...]]:
-    """Per topic: µs per decode_sample, per decode + model_dump, per build from kwargs."""
+    """Per topic: µs per decode_sample, per decode + dump, per build from kwargs, per encode."""
     out = {}
+    as_record = getattr(mod, "as_record", None) or (
+        lambda msg: msg.model_dump(mode="json", by_alias=True))
     for topic, (key, raw, kwargs) in cases(mod).items():
         model = mod.TOPIC_MODELS[topic]
+        built = model(**kwargs)
         def decode(key: str = key, raw: bytes = raw) -> Any:
             return mod.decode_sample(key, raw)
 
         def dump(key: str = key, raw: bytes = raw) -> Any:
-            return mod.decode_sample(key, raw)[1].model_dump(mode="json", by_alias=True)
+            return as_record(mod.decode_sample(key, raw)[1])
 
         def build(model: Any = model, kwargs: dict[str, Any] = kwargs) -> Any:
             return model(**kwargs)
 
-        funcs = (decode, dump, build)
+        def encode(msg: Any = built) -> Any:
+            return mod.encode(msg)
+
+        funcs = (decode, dump, build, encode)
         out[topic] = tuple(min(timeit.repeat(f, number=number, repeat=repeat)) / number * 1e6
                            for f in funcs)
     return out
@@ -132,7 +139,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.against is not None:
         mods["other"] = load_other(args.against.resolve())
         # the same payloads must decode alike in both, or the comparison means nothing
+        theirs = cases(mods["other"])
         for topic, (key, raw, _) in cases(messages).items():
+            assert raw == theirs[topic][1], topic  # encoded alike
             a = messages.decode_sample(key, raw)[1].model_dump(mode="json", by_alias=True)
             b = mods["other"].decode_sample(key, raw)[1].model_dump(mode="json", by_alias=True)
             assert a == b, (topic, a, b)
@@ -144,11 +153,12 @@ def main(argv: list[str] | None = None) -> None:
                 best[name][topic] = [min(x, y) for x, y in zip(row, t, strict=True)]
     print(f"load {os.getloadavg()[0]:.2f}; µs per call, best of {args.repeat} x {args.number}"
           + (f", {args.rounds} alternating rounds; 'x' = other / this" if len(mods) > 1 else ""))
-    head = f"{'topic':<15} {'bytes':>6} {'decode':>8} {'+dump':>8} {'build':>8}"
+    cols = f"{'decode':>8} {'+dump':>8} {'build':>8} {'encode':>8}"
+    head = f"{'topic':<15} {'bytes':>6} {cols}"
     if len(mods) > 1:
-        head += f"   {'other:':<7}{'decode':>8} {'+dump':>8} {'build':>8}   x dec  x dump x build"
+        head += f"   {'other:':<7}{cols}   x dec  x dump x build x enc"
     print(head)
-    tot = {name: [0.0, 0.0, 0.0] for name in mods}
+    tot = {name: [0.0] * 4 for name in mods}
     for topic, (_, raw, _) in cases(messages).items():
         ours = best["this"][topic]
         line = f"{topic:<15} {len(raw):>6} " + " ".join(f"{v:8.2f}" for v in ours)

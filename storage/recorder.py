@@ -35,6 +35,7 @@ from services.common.messages import (
     DecodeError,
     DecodeReason,
     Message,
+    as_record,
     decode,
     decode_sample,
 )
@@ -328,7 +329,7 @@ class Recorder:
                 sk, msg = decode_sample(key, sample.payload.to_bytes())
             # The validated message is stored, not the raw JSON: unknown fields are dropped
             # and defaults filled in, so what the log holds is what the services read.
-            payload = msg.model_dump(mode="json", by_alias=True)
+            payload = as_record(msg)
         except DecodeError as err:
             self.rejects.reject_error(err, key)
             return

@@ -448,7 +448,7 @@ class CameraFrame(Message):
 
 def encode_camera(frame: CameraFrame) -> bytes:
     """Camera format 2: header length, the JSON header, the image (see :class:`CameraFrame`)."""
-    head = frame.model_dump_json(by_alias=True).encode()
+    head = frame.__pydantic_serializer__.to_json(frame, by_alias=True)
     return CAMERA_HEADER.pack(len(head)) + head + frame.image
 
 
@@ -627,7 +627,17 @@ def encode(message: Message) -> bytes:
     payload (:func:`encode_camera`)."""
     if isinstance(message, CameraFrame):
         return encode_camera(message)
-    return message.model_dump_json(by_alias=True).encode()
+    # model_dump_json's bytes without its wrapper (about half of the time of a small message)
+    # and without the str it makes of them.
+    return message.__pydantic_serializer__.to_json(message, by_alias=True)
+
+
+def as_record(message: Message) -> dict[str, Any]:
+    """The message as the JSON-able dict a recorder stores (``model_dump(mode="json",
+    by_alias=True)``, without its wrapper)."""
+    record: dict[str, Any] = message.__pydantic_serializer__.to_python(
+        message, mode="json", by_alias=True)
+    return record
 
 
 def _raw_bytes(payload: Any) -> bytes:

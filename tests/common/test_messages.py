@@ -308,3 +308,13 @@ def test_camera_frames_are_binary_and_the_old_json_is_refused():
     with pytest.raises(DecodeError) as info:  # a header that is no JSON object
         m.decode("camera", m.CAMERA_HEADER.pack(3) + b"abc" + jpeg)
     assert info.value.reason == DecodeReason.NOT_JSON
+
+
+@pytest.mark.parametrize("topic", list(Topic))
+def test_encode_and_as_record_are_pydantic_s_own_dumps(topic):
+    """encode / as_record call the serializer without model_dump's wrapper: the same output."""
+    msg = EXAMPLES[topic]
+    if topic != Topic.CAMERA:
+        assert m.encode(msg) == msg.model_dump_json(by_alias=True).encode()
+    assert m.as_record(msg) == msg.model_dump(mode="json", by_alias=True)
+    assert json.dumps(m.as_record(msg)) == json.dumps(msg.model_dump(mode="json", by_alias=True))
