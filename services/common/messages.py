@@ -107,16 +107,13 @@ class Message(BaseModel):
         return super().model_construct(_fields_set, **values)
 
 
-#: A byte per byte value: 1 for an ASCII digit, else 0 (:func:`_may_hold_huge_int`).
+#: A byte per byte value: 1 for an ASCII digit, else 0. ``raw.translate(_DIGITS)`` holding no
+#: :data:`_LONG_RUN` proves that no integer of the JSON ``raw`` is beyond 64 bits (each has at
+#: most 18 digits): well under a microsecond, in C, where walking the parsed payload in Python
+#: takes several (:func:`decode`).
 _DIGITS = bytes(1 if 0x30 <= b <= 0x39 else 0 for b in range(256))
 #: 19 digits in a row: the shortest integer that may not fit 64 bits (2**63 has 19).
 _LONG_RUN = b"\x01" * 19
-
-
-def _may_hold_huge_int(raw: bytes) -> bool:
-    """False proves that no integer of the JSON ``raw`` is beyond 64 bits (each has at most 18
-    digits); a few microseconds, in C, where walking the parsed payload takes tens."""
-    return raw.translate(_DIGITS).find(_LONG_RUN) >= 0
 
 
 def _has_huge_int(value: Any) -> bool:
@@ -686,22 +683,26 @@ def decode(topic: str, payload: Any, *, session_id: str | None = None) -> Messag
     With ``session_id`` (the key's session chunk) a payload naming another session is rejected.
     """
     model = model_for(topic)
-    raw = _raw_bytes(payload)
+    raw = payload if type(payload) is bytes else _raw_bytes(payload)
     image = None
     if model is CameraFrame:
         header, image = split_camera(raw, str(topic))
         raw = bytes(header)
     try:
-        msg = model.model_validate_json(raw, context=_WIRE)
+        # model_validate_json without its wrapper (the same call, a tenth of a small decode)
+        msg: Message = model.__pydantic_validator__.validate_json(raw, context=_WIRE)
     except ValidationError as err:
         raise _classify(err, str(topic)) from None
     # The fields' integers are bounded by their types; this refuses one beyond 64 bits that
     # would be dropped (an unknown field) or taken as a float. The payload is walked only when
     # its bytes hold 19 digits in a row (a rare case): it is valid JSON by now.
-    if _may_hold_huge_int(raw) and _has_huge_int(from_json(raw)):
+    if raw.translate(_DIGITS).find(_LONG_RUN) >= 0 and _has_huge_int(from_json(raw)):
         raise DecodeError(DecodeReason.INVALID, f"<root>: {_INT64_BOUND}", str(topic))
     if image is not None:
-        msg = msg.model_copy(update={"image": bytes(image)})
+        # The frame is new and no one else holds it: its image is set in place (a frozen model's
+        # model_copy would copy the rest again).
+        object.__setattr__(msg, "image", bytes(image))
+        msg.__pydantic_fields_set__.add("image")
     if session_id is not None and msg.session_id != session_id:
         raise DecodeError(DecodeReason.SESSION_MISMATCH,
                           f"payload session {msg.session_id!r} on key session {session_id!r}",
