@@ -71,9 +71,30 @@ def spawn(name: str, argv: list[str], log_dir: Path, env: dict[str, str]) -> sub
     return subprocess.Popen(argv, stdout=out, stderr=out, cwd=ROOT, env=env)
 
 
+#: Every round's (perf_counter at its next options, ms): the steady state's figure leaves out
+#: the first WARMUP_S (all sessions start at once, their tablets join over a second or two).
+ROUNDS: list[tuple[float, float]] = []
+WARMUP_S = 5.0
+#: A tablet still waiting this long after the run's end gives up (its session stalled): the
+#: run ends and says so, instead of waiting for ever.
+STALL_S = 30.0
+
+
 async def tablet(url: str, origin: str, join_code: str, think_s: float, until: float,
                  ack_ms: list[float], rtt_ms: list[float], errors: list[str],
-                 delay_s: float = 0.0) -> None:
+                 delay_s: float = 0.0, stalled: list[str] | None = None) -> None:
+    try:
+        async with asyncio.timeout_at(until + STALL_S):  # the loop's clock is time.monotonic
+            await _tablet(url, origin, join_code, think_s, until, ack_ms, rtt_ms, errors,
+                          delay_s)
+    except TimeoutError:
+        if stalled is not None:
+            stalled.append(join_code)
+
+
+async def _tablet(url: str, origin: str, join_code: str, think_s: float, until: float,
+                  ack_ms: list[float], rtt_ms: list[float], errors: list[str],
+                  delay_s: float = 0.0) -> None:
     rng = random.Random(join_code)
     sent_at: float | None = None
     await asyncio.sleep(delay_s)  # tablets join over a second or two, as in a lab
@@ -87,6 +108,7 @@ async def tablet(url: str, origin: str, join_code: str, think_s: float, until: f
             elif f["type"] == "advice_request":
                 if sent_at is not None:
                     rtt_ms.append((now - sent_at) * 1e3)
+                    ROUNDS.append((now, rtt_ms[-1]))
                     sent_at = None
                 if time.monotonic() > until:
                     return
@@ -104,7 +126,8 @@ async def tablet(url: str, origin: str, join_code: str, think_s: float, until: f
                 return
 
 
-async def run_tablets(url: str, join_codes: list[str], think_s: float, seconds: float
+async def run_tablets(url: str, join_codes: list[str], think_s: float, seconds: float,
+                      stalled: list[str] | None = None
                       ) -> tuple[list[float], list[float], list[str]]:
     ack_ms: list[float] = []
     rtt_ms: list[float] = []
@@ -112,7 +135,7 @@ async def run_tablets(url: str, join_codes: list[str], think_s: float, seconds: 
     until = time.monotonic() + seconds
     ws_url = url.replace("http://", "ws://")
     await asyncio.gather(*(tablet(ws_url, url, jc, think_s, until, ack_ms, rtt_ms, errors,
-                                  delay_s=i * 0.01)
+                                  delay_s=i * 0.01, stalled=stalled)
                            for i, jc in enumerate(join_codes)))
     return ack_ms, rtt_ms, errors
 
@@ -176,15 +199,19 @@ def main() -> int:
         cpu0 = {n: cpu_seconds(p.pid) for n, p in procs.items()}
         own0 = cpu_seconds(os.getpid())
         t0 = time.monotonic()
+        stalled: list[str] = []
+        run0 = time.perf_counter()
         ack_ms, rtt_ms, errors = asyncio.run(run_tablets(url, codes, args.think_s,
-                                                         args.seconds))
-        elapsed = time.monotonic() - t0
+                                                         args.seconds, stalled))
+        elapsed = time.monotonic() - t0 - (STALL_S if stalled else 0.0)
         cpu = {n: cpu_seconds(p.pid) - cpu0[n] for n, p in procs.items()}
         own = cpu_seconds(os.getpid()) - own0
         n_events = sum(api.get(f"/api/sessions/{sid}").json()["last_seq"] for sid in sessions)
         print(f"advice -> ack (committed)      {percentiles(ack_ms)}")
         print(f"advice -> next options         {percentiles(rtt_ms)}")
         print(f"advice per second              {len(rtt_ms) / elapsed:7.1f}")
+        print(f"  the same after the first {WARMUP_S:g} s  "
+              f"{percentiles([ms for t, ms in ROUNDS if t >= run0 + WARMUP_S])}")
         print(f"events committed               {n_events} ({n_events / elapsed:.0f}/s)")
         n = max(1, len(rtt_ms))
         print("CPU per advice round           " + "  ".join(
@@ -197,6 +224,11 @@ def main() -> int:
         print(f"load average (1 min)           {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
         print(f"error frames                   {len(errors)}"
               + (f" (first: {errors[0]})" if errors else ""))
+        if stalled:
+            print(f"stalled tablets                {len(stalled)}: no next options within "
+                  f"{STALL_S:g} s of the end (join codes {', '.join(stalled[:5])}; their "
+                  f"sessions' events are in {log_dir / 'bench.db'}; the CPU figures include "
+                  f"the wait)")
         return 0
     finally:
         stop_processes(procs.values())
