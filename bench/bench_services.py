@@ -338,6 +338,12 @@ class Driver:
     stages: list[tuple[float, float, float]] = field(default_factory=list)
     """Per advised decision (wall clock, ms): advice put -> certainty made (cue_fusion),
     max(that, advice put) -> action made (learner), action made -> received (bench)."""
+    certainty_routed: dict[str, float] = field(default_factory=dict)
+    hops: list[tuple[float, float, float, float]] = field(default_factory=list)
+    """Per advised decision, split at the router's timestamps of the samples (a router stamps
+    what it routes; none in peer mode): certainty made -> routed (cue_fusion's put, the router's
+    receipt), routed -> action made (the router's send, the learner), action made -> routed
+    (the learner's put), routed -> received (the router's send, the bench's receipt)."""
     actions: int = 0
     advised_over: list[str] = field(default_factory=list)
     finished: list[str] = field(default_factory=list)
@@ -432,10 +438,19 @@ class Driver:
             made = self.certainty_made.pop(rid, put)
             self.stages.append((made - put, act["timestamp_ms"] - max(made, put),
                                 now_wall - act["timestamp_ms"]))
+            c_routed = self.certainty_routed.pop(rid, None)
+            a_routed = _routed_ms(sample)
+            if c_routed is not None and a_routed is not None:
+                a_made = act["timestamp_ms"]
+                self.hops.append((c_routed - made, a_made - max(c_routed, put),
+                                  a_routed - a_made, now_wall - a_routed))
 
     def _on_certainty(self, sample: zenoh.Sample) -> None:
         c = json.loads(sample.payload.to_bytes())
         self.certainty_made[c["request_id"]] = c["timestamp_ms"]
+        routed = _routed_ms(sample)
+        if routed is not None:
+            self.certainty_routed[c["request_id"]] = routed
 
     def _on_episode(self, sample: zenoh.Sample) -> None:
         sid = json.loads(sample.payload.to_bytes())["session_id"]
@@ -452,6 +467,26 @@ class Driver:
             p.undeclare()
 
 
+def _routed_ms(sample: zenoh.Sample) -> float | None:
+    """When the router took the sample (its timestamp, epoch ms), if one stamped it."""
+    ts = sample.timestamp
+    return None if ts is None else ts.get_time().timestamp() * 1000.0
+
+
+def thread_switches(pid: int) -> int:
+    """Context switches (voluntary + involuntary) of all threads of a process so far; threads
+    that ended meanwhile are not counted, so take it over a window where none do."""
+    n = 0
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            for line in (task / "status").read_text().splitlines():
+                if "ctxt_switches:" in line:
+                    n += int(line.split()[1])
+        except OSError:  # the thread ended
+            pass
+    return n
+
+
 def latency_run(stack: Stack, protocol: str, samples: int, sessions: int, think_s: float,
                 timeout_s: float, tag: str) -> list[float]:
     """Advice -> action latencies until ``samples`` were collected.
@@ -462,6 +497,7 @@ def latency_run(stack: Stack, protocol: str, samples: int, sessions: int, think_
     d = Driver(stack.z, protocol, stack.variant, stack.n_episodes(protocol), think_s=think_s)
     pids = stack.cpu_pids()
     cpu0 = {n: cpu_seconds(pid) for n, pid in pids.items()}
+    switches0 = {n: thread_switches(pid) for n, pid in pids.items()}
     started: list[str] = []
     stopped: set[str] = set()
     t_end = time.monotonic() + timeout_s
@@ -487,11 +523,19 @@ def latency_run(stack: Stack, protocol: str, samples: int, sessions: int, think_
     print("  CPU per advised decision: " + "  ".join(
         f"{name} {(cpu_seconds(pid) - cpu0[name]) / decided * 1e3:.2f} ms"
         for name, pid in pids.items()))
+    print("  thread switches per advised decision: " + "  ".join(
+        f"{name} {(thread_switches(pid) - switches0[name]) / decided:.1f}"
+        for name, pid in pids.items()))
     n = min(samples, len(d.stages))
     for i, name in enumerate(("  stage: advice put -> certainty made (cue_fusion)",
                               "  stage: -> action made (learner)",
                               "  stage: action made -> received (bench)")):
         print(fmt(name, percentiles([st[i] for st in d.stages[:n]])))
+    n = min(samples, len(d.hops))
+    for i, name in enumerate(("  hop: certainty made -> routed", "  hop: routed -> action made",
+                              "  hop: action made -> routed", "  hop: routed -> received")):
+        if n:
+            print(fmt(name, percentiles([h[i] for h in d.hops[:n]])))
     return d.latencies[:samples]
 
 

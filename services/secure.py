@@ -97,9 +97,10 @@ def puts() -> dict[str, tuple[str, ...]]:
 
 def subscribes() -> dict[str, tuple[str, ...]]:
     """What each service role may subscribe to: the key expressions its node declares
-    (``SUBSCRIBES``): the learner's worker takes every topic of every session, robot_sim its
-    actions and control, cue_fusion advice and its requests, control and face frames, each its
-    own acks (``lunaa/v1/*/ack/<service>.$*``); the study server everything."""
+    (``SUBSCRIBES``): the learner its robot's states and transitions, control, advice and
+    certainty, robot_sim its actions and control, cue_fusion advice and its requests, control
+    and face frames, each its own acks (``lunaa/v1/*/ack/<service>.$*``); the study server
+    everything."""
     out = {role: tuple(_node(role).SUBSCRIBES) for role in NODE_MODULES}
     return {**out, "study_server": SERVER_SUBSCRIBES}
 

@@ -3,9 +3,11 @@
 Several learner processes form a pool: the study server names each session's learner in its
 controls (``Control.learner``, docs/ARCHITECTURE.md), and the others ignore that session.
 
-A :class:`~services.common.worker.Worker` takes the input topics straight from Zenoh on one
-thread and fires the advice / certainty deadlines on another, both under the node's lock, so
-the algorithm itself needs no locks.
+A :class:`~services.common.worker.Worker` takes the robot's ``state`` and ``transition``
+straight from a Zenoh channel on one thread (in the order the robot sent them), handles
+``control``, ``advice`` and ``certainty`` on Zenoh's receiving thread as they come, and fires
+the advice / certainty deadlines on a third, all under the node's lock, so the algorithm itself
+needs no locks.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import zenoh
 
 from services.common import bus
 from services.common.keys import (
+    ROOT,
     SessionKey,
     Topic,
     liveliness_wildcard,
@@ -38,11 +41,25 @@ from services.learner.session import LearnerSession, SessionRules
 
 log = logging.getLogger("services.learner")
 SERVICE = "learner"
-_INPUT_TOPICS = (Topic.CONTROL, Topic.STATE, Topic.ADVICE, Topic.CERTAINTY, Topic.TRANSITION)
-#: What the learner subscribes to: its worker's channel (every session topic) and its outbox's
-#: own acks. The secure stack's ACL is made from this (services/secure.py; checked by
+#: The robot's topics, in one channel: Zenoh orders per publisher only within one subscriber,
+#: and a transition must never be seen after the next state.
+_INPUT_TOPICS = (Topic.STATE, Topic.TRANSITION)
+#: That channel's key expression: the session topics with an ``s`` in their name (``$*``
+#: matches within a chunk). It takes ``state`` and ``transition`` and leaves out ``camera``
+#: (about 1.2 pictures per decision, each a wake-up of the worker to be skipped), ``action``,
+#: ``advice``, ``certainty`` and ``control``; the few others it brings (``episode``, and
+#: ``face_aus`` with an OpenFace tail) are skipped by key.
+_CHANNEL_KEY_EXPR = f"{ROOT}/*/$*s$*"
+#: Handled on Zenoh's receiving thread as they come (under the node's lock, as the channel's
+#: messages are), without the hand-off to the worker thread: ``advice`` and ``certainty`` are
+#: the last hops before an advised ``action``. They come from other publishers than the
+#: robot's, so one subscriber would not order them with the states anyway.
+_SIDE_TOPICS = (Topic.CONTROL, Topic.ADVICE, Topic.CERTAINTY)
+#: What the learner subscribes to: its worker's channel, its side topics and its outbox's own
+#: acks. The secure stack's ACL is made from this (services/secure.py; checked by
 #: tests/test_acl.py): a subscription it does not list gets nothing behind that router.
-SUBSCRIBES = (*subscriptions(_INPUT_TOPICS), service_acks_wildcard(SERVICE))
+SUBSCRIBES = (*subscriptions(_INPUT_TOPICS, side_topics=_SIDE_TOPICS,
+                             key_expr=_CHANNEL_KEY_EXPR), service_acks_wildcard(SERVICE))
 #: The topics it puts (docs/PROTOCOL.md §2), the ACL's puts too.
 PUBLISHES = (Topic.ADVICE_REQUEST, Topic.ACTION, Topic.TRUST, Topic.HOLD)
 #: The queryable it declares (the tables of a session).
@@ -227,7 +244,8 @@ def main(settings: Settings, stop: threading.Event | None = None,
     with bus.open_session(settings.zenoh) as z:
         node = LearnerNode(z, settings)
         # REMOTE: the learner's own actions and requests do not come back to it
-        worker = Worker(z, node, _INPUT_TOPICS, name=SERVICE,
+        worker = Worker(z, node, _INPUT_TOPICS, key_expr=_CHANNEL_KEY_EXPR,
+                        side_topics=_SIDE_TOPICS, name=SERVICE,
                         allowed_origin=zenoh.Locality.REMOTE)
         _subs = [
             bus.declare_queryable(z, key, node._on_query, node.rejects) for key in ANSWERS
