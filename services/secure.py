@@ -97,8 +97,8 @@ def puts() -> dict[str, tuple[str, ...]]:
 
 def subscribes() -> dict[str, tuple[str, ...]]:
     """What each service role may subscribe to: the key expressions its node declares
-    (``SUBSCRIBES``): the learner its robot's states and transitions, control, advice and
-    certainty, robot_sim its actions and control, cue_fusion advice and its requests, control
+    (``SUBSCRIBES``): the learner control, states, advice, certainty and transitions (no
+    pictures), robot_sim its actions and control, cue_fusion advice and its requests, control
     and face frames, each its own acks (``lunaa/v1/*/ack/<service>.$*``); the study server
     everything."""
     out = {role: tuple(_node(role).SUBSCRIBES) for role in NODE_MODULES}

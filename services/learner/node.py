@@ -3,11 +3,10 @@
 Several learner processes form a pool: the study server names each session's learner in its
 controls (``Control.learner``, docs/ARCHITECTURE.md), and the others ignore that session.
 
-A :class:`~services.common.worker.Worker` takes the robot's ``state`` and ``transition``
-straight from a Zenoh channel on one thread (in the order the robot sent them), handles
-``control``, ``advice`` and ``certainty`` on Zenoh's receiving thread as they come, and fires
-the advice / certainty deadlines on a third, all under the node's lock, so the algorithm itself
-needs no locks.
+A :class:`~services.common.worker.Worker` takes ``control``, ``state``, ``certainty`` and
+``transition`` straight from a Zenoh channel on one thread (the robot's in the order it sent
+them), ``advice`` by callback on Zenoh's receiving thread, and fires the advice / certainty
+deadlines on another, all under the node's lock, so the algorithm itself needs no locks.
 """
 
 from __future__ import annotations
@@ -41,20 +40,20 @@ from services.learner.session import LearnerSession, SessionRules
 
 log = logging.getLogger("services.learner")
 SERVICE = "learner"
-#: The robot's topics, in one channel: Zenoh orders per publisher only within one subscriber,
-#: and a transition must never be seen after the next state.
-_INPUT_TOPICS = (Topic.STATE, Topic.TRANSITION)
-#: That channel's key expression: the session topics with an ``s`` in their name (``$*``
-#: matches within a chunk). It takes ``state`` and ``transition`` and leaves out ``camera``
-#: (about 1.2 pictures per decision, each a wake-up of the worker to be skipped), ``action``,
-#: ``advice``, ``certainty`` and ``control``; the few others it brings (``episode``, and
-#: ``face_aus`` with an OpenFace tail) are skipped by key.
-_CHANNEL_KEY_EXPR = f"{ROOT}/*/$*s$*"
-#: Handled on Zenoh's receiving thread as they come (under the node's lock, as the channel's
-#: messages are), without the hand-off to the worker thread: ``advice`` and ``certainty`` are
-#: the last hops before an advised ``action``. They come from other publishers than the
-#: robot's, so one subscriber would not order them with the states anyway.
-_SIDE_TOPICS = (Topic.CONTROL, Topic.ADVICE, Topic.CERTAINTY)
+#: The channel's topics: the robot's ``state`` and ``transition`` must come in one channel
+#: (Zenoh orders per publisher only within one subscriber, and a transition must never be
+#: seen after the next state); ``control`` and ``certainty`` come with them as before.
+_INPUT_TOPICS = (Topic.CONTROL, Topic.STATE, Topic.CERTAINTY, Topic.TRANSITION)
+#: That channel's key expression: the session topics with a ``t`` in their name (``$*``
+#: matches within a chunk). It takes those four and leaves out ``camera`` (about 1.2 pictures
+#: per decision, each a wake-up of the worker only to be skipped), ``episode``, ``hold``,
+#: ``face_aus`` and ``advice``; what else it brings (another learner's ``action``,
+#: ``advice_request`` and ``trust`` in a pool) is skipped by key, as before.
+_CHANNEL_KEY_EXPR = f"{ROOT}/*/$*t$*"
+#: ``advice`` has no ``t``: it comes by callback, handled on Zenoh's receiving thread under the
+#: node's lock as the channel's messages are (it comes from the tablet, another publisher than
+#: those of the channel, so no order is lost).
+_SIDE_TOPICS = (Topic.ADVICE,)
 #: What the learner subscribes to: its worker's channel, its side topics and its outbox's own
 #: acks. The secure stack's ACL is made from this (services/secure.py; checked by
 #: tests/test_acl.py): a subscription it does not list gets nothing behind that router.
