@@ -17,6 +17,11 @@ sample still crosses the network and enters Python), so rare topics of a service
 topics come from other publishers go to ordinary Zenoh callbacks (``side_topics``), which
 process them under the same lock.
 
+A service whose input is small and on a human's path can run ``inline`` instead (cue_fusion):
+its one subscriber is handled by callback on Zenoh's receiving thread, in the order the
+samples come, without the hand-off to a worker thread (one thread wake-up less per message),
+and never batched.
+
 The worker knows when more input is already queued, so a node can let Zenoh batch what it
 sends and send only the last message of a burst express (which flushes the batch): on a busy
 service one network write per burst instead of one per message, at human pace every message
@@ -124,16 +129,28 @@ class Worker:
                  name: str, side_topics: Collection[str] = (), key_expr: str | None = None,
                  capacity: int = CHANNEL_CAPACITY,
                  allowed_origin: zenoh.Locality = zenoh.Locality.ANY,
-                 idle_wait_s: float = IDLE_WAIT_S) -> None:
+                 idle_wait_s: float = IDLE_WAIT_S, inline: bool = False) -> None:
         """``key_expr`` (default: the one topic's wildcard, else every session topic) is what
         the channel subscribes to; of what it brings only ``topics`` are taken.
         ``idle_wait_s``: the longest the deadline thread sleeps with no deadline due (so also
-        how soon a ``stop`` is noticed); an earlier deadline wakes it."""
+        how soon a ``stop`` is noticed); an earlier deadline wakes it.
+        ``inline``: no channel; that one subscriber's samples are handled by callback on
+        Zenoh's receiving thread, in the order they come (a service whose input is small and
+        on a human's path: no hand-off to a worker thread; never batched, since nothing says
+        whether more is queued), and :meth:`serve` only waits for the end."""
         self.node = node
         self.name = name
         self.topics = frozenset(str(t) for t in topics)
         key_expr = subscriptions(self.topics, key_expr=key_expr)[0]
-        self.inbox = Inbox(session, key_expr, capacity=capacity, allowed_origin=allowed_origin)
+        self._ended = threading.Event()
+        self.inbox: Inbox | None = None
+        self._inline: zenoh.Subscriber[None] | None = None
+        if inline:
+            self._inline = session.declare_subscriber(key_expr, self._on_inline_sample,
+                                                      allowed_origin=allowed_origin)
+        else:
+            self.inbox = Inbox(session, key_expr, capacity=capacity,
+                               allowed_origin=allowed_origin)
         self._side = [session.declare_subscriber(topic_wildcard(str(t)), self._on_side_sample,
                                                  allowed_origin=allowed_origin)
                       for t in side_topics]
@@ -148,8 +165,10 @@ class Worker:
     def _take(self, wait: bool) -> tuple[SessionKey, Message] | None:
         """The next valid message of our topics; ``None`` when closed (or, without ``wait``,
         when nothing is queued). Other topics are skipped by key, bad payloads rejected."""
+        inbox = self.inbox
+        assert inbox is not None
         while True:
-            sample = self.inbox.get() if wait else self.inbox.poll()
+            sample = inbox.get() if wait else inbox.poll()
             if sample is None:
                 return None
             key = str(sample.key_expr)
@@ -195,8 +214,16 @@ class Worker:
             return
         self._process(sk, msg, more=False)
 
+    def _on_inline_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if key[key.rfind("/") + 1:] in self.topics:
+            self._on_side_sample(sample)
+
     def serve(self) -> None:
         """Handle messages until the inbox is closed (by :meth:`run`'s ``stop``)."""
+        if self.inbox is None:  # inline: Zenoh's thread handles them
+            self._ended.wait()
+            return
         item = self._take(wait=True)
         while item is not None:
             following = self._take(wait=False)
@@ -224,7 +251,7 @@ class Worker:
                 self.node.rejects.reject("handler_error", repr(exc), "deadlines")
                 nxt = None
             wait_s = idle if nxt is None else min(idle, max(0.0, (nxt - now) / 1000.0))
-        self.inbox.close()
+        self._end()
 
     def run(self, stop: threading.Event) -> None:
         """Serve on this thread and fire deadlines on another until ``stop`` is set.
@@ -241,9 +268,18 @@ class Worker:
             timer.join()
             self.close()
 
+    def _end(self) -> None:
+        """Make :meth:`serve` return: close the inbox (or, inline, stop the subscriber)."""
+        if self.inbox is not None:
+            self.inbox.close()
+        elif self._inline is not None:
+            self._inline.undeclare()
+            self._inline = None
+        self._ended.set()
+
     def close(self) -> None:
         """Undeclare the subscribers (the deadline thread ends with ``stop``)."""
-        self.inbox.close()
+        self._end()
         for sub in self._side:
             sub.undeclare()
         self._side = []

@@ -3,9 +3,10 @@
 The pure core is ``session.py`` (:class:`CueSession`: messages and the clock in, ``Certainty``
 messages out; the face window of an advice is described there). This module routes decoded
 messages to the sessions, passes them the clock and publishes what they answer. It runs in the
-shared loop of ``services/common/worker.py``: one worker thread takes ``advice_request`` and
-``advice`` from one Zenoh FIFO channel (so a request is always handled before its advice),
-``face_aus`` and ``control`` come by Zenoh callbacks under the same lock, and the worker's
+shared loop of ``services/common/worker.py``, inline: ``advice_request`` and ``advice`` come
+from one Zenoh subscriber, handled by callback on Zenoh's receiving thread as they come (so a
+request is always handled before its advice, and no hand-off to a worker thread delays the
+certainty), ``face_aus`` and ``control`` by Zenoh callbacks under the same lock, and the worker's
 deadline thread answers the advice whose face frames did not come in time. An optional thread
 tails an OpenFace 2.0 CSV (``settings.cue_fusion.openface_csv``), or reads an LSL stream of
 action units (``settings.cue_fusion.lsl``, services/lsl/inlet.py), and gives each row only to the
@@ -262,9 +263,11 @@ def main(settings: Settings, stop: threading.Event | None = None,
         # service every state, action and transition too
         # REMOTE: the face frames this node publishes itself (from its OpenFace tail) are
         # handed over in-process (feed below), not heard back from Zenoh a second time
+        # inline: a request and its advice handled on Zenoh's receiving thread as they come
+        # (in order: one subscriber), no hand-off to a worker thread on the advice's first hop
         worker = Worker(z, node, _INPUT_TOPICS,
                         key_expr=ADVICE_TOPICS_WILDCARD, side_topics=_SIDE_TOPICS, name=SERVICE,
-                        allowed_origin=zenoh.Locality.REMOTE)
+                        allowed_origin=zenoh.Locality.REMOTE, inline=True)
         node.pubs.listen()  # the recorder's acks, before the recorder is watched for
         node.recorder = RecorderWatch(z, node.on_recorder)
         _tokens = bus.declare_tokens(z, SERVICE, settings.instance, settings.station)

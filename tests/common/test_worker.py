@@ -139,6 +139,30 @@ def test_worker_takes_its_topics_skips_others_and_rejects_bad_input(sessions) ->
         assert node.rejects["handler_error"] == 1
 
 
+def test_inline_takes_its_topics_in_order_unbatched_and_stops(sessions) -> None:
+    """``inline``: one subscriber handled by callback, so one publisher's samples keep their
+    order, other topics of its key expression are skipped, bad input is rejected, nothing is
+    batched, and ``stop`` still ends ``run``."""
+    a, b = sessions
+    node = RecordingNode()
+    with _running(b, node, key_expr="lunaa/v1/*/*", inline=True) as worker:
+        assert worker.inbox is None
+        _wait_routed(a, node, "s-in")
+        a.put(build_key("s-in", Topic.ADVICE), b"{not json")
+        bus.send(a, m.Certainty(session_id="s-in", request_id="r1", b_i=0.5, rt=0.5,
+                                pool="rt_only", response_time_ms=1.0))  # not one of its topics
+        for i in range(30):
+            bus.send(a, _advice("s-in", action=i % 5) if i % 3 else
+                     m.Control(session_id="s-in", command="pause" if i % 2 else "resume"))
+        wait_until(lambda: len(node.seen) >= 30, 10, "the burst")
+        got = [(k.topic, getattr(msg, "action", None) if k.topic == Topic.ADVICE
+                else msg.command) for k, msg, _ in node.seen]
+        assert got == [(Topic.ADVICE, i % 5) if i % 3 else
+                       (Topic.CONTROL, "pause" if i % 2 else "resume") for i in range(30)]
+        assert not any(more for _, _, more in node.seen)
+        assert node.rejects["not_json"] == 1
+
+
 def test_more_is_set_while_input_is_queued(sessions) -> None:
     a, b = sessions
     node = RecordingNode()
