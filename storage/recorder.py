@@ -11,12 +11,14 @@ import sys
 import threading
 import time
 import uuid
+from operator import itemgetter
 from collections.abc import Callable
 from concurrent.futures import Future
 from typing import Any, NamedTuple
 
 import zenoh
-from sqlalchemy.exc import IntegrityError, OperationalError
+from sqlalchemy import Connection, Engine
+from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.common import bus
@@ -30,6 +32,7 @@ from services.common.keys import (
     resend_key_expr,
 )
 from services.common.messages import (
+    SCHEMA_VERSION,
     Ack,
     CameraFrame,
     DecodeError,
@@ -38,6 +41,7 @@ from services.common.messages import (
     as_record,
     decode,
     decode_sample,
+    now_ms,
 )
 from services.common.outbox import parse_stamp
 from services.common.recorder_watch import RECORDER
@@ -72,6 +76,10 @@ WRITE_ERROR = "write_error"
 LAST_SEQ_CACHE = 10_000
 #: Stamps written ahead whose bus copy the recorder expects (older ones: checked in the database).
 AHEAD_KEPT = 10_000
+#: Ack publishers the recorder keeps declared (one per session and producer).
+ACK_PUBLISHERS_KEPT = 2048
+#: Seqs per ack message at most (an ``Ack`` takes up to 100,000).
+ACK_MAX_SEQS = 10_000
 #: Key end of acknowledgements, which the recorder does not record (skipped before decoding).
 _ACK_KEY_END = "/" + Topic.ACK.value
 
@@ -92,6 +100,60 @@ class _Item(NamedTuple):
     done: Future[int] | None = None
     """Written ahead (:meth:`Recorder.write_ahead`): set to the record's seq once committed, or
     to :class:`NotRecorded`."""
+
+
+class _AckPublishers:
+    """The recorder's acks (:class:`~services.common.messages.Ack`), each put on a publisher
+    declared once per ``(session, producer)`` with the topic's QoS, its JSON made from parts
+    made once per key (writer thread only). The first ack of a key is made as an ``Ack``, so
+    a producer id that cannot be acked raises there as before. At most
+    :data:`ACK_PUBLISHERS_KEPT`, the least recently used undeclared first; the recorder also
+    undeclares those of an ended session (:meth:`forget`)."""
+
+    def __init__(self, z: zenoh.Session) -> None:
+        self._z = z
+        self._pubs: dict[tuple[str, str], tuple[zenoh.Publisher, bytes, bytes]] = {}
+        self._of_session: dict[str, set[str]] = {}
+
+    def send(self, session_id: str, producer: str, seqs: list[int]) -> None:
+        k = (session_id, producer)
+        entry = self._pubs.pop(k, None)  # put back last: the dict is in order of use
+        if entry is None:
+            key = bus.message_key(Ack(session_id=session_id, producer=producer, seqs=seqs))
+            head = (f'{{"schema_version":{SCHEMA_VERSION},"session_id":{json.dumps(session_id)},'
+                    f'"timestamp_ms":').encode()
+            entry = (bus.declare_publisher(self._z, key), head,
+                     f',"producer":{json.dumps(producer)},"seqs":['.encode())
+            while len(self._pubs) >= ACK_PUBLISHERS_KEPT:
+                self._drop(next(iter(self._pubs)))
+            self._of_session.setdefault(session_id, set()).add(producer)
+        self._pubs[k] = entry
+        pub, head, mid = entry
+        for at in range(0, len(seqs), ACK_MAX_SEQS):
+            pub.put(b"%s%r%s%s]}" % (head, now_ms(), mid,
+                                     ",".join(map(str, seqs[at:at + ACK_MAX_SEQS])).encode()))
+
+    def forget(self, session_id: str) -> None:
+        """Undeclare the publishers of ``session_id``'s acks."""
+        for producer in list(self._of_session.get(session_id, ())):
+            self._drop((session_id, producer))
+
+    def close(self) -> None:
+        for k in list(self._pubs):
+            self._drop(k)
+
+    def _drop(self, k: tuple[str, str]) -> None:
+        entry = self._pubs.pop(k, None)
+        producers = self._of_session.get(k[0])
+        if producers is not None:
+            producers.discard(k[1])
+            if not producers:
+                del self._of_session[k[0]]
+        if entry is not None:
+            try:
+                entry[0].undeclare()
+            except Exception:  # noqa: BLE001 - the Zenoh session may be closed already
+                log.debug("ack publisher undeclare failed", exc_info=True)
 
 
 class NotRecorded(Exception):
@@ -156,6 +218,9 @@ class Recorder:
                  max_batch: int = 5000, max_queue: int = 100_000,
                  rejects: bus.RejectCounter | None = None) -> None:
         self.factory = factory
+        self._engine: Engine = factory.kw["bind"]
+        self._conn: Connection | None = None
+        """The writer thread's connection (:meth:`_connection`)."""
         self.store_camera = store_camera
         self.max_batch = max_batch
         self.rejects = rejects or bus.RejectCounter("recorder", logger=log)
@@ -193,6 +258,7 @@ class Recorder:
         """Session -> seq of its last event committed here (writer thread only): the next
         batch's seqs follow it; read from the log on first sight and after any failure."""
         self._closed = False
+        self._acks = _AckPublishers(zenoh_session)
         self._writer = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._writer.start()
         self._z = zenoh_session
@@ -370,6 +436,8 @@ class Recorder:
                     break
                 items.append(nxt)
             self._write(items)
+        self._drop_connection()
+        self._acks.close()
 
     def _write(self, items: list[_Item]) -> None:
         written: dict[int, int] = {}  # id(item) -> record seq
@@ -442,11 +510,13 @@ class Recorder:
                 stamped.setdefault((i.session_id, i.producer), []).append(i.producer_seq)
         for (sid, producer), seqs in stamped.items():
             try:
-                bus.send(self._z, Ack(session_id=sid, producer=producer, seqs=seqs))
+                self._acks.send(sid, producer, seqs)
             except Exception:  # noqa: BLE001 - the producer sends them again; never stop
                 log.warning("ack to %s failed", producer, exc_info=True)
                 continue
             self.acks += 1
+        for sid in {sid for sid, _ in stamped if sid in self._ended}:
+            self._acks.forget(sid)  # a late trust or control declares it again
 
     def _commit_retrying(self, items: list[_Item], written: dict[int, int],
                          ) -> tuple[Committed, list[tuple[str, str]]]:
@@ -489,57 +559,67 @@ class Recorder:
         count is then read again and the batch retried (:meth:`_commit_retrying`)."""
         by_session = _by_session(items)
         rejected: list[tuple[str, str]] = []
-        with self.factory() as db:
+        conn = self._connection()
+        try:
+            trans = conn.begin()
+        except BaseException:
+            self._drop_connection()
+            raise
+        try:
+            # SQLite's INSERT checks each session's status itself (repo.insert_events), so a
+            # session seen live before is not asked again; PostgreSQL reads (and holds) them
+            seen_live = self._live if conn.dialect.name == "sqlite" else set()
+            ask = [sid for sid in by_session
+                   if sid not in self._ended and sid not in seen_live]
+            status = repo.session_statuses(conn, ask, lock=True)
+            status.update({sid: "running" for sid in by_session if sid in seen_live})
+            self._ended.update({sid: st for sid, st in status.items()
+                                if st in FINAL_STATUSES})
+            keep: dict[str, list[_Item]] = {}
+            for sid, group in by_session.items():
+                ended = self._ended.get(sid)
+                if ended is None and sid not in status:
+                    rejected += [(UNKNOWN_SESSION,
+                                  f"session {sid!r} is not in the database")] * len(group)
+                    continue
+                if ended is not None:
+                    rejected += [(SESSION_ENDED, f"session {sid!r} is {ended}: its "
+                                  f"{i.topic} is refused") for i in group if not _after_end(i)]
+                    group = [i for i in group if _after_end(i)]
+                group = self._new_only(conn, sid, group, check_all)
+                if group:
+                    keep[sid] = group
+            unknown = [sid for sid in keep if sid not in self._last_seq]
+            if unknown:
+                found = repo.last_seqs(conn, unknown)
+                self._last_seq.update({sid: found.get(sid, 0) for sid in unknown})
+            seqs: dict[str, list[int]] = {}
+            live: list[dict[str, Any]] = []
+            after_end: list[dict[str, Any]] = []
+            for sid, group in keep.items():
+                first = self._last_seq[sid] + 1
+                seqs[sid] = list(range(first, first + len(group)))
+                rows = after_end if sid in self._ended else live
+                rows += [{"session_id": sid, "seq": seq, "mono_ns": i.mono_ns,
+                          "wall_ms": i.wall_ms, "topic": i.topic, "payload": i.payload,
+                          "producer": i.producer, "producer_seq": i.producer_seq,
+                          "image": i.image}
+                         for seq, i in zip(seqs[sid], group, strict=True)]
+            if _insert_live(conn, live) < len(live):
+                self._raise_ended(conn, {r["session_id"] for r in live})
+            repo.insert_events(conn, after_end, live_only=False)
+            trans.commit()
+        except BaseException as exc:
+            self._last_seq.clear()  # read again: another writer may have taken seqs
+            self._live.clear()  # and the statuses
             try:
-                conn = db.connection()
-                # SQLite's INSERT checks each session's status itself (repo.insert_events), so a
-                # session seen live before is not asked again; PostgreSQL reads (and holds) them
-                seen_live = self._live if conn.dialect.name == "sqlite" else set()
-                ask = [sid for sid in by_session
-                       if sid not in self._ended and sid not in seen_live]
-                status = repo.session_statuses(conn, ask, lock=True)
-                status.update({sid: "running" for sid in by_session if sid in seen_live})
-                self._ended.update({sid: st for sid, st in status.items()
-                                    if st in FINAL_STATUSES})
-                keep: dict[str, list[_Item]] = {}
-                for sid, group in by_session.items():
-                    ended = self._ended.get(sid)
-                    if ended is None and sid not in status:
-                        rejected += [(UNKNOWN_SESSION,
-                                      f"session {sid!r} is not in the database")] * len(group)
-                        continue
-                    if ended is not None:
-                        rejected += [(SESSION_ENDED, f"session {sid!r} is {ended}: its "
-                                      f"{i.topic} is refused") for i in group if not _after_end(i)]
-                        group = [i for i in group if _after_end(i)]
-                    group = self._new_only(db, sid, group, check_all)
-                    if group:
-                        keep[sid] = group
-                unknown = [sid for sid in keep if sid not in self._last_seq]
-                if unknown:
-                    found = repo.last_seqs(conn, unknown)
-                    self._last_seq.update({sid: found.get(sid, 0) for sid in unknown})
-                seqs: dict[str, list[int]] = {}
-                live: list[dict[str, Any]] = []
-                after_end: list[dict[str, Any]] = []
-                for sid, group in keep.items():
-                    first = self._last_seq[sid] + 1
-                    seqs[sid] = list(range(first, first + len(group)))
-                    rows = after_end if sid in self._ended else live
-                    rows += [{"session_id": sid, "seq": seq, "mono_ns": i.mono_ns,
-                              "wall_ms": i.wall_ms, "topic": i.topic, "payload": i.payload,
-                              "producer": i.producer, "producer_seq": i.producer_seq,
-                              "image": i.image}
-                             for seq, i in zip(seqs[sid], group, strict=True)]
-                if _insert_live(conn, live) < len(live):
-                    self._raise_ended(conn, {r["session_id"] for r in live})
-                repo.insert_events(conn, after_end, live_only=False)
-                db.commit()
-            except BaseException:
-                db.rollback()
-                self._last_seq.clear()  # read again: another writer may have taken seqs
-                self._live.clear()  # and the statuses
-                raise
+                trans.rollback()
+            except Exception:  # noqa: BLE001 - the connection is dropped below
+                log.debug("rollback failed", exc_info=True)
+                self._drop_connection()
+            if isinstance(exc, DBAPIError) and not isinstance(exc, IntegrityError):
+                self._drop_connection()  # locked, I/O, a server gone: a new one next time
+            raise
         for sid, s in seqs.items():
             self._last_seq[sid] = s[-1]
         self._live.update(sid for sid in seqs if sid not in self._ended)
@@ -553,6 +633,23 @@ class Recorder:
                         for seq, i in zip(s, keep[sid], strict=True)})
         return committed, rejected
 
+    def _connection(self) -> Connection:
+        """The writer thread's own connection (opened on first use and after a failure): a
+        batch is one ``begin`` and ``commit`` on it, no ORM session nor pool checkout per
+        batch (their bookkeeping was a third of the writer's Python time at 50 tablets)."""
+        conn = self._conn
+        if conn is None:
+            conn = self._conn = self._engine.connect()
+        return conn
+
+    def _drop_connection(self) -> None:
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            try:
+                conn.close()
+            except Exception:  # noqa: BLE001 - a broken connection may not close cleanly
+                log.debug("closing the writer's connection failed", exc_info=True)
+
     @staticmethod
     def _raise_ended(conn: Any, session_ids: set[str]) -> None:
         """The live INSERT skipped rows: a session ended after the status query. Raise
@@ -562,7 +659,7 @@ class Recorder:
                 raise repo.SessionEnded(sid, st)
         raise repo.UnknownSession(f"one of sessions {sorted(session_ids)} is gone")
 
-    def _new_only(self, db: Session, sid: str, group: list[_Item],
+    def _new_only(self, conn: Connection, sid: str, group: list[_Item],
                   check_all: bool) -> list[_Item]:
         """``group`` without the stamped messages stored already (or twice in ``group``).
 
@@ -579,7 +676,7 @@ class Recorder:
                  and (i.resent or check_all or i.producer in self._own)]
         if not check:
             return group
-        stored = repo.stored_stamps(db, session_id=sid, stamps=[
+        stored = repo.stored_stamps(conn, session_id=sid, stamps=[
             (i.producer, i.producer_seq) for i in check
             if i.producer is not None and i.producer_seq is not None])
         out: list[_Item] = []
@@ -611,15 +708,19 @@ def _after_end(item: _Item) -> bool:
     return item.topic in AFTER_END
 
 
-_LIVE_SQL: dict[str, tuple[str, tuple[str, ...]]] = {}
-"""Dialect name -> the SQL of :data:`repo._INSERT_LIVE_EVENTS` and its parameters' order."""
+_LIVE_SQL: dict[str, tuple[str, Callable[[Any], tuple[Any, ...]], int]] = {}
+"""Dialect name -> the SQL of :data:`repo._INSERT_LIVE_EVENTS`, a getter of its parameters
+from a row and where the payload is among them."""
 
 
-def _insert_live(conn: Any, rows: list[dict[str, Any]]) -> int:
+def _insert_live(conn: Connection, rows: list[dict[str, Any]]) -> int:
     """:func:`repo.insert_events` (``live_only``) for the writer's rows: on SQLite its
-    statement, compiled once, goes to the driver with the rows as tuples and each payload
-    serialised as SQLAlchemy's JSON type does (``json.dumps``), without SQLAlchemy's per-row
-    bind processing (14 % of the server's Python time at 50 tablets); elsewhere as it is."""
+    statement, compiled once, goes to the driver's ``executemany`` with the rows as lists
+    and each payload serialised as SQLAlchemy's JSON type does (``json.dumps``), without
+    SQLAlchemy's per-row bind processing nor its execution context (14 % and 8 % of the
+    server's Python time at 50 tablets); a driver error is raised as SQLAlchemy would raise it
+    (``IntegrityError``, ``OperationalError``: :meth:`Recorder._commit_retrying` tells them
+    apart). Elsewhere as it is."""
     if not rows:
         return 0
     if conn.dialect.name != "sqlite":
@@ -627,11 +728,23 @@ def _insert_live(conn: Any, rows: list[dict[str, Any]]) -> int:
     compiled = _LIVE_SQL.get("sqlite")
     if compiled is None:
         c = repo._INSERT_LIVE_EVENTS.compile(dialect=conn.dialect)
-        compiled = _LIVE_SQL["sqlite"] = (c.string, tuple(c.positiontup or ()))
-    sql, order = compiled
+        order = tuple(c.positiontup or ())
+        assert order.count("payload") == 1, order
+        compiled = _LIVE_SQL["sqlite"] = (c.string, itemgetter(*order), order.index("payload"))
+    sql, get, at = compiled
     dumps = conn.dialect._json_serializer or json.dumps
-    params = [tuple(dumps(r[k]) if k == "payload" else r[k] for k in order) for r in rows]
-    return int(conn.exec_driver_sql(sql, params).rowcount)
+    params = []
+    for r in rows:
+        row = list(get(r))
+        row[at] = dumps(row[at])
+        params.append(row)
+    dbapi = conn.dialect.loaded_dbapi
+    try:
+        return int(conn.connection.dbapi_connection.executemany(  # type: ignore[union-attr]
+            sql, params).rowcount)
+    except dbapi.Error as err:
+        raise DBAPIError.instance(sql, params, err, dbapi.Error, dialect=conn.dialect,
+                                  ismulti=True) from err
 
 
 def _by_session(items: list[_Item]) -> dict[str, list[_Item]]:

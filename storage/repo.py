@@ -405,13 +405,15 @@ def add_events(db: Session, *, session_id: str, events: Sequence[EventLike],
     return list(range(first, first + len(events)))
 
 
-def stored_stamps(db: Session, *, session_id: str,
+def stored_stamps(db: Session | Connection, *, session_id: str,
                   stamps: Iterable[tuple[str, int]]) -> set[tuple[str, int]]:
-    """Which of the ``(producer, producer_seq)`` stamps the session's log holds already."""
+    """Which of the ``(producer, producer_seq)`` stamps the session's log holds already (in
+    the transaction of ``db``: a session, or a connection as the recorder's writer has)."""
     wanted = set(stamps)
     if not wanted:
         return set()
-    rows = db.connection().execute(select(EVENTS.c.producer, EVENTS.c.producer_seq).where(
+    conn = db.connection() if isinstance(db, Session) else db
+    rows = conn.execute(select(EVENTS.c.producer, EVENTS.c.producer_seq).where(
         EVENTS.c.session_id == session_id,
         EVENTS.c.producer.in_(sorted({p for p, _ in wanted})),
         EVENTS.c.producer_seq.in_(sorted({s for _, s in wanted}))))

@@ -517,7 +517,11 @@ def test_a_batch_is_one_insert_and_no_update(
     """The writer's round trips per batch: the statuses, one ``executemany`` INSERT for every
     session of the batch, the commit; the seqs are counted, not reserved by an UPDATE of the
     session row per batch (issue 19: that and the ORM's bulk paths were half the server's CPU).
-    """
+
+    On SQLite the writer gives its INSERT to the driver itself (no SQLAlchemy execution, so
+    no SQLAlchemy event sees it): there the statements are those SQLite itself runs (its
+    trace callback, on the connections made from here on, the writer's among them: it opens
+    its own at its first batch), where an ``executemany`` shows once per row."""
     a, b = make_session("P01"), make_session("P02")
     statements: list[tuple[str, bool]] = []
 
@@ -525,7 +529,18 @@ def test_a_batch_is_one_insert_and_no_update(
              executemany: bool) -> None:
         statements.append((statement.split(None, 1)[0].upper(), executemany))
 
-    event.listen(engine, "before_cursor_execute", seen)
+    def traced(sql: str) -> None:
+        statements.append((sql.split(None, 1)[0].upper(), False))
+
+    def trace(dbapi_conn: Any, _record: Any) -> None:
+        dbapi_conn.set_trace_callback(traced)
+
+    sqlite = engine.dialect.name == "sqlite"
+    if sqlite:
+        event.listen(engine, "connect", trace)
+        engine.dispose()  # the pool's connections: made again, traced
+    else:
+        event.listen(engine, "before_cursor_execute", seen)
     try:
         bus.wait_matched(pub_z, build_key(a.id, "state"))
         sent_a, sent_b = messages(a.id, 30), messages(b.id, 20)
@@ -535,13 +550,22 @@ def test_a_batch_is_one_insert_and_no_update(
         wait_until(lambda: rec.received >= len(sent))
         assert rec.flush(WAIT)
     finally:
-        event.remove(engine, "before_cursor_execute", seen)
+        if sqlite:
+            event.remove(engine, "connect", trace)
+        else:
+            event.remove(engine, "before_cursor_execute", seen)
     assert rec.stats["committed"] == len(sent)
     verbs = [v for v, _ in statements]
     assert "UPDATE" not in verbs
-    inserts = [many for v, many in statements if v == "INSERT"]
-    assert 1 <= len(inserts) == rec.stats["batches"]
-    assert len(statements) <= 3 * rec.stats["batches"] + 2  # statuses, insert (+ first seqs)
+    batches = rec.stats["batches"]
+    if sqlite:  # each row of the executemany traced; BEGIN and COMMIT too
+        assert verbs.count("INSERT") == len(sent)
+        assert verbs.count("COMMIT") == batches
+        assert len(verbs) - len(sent) - 2 * batches <= 2 * batches + 2  # statuses, first seqs
+    else:
+        inserts = [many for v, many in statements if v == "INSERT"]
+        assert 1 <= len(inserts) == batches
+        assert len(statements) <= 3 * batches + 2  # statuses, insert (+ first seqs)
     with factory() as db:
         for sid, n in ((a.id, len(sent_a)), (b.id, len(sent_b))):
             assert [e.seq for e in repo.list_events(db, session_id=sid)] == list(range(1, n + 1))
