@@ -5,15 +5,15 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import queue
 import signal
 import sys
 import threading
 import time
 import uuid
-from operator import itemgetter
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
+from operator import itemgetter
 from typing import Any, NamedTuple
 
 import zenoh
@@ -100,6 +100,40 @@ class _Item(NamedTuple):
     done: Future[int] | None = None
     """Written ahead (:meth:`Recorder.write_ahead`): set to the record's seq once committed, or
     to :class:`NotRecorded`."""
+
+
+class _Inbox:
+    """What waits for the writer: a bounded FIFO whose :meth:`put` blocks while it is full and
+    whose :meth:`take` hands the writer everything queued at once (``queue.Queue`` took one
+    lock round per item on both sides)."""
+
+    def __init__(self, maxsize: int) -> None:
+        self._items: deque[_Item | None] = deque()
+        self._max = max(1, maxsize)
+        self._cond = threading.Condition(threading.Lock())
+
+    def put(self, item: _Item | None) -> None:
+        with self._cond:
+            while len(self._items) >= self._max:
+                self._cond.wait()
+            self._items.append(item)
+            if len(self._items) == 1:
+                self._cond.notify_all()  # the writer waits only on an empty inbox
+
+    def take(self, n: int) -> list[_Item | None]:
+        """The first ``n`` (at least one: waits for it) of what is queued."""
+        with self._cond:
+            while not self._items:
+                self._cond.wait()
+            full = len(self._items) >= self._max
+            if len(self._items) <= n:
+                out = list(self._items)
+                self._items.clear()
+            else:
+                out = [self._items.popleft() for _ in range(n)]
+            if full:
+                self._cond.notify_all()  # the puts waiting for room
+        return out
 
 
 class _AckPublishers:
@@ -226,7 +260,7 @@ class Recorder:
         self.rejects = rejects or bus.RejectCounter("recorder", logger=log)
         self.plays_ignored = 0
         """Messages of plays' sessions (``play-...``) skipped: not recorded, not rejects."""
-        self._queue: queue.Queue[_Item | None] = queue.Queue(maxsize=max_queue)
+        self._queue = _Inbox(max_queue)
         self._callbacks: list[CommittedCallback] = []
         self._timed_callbacks: list[TimedCallback] = []
         self._ended: dict[str, str] = {}
@@ -422,20 +456,12 @@ class Recorder:
     def _run(self) -> None:
         stop = False
         while not stop:
-            first = self._queue.get()
-            if first is None:
-                break
-            items = [first]
-            while len(items) < self.max_batch:
-                try:
-                    nxt = self._queue.get_nowait()
-                except queue.Empty:
-                    break
-                if nxt is None:
-                    stop = True
-                    break
-                items.append(nxt)
-            self._write(items)
+            items = self._queue.take(self.max_batch)
+            if None in items:  # close(): what came before it is written, then the writer ends
+                items = items[:items.index(None)]
+                stop = True
+            if items:
+                self._write(items)  # type: ignore[arg-type]
         self._drop_connection()
         self._acks.close()
 
@@ -463,7 +489,6 @@ class Recorder:
             self._notify(self._callbacks, sid, events)
         if self._timed_callbacks:
             self._call_timed(items, written)
-        self._ack(items)
         for i in items:  # in queue order: the producer puts its messages in stamp order
             if i.done is not None:
                 seq = written.get(id(i))
@@ -476,6 +501,7 @@ class Recorder:
                 else:
                     i.done.set_exception(NotRecorded(
                         f"{i.topic} of session {i.session_id!r} was not recorded (see the log)"))
+        self._ack(items)  # after the written-ahead advice is put: it is on the round trip
         with self._cond:  # after the callbacks: flush() means committed *and* acknowledged
             self._done += len(items)
             self.committed += sum(len(v) for v in committed.values())
@@ -556,7 +582,16 @@ class Recorder:
         (:attr:`_last_seq`, read from the log once), not from an UPDATE per session. The INSERT
         itself checks that the session is still live (:func:`repo.insert_events`), and the
         unique ``(session_id, seq)`` index refuses a seq another writer took meanwhile: the
-        count is then read again and the batch retried (:meth:`_commit_retrying`)."""
+        count is then read again and the batch retried (:meth:`_commit_retrying`).
+
+        A batch of nothing but bus copies of messages written ahead here (known stored, of
+        sessions not seen ended) needs no transaction at all."""
+        if not check_all and self._ahead and all(
+                i.done is None and not i.resent and i.session_id not in self._ended
+                and (i.producer, i.producer_seq) in self._ahead for i in items):
+            with self._cond:
+                self.own_copies += len(items)
+            return {}, []
         by_session = _by_session(items)
         rejected: list[tuple[str, str]] = []
         conn = self._connection()
