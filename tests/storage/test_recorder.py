@@ -463,6 +463,63 @@ def test_an_ack_on_the_key_of_before_2026_12_24_is_refused_and_the_acks_go_to_th
         sub.undeclare()
 
 
+def test_acks_are_the_contracts_message_on_publishers_kept_per_session_and_producer(
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The recorder makes an ack's JSON from parts made once per key and puts it on a
+    publisher declared once per (session, producer): what arrives is what ``encode(Ack)``
+    gives (same fields, in order, timestamp aside) and decodes as that ``Ack``. With room for
+    one publisher only, acks of two sessions in turn still all arrive (the older publisher
+    undeclared, declared again when needed), and so does a late ack of a stopped session."""
+    import storage.recorder as recorder_module
+    from services.common.keys import ack_wildcard
+    from services.common.messages import Ack, decode_sample
+    from services.common.outbox import stamp
+
+    monkeypatch.setattr(recorder_module, "ACK_PUBLISHERS_KEPT", 1)
+    producer = "robot_sim.a.00000003"
+    a, b = make_session("P01").id, make_session("P02").id
+    got: list[tuple[str, bytes]] = []
+    lock = threading.Lock()
+
+    def on_ack(sample: zenoh.Sample) -> None:
+        with lock:
+            got.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    sub = pub_z.declare_subscriber(ack_wildcard(producer), on_ack)
+    for sid in (a, b):
+        bus.wait_matched(pub_z, build_key(sid, "state"))
+    for n, sid in enumerate((a, b, a, b), start=1):
+        pub_z.put(build_key(sid, "state"), encode(State(session_id=sid, episode=0, step=n,
+                                                        state_id=0, actions=[0])),
+                  attachment=stamp(producer, n))
+        wait_until(lambda: len(got) == n, WAIT, f"ack {n}")  # noqa: B023 - read at once
+    with lock:
+        acks = list(got)
+    for (key, raw), (sid, seq) in zip(acks, [(a, 1), (b, 2), (a, 3), (b, 4)], strict=True):
+        assert key == f"lunaa/v1/{sid}/ack/{producer}"
+        msg = decode_sample(key, raw)[1]
+        assert isinstance(msg, Ack) and (msg.session_id, msg.producer, msg.seqs) == (
+            sid, producer, [seq])
+        made = json.loads(encode(Ack(session_id=sid, producer=producer, seqs=[seq])))
+        sent = json.loads(raw)
+        assert list(sent) == list(made)
+        assert {**sent, "timestamp_ms": 0} == {**made, "timestamp_ms": 0}
+        assert abs(sent["timestamp_ms"] - time.time() * 1000) < 60_000
+    with rec.factory() as db:
+        repo.set_status(db, session_id=a, status="stopped")
+        db.commit()
+    pub_z.put(build_key(a, "trust"), encode(Trust(session_id=a, episode=0, trust=[0.5])),
+              attachment=stamp(producer, 5))
+    wait_until(lambda: len(got) == 5, WAIT, "the stopped session's late ack")
+    pub_z.put(build_key(a, "trust"), encode(Trust(session_id=a, episode=1, trust=[0.5])),
+              attachment=stamp(producer, 6))
+    wait_until(lambda: len(got) == 6, WAIT, "and the next one, on a publisher declared again")
+    assert [json.loads(raw)["seqs"] for _, raw in got[4:]] == [[5], [6]]
+    assert rec.stats["acks"] == 6 and rec.stats["committed"] == 6
+    sub.undeclare()
+
+
 def test_written_ahead_is_stored_first_and_its_bus_copy_not_again(
         rec: Recorder, pub_z: zenoh.Session, make_session: Make,
         factory: sessionmaker[Session]) -> None:
