@@ -17,6 +17,7 @@ from operator import itemgetter
 from typing import Any, NamedTuple
 
 import zenoh
+from pydantic_core import to_json
 from sqlalchemy import Connection, Engine
 from sqlalchemy.exc import DBAPIError, IntegrityError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
@@ -767,7 +768,7 @@ def _insert_live(conn: Connection, rows: list[dict[str, Any]]) -> int:
         assert order.count("payload") == 1, order
         compiled = _LIVE_SQL["sqlite"] = (c.string, itemgetter(*order), order.index("payload"))
     sql, get, at = compiled
-    dumps = conn.dialect._json_serializer or json.dumps
+    dumps = conn.dialect._json_serializer or _json_text
     params = []
     for r in rows:
         row = list(get(r))
@@ -780,6 +781,18 @@ def _insert_live(conn: Connection, rows: list[dict[str, Any]]) -> int:
     except dbapi.Error as err:
         raise DBAPIError.instance(sql, params, err, dbapi.Error, dialect=conn.dialect,
                                   ismulti=True) from err
+
+
+def _json_text(value: Any) -> str:
+    """A payload's JSON text for the writer's INSERT: pydantic-core's serializer, compact
+    (a fifth of ``json.dumps``'s time, which was 13 % of the writer's Python at 50 tablets);
+    ``json.dumps`` for what it refuses (a lone surrogate). The same values as ``json.dumps``
+    writes, read back alike; only the whitespace differs, and non-ASCII is written as UTF-8
+    instead of ``\\u`` escapes."""
+    try:
+        return to_json(value).decode()
+    except ValueError:
+        return json.dumps(value)
 
 
 def _by_session(items: list[_Item]) -> dict[str, list[_Item]]:

@@ -194,6 +194,37 @@ def test_the_validated_message_is_stored_not_the_raw_json(
     assert Advice.model_validate(row.payload).action == 2
 
 
+def test_a_payload_is_stored_as_the_json_of_its_values(
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make, db_url: str) -> None:
+    """The writer serialises payloads itself on SQLite (pydantic-core, compact): what another
+    connection reads back is the same JSON value as ``json.dumps`` would have written,
+    non-ASCII names, small and large floats included; a string pydantic-core refuses (a lone
+    surrogate) is written by ``json.dumps``."""
+    from storage.recorder import _json_text
+
+    sid = make_session().id
+    key = build_key(sid, "state")
+    bus.wait_matched(pub_z, key)
+    state = State(session_id=sid, episode=0, step=1, state_id=2, actions=[0, 1],
+                  action_names=["tasse à café ✓", "\u65e5\u672c"], state_name="é" * 3)
+    pub_z.put(key, encode(state))
+    wait_until(lambda: rec.received >= 1)
+    assert rec.flush(WAIT)
+    conn = raw_connection(db_url)
+    try:
+        ((text_,),) = list(conn.execute("SELECT payload FROM events WHERE session_id = "
+                                        + ("?" if db_url.startswith("sqlite") else "%s"),
+                                        (sid,)))
+    finally:
+        conn.close()
+    stored = json.loads(text_) if isinstance(text_, str) else text_
+    assert stored == json.loads(json.dumps(state.model_dump(mode="json", by_alias=True)))
+    for value in ({"a": 1e-5, "b": 1e16, "c": -0.0, "d": [1, None, True], "e": 2**63 - 1},
+                  {"a": "\ud800"}):
+        assert json.loads(_json_text(value)) == json.loads(json.dumps(value))
+    assert _json_text({"a": "\ud800"}) == json.dumps({"a": "\ud800"})
+
+
 def test_camera_frames_stored_as_metadata_and_a_failing_listener_is_survived(
         rec: Recorder, pub_z: zenoh.Session, make_session: Make,
         factory: sessionmaker[Session]) -> None:
