@@ -20,6 +20,15 @@ bare Zenoh round trip, then measures:
    ``action`` counted; the learner's CPU time (``/proc/<pid>/stat``) gives decisions per
    learner CPU-second.
 
+Each latency run (2, 3) also prints, per process, the CPU and the thread context switches
+(voluntary + involuntary, ``/proc/<pid>/task/*/status``) per advised decision, the three stages
+(advice put -> certainty made -> action made -> received, by the messages' own timestamps),
+and in client mode the same path split at the router's timestamps of the certainty and the
+action (a router stamps what it routes): ``hop:`` certainty made -> routed (cue_fusion's put),
+routed -> action made (the router's send and the learner), action made -> routed (the
+learner's put), routed -> received (the router's send and the bench). All clocks are this
+host's wall clock.
+
 ``--full-stack`` runs 1-3 on ``lunaa up`` instead, by default with 10 sessions at 1 advice/s
 (its router, the three services with robot_sim's camera on, and ``lunaa serve`` with its
 recorder on a fresh SQLite file, synchronous FULL): the sessions are created and started over
