@@ -12,6 +12,7 @@ when the server is SIGKILLed. Camera images are a best-effort stream, forwarded 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import threading
@@ -294,8 +295,15 @@ class Bridge:
         self.pubs.send(message, attachment=stamp(self.producer, seq))
         if isinstance(message, Control) and message.command == "stop":
             self.pubs.forget(message.session_id)
-            with self._lock:
-                self._last_episode.pop(message.session_id, None)
+            self._forget_last_episode(message.session_id)
+            # and again after a _note_last_episode of its start still queued on the worker
+            # (RuntimeError: the worker has stopped, the bridge is closing)
+            with contextlib.suppress(RuntimeError):
+                self._db_worker.submit(self._forget_last_episode, message.session_id)
+
+    def _forget_last_episode(self, session_id: str) -> None:
+        with self._lock:
+            self._last_episode.pop(session_id, None)
 
     def claim_advice(self, session_id: str, request_id: str) -> bool:
         """True if this advice is new and must be published; False while the same request's

@@ -5,6 +5,7 @@ camera payload as it came over Zenoh, and a session's last episode learnt from i
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 from collections.abc import Iterator
 
@@ -13,7 +14,7 @@ import zenoh
 
 from services.common import bus
 from services.common.keys import Topic, build_key
-from services.common.messages import CAMERA_HEADER
+from services.common.messages import CAMERA_HEADER, Control
 from services.common.settings import ZenohSettings
 from services.protocols import load_protocol, planned_episodes
 from services.study_server.api.routes.tablet import TABLET_TOPICS
@@ -109,3 +110,14 @@ def test_a_start_of_an_unknown_protocol_leaves_the_rule_to_the_record(bridge: Br
     bridge._db_worker.submit(lambda: None).result(10)
     assert "s-odd" not in bridge._last_episode
     assert bridge._may_finish("s-odd", 0)  # finish_if_done reads the session
+
+
+def test_a_stop_forgets_the_last_episode_though_its_start_was_noted_later(
+        bridge: Bridge) -> None:
+    gate = threading.Event()
+    bridge._db_worker.submit(gate.wait, 10)  # the status worker is busy (a finish rule's query)
+    bridge._on_committed("s-brief", [(1, "control", {"command": "start", "protocol": "ex2"})])
+    bridge._put(Control(session_id="s-brief", command="stop"), 1)  # its stop, committed
+    gate.set()
+    bridge._db_worker.submit(lambda: None).result(10)
+    assert "s-brief" not in bridge._last_episode  # a stopped session leaves nothing behind
