@@ -253,7 +253,12 @@ class Recorder:
                  max_batch: int = 5000, max_queue: int = 100_000,
                  rejects: bus.RejectCounter | None = None) -> None:
         self.factory = factory
-        self._engine: Engine = factory.kw["bind"]
+        bind = factory.kw.get("bind")
+        if not isinstance(bind, Engine):
+            raise TypeError("the recorder's session factory must be bound to an engine "
+                            "(storage.db.session_factory(engine)): its writer holds a "
+                            "connection of its own")
+        self._engine = bind
         self._conn: Connection | None = None
         """The writer thread's connection (:meth:`_connection`)."""
         self.store_camera = store_camera
