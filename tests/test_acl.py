@@ -39,7 +39,7 @@ def test_the_acl_is_made_of_each_nodes_declarations(service: str) -> None:
 
 def test_the_acl_keys_are_those_of_the_wire_contract() -> None:
     assert secure.SUBSCRIBES["learner"] == (
-        "lunaa/v1/*/$*t$*", "lunaa/v1/*/advice", "lunaa/v1/*/ack/learner.$*")
+        "lunaa/v1/*/*", "lunaa/v1/*/ack/learner.$*")
     assert secure.SUBSCRIBES["robot_sim"][-1] == "lunaa/v1/*/ack/robot_sim.$*"
     assert secure.SUBSCRIBES["cue_fusion"][0] == "lunaa/v1/*/advice$*"
     assert secure.TABLES == "lunaa/v1/*/tables"

@@ -3,10 +3,10 @@
 Several learner processes form a pool: the study server names each session's learner in its
 controls (``Control.learner``, docs/ARCHITECTURE.md), and the others ignore that session.
 
-A :class:`~services.common.worker.Worker` takes ``control``, ``state``, ``certainty`` and
-``transition`` straight from a Zenoh channel on one thread (the robot's in the order it sent
-them), ``advice`` by callback on Zenoh's receiving thread, and fires the advice / certainty
-deadlines on another, all under the node's lock, so the algorithm itself needs no locks.
+A :class:`~services.common.worker.Worker` takes ``control``, ``state``, ``advice``,
+``certainty`` and ``transition`` straight from one Zenoh channel on one thread, in the order
+they arrived, and fires the advice / certainty deadlines on another, both under the node's
+lock, so the algorithm itself needs no locks.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import zenoh
 
 from services.common import bus
 from services.common.keys import (
-    ROOT,
+    ALL_SESSIONS_WILDCARD,
     SessionKey,
     Topic,
     liveliness_wildcard,
@@ -40,25 +40,24 @@ from services.learner.session import LearnerSession, SessionRules
 
 log = logging.getLogger("services.learner")
 SERVICE = "learner"
-#: The channel's topics: the robot's ``state`` and ``transition`` must come in one channel
-#: (Zenoh orders per publisher only within one subscriber, and a transition must never be
-#: seen after the next state); ``control`` and ``certainty`` come with them as before.
-_INPUT_TOPICS = (Topic.CONTROL, Topic.STATE, Topic.CERTAINTY, Topic.TRANSITION)
-#: That channel's key expression: the session topics with a ``t`` in their name (``$*``
-#: matches within a chunk). It takes those four and leaves out ``camera`` (about 1.2 pictures
-#: per decision, each a wake-up of the worker only to be skipped), ``episode``, ``hold``,
-#: ``face_aus`` and ``advice``; what else it brings (another learner's ``action``,
-#: ``advice_request`` and ``trust`` in a pool) is skipped by key, as before.
-_CHANNEL_KEY_EXPR = f"{ROOT}/*/$*t$*"
-#: ``advice`` has no ``t``: it comes by callback, handled on Zenoh's receiving thread under the
-#: node's lock as the channel's messages are (it comes from the tablet, another publisher than
-#: those of the channel, so no order is lost).
-_SIDE_TOPICS = (Topic.ADVICE,)
+#: The channel's topics, all in ONE channel: Zenoh orders per publisher (and, over the one link
+#: to the router, in arrival order) only within one subscriber. The robot's ``transition`` must
+#: never be seen after its next ``state``; the study server's ``control`` must come before its
+#: next ``advice`` (a ``resume`` and the pending advice redelivered right after it), and a start
+#: ``control`` before the robot's first ``state`` of that session (which it causes). Taking
+#: ``control`` or ``advice`` by callback instead (another thread) lost each of those orders in
+#: turn: a first state refused as ``unknown_session`` under load (a session that never asked
+#: for advice), an advice refused before its resume (tests/integration/test_faults.py).
+_INPUT_TOPICS = (Topic.CONTROL, Topic.STATE, Topic.ADVICE, Topic.CERTAINTY, Topic.TRANSITION)
+#: That channel's key expression: every session topic (acks have a chunk more: not these).
+#: What it brings besides those five (``camera``, about 1.2 pictures per decision, the
+#: ``episode``, another learner's topics in a pool) is skipped by key before decoding.
+_CHANNEL_KEY_EXPR = ALL_SESSIONS_WILDCARD
 #: What the learner subscribes to: its worker's channel, its side topics and its outbox's own
 #: acks. The secure stack's ACL is made from this (services/secure.py; checked by
 #: tests/test_acl.py): a subscription it does not list gets nothing behind that router.
-SUBSCRIBES = (*subscriptions(_INPUT_TOPICS, side_topics=_SIDE_TOPICS,
-                             key_expr=_CHANNEL_KEY_EXPR), service_acks_wildcard(SERVICE))
+SUBSCRIBES = (*subscriptions(_INPUT_TOPICS, key_expr=_CHANNEL_KEY_EXPR),
+              service_acks_wildcard(SERVICE))
 #: The topics it puts (docs/PROTOCOL.md §2), the ACL's puts too.
 PUBLISHES = (Topic.ADVICE_REQUEST, Topic.ACTION, Topic.TRUST, Topic.HOLD)
 #: The queryable it declares (the tables of a session).
@@ -244,7 +243,7 @@ def main(settings: Settings, stop: threading.Event | None = None,
         node = LearnerNode(z, settings)
         # REMOTE: the learner's own actions and requests do not come back to it
         worker = Worker(z, node, _INPUT_TOPICS, key_expr=_CHANNEL_KEY_EXPR,
-                        side_topics=_SIDE_TOPICS, name=SERVICE,
+                        name=SERVICE,
                         allowed_origin=zenoh.Locality.REMOTE)
         _subs = [
             bus.declare_queryable(z, key, node._on_query, node.rejects) for key in ANSWERS
