@@ -18,9 +18,9 @@ topics come from other publishers go to ordinary Zenoh callbacks (``side_topics`
 process them under the same lock.
 
 A service whose input is small and on a human's path can run ``inline`` instead (cue_fusion):
-its one subscriber is handled by callback on Zenoh's receiving thread, in the order the
-samples come, without the hand-off to a worker thread (one thread wake-up less per message),
-and never batched.
+its one subscriber is handled by callback (on the Python thread zenoh-python gives each
+callback subscriber), in the order the samples come, without the further hand-off to a worker
+thread (one thread wake-up less per message), and never batched.
 
 The worker knows when more input is already queued, so a node can let Zenoh batch what it
 sends and send only the last message of a burst express (which flushes the batch): on a busy
@@ -134,10 +134,11 @@ class Worker:
         the channel subscribes to; of what it brings only ``topics`` are taken.
         ``idle_wait_s``: the longest the deadline thread sleeps with no deadline due (so also
         how soon a ``stop`` is noticed); an earlier deadline wakes it.
-        ``inline``: no channel; that one subscriber's samples are handled by callback on
-        Zenoh's receiving thread, in the order they come (a service whose input is small and
-        on a human's path: no hand-off to a worker thread; never batched, since nothing says
-        whether more is queued), and :meth:`serve` only waits for the end."""
+        ``inline``: no channel; that one subscriber's samples are handled by its callback (on
+        the subscriber's own callback thread), in the order they come (a service whose input
+        is small and on a human's path: no further hand-off to a worker thread; never
+        batched, since nothing says whether more is queued), and :meth:`serve` only waits for
+        the end."""
         self.node = node
         self.name = name
         self.topics = frozenset(str(t) for t in topics)
@@ -221,7 +222,7 @@ class Worker:
 
     def serve(self) -> None:
         """Handle messages until the inbox is closed (by :meth:`run`'s ``stop``)."""
-        if self.inbox is None:  # inline: Zenoh's thread handles them
+        if self.inbox is None:  # inline: the subscriber's callback handles them
             self._ended.wait()
             return
         item = self._take(wait=True)

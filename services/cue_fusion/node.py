@@ -4,7 +4,7 @@ The pure core is ``session.py`` (:class:`CueSession`: messages and the clock in,
 messages out; the face window of an advice is described there). This module routes decoded
 messages to the sessions, passes them the clock and publishes what they answer. It runs in the
 shared loop of ``services/common/worker.py``, inline: ``advice_request`` and ``advice`` come
-from one Zenoh subscriber, handled by callback on Zenoh's receiving thread as they come (so a
+from one Zenoh subscriber, handled by its callback as they come (so a
 request is always handled before its advice, and no hand-off to a worker thread delays the
 certainty), ``face_aus`` and ``control`` by Zenoh callbacks under the same lock, and the worker's
 deadline thread answers the advice whose face frames did not come in time. An optional thread
@@ -263,7 +263,7 @@ def main(settings: Settings, stop: threading.Event | None = None,
         # service every state, action and transition too
         # REMOTE: the face frames this node publishes itself (from its OpenFace tail) are
         # handed over in-process (feed below), not heard back from Zenoh a second time
-        # inline: a request and its advice handled on Zenoh's receiving thread as they come
+        # inline: a request and its advice handled by the subscriber's callback as they come
         # (in order: one subscriber), no hand-off to a worker thread on the advice's first hop
         worker = Worker(z, node, _INPUT_TOPICS,
                         key_expr=ADVICE_TOPICS_WILDCARD, side_topics=_SIDE_TOPICS, name=SERVICE,
