@@ -45,9 +45,8 @@ SERVICE = "learner"
 #: never be seen after its next ``state``; the study server's ``control`` must come before its
 #: next ``advice`` (a ``resume`` and the pending advice redelivered right after it), and a start
 #: ``control`` before the robot's first ``state`` of that session (which it causes). Taking
-#: ``control`` or ``advice`` by callback instead (another thread) lost each of those orders in
-#: turn: a first state refused as ``unknown_session`` under load (a session that never asked
-#: for advice), an advice refused before its resume (tests/integration/test_faults.py).
+#: ``advice`` by callback instead (a thread of its own, 0064a86) lost the first of those: an
+#: advice refused before its resume (tests/integration/test_faults.py failed 3 in 10 runs).
 _INPUT_TOPICS = (Topic.CONTROL, Topic.STATE, Topic.ADVICE, Topic.CERTAINTY, Topic.TRANSITION)
 #: That channel's key expression: every session topic (acks have a chunk more: not these).
 #: What it brings besides those five (``camera``, about 1.2 pictures per decision, the
