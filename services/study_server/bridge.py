@@ -31,9 +31,7 @@ from services.common.messages import (
     Advice,
     CameraFrame,
     Control,
-    DecodeError,
     Message,
-    decode_sample,
     encode_camera,
 )
 from services.common.outbox import stamp
@@ -204,9 +202,9 @@ class Bridge:
         # Both on Zenoh's receiving thread (direct), so a state's camera frame, which robot_sim
         # sends before the state, reaches the pages before the advice request for that state
         # (two ordinary subscribers run on two Python threads, in either order).
-        self._camera_sub = self.z.declare_subscriber(
-            topic_wildcard(Topic.CAMERA),
-            zenoh.handlers.Callback(self._on_camera_sample, indirect=False))
+        # Its bytes go to the pages as they came, not encoded again.
+        self._camera_sub = bus.subscribe(self.z, topic_wildcard(Topic.CAMERA), self._on_camera,
+                                         self.rejects, direct=True, with_payload=True)
         # Advice requests also go to tablets straight from Zenoh: waiting for their commit (an
         # fsync) would be on every advice -> next options round trip. The tablet view drops the
         # committed copy; the advice itself is still acknowledged only after its commit.
@@ -427,22 +425,6 @@ class Bridge:
             self._handoff_scheduled = False
         for session_id, item in items:
             self._dispatch(session_id, item)
-
-    def _on_camera_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh's receiving thread (as :func:`bus.subscribe` with ``direct``): a valid camera
-        payload goes to the pages as it came, its bytes not encoded again."""
-        key = str(sample.key_expr)
-        try:
-            raw = sample.payload.to_bytes()
-            sk, msg = decode_sample(key, raw)
-        except DecodeError as err:
-            self.rejects.reject_error(err, key)
-            return
-        try:
-            self._on_camera(sk, msg, raw)
-        except Exception as exc:  # noqa: BLE001 - Zenoh's thread must survive a bad message
-            self.rejects.log.exception("handler failed on %s", key)
-            self.rejects.reject("handler_error", repr(exc), key)
 
     def _on_camera(self, key: SessionKey, msg: Message, raw: bytes | None = None) -> None:
         if self._loop is None or not isinstance(msg, CameraFrame):

@@ -69,9 +69,8 @@ def test_a_commit_no_tablet_shows_does_not_wake_the_loop(bridge: Bridge) -> None
 
 def test_a_camera_payload_reaches_the_page_as_it_came(z: zenoh.Session, router: str,
                                                       bridge: Bridge) -> None:
-    sub = z.declare_subscriber(build_key("s-cam", Topic.CAMERA),
-                               zenoh.handlers.Callback(bridge._on_camera_sample,
-                                                       indirect=False))
+    sub = bus.subscribe(z, build_key("s-cam", Topic.CAMERA), bridge._on_camera, bridge.rejects,
+                        direct=True, with_payload=True)  # as the bridge subscribes
     lst = bridge.listen("s-cam")
     # a header with a field this server does not know (the page ignores it) and an image
     head = (b'{"schema_version":1,"session_id":"s-cam","episode":2,"step":3,"width":2,'
