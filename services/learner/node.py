@@ -14,7 +14,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import zenoh
 
@@ -29,7 +29,7 @@ from services.common.keys import (
 )
 from services.common.lifecycle import SessionLifecycle
 from services.common.liveliness import LiveServices
-from services.common.messages import Control, Message, Rejected, now_ms
+from services.common.messages import Control, Message, Rejected, State, now_ms
 from services.common.outbox import HoldingNode, Outbox, SessionHolds
 from services.common.ownership import Ownership
 from services.common.recorder_watch import RecorderWatch
@@ -57,6 +57,21 @@ _CHANNEL_KEY_EXPR = ALL_SESSIONS_WILDCARD
 #: tests/test_acl.py): a subscription it does not list gets nothing behind that router.
 SUBSCRIBES = (*subscriptions(_INPUT_TOPICS, key_expr=_CHANNEL_KEY_EXPR),
               service_acks_wildcard(SERVICE))
+#: How long a ``state`` of a session the learner has not started is kept for that session's
+#: start (ms). A start and the robot's first state come from two producers over two links, so
+#: the router may hand the state to the learner first (a thread of it late by a few ms on a
+#: loaded host): Zenoh orders per publisher, not by cause. Kept that long, it is taken up
+#: right after the start; past it, it is refused as ``unknown_session`` as it was at once before.
+EARLY_STATE_MS = 10_000.0
+#: At most this many states are kept so (the oldest goes first; each is refused then).
+EARLY_STATES_KEPT = 1024
+
+
+class _Early(NamedTuple):
+    state: State
+    at_ms: float
+
+
 #: The topics it puts (docs/PROTOCOL.md §2), the ACL's puts too.
 PUBLISHES = (Topic.ADVICE_REQUEST, Topic.ACTION, Topic.TRUST, Topic.HOLD)
 #: The queryable it declares (the tables of a session).
@@ -105,6 +120,16 @@ class LearnerNode(HoldingNode):
         self.lock = threading.RLock()
         """Held by the worker while it handles a message or fires deadlines, and by the tables
         queryable and the liveliness callback."""
+        self.early: dict[str, _Early] = {}
+        """Session -> a ``state`` that came before its start (:data:`EARLY_STATE_MS`), oldest
+        first."""
+        self.early_taken_up = 0
+        """States taken up after their session's start had come later (logged at WARNING)."""
+        self.duplicate_starts = 0
+        """Starts of a session already running here with the same protocol, variant, seed and
+        run: ignored (logged at INFO)."""
+        self._started_by: dict[str, tuple[Any, ...]] = {}
+        """Session -> what its start named (protocol, variant, seed, run)."""
 
     # --- Zenoh callbacks ------------------------------------------------------------------
     def _on_query(self, q: zenoh.Query) -> None:
@@ -157,6 +182,8 @@ class LearnerNode(HoldingNode):
         if self.sessions.pop(sid, None) is not None:
             self.pubs.forget(sid)
         self.deadlines.pop(sid, None)
+        self.early.pop(sid, None)
+        self._started_by.pop(sid, None)
 
     def _reattach(self, sid: str, c: Control, now: float) -> list[Message] | None:
         """Re-attach after a learner restart or a take-over: the session is made afresh
@@ -164,6 +191,9 @@ class LearnerNode(HoldingNode):
         send its state again); without one it waits for the robot's next state."""
         if c.command != "resume" or not c.protocol:
             return None
+        if self.early.pop(sid, None) is not None:  # taken up by a start only, as before
+            self.rejects.reject("unknown_session", f"state for unknown session {sid!r} (before "
+                                "its re-attaching resume)", f"{sid}/{Topic.STATE}")
         self._start(sid, c)
         log.warning("session %s re-attached by resume%s: its tables start empty", sid,
                     f" (taken over from learner {c.replaces_learner})"
@@ -178,8 +208,44 @@ class LearnerNode(HoldingNode):
         self._drop(sid)
 
     def _started(self, sid: str, c: Control) -> list[Message]:
+        """A start: the session is made (a duplicate of the start it runs by is ignored), and a
+        state of it that came first is taken up now."""
+        named = (c.protocol, c.variant, c.seed, c.run)
+        if self._started_by.get(sid) == named and sid in self.sessions:
+            self.duplicate_starts += 1
+            log.info("session %s: a start again, as it runs already (%d so far): ignored",
+                     sid, self.duplicate_starts)
+            return []
         self._start(sid, c)
-        return []
+        self._started_by[sid] = named
+        early = self.early.pop(sid, None)
+        if early is None:
+            return []
+        now = now_ms()
+        self.early_taken_up += 1
+        log.warning("session %s: its first state came %.0f ms before its start (%d so far): "
+                    "taken up now", sid, now - early.at_ms, self.early_taken_up)
+        return self.sessions[sid].handle(early.state, now)
+
+    def _keep_early(self, sid: str, msg: State, now: float) -> None:
+        """Keep a state of a session not started here for its start (:data:`EARLY_STATE_MS`)."""
+        self.early.pop(sid, None)  # a later one replaces it, at the end of the order
+        self.early[sid] = _Early(msg, now)
+        log.info("session %s: a state before its start, kept for it", sid)
+        self._expire_early(now)
+
+    def _expire_early(self, now: float) -> None:
+        """Refuse kept states older than :data:`EARLY_STATE_MS` (and the oldest beyond
+        :data:`EARLY_STATES_KEPT`) as ``unknown_session``: no start came for them."""
+        early = self.early
+        while early:
+            sid, first = next(iter(early.items()))
+            if now - first.at_ms < EARLY_STATE_MS and len(early) <= EARLY_STATES_KEPT:
+                return
+            del early[sid]
+            self.rejects.reject("unknown_session", f"state for unknown session {sid!r} (no "
+                                f"start within {EARLY_STATE_MS / 1000:g} s)",
+                                f"{sid}/{Topic.STATE}")
 
     def handle(self, key: SessionKey, msg: Message, now: float) -> list[Message]:
         if isinstance(msg, Control):
@@ -188,6 +254,9 @@ class LearnerNode(HoldingNode):
         if ls is None and self.owners.is_foreign(key.session_id):
             return []  # another learner's session
         if ls is None:
+            if isinstance(msg, State):  # maybe before its start: kept for it a while
+                self._keep_early(key.session_id, msg, now)
+                return []
             raise Rejected("unknown_session", f"{key.topic} for unknown session "
                            f"{key.session_id!r}")
         return ls.handle(msg, now)
@@ -219,8 +288,11 @@ class LearnerNode(HoldingNode):
         """Fire due deadlines; return the next one (ms).
 
         Only sessions with a deadline are looked at, so a message costs the same with 10 or
-        10,000 sessions (min() over the deadlines runs in C).
+        10,000 sessions (min() over the deadlines runs in C). States kept for a start that has
+        not come are refused once too old.
         """
+        if self.early:
+            self._expire_early(now)
         if not self.deadlines:
             return None
         if min(self.deadlines.values()) <= now:
@@ -252,6 +324,9 @@ def main(settings: Settings, stop: threading.Event | None = None,
         node.cue_fusion_alive = bool(node.cue_fusion.tokens())
         node.pubs.listen()  # the recorder's acks, before the recorder is watched for
         node.recorder = RecorderWatch(z, node.on_recorder)
+        from services.protocols import warm_protocols  # the protocol files, validated
+
+        warm_protocols(settings.protocol_dir)  # before it is up: no first start parses one
         _token = bus.declare_token(z, SERVICE, settings.instance)
         log.info("learner %s up (cue_fusion %s)", settings.instance,
                  "available" if node.cue_fusion_alive else "absent")

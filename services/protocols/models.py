@@ -452,6 +452,22 @@ def load_protocol_named(name: str, directory: str | os.PathLike[str] | None = No
                                                + ", ".join(list_protocols(directory)))])
 
 
+def warm_protocols(directory: str | os.PathLike[str] | None = None) -> list[str]:
+    """Parse every protocol once (the lab's and the built-in ones), so that a service's first
+    start of a session finds its protocol parsed: that start held the learner's lock about 0.1 s
+    on a quiet host (the module's import and the YAML), 0.3 s at 200 sessions starting at once,
+    while every other session's decision waited. A file that does not parse is left for the
+    start that names it (which refuses it); returns the names parsed."""
+    done = []
+    for name in list_protocols(directory):
+        try:
+            load_protocol_named(name, directory)
+        except ProtocolError:
+            continue
+        done.append(name)
+    return done
+
+
 def load_protocol_cached(name: str, directory: str | os.PathLike[str] | None = None) -> Protocol:
     """:func:`load_protocol_named` (a name, never a path). Kept for its callers: every loader
     now reuses a parsed protocol while its file is unchanged (:func:`load_protocol_file`)."""

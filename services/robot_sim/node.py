@@ -96,6 +96,13 @@ class RobotSimNode(HoldingNode):
                                     "a restarted robot_sim)" if c.command == "resume" else ""))
         """What a ``control`` does to the sessions (services/common/lifecycle.py)."""
         self.lock = threading.RLock()  # held by the worker around process()
+        self._plans: dict[tuple[str | None, int | None], tuple[object, TaskPlan]] = {}
+        """(protocol name, run) -> the protocol object a plan was made of, and that plan: made
+        again only when the loader gives another object (its file changed)."""
+        self._started_by: dict[str, tuple[object, ...]] = {}
+        """Session -> what its start named (protocol, variant, seed, run)."""
+        self.duplicate_starts = 0
+        """Starts of a session already running here by the same start: ignored (INFO)."""
 
     def _go_on(self, sid: str) -> None:
         """After a hold: an action that came meanwhile is executed now, paced outcomes due are
@@ -109,9 +116,19 @@ class RobotSimNode(HoldingNode):
         from services.protocols import load_protocol_cached
 
         protocol = load_protocol_cached(c.protocol or "", self.settings.protocol_dir)
-        return plan_from_protocol(protocol, c.run)
+        key = (c.protocol, c.run)
+        made = self._plans.get(key)
+        if made is None or made[0] is not protocol:  # a plan is frozen: shared by sessions
+            made = self._plans[key] = (protocol, plan_from_protocol(protocol, c.run))
+        return made[1]
 
     def _start(self, sid: str, c: Control, from_episode: int | None = None) -> list[Message]:
+        named = (c.protocol, c.variant, c.seed, c.run)
+        if from_episode is None and sid in self.sessions and self._started_by.get(sid) == named:
+            self.duplicate_starts += 1
+            log.info("session %s: a start again, as it runs already (%d so far): ignored",
+                     sid, self.duplicate_starts)
+            return []
         try:
             plan = self.plan_loader(c)
         except Exception as exc:  # noqa: BLE001 - a bad protocol rejects this start only
@@ -131,6 +148,7 @@ class RobotSimNode(HoldingNode):
                                                 camera=self.rs if self.rs.camera else None,
                                                 pace_s=pace, motion_frames=n_motion)
         rs.index = index - 1  # begin() moves on to the episode at ``index``
+        self._started_by[sid] = named
         self.holds.start(sid)
         log.info("session %s %s: %s, %d episodes, %s sim", sid,
                  "started" if from_episode is None else f"re-attached at episode {from_episode}",
@@ -151,6 +169,7 @@ class RobotSimNode(HoldingNode):
 
     def _stop(self, sid: str) -> None:
         self.holds.stop(sid)
+        self._started_by.pop(sid, None)
         old = self.sessions.pop(sid, None)
         if old is not None:
             old.close()
@@ -221,6 +240,9 @@ def main(settings: Settings, stop: threading.Event | None = None,
                         allowed_origin=zenoh.Locality.REMOTE)
         node.pubs.listen()  # the recorder's acks, before the recorder is watched for
         node.recorder = RecorderWatch(z, node.on_recorder)
+        from services.protocols import warm_protocols  # the protocol files, validated
+
+        warm_protocols(settings.protocol_dir)  # before it is up: no first start parses one
         _tokens = bus.declare_tokens(z, SERVICE, settings.instance, settings.station)
         log.info("robot_sim %s up (%s sim, camera %s, station %s)", settings.instance,
                  settings.robot_sim.sim, "on" if settings.robot_sim.camera else "off",

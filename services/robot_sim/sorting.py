@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import IntEnum
@@ -127,6 +128,18 @@ class SortingTables:
     max_steps: int
 
 
+_VALID_TABLES: dict[tuple[type, int], np.ndarray] = {}
+"""(env class, box count) -> its ``valid`` table (:meth:`SortingEnv._valid_table`)."""
+
+
+@functools.lru_cache(maxsize=16)
+def _action_enum(action_names: tuple[str, ...]) -> type[IntEnum]:
+    """The ``Action`` enum of an env with these action names (one class per box count, not
+    one per env: making an enum class costs about 0.3 ms)."""
+    return IntEnum(  # type: ignore[return-value]
+        "SortingAction", [(n.replace("-", "_"), i) for i, n in enumerate(action_names)])
+
+
 class SortingEnv(gym.Env[int, int]):
     """Sorting one object into one of k boxes (Sec. IV-B; k = 2 in Ex.1A/B, 3 in Ex.2).
 
@@ -197,13 +210,12 @@ class SortingEnv(gym.Env[int, int]):
         self.position_names = ("AT-HOME", "AT-OBJECT", *(f"AT-BOX-{j}" for j in self.boxes))
         self.action_names = ("GO-TO-OBJECT", "GRASP", "DROP",
                              *(f"GO-TO-BOX-{j}" for j in self.boxes))
-        self.Action = IntEnum(  # type: ignore[misc]
-            "SortingAction", [(n.replace("-", "_"), i) for i, n in enumerate(self.action_names)])
+        self.Action = _action_enum(self.action_names)
         self.state_names = tuple(f"{w.name}/{p}" for w in Weight for p in self.position_names)
         # Discrete is typed Space[np.int64]; the env returns plain ints, which Discrete accepts.
         self.observation_space = spaces.Discrete(len(self.state_names))  # type: ignore[assignment]
         self.action_space = spaces.Discrete(len(self.action_names))  # type: ignore[assignment]
-        self.tables = SortingTables(self._build_valid(), self.state_names, self.action_names,
+        self.tables = SortingTables(self._valid_table(), self.state_names, self.action_names,
                                     self.box_labels, np.array([0]), max_steps)
         self._next_object = 0
         self.object = self.objects[0] if self.objects else SortObject(Weight.HIGH)
@@ -315,6 +327,16 @@ class SortingEnv(gym.Env[int, int]):
     def _build_valid(self) -> np.ndarray:
         n_s, n_a = len(self.state_names), len(self.action_names)
         return np.array([[self.possible(s, a) for a in range(n_a)] for s in range(n_s)])
+
+    def _valid_table(self) -> np.ndarray:
+        """:meth:`_build_valid`, made once per class and box count (it depends on nothing
+        else; half of a session's start in robot_sim was this and the action enum): a copy."""
+        key = (type(self), self.n_boxes)
+        table = _VALID_TABLES.get(key)
+        if table is None:
+            table = _VALID_TABLES[key] = self._build_valid()
+            table.setflags(write=False)
+        return table.copy()
 
     def transition(self, s: int, a: int, lifted: Weight) -> tuple[int, float, bool]:
         """Next state, reward, terminated, when GRASP would sense ``lifted``."""

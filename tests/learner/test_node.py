@@ -52,14 +52,53 @@ def test_a_session_of_another_learner_is_freed_and_then_ignored(node: LearnerNod
 
 
 def test_unknown_sessions_are_rejected_and_a_resume_re_attaches(node: LearnerNode) -> None:
+    assert first_state(node) == []  # kept a while for a start (below), not taken up by a resume
     with pytest.raises(Rejected) as err:
-        first_state(node)
-    assert err.value.reason == "unknown_session"
-    with pytest.raises(Rejected):
         control(node, "pause")
+    assert err.value.reason == "unknown_session"
     assert control(node, "resume", protocol="ex1a") == []  # no handover: waits for a state
+    assert node.rejects["unknown_session"] == 1 and not node.early  # the kept state refused
     assert S in node.sessions
     assert [type(m) for m in first_state(node)] == [AdviceRequest]
+
+
+def test_a_state_before_its_start_is_taken_up_by_the_start(node: LearnerNode) -> None:
+    """A start and the robot's first state come from two producers: the router may hand the
+    state over first. It is kept, and the start takes it up (the session asks for advice)."""
+    assert first_state(node) == [] and S not in node.sessions
+    out = control(node, "start", protocol="ex1a", variant="lunaa-bcr", seed=1)
+    assert [type(m) for m in out] == [AdviceRequest] and out[0].state_id == 0  # type: ignore[attr-defined]
+    assert node.early_taken_up == 1 and not node.early and node.rejects.total == 0
+
+
+def test_a_kept_state_without_a_start_is_refused_once_too_old(node: LearnerNode) -> None:
+    from services.learner.node import EARLY_STATE_MS, EARLY_STATES_KEPT
+
+    first_state(node)
+    node.tick(1000.0 + EARLY_STATE_MS - 1)
+    assert S in node.early and node.rejects.total == 0
+    node.tick(1000.0 + EARLY_STATE_MS)
+    assert not node.early and node.rejects["unknown_session"] == 1
+    assert control(node, "start", protocol="ex1a") == []  # nothing left to take up
+    for i in range(EARLY_STATES_KEPT + 2):  # bounded: the oldest go first, refused
+        sid = f"s-many-{i}"
+        node.handle(SessionKey(sid, Topic.STATE), State(
+            session_id=sid, episode=0, step=0, state_id=0, actions=[0, 1]), 1000.0)
+    assert len(node.early) == EARLY_STATES_KEPT and "s-many-0" not in node.early
+    assert node.rejects["unknown_session"] == 3
+
+
+def test_a_duplicate_start_is_ignored_a_different_one_starts_afresh(node: LearnerNode) -> None:
+    """The same start again (a re-sent one) keeps the running session and its open request;
+    a start naming something else makes the session anew, as before."""
+    control(node, "start", protocol="ex1a", variant="lunaa-bcr", seed=1)
+    [request] = first_state(node)
+    running = node.sessions[S]
+    assert control(node, "start", protocol="ex1a", variant="lunaa-bcr", seed=1) == []
+    assert node.sessions[S] is running and running.pending is not None
+    assert running.pending.request == request and node.duplicate_starts == 1
+    control(node, "start", protocol="ex1a", variant="lunaa-bcr", seed=2)
+    assert node.sessions[S] is not running and node.duplicate_starts == 1
 
 
 def test_an_unknown_protocol_rejects_the_start_only(node: LearnerNode) -> None:

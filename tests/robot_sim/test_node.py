@@ -204,6 +204,25 @@ def test_a_resume_sends_no_state_again(node: rn.RobotSimNode, z: zenoh.Session) 
     s.close()
 
 
+def test_a_duplicate_start_is_ignored(node: rn.RobotSimNode, z: zenoh.Session) -> None:
+    """The same start again (a re-sent one) neither resets the session nor sends its state
+    again; a start naming another seed starts it afresh, as before."""
+    s = Session(z, "s-twice")
+    st = s.start("ex1a", seed=3)
+    s.act(GO_TO_OBJECT, st)
+    before = node.duplicate_starts
+    bus.send(z, Control(session_id="s-twice", command="start", protocol="ex1a", seed=3))
+    wait_until(lambda: node.duplicate_starts > before, what="the duplicate start ignored")
+    s.act(GRASP)  # goes on from step 1
+    assert [(m.episode, m.step) for m in s.of(State)] == [(0, 0), (0, 1), (0, 2)]
+    bus.send(z, Control(session_id="s-twice", command="start", protocol="ex1a", seed=4))
+    wait_until(lambda: len(s.of(State)) == 4, what="a state of the new start")
+    assert (s.of(State)[-1].episode, s.of(State)[-1].step) == (0, 0)
+    assert node.duplicate_starts == before + 1
+    s.control("stop")
+    s.close()
+
+
 def test_truncation_ends_the_episode(node: rn.RobotSimNode, z: zenoh.Session) -> None:
     s = Session(z, "s-trunc")
     s.start("tiny")
