@@ -20,7 +20,8 @@ Per process: CPU per start (the rounds' CPU over their starts, /proc), the load.
 
 ``--in-process`` also times the learner's and robot_sim's start handling itself (the time the
 node's lock is held for one ``start``: ``node.handle`` of the control) without Zenoh in between,
-the first start of the process apart (it loads the protocol module and parses the protocol).
+the first start of the process apart (it may load the protocol module and parse the protocol;
+a checkout with ``warm_protocols`` parses them first, as its services do before they are up).
 """
 
 from __future__ import annotations
@@ -38,7 +39,8 @@ from pathlib import Path
 
 import zenoh
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(os.environ.get("BENCH_ROOT") or Path(__file__).resolve().parents[1])
+"""The checkout benched (``BENCH_ROOT``: one bench file for a before / after)."""
 sys.path.insert(0, str(ROOT))
 
 from services.common import bus  # noqa: E402
@@ -83,11 +85,15 @@ class Watch:
 
 def in_process(n: int, protocol: str) -> None:
     """The start handling of each node, timed around ``node.handle`` (its lock's hold)."""
+    import services.protocols as protocols
     from services.common.keys import SessionKey
     from services.common.settings import Settings
     from services.learner.node import LearnerNode
     from services.robot_sim.node import RobotSimNode
 
+    warm = getattr(protocols, "warm_protocols", None)
+    if warm is not None:  # as the services' main does, before they are up
+        warm()
     z = zenoh.open(zenoh.Config())  # a peer of its own: nothing else on it
     try:
         s = Settings()
