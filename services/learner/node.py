@@ -43,10 +43,11 @@ SERVICE = "learner"
 #: The channel's topics, all in ONE channel: Zenoh orders per publisher (and, over the one link
 #: to the router, in arrival order) only within one subscriber. The robot's ``transition`` must
 #: never be seen after its next ``state``; the study server's ``control`` must come before its
-#: next ``advice`` (a ``resume`` and the pending advice redelivered right after it), and a start
-#: ``control`` before the robot's first ``state`` of that session (which it causes). Taking
-#: ``advice`` by callback instead (a thread of its own, 0064a86) lost the first of those: an
+#: next ``advice`` (a ``resume`` and the pending advice redelivered right after it). Taking
+#: ``advice`` by callback instead (a thread of its own, 0064a86) lost the second of those: an
 #: advice refused before its resume (tests/integration/test_faults.py failed 3 in 10 runs).
+#: What two producers send has no order, cause or not: a start ``control`` (the server's) and
+#: the robot's first ``state`` (robot_sim's) may come either way round (:data:`EARLY_STATE_MS`).
 _INPUT_TOPICS = (Topic.CONTROL, Topic.STATE, Topic.ADVICE, Topic.CERTAINTY, Topic.TRANSITION)
 #: That channel's key expression: every session topic (acks have a chunk more: not these).
 #: What it brings besides those five (``camera``, about 1.2 pictures per decision, the
