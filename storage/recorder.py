@@ -81,6 +81,15 @@ AHEAD_KEPT = 10_000
 ACK_PUBLISHERS_KEPT = 2048
 #: Seqs per ack message at most (an ``Ack`` takes up to 100,000).
 ACK_MAX_SEQS = 10_000
+#: How long the bus's messages wait for more before the writer commits them (seconds, from the
+#: first of them): a message written ahead (an advice, a control) never waits, and takes what
+#: is gathered into its own commit. At 50 tablets each advice round's bus messages (certainty,
+#: action, state, transition, camera header, advice request...) came in 2-3 commits of their
+#: own beside the advice's (3.4 fdatasyncs per round, each a WAL write of the tables' and
+#: indexes' pages); they are acknowledged and shown to pages from their commit, so this is
+#: what their ack and a page's ``action`` / ``episode`` frame may wait more, never an advice's
+#: ack nor the next options (advice requests go to tablets live).
+GATHER_S = 0.02
 #: Key end of acknowledgements, which the recorder does not record (skipped before decoding).
 _ACK_KEY_END = "/" + Topic.ACK.value
 
@@ -106,32 +115,66 @@ class _Item(NamedTuple):
 class _Inbox:
     """What waits for the writer: a bounded FIFO whose :meth:`put` blocks while it is full and
     whose :meth:`take` hands the writer everything queued at once (``queue.Queue`` took one
-    lock round per item on both sides)."""
+    lock round per item on both sides).
+
+    An *urgent* put (a message written ahead, whose producer waits for the commit; the writer's
+    stop) or :meth:`kick` (:meth:`Recorder.flush`) ends the writer's gathering at once."""
 
     def __init__(self, maxsize: int) -> None:
         self._items: deque[_Item | None] = deque()
         self._max = max(1, maxsize)
         self._cond = threading.Condition(threading.Lock())
+        self._urgent = False
+        self._since = 0.0
+        """``time.monotonic()`` when the inbox last went from empty to not empty."""
+        self._gathering = False
 
-    def put(self, item: _Item | None) -> None:
+    def put(self, item: _Item | None, *, urgent: bool = False) -> None:
         with self._cond:
             while len(self._items) >= self._max:
                 self._cond.wait()
             self._items.append(item)
             if len(self._items) == 1:
-                self._cond.notify_all()  # the writer waits only on an empty inbox
+                self._since = time.monotonic()
+                self._cond.notify_all()  # the writer waits on an empty inbox
+            if urgent:
+                self._urgent = True
+                if self._gathering:
+                    self._cond.notify_all()  # or gathers: it takes this one now
 
-    def take(self, n: int) -> list[_Item | None]:
-        """The first ``n`` (at least one: waits for it) of what is queued."""
+    def kick(self) -> None:
+        """End a gathering now (what is queued is committed without waiting for more)."""
+        with self._cond:
+            self._urgent = True
+            self._cond.notify_all()
+
+    def take(self, n: int, gather_s: float = 0.0) -> list[_Item | None]:
+        """The first ``n`` (at least one: waits for it) of what is queued. With ``gather_s``,
+        what is not urgent waits for more, until ``gather_s`` after the first of it came, an
+        urgent put or :meth:`kick`, or ``n`` are queued."""
         with self._cond:
             while not self._items:
                 self._cond.wait()
+            if gather_s > 0 and not self._urgent:
+                deadline = self._since + gather_s
+                self._gathering = True
+                try:
+                    while not self._urgent and len(self._items) < min(n, self._max):
+                        left = deadline - time.monotonic()
+                        if left <= 0:
+                            break
+                        self._cond.wait(left)
+                finally:
+                    self._gathering = False
             full = len(self._items) >= self._max
             if len(self._items) <= n:
                 out = list(self._items)
                 self._items.clear()
+                self._urgent = False
             else:
                 out = [self._items.popleft() for _ in range(n)]
+                self._since = time.monotonic()  # the rest: the next batch, without waiting
+                self._urgent = True
             if full:
                 self._cond.notify_all()  # the puts waiting for room
         return out
@@ -204,7 +247,10 @@ class Recorder:
     Zenoh callbacks decode and validate each sample (bad ones are counted in a
     :class:`~services.common.bus.RejectCounter`, never stored) and queue it with its receipt times;
     one writer thread takes everything queued, appends it per session in one transaction (group
-    commit: one fsync for the whole batch) and only then calls the ``on_committed`` callbacks. An
+    commit: one fsync for the whole batch) and only then calls the ``on_committed`` callbacks.
+    Messages heard on the bus wait up to ``gather_s`` (:data:`GATHER_S`) for more before their
+    commit; a message written ahead (:meth:`write_ahead`) is committed at once, with whatever
+    waits already, and so is everything queued before a :meth:`flush`. An
     event is *acknowledged* when a callback has seen it: it is in the database and survives a
     SIGKILL of the process (and, with ``synchronous=FULL``, a power cut; see :mod:`storage.db`).
 
@@ -251,6 +297,7 @@ class Recorder:
     def __init__(self, zenoh_session: zenoh.Session, factory: sessionmaker[Session], *,
                  key_expr: str = ALL_SESSIONS_WILDCARD, store_camera: bool = False,
                  max_batch: int = 5000, max_queue: int = 100_000,
+                 gather_s: float = GATHER_S,
                  rejects: bus.RejectCounter | None = None) -> None:
         self.factory = factory
         bind = factory.kw.get("bind")
@@ -263,6 +310,7 @@ class Recorder:
         """The writer thread's connection (:meth:`_connection`)."""
         self.store_camera = store_camera
         self.max_batch = max_batch
+        self.gather_s = gather_s
         self.rejects = rejects or bus.RejectCounter("recorder", logger=log)
         self.plays_ignored = 0
         """Messages of plays' sessions (``play-...``) skipped: not recorded, not rejects."""
@@ -358,7 +406,7 @@ class Recorder:
         self._queue.put(_Item(message.session_id, message.topic.value,
                               message.model_dump(mode="json", by_alias=True),
                               time.monotonic_ns(), time.time() * 1000.0, producer, seq,
-                              done=done))
+                              done=done), urgent=True)
         return done
 
     def flush(self, timeout: float | None = 10.0) -> bool:
@@ -367,6 +415,7 @@ class Recorder:
         if threading.current_thread() is self._writer:
             raise RuntimeError("flush() from an on_committed callback would wait for itself")
         deadline = None if timeout is None else time.monotonic() + timeout
+        self._queue.kick()  # what is gathering is committed now
         with self._cond:
             target = self._received
             while self._done < target:
@@ -391,7 +440,7 @@ class Recorder:
             except Exception:  # noqa: BLE001 - the Zenoh session may already be closed
                 log.debug("subscriber undeclare failed", exc_info=True)
         self.flush(timeout)
-        self._queue.put(None)
+        self._queue.put(None, urgent=True)
         self._writer.join(timeout)
 
     def __enter__(self) -> Recorder:
@@ -462,7 +511,7 @@ class Recorder:
     def _run(self) -> None:
         stop = False
         while not stop:
-            items = self._queue.take(self.max_batch)
+            items = self._queue.take(self.max_batch, self.gather_s)
             if None in items:  # close(): what came before it is written, then the writer ends
                 items = items[:items.index(None)]
                 stop = True

@@ -685,3 +685,42 @@ def test_the_bus_copy_of_a_message_written_ahead_here_costs_no_query(
     wait_until(lambda: rec.stats["committed"] == 2, WAIT, "the unknown copy checked, stored")
     assert rec.flush(WAIT)
     assert [st for st in statements if "producer_seq" in st and st.lstrip().startswith("SELECT")]
+
+
+def test_bus_messages_gather_until_a_write_ahead_or_a_flush(
+        router: str, pub_z: zenoh.Session, make_session: Make,
+        factory: sessionmaker[Session]) -> None:
+    """The bus's messages wait for more (``gather_s``, here longer than the test) before their
+    commit; a message written ahead is committed at once, with them, in one transaction and in
+    the order received; ``flush`` and ``close`` commit what gathers without waiting."""
+    from services.common.outbox import stamp
+
+    sid = make_session().id
+    producer = "study_server.server.0000000c"
+    with client(router) as zs:
+        rec = Recorder(zs, factory, gather_s=60.0)
+        try:
+            bus.wait_matched(pub_z, build_key(sid, "state"))
+            sent = messages(sid, 2)[1:6]  # state, request, advice, action, transition
+            for m in sent:
+                bus.send(pub_z, m)
+            wait_until(lambda: rec.received == len(sent), WAIT, "the bus messages")
+            assert rec.stats["batches"] == 0 and rec.stats["pending"] == len(sent)
+            advice = Advice(session_id=sid, request_id="r1", action=0, response_time_ms=600.0)
+            seq = rec.write_ahead(advice, producer, 1).result(WAIT)  # not after 60 s
+            assert rec.stats["batches"] == 1 and rec.stats["committed"] == len(sent) + 1
+            assert seq == len(sent) + 1
+            with factory() as db:
+                assert [e.topic for e in repo.list_events(db, session_id=sid)] == [
+                    m.topic.value for m in sent] + ["advice"]
+            pub_z.put(build_key(sid, "state"), encode(sent[0]),
+                      attachment=stamp("robot_sim.a.00000002", 1))
+            wait_until(lambda: rec.stats["pending"] == 1, WAIT, "a state gathering")
+            assert rec.flush(WAIT) and rec.stats["committed"] == len(sent) + 2
+            bus.send(pub_z, sent[1])
+            wait_until(lambda: rec.stats["pending"] == 1, WAIT, "a request gathering")
+        finally:
+            rec.close()
+        assert rec.stats["pending"] == 0 and rec.stats["batches"] == 3
+    with factory() as db:
+        assert len(repo.list_events(db, session_id=sid)) == len(sent) + 3

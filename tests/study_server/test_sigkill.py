@@ -175,8 +175,10 @@ def test_sigkill_mid_session_loses_nothing_acknowledged(router: str, tmp_path: P
                     publish_when_recorded(z, _request(sid, "r-after", 5))
                     assert recv_json(ws, "advice_request")["request_id"] == "r-after"
                 seen.close()
-                events = api2.get(f"/api/sessions/{sid}/events",
-                                  params={"after_seq": n_before}).json()
+                # the tablet got the request live, before its commit (bridge._on_request)
+                events = wait_until(lambda: (lambda ev: len(ev) >= 2 and ev)(api2.get(
+                    f"/api/sessions/{sid}/events", params={"after_seq": n_before}).json()),
+                    10, "the last request to be recorded")
                 assert [e["seq"] for e in events] == list(range(n_before + 1,
                                                                 n_before + 1 + len(events)))
                 assert [e["topic"] for e in events] == ["advice", "advice_request"]
