@@ -92,9 +92,14 @@ class Outbox:
     def __init__(self, z: zenoh.Session, service: str, instance: str,
                  on_acked: Callable[[str], None] | None = None,
                  rejects: bus.RejectCounter | None = None,
-                 keep_topics: frozenset[str] | None = None) -> None:
+                 keep_topics: frozenset[str] | None = None,
+                 last_topics: frozenset[str] = frozenset()) -> None:
         self.z = z
         self.keep_topics = keep_topics
+        self.last_topics = last_topics
+        """Of these topics the last message sent per session is remembered with its stamp, to
+        be put again as it was (:meth:`send_again`); robot_sim's ``camera`` and ``state``."""
+        self._last: dict[str, dict[str, tuple[Message, int]]] = {}
         """Only these topics are kept (None: all); cue_fusion keeps its ``certainty``, not its
         30-per-second face frames."""
         self.rejects = rejects or bus.RejectCounter(service, logger=log)
@@ -130,13 +135,29 @@ class Outbox:
             if sid in self._keep and (self.keep_topics is None
                                       or message.topic in self.keep_topics):
                 self._kept.setdefault(sid, {})[seq] = message
+            if message.topic in self.last_topics:
+                self._last.setdefault(sid, {})[message.topic] = (message, seq)
         self.pubs.send(message, batch=batch, attachment=stamp(self.producer, seq))
+
+    def send_again(self, session_id: str, topics: tuple[str, ...]) -> int:
+        """Put the last message of each of ``topics`` (of :attr:`last_topics`) sent in the
+        session again on its own key, as it was: the same payload and stamp, so a recorder that
+        stored it acknowledges the copy without storing it twice and a receiver that had it can
+        tell it is the same message. Return how many were put."""
+        with self._lock:
+            last = self._last.get(session_id, {})
+            todo = [last[t] for t in topics if t in last]
+        for i, (message, seq) in enumerate(todo):
+            self.pubs.send(message, batch=i < len(todo) - 1,
+                           attachment=stamp(self.producer, seq))
+        return len(todo)
 
     def forget(self, session_id: str) -> None:
         """The session ended here: undeclare its publishers and keep nothing new of it (what is
         kept stays until acknowledged: a session's last messages are recorded too)."""
         with self._lock:
             self._keep.discard(session_id)
+            self._last.pop(session_id, None)
         self.pubs.forget(session_id)
 
     def pending(self, session_id: str) -> int:

@@ -50,6 +50,13 @@ class SessionRules:
     """Actions of the protocol's task: an action id at or above is refused. None: no bound."""
 
 
+def _same(a: State, b: State) -> bool:
+    """Whether two states are one message (a copy put again), not two states alike: the same
+    step, state and send time."""
+    return (a.timestamp_ms == b.timestamp_ms and a.episode == b.episode and a.step == b.step
+            and a.state_id == b.state_id and a.actions == b.actions)
+
+
 @dataclass
 class _Pending:
     request: AdviceRequest
@@ -132,6 +139,8 @@ class LearnerSession:
 
     def _on_state(self, msg: State, now_ms: float) -> list[Message]:
         last = self.last_state
+        if last is not None and _same(msg, last):
+            return []  # the robot put the state it waits on again (a start sent again): had it
         if last is not None and msg.episode == last.episode and msg.step == 0 < last.step:
             # The robot plays this episode again from its start (a restarted robot_sim
             # re-attached): its transitions so far stay learnt (Q), but the interrupted run

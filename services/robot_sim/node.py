@@ -52,6 +52,8 @@ SERVICE = "robot_sim"
 PlanLoader = Callable[[Control], TaskPlan]
 
 
+#: What a session's robot offers at the step it waits on: the state's picture, then the state.
+_OFFERED = (Topic.CAMERA, Topic.STATE)
 _INPUT_TOPICS = (Topic.ACTION,)
 _SIDE_TOPICS = (Topic.CONTROL,)
 #: What robot_sim subscribes to: its actions, control, and its outbox's own acks. The secure
@@ -74,7 +76,7 @@ class RobotSimNode(HoldingNode):
         self.rs = settings.robot_sim
         self.rejects = bus.RejectCounter(SERVICE)
         self.pubs = Outbox(z, SERVICE, settings.instance, on_acked=self._on_acked,
-                           rejects=self.rejects)
+                           rejects=self.rejects, last_topics=frozenset(_OFFERED))
         """Sends stamped and keeps what a recorder has not acknowledged (common/outbox.py)."""
         self.holds = SessionHolds(SERVICE, settings.instance, self.pubs)
         """Sessions held while what is sent might not be recorded (no recorder alive, too
@@ -125,10 +127,7 @@ class RobotSimNode(HoldingNode):
     def _start(self, sid: str, c: Control, from_episode: int | None = None) -> list[Message]:
         named = (c.protocol, c.variant, c.seed, c.run)
         if from_episode is None and sid in self.sessions and self._started_by.get(sid) == named:
-            self.duplicate_starts += 1
-            log.info("session %s: a start again, as it runs already (%d so far): ignored",
-                     sid, self.duplicate_starts)
-            return []
+            return self._started_again(sid)
         try:
             plan = self.plan_loader(c)
         except Exception as exc:  # noqa: BLE001 - a bad protocol rejects this start only
@@ -155,6 +154,22 @@ class RobotSimNode(HoldingNode):
                  c.protocol, len(plan.episodes),
                  self.rs.sim if plan.kind == "sorting" else plan.kind)
         return rs.begin()
+
+    def _started_again(self, sid: str) -> list[Message]:
+        """The start of a session this robot runs by that start, again: nothing is reset. A
+        robot waiting for the action of a state puts that state (and its picture) again as it
+        was sent, stamp and all, for a learner that never got it: a start is sent again for
+        a session that did not get going. The learner ignores a state it has; a recorder that
+        stored it acknowledges the copy."""
+        self.duplicate_starts += 1
+        rs = self.sessions[sid]
+        waiting = not (rs.paused or rs.finished or rs.scheduled or rs.held is not None
+                       or sid in self.held_for_recorder)
+        again = self.pubs.send_again(sid, _OFFERED) if waiting else 0
+        log.info("session %s: a start again, as it runs already (%d so far): ignored%s", sid,
+                 self.duplicate_starts, f", its waiting state put again ({again} messages)"
+                 if again else "")
+        return []
 
     def _reattach(self, sid: str, c: Control, _now: float) -> list[Message] | None:
         """This process was restarted and lost the session: play the episode it was in again

@@ -124,3 +124,18 @@ def test_the_variant_is_the_controls_else_the_protocol_files(tmp_path: Path) -> 
         assert n.sessions[S].config.variant == runs, (protocol, variant)
         control(n, "stop")
     assert DEFAULT_VARIANT == "lunaa-bcr"  # the last case tells the file's default apart
+
+
+def test_a_state_put_again_is_ignored_a_new_one_alike_is_not(node: LearnerNode) -> None:
+    """A robot puts the state it waits on again, as it was, when its start is sent again: the
+    learner that has it asks nothing more; a new state at the same step (a robot that plays
+    the episode again) is a new state, as before."""
+    control(node, "start", protocol="ex1a", variant="lunaa-bcr", seed=1)
+    st = State(session_id=S, episode=0, step=0, state_id=0, actions=[0, 1], timestamp_ms=5.0)
+    key = SessionKey(S, Topic.STATE)
+    [request] = node.handle(key, st, 1000.0)
+    assert node.handle(key, State.model_validate_json(st.model_dump_json()), 1001.0) == []
+    assert node.sessions[S].pending is not None
+    assert node.sessions[S].pending.request == request
+    again = node.handle(key, st.model_copy(update={"timestamp_ms": 6.0}), 1002.0)
+    assert [type(m) for m in again] == [AdviceRequest] and again[0] != request

@@ -205,18 +205,25 @@ def test_a_resume_sends_no_state_again(node: rn.RobotSimNode, z: zenoh.Session) 
 
 
 def test_a_duplicate_start_is_ignored(node: rn.RobotSimNode, z: zenoh.Session) -> None:
-    """The same start again (a re-sent one) neither resets the session nor sends its state
-    again; a start naming another seed starts it afresh, as before."""
+    """The same start again (a re-sent one) does not reset the session: the robot puts the
+    state it waits on (and its picture) again as it was, for a learner that never got it; a
+    start naming another seed starts it afresh, as before."""
     s = Session(z, "s-twice")
     st = s.start("ex1a", seed=3)
     s.act(GO_TO_OBJECT, st)
+    n_camera = len(s.of(CameraFrame))
     before = node.duplicate_starts
     bus.send(z, Control(session_id="s-twice", command="start", protocol="ex1a", seed=3))
-    wait_until(lambda: node.duplicate_starts > before, what="the duplicate start ignored")
+    wait_until(lambda: len(s.of(State)) == 3, what="the waiting state put again")
+    assert node.duplicate_starts == before + 1
+    states = s.of(State)
+    assert states[2] == states[1] and (states[1].episode, states[1].step) == (0, 1)
+    cameras = s.of(CameraFrame)
+    assert len(cameras) == n_camera + 1 and cameras[-1] == cameras[-2]
     s.act(GRASP)  # goes on from step 1
-    assert [(m.episode, m.step) for m in s.of(State)] == [(0, 0), (0, 1), (0, 2)]
+    assert [(m.episode, m.step) for m in s.of(State)] == [(0, 0), (0, 1), (0, 1), (0, 2)]
     bus.send(z, Control(session_id="s-twice", command="start", protocol="ex1a", seed=4))
-    wait_until(lambda: len(s.of(State)) == 4, what="a state of the new start")
+    wait_until(lambda: len(s.of(State)) == 5, what="a state of the new start")
     assert (s.of(State)[-1].episode, s.of(State)[-1].step) == (0, 0)
     assert node.duplicate_starts == before + 1
     s.control("stop")
