@@ -66,6 +66,10 @@ SUBSCRIBES = (*subscriptions(_INPUT_TOPICS, key_expr=_CHANNEL_KEY_EXPR),
 EARLY_STATE_MS = 10_000.0
 #: At most this many states are kept so (the oldest goes first; each is refused then).
 EARLY_STATES_KEPT = 1024
+#: A session started this long ago without any ``state`` yet is logged at WARNING (once, with a
+#: count): its start or its robot's first state may have been lost, and it waits for ever
+#: unless its start is sent again (docs/PROTOCOL.md §3 control).
+NO_STATE_WARN_MS = 10_000.0
 
 
 class _Early(NamedTuple):
@@ -131,6 +135,10 @@ class LearnerNode(HoldingNode):
         run: ignored (logged at INFO)."""
         self._started_by: dict[str, tuple[Any, ...]] = {}
         """Session -> what its start named (protocol, variant, seed, run)."""
+        self.no_state_yet: dict[str, float] = {}
+        """Session -> when it started (ms), until its first state came (oldest first)."""
+        self.stalled_starts = 0
+        """Sessions without a state :data:`NO_STATE_WARN_MS` after their start (WARNING)."""
 
     # --- Zenoh callbacks ------------------------------------------------------------------
     def _on_query(self, q: zenoh.Query) -> None:
@@ -185,6 +193,7 @@ class LearnerNode(HoldingNode):
         self.deadlines.pop(sid, None)
         self.early.pop(sid, None)
         self._started_by.pop(sid, None)
+        self.no_state_yet.pop(sid, None)
 
     def _reattach(self, sid: str, c: Control, now: float) -> list[Message] | None:
         """Re-attach after a learner restart or a take-over: the session is made afresh
@@ -221,12 +230,28 @@ class LearnerNode(HoldingNode):
         self._started_by[sid] = named
         early = self.early.pop(sid, None)
         if early is None:
+            self.no_state_yet.pop(sid, None)  # a start anew is at the end of the order
+            self.no_state_yet[sid] = now_ms()
             return []
         now = now_ms()
         self.early_taken_up += 1
         log.warning("session %s: its first state came %.0f ms before its start (%d so far): "
                     "taken up now", sid, now - early.at_ms, self.early_taken_up)
         return self.sessions[sid].handle(early.state, now)
+
+    def _warn_stalled(self, now: float) -> None:
+        """Log (once each) the sessions without a state :data:`NO_STATE_WARN_MS` after their
+        start."""
+        waiting = self.no_state_yet
+        while waiting:
+            sid, at = next(iter(waiting.items()))
+            if now - at < NO_STATE_WARN_MS:
+                return
+            del waiting[sid]
+            self.stalled_starts += 1
+            log.warning("session %s: no state from its robot %.0f s after its start (%d so far):"
+                        " its start or first state may be lost; a start sent again gets it "
+                        "going", sid, (now - at) / 1000, self.stalled_starts)
 
     def _keep_early(self, sid: str, msg: State, now: float) -> None:
         """Keep a state of a session not started here for its start (:data:`EARLY_STATE_MS`)."""
@@ -260,6 +285,8 @@ class LearnerNode(HoldingNode):
                 return []
             raise Rejected("unknown_session", f"{key.topic} for unknown session "
                            f"{key.session_id!r}")
+        if self.no_state_yet and isinstance(msg, State):
+            self.no_state_yet.pop(key.session_id, None)
         return ls.handle(msg, now)
 
     def _track(self, sid: str) -> float | None:
@@ -294,6 +321,8 @@ class LearnerNode(HoldingNode):
         """
         if self.early:
             self._expire_early(now)
+        if self.no_state_yet:
+            self._warn_stalled(now)
         if not self.deadlines:
             return None
         if min(self.deadlines.values()) <= now:

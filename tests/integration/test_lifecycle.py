@@ -77,6 +77,7 @@ def test_finished_sessions_are_let_go_by_every_service(lab: Lab, nodes: dict[str
             assert not node.pubs._keep and not any(node.pubs._kept.values()), name
     with learner.lock:
         assert not learner.deadlines
+        assert not learner.early and not learner.no_state_yet and not learner._started_by
     with cue.lock:
         assert not cue._gates
     assert robot.transitions >= 4 * SESSIONS

@@ -139,3 +139,21 @@ def test_a_state_put_again_is_ignored_a_new_one_alike_is_not(node: LearnerNode) 
     assert node.sessions[S].pending.request == request
     again = node.handle(key, st.model_copy(update={"timestamp_ms": 6.0}), 1002.0)
     assert [type(m) for m in again] == [AdviceRequest] and again[0] != request
+
+
+def test_a_start_without_a_state_is_logged_once(node: LearnerNode,
+                                                caplog: pytest.LogCaptureFixture) -> None:
+    from services.learner.node import NO_STATE_WARN_MS
+
+    control(node, "start", protocol="ex1a")
+    started = node.no_state_yet[S]
+    node.tick(started + NO_STATE_WARN_MS - 1)
+    assert node.stalled_starts == 0
+    with caplog.at_level("WARNING", logger="services.learner"):
+        node.tick(started + NO_STATE_WARN_MS)
+        node.tick(started + 2 * NO_STATE_WARN_MS)
+    assert node.stalled_starts == 1 and "no state from its robot" in caplog.text
+    control(node, "stop")
+    control(node, "start", protocol="ex1a")
+    first_state(node)  # a state in time: nothing to say
+    assert not node.no_state_yet
