@@ -244,8 +244,9 @@ class Recorder:
     Use as a context manager or call :meth:`close`. ``max_batch`` bounds one transaction,
     ``max_queue`` the events waiting for the writer.
 
-    Zenoh callbacks decode and validate each sample (bad ones are counted in a
-    :class:`~services.common.bus.RejectCounter`, never stored) and queue it with its receipt times;
+    Zenoh callbacks, on Zenoh's receiving thread, decode and validate each sample (bad ones are
+    counted in a :class:`~services.common.bus.RejectCounter`, never stored) and queue it with its
+    receipt times;
     one writer thread takes everything queued, appends it per session in one transaction (group
     commit: one fsync for the whole batch) and only then calls the ``on_committed`` callbacks.
     Messages heard on the bus wait up to ``gather_s`` (:data:`GATHER_S`) for more before their
@@ -290,8 +291,9 @@ class Recorder:
       with back-off and nothing is acknowledged until it commits; any other failure (a session
       deleted meanwhile) writes the batch session by session, and what still fails is logged and
       counted as ``write_error``. The queue is bounded, so a stuck database finally blocks
-      Zenoh's callback (reliable topics then push back on their publishers) instead of dropping
-      or eating all memory.
+      Zenoh's callback, and with it the receiving thread of the recorder's Zenoh session
+      (reliable topics then push back on their publishers) instead of dropping or eating all
+      memory.
     """
 
     def __init__(self, zenoh_session: zenoh.Session, factory: sessionmaker[Session], *,
@@ -350,9 +352,13 @@ class Recorder:
         self._writer = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._writer.start()
         self._z = zenoh_session
-        self._sub = zenoh_session.declare_subscriber(key_expr, self._on_sample)
-        self._resub = zenoh_session.declare_subscriber(resend_key_expr(key_expr),
-                                                      self._on_resend)
+        # On Zenoh's receiving thread (not a Python thread of zenoh-python's per subscriber: a
+        # hand-off per sample, 0.5 s of CPU per 15 s at 50 tablets); one subscriber keeps the
+        # order in which each link delivers (a state's picture before the state).
+        self._sub = zenoh_session.declare_subscriber(
+            key_expr, zenoh.handlers.Callback(self._on_sample, indirect=False))
+        self._resub = zenoh_session.declare_subscriber(
+            resend_key_expr(key_expr), zenoh.handlers.Callback(self._on_resend, indirect=False))
         # Announced once it subscribes: the learner and robot_sim pause the sessions started
         # under a recorder while none is alive (services/common/recorder_watch.py).
         self._token = bus.declare_token(zenoh_session, RECORDER, f"rec-{uuid.uuid4().hex[:12]}")
