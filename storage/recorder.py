@@ -129,9 +129,11 @@ class _Inbox:
         """``time.monotonic()`` when the inbox last went from empty to not empty."""
         self._gathering = False
 
-    def put(self, item: _Item | None, *, urgent: bool = False) -> None:
+    def put(self, item: _Item | None, *, urgent: bool = False, bounded: bool = True) -> None:
+        """Queue ``item``; wait for room first unless not ``bounded`` (the writer's own puts:
+        it would wait for itself)."""
         with self._cond:
-            while len(self._items) >= self._max:
+            while bounded and len(self._items) >= self._max:
                 self._cond.wait()
             self._items.append(item)
             if len(self._items) == 1:
@@ -510,8 +512,12 @@ class Recorder:
         producer, pseq = stamp if stamp is not None else (None, None)
         with self._cond:
             self._received += 1
+        # The writer hears its own puts here (the copy of an advice written ahead, put from its
+        # callback: Zenoh delivers it to this session's subscriber on the putting thread), and
+        # never waits for room it alone makes.
         self._queue.put(_Item(sk.session_id, sk.topic.value, payload, mono_ns, wall_ms,
-                              producer, pseq, resent, image))
+                              producer, pseq, resent, image),
+                        bounded=threading.get_ident() != self._writer.ident)
 
     # --- writing -------------------------------------------------------------------------------
     def _run(self) -> None:

@@ -724,3 +724,39 @@ def test_bus_messages_gather_until_a_write_ahead_or_a_flush(
         assert rec.stats["pending"] == 0 and rec.stats["batches"] == 3
     with factory() as db:
         assert len(repo.list_events(db, session_id=sid)) == len(sent) + 3
+
+
+def test_a_put_from_the_writers_callback_never_waits_for_a_full_queue(
+        router: str, pub_z: zenoh.Session, make_session: Make, db_url: str,
+        factory: sessionmaker[Session]) -> None:
+    """The recorder's subscriber runs on the putting thread for a put of its own Zenoh session
+    (the bridge puts an advice from the writer's callback, once committed): with the queue full
+    (a locked database), that copy is queued without waiting for room, which only the writer
+    makes (it waited for itself before)."""
+    from services.common.outbox import stamp
+
+    sid = make_session().id
+    producer = "study_server.server.0000000d"
+    with client(router) as zs:
+        rec = Recorder(zs, factory, max_queue=1, gather_s=0.0)
+        try:
+            advice = Advice(session_id=sid, request_id="r0", action=1, response_time_ms=500.0)
+            bus.wait_matched(pub_z, build_key(sid, "state"))
+            with write_lock(db_url):
+                done = rec.write_ahead(advice, producer, 1)
+                done.add_done_callback(lambda _f: zs.put(  # as Bridge.publish does
+                    build_key(sid, "advice"), encode(advice), attachment=stamp(producer, 1)))
+                wait_until(lambda: rec.stats["commit_attempts"] >= 1, WAIT, "the first attempt")
+                for step in range(3):  # one queued (full), the others wait in Zenoh's callback
+                    pub_z.put(build_key(sid, "state"), encode(State(
+                        session_id=sid, episode=0, step=step, state_id=step, actions=[0, 1])),
+                        attachment=stamp("robot_sim.a.00000003", step + 1))
+                wait_until(lambda: rec.stats["pending"] >= 1, WAIT, "a state queued")
+            assert done.result(WAIT) == 1
+            assert rec.flush(WAIT), "the writer waited for room it alone makes"
+        finally:
+            rec.close()
+    with factory() as db:
+        assert [e.topic for e in repo.list_events(db, session_id=sid)] == [
+            "advice", "state", "state", "state"]
+    assert rec.stats["own_copies"] == 1
