@@ -610,8 +610,8 @@ def main(argv: list[str] | None = None) -> None:
                         "flag (batched), to see what express costs")
     p.add_argument("--mode", choices=["client", "peer"], default="client",
                    help="Zenoh mode of the services and the bench: client (every message "
-                        "through the router, as on a lab network) or peer (direct loopback links "
-                        "between the processes, as `lunaa up` runs them)")
+                        "through the router, as `lunaa up` runs them and as on a lab network) or "
+                        "peer (direct loopback links between the processes: an experiment)")
     p.add_argument("--skip-latency", action="store_true", help="throughput only")
     p.add_argument("--skip-throughput", action="store_true", help="latency only")
     p.add_argument("--camera", action="store_true",
