@@ -21,7 +21,8 @@ Per process: CPU per start (the rounds' CPU over their starts, /proc), the load.
 ``--in-process`` also times the learner's and robot_sim's start handling itself (the time the
 node's lock is held for one ``start``: ``node.handle`` of the control) without Zenoh in between,
 the first start of the process apart (it may load the protocol module and parse the protocol;
-a checkout with ``warm_protocols`` parses them first, as its services do before they are up).
+a checkout with ``warm_protocols`` parses them first and imports the imaging library, as its
+services do before they are up).
 """
 
 from __future__ import annotations
@@ -92,8 +93,12 @@ def in_process(n: int, protocol: str) -> None:
     from services.robot_sim.node import RobotSimNode
 
     warm = getattr(protocols, "warm_protocols", None)
-    if warm is not None:  # as the services' main does, before they are up
-        warm()
+    if warm is not None:  # as the services' main does, before they are up (robot_sim's
+        warm()  # imports the imaging library too, camera on)
+        import PIL.Image
+        import PIL.ImageDraw  # noqa: F401
+
+        PIL.Image.preinit()
     z = zenoh.open(zenoh.Config())  # a peer of its own: nothing else on it
     try:
         s = Settings()

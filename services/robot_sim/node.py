@@ -260,9 +260,9 @@ def main(settings: Settings, stop: threading.Event | None = None,
         warm_protocols(settings.protocol_dir)  # before it is up: no first start parses one
         if settings.robot_sim.camera:  # and none imports the imaging library (45 ms here)
             import PIL.Image
-            import PIL.ImageDraw
-            import PIL.JpegImagePlugin
-            import PIL.PngImagePlugin  # noqa: F401
+            import PIL.ImageDraw  # noqa: F401
+
+            PIL.Image.preinit()  # its image formats (21 ms at the first picture's save)
         _tokens = bus.declare_tokens(z, SERVICE, settings.instance, settings.station)
         log.info("robot_sim %s up (%s sim, camera %s, station %s)", settings.instance,
                  settings.robot_sim.sim, "on" if settings.robot_sim.camera else "off",
