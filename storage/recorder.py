@@ -473,6 +473,15 @@ class Recorder:
             except InvalidKey as err:
                 self.rejects.reject(DecodeReason.BAD_KEY.value, str(err), key)
             return
+        if sample.attachment is not None and threading.get_ident() == self._writer.ident:
+            # The copy of a put from the writer's own callback (the bridge's advice, once
+            # committed: Zenoh delivers it here on the putting thread): known stored, it is
+            # neither decoded nor queued (its decode was a tenth of the writer's Python time)
+            stamp = parse_stamp(sample.attachment)
+            if stamp is not None and stamp in self._ahead:
+                with self._cond:
+                    self.own_copies += 1
+                return
         self._accept(sample, resent=False)
 
     def _on_resend(self, sample: zenoh.Sample) -> None:

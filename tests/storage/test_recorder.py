@@ -744,8 +744,12 @@ def test_a_put_from_the_writers_callback_never_waits_for_a_full_queue(
             bus.wait_matched(pub_z, build_key(sid, "state"))
             with write_lock(db_url):
                 done = rec.write_ahead(advice, producer, 1)
-                done.add_done_callback(lambda _f: zs.put(  # as Bridge.publish does
-                    build_key(sid, "advice"), encode(advice), attachment=stamp(producer, 1)))
+                def put_copy(_f: object) -> None:  # as Bridge.publish does, and one more put
+                    zs.put(build_key(sid, "advice"), encode(advice), attachment=stamp(producer, 1))
+                    zs.put(build_key(sid, "state"), encode(State(
+                        session_id=sid, episode=0, step=9, state_id=2, actions=[0, 1])))
+
+                done.add_done_callback(put_copy)
                 wait_until(lambda: rec.stats["commit_attempts"] >= 1, WAIT, "the first attempt")
                 for step in range(3):  # one queued (full), the others wait in Zenoh's callback
                     pub_z.put(build_key(sid, "state"), encode(State(
@@ -757,6 +761,8 @@ def test_a_put_from_the_writers_callback_never_waits_for_a_full_queue(
         finally:
             rec.close()
     with factory() as db:
-        assert [e.topic for e in repo.list_events(db, session_id=sid)] == [
-            "advice", "state", "state", "state"]
-    assert rec.stats["own_copies"] == 1
+        events = repo.list_events(db, session_id=sid)
+    assert [e.topic for e in events] == ["advice"] + ["state"] * 4
+    assert sorted(e.payload["step"] for e in events[1:]) == [0, 1, 2, 9]
+    # the advice's copy, heard on the writer's thread, was known stored: not decoded, not queued
+    assert rec.stats["own_copies"] == 1 and rec.stats["received"] == 5
