@@ -12,6 +12,7 @@ from typing import Any
 WS_HARD_LIMIT_FACTOR = 4
 #: ``1`` / ``true``: ``lunaa serve`` (and the server ``lunaa up`` starts) keeps camera images.
 RECORD_CAMERA_ENV = "LUNAA_RECORD_CAMERA"
+START_RESEND_ENV = "LUNAA_START_RESEND_S"
 
 
 def websocket_options(max_frame_bytes: int) -> dict[str, Any]:
@@ -75,7 +76,9 @@ def build_settings(args: argparse.Namespace, token: str) -> Any:
                           protocol_dir=base.protocol_dir, allowed_origins=args.allow_origin,
                           public_url=args.public_url,
                           record_camera=bool(getattr(args, "record_camera", False)),
-                          lsl=MarkerSettings(enabled=bool(getattr(args, "lsl", False))))
+                          lsl=MarkerSettings(enabled=bool(getattr(args, "lsl", False))),
+                          start_resend_s=float(os.environ.get(START_RESEND_ENV) or ServerSettings
+                                               .model_fields["start_resend_s"].default))
 
 
 def run_serve(args: argparse.Namespace) -> int:

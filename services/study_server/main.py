@@ -149,7 +149,14 @@ def create_app(settings: ServerSettings) -> FastAPI:
         bridge.start(asyncio.get_running_loop())
         app.state.bridge = bridge
         from services.study_server.plays import Plays
+        from services.study_server.resend import StartResender
 
+        resender = StartResender(bridge.publish, app.state.session_factory,
+                                 after_s=settings.start_resend_s,
+                                 tries=settings.start_resend_tries)
+        bridge.recorder.on_committed(resender.on_committed)
+        resender.start()
+        app.state.start_resender = resender
         app.state.plays = Plays(z, asyncio.get_running_loop(), bridge.offer_events,
                                 bridge.rejects)
         markers = None
@@ -166,6 +173,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
             yield
         finally:
             app.state.plays.close()
+            resender.close()
             bridge.close()
             if markers is not None:  # after the recorder's last commit
                 markers.close()

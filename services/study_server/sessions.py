@@ -38,6 +38,7 @@ if TYPE_CHECKING:
     from sqlalchemy.orm import Session
 
     from services.study_server.config import ServerSettings
+    from services.study_server.resend import StartResender
     from services.study_server.schemas import ControlRequest, SessionCreate
 
 log = logging.getLogger("services.study_server")
@@ -113,11 +114,13 @@ def conflict(session_id: str, current: str, command: str) -> ApiError:
 
 
 def command(db: Session, bridge: Publisher, roster: Roster, settings: ServerSettings,
-            session_id: str, name: Command, body: ControlRequest | None = None) -> StudySession:
+            session_id: str, name: Command, body: ControlRequest | None = None,
+            resender: StartResender | None = None) -> StudySession:
     """Change the session's status by the command ``name`` and publish its Control (written
     ahead: committed, then put on the bus); the session as it is now. 409 when its status
     does not allow the command (or another request changed it first), 503 when the Control
-    could not be recorded or published (the status is kept)."""
+    could not be recorded or published (the status is kept). A start is watched by
+    ``resender`` (put again while the session shows no state: services/study_server/resend.py)."""
     s = get(db, session_id)
     allowed, after = COMMANDS[name]
     if s.status not in allowed:
@@ -145,6 +148,9 @@ def command(db: Session, bridge: Publisher, roster: Roster, settings: ServerSett
     if gone is not None:
         log.warning("session %s: learner %s is gone; learner %s takes it over with empty "
                     "tables", s.id, gone, learner)
+    watched = resender if name == "start" else None
+    if watched is not None:  # before the put: its first state may be committed before
+        watched.watch(msg)  # publish() returns
     try:  # written ahead: committed, then put on the bus (a worker thread may wait for it)
         bridge.publish(msg).result(timeout=settings.ack_timeout_s)
     except TimeoutError:  # the database is stuck: it goes out once the recorder commits it
@@ -152,6 +158,8 @@ def command(db: Session, bridge: Publisher, roster: Roster, settings: ServerSett
                        f"status set to {s.status} but Control not recorded within "
                        f"{settings.ack_timeout_s:g} s; it is published once it is") from None
     except Exception as err:  # noqa: BLE001 - the bus is down: say so, the status is kept
+        if watched is not None:
+            watched.unwatch(msg.session_id)
         raise ApiError(status.HTTP_503_SERVICE_UNAVAILABLE,
                        f"status set to {s.status} but Control not published: {err}") from None
     return s

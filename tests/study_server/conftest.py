@@ -68,7 +68,8 @@ def server(router: str, db_backend: Databases) -> Iterator[ThreadServer]:
     url = db_backend.new_url()
     settings = ServerSettings(db_url=url, token=TOKEN, zenoh=zsettings(router),
                               max_frame_bytes=4096, max_body_bytes=8192, ack_timeout_s=5.0,
-                              failure_limit=1000)  # the auth tests fail on purpose, often
+                              failure_limit=1000,  # the auth tests fail on purpose, often
+                              start_resend_s=0)  # their starts reach no robot: no state comes
     srv = ThreadServer(settings)
     yield srv
     srv.stop()

@@ -74,7 +74,8 @@ def control(session_id: SessionIdPath, command: Command, db: DbDep, bridge: Brid
     """Change the session's status and publish the Control message on Zenoh
     (:func:`services.study_server.sessions.command`: exactly one of concurrent requests gets
     200, the others 409; a start takes a station and a learner, a resume hands over)."""
-    s = sessions.command(db, bridge, roster, settings, session_id, command, body)
+    s = sessions.command(db, bridge, roster, settings, session_id, command, body,
+                         getattr(request.app.state, "start_resender", None))
     return public(s, request, settings.public_url)
 
 
