@@ -129,11 +129,9 @@ class _Inbox:
         """``time.monotonic()`` when the inbox last went from empty to not empty."""
         self._gathering = False
 
-    def put(self, item: _Item | None, *, urgent: bool = False, bounded: bool = True) -> None:
-        """Queue ``item``; wait for room first unless not ``bounded`` (the writer's own puts:
-        it would wait for itself)."""
+    def put(self, item: _Item | None, *, urgent: bool = False) -> None:
         with self._cond:
-            while bounded and len(self._items) >= self._max:
+            while len(self._items) >= self._max:
                 self._cond.wait()
             self._items.append(item)
             if len(self._items) == 1:
@@ -246,9 +244,8 @@ class Recorder:
     Use as a context manager or call :meth:`close`. ``max_batch`` bounds one transaction,
     ``max_queue`` the events waiting for the writer.
 
-    Zenoh callbacks, on Zenoh's receiving thread, decode and validate each sample (bad ones are
-    counted in a :class:`~services.common.bus.RejectCounter`, never stored) and queue it with its
-    receipt times;
+    Zenoh callbacks decode and validate each sample (bad ones are counted in a
+    :class:`~services.common.bus.RejectCounter`, never stored) and queue it with its receipt times;
     one writer thread takes everything queued, appends it per session in one transaction (group
     commit: one fsync for the whole batch) and only then calls the ``on_committed`` callbacks.
     Messages heard on the bus wait up to ``gather_s`` (:data:`GATHER_S`) for more before their
@@ -293,9 +290,8 @@ class Recorder:
       with back-off and nothing is acknowledged until it commits; any other failure (a session
       deleted meanwhile) writes the batch session by session, and what still fails is logged and
       counted as ``write_error``. The queue is bounded, so a stuck database finally blocks
-      Zenoh's callback, and with it the receiving thread of the recorder's Zenoh session
-      (reliable topics then push back on their publishers) instead of dropping or eating all
-      memory.
+      Zenoh's callback (reliable topics then push back on their publishers) instead of dropping
+      or eating all memory.
     """
 
     def __init__(self, zenoh_session: zenoh.Session, factory: sessionmaker[Session], *,
@@ -354,13 +350,9 @@ class Recorder:
         self._writer = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._writer.start()
         self._z = zenoh_session
-        # On Zenoh's receiving thread (not a Python thread of zenoh-python's per subscriber: a
-        # hand-off per sample, 0.5 s of CPU per 15 s at 50 tablets); one subscriber keeps the
-        # order in which each link delivers (a state's picture before the state).
-        self._sub = zenoh_session.declare_subscriber(
-            key_expr, zenoh.handlers.Callback(self._on_sample, indirect=False))
-        self._resub = zenoh_session.declare_subscriber(
-            resend_key_expr(key_expr), zenoh.handlers.Callback(self._on_resend, indirect=False))
+        self._sub = zenoh_session.declare_subscriber(key_expr, self._on_sample)
+        self._resub = zenoh_session.declare_subscriber(resend_key_expr(key_expr),
+                                                      self._on_resend)
         # Announced once it subscribes: the learner and robot_sim pause the sessions started
         # under a recorder while none is alive (services/common/recorder_watch.py).
         self._token = bus.declare_token(zenoh_session, RECORDER, f"rec-{uuid.uuid4().hex[:12]}")
@@ -473,15 +465,6 @@ class Recorder:
             except InvalidKey as err:
                 self.rejects.reject(DecodeReason.BAD_KEY.value, str(err), key)
             return
-        if sample.attachment is not None and threading.get_ident() == self._writer.ident:
-            # The copy of a put from the writer's own callback (the bridge's advice, once
-            # committed: Zenoh delivers it here on the putting thread): known stored, it is
-            # neither decoded nor queued (its decode was a tenth of the writer's Python time)
-            stamp = parse_stamp(sample.attachment)
-            if stamp is not None and stamp in self._ahead:
-                with self._cond:
-                    self.own_copies += 1
-                return
         self._accept(sample, resent=False)
 
     def _on_resend(self, sample: zenoh.Sample) -> None:
@@ -521,12 +504,8 @@ class Recorder:
         producer, pseq = stamp if stamp is not None else (None, None)
         with self._cond:
             self._received += 1
-        # The writer hears its own puts here (the copy of an advice written ahead, put from its
-        # callback: Zenoh delivers it to this session's subscriber on the putting thread), and
-        # never waits for room it alone makes.
         self._queue.put(_Item(sk.session_id, sk.topic.value, payload, mono_ns, wall_ms,
-                              producer, pseq, resent, image),
-                        bounded=threading.get_ident() != self._writer.ident)
+                              producer, pseq, resent, image))
 
     # --- writing -------------------------------------------------------------------------------
     def _run(self) -> None:
