@@ -60,9 +60,9 @@ class ServerSettings(BaseModel):
     ``failure_window_s``; above, that address gets 429 with Retry-After (valid tries too)."""
     failure_window_s: float = Field(default=60.0, gt=0)
     start_resend_s: float = Field(default=5.0, ge=0)
-    """A session this server started that has neither a recorded state nor an advice request
-    this long after its start gets the same start put again (a start or a first state lost
-    when many sessions start at once: docs/PROTOCOL.md §5), then after twice as long, and so
-    on (``LUNAA_START_RESEND_S``; 0: never)."""
+    """A session this server started whose learner has not answered a state (no advice request
+    nor action recorded) this long after its start gets the same start put again (a start or a
+    first state lost when many sessions start at once: docs/PROTOCOL.md §5), then after twice
+    as long, and so on (``LUNAA_START_RESEND_S``; 0: never)."""
     start_resend_tries: int = Field(default=3, ge=0)
     """Starts put again per session at most; then the server logs an ERROR and gives up."""

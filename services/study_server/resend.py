@@ -6,10 +6,11 @@ again"), and the session would wait for ever. The learner and robot_sim take the
 again as a no-op for a session they run (robot_sim, waiting for an action, puts its waiting
 state again as it was), so putting it again is safe. :class:`StartResender` does it: a session
 whose start this process put (:meth:`watch`, called by ``sessions.command`` before the put)
-and that has neither a recorded ``state`` nor an ``advice_request`` ``after_s`` later gets
-the same Control put again (written ahead, a new stamp: one more control in the record), up to
-``tries`` times, each wait twice the one before; then it is logged at ERROR and counted as
-given up (``/api/system``: ``starts``).
+and whose learner has not answered a state (neither an ``advice_request`` nor an ``action``
+recorded: robot_sim may have lost the start, or the learner the start or the first state)
+``after_s`` later gets the same Control put again (written ahead, a new stamp: one more control
+in the record), up to ``tries`` times, each wait twice the one before; then it is logged at
+ERROR and counted as given up (``/api/system``: ``starts``).
 
 The signal is the recorder's commit callback (:meth:`on_committed`): one dict lookup per
 committed batch, the events looked at only for a session still waiting. A pause, stop or
@@ -36,8 +37,10 @@ if TYPE_CHECKING:
     from sqlalchemy.orm import Session, sessionmaker
 
 log = logging.getLogger("services.study_server")
-#: Committed topics that say a session got going.
-GOING = frozenset({Topic.STATE.value, Topic.ADVICE_REQUEST.value})
+#: Committed topics that say a session got going: the learner answered a state (it asks for
+#: advice, or acts at once when the variant takes none). A ``state`` alone is not: robot_sim
+#: got the start, the learner may have lost it (or the state).
+GOING = frozenset({Topic.ADVICE_REQUEST.value, Topic.ACTION.value})
 
 
 @dataclass
@@ -67,7 +70,7 @@ class StartResender:
         self.counts: dict[str, int] = {"sent_again": 0, "got_going_after": 0, "given_up": 0}
         """Starts put again, sessions that got going after one, sessions given up on."""
         self.given_up: set[str] = set()
-        """Sessions still running without a state after every try (until they stop)."""
+        """Sessions still running and not going after every try (until they stop)."""
 
     # --- lifecycle ----------------------------------------------------------------------------
     def start(self) -> None:
@@ -102,7 +105,7 @@ class StartResender:
 
     def on_committed(self, session_id: str, events: list[tuple[int, str, Any]]) -> None:
         """The recorder's commit callback (its writer thread): a session waiting is done with
-        once a state or advice request of it, or a control other than a start, is committed."""
+        once an advice request or action of it, or a control other than a start, is committed."""
         if session_id not in self._waiting and session_id not in self.given_up:
             return  # the hot path: every other session's commit
         for _seq, topic, payload in events:
@@ -139,7 +142,8 @@ class StartResender:
                 with self._lock:
                     self.given_up.add(sid)
                 self.counts["given_up"] += 1
-                log.error("session %s: no state %g s after its start, sent %d more time(s); "
+                log.error("session %s: no advice request nor action %g s after its start, sent %d "
+                          "more time(s); "
                           "the session does not get going (check the learner and robot_sim; "
                           "pause and resume it, or stop it)", sid, self._span(w.sent_again),
                           w.sent_again)
@@ -147,8 +151,9 @@ class StartResender:
             w.sent_again += 1
             w.due = now + self.after_s * 2 ** w.sent_again
             self.counts["sent_again"] += 1
-            log.warning("session %s: no state %g s after its start: start sent again (%d of "
-                        "%d)", sid, self._span(w.sent_again - 1), w.sent_again, self.tries)
+            log.warning("session %s: no advice request nor action %g s after its start: "
+                        "start sent again (%d of %d)", sid, self._span(w.sent_again - 1),
+                        w.sent_again, self.tries)
             try:
                 self.publish(w.start).add_done_callback(functools.partial(_log_failed,
                                                                           session_id=sid))
@@ -160,7 +165,7 @@ class StartResender:
         return float(self.after_s * (2 ** (sent + 1) - 1))
 
     def _still_stalled(self, session_id: str) -> bool:
-        """From the record: the session is running and has no state nor advice request."""
+        """From the record: the session is running and has no advice request nor action."""
         from storage import repo
 
         with self.session_factory() as db:

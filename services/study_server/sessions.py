@@ -120,7 +120,7 @@ def command(db: Session, bridge: Publisher, roster: Roster, settings: ServerSett
     ahead: committed, then put on the bus); the session as it is now. 409 when its status
     does not allow the command (or another request changed it first), 503 when the Control
     could not be recorded or published (the status is kept). A start is watched by
-    ``resender`` (put again while the session shows no state: services/study_server/resend.py)."""
+    ``resender`` (put again while its learner answers no state: study_server/resend.py)."""
     s = get(db, session_id)
     allowed, after = COMMANDS[name]
     if s.status not in allowed:

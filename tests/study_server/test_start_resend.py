@@ -1,9 +1,10 @@
 """The study server puts a start again for a session that did not get going (resend.py).
 
 Real parts: a Zenoh router, the server under uvicorn, the real learner and robot_sim on threads.
-The first start is lost at the Zenoh level: it is put while neither service runs (the test's
-own subscriber has it, so the router has forwarded it to every subscriber there was), and the
-services come up after. Without the re-send the session never asks for advice.
+The first start is lost at the Zenoh level: it is put while the learner (and robot_sim, or not)
+does not run (the test's own subscriber has it, so the router has forwarded it to every
+subscriber there was), and the services come up after. Without the re-send the session never
+asks for advice.
 """
 
 from __future__ import annotations
@@ -44,30 +45,26 @@ def serving(router: str, db_backend: Any, **settings: Any) -> Iterator[httpx.Cli
 
 
 @contextlib.contextmanager
-def services(router: str, peer: zenoh.Session) -> Iterator[Any]:
-    """The learner and robot_sim on threads, alive; yields the robot_sim node."""
+def service(name: str, router: str, peer: zenoh.Session) -> Iterator[Any]:
+    """The learner or robot_sim (logic) on a thread, alive; yields robot_sim's node (or None)."""
     from services.learner import node as learner
     from services.robot_sim import node as robot_sim
 
     settings = load_settings(connect=[router], mode="peer",
                              robot_sim={"sim": "logic", "action_pace_s": 0})
     stop = threading.Event()
-    robot: queue.Queue[Any] = queue.Queue()
-    threads = [threading.Thread(target=learner.main, args=(settings, stop), daemon=True),
-               threading.Thread(target=robot_sim.main, args=(settings, stop, robot.put),
-                                daemon=True)]
-    for t in threads:
-        t.start()
+    node: queue.Queue[Any] = queue.Queue()
+    t = threading.Thread(target=learner.main if name == "learner" else robot_sim.main,
+                         args=(settings, stop) if name == "learner"
+                         else (settings, stop, node.put), daemon=True)
+    t.start()
     try:
-        for name in ("learner", "robot_sim"):
-            wait_until(lambda n=name: bus.alive(peer, liveliness_wildcard(n), 0.5), 30,
-                       f"{name} alive")
-        yield robot.get(timeout=30)
+        wait_until(lambda: bus.alive(peer, liveliness_wildcard(name), 0.5), 30, f"{name} alive")
+        yield None if name == "learner" else node.get(timeout=30)
     finally:
         stop.set()
-        for t in threads:
-            t.join(20)
-    assert not any(t.is_alive() for t in threads)
+        t.join(20)
+    assert not t.is_alive()
 
 
 def events(api: httpx.Client, sid: str, topic: str) -> list[dict[str, Any]]:
@@ -79,32 +76,45 @@ def starts(api: httpx.Client) -> dict[str, int]:
     return dict(api.get("/api/system").json()["starts"])
 
 
+@pytest.mark.parametrize("robot_first", [False, True], ids=["none-ran", "robot-ran"])
 def test_a_lost_start_is_sent_again_and_the_session_gets_going(
-        router: str, db_backend: Any, peer: zenoh.Session) -> None:
-    with serving(router, db_backend, start_resend_s=3.0) as api:
+        router: str, db_backend: Any, peer: zenoh.Session, robot_first: bool) -> None:
+    """The first start reaches neither service (none-ran), or only robot_sim, whose first state
+    is recorded but reaches no learner (robot-ran): either way the session asks for advice."""
+    with contextlib.ExitStack() as stack:
+        api = stack.enter_context(serving(router, db_backend, start_resend_s=3.0,
+                                          start_resend_tries=6))
+        robot = stack.enter_context(service("robot_sim", router, peer)) if robot_first \
+            else None
         s = new_session(api, "R-1")
         sid = s["id"]
         seen = Collector(peer, build_key(sid, Topic.CONTROL), router)
         assert api.post(f"/api/sessions/{sid}/start", json={"run": 0}).status_code == 200
         # put and routed: the router has handed it to every subscriber there was, none of
-        # the learner's or robot_sim's (not running yet)
+        # the learner's (not running yet)
         seen.get(lambda m: isinstance(m, Control) and m.command == "start")
-        assert starts(api)["sent_again"] == 0
-        with services(router, peer) as robot:
-            # sent again at 3 s (then 9, 21 s after the start, if the services came up late)
-            wait_until(lambda: events(api, sid, "advice_request"), 60,
-                       "the session's first advice request")
-            assert sid in robot.sessions
-            sent = starts(api)
-            assert 1 <= sent["sent_again"] <= 3 and sent["got_going_after"] == 1
-            assert sent["given_up"] == 0 and sent["waiting"] == 0
-            controls = events(api, sid, "control")
-            assert len(controls) == 1 + sent["sent_again"]
-            assert all(c == controls[0] for c in controls)  # the same start, each recorded
-            assert controls[0]["command"] == "start" and controls[0]["run"] == 0
-            assert api.post(f"/api/sessions/{sid}/stop").status_code == 200
-            wait_until(lambda: sid not in robot.sessions, 20, "robot_sim dropped the session")
         seen.close()
+        if robot_first:
+            wait_until(lambda: events(api, sid, "state"), 30, "robot_sim's first state")
+        assert starts(api)["sent_again"] == 0
+        stack.enter_context(service("learner", router, peer))
+        if robot is None:
+            robot = stack.enter_context(service("robot_sim", router, peer))
+        # sent again 3 s after the start (then 9, 21, 45... s, if the services came up late
+        # on a loaded host: each try waits twice as long as the one before)
+        wait_until(lambda: events(api, sid, "advice_request"), 120,
+                   "the session's first advice request")
+        assert sid in robot.sessions
+        sent = starts(api)
+        assert 1 <= sent["sent_again"] <= 6 and sent["got_going_after"] == 1
+        assert sent["given_up"] == 0 and sent["waiting"] == 0
+        controls = events(api, sid, "control")
+        assert len(controls) == 1 + sent["sent_again"]
+        assert all(c == controls[0] for c in controls)  # the same start, each recorded
+        assert controls[0]["command"] == "start" and controls[0]["run"] == 0
+        assert len(events(api, sid, "state")) == 1  # robot_sim's copy: the same stamp
+        assert api.post(f"/api/sessions/{sid}/stop").status_code == 200
+        wait_until(lambda: sid not in robot.sessions, 20, "robot_sim dropped the session")
 
 
 def test_a_session_stopped_in_time_gets_no_start_again_and_one_that_never_goes_is_given_up(
