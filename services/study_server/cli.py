@@ -77,8 +77,24 @@ def build_settings(args: argparse.Namespace, token: str) -> Any:
                           public_url=args.public_url,
                           record_camera=bool(getattr(args, "record_camera", False)),
                           lsl=MarkerSettings(enabled=bool(getattr(args, "lsl", False))),
-                          start_resend_s=float(os.environ.get(START_RESEND_ENV) or ServerSettings
-                                               .model_fields["start_resend_s"].default))
+                          start_resend_s=start_resend_s(
+                              ServerSettings.model_fields["start_resend_s"].default))
+
+
+def start_resend_s(default: float) -> float:
+    """``$LUNAA_START_RESEND_S`` (seconds, 0: never), else ``default``; a ValueError that names
+    the variable for anything else than a number >= 0."""
+    raw = os.environ.get(START_RESEND_ENV, "").strip()
+    if not raw:
+        return default
+    try:
+        value = float(raw)
+    except ValueError:
+        value = -1.0
+    if not value >= 0 or value == float("inf"):
+        raise ValueError(f"{START_RESEND_ENV}={raw!r}: must be a number of seconds >= 0 "
+                         "(0: never send a start again)")
+    return value
 
 
 def run_serve(args: argparse.Namespace) -> int:
@@ -93,6 +109,7 @@ def run_serve(args: argparse.Namespace) -> int:
     if not 0 < args.port < 65536:  # before the token: a refused start leaves no token file
         raise ValueError(f"--port {args.port}: must be 1-65535")
     check_environment_token()  # before the database: a refused start makes no file
+    start_resend_s(0.0)  # so is a bad $LUNAA_START_RESEND_S
     made = prepare_database(args.db)  # a mistyped --db: one line, nothing made
     if made:
         print(f"[serve] {made}", file=sys.stderr, flush=True)

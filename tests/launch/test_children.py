@@ -59,6 +59,38 @@ def test_up_lsl_reaches_the_study_server(monkeypatch: pytest.MonkeyPatch) -> Non
     assert build_parser().parse_args(["serve"]).lsl is True
 
 
+@pytest.mark.parametrize("raw, seconds", [(None, 5.0), ("", 5.0), ("0", 0.0), (" 2.5 ", 2.5)])
+def test_start_resend_s_from_the_environment(monkeypatch: pytest.MonkeyPatch, raw: str | None,
+                                             seconds: float) -> None:
+    """``LUNAA_START_RESEND_S`` sets the study server's first wait before a start is sent
+    again (0: never); unset or empty, the default."""
+    from services.study_server.cli import START_RESEND_ENV, build_settings
+
+    if raw is None:
+        monkeypatch.delenv(START_RESEND_ENV, raising=False)
+    else:
+        monkeypatch.setenv(START_RESEND_ENV, raw)
+    args = build_parser().parse_args(serve_argv("tcp/127.0.0.1:7447", db="x.db",
+                                                host="127.0.0.1", port=8123)[3:])
+    assert build_settings(args, "t" * 20).start_resend_s == seconds
+
+
+@pytest.mark.parametrize("raw", ["abc", "-1", "nan", "inf", "5s"])
+def test_a_bad_start_resend_s_is_one_line_and_makes_no_database(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        raw: str) -> None:
+    from services.cli import main
+    from services.study_server.cli import START_RESEND_ENV
+
+    monkeypatch.setenv(START_RESEND_ENV, raw)
+    db = tmp_path / "x.db"
+    assert main(["serve", "--db", str(db), "--port", "8123"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (f"lunaa: error: {START_RESEND_ENV}={raw!r}: must be a number of seconds "
+                   ">= 0 (0: never send a start again)")
+    assert not db.exists()
+
+
 def test_a_busy_port_names_its_process() -> None:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
