@@ -37,6 +37,10 @@ const state = {
   /** The advice request: {request_id, options:[{id,name}], episode, step, timeoutMs,
    *  shownPerf, shownWall, tapped, picture} */
   request: null,
+  /** The request the current one replaced, until its action came: a request reaches the page
+   *  live, an action once recorded (the recorder gathers up to 20 ms), so the action of the
+   *  last question may come after the next question (its notice is still shown then). */
+  replaced: null,
   /** The camera frame on screen once decoded: {episode, step, motion}. */
   picture: null,
   pictureSeq: 0,
@@ -430,6 +434,7 @@ const handlers = {
       return;
     }
     if (state.unacked && state.unacked.request_id !== f.request_id) state.unacked = null;
+    state.replaced = current; // its action may still come (an action comes once recorded)
     state.request = {
       request_id: f.request_id, options, episode: f.episode, step: f.step,
       timeoutMs: f.timeout_ms,
@@ -451,13 +456,19 @@ const handlers = {
 
   action(f) {
     const forPending = state.request && f.request_id && state.request.request_id === f.request_id;
-    const advised = f.advised_action ?? (forPending ? state.request.tapped : undefined);
+    // The action of the question before the one on screen (it came after the next question):
+    // its notice is shown as if it had come first, unless the new question was tapped already.
+    const forReplaced = !forPending && f.request_id && state.replaced?.request_id === f.request_id
+      && state.request?.tapped === undefined;
+    const asked = forPending ? state.request : forReplaced ? state.replaced : null;
+    if (forReplaced || forPending) state.replaced = null;
+    const advised = f.advised_action ?? asked?.tapped;
     if (f.rejected && advised !== undefined && advised !== f.action) {
       const said = `\u201c${actionLabel(nameOf(advised))}\u201d`;
       const did = `\u201c${actionLabel(nameOf(f.action))}\u201d`;
       showNotice(`The robot did not follow your advice. You said ${said}; it chose ${did} ` +
         "instead.", "rejected");
-    } else if (forPending && f.advice_timed_out && state.request.tapped === undefined) {
+    } else if (asked && f.advice_timed_out && asked.tapped === undefined) {
       // Shown while the robot moves and into the next question, as a rejection is; cleared
       // by the next tap (and at the session's end).
       showNotice("You had not answered yet, so the robot went ahead on its own.", "timeout");
@@ -540,6 +551,7 @@ function setStatus(status) {
     setPrompt("Paused. Please wait.");
   } else if (state.hello.final_statuses.includes(status)) { // the server's FINAL_STATUSES
     state.request = null;
+    state.replaced = null;
     state.unacked = null;
     clearTimeout(state.pictureTimer);
     clearNotice("rejected", "timeout");
