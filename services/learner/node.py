@@ -120,7 +120,7 @@ class LearnerNode(HoldingNode):
             self.owners, self.sessions, self.holds, start=self._started,
             reattach=self._reattach, pause=LearnerSession.pause,
             resume=lambda ls, c, now: ls.resume(now, handover=c.handover),
-            stop=self._drop, free=self._free)
+            stop=self._drop, free=self._free, started_again=lambda _sid: [])
         """What a ``control`` does to the sessions (services/common/lifecycle.py)."""
         self.lock = threading.RLock()
         """Held by the worker while it handles a message or fires deadlines, and by the tables
@@ -130,11 +130,6 @@ class LearnerNode(HoldingNode):
         first."""
         self.early_taken_up = 0
         """States taken up after their session's start had come later (logged at WARNING)."""
-        self.duplicate_starts = 0
-        """Starts of a session already running here with the same protocol, variant, seed and
-        run: ignored (logged at INFO)."""
-        self._started_by: dict[str, tuple[Any, ...]] = {}
-        """Session -> what its start named (protocol, variant, seed, run)."""
         self.no_state_yet: dict[str, float] = {}
         """Session -> when it started (ms), until its first state came (oldest first)."""
         self.stalled_starts = 0
@@ -192,7 +187,7 @@ class LearnerNode(HoldingNode):
             self.pubs.forget(sid)
         self.deadlines.pop(sid, None)
         self.early.pop(sid, None)
-        self._started_by.pop(sid, None)
+        self.lifecycle.forget(sid)
         self.no_state_yet.pop(sid, None)
 
     def _reattach(self, sid: str, c: Control, now: float) -> list[Message] | None:
@@ -217,17 +212,19 @@ class LearnerNode(HoldingNode):
             log.info("session %s now served by learner %s: freed here", sid, c.learner)
         self._drop(sid)
 
+    @property
+    def duplicate_starts(self) -> int:
+        """Starts of a session running here by the same start: ignored (the lifecycle's)."""
+        return self.lifecycle.duplicate_starts
+
+    @property
+    def _started_by(self) -> dict[str, tuple[Any, ...]]:
+        return self.lifecycle.started_by
+
     def _started(self, sid: str, c: Control) -> list[Message]:
-        """A start: the session is made (a duplicate of the start it runs by is ignored), and a
-        state of it that came first is taken up now."""
-        named = (c.protocol, c.variant, c.seed, c.run)
-        if self._started_by.get(sid) == named and sid in self.sessions:
-            self.duplicate_starts += 1
-            log.info("session %s: a start again, as it runs already (%d so far): ignored",
-                     sid, self.duplicate_starts)
-            return []
+        """A start: the session is made (a start again of the one it runs by is ignored by the
+        lifecycle), and a state of it that came first is taken up now."""
         self._start(sid, c)
-        self._started_by[sid] = named
         early = self.early.pop(sid, None)
         if early is None:
             self.no_state_yet.pop(sid, None)  # a start anew is at the end of the order

@@ -93,7 +93,7 @@ class RobotSimNode(HoldingNode):
             # (Control.handover): the state is not sent again (one per step in the record).
             resume=lambda rs, _c, now: rs.resume(now), stop=self._stopped,
             # another station's session: held by mistake before, freed
-            free=lambda sid, _c: self._stop(sid),
+            free=lambda sid, _c: self._stop(sid), started_again=self._started_again,
             unknown_hint=lambda c: (" (a resume with the protocol and the episode re-attaches "
                                     "a restarted robot_sim)" if c.command == "resume" else ""))
         """What a ``control`` does to the sessions (services/common/lifecycle.py)."""
@@ -101,10 +101,6 @@ class RobotSimNode(HoldingNode):
         self._plans: dict[tuple[str | None, int | None], tuple[object, TaskPlan]] = {}
         """(protocol name, run) -> the protocol object a plan was made of, and that plan: made
         again only when the loader gives another object (its file changed)."""
-        self._started_by: dict[str, tuple[object, ...]] = {}
-        """Session -> what its start named (protocol, variant, seed, run)."""
-        self.duplicate_starts = 0
-        """Starts of a session already running here by the same start: ignored (INFO)."""
 
     def _go_on(self, sid: str) -> None:
         """After a hold: an action that came meanwhile is executed now, paced outcomes due are
@@ -125,9 +121,6 @@ class RobotSimNode(HoldingNode):
         return made[1]
 
     def _start(self, sid: str, c: Control, from_episode: int | None = None) -> list[Message]:
-        named = (c.protocol, c.variant, c.seed, c.run)
-        if from_episode is None and sid in self.sessions and self._started_by.get(sid) == named:
-            return self._started_again(sid)
         try:
             plan = self.plan_loader(c)
         except Exception as exc:  # noqa: BLE001 - a bad protocol rejects this start only
@@ -147,7 +140,6 @@ class RobotSimNode(HoldingNode):
                                                 camera=self.rs if self.rs.camera else None,
                                                 pace_s=pace, motion_frames=n_motion)
         rs.index = index - 1  # begin() moves on to the episode at ``index``
-        self._started_by[sid] = named
         self.holds.start(sid)
         log.info("session %s %s: %s, %d episodes, %s sim", sid,
                  "started" if from_episode is None else f"re-attached at episode {from_episode}",
@@ -161,22 +153,26 @@ class RobotSimNode(HoldingNode):
         was sent, stamp and all, for a learner that never got it: a start is sent again for
         a session that did not get going. The learner ignores a state it has; a recorder that
         stored it acknowledges the copy."""
-        self.duplicate_starts += 1
         rs = self.sessions[sid]
         waiting = not (rs.paused or rs.finished or rs.scheduled or rs.held is not None
                        or sid in self.held_for_recorder)
-        again = self.pubs.send_again(sid, _OFFERED) if waiting else 0
-        log.info("session %s: a start again, as it runs already (%d so far): ignored%s", sid,
-                 self.duplicate_starts, f", its waiting state put again ({again} messages)"
-                 if again else "")
+        if waiting and (again := self.pubs.send_again(sid, _OFFERED)):
+            log.info("session %s: its waiting state put again (%d messages)", sid, again)
         return []
+
+    @property
+    def duplicate_starts(self) -> int:
+        """Starts of a session running here by the same start: ignored (the lifecycle's)."""
+        return self.lifecycle.duplicate_starts
 
     def _reattach(self, sid: str, c: Control, _now: float) -> list[Message] | None:
         """This process was restarted and lost the session: play the episode it was in again
         from its start (the learner discards the interrupted episode)."""
         if not is_reattach(c) or c.episode is None:
             return None
-        return self._start(sid, c, from_episode=c.episode)
+        out = self._start(sid, c, from_episode=c.episode)
+        self.lifecycle.note_started(sid, c)  # a start again of it resets nothing either
+        return out
 
     def _stopped(self, sid: str) -> None:
         self._stop(sid)
@@ -184,7 +180,7 @@ class RobotSimNode(HoldingNode):
 
     def _stop(self, sid: str) -> None:
         self.holds.stop(sid)
-        self._started_by.pop(sid, None)
+        self.lifecycle.forget(sid)
         old = self.sessions.pop(sid, None)
         if old is not None:
             old.close()
