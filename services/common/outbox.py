@@ -56,6 +56,9 @@ log = logging.getLogger(__name__)
 
 #: Messages of one session a service may have sent without an ack before it holds the session.
 OUTBOX_BOUND = 256
+#: Acks the channel holds until drained (Zenoh waits when it is full: none is dropped). Drained
+#: at least every 0.1 s, this is minutes of acks at study load.
+ACK_CAPACITY = 8192
 NO_RECORDER: HoldReason = "no_recorder"
 UNACKNOWLEDGED: HoldReason = "unacknowledged"
 
@@ -84,10 +87,15 @@ class Outbox:
     """Sends a service's messages (as :class:`~services.common.bus.Publishers` does, same
     QoS), stamped, and keeps those of the sessions it was told to keep until acknowledged.
 
-    ``on_acked(session_id)`` runs on a Zenoh thread after an ack freed some of a session's
-    messages. Acks are heard once :meth:`listen` is called (a service's ``main``; a node built
-    without Zenoh, as bench/bench_nodes.py does, never listens and keeps nothing, since no
-    recorder is ever seen). Thread-safe."""
+    Acks are heard once :meth:`listen` is called (a service's ``main``; a node built without
+    Zenoh, as bench/bench_nodes.py does, never listens and keeps nothing, since no recorder is
+    ever seen). They queue in a Zenoh FIFO channel (filled in Rust, without the GIL) and are
+    taken when :meth:`drain_acks` is called: the service's :class:`~services.common.worker.Worker`
+    does after the input it handled and at every wake of its deadline thread (at least every
+    ``idle_wait_s``, 0.1 s), so no Python thread wakes for each ack (a callback subscriber's
+    own thread did before: at 50 tablets about one ack per advice round and service).
+    ``on_acked(session_id)`` runs on the draining thread, without the node's lock, after an ack
+    freed some of a session's messages. Thread-safe."""
 
     def __init__(self, z: zenoh.Session, service: str, instance: str,
                  on_acked: Callable[[str], None] | None = None,
@@ -113,13 +121,18 @@ class Outbox:
         self._kept: dict[str, dict[int, Message]] = {}
         """Session -> seq -> message not yet acknowledged, in the order sent."""
         self.resent = 0
-        self._sub: zenoh.Subscriber[None] | None = None
+        self._sub: zenoh.Subscriber[Any] | None = None
+        self._acks: Any = None
+        """The ack subscriber's FIFO channel (:meth:`drain_acks` takes from it)."""
 
     def listen(self) -> None:
         """Subscribe to the recorders' acks of this producer, and of no other (before a
-        recorder is watched for): ``lunaa/v1/*/ack/<producer>``."""
+        recorder is watched for): ``lunaa/v1/*/ack/<producer>``; :meth:`drain_acks` takes
+        them."""
         if self._sub is None:
-            self._sub = self.z.declare_subscriber(ack_wildcard(self.producer), self._on_ack)
+            self._sub = self.z.declare_subscriber(ack_wildcard(self.producer),
+                                                  zenoh.handlers.FifoChannel(ACK_CAPACITY))
+            self._acks = self._sub.handler
 
     # --- sending -----------------------------------------------------------------------
     def keep(self, session_id: str) -> None:
@@ -183,35 +196,61 @@ class Outbox:
         return len(todo)
 
     # --- acknowledgements --------------------------------------------------------------
-    def _on_ack(self, sample: zenoh.Sample) -> None:
+    def drain_acks(self) -> int:
+        """Take every ack queued now (never waits); return how many. Each frees what it names;
+        then ``on_acked`` runs once per session that got some of its messages freed. Bad acks
+        are counted and logged (:attr:`rejects`). Any thread may call it."""
+        channel = self._acks
+        if channel is None:
+            return 0
+        n = 0
+        freed: list[str] = []
+        while True:
+            try:
+                sample = channel.try_recv()
+            except zenoh.ZError:  # closed (undeclared)
+                break
+            if sample is None:
+                break
+            n += 1
+            sid = self._on_ack(sample)
+            if sid is not None and sid not in freed:
+                freed.append(sid)
+        if self.on_acked is not None:
+            for sid in freed:
+                try:
+                    self.on_acked(sid)
+                except Exception:  # noqa: BLE001 - the other sessions' acks still count
+                    log.exception("on_acked failed for session %s", sid)
+        return n
+
+    def _on_ack(self, sample: zenoh.Sample) -> str | None:
+        """Free what one ack names; return its session if it freed some of it."""
         try:
             _, ack = decode_sample(str(sample.key_expr), sample.payload)
         except DecodeError as err:
             self.rejects.reject_error(err, str(sample.key_expr))
-            return
+            return None
         if not isinstance(ack, Ack) or ack.producer != self.producer:
             self.rejects.reject("producer_mismatch", f"an ack for {getattr(ack, 'producer', '?')!r}"
                                 f" on {self.producer!r}'s key", str(sample.key_expr))
-            return
+            return None
         sid = ack.session_id
         with self._lock:
             kept = self._kept.get(sid)
             if not kept:
-                return
+                return None
             for seq in ack.seqs:
                 kept.pop(seq, None)
             if not kept:
                 del self._kept[sid]
-        if self.on_acked is not None:
-            try:
-                self.on_acked(sid)
-            except Exception:  # noqa: BLE001 - never kill Zenoh's callback thread
-                log.exception("on_acked failed for session %s", sid)
+        return sid
 
     def undeclare(self) -> None:
         if self._sub is not None:
             self._sub.undeclare()
             self._sub = None
+            self._acks = None
 
 
 @dataclass

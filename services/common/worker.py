@@ -33,7 +33,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from collections.abc import Collection
+from collections.abc import Callable, Collection
 from typing import Protocol
 
 import zenoh
@@ -129,7 +129,8 @@ class Worker:
                  name: str, side_topics: Collection[str] = (), key_expr: str | None = None,
                  capacity: int = CHANNEL_CAPACITY,
                  allowed_origin: zenoh.Locality = zenoh.Locality.ANY,
-                 idle_wait_s: float = IDLE_WAIT_S, inline: bool = False) -> None:
+                 idle_wait_s: float = IDLE_WAIT_S, inline: bool = False,
+                 drain: Callable[[], object] | None = None) -> None:
         """``key_expr`` (default: the one topic's wildcard, else every session topic) is what
         the channel subscribes to; of what it brings only ``topics`` are taken.
         ``idle_wait_s``: the longest the deadline thread sleeps with no deadline due (so also
@@ -138,7 +139,10 @@ class Worker:
         the subscriber's own callback thread), in the order they come (a service whose input
         is small and on a human's path: no further hand-off to a worker thread; never
         batched, since nothing says whether more is queued), and :meth:`serve` only waits for
-        the end."""
+        the end.
+        ``drain``: called, without the node's lock, once the input queued is handled and at every
+        wake of the deadline thread: the service's outbox takes its queued acks
+        (:meth:`~services.common.outbox.Outbox.drain_acks`), with no thread woken for each."""
         self.node = node
         self.name = name
         self.topics = frozenset(str(t) for t in topics)
@@ -156,6 +160,7 @@ class Worker:
                                                  allowed_origin=allowed_origin)
                       for t in side_topics]
         self.idle_wait_s = idle_wait_s
+        self.drain = drain
         self.plays_ignored = 0
         """Samples of plays' sessions (``lunaa play``, ``play-...``) skipped by their key: not
         rejects, and never logged one by one (the dashboard shows plays)."""
@@ -219,6 +224,16 @@ class Worker:
         key = str(sample.key_expr)
         if key[key.rfind("/") + 1:] in self.topics:
             self._on_side_sample(sample)
+            self._drain()
+
+    def _drain(self) -> None:
+        if self.drain is None:
+            return
+        try:
+            self.drain()
+        except Exception as exc:  # noqa: BLE001 - keep serving
+            self.node.rejects.log.exception("%s: draining the acks failed", self.name)
+            self.node.rejects.reject("handler_error", repr(exc), "acks")
 
     def serve(self) -> None:
         """Handle messages until the inbox is closed (by :meth:`run`'s ``stop``)."""
@@ -229,7 +244,10 @@ class Worker:
         while item is not None:
             following = self._take(wait=False)
             self._process(item[0], item[1], more=following is not None)
-            item = following if following is not None else self._take(wait=True)
+            if following is None:  # the input queued is handled: the acks queued meanwhile
+                self._drain()
+                following = self._take(wait=True)
+            item = following
 
     # --- deadlines -----------------------------------------------------------------------
     def _deadlines(self, stop: threading.Event) -> None:
@@ -251,6 +269,7 @@ class Worker:
                 self.node.rejects.log.exception("%s: deadline handling failed", self.name)
                 self.node.rejects.reject("handler_error", repr(exc), "deadlines")
                 nxt = None
+            self._drain()
             wait_s = idle if nxt is None else min(idle, max(0.0, (nxt - now) / 1000.0))
         self._end()
 

@@ -267,7 +267,8 @@ def main(settings: Settings, stop: threading.Event | None = None,
         # (in order: one subscriber), no hand-off to a worker thread on the advice's first hop
         worker = Worker(z, node, _INPUT_TOPICS,
                         key_expr=ADVICE_TOPICS_WILDCARD, side_topics=_SIDE_TOPICS, name=SERVICE,
-                        allowed_origin=zenoh.Locality.REMOTE, inline=True)
+                        allowed_origin=zenoh.Locality.REMOTE, inline=True,
+                        drain=node.pubs.drain_acks)
         node.pubs.listen()  # the recorder's acks, before the recorder is watched for
         node.recorder = RecorderWatch(z, node.on_recorder)
         _tokens = bus.declare_tokens(z, SERVICE, settings.instance, settings.station)

@@ -342,7 +342,7 @@ def main(settings: Settings, stop: threading.Event | None = None,
         # REMOTE: the learner's own actions and requests do not come back to it
         worker = Worker(z, node, _INPUT_TOPICS, key_expr=_CHANNEL_KEY_EXPR,
                         name=SERVICE,
-                        allowed_origin=zenoh.Locality.REMOTE)
+                        allowed_origin=zenoh.Locality.REMOTE, drain=node.pubs.drain_acks)
         _subs = [
             bus.declare_queryable(z, key, node._on_query, node.rejects) for key in ANSWERS
         ]

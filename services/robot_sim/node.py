@@ -248,7 +248,7 @@ def main(settings: Settings, stop: threading.Event | None = None,
         node = RobotSimNode(z, settings)
         # REMOTE: robot_sim's own states and transitions do not come back to it
         worker = Worker(z, node, _INPUT_TOPICS, side_topics=_SIDE_TOPICS, name=SERVICE,
-                        allowed_origin=zenoh.Locality.REMOTE)
+                        allowed_origin=zenoh.Locality.REMOTE, drain=node.pubs.drain_acks)
         node.pubs.listen()  # the recorder's acks, before the recorder is watched for
         node.recorder = RecorderWatch(z, node.on_recorder)
         from services.protocols import warm_protocols  # the protocol files, validated

@@ -60,6 +60,13 @@ def test_stamps_parse_back_and_bad_ones_are_none() -> None:
         assert parse_stamp(bad) is None, bad
 
 
+def settled(box: Outbox, pending: int) -> bool:
+    """Take the acks queued (a service's worker does after its input and at every wake of its
+    deadline thread) and tell whether ``pending`` messages of the session wait."""
+    box.drain_acks()
+    return box.pending(S) == pending
+
+
 def test_kept_until_acknowledged_and_resent_to_recorders_only(
         zs: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = zs
@@ -89,13 +96,16 @@ def test_kept_until_acknowledged_and_resent_to_recorders_only(
     bus.send(b, Ack(session_id=S, producer="robot_sim.x.00000000", seqs=[2, 3]))
     b.put(build_ack_key(S, box.producer),
           encode(Ack(session_id=S, producer="robot_sim.x.00000000", seqs=[2, 3])))
-    wait_until(lambda: box.rejects["producer_mismatch"] == 1, 10, "the misaddressed ack counted")
-    assert box.pending(S) == 2
+    wait_until(lambda: settled(box, 2) and box.rejects["producer_mismatch"] == 1, 10,
+               "the misaddressed ack counted")
+    assert box.pending(S) == 2 and acked == []
     bus.send(b, Ack(session_id=S, producer=box.producer, seqs=[2]))
-    wait_until(lambda: box.pending(S) == 1, 10, "seq 2 freed")
+    wait_until(lambda: settled(box, 1), 10, "seq 2 freed")
+    assert acked == [S]  # on the draining thread, once the ack freed some of the session's
     bus.send(b, Ack(session_id=S, producer=box.producer, seqs=[3, 99]))
-    wait_until(lambda: box.pending(S) == 0, 10, "seq 3 freed")
+    wait_until(lambda: settled(box, 0), 10, "seq 3 freed")
     assert acked == [S, S]
+    assert box.drain_acks() == 0  # nothing queued: never waits
     box.forget(S)
     box.send(state(3))  # forgotten: sent, not kept
     assert box.pending(S) == 0
@@ -114,6 +124,7 @@ def test_only_the_kept_topics_are_kept_and_a_bad_ack_is_counted(
     assert box.pending(S) == 1
     bus.wait_matched(b, build_ack_key(S, box.producer))
     b.put(build_ack_key(S, box.producer), b"{not json")
-    wait_until(lambda: box.rejects.total >= 1, 10, "the bad ack counted")
+    wait_until(lambda: settled(box, 1) and box.rejects.total >= 1, 10, "the bad ack counted")
     assert box.pending(S) == 1
     box.undeclare()
+    assert box.drain_acks() == 0  # undeclared: nothing more is heard

@@ -214,3 +214,27 @@ def test_side_topics_arrive_by_callback_and_bad_ones_are_rejected(sessions) -> N
                    "a control by the side subscriber", interval=0.05)
         a.put(build_key("s-side", Topic.CONTROL), b"[]")
         wait_until(lambda: node.rejects["not_object"] >= 1, 5, "the bad control rejected")
+
+
+@pytest.mark.parametrize("inline", [False, True])
+def test_drain_runs_after_the_input_and_at_each_wake_of_the_deadline_thread(
+        sessions, inline: bool) -> None:
+    """``drain`` (a service's outbox taking its queued acks) runs on the thread that handled
+    the input once nothing more is queued, and on the deadline thread at each of its wakes, so
+    acks are taken at least every ``idle_wait_s`` when no input comes."""
+    a, b = sessions
+    node = RecordingNode()
+    calls: list[tuple[str, int]] = []
+
+    def drain() -> None:
+        calls.append((threading.current_thread().name, len(node.seen)))
+
+    kw = {"key_expr": "lunaa/v1/*/*", "inline": True} if inline else {}
+    with _running(b, node, idle_wait_s=0.2, drain=drain, **kw):
+        _wait_routed(a, node, "s-drain")
+        bus.send(a, _advice("s-drain", action=3))
+        wait_until(lambda: any(n == 1 and not name.endswith("-deadlines")
+                               for name, n in calls), 10,
+                   "a drain by the thread that handled the advice, after it")
+        wait_until(lambda: sum(name == "test-deadlines" for name, _ in calls) >= 3, 10,
+                   "drains by the idle deadline thread")
