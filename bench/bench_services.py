@@ -11,7 +11,10 @@ bare Zenoh round trip, then measures:
    QoS of decision topics (reliable, BLOCK, INTERACTIVE_HIGH, express); the same topology as
    advice -> learner -> action (``--mode client``: client -> router -> client -> router ->
    client; ``--mode peer``: the services, the echo and the bench are peers on loopback that
-   find each other through the router and then send to each other directly);
+   find each other through the router and then send to each other directly; ``--mode
+   peer-services``: only the services are peers, linked directly to each other, the bench and
+   the echo clients of the router, so a certainty goes cue_fusion -> learner directly and the
+   advice and the action through the router);
 2. advice -> action at human pace: many sessions in parallel, each answering every
    ``advice_request`` after a think time of ``1 / pace-hz`` s; latency from just before the
    ``advice`` put to the ``action`` with that ``request_id`` arriving;
@@ -26,8 +29,9 @@ Each latency run (2, 3) also prints, per process, the CPU and the thread context
 and in client mode the same path split at the router's timestamps of the certainty and the
 action (a router stamps what it routes): ``hop:`` certainty made -> routed (cue_fusion's put),
 routed -> action made (the router's send and the learner), action made -> routed (the
-learner's put), routed -> received (the router's send and the bench). All clocks are this
-host's wall clock.
+learner's put), routed -> received (the router's send and the bench); in peer-services mode
+the learner takes the certainty straight from cue_fusion, so "routed" there is only when the
+router took its copy for the bench. All clocks are this host's wall clock.
 
 ``--full-stack`` runs 1-3 on ``lunaa up`` instead, by default with 10 sessions at 1 advice/s
 (its router, the three services with robot_sim's camera on, and ``lunaa serve`` with its
@@ -147,10 +151,12 @@ class Stack:
                "LUNAA__ROBOT_SIM__ACTION_PACE_S": "0"}  # robot_sim as fast as it can
         self.procs["router"] = self._spawn("router", [sys.executable, "-m", "services.cli",
                                                       "router", "--listen", self.endpoint], env)
+        services_mode = "peer" if mode == "peer-services" else mode
+        own_mode = "client" if mode == "peer-services" else mode  # the bench's and the echo's
         for name in SERVICES:
-            argv = [sys.executable, "-m", "services.cli", "service", name, "--mode", mode,
-                    "--connect", self.endpoint]
-            if mode == "peer":
+            argv = [sys.executable, "-m", "services.cli", "service", name, "--mode",
+                    services_mode, "--connect", self.endpoint]
+            if services_mode == "peer":
                 argv += ["--listen", "tcp/127.0.0.1:0"]
             if name == "robot_sim":
                 argv += ["--sim", "logic"]
@@ -160,8 +166,8 @@ class Stack:
                 argv[1:3] = ["-c", NO_EXPRESS]
             self.procs[name] = self._spawn(name, argv, env)
         self.procs["echo"] = self._spawn("echo", [sys.executable, "-c", ECHO_CODE,
-                                                  self.endpoint, mode], env)
-        self.z = bus.open_session(zenoh_settings(mode, self.endpoint))
+                                                  self.endpoint, own_mode], env)
+        self.z = bus.open_session(zenoh_settings(own_mode, self.endpoint))
         deadline = time.monotonic() + 60
         for name in SERVICES:
             while not bus.alive(self.z, liveliness_wildcard(name), 1.0):
@@ -608,10 +614,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-express", action="store_true",
                    help="experiment: the services send decision topics without Zenoh's express "
                         "flag (batched), to see what express costs")
-    p.add_argument("--mode", choices=["client", "peer"], default="client",
+    p.add_argument("--mode", choices=["client", "peer", "peer-services"], default="client",
                    help="Zenoh mode of the services and the bench: client (every message "
-                        "through the router, as `lunaa up` runs them and as on a lab network) or "
-                        "peer (direct loopback links between the processes: an experiment)")
+                        "through the router, as `lunaa up` runs them and as on a lab network), "
+                        "peer (direct loopback links between the processes: an experiment) or "
+                        "peer-services (the services peers linked to each other, the bench and "
+                        "the echo clients of the router: an experiment); not with --full-stack")
     p.add_argument("--skip-latency", action="store_true", help="throughput only")
     p.add_argument("--skip-throughput", action="store_true", help="latency only")
     p.add_argument("--camera", action="store_true",
@@ -628,6 +636,8 @@ def main(argv: list[str] | None = None) -> None:
         args.sessions = 10 if args.full_stack else 40
     if args.pace_hz is None:
         args.pace_hz = 1.0 if args.full_stack else 3.0
+    if args.full_stack and args.mode != "client":
+        p.error("--mode: --full-stack runs `lunaa up`, whose services are clients of its router")
     if args.samples < 1 or args.sessions < 1 or args.pace_hz <= 0:
         p.error("--samples, --sessions and --pace-hz must be positive")
 
