@@ -41,7 +41,6 @@ from services.common.messages import (
     Message,
     as_record,
     decode,
-    decode_sample,
     now_ms,
 )
 from services.common.outbox import parse_stamp
@@ -112,6 +111,19 @@ class _Item(NamedTuple):
     to :class:`NotRecorded`."""
 
 
+class _Raw(NamedTuple):
+    """A sample as Zenoh's callback queued it, decoded by the writer (:meth:`Recorder._decode`):
+    the callback only stamps its receipt times and queues it."""
+
+    key: str
+    payload: bytes
+    attachment: Any
+    """The sample's attachment (``zenoh.ZBytes``) or None."""
+    mono_ns: int
+    wall_ms: float
+    resent: bool
+
+
 class _Inbox:
     """What waits for the writer: a bounded FIFO whose :meth:`put` blocks while it is full and
     whose :meth:`take` hands the writer everything queued at once (``queue.Queue`` took one
@@ -121,7 +133,9 @@ class _Inbox:
     stop) or :meth:`kick` (:meth:`Recorder.flush`) ends the writer's gathering at once."""
 
     def __init__(self, maxsize: int) -> None:
-        self._items: deque[_Item | None] = deque()
+        self._items: deque[_Item | _Raw | None] = deque()
+        self.count = 0
+        """Items put so far (not the writer's stop)."""
         self._max = max(1, maxsize)
         self._cond = threading.Condition(threading.Lock())
         self._urgent = False
@@ -129,11 +143,13 @@ class _Inbox:
         """``time.monotonic()`` when the inbox last went from empty to not empty."""
         self._gathering = False
 
-    def put(self, item: _Item | None, *, urgent: bool = False) -> None:
+    def put(self, item: _Item | _Raw | None, *, urgent: bool = False) -> None:
         with self._cond:
             while len(self._items) >= self._max:
                 self._cond.wait()
             self._items.append(item)
+            if item is not None:
+                self.count += 1
             if len(self._items) == 1:
                 self._since = time.monotonic()
                 self._cond.notify_all()  # the writer waits on an empty inbox
@@ -148,7 +164,7 @@ class _Inbox:
             self._urgent = True
             self._cond.notify_all()
 
-    def take(self, n: int, gather_s: float = 0.0) -> list[_Item | None]:
+    def take(self, n: int, gather_s: float = 0.0) -> list[_Item | _Raw | None]:
         """The first ``n`` (at least one: waits for it) of what is queued. With ``gather_s``,
         what is not urgent waits for more, until ``gather_s`` after the first of it came, an
         urgent put or :meth:`kick`, or ``n`` are queued."""
@@ -320,8 +336,7 @@ class Recorder:
         self._ended: dict[str, str] = {}
         """Sessions seen stopped or finished (final: they stay so), with that status."""
         self._cond = threading.Condition()
-        self._received = 0  # samples accepted into the queue
-        self._done = 0  # of those, committed or dropped
+        self._done = 0  # of the samples queued (self._queue.count), committed or dropped
         self.committed = 0
         self.batches = 0
         self.callback_errors = 0
@@ -372,15 +387,16 @@ class Recorder:
 
     @property
     def received(self) -> int:
-        """Valid samples received so far (committed, dropped or still queued)."""
-        with self._cond:
-            return self._received
+        """Samples received so far (committed, dropped, refused or still queued; an invalid
+        one is refused by the writer, which decodes them)."""
+        return self._queue.count
 
     @property
     def stats(self) -> dict[str, Any]:
         with self._cond:
-            return {"received": self._received, "committed": self.committed,
-                    "pending": self._received - self._done, "batches": self.batches,
+            received = self._queue.count
+            return {"received": received, "committed": self.committed,
+                    "pending": received - self._done, "batches": self.batches,
                     "rejected": self.rejects.counts, "callback_errors": self.callback_errors,
                     "commit_attempts": self.commit_attempts, "duplicates": self.duplicates,
                     "acks": self.acks, "own_copies": self.own_copies}
@@ -402,7 +418,6 @@ class Recorder:
         done: Future[int] = Future()
         with self._cond:
             self._own.add(producer)
-            self._received += 1
         self._queue.put(_Item(message.session_id, message.topic.value,
                               message.model_dump(mode="json", by_alias=True),
                               time.monotonic_ns(), time.time() * 1000.0, producer, seq,
@@ -416,8 +431,8 @@ class Recorder:
             raise RuntimeError("flush() from an on_committed callback would wait for itself")
         deadline = None if timeout is None else time.monotonic() + timeout
         self._queue.kick()  # what is gathering is committed now
+        target = self._queue.count
         with self._cond:
-            target = self._received
             while self._done < target:
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
@@ -451,6 +466,10 @@ class Recorder:
 
     # --- receiving -----------------------------------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Zenoh's callback thread: the receipt times and the bytes only; the writer decodes
+        # (:meth:`_decode`), in batches, on its own thread (the decode here was half of this
+        # thread's Python, and the thread a sixth of the server's CPU at 50 tablets)
+        mono_ns, wall_ms = time.monotonic_ns(), time.time() * 1000.0
         key = str(sample.key_expr)
         if key.startswith(PLAY_KEY_START):
             self.plays_ignored += 1  # lunaa play's replays are watched, never recorded
@@ -465,65 +484,81 @@ class Recorder:
             except InvalidKey as err:
                 self.rejects.reject(DecodeReason.BAD_KEY.value, str(err), key)
             return
-        self._accept(sample, resent=False)
+        self._queue.put(_Raw(key, sample.payload.to_bytes(), sample.attachment, mono_ns,
+                             wall_ms, False))
 
     def _on_resend(self, sample: zenoh.Sample) -> None:
-        self._accept(sample, resent=True)
-
-    def _accept(self, sample: zenoh.Sample, *, resent: bool) -> None:
         mono_ns, wall_ms = time.monotonic_ns(), time.time() * 1000.0
-        key = str(sample.key_expr)
+        self._queue.put(_Raw(str(sample.key_expr), sample.payload.to_bytes(), sample.attachment,
+                             mono_ns, wall_ms, True))
+
+    def _decode(self, raw: _Raw) -> _Item | None:
+        """The writer's item of a sample queued by :meth:`_on_sample` / :meth:`_on_resend`, or
+        None: refused (counted in :attr:`rejects`), an ack, or the bus copy of a message
+        written ahead here (known by its stamp: not decoded, counted as ``own_copies``)."""
+        key = raw.key
+        stamp = parse_stamp(raw.attachment)
         try:
-            if resent:
+            if raw.resent:
                 try:
                     sk = parse_resend_key(key)
                 except InvalidKey as err:
                     raise DecodeError(DecodeReason.BAD_KEY, str(err)) from None
-                msg = decode(sk.topic, sample.payload.to_bytes(), session_id=sk.session_id)
             else:
-                sk, msg = decode_sample(key, sample.payload.to_bytes())
+                try:
+                    sk = parse_key(key)
+                except InvalidKey as err:
+                    raise DecodeError(DecodeReason.BAD_KEY, str(err)) from None
+                if stamp is not None and stamp in self._ahead \
+                        and sk.session_id not in self._ended:
+                    # what _commit would leave out unread (_new_only): the bridge's advice
+                    with self._cond:
+                        self.own_copies += 1
+                    return None
+            msg = decode(sk.topic, raw.payload, session_id=sk.session_id)
             # The validated message is stored, not the raw JSON: unknown fields are dropped
             # and defaults filled in, so what the log holds is what the services read.
             payload = as_record(msg)
         except DecodeError as err:
             self.rejects.reject_error(err, key)
-            return
-        except Exception as exc:  # noqa: BLE001 - never let a bad sample kill Zenoh's thread
+            return None
+        except Exception as exc:  # noqa: BLE001 - never let a bad sample stop the writer
             self.rejects.reject("invalid", repr(exc), key)
-            return
+            return None
         if sk.topic == Topic.ACK:
-            return  # acknowledgements (ours, another recorder's) are not part of the record
+            return None  # acknowledgements (ours, another recorder's) are not part of the record
         image = None
         if isinstance(msg, CameraFrame):  # the header is the payload; the image a BLOB, if kept
             payload["data_len"] = len(msg.image)
             image = msg.image if self.store_camera else None
-        stamp = parse_stamp(sample.attachment)
-        if stamp is None and sample.attachment is not None:
+        if stamp is None and raw.attachment is not None:
             self.rejects.reject("bad_stamp", "attachment is not '<producer> <seq>': stored "
                                 "without it", key)
         producer, pseq = stamp if stamp is not None else (None, None)
-        with self._cond:
-            self._received += 1
-        self._queue.put(_Item(sk.session_id, sk.topic.value, payload, mono_ns, wall_ms,
-                              producer, pseq, resent, image))
+        return _Item(sk.session_id, sk.topic.value, payload, raw.mono_ns, raw.wall_ms,
+                     producer, pseq, raw.resent, image)
 
     # --- writing -------------------------------------------------------------------------------
     def _run(self) -> None:
         stop = False
         while not stop:
-            items = self._queue.take(self.max_batch, self.gather_s)
-            if None in items:  # close(): what came before it is written, then the writer ends
-                items = items[:items.index(None)]
+            taken = self._queue.take(self.max_batch, self.gather_s)
+            if None in taken:  # close(): what came before it is written, then the writer ends
+                taken = taken[:taken.index(None)]
                 stop = True
-            if items:
-                self._write(items)  # type: ignore[arg-type]
+            if taken:
+                items = [i for i in (self._decode(t) if type(t) is _Raw else t for t in taken)
+                         if i is not None]
+                self._write(items, len(taken))  # type: ignore[arg-type]
         self._drop_connection()
         self._acks.close()
 
-    def _write(self, items: list[_Item]) -> None:
+    def _write(self, items: list[_Item], taken: int) -> None:
+        """Commit ``items``, of the ``taken`` the writer took from its queue (the others were
+        refused or left out by :meth:`_decode`), then call back, ack and count them done."""
         written: dict[int, int] = {}  # id(item) -> record seq
         try:
-            committed, rejected = self._commit_retrying(items, written)
+            committed, rejected = self._commit_retrying(items, written) if items else ({}, [])
         except Exception:  # noqa: BLE001 - not transient: one session at a time, so a bad
             # session (e.g. deleted meanwhile) cannot hold back the others
             log.warning("recorder batch failed; writing it session by session", exc_info=True)
@@ -558,9 +593,9 @@ class Recorder:
                         f"{i.topic} of session {i.session_id!r} was not recorded (see the log)"))
         self._ack(items)  # after the written-ahead advice is put: it is on the round trip
         with self._cond:  # after the callbacks: flush() means committed *and* acknowledged
-            self._done += len(items)
+            self._done += taken
             self.committed += sum(len(v) for v in committed.values())
-            self.batches += 1
+            self.batches += 1 if items else 0
             self._cond.notify_all()
 
     def _call_timed(self, items: list[_Item], written: dict[int, int]) -> None:
