@@ -67,6 +67,8 @@ class TimedEvent(NamedTuple):
 
 #: ``callback(session_id, [TimedEvent, ...])``, called after the commit.
 TimedCallback = Callable[[str, list[TimedEvent]], None]
+#: ``callback(key, payload)``: a sample of a live topic as it came (:meth:`Recorder.on_live`).
+LiveCallback = Callable[[str, bytes], None]
 UNKNOWN_SESSION = "unknown_session"
 #: An event of a stopped or finished session (other than its ``stop``): refused, counted.
 SESSION_ENDED = "session_ended"
@@ -333,6 +335,8 @@ class Recorder:
         self._queue = _Inbox(max_queue)
         self._callbacks: list[CommittedCallback] = []
         self._timed_callbacks: list[TimedCallback] = []
+        self._live_topics: frozenset[str] = frozenset()
+        self._on_live: LiveCallback | None = None
         self._ended: dict[str, str] = {}
         """Sessions seen stopped or finished (final: they stay so), with that status."""
         self._cond = threading.Condition()
@@ -384,6 +388,18 @@ class Recorder:
         (the times stored with it), e.g. for LSL markers stamped at the recorded moment."""
         self._timed_callbacks.append(callback)
         return callback
+
+    def on_live(self, topics: frozenset[str], callback: LiveCallback) -> None:
+        """Have ``callback(key, payload)`` called with every sample of ``topics`` (a play's
+        too, which is not recorded) as it comes, before it is queued for its commit: on
+        Zenoh's callback thread of the recorder's subscriber, in the order the samples came
+        (so what one publisher sent stays in order, with nothing of the Zenoh receiving
+        thread's time taken by Python), without subscribing again (the study server's
+        camera frames and advice requests, which go to pages live). Keep it short; an
+        exception in it is logged, counted as ``live_callback_error``. One callback; set it
+        before samples come."""
+        self._live_topics = frozenset(topics)
+        self._on_live = callback
 
     @property
     def received(self) -> int:
@@ -471,6 +487,13 @@ class Recorder:
         # thread's Python, and the thread a sixth of the server's CPU at 50 tablets)
         mono_ns, wall_ms = time.monotonic_ns(), time.time() * 1000.0
         key = str(sample.key_expr)
+        payload = sample.payload.to_bytes()
+        if self._on_live is not None and key[key.rfind("/") + 1:] in self._live_topics:
+            try:
+                self._on_live(key, payload)
+            except Exception as exc:  # noqa: BLE001 - recording goes on
+                log.exception("live callback failed on %s", key)
+                self.rejects.reject("live_callback_error", repr(exc), key)
         if key.startswith(PLAY_KEY_START):
             self.plays_ignored += 1  # lunaa play's replays are watched, never recorded
             return
@@ -484,8 +507,7 @@ class Recorder:
             except InvalidKey as err:
                 self.rejects.reject(DecodeReason.BAD_KEY.value, str(err), key)
             return
-        self._queue.put(_Raw(key, sample.payload.to_bytes(), sample.attachment, mono_ns,
-                             wall_ms, False))
+        self._queue.put(_Raw(key, payload, sample.attachment, mono_ns, wall_ms, False))
 
     def _on_resend(self, sample: zenoh.Sample) -> None:
         mono_ns, wall_ms = time.monotonic_ns(), time.time() * 1000.0

@@ -31,7 +31,10 @@ from services.common.messages import (
     Advice,
     CameraFrame,
     Control,
+    DecodeError,
     Message,
+    as_record,
+    decode_sample,
     encode_camera,
 )
 from services.common.outbox import stamp
@@ -199,17 +202,26 @@ class Bridge:
         start = getattr(self._recorder, "start", None)
         if callable(start):
             start()
-        # Both on Zenoh's receiving thread (direct), so a state's camera frame, which robot_sim
-        # sends before the state, reaches the pages before the advice request for that state
-        # (two ordinary subscribers run on two Python threads, in either order).
-        # Its bytes go to the pages as they came, not encoded again.
-        self._camera_sub = bus.subscribe(self.z, topic_wildcard(Topic.CAMERA), self._on_camera,
-                                         self.rejects, direct=True, with_payload=True)
-        # Advice requests also go to tablets straight from Zenoh: waiting for their commit (an
-        # fsync) would be on every advice -> next options round trip. The tablet view drops the
-        # committed copy; the advice itself is still acknowledged only after its commit.
-        self._request_sub = bus.subscribe(self.z, topic_wildcard(Topic.ADVICE_REQUEST),
-                                          self._on_request, self.rejects, direct=True)
+        # Camera frames and advice requests go to the pages as they come, before their commit:
+        # waiting for it (an fsync) would be on every advice -> next options round trip. The
+        # tablet view drops the committed copy of a request; the advice itself is still
+        # acknowledged only after its commit. A frame's bytes go to the pages as they came, not
+        # encoded again. Both come on one thread, in the order they came, so a state's camera
+        # frame, which robot_sim sends before the state, reaches the pages before the advice
+        # request for that state (two ordinary subscribers run on two Python threads, in either
+        # order): the recorder's own subscriber's (Recorder.on_live: no second subscription,
+        # and no Python on Zenoh's receiving thread, which held up everything the server
+        # receives while it waited for the GIL), else two on Zenoh's receiving thread.
+        on_live = getattr(self._recorder, "on_live", None)
+        if callable(on_live):
+            on_live(frozenset((Topic.CAMERA.value, Topic.ADVICE_REQUEST.value)),
+                    self._on_live_sample)
+        else:
+            self._camera_sub = bus.subscribe(self.z, topic_wildcard(Topic.CAMERA),
+                                             self._on_camera, self.rejects, direct=True,
+                                             with_payload=True)
+            self._request_sub = bus.subscribe(self.z, topic_wildcard(Topic.ADVICE_REQUEST),
+                                              self._on_request, self.rejects, direct=True)
         self._db_worker.submit(self._redeliver_unheard_advice)
 
     def close(self) -> None:
@@ -426,6 +438,20 @@ class Bridge:
         for session_id, item in items:
             self._dispatch(session_id, item)
 
+    def _on_live_sample(self, key: str, payload: bytes) -> None:
+        """A camera frame or an advice request as it came (the recorder's callback thread)."""
+        if self._loop is None:
+            return
+        try:
+            sk, msg = decode_sample(key, payload)
+        except DecodeError as err:
+            self.rejects.reject_error(err, key)
+            return
+        if sk.topic == Topic.CAMERA:
+            self._on_camera(sk, msg, payload)
+        else:
+            self._on_request(sk, msg)
+
     def _on_camera(self, key: SessionKey, msg: Message, raw: bytes | None = None) -> None:
         if self._loop is None or not isinstance(msg, CameraFrame):
             return
@@ -448,7 +474,7 @@ class Bridge:
     def _on_request(self, key: SessionKey, msg: Message) -> None:
         if self._loop is None or not self._targets(key.session_id):
             return
-        payload = msg.model_dump(mode="json", by_alias=True)
+        payload = as_record(msg)  # model_dump(mode="json", by_alias=True)
         self._to_loop(key.session_id, Live(Topic.ADVICE_REQUEST.value, payload))
 
     # --- the end of a session -----------------------------------------------------------------
