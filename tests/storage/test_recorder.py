@@ -708,6 +708,9 @@ def test_bus_messages_gather_until_a_write_ahead_or_a_flush(
             assert rec.stats["batches"] == 0 and rec.stats["pending"] == len(sent)
             advice = Advice(session_id=sid, request_id="r1", action=0, response_time_ms=600.0)
             seq = rec.write_ahead(advice, producer, 1).result(WAIT)  # not after 60 s
+            # the future is set before the writer counts its batch (not flush: it would commit
+            # the next message at once)
+            wait_until(lambda: rec.stats["batches"] == 1, WAIT, "the batch counted")
             assert rec.stats["batches"] == 1 and rec.stats["committed"] == len(sent) + 1
             assert seq == len(sent) + 1
             with factory() as db:
