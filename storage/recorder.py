@@ -262,10 +262,11 @@ class Recorder:
     Use as a context manager or call :meth:`close`. ``max_batch`` bounds one transaction,
     ``max_queue`` the events waiting for the writer.
 
-    Zenoh callbacks decode and validate each sample (bad ones are counted in a
-    :class:`~services.common.bus.RejectCounter`, never stored) and queue it with its receipt times;
-    one writer thread takes everything queued, appends it per session in one transaction (group
-    commit: one fsync for the whole batch) and only then calls the ``on_committed`` callbacks.
+    Zenoh callbacks queue each sample's bytes with its receipt times; one writer thread takes
+    everything queued, decodes and validates it (bad samples are counted in a
+    :class:`~services.common.bus.RejectCounter`, never stored), appends it per session in one
+    transaction (group commit: one fsync for the whole batch) and only then calls the
+    ``on_committed`` callbacks.
     Messages heard on the bus wait up to ``gather_s`` (:data:`GATHER_S`) for more before their
     commit; a message written ahead (:meth:`write_ahead`) is committed at once, with whatever
     waits already, and so is everything queued before a :meth:`flush`. An

@@ -304,12 +304,9 @@ class RejectCounter:
 Handler = Callable[[SessionKey, Message], None]
 
 
-def subscribe(session: zenoh.Session, key_expr: str, handler: Callable[..., None],
-              rejects: RejectCounter, *, direct: bool = False,
-              with_payload: bool = False) -> zenoh.Subscriber[None]:
-    """Subscribe to ``key_expr``; ``handler(session_key, message)`` gets only valid messages
-    (``handler(session_key, message, payload)`` with ``with_payload``: the sample's bytes as
-    they came, to forward without encoding them again).
+def subscribe(session: zenoh.Session, key_expr: str, handler: Handler,
+              rejects: RejectCounter, *, direct: bool = False) -> zenoh.Subscriber[None]:
+    """Subscribe to ``key_expr``; ``handler(session_key, message)`` gets only valid messages.
 
     Undecodable payloads are counted in ``rejects``; an exception in the handler is logged and
     counted as ``handler_error`` instead of killing Zenoh's callback thread.
@@ -324,16 +321,12 @@ def subscribe(session: zenoh.Session, key_expr: str, handler: Callable[..., None
     def on_sample(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         try:
-            payload = sample.payload.to_bytes() if with_payload else sample.payload
-            sk, msg = decode_sample(key, payload)
+            sk, msg = decode_sample(key, sample.payload)
         except DecodeError as err:
             rejects.reject_error(err, key)
             return
         try:
-            if with_payload:
-                handler(sk, msg, payload)
-            else:
-                handler(sk, msg)
+            handler(sk, msg)
         except Exception as exc:  # noqa: BLE001 - a service must survive a bad message
             rejects.log.exception("handler failed on %s", key)
             rejects.reject("handler_error", repr(exc), key)

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 import zenoh
 
 from services.common import bus
-from services.common.keys import SessionKey, Topic, is_play, topic_wildcard
+from services.common.keys import SessionKey, Topic, is_play
 from services.common.messages import (
     Advice,
     CameraFrame,
@@ -169,8 +169,6 @@ class Bridge:
         self._lock = threading.Lock()
         self._recorder = recorder
         self.record_camera = record_camera
-        self._camera_sub: zenoh.Subscriber[None] | None = None
-        self._request_sub: zenoh.Subscriber[None] | None = None
         self._in_flight: set[tuple[str, str]] = set()
         self.protocol_dir = protocol_dir
         self._last_episode: dict[str, int | None] = {}
@@ -206,30 +204,17 @@ class Bridge:
         # waiting for it (an fsync) would be on every advice -> next options round trip. The
         # tablet view drops the committed copy of a request; the advice itself is still
         # acknowledged only after its commit. A frame's bytes go to the pages as they came, not
-        # encoded again. Both come on one thread, in the order they came, so a state's camera
-        # frame, which robot_sim sends before the state, reaches the pages before the advice
-        # request for that state (two ordinary subscribers run on two Python threads, in either
-        # order): the recorder's own subscriber's (Recorder.on_live: no second subscription,
-        # and no Python on Zenoh's receiving thread, which held up everything the server
-        # receives while it waited for the GIL), else two on Zenoh's receiving thread.
-        on_live = getattr(self._recorder, "on_live", None)
-        if callable(on_live):
-            on_live(frozenset((Topic.CAMERA.value, Topic.ADVICE_REQUEST.value)),
-                    self._on_live_sample)
-        else:
-            self._camera_sub = bus.subscribe(self.z, topic_wildcard(Topic.CAMERA),
-                                             self._on_camera, self.rejects, direct=True,
-                                             with_payload=True)
-            self._request_sub = bus.subscribe(self.z, topic_wildcard(Topic.ADVICE_REQUEST),
-                                              self._on_request, self.rejects, direct=True)
+        # encoded again. Both come from the recorder's own subscriber (Recorder.on_live: no
+        # second subscription, and no Python on Zenoh's receiving thread, which held up
+        # everything the server receives while it waited for the GIL), on one thread in the
+        # order they came: so a state's camera frame, which robot_sim sends before the state,
+        # reaches the pages before the advice request for that state.
+        self._recorder.on_live(frozenset((Topic.CAMERA.value, Topic.ADVICE_REQUEST.value)),
+                               self._on_live_sample)
         self._db_worker.submit(self._redeliver_unheard_advice)
 
     def close(self) -> None:
         """Stop the camera stream, flush and close the recorder (committing what it holds)."""
-        for sub in (self._camera_sub, self._request_sub):
-            if sub is not None:
-                sub.undeclare()
-        self._camera_sub = self._request_sub = None
         if self.roster is not None:
             self.roster.close()
             self.roster = None

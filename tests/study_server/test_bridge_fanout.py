@@ -69,8 +69,9 @@ def test_a_commit_no_tablet_shows_does_not_wake_the_loop(bridge: Bridge) -> None
 
 def test_a_camera_payload_reaches_the_page_as_it_came(z: zenoh.Session, router: str,
                                                       bridge: Bridge) -> None:
-    sub = bus.subscribe(z, build_key("s-cam", Topic.CAMERA), bridge._on_camera, bridge.rejects,
-                        direct=True, with_payload=True)  # as the bridge subscribes
+    # as the recorder's subscriber hands live samples to the bridge (Recorder.on_live)
+    sub = z.declare_subscriber(build_key("s-cam", Topic.CAMERA), lambda sample: (
+        bridge._on_live_sample(str(sample.key_expr), sample.payload.to_bytes())))
     lst = bridge.listen("s-cam")
     # a header with a field this server does not know (the page ignores it) and an image
     head = (b'{"schema_version":1,"session_id":"s-cam","episode":2,"step":3,"width":2,'
