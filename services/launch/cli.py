@@ -180,8 +180,17 @@ def run_service(args: argparse.Namespace) -> int:
     logging.basicConfig(level=settings.log_level,
                         format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
     module = importlib.import_module(SERVICES[args.name])
-    module.main(settings, _stop_on_signals())
+    # built and about to take its first message: its start-up objects out of the collector
+    module.main(settings, _stop_on_signals(), on_ready=lambda _node: _freeze(args.name))
     return 0
+
+
+def _freeze(name: str) -> None:
+    from services.common.heap import freeze_startup_heap
+
+    logging.getLogger(f"services.{name}").info(
+        "%d start-up objects frozen (gc.freeze): full collections skip them",
+        freeze_startup_heap())
 
 
 def _open_router(listen: str, config: Path | None = None) -> Any:

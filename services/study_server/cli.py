@@ -97,6 +97,13 @@ def start_resend_s(default: float) -> float:
     return value
 
 
+def _freeze_startup_heap() -> None:
+    from services.common.heap import freeze_startup_heap
+
+    print(f"[serve] {freeze_startup_heap()} start-up objects frozen (gc.freeze): full "
+          "collections skip them", file=sys.stderr, flush=True)
+
+
 def run_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -120,7 +127,9 @@ def run_serve(args: argparse.Namespace) -> int:
         cert, key = (str(p) for p in https_files(args.secure))
     token, source, path = resolve_token(args.db)
     settings = build_settings(args, token)
-    app = create_app(settings)
+    # once the lifespan built the database, Zenoh, the recorder and the bridge: the start-up
+    # objects out of the cyclic collector (a full collection of them paused serve 261 ms)
+    app = create_app(settings, on_started=_freeze_startup_heap)
     print(f"[serve] dashboard: {dashboard_url(args.host, args.port, https=cert is not None)}",
           file=sys.stderr, flush=True)
     if not os.environ.get(TOKEN_HANDED_OVER_ENV):  # else the launcher said it

@@ -6,7 +6,7 @@ import asyncio
 import json
 import logging
 import re
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from typing import Any
 
@@ -130,8 +130,10 @@ def redact_uvicorn_logs() -> None:
             logger.addFilter(RedactToken())
 
 
-def create_app(settings: ServerSettings) -> FastAPI:
-    """The app; its lifespan opens the database (migrated), Zenoh and the recorder."""
+def create_app(settings: ServerSettings,
+               on_started: Callable[[], object] | None = None) -> FastAPI:
+    """The app; its lifespan opens the database (migrated), Zenoh and the recorder, then calls
+    ``on_started`` (``lunaa serve``: :func:`~services.common.heap.freeze_startup_heap`)."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -169,6 +171,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
                                       stations=lambda: sorted(roster.live_stations()))
             bridge.recorder.on_committed_timed(markers.on_committed)
         app.state.lsl_markers = markers
+        if on_started is not None:
+            on_started()
         try:
             yield
         finally:

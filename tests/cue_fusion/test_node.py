@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -341,6 +342,9 @@ def test_service_subprocess_answers_and_exits_on_sigterm(router: str, z: zenoh.S
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(20)
     assert rc == 0, log_path.read_text()
+    # built, before its first message: its start-up objects left the cyclic collector
+    assert re.search(r"cue_fusion INFO \d{4,} start-up objects frozen \(gc.freeze\)",
+                     log_path.read_text()), log_path.read_text()
     deadline = time.monotonic() + WAIT
     while token in bus.alive(z, liveliness_wildcard("cue_fusion"), 1.0):
         assert time.monotonic() < deadline, "token still alive after exit"

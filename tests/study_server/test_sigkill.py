@@ -79,6 +79,8 @@ def test_sigkill_mid_session_loses_nothing_acknowledged(router: str, tmp_path: P
     assert re.search(rf"dashboard: http://127\.0\.0\.1:{srv.port}/", text), text
     # a token from the environment is never printed (nor written beside the database)
     assert TOKEN not in text and "from $LUNAA_EXPERIMENTER_TOKEN" in text
+    # up (its lifespan ran): the start-up objects left the cyclic collector
+    assert re.search(r"\[serve\] \d{5,} start-up objects frozen \(gc\.freeze\)", text), text
     with contextlib.chdir(ROOT):  # the server's working directory
         assert not token_file(db).exists()
     acked: list[tuple[int, str, dict[str, Any]]] = []  # what the dashboard saw (committed)
