@@ -72,6 +72,9 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     dash.click("#participant-form button[type=submit]")
     dash.locator("#participants td:text-is('P-ex1a')").wait_for()
     dash.select_option("#session-protocol", "ex1a")
+    # the select cuts the title at its width: under it, the chosen protocol's in full
+    assert dash.inner_text("#protocol-title") == (
+        "Ex.1A: sort the blue and orange objects (no feedback)")
     dash.fill("#session-seed", "3")
     dash.click("#session-form button[type=submit]")
     dash.wait_for_selector("#live:not([hidden])")  # a new session is watched at once

@@ -159,6 +159,8 @@ function showProtocolInstructions() {
   const rules = p
     ? [p.feedback ? "feedback after each episode" : "no feedback",
        p.may_reject ? "the robot may reject advice" : "advice never rejected"].join(", ") : "";
+  // the select cuts most titles at its width: the chosen one in full under it
+  $("protocol-title").textContent = p ? p.title : "";
   $("protocol-rules").textContent = rules;
   $("session-variant").placeholder = p ? p.default_variant : "protocol default";
 }
