@@ -74,7 +74,8 @@ def test_ex1a_session_by_taps_dashboard_live_and_every_event_stored(
     dash.select_option("#session-protocol", "ex1a")
     # the select cuts the title at its width: under it, the chosen protocol's in full
     assert dash.inner_text("#protocol-title") == (
-        "Ex.1A: sort the blue and orange objects (no feedback)")
+        "Ex.1A: sort the blue and orange objects (no feedback)"
+    ) == dash.get_attribute("#session-protocol", "title")
     dash.fill("#session-seed", "3")
     dash.click("#session-form button[type=submit]")
     dash.wait_for_selector("#live:not([hidden])")  # a new session is watched at once

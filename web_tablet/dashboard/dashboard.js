@@ -161,6 +161,7 @@ function showProtocolInstructions() {
        p.may_reject ? "the robot may reject advice" : "advice never rejected"].join(", ") : "";
   // the select cuts most titles at its width: the chosen one in full under it
   $("protocol-title").textContent = p ? p.title : "";
+  $("session-protocol").title = p ? p.title : "";  // and as the select's tooltip
   $("protocol-rules").textContent = rules;
   $("session-variant").placeholder = p ? p.default_variant : "protocol default";
 }
