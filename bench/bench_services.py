@@ -61,6 +61,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from services.common import bus  # noqa: E402
+from services.common.heap import freeze_startup_heap  # noqa: E402
 from services.common.keys import Topic, liveliness_wildcard, topic_wildcard  # noqa: E402
 from services.common.messages import Advice, Control, encode  # noqa: E402
 from services.common.settings import ZenohSettings  # noqa: E402
@@ -656,6 +657,9 @@ def main(argv: list[str] | None = None) -> None:
               f"{log_dir}")
         stack = Stack(args.variant, log_dir, args.camera, args.profile_learner, args.no_express,
                       args.mode)
+    # the bench's own start-up objects out of its cyclic collector, as the services' are
+    # (services/common/heap.py): a full collection of them (41 ms seen) would be timed as theirs
+    freeze_startup_heap()
     try:
         think = 1.0 / args.pace_hz
         if not args.skip_latency:
