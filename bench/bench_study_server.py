@@ -28,6 +28,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -71,13 +72,63 @@ def spawn(name: str, argv: list[str], log_dir: Path, env: dict[str, str]) -> sub
     return subprocess.Popen(argv, stdout=out, stderr=out, cwd=ROOT, env=env)
 
 
-#: Every round's (perf_counter at its next options, ms): the steady state's figure leaves out
-#: the first WARMUP_S (all sessions start at once, their tablets join over a second or two).
-ROUNDS: list[tuple[float, float]] = []
+#: Every round's (perf_counter at its next options, ms, its index in its session from 1): the
+#: steady state's figure leaves out the first WARMUP_S (all sessions start at once, their
+#: tablets join over a second or two).
+ROUNDS: list[tuple[float, float, int]] = []
+#: Every ack's (perf_counter, ms, index of its round in its session from 1).
+ACKS: list[tuple[float, float, int]] = []
 WARMUP_S = 5.0
 #: A tablet still waiting this long after the run's end gives up (its session stalled): the
 #: run ends and says so, instead of waiting for ever.
 STALL_S = 30.0
+
+
+def print_splits(run0: float, cpu0: dict[str, float], own0: float,
+                 cpu_at_warmup: dict[str, float], cpu: dict[str, float], own: float,
+                 elapsed: float) -> None:
+    """Extra lines (after the figures above, which stay as they were): next options by the
+    round's index in its session and by the time since the tablets' start, and the CPUs busy
+    per process in the first WARMUP_S against the rest of the run."""
+    def index(i: int) -> str:
+        return str(i) if i <= 3 else "4-5" if i <= 5 else "6+"
+
+    def since(t: float) -> str:
+        s = t - run0
+        return "0-1" if s < 1 else "1-2" if s < 2 else "2-3" if s < 3 else "3-5" if s < 5 \
+            else "5+"
+
+    by_index: dict[str, list[float]] = {}
+    by_time: dict[str, list[float]] = {}
+    acks: dict[str, list[float]] = {}
+    for t, ms, i in ROUNDS:
+        by_index.setdefault(index(i), []).append(ms)
+        by_time.setdefault(since(t), []).append(ms)
+    for _t, ms, i in ACKS:
+        acks.setdefault(index(i), []).append(ms)
+
+    def line(groups: dict[str, list[float]], order: list[str]) -> str:
+        out = []
+        for g in order:
+            xs = sorted(groups.get(g, []))
+            if xs:
+                out.append(f"{g}: n={len(xs)} p50 {xs[len(xs) // 2]:.0f} p99 "
+                           f"{xs[min(len(xs) - 1, int(round(0.99 * (len(xs) - 1))))]:.0f}")
+        return "  ".join(out)
+
+    print("next options by round index    " + line(by_index, ["1", "2", "3", "4-5", "6+"])
+          + " (ms)")
+    print("next options by s since start  " + line(by_time, ["0-1", "1-2", "2-3", "3-5", "5+"])
+          + " (ms)")
+    print("ack by round index             " + line(acks, ["1", "2", "3", "4-5", "6+"]) + " (ms)")
+    if cpu_at_warmup:
+        first = {n: cpu_at_warmup[n] - (own0 if n == "bench" else cpu0[n])
+                 for n in cpu_at_warmup}
+        total = {**cpu, "bench": own}
+        rest = max(1e-9, elapsed - WARMUP_S)
+        print(f"CPUs busy, first {WARMUP_S:g} s / after  " + "  ".join(
+            f"{n} {first[n] / WARMUP_S:.2f} / {(total[n] - first[n]) / rest:.2f}"
+            for n in sorted(first, key=lambda n: -first[n])))
 
 
 async def tablet(url: str, origin: str, join_code: str, think_s: float, until: float,
@@ -97,6 +148,7 @@ async def _tablet(url: str, origin: str, join_code: str, think_s: float, until: 
                   delay_s: float = 0.0) -> None:
     rng = random.Random(join_code)
     sent_at: float | None = None
+    n_rounds = 0
     await asyncio.sleep(delay_s)  # tablets join over a second or two, as in a lab
     async with connect(f"{url}/ws/tablet/{join_code}?device=bench-{join_code}",
                        origin=origin, open_timeout=60) as ws:  # type: ignore[arg-type]
@@ -105,10 +157,12 @@ async def _tablet(url: str, origin: str, join_code: str, think_s: float, until: 
             now = time.perf_counter()
             if f["type"] == "ack" and sent_at is not None:
                 ack_ms.append((now - sent_at) * 1e3)
+                ACKS.append((now, ack_ms[-1], n_rounds + 1))
             elif f["type"] == "advice_request":
                 if sent_at is not None:
                     rtt_ms.append((now - sent_at) * 1e3)
-                    ROUNDS.append((now, rtt_ms[-1]))
+                    n_rounds += 1
+                    ROUNDS.append((now, rtt_ms[-1], n_rounds))
                     sent_at = None
                 if time.monotonic() > until:
                     return
@@ -201,6 +255,11 @@ def main() -> int:
         t0 = time.monotonic()
         stalled: list[str] = []
         run0 = time.perf_counter()
+        cpu_at_warmup: dict[str, float] = {}
+        snap = threading.Timer(WARMUP_S, lambda: cpu_at_warmup.update(
+            {**{n: cpu_seconds(p.pid) for n, p in procs.items()},
+             "bench": cpu_seconds(os.getpid())}))
+        snap.start()
         ack_ms, rtt_ms, errors = asyncio.run(run_tablets(url, codes, args.think_s,
                                                          args.seconds, stalled))
         elapsed = time.monotonic() - t0 - (STALL_S if stalled else 0.0)
@@ -211,7 +270,7 @@ def main() -> int:
         print(f"advice -> next options         {percentiles(rtt_ms)}")
         print(f"advice per second              {len(rtt_ms) / elapsed:7.1f}")
         print(f"  the same after the first {WARMUP_S:g} s  "
-              f"{percentiles([ms for t, ms in ROUNDS if t >= run0 + WARMUP_S])}")
+              f"{percentiles([ms for t, ms, _ in ROUNDS if t >= run0 + WARMUP_S])}")
         print(f"events committed               {n_events} ({n_events / elapsed:.0f}/s)")
         n = max(1, len(rtt_ms))
         print("CPU per advice round           " + "  ".join(
@@ -224,6 +283,7 @@ def main() -> int:
         print(f"load average (1 min)           {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
         print(f"error frames                   {len(errors)}"
               + (f" (first: {errors[0]})" if errors else ""))
+        print_splits(run0, cpu0, own0, cpu_at_warmup, cpu, own, elapsed)
         if stalled:
             print(f"stalled tablets                {len(stalled)}: no next options within "
                   f"{STALL_S:g} s of the end (join codes {', '.join(stalled[:5])}; their "
