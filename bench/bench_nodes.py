@@ -54,6 +54,9 @@ class Wire:
     def send(self, message: Message, batch: bool = False) -> None:
         self.out.append((build_key(message.session_id, message.topic), encode(message)))
 
+    def prepare(self, session_id: str, topics: tuple[str, ...], *, batch: bool = False) -> None:
+        pass  # nothing to declare
+
     def forget(self, session_id: str) -> None:
         pass
 

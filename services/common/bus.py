@@ -228,6 +228,8 @@ class Publishers:
         self._pubs: dict[tuple[str, bool], zenoh.Publisher] = {}
         self._of_session: dict[str, list[tuple[str, bool]]] = {}
         self._lock = threading.Lock()
+        self.declared = 0
+        """Publishers declared so far (each a fresh key's cost)."""
 
     def send(self, message: Message, *, batch: bool = False,
              attachment: bytes | None = None) -> None:
@@ -236,19 +238,37 @@ class Publishers:
         the batch, and within one priority Zenoh keeps the order). ``attachment``: Zenoh's
         attachment of the sample (the outbox's producer stamp)."""
         key = message_key(message)
-        cache = (key, batch)
-        pub = self._pubs.get(cache)
+        pub = self._pubs.get((key, batch))
         if pub is None:
-            with self._lock:
-                pub = self._pubs.get(cache)
-                if pub is None:
-                    pub = self._pubs[cache] = declare_publisher(
-                        self.session, key, express=False if batch else None)
-                    self._of_session.setdefault(message.session_id, []).append(cache)
+            pub = self._declare(message.session_id, key, batch)
         if attachment is None:
             pub.put(encode(message))
         else:
             pub.put(encode(message), attachment=attachment)
+
+    def _declare(self, session_id: str, key: str, batch: bool) -> zenoh.Publisher:
+        cache = (key, batch)
+        with self._lock:
+            pub = self._pubs.get(cache)
+            if pub is None:
+                pub = self._pubs[cache] = declare_publisher(
+                    self.session, key, express=False if batch else None)
+                self._of_session.setdefault(session_id, []).append(cache)
+                self.declared += 1
+            return pub
+
+    def prepare(self, session_id: str, topics: Iterable[str], *, batch: bool = False) -> None:
+        """Declare now the publishers :meth:`send` will use for the session's ``topics``
+        (``batch`` as it will send them), instead of at its first message of each: a service
+        calls it at a session's start, after what the start sends, so that the session's first
+        round, which for many sessions started at once comes all at the same time, does not
+        pay for the declares. Declaring a fresh key costs a Zenoh client more the more keys it
+        used before (bench/bench_zenoh_keys.py): 0.1-0.4 ms of CPU each, and the GIL taken
+        again after it. :meth:`forget` undeclares them with the others."""
+        for topic in topics:
+            key = build_key(session_id, topic)
+            if (key, batch) not in self._pubs:
+                self._declare(session_id, key, batch)
 
     def forget(self, session_id: str) -> None:
         """Undeclare the publishers of a finished session."""

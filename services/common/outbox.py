@@ -152,6 +152,11 @@ class Outbox:
                 self._last.setdefault(sid, {})[message.topic] = (message, seq)
         self.pubs.send(message, batch=batch, attachment=stamp(self.producer, seq))
 
+    def prepare(self, session_id: str, topics: tuple[str, ...], *, batch: bool = False) -> None:
+        """Declare the session's publishers of ``topics`` now, at its start
+        (:meth:`~services.common.bus.Publishers.prepare`)."""
+        self.pubs.prepare(session_id, topics, batch=batch)
+
     def send_again(self, session_id: str, topics: tuple[str, ...]) -> int:
         """Put the last message of each of ``topics`` (of :attr:`last_topics`) sent in the
         session again on its own key, as it was: the same payload and stamp, so a recorder that

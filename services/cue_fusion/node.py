@@ -148,15 +148,20 @@ class CueFusionNode:
         self.sessions.move_to_end(sid)
         return cs
 
+    def _ours(self, sid: str) -> bool:
+        """A session this node serves (:attr:`owners`)."""
+        return not self.owners.is_foreign(sid) and (self.owners.me is None
+                                                    or sid in self.owners.mine)
+
     def handle(self, key: SessionKey, msg: Message, now: float) -> list[Certainty]:
         sid = key.session_id
         if isinstance(msg, Control):
             self.lifecycle.control(sid, msg, now)
             return []
-        if self.owners.is_foreign(sid):
-            return []  # another station's session
-        if self.owners.me is not None and sid not in self.owners.mine:
-            return []  # no control gave it to this station: not ours (silently)
+        if not self._ours(sid):
+            # another station's session, or (with a station) one no control gave to this
+            # station: not ours (silently)
+            return []
         cs = self._session(sid, now)
         out = cs.handle(msg, now)
         if not isinstance(msg, FaceAUs):
@@ -170,6 +175,10 @@ class CueFusionNode:
         return the session's next deadline (face frames still awaited), if any."""
         for out in self.handle(key, msg, now_ms()):
             self._send(out, batch=more)
+        if isinstance(msg, Control) and msg.command == "start" and self._ours(key.session_id):
+            # its first certainty's publisher, declared now (bus.Publishers.prepare): not by
+            # every session's first advice at once when many sessions started together
+            self.pubs.prepare(key.session_id, (Topic.CERTAINTY.value,))
         cs = self.sessions.get(key.session_id)
         return cs.next_deadline_ms() if cs is not None and cs.waiting else None
 

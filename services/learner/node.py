@@ -83,6 +83,11 @@ PUBLISHES = (Topic.ADVICE_REQUEST, Topic.ACTION, Topic.TRUST, Topic.HOLD)
 ANSWERS = (topic_wildcard(Topic.TABLES),)
 
 
+#: The topics of a session's publishers declared at its start (the ones its first round sends;
+#: ``episode`` and ``trust`` come at an episode's end, spread out).
+_PREPARED = (Topic.ADVICE_REQUEST.value, Topic.ACTION.value)
+
+
 def session_rules(protocol: Any, settings: Settings) -> tuple[SessionRules, bool, str]:
     """The learner's share of a protocol: advice phase, timeouts, rejection, default variant."""
     timeout = settings.learner.advice_timeout_ms or protocol.advice.timeout_ms
@@ -304,6 +309,11 @@ class LearnerNode(HoldingNode):
         try:
             for out in self.handle(key, msg, now_ms()):
                 self.pubs.send(out, batch=more)
+            if isinstance(msg, Control) and msg.command == "start" and sid in self.sessions:
+                # after what the start sent: what its first round sends, declared now
+                # (bus.Publishers.prepare): when many sessions start at once, their first
+                # rounds come at once too, and each declare held them up
+                self.pubs.prepare(sid, _PREPARED)
         finally:
             self._check_hold_if_full(sid)
             deadline = self._track(sid)

@@ -208,6 +208,10 @@ class RobotSimNode(HoldingNode):
         input is queued (``more``)."""
         self._publish(key.session_id, self.handle(key, msg, now_ms()), more)
         rs = self.sessions.get(key.session_id)
+        if rs is not None and isinstance(msg, Control) and msg.command == "start":
+            # after what the start sends: its first round's transition, declared now
+            # (bus.Publishers.prepare), not by every session's first round at once
+            self.pubs.prepare(key.session_id, (Topic.TRANSITION.value,), batch=True)
         return rs.next_due_ms() if rs is not None else None
 
     def _publish(self, sid: str, out: list[Message], more: bool = False) -> None:

@@ -288,6 +288,9 @@ class Bridge:
 
     def _put(self, message: Message, seq: int) -> None:
         self.pubs.send(message, attachment=stamp(self.producer, seq))
+        if isinstance(message, Control) and message.command == "start":
+            # the advice's publisher now, not at every session's first advice at once
+            self.pubs.prepare(message.session_id, (Topic.ADVICE.value,))
         if isinstance(message, Control) and message.command == "stop":
             self.pubs.forget(message.session_id)
             self._forget_last_episode(message.session_id)

@@ -120,6 +120,25 @@ def test_publishers_cache_sends_with_declared_publishers(peers):
     assert pubs._pubs == {}
 
 
+def test_prepare_declares_a_sessions_publishers_once_before_its_first_send(peers):
+    a, b = peers
+    inbox = Inbox()
+    bus.subscribe(b, f"lunaa/v1/{S}/**", inbox, bus.RejectCounter("test"))
+    pubs = bus.Publishers(a)
+    pubs.prepare(S, ("transition", "action"), batch=True)
+    pubs.prepare(S, ("transition",), batch=True)  # declared already: nothing more
+    assert pubs.declared == 2
+    assert set(pubs._pubs) == {(build_key(S, "transition"), True), (build_key(S, "action"), True)}
+    t = m.Transition(session_id=S, episode=0, step=1, state_id=1, action=1, reward=10.0,
+                     next_state_id=0, done=True)
+    assert wait_until(lambda: (pubs.send(t, batch=True), len(inbox.items) >= 1)[1])
+    assert inbox.items[0][1] == t and pubs.declared == 2  # sent on the prepared publisher
+    pubs.send(t)  # express: another publisher, declared at its first send as before
+    assert pubs.declared == 3
+    pubs.forget(S)
+    assert pubs._pubs == {}
+
+
 def test_publish_refuses_a_message_on_another_key(peers):
     a, _ = peers
     advice = m.Advice(session_id=S, request_id="r1", action=3, response_time_ms=1.0)

@@ -26,7 +26,7 @@ import zenoh
 
 from services.common import bus
 from services.common.keys import Topic, new_session_id, session_wildcard
-from services.common.messages import AdviceRequest, Control, State
+from services.common.messages import Advice, AdviceRequest, Control, State
 from services.common.settings import RobotSimSettings, Settings, ZenohSettings
 
 from .conftest import Lab, wait_until
@@ -122,3 +122,47 @@ def test_a_start_sent_again_gets_a_lost_first_state_to_the_learner(lab: Lab, end
             wait_until(lambda: sid not in learner.sessions and sid not in robot.sessions, 10,
                        what="the session stopped")
     tap.undeclare()
+
+
+def test_a_start_declares_what_the_first_round_sends(lab: Lab, endpoint: str,
+                                                     router: zenoh.Session) -> None:
+    """At a session's start each service declares the publishers of what the session's first
+    round sends (learner: advice_request, action; robot_sim: transition; cue_fusion:
+    certainty), so that a first round declares no key (200 sessions started at once have
+    their first rounds at once, and each fresh key cost every service there); a stop
+    undeclares them with the others."""
+    from services.cue_fusion import node as cue_node
+    from services.learner import node as learner_node
+    from services.robot_sim import node as robot_node
+
+    z = lab.client()
+    sid = new_session_id("prep")
+    rec = lab.recorder(z, sid)
+    with running(robot_node.main, endpoint) as robot, \
+            running(learner_node.main, endpoint) as learner, \
+            running(cue_node.main, endpoint) as cue:
+        nodes = {"learner": learner, "robot_sim": robot, "cue_fusion": cue}
+        lab.wait_alive(z, *nodes)
+
+        def keys(node: Any) -> set[str]:
+            """The session's topics this node has a publisher of."""
+            with node.pubs.pubs._lock:
+                return {k.rsplit("/", 1)[1] for k, _ in node.pubs.pubs._pubs
+                        if k.startswith(f"lunaa/v1/{sid}/")}
+
+        lab.control(z, sid, "start", protocol="ex1a", variant="lunaa-bcr", seed=1)
+        [request] = rec.wait(lambda r: r.of(Topic.ADVICE_REQUEST), 10, "its advice request")
+        wait_until(lambda: "certainty" in keys(cue), 10, what="cue_fusion's start handled")
+        declared = {name: keys(n) for name, n in nodes.items()}
+        assert declared == {"learner": {"advice_request", "action"},
+                            "robot_sim": {"camera", "state", "transition"},
+                            "cue_fusion": {"certainty"}}
+        bus.send(z, Advice(session_id=sid, request_id=request.request_id,
+                           action=request.options[0], response_time_ms=900.0))
+        rec.wait(lambda r: len(r.of(Topic.ADVICE_REQUEST)) >= 2, 10, "the next request")
+        assert [c.request_id for c in rec.of(Topic.CERTAINTY)] == [request.request_id]
+        assert len(rec.of(Topic.ACTION)) == 1 and len(rec.of(Topic.TRANSITION)) == 1
+        assert {name: keys(n) for name, n in nodes.items()} == declared  # none declared now
+        lab.control(z, sid, "stop")
+        wait_until(lambda: not any(keys(n) for n in nodes.values()), 10,
+                   what="the session's publishers undeclared")
