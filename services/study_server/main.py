@@ -171,6 +171,7 @@ def create_app(settings: ServerSettings,
                                       stations=lambda: sorted(roster.live_stations()))
             bridge.recorder.on_committed_timed(markers.on_committed)
         app.state.lsl_markers = markers
+        tablet.warm_tablet_rules(settings.protocol_dir)  # before the first tablet joins
         if on_started is not None:
             on_started()
         try:

@@ -58,7 +58,7 @@ if TYPE_CHECKING:
 
     from sqlalchemy.orm import Session, sessionmaker
 
-    from services.protocols import SortObject
+    from services.protocols import Protocol, SortObject
     from services.study_server.config import ServerSettings
 
 log = logging.getLogger("services.study_server")
@@ -111,11 +111,39 @@ def shows(obj: SortObject) -> str:
     return f"the {obj.colour} object"
 
 
+#: (protocol name, lab directory) -> the protocol object the rules were made of, and the rules:
+#: the same for every session of a protocol, made again only when its file changed.
+_RULES: dict[tuple[str, str | None], tuple[object, dict[str, Any]]] = {}
+
+
 def tablet_rules(name: str, protocol_dir: FilePath | None) -> dict[str, Any]:
     """The protocol's share of the tablet's ``hello``: texts, box labels, the words of its
-    actions (``labels``), runs, time pressure."""
-    public = protocol_catalog.load(name, protocol_dir)
+    actions (``labels``), runs, time pressure. Made once per protocol (and version of its
+    file): at 200 tablets joining at once each made them again (0.6 ms of the server's CPU
+    and GIL each, and the first one imported the task's env: 0.3 s)."""
     proto = load_protocol_cached(name, protocol_dir)
+    key = (name, None if protocol_dir is None else str(protocol_dir))
+    made = _RULES.get(key)
+    if made is None or made[0] is not proto:
+        made = _RULES[key] = (proto, _tablet_rules(name, proto, protocol_dir))
+    return dict(made[1])
+
+
+def warm_tablet_rules(protocol_dir: FilePath | None) -> None:
+    """Make every protocol's tablet rules before the server is up, so that the first tablet to
+    join does not import the task's env (gymnasium, numpy) while the others wait for the GIL.
+    A protocol that does not load is left to the join that names it (which says so)."""
+    from services.protocols import list_protocols
+
+    for name in list_protocols(protocol_dir):
+        try:
+            tablet_rules(name, protocol_dir)
+        except Exception:  # noqa: BLE001 - a broken file: its sessions' joins log it
+            log.debug("tablet rules of protocol %r not made", name, exc_info=True)
+
+
+def _tablet_rules(name: str, proto: Protocol, protocol_dir: FilePath | None) -> dict[str, Any]:
+    public = protocol_catalog.load(name, protocol_dir)
     plan = proto.plan()
     runs = []
     for r, run in enumerate(proto.runs):
