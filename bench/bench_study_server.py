@@ -262,6 +262,8 @@ def main() -> int:
         snap.start()
         ack_ms, rtt_ms, errors = asyncio.run(run_tablets(url, codes, args.think_s,
                                                          args.seconds, stalled))
+        snap.cancel()  # a run shorter than WARMUP_S has no split
+        snap.join()
         elapsed = time.monotonic() - t0 - (STALL_S if stalled else 0.0)
         cpu = {n: cpu_seconds(p.pid) - cpu0[n] for n, p in procs.items()}
         own = cpu_seconds(os.getpid()) - own0

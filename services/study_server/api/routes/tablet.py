@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import re
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING, Annotated, Any
 
 from fastapi import (
@@ -17,7 +19,6 @@ from fastapi import (
     WebSocketDisconnect,
     status,
 )
-from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, RedirectResponse
 
 from services.common.messages import Advice, AdviceTimingFields, now_ms
@@ -70,6 +71,19 @@ VIEW_TOPICS = ("control", "state", "advice_request", "advice", "action")
 TABLET_TOPICS = (*VIEW_TOPICS, "episode")
 #: The timing fields of an advice frame, as copied into the Advice.
 _TIMING = set(AdviceTimingFields.model_fields)
+#: The thread the tablet sockets' database lookups run on (the session of a join code, the log
+#: its view is made of), one at a time. On AnyIO's pool (up to 40 threads), 200 tablets
+#: joining at once ran ~10-15 of them together, each taking the GIL from the recorder's writer
+#: between its SQLite calls: the first rounds' commits (their acks, their advice's put) waited
+#: behind the joins (bench_study_server, 200 tablets: the first round's ack p99 157-422 ms on
+#: AnyIO's pool, 28-119 ms on this one thread).
+_LOOKUPS = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tablet-lookup")
+
+
+async def _lookup(fn: Callable[..., Any], *args: Any) -> Any:
+    """``fn(*args)`` on the lookup thread (:data:`_LOOKUPS`), awaited."""
+    return await asyncio.get_running_loop().run_in_executor(_LOOKUPS,
+                                                            functools.partial(fn, *args))
 
 
 def _live_session(db: Session, join_code: str) -> StudySession | None:
@@ -229,7 +243,7 @@ async def tablet_socket(ws: WebSocket, join_code: str) -> None:
     if limiter.retry_after(addr) is not None:
         await refuse(ws, "too many failed join codes")
         return
-    sid = await run_in_threadpool(_session_id, factory, join_code)
+    sid = await _lookup(_session_id, factory, join_code)
     if sid is None:
         limiter.fail(addr)
         await refuse(ws, "unknown or ended join code")
@@ -262,7 +276,7 @@ async def _free_seat_if_ended(seats: TabletSeats, factory: sessionmaker[Session]
     """Forget the tablet seat of a session that has ended (no device can join it again), so
     a server running many sessions does not keep one per session (docs/PERFORMANCE.md)."""
     try:
-        ended = await run_in_threadpool(_session_id, factory, join_code) is None
+        ended = await _lookup(_session_id, factory, join_code) is None
     except Exception:  # noqa: BLE001 - the database is away: the seat stays, as before
         log.warning("could not read session %s at its tablet's disconnect", sid, exc_info=True)
         return
@@ -278,7 +292,7 @@ def _session_id(factory: sessionmaker[Session], join_code: str) -> str | None:
 
 async def _serve(ws: WebSocket, lst: Listener, factory: sessionmaker[Session], join_code: str,
                  settings: ServerSettings, bridge: Bridge) -> None:
-    opened = await run_in_threadpool(_open, factory, join_code, settings)
+    opened = await _lookup(_open, factory, join_code, settings)
     if opened is None:
         await refuse(ws, "unknown join code")
         return
