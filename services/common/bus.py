@@ -6,7 +6,7 @@ import json
 import logging
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -230,6 +230,8 @@ class Publishers:
         self._lock = threading.Lock()
         self.declared = 0
         """Publishers declared so far (each a fresh key's cost)."""
+        self._later: deque[tuple[str, str, bool]] = deque()
+        """(session, key, batch) to declare at :meth:`declare_prepared` (:meth:`prepare_later`)."""
 
     def send(self, message: Message, *, batch: bool = False,
              attachment: bytes | None = None) -> None:
@@ -270,9 +272,39 @@ class Publishers:
             if (key, batch) not in self._pubs:
                 self._declare(session_id, key, batch)
 
-    def forget(self, session_id: str) -> None:
-        """Undeclare the publishers of a finished session."""
+    def prepare_later(self, session_id: str, topics: Iterable[str], *,
+                      batch: bool = False) -> None:
+        """:meth:`prepare`, but declared by the next :meth:`declare_prepared`: a service's
+        worker calls it once the input queued is handled (and its deadline thread at every
+        wake), so that 200 starts queued at once are all handled first and their declares
+        come after, not one between each start and the next."""
         with self._lock:
+            self._later.extend((session_id, build_key(session_id, t), batch) for t in topics)
+
+    def declare_prepared(self) -> int:
+        """Declare what :meth:`prepare_later` queued (not a forgotten session's, not a key
+        declared meanwhile); return how many were declared."""
+        n = 0
+        while self._later:
+            with self._lock:  # taken and declared under the lock: no forget() in between
+                if not self._later:
+                    break
+                sid, key, batch = self._later.popleft()
+                if (key, batch) in self._pubs:
+                    continue
+                self._pubs[key, batch] = declare_publisher(
+                    self.session, key, express=False if batch else None)
+                self._of_session.setdefault(sid, []).append((key, batch))
+                self.declared += 1
+                n += 1
+        return n
+
+    def forget(self, session_id: str) -> None:
+        """Undeclare the publishers of a finished session (and forget what was prepared of it
+        and not declared yet)."""
+        with self._lock:
+            if any(sid == session_id for sid, _, _ in self._later):
+                self._later = deque(x for x in self._later if x[0] != session_id)
             for cache in self._of_session.pop(session_id, ()):
                 self._pubs.pop(cache).undeclare()
 

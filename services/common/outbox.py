@@ -153,9 +153,16 @@ class Outbox:
         self.pubs.send(message, batch=batch, attachment=stamp(self.producer, seq))
 
     def prepare(self, session_id: str, topics: tuple[str, ...], *, batch: bool = False) -> None:
-        """Declare the session's publishers of ``topics`` now, at its start
-        (:meth:`~services.common.bus.Publishers.prepare`)."""
-        self.pubs.prepare(session_id, topics, batch=batch)
+        """Have the session's publishers of ``topics`` declared at the next :meth:`when_idle`
+        (a service calls it at a session's start; bus.Publishers.prepare_later)."""
+        self.pubs.prepare_later(session_id, topics, batch=batch)
+
+    def when_idle(self) -> None:
+        """What a service's worker does once the input queued is handled, and its deadline
+        thread at every wake (the Worker's ``drain``): take the acks queued
+        (:meth:`drain_acks`), then declare the publishers prepared (:meth:`prepare`)."""
+        self.drain_acks()
+        self.pubs.declare_prepared()
 
     def send_again(self, session_id: str, topics: tuple[str, ...]) -> int:
         """Put the last message of each of ``topics`` (of :attr:`last_topics`) sent in the

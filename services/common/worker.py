@@ -141,8 +141,9 @@ class Worker:
         batched, since nothing says whether more is queued), and :meth:`serve` only waits for
         the end.
         ``drain``: called, without the node's lock, once the input queued is handled and at every
-        wake of the deadline thread: the service's outbox takes its queued acks
-        (:meth:`~services.common.outbox.Outbox.drain_acks`), with no thread woken for each."""
+        wake of the deadline thread: the service's outbox takes its queued acks, with no thread
+        woken for each, and declares the publishers prepared
+        (:meth:`~services.common.outbox.Outbox.when_idle`)."""
         self.node = node
         self.name = name
         self.topics = frozenset(str(t) for t in topics)

@@ -176,8 +176,9 @@ class CueFusionNode:
         for out in self.handle(key, msg, now_ms()):
             self._send(out, batch=more)
         if isinstance(msg, Control) and msg.command == "start" and self._ours(key.session_id):
-            # its first certainty's publisher, declared now (bus.Publishers.prepare): not by
-            # every session's first advice at once when many sessions started together
+            # its first certainty's publisher, declared once the input queued is handled
+            # (Outbox.prepare): not by every session's first advice at once when many sessions
+            # started together
             self.pubs.prepare(key.session_id, (Topic.CERTAINTY.value,))
         cs = self.sessions.get(key.session_id)
         return cs.next_deadline_ms() if cs is not None and cs.waiting else None
@@ -277,7 +278,7 @@ def main(settings: Settings, stop: threading.Event | None = None,
         worker = Worker(z, node, _INPUT_TOPICS,
                         key_expr=ADVICE_TOPICS_WILDCARD, side_topics=_SIDE_TOPICS, name=SERVICE,
                         allowed_origin=zenoh.Locality.REMOTE, inline=True,
-                        drain=node.pubs.drain_acks)
+                        drain=node.pubs.when_idle)
         node.pubs.listen()  # the recorder's acks, before the recorder is watched for
         node.recorder = RecorderWatch(z, node.on_recorder)
         _tokens = bus.declare_tokens(z, SERVICE, settings.instance, settings.station)

@@ -310,9 +310,9 @@ class LearnerNode(HoldingNode):
             for out in self.handle(key, msg, now_ms()):
                 self.pubs.send(out, batch=more)
             if isinstance(msg, Control) and msg.command == "start" and sid in self.sessions:
-                # after what the start sent: what its first round sends, declared now
-                # (bus.Publishers.prepare): when many sessions start at once, their first
-                # rounds come at once too, and each declare held them up
+                # what its first round sends, declared once the input queued is handled
+                # (Outbox.prepare): when many sessions start at once, their first rounds come
+                # at once too, and each declare held them up
                 self.pubs.prepare(sid, _PREPARED)
         finally:
             self._check_hold_if_full(sid)
@@ -352,7 +352,7 @@ def main(settings: Settings, stop: threading.Event | None = None,
         # REMOTE: the learner's own actions and requests do not come back to it
         worker = Worker(z, node, _INPUT_TOPICS, key_expr=_CHANNEL_KEY_EXPR,
                         name=SERVICE,
-                        allowed_origin=zenoh.Locality.REMOTE, drain=node.pubs.drain_acks)
+                        allowed_origin=zenoh.Locality.REMOTE, drain=node.pubs.when_idle)
         _subs = [
             bus.declare_queryable(z, key, node._on_query, node.rejects) for key in ANSWERS
         ]

@@ -209,8 +209,8 @@ class RobotSimNode(HoldingNode):
         self._publish(key.session_id, self.handle(key, msg, now_ms()), more)
         rs = self.sessions.get(key.session_id)
         if rs is not None and isinstance(msg, Control) and msg.command == "start":
-            # after what the start sends: its first round's transition, declared now
-            # (bus.Publishers.prepare), not by every session's first round at once
+            # its first round's transition, declared once the input queued is handled
+            # (Outbox.prepare), not by every session's first round at once
             self.pubs.prepare(key.session_id, (Topic.TRANSITION.value,), batch=True)
         return rs.next_due_ms() if rs is not None else None
 
@@ -252,7 +252,7 @@ def main(settings: Settings, stop: threading.Event | None = None,
         node = RobotSimNode(z, settings)
         # REMOTE: robot_sim's own states and transitions do not come back to it
         worker = Worker(z, node, _INPUT_TOPICS, side_topics=_SIDE_TOPICS, name=SERVICE,
-                        allowed_origin=zenoh.Locality.REMOTE, drain=node.pubs.drain_acks)
+                        allowed_origin=zenoh.Locality.REMOTE, drain=node.pubs.when_idle)
         node.pubs.listen()  # the recorder's acks, before the recorder is watched for
         node.recorder = RecorderWatch(z, node.on_recorder)
         from services.protocols import warm_protocols  # the protocol files, validated

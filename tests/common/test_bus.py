@@ -139,6 +139,23 @@ def test_prepare_declares_a_sessions_publishers_once_before_its_first_send(peers
     assert pubs._pubs == {}
 
 
+def test_prepare_later_declares_at_declare_prepared_and_not_for_a_forgotten_session(peers):
+    a, _ = peers
+    pubs = bus.Publishers(a)
+    pubs.prepare_later(S, ("action",))
+    pubs.prepare_later("s-gone", ("action", "transition"), batch=True)
+    assert pubs.declared == 0 and pubs._pubs == {}  # nothing yet
+    pubs.forget("s-gone")  # stopped before its declares: none made for it
+    pubs.prepare(S, ("action",))  # declared meanwhile (e.g. by a send): not twice
+    assert pubs.declare_prepared() == 0 and pubs.declared == 1
+    pubs.prepare_later(S, ("transition",), batch=True)
+    assert pubs.declare_prepared() == 1 and pubs.declare_prepared() == 0
+    assert set(pubs._pubs) == {(build_key(S, "action"), False),
+                               (build_key(S, "transition"), True)}
+    pubs.forget(S)
+    assert pubs._pubs == {} and pubs._of_session == {}
+
+
 def test_publish_refuses_a_message_on_another_key(peers):
     a, _ = peers
     advice = m.Advice(session_id=S, request_id="r1", action=3, response_time_ms=1.0)

@@ -126,11 +126,11 @@ def test_a_start_sent_again_gets_a_lost_first_state_to_the_learner(lab: Lab, end
 
 def test_a_start_declares_what_the_first_round_sends(lab: Lab, endpoint: str,
                                                      router: zenoh.Session) -> None:
-    """At a session's start each service declares the publishers of what the session's first
-    round sends (learner: advice_request, action; robot_sim: transition; cue_fusion:
-    certainty), so that a first round declares no key (200 sessions started at once have
-    their first rounds at once, and each fresh key cost every service there); a stop
-    undeclares them with the others."""
+    """After a session's start each service declares the publishers of what the session's
+    first round sends (learner: advice_request, action; robot_sim: transition; cue_fusion:
+    certainty) once its worker is idle, so that a first round declares no key (200 sessions
+    started at once have their first rounds at once, and each fresh key cost every service
+    there); a stop undeclares them with the others."""
     from services.cue_fusion import node as cue_node
     from services.learner import node as learner_node
     from services.robot_sim import node as robot_node
@@ -152,11 +152,11 @@ def test_a_start_declares_what_the_first_round_sends(lab: Lab, endpoint: str,
 
         lab.control(z, sid, "start", protocol="ex1a", variant="lunaa-bcr", seed=1)
         [request] = rec.wait(lambda r: r.of(Topic.ADVICE_REQUEST), 10, "its advice request")
-        wait_until(lambda: "certainty" in keys(cue), 10, what="cue_fusion's start handled")
-        declared = {name: keys(n) for name, n in nodes.items()}
-        assert declared == {"learner": {"advice_request", "action"},
-                            "robot_sim": {"camera", "state", "transition"},
-                            "cue_fusion": {"certainty"}}
+        declared = {"learner": {"advice_request", "action"},
+                    "robot_sim": {"camera", "state", "transition"}, "cue_fusion": {"certainty"}}
+        # declared once each worker has handled the input queued (Outbox.when_idle)
+        wait_until(lambda: {name: keys(n) for name, n in nodes.items()} == declared, 10,
+                   what="the first round's publishers declared")
         bus.send(z, Advice(session_id=sid, request_id=request.request_id,
                            action=request.options[0], response_time_ms=900.0))
         rec.wait(lambda r: len(r.of(Topic.ADVICE_REQUEST)) >= 2, 10, "the next request")
