@@ -260,7 +260,10 @@ class Recorder:
     """Subscribe ``lunaa/v1/*/*`` on ``zenoh_session`` and write through ``factory``.
 
     Use as a context manager or call :meth:`close`. ``max_batch`` bounds one transaction,
-    ``max_queue`` the events waiting for the writer.
+    ``max_queue`` the events waiting for the writer. ``remote_only``: samples put on
+    ``zenoh_session`` itself are not heard (``allowed_origin=REMOTE``): the study server's, whose
+    own puts are its written-ahead messages, stored before they are put (a bus copy heard back
+    cost a callback-thread wake, a queue slot and a skip by stamp per advice).
 
     Zenoh callbacks queue each sample's bytes with its receipt times; one writer thread takes
     everything queued, decodes and validates it (bad samples are counted in a
@@ -316,7 +319,7 @@ class Recorder:
     def __init__(self, zenoh_session: zenoh.Session, factory: sessionmaker[Session], *,
                  key_expr: str = ALL_SESSIONS_WILDCARD, store_camera: bool = False,
                  max_batch: int = 5000, max_queue: int = 100_000,
-                 gather_s: float = GATHER_S,
+                 gather_s: float = GATHER_S, remote_only: bool = False,
                  rejects: bus.RejectCounter | None = None) -> None:
         self.factory = factory
         bind = factory.kw.get("bind")
@@ -370,9 +373,13 @@ class Recorder:
         self._writer = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self._writer.start()
         self._z = zenoh_session
-        self._sub = zenoh_session.declare_subscriber(key_expr, self._on_sample)
+        # remote_only: what this Zenoh session puts itself (the study server's written-ahead
+        # advice and controls, stored already) is not delivered back to these callbacks
+        origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+        self._sub = zenoh_session.declare_subscriber(key_expr, self._on_sample,
+                                                     allowed_origin=origin)
         self._resub = zenoh_session.declare_subscriber(resend_key_expr(key_expr),
-                                                      self._on_resend)
+                                                      self._on_resend, allowed_origin=origin)
         # Announced once it subscribes: the learner and robot_sim pause the sessions started
         # under a recorder while none is alive (services/common/recorder_watch.py).
         self._token = bus.declare_token(zenoh_session, RECORDER, f"rec-{uuid.uuid4().hex[:12]}")

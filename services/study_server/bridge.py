@@ -194,7 +194,9 @@ class Bridge:
         if self._recorder is None:
             from storage.recorder import Recorder
 
-            self._recorder = Recorder(self.z, self.session_factory,
+            # remote_only: the server's own puts are written ahead (stored already), and
+            # nothing else puts on its Zenoh session
+            self._recorder = Recorder(self.z, self.session_factory, remote_only=True,
                                       store_camera=self.record_camera)
         self._recorder.on_committed(self._on_committed)
         start = getattr(self._recorder, "start", None)

@@ -727,3 +727,40 @@ def test_bus_messages_gather_until_a_write_ahead_or_a_flush(
         assert rec.stats["pending"] == 0 and rec.stats["batches"] == 3
     with factory() as db:
         assert len(repo.list_events(db, session_id=sid)) == len(sent) + 3
+
+
+def test_remote_only_does_not_hear_its_own_sessions_puts(
+        router: str, factory: sessionmaker[Session], pub_z: zenoh.Session,
+        make_session: Make) -> None:
+    """``remote_only`` (the study server's recorder, whose own puts are written ahead): a put on
+    the recorder's own Zenoh session, stamped or not, never reaches its callbacks nor its queue;
+    the same put from another session is recorded. Without it, its own put is recorded too."""
+    from services.common.outbox import stamp
+
+    sid = make_session().id
+    key = build_key(sid, "state")
+    own = State(session_id=sid, episode=0, step=1, state_id=1, actions=[0, 1])
+    other = State(session_id=sid, episode=0, step=2, state_id=2, actions=[0, 1])
+
+    def received(remote_only: bool, own_seq: int) -> tuple[int, int]:
+        with client(router) as zs:
+            rec = Recorder(zs, factory, remote_only=remote_only)
+            heard: list[str] = []
+            try:
+                rec.on_live(frozenset({"state"}), lambda k, _p: heard.append(k))
+                bus.wait_matched(pub_z, key)
+                zs.put(key, encode(own), attachment=stamp("robot_sim.a.00000003", own_seq))
+                zs.put(key, encode(own))
+                pub_z.put(key, encode(other))  # after the own puts, from another session
+                wait_until(lambda: rec.received >= 1 and rec.flush(WAIT), WAIT, "the state")
+                time.sleep(0.2)  # an own copy delivered late would show now
+                assert rec.flush(WAIT)
+                return rec.received, len(heard)
+            finally:
+                rec.close()
+
+    assert received(True, 1) == (1, 1)
+    assert received(False, 2) == (3, 3)
+    with factory() as db:
+        steps = [e.payload["step"] for e in repo.list_events(db, session_id=sid)]
+    assert steps == [2, 1, 1, 2]
