@@ -89,8 +89,10 @@ ACK_MAX_SEQS = 10_000
 #: own beside the advice's (3.4 fdatasyncs per round, each a WAL write of the tables' and
 #: indexes' pages); they are acknowledged and shown to pages from their commit, so this is
 #: what their ack and a page's ``action`` / ``episode`` frame may wait more, never an advice's
-#: ack nor the next options (advice requests go to tablets live).
-GATHER_S = 0.02
+#: ack nor the next options (advice requests go to tablets live). 20 ms until 2026-12-25: at
+#: 50 tablets (an advice every ~20 ms) a fifth of the rounds still had a commit of their own
+#: for their bus messages; at 50 ms the next advice's commit takes nearly all of them.
+GATHER_S = 0.05
 #: Key end of acknowledgements, which the recorder does not record (skipped before decoding).
 _ACK_KEY_END = "/" + Topic.ACK.value
 
