@@ -136,7 +136,7 @@ class _Inbox:
     An *urgent* put (a message written ahead, whose producer waits for the commit; the writer's
     stop) or :meth:`kick` (:meth:`Recorder.flush`) ends the writer's gathering at once."""
 
-    def __init__(self, maxsize: int) -> None:
+    def __init__(self, maxsize: int, idle_wait: float | None = None) -> None:
         self._items: deque[_Item | _Raw | None] = deque()
         self.count = 0
         """Items put so far (not the writer's stop)."""
@@ -146,6 +146,14 @@ class _Inbox:
         self._since = 0.0
         """``time.monotonic()`` when the inbox last went from empty to not empty."""
         self._gathering = False
+        self._idle_wait = idle_wait
+        """With it (the writer gathers anyway): a put that is not urgent wakes no one, and the
+        writer waiting on an empty inbox looks again every ``idle_wait`` seconds (its gathering
+        time: what came meanwhile waits no longer than it would have). At study load the first
+        bus message after each commit woke the writer only for it to wait again."""
+        self._waiting = False
+        self.idle_wakes = 0
+        """Times the writer's wait on an empty inbox ended (woken or timed out)."""
 
     def put(self, item: _Item | _Raw | None, *, urgent: bool = False) -> None:
         with self._cond:
@@ -154,13 +162,15 @@ class _Inbox:
             self._items.append(item)
             if item is not None:
                 self.count += 1
-            if len(self._items) == 1:
+            first = len(self._items) == 1
+            if first:
                 self._since = time.monotonic()
-                self._cond.notify_all()  # the writer waits on an empty inbox
             if urgent:
                 self._urgent = True
-                if self._gathering:
-                    self._cond.notify_all()  # or gathers: it takes this one now
+            if self._waiting and (urgent or (first and self._idle_wait is None)):
+                self._cond.notify_all()  # the writer waits on an empty inbox
+            elif urgent and self._gathering:
+                self._cond.notify_all()  # or gathers: it takes this one now
 
     def kick(self) -> None:
         """End a gathering now (what is queued is committed without waiting for more)."""
@@ -174,7 +184,12 @@ class _Inbox:
         urgent put or :meth:`kick`, or ``n`` are queued."""
         with self._cond:
             while not self._items:
-                self._cond.wait()
+                self._waiting = True
+                try:
+                    self._cond.wait(self._idle_wait)
+                finally:
+                    self._waiting = False
+                    self.idle_wakes += 1
             if gather_s > 0 and not self._urgent:
                 deadline = self._since + gather_s
                 self._gathering = True
@@ -338,7 +353,7 @@ class Recorder:
         self.rejects = rejects or bus.RejectCounter("recorder", logger=log)
         self.plays_ignored = 0
         """Messages of plays' sessions (``play-...``) skipped: not recorded, not rejects."""
-        self._queue = _Inbox(max_queue)
+        self._queue = _Inbox(max_queue, gather_s if gather_s > 0 else None)
         self._callbacks: list[CommittedCallback] = []
         self._timed_callbacks: list[TimedCallback] = []
         self._live_topics: frozenset[str] = frozenset()

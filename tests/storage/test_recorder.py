@@ -764,3 +764,46 @@ def test_remote_only_does_not_hear_its_own_sessions_puts(
     with factory() as db:
         steps = [e.payload["step"] for e in repo.list_events(db, session_id=sid)]
     assert steps == [2, 1, 1, 2]
+
+
+def test_a_gathering_writer_is_not_woken_by_each_first_bus_message() -> None:
+    """The writer's inbox with an idle wait (the recorder's, which gathers): a bus message put
+    into an empty inbox wakes no one (at study load each round's first one woke the writer only
+    for it to wait again); the writer finds it within the idle wait, and an urgent put (an
+    advice written ahead) wakes it at once, with what came before it, in order."""
+    from storage.recorder import _Inbox, _Raw
+
+    def raw(i: int) -> _Raw:
+        return _Raw(f"k{i}", b"", None, i, float(i), False)
+
+    inbox = _Inbox(100, idle_wait=60.0)
+    taken: list[list[Any]] = []
+    writer = threading.Thread(target=lambda: taken.append(inbox.take(100, gather_s=60.0)))
+    writer.start()
+    wait_until(lambda: inbox._waiting, WAIT, "the writer waiting")
+    inbox.put(raw(1))
+    time.sleep(0.3)
+    assert inbox.idle_wakes == 0 and not taken  # not woken
+    inbox.put(raw(2), urgent=True)
+    writer.join(WAIT)
+    assert inbox.idle_wakes == 1 and [r.key for r in taken[0]] == ["k1", "k2"]
+
+    quiet = _Inbox(100, idle_wait=0.2)  # nothing urgent comes: found at its next look
+    got: list[list[Any]] = []
+    t = threading.Thread(target=lambda: got.append(quiet.take(100, gather_s=0.2)))
+    t.start()
+    wait_until(lambda: quiet._waiting, WAIT, "the writer waiting")
+    began = time.monotonic()
+    quiet.put(raw(3))
+    t.join(WAIT)
+    assert [r.key for r in got[0]] == ["k3"]
+    assert 0.15 < time.monotonic() - began < 0.2 + 2.0  # its gathering, not a look more
+
+    eager = _Inbox(100)  # no idle wait (no gathering): every first put wakes the writer
+    done: list[list[Any]] = []
+    t = threading.Thread(target=lambda: done.append(eager.take(100)))
+    t.start()
+    wait_until(lambda: eager._waiting, WAIT, "the writer waiting")
+    eager.put(raw(4))
+    t.join(WAIT)
+    assert eager.idle_wakes == 1 and [r.key for r in done[0]] == ["k4"]
