@@ -27,6 +27,7 @@ from services.common.keys import (
     ALL_SESSIONS_WILDCARD,
     PLAY_KEY_START,
     InvalidKey,
+    SessionKey,
     Topic,
     parse_key,
     parse_resend_key,
@@ -41,6 +42,7 @@ from services.common.messages import (
     Message,
     as_record,
     decode,
+    decode_sample,
     now_ms,
 )
 from services.common.outbox import parse_stamp
@@ -67,8 +69,11 @@ class TimedEvent(NamedTuple):
 
 #: ``callback(session_id, [TimedEvent, ...])``, called after the commit.
 TimedCallback = Callable[[str, list[TimedEvent]], None]
-#: ``callback(key, payload)``: a sample of a live topic as it came (:meth:`Recorder.on_live`).
-LiveCallback = Callable[[str, bytes], None]
+#: A live sample as the recorder decoded it: its key and message, or why it was refused.
+LiveDecoded = tuple[SessionKey, Message] | DecodeError
+#: ``callback(key, payload, decoded)``: a sample of a live topic as it came, and decoded
+#: (:meth:`Recorder.on_live`).
+LiveCallback = Callable[[str, bytes, LiveDecoded], None]
 UNKNOWN_SESSION = "unknown_session"
 #: An event of a stopped or finished session (other than its ``stop``): refused, counted.
 SESSION_ENDED = "session_ended"
@@ -415,8 +420,10 @@ class Recorder:
         return callback
 
     def on_live(self, topics: frozenset[str], callback: LiveCallback) -> None:
-        """Have ``callback(key, payload)`` called with every sample of ``topics`` (a play's
-        too, which is not recorded) as it comes, before it is queued for its commit: on
+        """Have ``callback(key, payload, decoded)`` called with every sample of ``topics`` (a
+        play's too, which is not recorded) as it comes, before it is queued for its commit,
+        ``decoded`` its ``(SessionKey, Message)`` or the :class:`DecodeError` that refuses it
+        (decoded once, here: the writer records that message without decoding it again): on
         Zenoh's callback thread of the recorder's subscriber, in the order the samples came
         (so what one publisher sent stays in order, with nothing of the Zenoh receiving
         thread's time taken by Python), without subscribing again (the study server's
@@ -513,12 +520,24 @@ class Recorder:
         mono_ns, wall_ms = time.monotonic_ns(), time.time() * 1000.0
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
+        item: _Item | None = None
         if self._on_live is not None and key[key.rfind("/") + 1:] in self._live_topics:
             try:
-                self._on_live(key, payload)
+                decoded: LiveDecoded
+                try:
+                    decoded = decode_sample(key, payload)
+                except DecodeError as err:
+                    decoded = err  # the writer refuses it (and counts it) as any other
+                self._on_live(key, payload, decoded)
+                if not isinstance(decoded, DecodeError) and not key.startswith(PLAY_KEY_START):
+                    item = self._item_of(*decoded, sample.attachment, parse_stamp(
+                        sample.attachment), mono_ns, wall_ms, False, key)
             except Exception as exc:  # noqa: BLE001 - recording goes on
                 log.exception("live callback failed on %s", key)
                 self.rejects.reject("live_callback_error", repr(exc), key)
+            if item is not None:
+                self._queue.put(item)
+                return
         if key.startswith(PLAY_KEY_START):
             self.plays_ignored += 1  # lunaa play's replays are watched, never recorded
             return
@@ -563,27 +582,34 @@ class Recorder:
                         self.own_copies += 1
                     return None
             msg = decode(sk.topic, raw.payload, session_id=sk.session_id)
-            # The validated message is stored, not the raw JSON: unknown fields are dropped
-            # and defaults filled in, so what the log holds is what the services read.
-            payload = as_record(msg)
+            return self._item_of(sk, msg, raw.attachment, stamp, raw.mono_ns, raw.wall_ms,
+                                 raw.resent, key)
         except DecodeError as err:
             self.rejects.reject_error(err, key)
             return None
         except Exception as exc:  # noqa: BLE001 - never let a bad sample stop the writer
             self.rejects.reject("invalid", repr(exc), key)
             return None
+
+    def _item_of(self, sk: SessionKey, msg: Message, attachment: Any,
+                 stamp: tuple[str, int] | None, mono_ns: int, wall_ms: float, resent: bool,
+                 key: str) -> _Item | None:
+        """The record item of a decoded message (None: an ack, which is not recorded)."""
         if sk.topic == Topic.ACK:
             return None  # acknowledgements (ours, another recorder's) are not part of the record
+        # The validated message is stored, not the raw JSON: unknown fields are dropped and
+        # defaults filled in, so what the log holds is what the services read.
+        payload = as_record(msg)
         image = None
         if isinstance(msg, CameraFrame):  # the header is the payload; the image a BLOB, if kept
             payload["data_len"] = len(msg.image)
             image = msg.image if self.store_camera else None
-        if stamp is None and raw.attachment is not None:
+        if stamp is None and attachment is not None:
             self.rejects.reject("bad_stamp", "attachment is not '<producer> <seq>': stored "
                                 "without it", key)
         producer, pseq = stamp if stamp is not None else (None, None)
-        return _Item(sk.session_id, sk.topic.value, payload, raw.mono_ns, raw.wall_ms,
-                     producer, pseq, raw.resent, image)
+        return _Item(sk.session_id, sk.topic.value, payload, mono_ns, wall_ms, producer, pseq,
+                     resent, image)
 
     # --- writing -------------------------------------------------------------------------------
     def _run(self) -> None:

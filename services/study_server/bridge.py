@@ -428,15 +428,22 @@ class Bridge:
         for session_id, item in items:
             self._dispatch(session_id, item)
 
-    def _on_live_sample(self, key: str, payload: bytes) -> None:
-        """A camera frame or an advice request as it came (the recorder's callback thread)."""
+    def _on_live_sample(self, key: str, payload: bytes,
+                        decoded: tuple[SessionKey, Message] | DecodeError | None = None,
+                        ) -> None:
+        """A camera frame or an advice request as it came (the recorder's callback thread),
+        as the recorder decoded it (its ``on_live``; decoded here if not given)."""
         if self._loop is None:
             return
-        try:
-            sk, msg = decode_sample(key, payload)
-        except DecodeError as err:
-            self.rejects.reject_error(err, key)
+        if decoded is None:
+            try:
+                decoded = decode_sample(key, payload)
+            except DecodeError as err:
+                decoded = err
+        if isinstance(decoded, DecodeError):
+            self.rejects.reject_error(decoded, key)
             return
+        sk, msg = decoded
         if sk.topic == Topic.CAMERA:
             self._on_camera(sk, msg, payload)
         else:

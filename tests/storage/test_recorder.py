@@ -747,7 +747,7 @@ def test_remote_only_does_not_hear_its_own_sessions_puts(
             rec = Recorder(zs, factory, remote_only=remote_only)
             heard: list[str] = []
             try:
-                rec.on_live(frozenset({"state"}), lambda k, _p: heard.append(k))
+                rec.on_live(frozenset({"state"}), lambda k, _p, _d: heard.append(k))
                 bus.wait_matched(pub_z, key)
                 zs.put(key, encode(own), attachment=stamp("robot_sim.a.00000003", own_seq))
                 zs.put(key, encode(own))
@@ -807,3 +807,39 @@ def test_a_gathering_writer_is_not_woken_by_each_first_bus_message() -> None:
     eager.put(raw(4))
     t.join(WAIT)
     assert eager.idle_wakes == 1 and [r.key for r in done[0]] == ["k4"]
+
+
+def test_live_samples_are_decoded_once_for_the_live_callback_and_the_record(
+        rec: Recorder, pub_z: zenoh.Session, make_session: Make,
+        factory: sessionmaker[Session]) -> None:
+    """``on_live``'s callback gets each live sample with the message the recorder decoded (or
+    the error that refuses it); that message is what the record stores (the writer does not
+    decode it again), stamp and camera metadata included; a refused one is counted once."""
+    from services.common.messages import DecodeError
+    from services.common.outbox import stamp
+
+    sid = make_session().id
+    heard: list[tuple[str, Any]] = []
+    rec.on_live(frozenset({"camera", "advice_request"}),
+                lambda k, _p, d: heard.append((k, d)))
+    request = AdviceRequest(session_id=sid, request_id="r9", state_id=4, options=[0, 2])
+    frame = CameraFrame(session_id=sid, episode=0, step=4, width=2, height=2,
+                        image=b"\xff\xd8" + b"j" * 40 + b"\xff\xd9")
+    rkey, ckey = build_key(sid, "advice_request"), build_key(sid, "camera")
+    bus.wait_matched(pub_z, rkey)
+    pub_z.put(ckey, encode(frame), attachment=stamp("robot_sim.a.00000005", 1))
+    pub_z.put(rkey, b"{not json", attachment=stamp("learner.a.00000005", 1))
+    pub_z.put(rkey, encode(request), attachment=stamp("learner.a.00000005", 2))
+    wait_until(lambda: len(heard) == 3 and rec.flush(WAIT), WAIT, "the live samples")
+    assert [k for k, _ in heard] == [ckey, rkey, rkey]
+    (_, (csk, cmsg)), (_, err), (_, (rsk, rmsg)) = heard
+    assert isinstance(err, DecodeError)
+    assert (csk.session_id, csk.topic.value, rsk.topic.value) == (sid, "camera", "advice_request")
+    assert cmsg == frame and rmsg == request
+    assert sum(rec.rejects.counts.values()) == 1  # the bad one, once
+    with factory() as db:
+        rows = repo.list_events(db, session_id=sid)
+        assert [(r.topic, r.producer, r.producer_seq) for r in rows] == [
+            ("camera", "robot_sim.a.00000005", 1), ("advice_request", "learner.a.00000005", 2)]
+        assert rows[1].payload == request.model_dump(mode="json", by_alias=True)
+        assert rows[0].payload["data_len"] == len(frame.image) and rows[0].image is None
