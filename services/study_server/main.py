@@ -28,7 +28,6 @@ from services.study_server.api.routes import (
     variants,
     visit,
 )
-from services.study_server.api.routes._ws import RAW_SEND
 from services.study_server.config import ServerSettings
 from services.study_server.guards import FailureLimiter, TabletSeats
 
@@ -110,20 +109,6 @@ class SecurityHeaders:
             await send(msg)
 
         await self.app(scope, receive, with_headers)
-
-
-class RawSend:
-    """ASGI middleware: a WebSocket's scope gets the ASGI server's own ``send`` as
-    ``scope[RAW_SEND]``, before any wrapper of Starlette's (api/routes/_ws.py ``FrameWriter``
-    sends several frames in one write through it)."""
-
-    def __init__(self, app: Any) -> None:
-        self.app = app
-
-    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
-        if scope["type"] == "websocket":
-            scope = {**scope, RAW_SEND: send}
-        await self.app(scope, receive, send)
 
 
 class RedactToken(logging.Filter):
@@ -221,5 +206,4 @@ def create_app(settings: ServerSettings,
         app.mount("/static", StaticFiles(directory=settings.web_dir), name="static")
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(SecurityHeaders)
-    app.add_middleware(RawSend)  # last: the outermost of these three
     return app
