@@ -25,6 +25,16 @@ from .participant import PHASE, Tablet, colour_prior, human, open_tablet, protoc
 pytestmark = [pytest.mark.browser, pytest.mark.integration, pytest.mark.slow]
 
 
+def _action_frame(frames: list[str], request_id: str) -> dict[str, Any] | None:
+    """The ``action`` frame the tablet received for ``request_id``, if any yet."""
+    for f in reversed(frames):
+        if '"action"' in f:
+            frame = json.loads(f)
+            if frame.get("type") == "action" and frame.get("request_id") == request_id:
+                return frame  # type: ignore[no-any-return]
+    return None
+
+
 def test_ex2_rejected_advice_is_shown_on_the_tablet(stack: Stack, browser: Any) -> None:
     session = stack.new_session("P-ex2", "ex2", seed=1)
     sid = session["id"]
@@ -40,9 +50,19 @@ def test_ex2_rejected_advice_is_shown_on_the_tablet(stack: Stack, browser: Any) 
         rid = tablet.wait_choosing()
         assert rid, "session ended before any rejection"
         tablet.tap(rid, human(tablet.state_name(rid), tablet.names(), visits))
-        tablet.wait_choosing()  # the decision on this advice arrives before the next request
-        if notice.is_visible():
+        # The decision on this advice: its `action` frame comes from the recorder's commit,
+        # which gathers up to 50 ms, so it may come after the next request (which goes to the
+        # tablet live); the page then shows its notice above that next question.
+        decided = _action_frame(frames, rid)
+        deadline = time.monotonic() + 30
+        while decided is None:
+            assert time.monotonic() < deadline, f"no action frame for {rid}"
+            tab.wait_for_timeout(20)  # Playwright hands over the socket's frames in its calls
+            decided = _action_frame(frames, rid)
+        if decided["rejected"] and decided.get("advised_action") != decided["action"]:
+            notice.wait_for(state="visible", timeout=5_000)
             break
+        tablet.wait_choosing()
     else:
         raise AssertionError(f"no rejection shown after {len(tablet.taps)} taps")
     text = notice.inner_text()
