@@ -231,6 +231,11 @@ class Bridge:
             raise RuntimeError("the bridge has not started")
         return self._recorder
 
+    def flush(self, timeout: float) -> bool:
+        """Commit what the recorder has heard so far (:meth:`Recorder.flush`): False if
+        ``timeout`` passed first."""
+        return self.recorder.flush(timeout)
+
     # --- out to Zenoh -----------------------------------------------------------------------
     def publish(self, message: Message) -> Future[None]:
         """Write a Control or Advice ahead and publish it: stamp it ``<producer> <seq>``, have

@@ -32,7 +32,7 @@ from services.study_server.errors import ApiError, ApiErrorCode, unprocessable
 from services.study_server.handover import resumed_at
 from services.study_server.stations import Roster, StationRefused
 from storage import repo
-from storage.models import ACTIVE_STATUSES, COMMANDS, StudySession
+from storage.models import ACTIVE_STATUSES, COMMANDS, FINAL_STATUSES, StudySession
 
 if TYPE_CHECKING:
     from sqlalchemy.orm import Session
@@ -46,9 +46,12 @@ Command = Literal["start", "pause", "resume", "stop"]
 
 
 class Publisher(Protocol):
-    """What a command needs of the bridge: write a message ahead and put it on the bus."""
+    """What a command needs of the bridge: write a message ahead and put it on the bus, and
+    commit what its recorder has heard so far."""
 
     def publish(self, message: Control) -> Future[None]: ...
+
+    def flush(self, timeout: float) -> bool: ...
 
 
 def get(db: Session, session_id: str) -> StudySession:
@@ -138,6 +141,10 @@ def command(db: Session, bridge: Publisher, roster: Roster, settings: ServerSett
                   station=station, learner=learner, replaces_learner=gone, handover=handover)
     assign = {"station": station, "learner": learner} if name == "start" else \
         {"learner": learner} if learner != s.learner else None
+    if after in FINAL_STATUSES:  # what the recorder heard before the stop is recorded first:
+        # a stopped session takes no more events, and the recorder gathers what it hears up to
+        # ``storage.recorder.GATHER_S`` before committing it
+        bridge.flush(settings.ack_timeout_s)
     try:
         s = repo.transition_status(db, session_id=s.id, expected=allowed, status=after,
                                    assign=assign)

@@ -265,6 +265,37 @@ def test_a_handover_is_the_step_no_action_answered() -> None:
     assert h.advice is None  # r0's advice is not r1's
 
 
+def test_a_stop_keeps_what_the_recorder_heard_before_it(server: ThreadServer,
+                                                        api: httpx.Client,
+                                                        peer: zenoh.Session) -> None:
+    """The recorder gathers what it hears before committing it, and a stopped session takes
+    no more events: so the stop commits what was heard before it first. Here the recorder
+    gathers for 2 s, so the states are heard, not yet committed, when the stop comes (without
+    the flush they were refused as ``session_ended``)."""
+    s = new_session(api, "P-stop-flush")
+    sid = s["id"]
+    recorder = server.app.state.bridge.recorder
+    gather, refused = recorder.gather_s, recorder.stats["rejected"].get("session_ended", 0)
+    recorder.gather_s = 2.0  # the start (written ahead) is committed at once; then it gathers
+    try:
+        assert api.post(f"/api/sessions/{sid}/start").status_code == 200
+        wait_until(lambda: recorder.stats["pending"] == 0, what="the start committed")
+        before = recorder.received
+        for step in range(5):
+            publish_when_recorded(peer, State(session_id=sid, episode=0, step=step, state_id=2,
+                                              actions=[0, 1]))
+        wait_until(lambda: recorder.received >= before + 5, what="5 states heard")
+        assert recorder.stats["pending"] > 0  # gathered, not committed yet
+        r = api.post(f"/api/sessions/{sid}/stop")
+        assert r.status_code == 200 and r.json()["status"] == "stopped"
+    finally:
+        recorder.gather_s = gather
+    steps = [e["payload"]["step"] for e in
+             api.get(f"/api/sessions/{sid}/events", params={"topic": "state"}).json()]
+    assert steps == [0, 1, 2, 3, 4]
+    assert recorder.stats["rejected"].get("session_ended", 0) == refused
+
+
 def test_events_and_exports(api: httpx.Client, peer: zenoh.Session) -> None:
     s = new_session(api, "P-export")
     sid = s["id"]
