@@ -26,12 +26,19 @@ bare Zenoh round trip, then measures:
 Each latency run (2, 3) also prints, per process, the CPU and the thread context switches
 (voluntary + involuntary, ``/proc/<pid>/task/*/status``) per advised decision, the three stages
 (advice put -> certainty made -> action made -> received, by the messages' own timestamps),
-and in client mode the same path split at the router's timestamps of the certainty and the
-action (a router stamps what it routes): ``hop:`` certainty made -> routed (cue_fusion's put),
-routed -> action made (the router's send and the learner), action made -> routed (the
-learner's put), routed -> received (the router's send and the bench); in peer-services mode
-the learner takes the certainty straight from cue_fusion, so "routed" there is only when the
-router took its copy for the bench. All clocks are this host's wall clock.
+and in client mode the action's path split at the router's timestamp (a router stamps what it
+routes): ``hop:`` action made -> routed (the learner's put), routed -> received (the router's
+send and the bench). All clocks are this host's wall clock.
+
+The bench subscribes only to what a tablet needs (``advice_request``, ``action``, ``episode``),
+not to ``certainty``: one more receiver of every certainty is one more process the router wakes
+in the middle of the path being timed (measured: +0.3-0.65 ms p50 on this 2-core host). So the
+certainty's times come from the recorder's rows after each run (``--full-stack``), or, in the
+services-only stack (no recorder), from the bench's own subscription with
+``--observe-certainty``, which also prints the certainty's hops: certainty made -> routed
+(cue_fusion's put), routed -> action made (the router's send and the learner); in peer-services
+mode the learner takes the certainty straight from cue_fusion, so "routed" there is only when
+the router took its copy for the bench. Without either, the stage lines are left out.
 
 ``--full-stack`` runs 1-3 on ``lunaa up`` instead, by default with 10 sessions at 1 advice/s
 (its router, the three services with robot_sim's camera on, and ``lunaa serve`` with its
@@ -47,6 +54,7 @@ import argparse
 import heapq
 import json
 import os
+import sqlite3
 import statistics
 import subprocess
 import sys
@@ -186,6 +194,11 @@ class Stack:
 
         return load_protocol(protocol, self.protocol_dir).n_episodes
 
+    def certainties_made(self, request_ids: list[str]) -> dict[str, float]:
+        """Request id -> its certainty's timestamp (epoch ms) where a recorder has it: none
+        here (no recorder in this stack)."""
+        return {}
+
     def cpu_pids(self) -> dict[str, int]:
         """The processes whose CPU time a latency run reports (the echo's is not the stack's)."""
         return {n: p.pid for n, p in self.procs.items() if n != "echo"}
@@ -291,6 +304,24 @@ class FullStack(Stack):
                 out[name] = int(child)
         return out
 
+    def certainties_made(self, request_ids: list[str]) -> dict[str, float]:
+        """The certainties' timestamps from the recorder's rows (read-only, after the run):
+        waits up to 5 s for the recorder to commit the last ones."""
+        wanted, made = set(request_ids), {}
+        deadline = time.monotonic() + 5
+        db = sqlite3.connect(f"file:{self.log_dir / 'bench.db'}?mode=ro", uri=True)
+        try:
+            while True:
+                made = {rid: float(ts) for rid, ts in db.execute(
+                    "SELECT json_extract(payload, '$.request_id'), "
+                    "json_extract(payload, '$.timestamp_ms') FROM events "
+                    "WHERE topic = 'certainty'") if rid in wanted}
+                if len(made) == len(wanted) or time.monotonic() > deadline:
+                    return made
+                time.sleep(0.1)
+        finally:
+            db.close()
+
     def stop_session(self, d: Driver, session_id: str) -> None:
         r = self.api.post(f"/api/sessions/{session_id}/stop")
         if r.status_code not in (200, 409):  # 409: it had finished already
@@ -351,15 +382,12 @@ class Driver:
     latencies: list[float] = field(default_factory=list)
     sent_wall: dict[str, float] = field(default_factory=dict)
     certainty_made: dict[str, float] = field(default_factory=dict)
-    stages: list[tuple[float, float, float]] = field(default_factory=list)
-    """Per advised decision (wall clock, ms): advice put -> certainty made (cue_fusion),
-    max(that, advice put) -> action made (learner), action made -> received (bench)."""
+    """Request id -> its certainty's timestamp (epoch ms): from the bench's own subscription
+    (``observe_certainty``) or filled in after the run from the recorder's rows."""
     certainty_routed: dict[str, float] = field(default_factory=dict)
-    hops: list[tuple[float, float, float, float]] = field(default_factory=list)
-    """Per advised decision, split at the router's timestamps of the samples (a router stamps
-    what it routes; none in peer mode): certainty made -> routed (cue_fusion's put, the router's
-    receipt), routed -> action made (the router's send, the learner), action made -> routed
-    (the learner's put), routed -> received (the router's send, the bench's receipt)."""
+    decided: list[tuple[str, float, float, float, float | None]] = field(default_factory=list)
+    """Per advised decision, wall clock (epoch ms): request id, advice put, action made (its
+    timestamp), action received, action routed (the router's timestamp, None in peer mode)."""
     actions: int = 0
     advised_over: list[str] = field(default_factory=list)
     finished: list[str] = field(default_factory=list)
@@ -371,9 +399,10 @@ class Driver:
     _pubs: dict[str, zenoh.Publisher] = field(default_factory=dict)
     _n: int = 0
 
-    stages_wanted: bool = True
-    """Subscribe to ``certainty`` to time the stages (latency runs); throughput runs do not, so
-    that the bench subscribes to what a tablet needs and costs the stack nothing more."""
+    observe_certainty: bool = False
+    """Subscribe to ``certainty`` to time the stages (``--observe-certainty``): a further
+    receiver of every certainty, which slows the path it times. Off, the bench subscribes to
+    what a tablet needs and costs the stack nothing more."""
 
     def __post_init__(self) -> None:
         self._subs = [
@@ -381,7 +410,7 @@ class Driver:
             self.z.declare_subscriber(topic_wildcard(Topic.ACTION), self._on_action),
             self.z.declare_subscriber(topic_wildcard(Topic.EPISODE), self._on_episode),
         ]
-        if self.stages_wanted:
+        if self.observe_certainty:
             self._subs.append(self.z.declare_subscriber(topic_wildcard(Topic.CERTAINTY),
                                                         self._on_certainty))
         self._thread = threading.Thread(target=self._timer, daemon=True)
@@ -450,16 +479,8 @@ class Driver:
         if t0 is not None:
             self.latencies.append((t - t0) * 1000.0)
             now_wall = time.time() * 1000.0
-            put = self.sent_wall.pop(rid, now_wall)
-            made = self.certainty_made.pop(rid, put)
-            self.stages.append((made - put, act["timestamp_ms"] - max(made, put),
-                                now_wall - act["timestamp_ms"]))
-            c_routed = self.certainty_routed.pop(rid, None)
-            a_routed = _routed_ms(sample)
-            if c_routed is not None and a_routed is not None:
-                a_made = act["timestamp_ms"]
-                self.hops.append((c_routed - made, a_made - max(c_routed, put),
-                                  a_routed - a_made, now_wall - a_routed))
+            self.decided.append((rid, self.sent_wall.pop(rid, now_wall), act["timestamp_ms"],
+                                 now_wall, _routed_ms(sample)))
 
     def _on_certainty(self, sample: zenoh.Sample) -> None:
         c = json.loads(sample.payload.to_bytes())
@@ -504,13 +525,14 @@ def thread_switches(pid: int) -> int:
 
 
 def latency_run(stack: Stack, protocol: str, samples: int, sessions: int, think_s: float,
-                timeout_s: float, tag: str) -> list[float]:
+                timeout_s: float, tag: str, observe_certainty: bool = False) -> list[float]:
     """Advice -> action latencies until ``samples`` were collected.
 
     ``sessions`` sessions advise at once; one whose advice phase is over is stopped and a new
     one started, so the load stays ``sessions`` advisors.
     """
-    d = Driver(stack.z, protocol, stack.variant, stack.n_episodes(protocol), think_s=think_s)
+    d = Driver(stack.z, protocol, stack.variant, stack.n_episodes(protocol), think_s=think_s,
+               observe_certainty=observe_certainty)
     pids = stack.cpu_pids()
     cpu0 = {n: cpu_seconds(pid) for n, pid in pids.items()}
     switches0 = {n: thread_switches(pid) for n, pid in pids.items()}
@@ -542,22 +564,37 @@ def latency_run(stack: Stack, protocol: str, samples: int, sessions: int, think_
     print("  thread switches per advised decision: " + "  ".join(
         f"{name} {(thread_switches(pid) - switches0[name]) / decided:.1f}"
         for name, pid in pids.items()))
-    n = min(samples, len(d.stages))
-    for i, name in enumerate(("  stage: advice put -> certainty made (cue_fusion)",
-                              "  stage: -> action made (learner)",
-                              "  stage: action made -> received (bench)")):
-        print(fmt(name, percentiles([st[i] for st in d.stages[:n]])))
-    n = min(samples, len(d.hops))
-    for i, name in enumerate(("  hop: certainty made -> routed", "  hop: routed -> action made",
-                              "  hop: action made -> routed", "  hop: routed -> received")):
-        if n:
-            print(fmt(name, percentiles([h[i] for h in d.hops[:n]])))
+    done = d.decided[:samples]
+    made = d.certainty_made or stack.certainties_made([rid for rid, *_ in done])
+    stages = [(made[rid] - put, a_made - max(made[rid], put), received - a_made)
+              for rid, put, a_made, received, _ in done if rid in made]
+    if stages:
+        source = "the bench's subscription" if observe_certainty else "the recorder's rows"
+        print(f"  stages ({len(stages)} decisions; certainty's timestamp from {source}):")
+        for i, name in enumerate(("  stage: advice put -> certainty made (cue_fusion)",
+                                  "  stage: -> action made (learner)",
+                                  "  stage: action made -> received (bench)")):
+            print(fmt(name, percentiles([st[i] for st in stages])))
+    else:
+        print("  stages: not timed (the bench does not subscribe to certainty and there is no "
+              "recorder; --observe-certainty times them, slowing the path)")
+    hops = [(d.certainty_routed[rid] - made[rid], a_made - max(d.certainty_routed[rid], put))
+            for rid, put, a_made, _, a_routed in done
+            if rid in d.certainty_routed and a_routed is not None]
+    for i, name in enumerate(("  hop: certainty made -> routed", "  hop: routed -> action made")):
+        if hops:
+            print(fmt(name, percentiles([h[i] for h in hops])))
+    action_hops = [(a_routed - a_made, received - a_routed)
+                   for _, _, a_made, received, a_routed in done if a_routed is not None]
+    for i, name in enumerate(("  hop: action made -> routed", "  hop: routed -> received")):
+        if action_hops:
+            print(fmt(name, percentiles([h[i] for h in action_hops])))
     return d.latencies[:samples]
 
 
 def throughput_run(stack: Stack, protocol: str, sessions: int, seconds: float) -> dict[str, float]:
     """``sessions`` concurrent back-to-back sessions (a finished one is replaced at once)."""
-    d = Driver(stack.z, protocol, stack.variant, stack.n_episodes(protocol), stages_wanted=False)
+    d = Driver(stack.z, protocol, stack.variant, stack.n_episodes(protocol))
     learner = stack.procs["learner"].pid
     started = 0
 
@@ -621,6 +658,10 @@ def main(argv: list[str] | None = None) -> None:
                         "peer (direct loopback links between the processes: an experiment) or "
                         "peer-services (the services peers linked to each other, the bench and "
                         "the echo clients of the router: an experiment); not with --full-stack")
+    p.add_argument("--observe-certainty", action="store_true",
+                   help="the bench subscribes to certainty to time the stages and the "
+                        "certainty's hops (without --full-stack there is no recorder to read "
+                        "them from); one more receiver of every certainty, which slows the path")
     p.add_argument("--skip-latency", action="store_true", help="throughput only")
     p.add_argument("--skip-throughput", action="store_true", help="latency only")
     p.add_argument("--camera", action="store_true",
@@ -668,10 +709,11 @@ def main(argv: list[str] | None = None) -> None:
             bare = bare_round_trip(stack.z, args.samples, None)
             print(fmt("bare zenoh round trip, back-to-back", percentiles(bare)))
             human = latency_run(stack, args.protocol, args.samples, args.sessions, think, 600,
-                                "h")
+                                "h", args.observe_certainty)
             print(fmt(f"advice->action, human pace ({args.sessions} x {args.pace_hz:g}/s)",
                       percentiles(human)))
-            b2b = latency_run(stack, args.protocol, args.samples, 1, 0.0, 300, "b")
+            b2b = latency_run(stack, args.protocol, args.samples, 1, 0.0, 300, "b",
+                              args.observe_certainty)
             print(fmt("advice->action, back-to-back (1 session)", percentiles(b2b)))
         runs = [(args.throughput_protocol or args.protocol, n) for n in args.throughput_sessions]
         runs += [(NO_ADVICE, n) for n in args.throughput_sessions]
