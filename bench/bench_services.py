@@ -75,6 +75,19 @@ from services.common.messages import Advice, Control, encode  # noqa: E402
 from services.common.settings import ZenohSettings  # noqa: E402
 from services.launch.supervisor import stop_processes  # noqa: E402
 
+TRACE_MARKER = "/sys/kernel/tracing/trace_marker"
+_marks = None
+"""The kernel's trace marker, open while ``LUNAA_BENCH_TRACE_MARKS`` is set (by
+bench/sched_windows.py, which records the scheduler meanwhile): the bench writes ``PUT <request
+id>`` just before each advice put, ``ACT <request id>`` on its action and ``RUN <tag> <name>=<pid>
+...`` at each latency run's start, so a trace can be cut into one window per decision."""
+
+
+def mark(text: str) -> None:
+    if _marks is not None:
+        _marks.write(text.encode() + b"\n")
+
+
 ECHO_CODE = """
 import sys, threading, zenoh
 from services.common import bus
@@ -449,6 +462,7 @@ class Driver:
             pub = self._pubs[key] = bus.declare_publisher(self.z, key)
         self.sent_wall[rid] = time.time() * 1000.0
         self.sent[rid] = time.perf_counter()
+        mark(f"PUT {rid}")
         pub.put(raw)
 
     def _timer(self) -> None:
@@ -477,6 +491,7 @@ class Driver:
             return
         t0 = self.sent.pop(rid, None)
         if t0 is not None:
+            mark(f"ACT {rid}")
             self.latencies.append((t - t0) * 1000.0)
             now_wall = time.time() * 1000.0
             self.decided.append((rid, self.sent_wall.pop(rid, now_wall), act["timestamp_ms"],
@@ -534,6 +549,7 @@ def latency_run(stack: Stack, protocol: str, samples: int, sessions: int, think_
     d = Driver(stack.z, protocol, stack.variant, stack.n_episodes(protocol), think_s=think_s,
                observe_certainty=observe_certainty)
     pids = stack.cpu_pids()
+    mark(f"RUN {tag} bench={os.getpid()} " + " ".join(f"{n}={pid}" for n, pid in pids.items()))
     cpu0 = {n: cpu_seconds(pid) for n, pid in pids.items()}
     switches0 = {n: thread_switches(pid) for n, pid in pids.items()}
     started: list[str] = []
@@ -684,6 +700,10 @@ def main(argv: list[str] | None = None) -> None:
         p.error("--samples, --sessions and --pace-hz must be positive")
 
     import tempfile
+
+    global _marks
+    if os.environ.get("LUNAA_BENCH_TRACE_MARKS"):
+        _marks = open(TRACE_MARKER, "wb", buffering=0)  # noqa: SIM115 - open for the run
 
     log_dir = Path(args.logs or tempfile.mkdtemp(prefix="bench-services-"))
     log_dir.mkdir(parents=True, exist_ok=True)
