@@ -317,6 +317,9 @@ class LearnerNode(HoldingNode):
         finally:
             self._check_hold_if_full(sid)
             deadline = self._track(sid)
+            ls = self.sessions.get(sid)
+            if ls is not None:  # after the put: the next decisions' draws (none waits for them)
+                ls.draw_ahead()
         return deadline
 
     def tick(self, now: float) -> float | None:
@@ -339,6 +342,7 @@ class LearnerNode(HoldingNode):
                     for out in ls.tick(now):
                         self.pubs.send(out)
                     self._check_hold_if_full(sid)
+                    ls.draw_ahead()
                 self._track(sid)
         return min(self.deadlines.values()) if self.deadlines else None
 

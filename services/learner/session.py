@@ -7,6 +7,7 @@ Nothing here does I/O, so the whole decision logic is tested without a bus.
 
 from __future__ import annotations
 
+from array import array
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -29,6 +30,14 @@ from services.common.messages import (
 from services.common.settings import LearnerSettings
 from services.learner.agent import Decision, LunaaAgent, Uniforms
 from services.learner.config import LunaaConfig
+
+UNIFORMS_AHEAD = 64
+"""Uniforms drawn in one go (16 decisions' four each): ``Generator.random(64)`` gives the very
+doubles of 16 calls of ``random(4)`` (PCG64 makes one double of each 64-bit output), so the
+decisions are the same, and a decision takes its draws from an array instead of a numpy call
+(tens of µs on a host whose caches were evicted since the last decision). The node draws the
+next block after it has put the decision that used the last one
+(:meth:`LearnerSession.draw_ahead`)."""
 
 
 @dataclass(frozen=True)
@@ -86,6 +95,9 @@ class LearnerSession:
     episode_return: float = 0.0
     decisions: int = 0
     _actions_of: dict[int, list[int]] = field(default_factory=dict, repr=False)
+    _drawn: array[float] = field(default_factory=lambda: array("d"), repr=False)
+    """Uniforms drawn ahead (:data:`UNIFORMS_AHEAD`); ``_drawn[_next:]`` are still unused."""
+    _next: int = field(default=0, repr=False)
 
     def __post_init__(self) -> None:
         self.agent = LunaaAgent(self.config, np.zeros((0, 0), dtype=bool))
@@ -116,7 +128,21 @@ class LearnerSession:
         a.set_valid(state, row)
 
     def _uniforms(self) -> Uniforms:
-        return Uniforms(*self.rng.random(4).tolist())
+        """The next four draws of the session's stream (drawn ahead, :data:`UNIFORMS_AHEAD`)."""
+        i = self._next
+        d = self._drawn
+        if i >= len(d):
+            self.draw_ahead()
+            i, d = 0, self._drawn
+        self._next = i + 4
+        return Uniforms(d[i], d[i + 1], d[i + 2], d[i + 3])
+
+    def draw_ahead(self) -> None:
+        """Draw the next :data:`UNIFORMS_AHEAD` uniforms if those drawn are used up (the node
+        calls it after putting what a message led to, so no decision waits for the draw)."""
+        if self._next >= len(self._drawn):
+            self._drawn = array("d", self.rng.random(UNIFORMS_AHEAD).tobytes())
+            self._next = 0
 
     def _in_advice_phase(self, episode: int) -> bool:
         if not self.config.uses_advice:

@@ -18,7 +18,7 @@ from services.common.messages import (
     Trust,
 )
 from services.learner.config import variant_config
-from services.learner.session import LearnerSession, SessionRules
+from services.learner.session import UNIFORMS_AHEAD, LearnerSession, SessionRules
 
 SID = "s-test"
 
@@ -251,3 +251,14 @@ def test_a_handover_must_agree_with_itself() -> None:
         Control(session_id=SID, command="pause", handover=Handover(state=st))
     with pytest.raises(ValueError, match="another session"):
         Control(session_id="s-other", command="resume", handover=Handover(state=st))
+
+
+def test_uniforms_drawn_ahead_are_the_stream_of_four_at_a_time() -> None:
+    # The decisions' draws come in blocks (UNIFORMS_AHEAD, refilled by draw_ahead after a put
+    # or when used up): they must be the very doubles of one random(4) call per decision.
+    ls = session()
+    ref = np.random.default_rng(3)
+    for i in range(3 * UNIFORMS_AHEAD // 4 + 5):
+        if i % 3 == 0:
+            ls.draw_ahead()  # what the node does after each message: no draw out of order
+        assert tuple(ls._uniforms()) == tuple(ref.random(4).tolist()), i
