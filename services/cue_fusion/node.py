@@ -154,27 +154,46 @@ class CueFusionNode:
                                                     or sid in self.owners.mine)
 
     def handle(self, key: SessionKey, msg: Message, now: float) -> list[Certainty]:
+        """The certainties one message gives; a request or advice sets the face frames its
+        session takes from now on (:meth:`_regate`)."""
+        out, regate = self._answer(key, msg, now)
+        if regate is not None:
+            self._regate(regate, now)
+        return out
+
+    def _answer(self, key: SessionKey, msg: Message,
+                now: float) -> tuple[list[Certainty], CueSession | None]:
+        """:meth:`handle` without the gate: the certainties, and the session whose gate the
+        message changes (a request's or an advice's), if any."""
         sid = key.session_id
         if isinstance(msg, Control):
             self.lifecycle.control(sid, msg, now)
-            return []
+            return [], None
         if not self._ours(sid):
             # another station's session, or (with a station) one no control gave to this
             # station: not ours (silently)
-            return []
+            return [], None
         cs = self._session(sid, now)
         out = cs.handle(msg, now)
-        if not isinstance(msg, FaceAUs):
-            gate = cs.gate(now)
-            with self._gates_lock:
-                self._gates[sid] = gate
-        return out
+        return out, (None if isinstance(msg, FaceAUs) else cs)
+
+    def _regate(self, cs: CueSession, now: float) -> None:
+        gate = cs.gate(now)
+        with self._gates_lock:
+            self._gates[cs.session_id] = gate
 
     def process(self, key: SessionKey, msg: Message, more: bool) -> float | None:
         """Handle one message, send its certainties (express unless more input is queued) and
-        return the session's next deadline (face frames still awaited), if any."""
-        for out in self.handle(key, msg, now_ms()):
-            self._send(out, batch=more)
+        return the session's next deadline (face frames still awaited), if any. The gate is
+        set after the put, as the learner waits for the certainty only: the feeder reads the
+        gates without this lock, so it could always route a frame by the gate before while
+        this message was handled (the session takes it after, as it did)."""
+        now = now_ms()
+        out, regate = self._answer(key, msg, now)
+        for c in out:
+            self._send(c, batch=more)
+        if regate is not None:
+            self._regate(regate, now)
         if isinstance(msg, Control) and msg.command == "start" and self._ours(key.session_id):
             # its first certainty's publisher, declared once the input queued is handled
             # (Outbox.prepare): not by every session's first advice at once when many sessions
