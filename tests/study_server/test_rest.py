@@ -290,6 +290,7 @@ def test_a_stop_keeps_what_the_recorder_heard_before_it(server: ThreadServer,
         assert r.status_code == 200 and r.json()["status"] == "stopped"
     finally:
         recorder.gather_s = gather
+        recorder.flush(5)  # a writer waiting with the 2 s takes the next event at once
     steps = [e["payload"]["step"] for e in
              api.get(f"/api/sessions/{sid}/events", params={"topic": "state"}).json()]
     assert steps == [0, 1, 2, 3, 4]
