@@ -74,6 +74,15 @@ LiveDecoded = tuple[SessionKey, Message] | DecodeError
 #: ``callback(key, payload, decoded)``: a sample of a live topic as it came, and decoded
 #: (:meth:`Recorder.on_live`).
 LiveCallback = Callable[[str, bytes, LiveDecoded], None]
+
+
+def decode_live(key: str, payload: bytes) -> LiveDecoded:
+    """A live sample as :meth:`Recorder.on_live`'s callback gets it: its key and message, or
+    the :class:`DecodeError` that refuses it."""
+    try:
+        return decode_sample(key, payload)
+    except DecodeError as err:
+        return err
 UNKNOWN_SESSION = "unknown_session"
 #: An event of a stopped or finished session (other than its ``stop``): refused, counted.
 SESSION_ENDED = "session_ended"
@@ -516,18 +525,15 @@ class Recorder:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # Zenoh's callback thread: the receipt times and the bytes only; the writer decodes
         # (:meth:`_decode`), in batches, on its own thread (the decode here was half of this
-        # thread's Python, and the thread a sixth of the server's CPU at 50 tablets)
+        # thread's Python, and the thread a sixth of the server's CPU at 50 tablets). A live
+        # sample is the exception: decoded here once, for its callback and for the record.
         mono_ns, wall_ms = time.monotonic_ns(), time.time() * 1000.0
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
         item: _Item | None = None
         if self._on_live is not None and key[key.rfind("/") + 1:] in self._live_topics:
             try:
-                decoded: LiveDecoded
-                try:
-                    decoded = decode_sample(key, payload)
-                except DecodeError as err:
-                    decoded = err  # the writer refuses it (and counts it) as any other
+                decoded = decode_live(key, payload)  # refused: the writer counts it, as any
                 self._on_live(key, payload, decoded)
                 if not isinstance(decoded, DecodeError) and not key.startswith(PLAY_KEY_START):
                     item = self._item_of(*decoded, sample.attachment, parse_stamp(

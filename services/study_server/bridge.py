@@ -34,7 +34,6 @@ from services.common.messages import (
     DecodeError,
     Message,
     as_record,
-    decode_sample,
     encode_camera,
 )
 from services.common.outbox import stamp
@@ -44,7 +43,7 @@ if TYPE_CHECKING:
     from sqlalchemy.orm import Session, sessionmaker
 
     from services.study_server.stations import Roster
-    from storage.recorder import Recorder
+    from storage.recorder import LiveDecoded, Recorder
 
 log = logging.getLogger("services.study_server")
 #: Sessions whose latest camera frame the bridge keeps for a page that (re)connects: the most
@@ -433,18 +432,11 @@ class Bridge:
         for session_id, item in items:
             self._dispatch(session_id, item)
 
-    def _on_live_sample(self, key: str, payload: bytes,
-                        decoded: tuple[SessionKey, Message] | DecodeError | None = None,
-                        ) -> None:
+    def _on_live_sample(self, key: str, payload: bytes, decoded: LiveDecoded) -> None:
         """A camera frame or an advice request as it came (the recorder's callback thread),
-        as the recorder decoded it (its ``on_live``; decoded here if not given)."""
+        as the recorder decoded it (its ``on_live``)."""
         if self._loop is None:
             return
-        if decoded is None:
-            try:
-                decoded = decode_sample(key, payload)
-            except DecodeError as err:
-                decoded = err
         if isinstance(decoded, DecodeError):
             self.rejects.reject_error(decoded, key)
             return

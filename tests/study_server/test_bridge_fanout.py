@@ -19,6 +19,7 @@ from services.common.settings import ZenohSettings
 from services.protocols import load_protocol, planned_episodes
 from services.study_server.api.routes.tablet import TABLET_TOPICS
 from services.study_server.bridge import Bridge, Camera, Events
+from storage.recorder import decode_live
 
 
 @pytest.fixture
@@ -71,7 +72,8 @@ def test_a_camera_payload_reaches_the_page_as_it_came(z: zenoh.Session, router: 
                                                       bridge: Bridge) -> None:
     # as the recorder's subscriber hands live samples to the bridge (Recorder.on_live)
     sub = z.declare_subscriber(build_key("s-cam", Topic.CAMERA), lambda sample: (
-        bridge._on_live_sample(str(sample.key_expr), sample.payload.to_bytes())))
+        bridge._on_live_sample(str(sample.key_expr), sample.payload.to_bytes(),
+                               decode_live(str(sample.key_expr), sample.payload.to_bytes()))))
     lst = bridge.listen("s-cam")
     # a header with a field this server does not know (the page ignores it) and an image
     head = (b'{"schema_version":1,"session_id":"s-cam","episode":2,"step":3,"width":2,'
